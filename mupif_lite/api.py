@@ -1,0 +1,194 @@
+"""The Application API (MuPIF's method names) and the metadata an app declares.
+
+A subclass declares what it returns and accepts in ``fields_out``, ``fields_in``, ``properties_out``,
+``properties_in`` and implements the ``_``-prefixed hooks. The public methods check every request
+against the declaration (so an unknown id gets an error naming what is accepted) and keep the
+execution status. The same object serves in-process and, through :mod:`mupif_lite.transport`, remotely.
+"""
+from __future__ import annotations
+
+import traceback
+from dataclasses import asdict, dataclass, field
+from enum import Enum
+from typing import Any
+
+from .errors import InvalidInput, UnknownQuantity
+from .field import Field
+from .property import Property
+from .quantities import quantity
+from .timestep import TimeStep
+
+
+class ExecutionStatus(str, Enum):
+    CREATED = "created"
+    INITIALIZED = "initialized"
+    RUNNING = "running"
+    FINISHED = "finished"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class QuantitySpec:
+    """One field or property an app returns or accepts."""
+
+    name: str
+    location: str = "node"
+    description: str = ""
+
+    @property
+    def unit(self) -> str:
+        return quantity(self.name).unit
+
+    @property
+    def kind(self) -> str:
+        return quantity(self.name).kind
+
+    def to_dict(self) -> dict[str, str]:
+        return {"name": self.name, "location": self.location, "unit": self.unit, "kind": self.kind,
+                "description": self.description}
+
+
+@dataclass
+class Metadata:
+    name: str
+    description: str
+    version: str
+    status: str
+    fields_out: list[dict[str, str]]
+    fields_in: list[dict[str, str]]
+    properties_out: list[dict[str, str]]
+    properties_in: list[dict[str, str]]
+    objects: list[Any] = field(default_factory=list)  # sub-objects (RVE scenes, node sets) selectable by objectID
+    extra: dict[str, Any] = field(default_factory=dict)
+    last_error: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Metadata":
+        return cls(**d)
+
+    def names(self, group: str) -> list[str]:
+        return [q["name"] for q in getattr(self, group)]
+
+
+def _names(specs: list[QuantitySpec]) -> list[str]:
+    return [s.name for s in specs]
+
+
+class Application:
+    """Base class of every app. Subclasses set the four spec lists and implement the ``_`` hooks."""
+
+    app_name: str = "application"
+    description: str = ""
+    version: str = "0.1"
+    fields_out: list[QuantitySpec] = []
+    fields_in: list[QuantitySpec] = []
+    properties_out: list[QuantitySpec] = []
+    properties_in: list[QuantitySpec] = []
+
+    def __init__(self) -> None:
+        self.status = ExecutionStatus.CREATED
+        self.last_error = ""
+
+    # --- the API -----------------------------------------------------------------------------------
+    def initialize(self, **params: Any) -> None:
+        self._run(self._initialize, **params)
+        self.status = ExecutionStatus.INITIALIZED
+
+    def solveStep(self, tstep: TimeStep) -> None:
+        if not isinstance(tstep, TimeStep):
+            raise InvalidInput(f"solveStep: expected a TimeStep, got {type(tstep).__name__}")
+        self.status = ExecutionStatus.RUNNING
+        self._run(self._solve_step, tstep)
+
+    def finishStep(self, tstep: TimeStep) -> None:
+        self._run(self._finish_step, tstep)
+
+    def getField(self, fieldID: str, time: float, objectID: int | str = 0) -> Field:
+        self._check(fieldID, self.fields_out, "getField", "returns")
+        return self._get_field(fieldID, float(time), objectID)
+
+    def setField(self, field: Field, objectID: int | str = 0) -> None:
+        if not isinstance(field, Field):
+            raise InvalidInput(f"setField: expected a Field, got {type(field).__name__}")
+        self._check(field.quantity, self.fields_in, "setField", "accepts")
+        self._set_field(field, objectID)
+
+    def getProperty(self, propID: str, time: float, objectID: int | str = 0) -> Property:
+        self._check(propID, self.properties_out, "getProperty", "returns")
+        return self._get_property(propID, float(time), objectID)
+
+    def setProperty(self, prop: Property, objectID: int | str = 0) -> None:
+        if not isinstance(prop, Property):
+            raise InvalidInput(f"setProperty: expected a Property, got {type(prop).__name__}")
+        self._check(prop.quantity, self.properties_in, "setProperty", "accepts")
+        self._set_property(prop, objectID)
+
+    def getCriticalTimeStep(self) -> float:
+        return float(self._critical_time_step())
+
+    def getMetadata(self) -> Metadata:
+        return Metadata(
+            name=self.app_name, description=self.description, version=self.version,
+            status=self.status.value,
+            fields_out=[s.to_dict() for s in self.fields_out], fields_in=[s.to_dict() for s in self.fields_in],
+            properties_out=[s.to_dict() for s in self.properties_out],
+            properties_in=[s.to_dict() for s in self.properties_in],
+            objects=list(self._objects()), extra=self._extra_metadata(), last_error=self.last_error,
+        )
+
+    def terminate(self) -> None:
+        self._terminate()
+        if self.status is not ExecutionStatus.FAILED:
+            self.status = ExecutionStatus.FINISHED
+
+    # --- hooks for subclasses ------------------------------------------------------------------------
+    def _initialize(self, **params: Any) -> None:
+        if params:
+            raise InvalidInput(f"{self.app_name}.initialize: takes no parameters, got {sorted(params)}")
+
+    def _solve_step(self, tstep: TimeStep) -> None:
+        raise NotImplementedError(f"{self.app_name} does not implement solveStep")
+
+    def _finish_step(self, tstep: TimeStep) -> None:
+        pass
+
+    def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:
+        raise NotImplementedError
+
+    def _set_field(self, field: Field, objectID: int | str) -> None:
+        raise NotImplementedError
+
+    def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:
+        raise NotImplementedError
+
+    def _set_property(self, prop: Property, objectID: int | str) -> None:
+        raise NotImplementedError
+
+    def _critical_time_step(self) -> float:
+        return float("inf")
+
+    def _objects(self) -> list[Any]:
+        return [0]
+
+    def _extra_metadata(self) -> dict[str, Any]:
+        return {}
+
+    def _terminate(self) -> None:
+        pass
+
+    # --- helpers -------------------------------------------------------------------------------------
+    def _check(self, qid: str, specs: list[QuantitySpec], call: str, verb: str) -> None:
+        if qid not in _names(specs):
+            accepted = ", ".join(_names(specs)) or "nothing"
+            raise UnknownQuantity(f"{self.app_name}.{call}: {qid!r} is not one it {verb}; it {verb}: {accepted}")
+
+    def _run(self, fn, *args: Any, **kwargs: Any) -> None:
+        try:
+            fn(*args, **kwargs)
+        except Exception as exc:
+            self.status = ExecutionStatus.FAILED
+            self.last_error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+            raise

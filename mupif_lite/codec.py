@@ -1,0 +1,271 @@
+"""Wire format: a self-describing JSON header plus raw array buffers. No pickle, no eval.
+
+Layout of one message::
+
+    b"MPL1" | uint32 header_len (little endian) | header (UTF-8 JSON) | pad to 8 | buffer 0 | pad | buffer 1 ...
+
+The header is ``{"v": 1, "body": <tree>, "buffers": [{"dtype", "shape", "offset", "nbytes"}, ...]}``
+where the tree is JSON with tagged objects: ``{"$nd": i}`` (array buffer i), ``{"$field": {...}}``,
+``{"$mesh": {...}}``, ``{"$meshref": hash}``, ``{"$ts": {...}}``, ``{"$prop": {...}}``, ``{"$f": "nan"}``
+(non-finite floats), ``{"$t": [...]}`` (tuple). Only numeric and boolean dtypes travel.
+
+Meshes: :func:`encode` takes ``known_meshes`` (hashes the receiver already holds) and writes a
+``$meshref`` for those; :func:`decode` resolves references from ``mesh_cache`` and adds every mesh it
+decodes to it. An unresolved reference raises :class:`MeshMissing` so the sender can resend it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import struct
+from typing import Any
+
+import numpy as np
+
+from .errors import CodecError
+from .field import Field
+from .mesh import Mesh
+from .property import Property
+from .timestep import TimeStep
+
+MAGIC = b"MPL1"
+_ALLOWED_DTYPES = {np.dtype(t).str for t in (
+    np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64,
+    np.float32, np.float64, np.complex64, np.complex128)}
+_MAX_HEADER = 64 * 1024 * 1024
+
+
+class MeshMissing(CodecError):
+    """A ``$meshref`` named a mesh the receiver does not hold; ``.hash`` says which."""
+
+    def __init__(self, mesh_hash: str):
+        super().__init__(f"mesh {mesh_hash} is referred to by hash but not known here")
+        self.hash = mesh_hash
+
+
+class _Writer:
+    def __init__(self, known_meshes: set[str] | None):
+        self.buffers: list[np.ndarray] = []
+        self.known = known_meshes if known_meshes is not None else set()
+        self.sent_meshes: set[str] = set()
+
+    def array(self, a: np.ndarray) -> dict[str, int]:
+        if a.dtype.str not in _ALLOWED_DTYPES:
+            a = np.asarray(a)
+            if a.dtype.byteorder == ">":
+                a = a.astype(a.dtype.newbyteorder("<"))
+            if a.dtype.str not in _ALLOWED_DTYPES:
+                raise CodecError(f"cannot encode arrays of dtype {a.dtype} (only numeric and bool)")
+        self.buffers.append(np.ascontiguousarray(a))
+        return {"$nd": len(self.buffers) - 1}
+
+    def tree(self, obj: Any) -> Any:
+        if obj is None or isinstance(obj, (bool, str)):
+            return obj
+        if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
+            return int(obj)
+        if isinstance(obj, (float, np.floating)):
+            f = float(obj)
+            return f if math.isfinite(f) else {"$f": repr(f)}
+        if isinstance(obj, np.bool_):
+            return bool(obj)
+        if isinstance(obj, np.ndarray):
+            return self.array(obj)
+        if isinstance(obj, (list, tuple)):
+            items = [self.tree(x) for x in obj]
+            return items if isinstance(obj, list) else {"$t": items}
+        if isinstance(obj, dict):
+            out = {}
+            for k, v in obj.items():
+                if not isinstance(k, str):
+                    raise CodecError(f"dict keys must be str, got {type(k).__name__} ({k!r})")
+                if k.startswith("$"):
+                    raise CodecError(f"dict keys must not start with '$' ({k!r})")
+                out[k] = self.tree(v)
+            return out
+        if isinstance(obj, Field):
+            return {"$field": {
+                "quantity": obj.quantity, "values": self.array(obj.values), "location": obj.location.value,
+                "unit": obj.unit, "time": self.tree(obj.time), "mesh": self.mesh(obj.mesh),
+                "indices": None if obj.indices is None else self.array(obj.indices), "meta": self.tree(obj.meta)}}
+        if isinstance(obj, Mesh):
+            return self.mesh(obj)
+        if isinstance(obj, TimeStep):
+            return {"$ts": {"number": obj.number, "time": self.tree(obj.time), "dt": self.tree(obj.dt),
+                            "targetTime": self.tree(obj.targetTime)}}
+        if isinstance(obj, Property):
+            return {"$prop": {"quantity": obj.quantity, "value": self.tree(obj.value), "unit": obj.unit,
+                              "time": self.tree(obj.time)}}
+        if hasattr(obj, "to_dict") and callable(obj.to_dict):
+            return self.tree(obj.to_dict())
+        raise CodecError(f"cannot encode objects of type {type(obj).__name__}")
+
+    def mesh(self, mesh: Mesh | None) -> Any:
+        if mesh is None:
+            return None
+        h = mesh.content_hash
+        if h in self.known or h in self.sent_meshes:
+            return {"$meshref": h}
+        self.sent_meshes.add(h)
+        return {"$mesh": {"hash": h, "points": self.array(mesh.points),
+                          "cells": [[name, self.array(conn)] for name, conn in mesh.cells]}}
+
+
+def encode(obj: Any, known_meshes: set[str] | None = None) -> bytes:
+    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference."""
+    w = _Writer(known_meshes)
+    body = w.tree(obj)
+    offset = 0
+    descs = []
+    for a in w.buffers:
+        descs.append({"dtype": a.dtype.str, "shape": list(a.shape), "offset": offset, "nbytes": a.nbytes})
+        offset += (a.nbytes + 7) & ~7
+    header = json.dumps({"v": 1, "body": body, "buffers": descs}, separators=(",", ":"), allow_nan=False).encode()
+    start = len(MAGIC) + 4 + len(header)
+    pad0 = (-start) & 7
+    parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, b"\0" * pad0]
+    for a in w.buffers:
+        parts.append(memoryview(a).cast("B") if a.nbytes else b"")
+        parts.append(b"\0" * ((-a.nbytes) & 7))
+    return b"".join(parts)
+
+
+class _Reader:
+    def __init__(self, data: bytes | bytearray | memoryview, descs: Any, base: int, mesh_cache: dict[str, Mesh] | None,
+                 copy: bool):
+        self.data = memoryview(data)
+        self.base = base
+        self.cache = mesh_cache if mesh_cache is not None else {}
+        self.copy = copy
+        if not isinstance(descs, list):
+            raise CodecError("header.buffers must be a list")
+        self.arrays: list[np.ndarray] = [self._buffer(i, d) for i, d in enumerate(descs)]
+
+    def _buffer(self, i: int, d: Any) -> np.ndarray:
+        if not isinstance(d, dict) or set(d) != {"dtype", "shape", "offset", "nbytes"}:
+            raise CodecError(f"buffer {i}: descriptor must have dtype, shape, offset, nbytes")
+        dt, shape, off, nb = d["dtype"], d["shape"], d["offset"], d["nbytes"]
+        if dt not in _ALLOWED_DTYPES:
+            raise CodecError(f"buffer {i}: dtype {dt!r} not allowed")
+        if not (isinstance(shape, list) and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+            raise CodecError(f"buffer {i}: shape must be a list of non-negative ints, got {shape!r}")
+        if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in (off, nb)):
+            raise CodecError(f"buffer {i}: offset and nbytes must be non-negative ints")
+        dtype = np.dtype(dt)
+        if math.prod(shape) * dtype.itemsize != nb:
+            raise CodecError(f"buffer {i}: shape {shape} of {dt} needs {math.prod(shape) * dtype.itemsize} bytes, header says {nb}")
+        start = self.base + off
+        if start + nb > len(self.data):
+            raise CodecError(f"buffer {i}: bytes {start}..{start + nb} lie beyond the message end {len(self.data)}")
+        a = np.frombuffer(self.data, dtype=dtype, count=math.prod(shape), offset=start).reshape(shape)
+        return a.copy() if self.copy else a
+
+    def tree(self, node: Any) -> Any:
+        if node is None or isinstance(node, (bool, int, float, str)):
+            return node
+        if isinstance(node, list):
+            return [self.tree(x) for x in node]
+        if not isinstance(node, dict):
+            raise CodecError(f"unexpected JSON value of type {type(node).__name__}")
+        if len(node) == 1:
+            (tag, val), = node.items()
+            if tag.startswith("$"):
+                return self.tagged(tag, val)
+        return {k: self.tree(v) for k, v in node.items()}
+
+    def nd(self, node: Any) -> np.ndarray:
+        if not (isinstance(node, dict) and set(node) == {"$nd"} and isinstance(node["$nd"], int)
+                and not isinstance(node["$nd"], bool)):
+            raise CodecError(f"expected an array reference, got {str(node)[:80]}")
+        i = node["$nd"]
+        if not 0 <= i < len(self.arrays):
+            raise CodecError(f"array reference {i} out of range (message has {len(self.arrays)} buffers)")
+        return self.arrays[i]
+
+    def _obj(self, val: Any, keys: set[str], what: str) -> dict[str, Any]:
+        if not isinstance(val, dict) or set(val) != keys:
+            got = sorted(val) if isinstance(val, dict) else type(val).__name__
+            raise CodecError(f"{what}: expected keys {sorted(keys)}, got {got}")
+        return val
+
+    def tagged(self, tag: str, val: Any) -> Any:
+        try:
+            if tag == "$nd":
+                return self.nd({"$nd": val})
+            if tag == "$f":
+                if val not in ("nan", "inf", "-inf"):
+                    raise CodecError(f"$f: expected nan, inf or -inf, got {val!r}")
+                return float(val)
+            if tag == "$t":
+                if not isinstance(val, list):
+                    raise CodecError("$t: expected a list")
+                return tuple(self.tree(x) for x in val)
+            if tag == "$meshref":
+                if not isinstance(val, str):
+                    raise CodecError("$meshref: expected a hash string")
+                if val not in self.cache:
+                    raise MeshMissing(val)
+                return self.cache[val]
+            if tag == "$mesh":
+                v = self._obj(val, {"hash", "points", "cells"}, "$mesh")
+                if not isinstance(v["cells"], list) or not all(isinstance(c, list) and len(c) == 2 and isinstance(c[0], str)
+                                                               for c in v["cells"]):
+                    raise CodecError("$mesh.cells: expected a list of [cell_type, array]")
+                mesh = Mesh(self.nd(v["points"]), [(c[0], self.nd(c[1])) for c in v["cells"]])
+                if mesh.content_hash != v["hash"]:
+                    raise CodecError(f"$mesh: content hash {mesh.content_hash} does not match the header's {v['hash']}")
+                self.cache[mesh.content_hash] = mesh
+                return mesh
+            if tag == "$field":
+                v = self._obj(val, {"quantity", "values", "location", "unit", "time", "mesh", "indices", "meta"}, "$field")
+                mesh = self.tree(v["mesh"])
+                if mesh is not None and not isinstance(mesh, Mesh):
+                    raise CodecError("$field.mesh: expected a mesh")
+                meta = self.tree(v["meta"])
+                if not isinstance(meta, dict):
+                    raise CodecError("$field.meta: expected a mapping")
+                time = self.tree(v["time"])
+                if not isinstance(v["quantity"], str) or not isinstance(v["unit"], (str, type(None))) \
+                        or not isinstance(time, (int, float)):
+                    raise CodecError("$field: quantity and unit must be strings, time a number")
+                return Field(v["quantity"], self.nd(v["values"]), v["location"], v["unit"], float(time), mesh,
+                             None if v["indices"] is None else self.nd(v["indices"]), meta)
+            if tag == "$ts":
+                v = self._obj(val, {"number", "time", "dt", "targetTime"}, "$ts")
+                nums = [self.tree(v[k]) for k in ("time", "dt", "targetTime")]
+                if not isinstance(v["number"], int) or not all(isinstance(x, (int, float)) for x in nums):
+                    raise CodecError("$ts: number must be an int and time, dt, targetTime numbers")
+                return TimeStep(v["number"], *map(float, nums))
+            if tag == "$prop":
+                v = self._obj(val, {"quantity", "value", "unit", "time"}, "$prop")
+                time = self.tree(v["time"])
+                if not isinstance(v["quantity"], str) or not isinstance(time, (int, float)):
+                    raise CodecError("$prop: quantity must be a string and time a number")
+                return Property(v["quantity"], self.tree(v["value"]), v["unit"], float(time))
+        except CodecError:
+            raise
+        except (ValueError, TypeError, KeyError) as exc:  # e.g. a Field that fails its own validation
+            raise CodecError(f"{tag}: {exc}") from exc
+        raise CodecError(f"unknown tag {tag!r}")
+
+
+def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | None = None, copy: bool = False) -> Any:
+    """Decode one message. Arrays are views on ``data`` (read-only for bytes) unless ``copy``."""
+    mv = memoryview(data)
+    if len(mv) < 8 or bytes(mv[:4]) != MAGIC:
+        raise CodecError("not a mupif_lite message (bad magic or shorter than 8 bytes)")
+    (hlen,) = struct.unpack("<I", mv[4:8])
+    if hlen > _MAX_HEADER or 8 + hlen > len(mv):
+        raise CodecError(f"header length {hlen} exceeds the message ({len(mv)} bytes)")
+    try:
+        header = json.loads(bytes(mv[8:8 + hlen]).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise CodecError(f"header is not valid UTF-8 JSON: {exc}") from None
+    if not isinstance(header, dict) or set(header) != {"v", "body", "buffers"} or header["v"] != 1:
+        raise CodecError("header must be {v: 1, body, buffers}")
+    base = 8 + hlen + ((-(8 + hlen)) & 7)
+    reader = _Reader(mv, header["buffers"], base, mesh_cache, copy)
+    try:
+        return reader.tree(header["body"])
+    except RecursionError:
+        raise CodecError("message nested too deeply") from None

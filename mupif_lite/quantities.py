@@ -1,0 +1,99 @@
+"""Registry of quantity ids (field and property names) with their kind and SI unit.
+
+Ids are plain strings so that apps and workflows can add their own (``register_quantity``) without
+editing a central enum. Kinds: ``scalar``, ``vector`` (3), ``voigt`` (6, see :mod:`mupif_lite.voigt`),
+``tangent`` (6x6), ``tensor`` (3x3), ``array`` (any shape).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .errors import UnknownQuantity
+
+KIND_SHAPES: dict[str, tuple[int, ...] | None] = {
+    "scalar": (),
+    "vector": (3,),
+    "voigt": (6,),
+    "tangent": (6, 6),
+    "tensor": (3, 3),
+    "array": None,
+}
+
+
+@dataclass(frozen=True)
+class Quantity:
+    name: str
+    kind: str
+    unit: str
+    description: str = ""
+
+    @property
+    def component_shape(self) -> tuple[int, ...] | None:
+        """Shape of one value (per node, Gauss point, particle), None when free."""
+        return KIND_SHAPES[self.kind]
+
+
+_REGISTRY: dict[str, Quantity] = {}
+
+
+def register_quantity(name: str, kind: str, unit: str, description: str = "") -> Quantity:
+    """Add a quantity id; registering the same id twice with a different definition is an error."""
+    if kind not in KIND_SHAPES:
+        raise ValueError(f"quantity {name!r}: kind {kind!r} is not one of {sorted(KIND_SHAPES)}")
+    q = Quantity(name, kind, unit, description)
+    old = _REGISTRY.get(name)
+    if old is not None and (old.kind, old.unit) != (kind, unit):
+        raise ValueError(f"quantity {name!r} already registered as {old.kind} [{old.unit}]")
+    _REGISTRY.setdefault(name, q)
+    return _REGISTRY[name]
+
+
+def quantity(name: str) -> Quantity:
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise UnknownQuantity(f"unknown quantity id {name!r}; registered: {', '.join(sorted(_REGISTRY))}") from None
+
+
+def quantities() -> dict[str, Quantity]:
+    return dict(_REGISTRY)
+
+
+# The quantities both DEM backends and the FEM app agree on (DESIGN.md). Units are SI.
+for _name, _kind, _unit, _desc in [
+    ("displacement", "vector", "m", "nodal or particle displacement"),
+    ("velocity", "vector", "m/s", "nodal or particle velocity"),
+    ("acceleration", "vector", "m/s2", "nodal acceleration"),
+    ("external_force", "vector", "N", "external nodal / particle force"),
+    ("reaction_force", "vector", "N", "reaction at supported nodes"),
+    ("prescribed_displacement", "vector", "m", "imposed displacement of a node / particle set"),
+    ("position", "vector", "m", "current position (nodes, Gauss points, particles)"),
+    ("gauss_position", "vector", "m", "Gauss point positions"),
+    ("strain", "voigt", "1", "small strain, Voigt order, engineering shear"),
+    ("stress", "voigt", "Pa", "Cauchy stress, Voigt order"),
+    ("tangent", "tangent", "Pa", "material tangent dσ/dε in Voigt form"),
+    ("nodal_stress", "voigt", "Pa", "stress averaged to nodes, for output"),
+    ("macro_strain", "voigt", "1", "macroscopic strain imposed on an RVE"),
+    ("rve_stress", "voigt", "Pa", "homogenised RVE stress"),
+    ("rve_tangent", "tangent", "Pa", "homogenised RVE tangent"),
+    ("surface", "array", "1", "boundary surface triangles (mesh) with the map to node ids"),
+    ("particle_position", "vector", "m", "particle centres"),
+    ("particle_velocity", "vector", "m/s", "particle velocities"),
+    ("particle_force", "vector", "N", "total force on particles"),
+    ("particle_radius", "scalar", "m", "particle radii"),
+    ("facet_force", "vector", "N", "force on facets (or on facet nodes)"),
+    ("facet_moment", "vector", "N*m", "moment on facets"),
+    ("facet_node_position", "vector", "m", "positions of facet nodes (a moving FEM surface)"),
+    ("facet_node_velocity", "vector", "m/s", "velocities of facet nodes"),
+    ("kinetic_energy", "scalar", "J", "kinetic energy"),
+    ("strain_energy", "scalar", "J", "elastic strain energy"),
+    ("contact_energy", "scalar", "J", "elastic energy stored in contacts"),
+    ("dissipated_energy", "scalar", "J", "energy dissipated by damping and friction"),
+    ("time_step", "scalar", "s", "time step"),
+    ("critical_time_step", "scalar", "s", "critical (stable) time step"),
+    ("porosity", "scalar", "1", "porosity"),
+    ("coordination_number", "scalar", "1", "mean contacts per particle"),
+    ("unbalanced_force", "scalar", "1", "unbalanced force ratio"),
+    ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
+]:
+    register_quantity(_name, _kind, _unit, _desc)
