@@ -1,0 +1,165 @@
+"""Batched assembly over the elements of one block: geometry, stiffness, lumped mass, loads, strains.
+
+Everything is vectorised over elements (numpy matmul / einsum); there is no Python loop over elements
+or over local DOF pairs. Global DOF of (node a, component i) is ``3 a + i``. Strain matrices B use
+:mod:`mupif_lite.voigt`'s order ``[xx, yy, zz, yz, zx, xy]`` with engineering shear.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from mupif_lite.errors import InvalidInput
+
+from .elements import ElementType, FaceType
+
+CHUNK = 4096  # elements per batch: bounds the memory of the (chunk, nq, 6, 3 nn) strain matrices
+
+
+@dataclass
+class BlockGeometry:
+    """Derivatives of the shape functions at the Gauss points of every element of a block."""
+
+    etype: ElementType
+    conn: np.ndarray          # (ne, nn) 0-based node indices
+    dndx: np.ndarray          # (ne, nq, nn, 3)
+    wdet: np.ndarray          # (ne, nq)  |det J| * weight
+    gauss_xyz: np.ndarray     # (ne, nq, 3)
+
+    @property
+    def dofs(self) -> np.ndarray:
+        """(ne, 3 nn) global DOFs of each element, node-major."""
+        return (3 * self.conn[:, :, None] + np.arange(3)).reshape(len(self.conn), -1)
+
+    @property
+    def volumes(self) -> np.ndarray:
+        return self.wdet.sum(axis=1)
+
+
+def jacobians(etype: ElementType, xe: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """J (ne, nq, 3, 3) with J_ik = dx_i/dxi_k, and dN/dxi (nq, nn, 3), at reference points ``xi``."""
+    dn = etype.dshape(xi)
+    return np.einsum("qak,eai->eqik", dn, xe, optimize=True), dn
+
+
+def block_geometry(points: np.ndarray, conn: np.ndarray, etype: ElementType, labels: np.ndarray | None = None) -> BlockGeometry:
+    xe = points[conn]
+    jac, dn = jacobians(etype, xe, etype.gauss_points)
+    det = np.linalg.det(jac)
+    scale = np.abs(xe.max(axis=1) - xe.min(axis=1)).max(axis=1)
+    bad = np.abs(det).min(axis=1) <= 1e-12 * scale ** 3
+    if bad.any():
+        e = int(np.argmax(bad))
+        name = f"element {int(labels[e])}" if labels is not None else f"element index {e}"
+        raise InvalidInput(f"{etype.oofem_name} {name}: degenerate geometry (det J = {det[e].min():.3e}); nodes {conn[e].tolist()}")
+    jinv = np.linalg.inv(jac)                                  # (ne, nq, 3, 3): dxi_k/dx_i
+    dndx = np.einsum("qak,eqki->eqai", dn, jinv, optimize=True)
+    gauss_xyz = np.einsum("qa,eai->eqi", etype.shape(etype.gauss_points), xe, optimize=True)
+    return BlockGeometry(etype, conn, dndx, np.abs(det) * etype.gauss_weights, gauss_xyz)
+
+
+def strain_matrix(dndx: np.ndarray) -> np.ndarray:
+    """B (ne, nq, 6, 3 nn) from dN/dx (ne, nq, nn, 3)."""
+    ne, nq, nn, _ = dndx.shape
+    b = np.zeros((ne, nq, 6, nn, 3))
+    dx, dy, dz = dndx[..., 0], dndx[..., 1], dndx[..., 2]
+    b[:, :, 0, :, 0] = dx
+    b[:, :, 1, :, 1] = dy
+    b[:, :, 2, :, 2] = dz
+    b[:, :, 3, :, 1] = dz
+    b[:, :, 3, :, 2] = dy
+    b[:, :, 4, :, 0] = dz
+    b[:, :, 4, :, 2] = dx
+    b[:, :, 5, :, 0] = dy
+    b[:, :, 5, :, 1] = dx
+    return b.reshape(ne, nq, 6, 3 * nn)
+
+
+def element_stiffness(geom: BlockGeometry, d: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """K_e = sum_q B^T D B |J| w, (ne, 3nn, 3nn). ``d`` is (6, 6), (ne, 6, 6) or (ne, nq, 6, 6)."""
+    ne, nq = geom.wdet.shape
+    ndof = 3 * geom.etype.n_nodes
+    ke = np.empty((ne, ndof, ndof)) if out is None else out
+    d = np.asarray(d, float)
+    for s in range(0, ne, CHUNK):
+        sl = slice(s, min(s + CHUNK, ne))
+        b = strain_matrix(geom.dndx[sl])                              # (c, nq, 6, ndof)
+        if d.ndim == 2:
+            db = np.matmul(d, b)
+        elif d.ndim == 3:
+            db = np.matmul(d[sl][:, None], b)
+        else:
+            db = np.matmul(d[sl], b)
+        db *= geom.wdet[sl][:, :, None, None]
+        c = b.shape[0]
+        ke[sl] = np.matmul(b.reshape(c, nq * 6, ndof).transpose(0, 2, 1), db.reshape(c, nq * 6, ndof))
+    return ke
+
+
+def scatter_matrix(dofs: list[np.ndarray], local: list[np.ndarray], n_dofs: int) -> sp.csr_matrix:
+    """Sum element matrices (ne, k, k) into one CSR matrix (duplicates summed by scipy's C code)."""
+    rows = np.concatenate([np.repeat(dd, dd.shape[1], axis=1).ravel() for dd in dofs])
+    cols = np.concatenate([np.tile(dd, (1, dd.shape[1])).ravel() for dd in dofs])
+    data = np.concatenate([k.ravel() for k in local])
+    m = sp.coo_matrix((data, (rows, cols)), shape=(n_dofs, n_dofs)).tocsr()
+    m.sum_duplicates()
+    return m
+
+
+def lumped_mass(points: np.ndarray, conn: np.ndarray, etype: ElementType, density: np.ndarray) -> np.ndarray:
+    """HRZ lumping: diagonal of the consistent mass rescaled to the element mass; (ne, nn) per node."""
+    xi, w = etype.mass_rule()
+    jac, _ = jacobians(etype, points[conn], xi)
+    wdet = np.abs(np.linalg.det(jac)) * w                      # (ne, nqm)
+    n = etype.shape(xi)                                        # (nqm, nn)
+    diag = wdet @ (n * n)                                      # (ne, nn)
+    vol = wdet.sum(axis=1)
+    return diag * (density * vol / diag.sum(axis=1))[:, None]
+
+
+def body_force(geom: BlockGeometry, density: np.ndarray, accel: np.ndarray) -> np.ndarray:
+    """Consistent nodal forces of rho * g over each element: (ne, nn, 3)."""
+    n = geom.etype.shape(geom.etype.gauss_points)              # (nq, nn)
+    mass_weights = (geom.wdet * density[:, None]) @ n          # (ne, nn) = int rho N_a dV
+    return mass_weights[:, :, None] * np.asarray(accel, float)[None, None, :]
+
+
+def surface_force(points: np.ndarray, face_nodes: np.ndarray, ftype: FaceType, traction: np.ndarray) -> np.ndarray:
+    """Consistent nodal forces of a constant traction over faces (nf, k) -> (nf, k, 3)."""
+    xf = points[face_nodes]                                    # (nf, k, 3)
+    tang = np.einsum("qak,fai->fqik", ftype.dshape, xf)       # (nf, nq, 3, 2)
+    area = np.linalg.norm(np.cross(tang[..., 0], tang[..., 1]), axis=-1) * ftype.weights  # (nf, nq)
+    return (area @ ftype.shape)[:, :, None] * np.asarray(traction, float)[None, None, :]
+
+
+def element_displacements(geom: BlockGeometry, u: np.ndarray) -> np.ndarray:
+    return u.reshape(-1, 3)[geom.conn]                        # (ne, nn, 3)
+
+
+def gauss_strain(geom: BlockGeometry, u: np.ndarray) -> np.ndarray:
+    """Voigt strain (engineering shear) at the Gauss points: (ne, nq, 6)."""
+    g = np.einsum("eqak,eai->eqik", geom.dndx, element_displacements(geom, u), optimize=True)  # du_i/dx_k
+    eps = np.empty(g.shape[:2] + (6,))
+    eps[..., 0], eps[..., 1], eps[..., 2] = g[..., 0, 0], g[..., 1, 1], g[..., 2, 2]
+    eps[..., 3] = g[..., 1, 2] + g[..., 2, 1]
+    eps[..., 4] = g[..., 2, 0] + g[..., 0, 2]
+    eps[..., 5] = g[..., 0, 1] + g[..., 1, 0]
+    return eps
+
+
+def internal_force(geom: BlockGeometry, stress: np.ndarray) -> np.ndarray:
+    """Element internal forces sum_q B^T sigma |J| w from Voigt stresses (ne, nq, 6): (ne, nn, 3)."""
+    s = stress * geom.wdet[:, :, None]
+    sx, sy, sz, syz, szx, sxy = (s[..., i] for i in range(6))
+    tensor = np.stack([np.stack([sx, sxy, szx], -1), np.stack([sxy, sy, syz], -1), np.stack([szx, syz, sz], -1)], -2)
+    return np.einsum("eqik,eqak->eai", tensor, geom.dndx, optimize=True)
+
+
+def scatter_vector(conn: np.ndarray, values: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Sum per-element nodal vectors (ne, nn, 3) into a global DOF vector (3 n_nodes,)."""
+    out = np.zeros((n_nodes, 3))
+    for i in range(3):
+        out[:, i] = np.bincount(conn.ravel(), weights=values[..., i].ravel(), minlength=n_nodes)
+    return out.ravel()

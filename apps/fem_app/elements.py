@@ -1,0 +1,211 @@
+"""Reference elements: shape functions, Gauss rules and faces, in OOFEM / VTK node order.
+
+- ``tetra`` (OOFEM LTRSpace): N1 = xi1, N2 = xi2, N3 = xi3, N4 = 1 - xi1 - xi2 - xi3; one Gauss point.
+- ``tetra10`` (VTK_QUADRATIC_TETRA): corners 0..3, then the mid-edge nodes of edges (0,1), (1,2), (0,2),
+  (0,3), (1,3), (2,3); a 4-point rule (degree 2, exact for the stiffness of straight-sided elements).
+- ``hexahedron`` (OOFEM LSpace = VTK_HEXAHEDRON): OOFEM's natural coordinates of the nodes, 2x2x2
+  Gauss-Legendre with the first natural coordinate varying slowest and the third fastest (OOFEM's
+  Gauss point numbering, so ``#ELEMENT ... gp g`` checks address the same point).
+
+Faces are listed in OOFEM's surface numbering (surface ``s`` of a deck is ``faces[s - 1]``) with their
+local node indices; every face type comes with its own shape functions and rule for surface loads.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FaceType:
+    name: str                       # "tri3", "tri6", "quad4"
+    n_nodes: int
+    points: np.ndarray              # (nq, 2) reference coordinates of the face rule
+    weights: np.ndarray             # (nq,)
+    shape: np.ndarray               # (nq, n_nodes)
+    dshape: np.ndarray              # (nq, n_nodes, 2)
+    triangles: np.ndarray           # (nt, 3) face-local node indices: the face split into flat triangles
+
+
+@dataclass(frozen=True)
+class ElementType:
+    name: str                       # meshio cell type name
+    oofem_name: str
+    n_nodes: int
+    gauss_points: np.ndarray        # (nq, 3) reference coordinates, OOFEM order
+    gauss_weights: np.ndarray       # (nq,)
+    shape_fn: object                # callable xi (m, 3) -> N (m, n_nodes)
+    dshape_fn: object               # callable xi (m, 3) -> dN/dxi (m, n_nodes, 3)
+    node_coords: np.ndarray         # (n_nodes, 3) reference coordinates of the nodes
+    faces: tuple[tuple[int, ...], ...]
+    face_type: FaceType
+    mass_degree: int                # polynomial degree of N_a N_b: rule used for the lumped mass
+
+    @property
+    def n_gauss(self) -> int:
+        return len(self.gauss_weights)
+
+    def shape(self, xi: np.ndarray) -> np.ndarray:
+        return self.shape_fn(np.atleast_2d(np.asarray(xi, float)))
+
+    def dshape(self, xi: np.ndarray) -> np.ndarray:
+        return self.dshape_fn(np.atleast_2d(np.asarray(xi, float)))
+
+    def mass_rule(self) -> tuple[np.ndarray, np.ndarray]:
+        return _mass_rule(self.name)
+
+
+# ---- rules ----------------------------------------------------------------------------------------
+def gauss_legendre_cube(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n x n x n Gauss-Legendre on [-1, 1]^3, first coordinate slowest (OOFEM's order)."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    i, j, k = np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij")
+    pts = np.stack([x[i.ravel()], x[j.ravel()], x[k.ravel()]], axis=1)
+    return pts, w[i.ravel()] * w[j.ravel()] * w[k.ravel()]
+
+
+def collapsed_tet_rule(degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """A conical-product rule on the unit tetrahedron exact for polynomials of ``degree``."""
+    n = (degree + 3) // 2 + 1
+    x, w = np.polynomial.legendre.leggauss(n)
+    x, w = 0.5 * (x + 1.0), 0.5 * w
+    a, b, c = np.meshgrid(x, x, x, indexing="ij")
+    wa, wb, wc = np.meshgrid(w, w, w, indexing="ij")
+    xi = a
+    eta = b * (1 - a)
+    zeta = c * (1 - a) * (1 - b)
+    weight = wa * wb * wc * (1 - a) ** 2 * (1 - b)
+    return np.stack([xi.ravel(), eta.ravel(), zeta.ravel()], axis=1), weight.ravel()
+
+
+_TET4_POINT = (np.full((1, 3), 0.25), np.array([1.0 / 6.0]))
+_A, _B = 0.5854101966249685, 0.1381966011250105
+_TET_DEG2 = (np.array([[_B, _B, _B], [_A, _B, _B], [_B, _A, _B], [_B, _B, _A]]), np.full(4, 1.0 / 24.0))
+
+
+# ---- tet4 (OOFEM natural coordinates) -------------------------------------------------------------
+def _tet4_shape(xi: np.ndarray) -> np.ndarray:
+    return np.stack([xi[:, 0], xi[:, 1], xi[:, 2], 1.0 - xi.sum(axis=1)], axis=1)
+
+
+def _tet4_dshape(xi: np.ndarray) -> np.ndarray:
+    d = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [-1.0, -1.0, -1.0]])
+    return np.broadcast_to(d, (len(xi), 4, 3)).copy()
+
+
+# ---- tet10 (VTK parametrisation: node 0 at the origin) ---------------------------------------------
+_TET10_EDGES = ((0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3))
+
+
+def _bary(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lam = np.stack([1.0 - xi.sum(axis=1), xi[:, 0], xi[:, 1], xi[:, 2]], axis=1)
+    dlam = np.array([[-1.0, -1.0, -1.0], [1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
+    return lam, dlam
+
+
+def _tet10_shape(xi: np.ndarray) -> np.ndarray:
+    lam, _ = _bary(xi)
+    corners = lam * (2 * lam - 1)
+    edges = np.stack([4 * lam[:, i] * lam[:, j] for i, j in _TET10_EDGES], axis=1)
+    return np.concatenate([corners, edges], axis=1)
+
+
+def _tet10_dshape(xi: np.ndarray) -> np.ndarray:
+    lam, dlam = _bary(xi)
+    corners = (4 * lam - 1)[:, :, None] * dlam[None, :, :]
+    edges = np.stack([4 * (lam[:, i, None] * dlam[j] + lam[:, j, None] * dlam[i]) for i, j in _TET10_EDGES], axis=1)
+    return np.concatenate([corners, edges], axis=1)
+
+
+# ---- hex8 (OOFEM natural coordinates, VTK node order) ---------------------------------------------
+_HEX8_NODES = np.array([[-1, -1, 1], [-1, 1, 1], [1, 1, 1], [1, -1, 1],
+                        [-1, -1, -1], [-1, 1, -1], [1, 1, -1], [1, -1, -1]], dtype=float)
+
+
+def _hex8_shape(xi: np.ndarray) -> np.ndarray:
+    f = 1.0 + xi[:, None, :] * _HEX8_NODES[None, :, :]
+    return 0.125 * f.prod(axis=2)
+
+
+def _hex8_dshape(xi: np.ndarray) -> np.ndarray:
+    f = 1.0 + xi[:, None, :] * _HEX8_NODES[None, :, :]
+    d = np.empty(f.shape)
+    d[..., 0] = _HEX8_NODES[:, 0] * f[..., 1] * f[..., 2]
+    d[..., 1] = _HEX8_NODES[:, 1] * f[..., 0] * f[..., 2]
+    d[..., 2] = _HEX8_NODES[:, 2] * f[..., 0] * f[..., 1]
+    return 0.125 * d
+
+
+# ---- faces ----------------------------------------------------------------------------------------
+def _tri_rule() -> tuple[np.ndarray, np.ndarray]:
+    return np.array([[1 / 6, 1 / 6], [2 / 3, 1 / 6], [1 / 6, 2 / 3]]), np.full(3, 1 / 6)
+
+
+def _make_tri3() -> FaceType:
+    p, w = _tri_rule()
+    n = np.stack([1 - p[:, 0] - p[:, 1], p[:, 0], p[:, 1]], axis=1)
+    dn = np.broadcast_to(np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]), (len(p), 3, 2)).copy()
+    return FaceType("tri3", 3, p, w, n, dn, np.array([[0, 1, 2]]))
+
+
+def _make_tri6() -> FaceType:
+    p, w = _tri_rule()
+    lam = np.stack([1 - p[:, 0] - p[:, 1], p[:, 0], p[:, 1]], axis=1)
+    dlam = np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]])
+    edges = ((0, 1), (1, 2), (2, 0))
+    n = np.concatenate([lam * (2 * lam - 1), np.stack([4 * lam[:, i] * lam[:, j] for i, j in edges], 1)], 1)
+    dn = np.concatenate([(4 * lam - 1)[:, :, None] * dlam[None],
+                         np.stack([4 * (lam[:, i, None] * dlam[j] + lam[:, j, None] * dlam[i]) for i, j in edges], 1)], 1)
+    tris = np.array([[0, 3, 5], [3, 1, 4], [5, 4, 2], [3, 4, 5]])
+    return FaceType("tri6", 6, p, w, n, dn, tris)
+
+
+def _make_quad4() -> FaceType:
+    g, gw = np.polynomial.legendre.leggauss(2)
+    p = np.array([[a, b] for a in g for b in g])
+    w = np.array([wa * wb for wa in gw for wb in gw])
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float)
+    f = 1 + p[:, None, :] * corners[None]
+    n = 0.25 * f.prod(axis=2)
+    dn = 0.25 * np.stack([corners[:, 0] * f[..., 1], corners[:, 1] * f[..., 0]], axis=2)
+    return FaceType("quad4", 4, p, w, n, dn, np.array([[0, 1, 2], [0, 2, 3]]))
+
+
+def _ref_nodes_tet10() -> np.ndarray:
+    c = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    return np.vstack([c, [(c[i] + c[j]) / 2 for i, j in _TET10_EDGES]])
+
+
+TET4 = ElementType(
+    "tetra", "ltrspace", 4, *_TET4_POINT, _tet4_shape, _tet4_dshape,
+    np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [0, 0, 0]]),
+    ((0, 2, 1), (0, 1, 3), (1, 2, 3), (0, 3, 2)), _make_tri3(), 2)
+
+TET10 = ElementType(
+    "tetra10", "qtrspace", 10, *_TET_DEG2, _tet10_shape, _tet10_dshape, _ref_nodes_tet10(),
+    ((0, 2, 1, 6, 5, 4), (0, 1, 3, 4, 8, 7), (1, 2, 3, 5, 9, 8), (0, 3, 2, 7, 9, 6)), _make_tri6(), 4)
+
+HEX8 = ElementType(
+    "hexahedron", "lspace", 8, *gauss_legendre_cube(2), _hex8_shape, _hex8_dshape, _HEX8_NODES,
+    ((0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)), _make_quad4(), 2)
+
+ELEMENT_TYPES: dict[str, ElementType] = {e.name: e for e in (TET4, TET10, HEX8)}
+
+
+def element_type(name: str) -> ElementType:
+    from mupif_lite.errors import InvalidInput
+    from mupif_lite.mesh import CELL_ALIASES
+    key = CELL_ALIASES.get(name, name)
+    if key not in ELEMENT_TYPES:
+        raise InvalidInput(f"element type {name!r} is not supported; supported: {sorted(ELEMENT_TYPES)}")
+    return ELEMENT_TYPES[key]
+
+
+@lru_cache(maxsize=None)
+def _mass_rule(name: str) -> tuple[np.ndarray, np.ndarray]:
+    et = ELEMENT_TYPES[name]
+    if name == "hexahedron":
+        return gauss_legendre_cube(2)  # N_a N_b is biquadratic per direction: 2 points are exact
+    return collapsed_tet_rule(et.mass_degree)

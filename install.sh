@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Install mupif-lite into the current Python (pip, editable) and, with --full, what the whole test
+# suite needs: Debian's libsuitesparse-dev + scikit-sparse 0.4.16 (CHOLMOD) and YADE 2023.02a with
+# its venv (YADE imports only in Debian's /usr/bin/python3). Idempotent; run as root or with sudo.
+set -euo pipefail
+cd "$(dirname "$0")"
+FULL=0
+[[ "${1:-}" == "--full" ]] && FULL=1
+PY=${PYTHON:-python3}
+SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO="sudo"
+if [[ $FULL -eq 1 ]]; then
+    export DEBIAN_FRONTEND=noninteractive
+    if ! dpkg -s yade python3-yade libsuitesparse-dev >/dev/null 2>&1; then
+        $SUDO apt-get update -qq
+        $SUDO apt-get install -y -qq libsuitesparse-dev yade python3-yade >/dev/null
+    fi
+fi
+$PY -m pip install -q --disable-pip-version-check -e ".[test]"
+if [[ $FULL -eq 1 ]]; then
+    $PY -m pip install -q --disable-pip-version-check "scikit-sparse==0.4.16" \
+        || echo "install.sh: scikit-sparse did not build; the FEM app falls back to SuperLU" >&2
+    if $PY -c "import apps.dem_app.yade_backend.env" 2>/dev/null; then
+        $PY -m apps.dem_app.yade_backend.env setup
+    fi
+fi

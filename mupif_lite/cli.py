@@ -1,0 +1,151 @@
+"""The ``mupif-lite`` command.
+
+    mupif-lite router [--listen tcp/127.0.0.1:7447]      a Zenoh router for apps and workflows
+    mupif-lite serve KIND [--name N] [app options]       serve an app (fem, dem, echo) in this process
+    mupif-lite ps                                        live apps in the namespace
+    mupif-lite run WORKFLOW [args]                       a workflow script or a built-in scene
+    mupif-lite bench transport|fem|dem [--json FILE]     benchmarks, each printing a table
+    mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
+
+App kinds and tools are reached through :mod:`mupif_lite.registry` by module name, in a child process,
+so this module imports no app.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import runpy
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .registry import APP_KINDS, TOOL_MODULES, is_available, module_for
+
+SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
+    "demo": "workflows.demo",
+}
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def _forward(module: str, argv: list[str]) -> int:
+    if not is_available(module):
+        print(f"mupif-lite: {module} is not installed in this environment", file=sys.stderr)
+        return 2
+    return subprocess.call([sys.executable, "-m", module, *argv])
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from .transport import Node, TransportConfig
+    node = Node(TransportConfig(mode="router", listen=args.listen or [DEFAULT_ROUTER_LISTEN],
+                                connect=args.connect or []), args.namespace)
+    print(f"mupif-lite router listening on {', '.join(node.config.listen)} (namespace {args.namespace!r}); Ctrl-C stops",
+          flush=True)
+    stop = {"flag": False}
+    signal.signal(signal.SIGTERM, lambda *a: stop.update(flag=True))
+    try:
+        while not stop["flag"]:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.close()
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace, rest: list[str]) -> int:
+    module = module_for(args.kind)
+    argv = ["--namespace", args.namespace, *rest]
+    if args.name:
+        argv = ["--name", args.name, *argv]
+    return _forward(module, argv)
+
+
+def cmd_ps(args: argparse.Namespace) -> int:
+    from .transport import Node, TransportConfig
+    node = Node(TransportConfig(mode="client", connect=args.connect or [DEFAULT_ROUTER_LISTEN]), args.namespace)
+    try:
+        names = node.alive_apps(timeout=args.timeout)
+    finally:
+        node.close()
+    if not names:
+        print(f"no live apps in namespace {args.namespace!r}")
+    for n in names:
+        print(n)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
+    target = args.workflow
+    sys.argv = [target, *rest]
+    if target in SCENES:
+        runpy.run_module(SCENES[target], run_name="__main__", alter_sys=True)
+    elif Path(target).is_file():
+        runpy.run_path(target, run_name="__main__")
+    else:
+        print(f"mupif-lite run: {target!r} is neither a workflow file nor a built-in scene ({', '.join(SCENES)})",
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
+    if args.what == "transport":
+        from .bench_transport import main as bench_transport
+        return bench_transport(rest)
+    return _forward(TOOL_MODULES[args.what], ["bench", *rest])
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(prog="mupif-lite", description="mupif_lite: solvers behind one API over Zenoh")
+    p.add_argument("--namespace", default=os.environ.get("MUPIF_LITE_NAMESPACE", "mupif"))
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("router", help="run a Zenoh router", description="Run a Zenoh router (Ctrl-C stops it).")
+    r.add_argument("--listen", action="append", help=f"endpoint (repeatable, default {DEFAULT_ROUTER_LISTEN})")
+    r.add_argument("--connect", action="append", help="other routers to join (multi-host)")
+
+    s = sub.add_parser("serve", help="serve an app", description="Serve an app of KIND; other options go to the app "
+                       "(see `mupif-lite serve KIND --help`).", add_help=False)
+    s.add_argument("kind", choices=sorted(APP_KINDS))
+    s.add_argument("--name")
+
+    ps = sub.add_parser("ps", help="list live apps", description="List the live apps of the namespace.")
+    ps.add_argument("--connect", action="append", help=f"router endpoint (default {DEFAULT_ROUTER_LISTEN})")
+    ps.add_argument("--timeout", type=float, default=1.0)
+
+    ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
+                        f"({', '.join(SCENES)}); further arguments go to it.")
+    ru.add_argument("workflow")
+
+    b = sub.add_parser("bench", help="benchmarks", description="Benchmarks; each prints a table and writes "
+                       "{rows, metrics} JSON with --json FILE. Options after WHAT go to the benchmark.")
+    b.add_argument("what", choices=("transport", "fem", "dem"))
+
+    for kind in TOOL_MODULES:
+        sub.add_parser(kind, help=f"{kind} app tools (forwarded to python -m {TOOL_MODULES[kind]})", add_help=False)
+
+    if argv and argv[0] in TOOL_MODULES:
+        return _forward(TOOL_MODULES[argv[0]], argv[1:])
+    if argv[:1] == ["serve"] and (len(argv) == 1 or argv[1] in ("-h", "--help")):
+        s.print_help()
+        return 0
+    args, rest = p.parse_known_args(argv)
+    if args.cmd == "router":
+        return cmd_router(args)
+    if args.cmd == "serve":
+        return cmd_serve(args, rest)
+    if args.cmd == "ps":
+        return cmd_ps(args)
+    if args.cmd == "run":
+        return cmd_run(args, rest)
+    if args.cmd == "bench":
+        return cmd_bench(args, rest)
+    p.error(f"unknown command {args.cmd}")
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

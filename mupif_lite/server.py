@@ -1,0 +1,177 @@
+"""Serving an Application over Zenoh, and the process entry every app kind uses (:func:`app_main`).
+
+Queries arrive on Zenoh's callback thread and are queued; the serving thread (the main thread of an
+app process) decodes, dispatches and replies one at a time, so an app never sees two calls at once.
+A malformed request gets an error reply and the server keeps serving; only ``terminate`` (or SIGTERM /
+SIGINT) stops it.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import OrderedDict
+from typing import Any, Callable
+
+import zenoh
+
+from .api import Application, Metadata
+from .codec import CodecError, MeshMissing, decode, encode
+from .errors import InvalidInput
+from .mesh import Mesh
+from .transport import (API_METHODS, CONTROL_METHODS, DEFAULT_NAMESPACE, Node, TransportConfig, alive_key,
+                        config_from_env, error_payload, rpc_key)
+
+log = logging.getLogger("mupif_lite.server")
+MESH_CACHE_SIZE = 32
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+class _MeshCache(OrderedDict):
+    """Meshes received from callers, by content hash, oldest dropped first."""
+
+    def __setitem__(self, key: str, value: Mesh) -> None:
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > MESH_CACHE_SIZE:
+            self.popitem(last=False)
+
+
+class Server:
+    def __init__(self, app: Application, name: str, node: Node):
+        self.app = app
+        self.name = name
+        self.node = node
+        self.key = rpc_key(node.namespace, name)
+        self.mesh_cache: _MeshCache = _MeshCache()
+        self._queue: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self.calls = 0
+        self._queryable = node.session.declare_queryable(self.key, self._queue.put)
+        self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
+        log.info("serving %s on %s", type(app).__name__, self.key)
+
+    def serve_forever(self) -> None:
+        while not self._stop.is_set():
+            try:
+                query = self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.handle(query)
+
+    def serve_in_thread(self) -> threading.Thread:
+        t = threading.Thread(target=self.serve_forever, name=f"serve-{self.name}", daemon=True)
+        t.start()
+        return t
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        for entity in (self._token, self._queryable):
+            try:
+                entity.undeclare()
+            except Exception:  # the session may already be closed
+                pass
+
+    def handle(self, query: zenoh.Query) -> None:
+        self.calls += 1
+        method = "?"
+        try:
+            try:
+                method, args, kwargs, caller_meshes = self._parse(query)
+                result = self._dispatch(method, args, kwargs)
+                out = encode({"ok": result}, known_meshes=caller_meshes)
+            except MeshMissing as exc:
+                out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
+            except Exception as exc:
+                level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
+                log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
+                out = encode({"error": error_payload(exc)})
+            query.reply(self.key, out, congestion_control=zenoh.CongestionControl.BLOCK)
+        finally:
+            query.drop()
+        if method == "terminate":
+            self._stop.set()
+
+    def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str]]:
+        if query.payload is None:
+            raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
+        req = decode(query.payload.to_bytes(), mesh_cache=self.mesh_cache)
+        if not isinstance(req, dict) or set(req) != {"method", "args", "kwargs", "meshes"}:
+            raise CodecError("request must be {method, args, kwargs, meshes}")
+        method, args, kwargs, meshes = req["method"], req["args"], req["kwargs"], req["meshes"]
+        if not isinstance(method, str) or not isinstance(args, list) or not isinstance(kwargs, dict) \
+                or not isinstance(meshes, list) or not all(isinstance(h, str) for h in meshes):
+            raise CodecError("request: method must be a str, args a list, kwargs a dict, meshes a list of str")
+        if method not in API_METHODS and method not in CONTROL_METHODS:
+            raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
+        return method, args, kwargs, set(meshes)
+
+    def _dispatch(self, method: str, args: list, kwargs: dict) -> Any:
+        if method == "ping":
+            return time.time()
+        result = getattr(self.app, method)(*args, **kwargs)
+        if isinstance(result, Metadata):
+            result = result.to_dict()
+        return result
+
+
+def serve(app: Application, name: str, node: Node) -> Server:
+    """Expose ``app`` under ``name`` (returns at once; call ``serve_forever`` or ``serve_in_thread``)."""
+    return Server(app, name, node)
+
+
+# --- the process entry of every app kind ------------------------------------------------------------
+def base_parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--name", help="name of the app in the namespace (default: <kind>-<pid>)")
+    p.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="Zenoh key prefix shared by a run (default %(default)s)")
+    p.add_argument("--connect", action="append", default=None,
+                   help=f"router endpoint to connect to (repeatable; default $MUPIF_LITE_CONNECT or {DEFAULT_ROUTER})")
+    p.add_argument("--listen", action="append", default=None, help="endpoint to listen on (peer/router mode)")
+    p.add_argument("--mode", choices=("client", "peer", "router"), default="client")
+    p.add_argument("--lease-ms", type=int, default=None, help="Zenoh lease: how fast a frozen peer is noticed")
+    p.add_argument("--log-level", default=os.environ.get("MUPIF_LITE_LOG_LEVEL", "INFO"))
+    return p
+
+
+def app_main(make_app: Callable[[argparse.Namespace], Application],
+             add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+             argv: list[str] | None = None, kind: str = "app") -> int:
+    parser = base_parser(f"serve a mupif_lite {kind} app over Zenoh")
+    if add_arguments:
+        add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    name = args.name or f"{kind}-{os.getpid()}"
+    env = config_from_env()
+    connect = args.connect or env.connect or ([] if args.mode != "client" else [DEFAULT_ROUTER])
+    cfg = TransportConfig(mode=args.mode, connect=connect, listen=args.listen or env.listen,
+                          lease_ms=args.lease_ms or env.lease_ms)
+
+    def on_signal(signum: int, frame: Any) -> None:
+        raise SystemExit(128 + signum)
+    signal.signal(signal.SIGTERM, on_signal)
+
+    app = make_app(args)
+    node = Node(cfg, args.namespace)
+    server = Server(app, name, node)
+    print(f"mupif-lite: {kind} app {name!r} serving on {server.key} via {', '.join(cfg.connect or cfg.listen)}",
+          file=sys.stderr, flush=True)
+    try:
+        server.serve_forever()
+    except (KeyboardInterrupt, SystemExit):
+        log.info("stopping on signal")
+    finally:
+        server.close()
+        node.close()
+        log.info("%s stopped after %d calls", name, server.calls)
+    return 0

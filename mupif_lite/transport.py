@@ -1,0 +1,343 @@
+"""Zenoh transport: one session per process, apps served under key expressions, proxies that call them.
+
+Keys, all under one namespace ``ns`` (default ``mupif``)::
+
+    {ns}/app/{name}/rpc     queryable: one request -> one reply (codec messages)
+    {ns}/app/{name}/alive   liveliness token of a serving app
+
+Topology (DESIGN.md): multicast scouting is off and endpoints are explicit. Locally, the workflow
+process (or ``mupif-lite router``) opens a *router* session on 127.0.0.1 and apps connect to it as
+*clients*. Across hosts, apps and workflows connect to a router reachable by all
+(``MUPIF_LITE_CONNECT=tcp/host:port``).
+
+Requests are ``{"method", "args", "kwargs", "meshes"}`` (``meshes``: hashes the caller holds, so a
+reply refers to them instead of resending); replies are ``{"ok": value}`` or ``{"error": {"type",
+"message", "traceback"}}``. A get with zero replies means the app is gone: :class:`AppDied`.
+"""
+from __future__ import annotations
+
+import builtins
+import json
+import os
+import socket
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import zenoh
+
+from . import errors as _errors
+from .codec import CodecError, MeshMissing, decode, encode
+from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
+from .mesh import Mesh
+from .shm import remove_own_segments
+
+DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
+API_METHODS = ("initialize", "solveStep", "finishStep", "getField", "setField", "getProperty", "setProperty",
+               "getCriticalTimeStep", "getMetadata", "terminate")
+CONTROL_METHODS = ("ping",)
+DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
+QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when something hangs
+QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
+SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
+
+
+def rpc_key(ns: str, name: str) -> str:
+    return f"{ns}/app/{name}/rpc"
+
+
+def alive_key(ns: str, name: str) -> str:
+    return f"{ns}/app/{name}/alive"
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class TransportConfig:
+    """What a process needs to join the network: its role and explicit endpoints."""
+
+    mode: str = "client"                      # client | peer | router
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    shm_pool_bytes: int = SHM_POOL_BYTES
+    lease_ms: int | None = None
+
+    def to_zenoh(self) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", json.dumps(self.mode))
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/gossip/enabled", "false")
+        c.insert_json5("connect/endpoints", json.dumps(self.connect))
+        c.insert_json5("listen/endpoints", json.dumps(self.listen))
+        c.insert_json5("transport/shared_memory/enabled", "true")
+        c.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(self.shm_pool_bytes))
+        # larger socket buffers and rx batches measured ~1.5x faster for MB-sized fields (anchors/zenoh.md)
+        c.insert_json5("transport/link/rx/buffer_size", str(16 << 20))
+        if self.lease_ms:
+            c.insert_json5("transport/link/tx/lease", str(int(self.lease_ms)))
+        return c
+
+
+def config_from_env(default_mode: str = "client") -> TransportConfig:
+    connect = [e for e in os.environ.get("MUPIF_LITE_CONNECT", "").split(",") if e]
+    listen = [e for e in os.environ.get("MUPIF_LITE_LISTEN", "").split(",") if e]
+    lease = os.environ.get("MUPIF_LITE_LEASE_MS")
+    return TransportConfig(mode=os.environ.get("MUPIF_LITE_MODE", default_mode), connect=connect, listen=listen,
+                           lease_ms=int(lease) if lease else None)
+
+
+class Node:
+    """This process's Zenoh session (open once, shared by every server and proxy in the process)."""
+
+    def __init__(self, config: TransportConfig, namespace: str = DEFAULT_NAMESPACE):
+        self.config = config
+        self.namespace = namespace
+        try:
+            self.session = zenoh.open(config.to_zenoh())
+        except zenoh.ZError as exc:
+            where = ", ".join(config.connect or config.listen) or "(no endpoint)"
+            raise AppNotFound(f"cannot open a Zenoh {config.mode} session on {where}: {exc}") from None
+        self._closed = False
+
+    @property
+    def endpoints(self) -> list[str]:
+        return list(self.config.listen or self.config.connect)
+
+    def alive_apps(self, timeout: float = 1.0) -> list[str]:
+        """Names of the apps whose liveliness token is visible in the namespace."""
+        names = []
+        for reply in self.session.liveliness().get(f"{self.namespace}/app/*/alive", timeout=timeout):
+            if reply.ok is not None:
+                names.append(str(reply.ok.key_expr).split("/")[-2])
+        return sorted(set(names))
+
+    def wait_for_app(self, name: str, timeout: float, is_alive: Callable[[], bool] | None = None) -> None:
+        """Block until ``name``'s liveliness token appears; ``is_alive`` lets a launcher stop early."""
+        seen = threading.Event()
+        key = alive_key(self.namespace, name)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.set()
+        sub = self.session.liveliness().declare_subscriber(key, on_sample, history=True)
+        try:
+            deadline = time.monotonic() + timeout
+            while not seen.wait(0.05):
+                if is_alive is not None and not is_alive():
+                    raise AppDied(f"app {name!r} exited before it started serving")
+                if time.monotonic() > deadline:
+                    raise AppNotFound(f"app {name!r} did not appear in namespace {self.namespace!r} within {timeout:.1f} s")
+        finally:
+            sub.undeclare()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self.session.close()
+            finally:
+                remove_own_segments()
+
+
+_node: Node | None = None
+_node_lock = threading.Lock()
+
+
+def default_node() -> Node:
+    """The process's node. With ``MUPIF_LITE_CONNECT`` set it is a client of that router; otherwise this
+    process becomes the local router on 127.0.0.1 (the default for a workflow on one machine)."""
+    global _node
+    with _node_lock:
+        if _node is None:
+            cfg = config_from_env(default_mode="client")
+            if not cfg.connect and not cfg.listen:
+                cfg = TransportConfig(mode="router", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"])
+            _node = Node(cfg)
+        return _node
+
+
+def set_default_node(node: Node | None) -> None:
+    global _node
+    with _node_lock:
+        _node = node
+
+
+def close_default_node() -> None:
+    global _node
+    with _node_lock:
+        if _node is not None:
+            _node.close()
+            _node = None
+
+
+# --- errors across the wire ----------------------------------------------------------------------------
+def error_payload(exc: BaseException) -> dict[str, Any]:
+    return {"type": type(exc).__name__, "message": str(exc),
+            "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))}
+
+
+_KNOWN_ERRORS: dict[str, type[BaseException]] = {
+    name: obj for name, obj in vars(_errors).items() if isinstance(obj, type) and issubclass(obj, Exception)}
+_BUILTIN_ERRORS = {name: obj for name, obj in vars(builtins).items()
+                   if isinstance(obj, type) and issubclass(obj, Exception)
+                   and obj.__init__ is not None and name not in ("UnicodeDecodeError", "UnicodeEncodeError",
+                                                                 "UnicodeTranslateError")}
+
+
+def rebuild_error(err: dict[str, Any]) -> BaseException:
+    """The caller-side exception for a remote one: same class when it is ours or a builtin."""
+    type_name = str(err.get("type", "RemoteError"))
+    message = str(err.get("message", ""))
+    tb = str(err.get("traceback", ""))
+    cls = _KNOWN_ERRORS.get(type_name) or _BUILTIN_ERRORS.get(type_name)
+    exc: BaseException
+    if cls is None or cls is RemoteError:
+        exc = RemoteError(type_name, message, tb)
+    else:
+        try:
+            exc = cls(message)
+        except Exception:
+            exc = RemoteError(type_name, message, tb)
+    exc.remote_traceback = tb  # type: ignore[attr-defined]
+    return exc
+
+
+# --- proxy -------------------------------------------------------------------------------------------
+class AppProxy:
+    """A remote Application with exactly the Application API.
+
+    ``timeout`` is the default per call; ``timeouts`` overrides it per method; :meth:`with_timeout`
+    returns a view whose every call uses another one.
+    """
+
+    def __init__(self, name: str, node: Node | None = None, timeout: float = DEFAULT_TIMEOUT_S,
+                 timeouts: dict[str, float] | None = None, log_path: str | None = None):
+        self.name = name
+        self.node = node or default_node()
+        self.key = rpc_key(self.node.namespace, name)
+        self.timeout = timeout
+        self.timeouts = {m: min(QUICK_TIMEOUT_S, timeout) for m in QUICK_METHODS}
+        self.timeouts.update(timeouts or {})
+        self.log_path = log_path
+        self._mesh_cache: dict[str, Mesh] = {}     # meshes received from the app
+        self._app_has: set[str] = set()            # mesh hashes the app is known to hold
+        self._lock = threading.Lock()
+
+    # the Application API ----------------------------------------------------------------------------
+    def initialize(self, **params: Any) -> None:
+        return self.call("initialize", kwargs=params)
+
+    def solveStep(self, tstep) -> None:
+        return self.call("solveStep", tstep)
+
+    def finishStep(self, tstep) -> None:
+        return self.call("finishStep", tstep)
+
+    def getField(self, fieldID: str, time: float, objectID: int | str = 0):
+        return self.call("getField", fieldID, time, objectID)
+
+    def setField(self, field, objectID: int | str = 0) -> None:
+        return self.call("setField", field, objectID)
+
+    def getProperty(self, propID: str, time: float, objectID: int | str = 0):
+        return self.call("getProperty", propID, time, objectID)
+
+    def setProperty(self, prop, objectID: int | str = 0) -> None:
+        return self.call("setProperty", prop, objectID)
+
+    def getCriticalTimeStep(self) -> float:
+        return self.call("getCriticalTimeStep")
+
+    def getMetadata(self):
+        from .api import Metadata
+        return Metadata.from_dict(self.call("getMetadata"))
+
+    def terminate(self) -> None:
+        return self.call("terminate")
+
+    def ping(self) -> float:
+        return self.call("ping")
+
+    # plumbing ---------------------------------------------------------------------------------------
+    def with_timeout(self, seconds: float) -> "AppProxy":
+        view = object.__new__(AppProxy)
+        view.__dict__.update(self.__dict__)
+        view.timeout = seconds
+        view.timeouts = {}
+        return view
+
+    def call(self, method: str, *args: Any, kwargs: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
+        timeout = timeout if timeout is not None else self.timeouts.get(method, self.timeout)
+        request = {"method": method, "args": list(args), "kwargs": kwargs or {}, "meshes": sorted(self._mesh_cache)}
+        for attempt in range(2):
+            payload = encode(request, known_meshes=self._app_has)
+            reply = self._get(payload, method, timeout)
+            if "error" in reply and reply["error"].get("type") == "MeshMissing" and attempt == 0:
+                self._app_has.clear()  # the app lost its cache (restarted): resend meshes in full
+                continue
+            break
+        self._app_has.update(_mesh_hashes(request))
+        if "error" in reply:
+            raise rebuild_error(reply["error"])
+        return reply.get("ok")
+
+    def _get(self, payload: bytes, method: str, timeout: float) -> dict[str, Any]:
+        replies = self.node.session.get(self.key, payload=payload, timeout=timeout,
+                                        congestion_control=zenoh.CongestionControl.BLOCK,
+                                        consolidation=zenoh.ConsolidationMode.NONE)
+        got = None
+        for reply in replies:
+            if reply.ok is not None:
+                got = reply.ok.payload.to_bytes()
+            else:
+                text = reply.err.payload.to_bytes().decode("utf-8", "replace")
+                if "timeout" in text.lower():
+                    raise CallTimeout(f"{self.name}.{method}: no reply within {timeout:g} s (the app may still be computing)")
+                raise AppDied(f"{self.name}.{method}: transport error: {text}{self._log_hint()}")
+        if got is None:
+            raise AppDied(f"{self.name}.{method}: the app is gone (no reply from {self.key}){self._log_hint()}")
+        try:
+            reply = decode(got, mesh_cache=self._mesh_cache)
+        except CodecError as exc:
+            raise CodecError(f"{self.name}.{method}: malformed reply: {exc}") from None
+        if not isinstance(reply, dict) or not ({"ok"} == set(reply) or {"error"} == set(reply)):
+            raise CodecError(f"{self.name}.{method}: reply must be {{ok}} or {{error}}")
+        return reply
+
+    def _log_hint(self) -> str:
+        return f"; see its log {self.log_path}" if self.log_path else ""
+
+    def __repr__(self) -> str:
+        return f"AppProxy({self.name!r} at {self.key})"
+
+
+def _mesh_hashes(obj: Any) -> set[str]:
+    from .field import Field
+    found: set[str] = set()
+
+    def walk(x: Any) -> None:
+        if isinstance(x, Mesh):
+            found.add(x.content_hash)
+        elif isinstance(x, Field) and x.mesh is not None:
+            found.add(x.mesh.content_hash)
+        elif isinstance(x, (list, tuple)):
+            for y in x:
+                walk(y)
+        elif isinstance(x, dict):
+            for y in x.values():
+                walk(y)
+    walk(obj)
+    return found
+
+
+def connect(name: str, node: Node | None = None, wait: float = 10.0, **proxy_options: Any) -> AppProxy:
+    """A proxy to the app ``name``; waits up to ``wait`` seconds for it to appear."""
+    node = node or default_node()
+    node.wait_for_app(name, timeout=wait)
+    return AppProxy(name, node, **proxy_options)

@@ -1,0 +1,161 @@
+"""The Application API across real processes over real Zenoh (the echo test app)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from mupif_lite import (AppDied, CallTimeout, Field, InstabilityError, InvalidInput, Mesh, Property, TimeStep,
+                        UnknownQuantity)
+from mupif_lite.codec import decode, encode
+from mupif_lite.launch import Launcher, launch
+from mupif_lite.transport import rpc_key
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    with Launcher(tmp_path_factory.mktemp("run")) as launcher:
+        yield launcher
+
+
+@pytest.fixture(scope="module")
+def echo(run):
+    app = run.start("echo", name=f"echo-{os.getpid()}")
+    app.initialize(rows=4)
+    return app
+
+
+def test_every_api_method_through_the_proxy(echo):
+    meta = echo.getMetadata()
+    assert meta.name == "echo" and meta.status == "initialized"
+    assert "displacement" in meta.names("fields_out") and "time_step" in meta.names("properties_in")
+    assert meta.fields_out[0]["unit"] == "m"
+    echo.solveStep(TimeStep(1, 0.1, 0.1))
+    echo.finishStep(TimeStep(1, 0.1, 0.1))
+    assert echo.getMetadata().status == "running"
+    f = echo.getField("displacement", 0.1)
+    assert f.values.shape == (4, 3) and f.values.dtype == np.float64 and f.unit == "m"
+    np.testing.assert_array_equal(f.values, np.arange(12.0).reshape(4, 3))
+    stress = Field("stress", np.random.rand(8, 6), "gauss", time=0.1, meta={"mode": "add"})
+    echo.setField(stress)
+    back = echo.getField("stress", 0.1)
+    np.testing.assert_array_equal(back.values, stress.values)
+    assert back.location.value == "gauss" and back.meta == {"mode": "add"} and back.unit == "Pa"
+    echo.setProperty(Property("time_step", 0.25))
+    p = echo.getProperty("time_step", 0.0)
+    assert p.value == 0.25 and p.unit == "s"
+    assert echo.getCriticalTimeStep() == 0.5
+
+
+def test_unknown_field_names_what_is_accepted(echo):
+    with pytest.raises(UnknownQuantity, match="returns: displacement, stress, external_force"):
+        echo.getField("velocity", 0.0)
+    with pytest.raises(InvalidInput, match="unknown parameters"):
+        echo.initialize(bogus=1)
+
+
+def test_field_of_64_MB_round_trips(echo):
+    values = np.random.rand(64 * 1024 * 1024 // 24, 3)
+    echo.setField(Field("displacement", values))
+    back = echo.getField("displacement", 0.0)
+    assert back.values.nbytes >= 64 * 1e6
+    np.testing.assert_array_equal(back.values, values)
+
+
+def test_mesh_is_sent_once_then_by_hash(echo):
+    mesh = Mesh(np.random.rand(5, 3), [("tetra", [[0, 1, 2, 3], [1, 2, 3, 4]])])
+    echo.setField(Field("external_force", np.ones((5, 3)), mesh=mesh))
+    assert mesh.content_hash in echo._app_has
+    first = echo.getField("external_force", 0.0)
+    second = echo.getField("external_force", 0.0)
+    assert first.mesh.content_hash == mesh.content_hash
+    assert second.mesh is first.mesh  # resolved from the proxy's cache, not resent
+    small = encode({"ok": second}, known_meshes={mesh.content_hash})
+    assert len(small) < len(encode({"ok": second}))
+
+
+def test_exception_inside_the_app_arrives_typed(run):
+    app = run.start("echo", name=f"echo-fail-{os.getpid()}")
+    app.initialize(fail_at_step=3)
+    app.solveStep(TimeStep(2, 2.0, 1.0))
+    with pytest.raises(InstabilityError, match="NaN in displacement at step 3") as info:
+        app.solveStep(TimeStep(3, 3.0, 1.0))
+    assert "Traceback" in info.value.remote_traceback
+    assert app.getMetadata().status == "failed"  # and it still answers
+
+
+def test_call_slower_than_its_timeout_raises(run):
+    app = run.start("echo", name=f"echo-slow-{os.getpid()}")
+    app.initialize(sleep_in_solve=True)
+    t0 = time.monotonic()
+    with pytest.raises(CallTimeout, match="no reply within 0.3 s"):
+        app.with_timeout(0.3).solveStep(TimeStep(1, 1.5, 1.5))
+    assert time.monotonic() - t0 < 1.3
+    assert app.getCriticalTimeStep() == 0.5  # served after the slow call finished
+
+
+def test_sigkill_during_solve_step_raises_app_died_within_1s(run):
+    app = run.start("echo", name=f"echo-kill-{os.getpid()}")
+    app.initialize(sleep_in_solve=True)
+    proc = run.process(app).proc
+    threading.Timer(0.3, lambda: os.kill(proc.pid, signal.SIGKILL)).start()
+    t0 = time.monotonic()
+    with pytest.raises(AppDied, match="is gone.*log") as info:
+        app.solveStep(TimeStep(1, 30.0, 30.0))
+    assert time.monotonic() - t0 < 0.3 + 1.0
+    assert str(run.process(app).log_path) in str(info.value)
+
+
+def test_malformed_messages_get_error_replies_and_the_app_keeps_serving(run, echo):
+    session = run.node.session
+    key = rpc_key(run.node.namespace, echo.name)
+    garbage = [b"", b"hello", b"MPL1\xff\xff\xff\xff", encode({"method": "solveStep"}),
+               encode({"method": "__class__", "args": [], "kwargs": {}, "meshes": []}),
+               encode({"method": "getField", "args": [1, 2, 3, 4, 5], "kwargs": {}, "meshes": []})]
+    for payload in garbage:
+        replies = [r for r in session.get(key, payload=payload or None, timeout=5.0)]
+        assert len(replies) == 1 and replies[0].ok is not None
+        reply = decode(replies[0].ok.payload.to_bytes())
+        assert set(reply) == {"error"} and reply["error"]["type"] in ("CodecError", "InvalidInput", "TypeError")
+    assert echo.getCriticalTimeStep() == 0.5
+
+
+def test_app_that_fails_to_start_reports_its_log(tmp_path):
+    with pytest.raises(AppDied, match="(?s)exited before it started serving.*bogus"):
+        with launch("echo", name="echo-bad", args=["--bogus"], run_dir=tmp_path):
+            pass
+
+
+def test_no_orphans_when_the_workflow_process_is_killed(tmp_path):
+    script = tmp_path / "wf.py"
+    script.write_text(textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {os.getcwd()!r})
+        from mupif_lite.launch import Launcher
+        run = Launcher({str(tmp_path)!r})
+        run.start("echo", name="echo-orphan-{os.getpid()}")
+        print(run.apps[0].proc.pid, flush=True)
+        time.sleep(60)
+    """))
+    wf = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    child = int(wf.stdout.readline())
+    wf.kill()
+    wf.wait()
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the app outlived its workflow process")
