@@ -188,6 +188,8 @@ class Application:
     def _run(self, fn, *args: Any, **kwargs: Any) -> None:
         try:
             fn(*args, **kwargs)
+        except InvalidInput:
+            raise  # a refused request leaves the state as it was
         except Exception as exc:
             self.status = ExecutionStatus.FAILED
             self.last_error = "".join(traceback.format_exception_only(type(exc), exc)).strip()

@@ -3,6 +3,7 @@ socket doing the same bytes, and tiny-call round trips, measured side by side in
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -45,6 +46,42 @@ def _start_tcp_reference() -> tuple[subprocess.Popen, Client]:
     raise RuntimeError("the TCP reference server did not start")
 
 
+def _raw_zenoh_rtt(node, calls: int) -> list[float]:
+    """The floor: a bare Zenoh get/reply with an 8-byte payload to a replier process with no codec."""
+    key = f"{node.namespace}/bench/raw-{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "mupif_lite.bench_transport", "--raw-replier", key,
+                             *node.endpoints])
+    try:
+        deadline = time.monotonic() + 20
+        while not list(node.session.get(key, payload=b"ping")):
+            if time.monotonic() > deadline:
+                raise RuntimeError("raw Zenoh replier did not start")
+            time.sleep(0.05)
+        out = []
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            list(node.session.get(key, payload=b"12345678"))
+            out.append(time.perf_counter() - t0)
+        return out
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def _serve_raw(key: str, endpoints: list[str]) -> None:
+    from .transport import Node, TransportConfig
+    node = Node(TransportConfig(mode="client", connect=endpoints))
+
+    def reply(q) -> None:
+        q.reply(key, b"12345678")
+        q.drop()
+    node.session.declare_queryable(key, reply)
+    try:
+        time.sleep(600)
+    finally:
+        node.close()
+
+
 def run(sizes: list[str] | None = None, rpc_calls: int = 2000) -> dict[str, Any]:
     sizes = sizes or list(SIZES)
     rows: list[dict[str, Any]] = []
@@ -75,6 +112,7 @@ def run(sizes: list[str] | None = None, rpc_calls: int = 2000) -> dict[str, Any]
                 t0 = time.perf_counter()
                 app.getCriticalTimeStep()
                 api_rtt.append(time.perf_counter() - t0)
+            raw_rtt = _raw_zenoh_rtt(run_.node, rpc_calls)
             tcp_rtt = []
             for _ in range(rpc_calls):
                 t0 = time.perf_counter()
@@ -84,6 +122,7 @@ def run(sizes: list[str] | None = None, rpc_calls: int = 2000) -> dict[str, Any]
         tcp.close()
         tcp_proc.wait(5)
     api_us, tcp_us = np.array(api_rtt) * 1e6, np.array(tcp_rtt) * 1e6
+    metrics.update(zenoh_rpc_p50_us=float(np.median(raw_rtt) * 1e6), zenoh_rpc_p99_us=float(np.percentile(raw_rtt, 99) * 1e6))
     metrics.update(rpc_p50_us=float(np.median(api_us)), rpc_p99_us=float(np.percentile(api_us, 99)),
                    tcp_rpc_p50_us=float(np.median(tcp_us)), tcp_rpc_p99_us=float(np.percentile(tcp_us, 99)))
     return {"rows": rows, "metrics": metrics}
@@ -95,7 +134,7 @@ def print_table(result: dict[str, Any]) -> None:
         print(f"{r['pattern']:<10} {r['size']:>6} {r['bytes']:>10} {r['api_MBps']:>10.1f} {r['tcp_MBps']:>10.1f} {r['ratio']:>7.2f}")
     m = result["metrics"]
     print(f"tiny call (getCriticalTimeStep) p50 {m['rpc_p50_us']:.0f} us, p99 {m['rpc_p99_us']:.0f} us; "
-          f"plain TCP p50 {m['tcp_rpc_p50_us']:.0f} us, p99 {m['tcp_rpc_p99_us']:.0f} us")
+          f"bare Zenoh get p50 {m['zenoh_rpc_p50_us']:.0f} us, p99 {m['zenoh_rpc_p99_us']:.0f} us; plain TCP p50 {m['tcp_rpc_p50_us']:.0f} us, p99 {m['tcp_rpc_p99_us']:.0f} us")
     targets = [("getfield_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0), ("rpc_p50_us", "<=", 120.0)]
     for key, op, target in targets:
         if key in m:
@@ -109,7 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="write {rows, metrics} to this file")
     p.add_argument("--sizes", nargs="*", choices=list(SIZES), default=None)
     p.add_argument("--rpc-calls", type=int, default=2000)
+    p.add_argument("--raw-replier", nargs="+", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.raw_replier:
+        _serve_raw(a.raw_replier[0], a.raw_replier[1:])
+        return 0
     result = run(a.sizes, a.rpc_calls)
     print_table(result)
     if a.json:

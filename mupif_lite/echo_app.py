@@ -74,5 +74,9 @@ class EchoApp(Application):
         return {"steps_done": self.steps_done}
 
 
+def make_app(args: Any) -> EchoApp:
+    return EchoApp()
+
+
 if __name__ == "__main__":
-    raise SystemExit(app_main(lambda args: EchoApp(), kind="echo"))
+    raise SystemExit(app_main(make_app, kind="echo"))

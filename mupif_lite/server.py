@@ -43,8 +43,11 @@ class _MeshCache(OrderedDict):
 
 
 class Server:
-    def __init__(self, app: Application, name: str, node: Node):
+    def __init__(self, app: Application, name: str, node: Node, in_main_thread: bool = False):
+        """``in_main_thread``: run calls in the thread of :meth:`serve_forever` (for solvers that need the
+        main thread); otherwise they run on Zenoh's callback thread, which saves ~35 us per call."""
         self.app = app
+        self.in_main_thread = in_main_thread
         self.name = name
         self.node = node
         self.key = rpc_key(node.namespace, name)
@@ -52,11 +55,13 @@ class Server:
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.calls = 0
-        self._queryable = node.session.declare_queryable(self.key, self._queue.put)
+        self._queryable = node.session.declare_queryable(self.key, self._queue.put if in_main_thread else self.handle)
         self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
         log.info("serving %s on %s", type(app).__name__, self.key)
 
     def serve_forever(self) -> None:
+        while not self.in_main_thread and not self._stop.wait(0.2):
+            pass
         while not self._stop.is_set():
             try:
                 query = self._queue.get(timeout=0.2)
@@ -94,7 +99,7 @@ class Server:
                 level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
                 log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
                 out = encode({"error": error_payload(exc)})
-            query.reply(self.key, out, congestion_control=zenoh.CongestionControl.BLOCK)
+            query.reply(self.key, self.node.payload(out), congestion_control=zenoh.CongestionControl.BLOCK)
         finally:
             query.drop()
         if method == "terminate":
@@ -163,7 +168,7 @@ def app_main(make_app: Callable[[argparse.Namespace], Application],
 
     app = make_app(args)
     node = Node(cfg, args.namespace)
-    server = Server(app, name, node)
+    server = Server(app, name, node, in_main_thread=bool(getattr(app, "needs_main_thread", False)))
     print(f"mupif-lite: {kind} app {name!r} serving on {server.key} via {', '.join(cfg.connect or cfg.listen)}",
           file=sys.stderr, flush=True)
     try:

@@ -41,6 +41,7 @@ CONTROL_METHODS = ("ping",)
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
 QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when something hangs
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
+SHM_PAYLOAD_MIN = 256 << 10
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
 
 
@@ -104,6 +105,21 @@ class Node:
             where = ", ".join(config.connect or config.listen) or "(no endpoint)"
             raise AppNotFound(f"cannot open a Zenoh {config.mode} session on {where}: {exc}") from None
         self._closed = False
+        self._shm_provider = None
+        self._shm_lock = threading.Lock()
+
+    def payload(self, data: bytes) -> bytes | zenoh.ZBytes:
+        """Large payloads go out in an explicit SHM buffer (measured 2-4x faster than implicit SHM for
+        query payloads); small ones as bytes."""
+        if len(data) < SHM_PAYLOAD_MIN or not self.config.shm_pool_bytes or len(data) > self.config.shm_pool_bytes // 2:
+            return data
+        import zenoh.shm as zshm
+        with self._shm_lock:
+            if self._shm_provider is None:
+                self._shm_provider = zshm.ShmProvider.default_backend(self.config.shm_pool_bytes)
+            buf = self._shm_provider.alloc(len(data), zshm.BlockOn(zshm.GarbageCollect()))
+        buf[0:len(data)] = data
+        return zenoh.ZBytes(buf)
 
     @property
     def endpoints(self) -> list[str]:
@@ -288,7 +304,7 @@ class AppProxy:
         return reply.get("ok")
 
     def _get(self, payload: bytes, method: str, timeout: float) -> dict[str, Any]:
-        replies = self.node.session.get(self.key, payload=payload, timeout=timeout,
+        replies = self.node.session.get(self.key, payload=self.node.payload(payload), timeout=timeout,
                                         congestion_control=zenoh.CongestionControl.BLOCK,
                                         consolidation=zenoh.ConsolidationMode.NONE)
         got = None

@@ -159,3 +159,20 @@ def test_no_orphans_when_the_workflow_process_is_killed(tmp_path):
     else:
         os.kill(child, signal.SIGKILL)
         pytest.fail("the app outlived its workflow process")
+
+
+@pytest.mark.parametrize("mode", ["inprocess", "process"])
+def test_a_workflow_cannot_tell_local_from_remote(mode, tmp_path):
+    from mupif_lite.workflow import AppSet
+    with AppSet(mode, run_dir=tmp_path) as apps:
+        app = apps.get("echo", name=f"echo-{mode}-{os.getpid()}")
+        app.initialize(rows=3)
+        f = app.getField("displacement", 0.0)
+        assert not f.values.flags.writeable or mode == "inprocess"
+        np.testing.assert_array_equal(f.values, np.arange(9.0).reshape(3, 3))
+        with pytest.raises(UnknownQuantity, match="it returns: displacement"):
+            app.getField("velocity", 0.0)
+        with pytest.raises(InstabilityError):
+            app.initialize(fail_at_step=1)
+            app.solveStep(TimeStep(1, 1.0, 1.0))
+        assert app.getMetadata().status == "failed"

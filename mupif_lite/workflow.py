@@ -1,0 +1,120 @@
+"""How a workflow obtains its apps: as processes over Zenoh (default) or in the same process.
+
+    with AppSet(mode="process") as apps:        # or mode="inprocess" for tests and debugging
+        fem = apps.get("fem")
+        dem = apps.get("dem", args=["--backend", "yade"])
+
+Only the way the app objects are obtained differs: an in-process app is wrapped in a
+:class:`LocalProxy` that sends every argument and result through the same codec as the wire, so the
+workflow sees the same types, copies and errors either way. In-process apps are built by the kind's
+``__main__`` module (``make_app(args)`` / ``add_arguments(parser)``), found through the registry by name.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+from typing import Any
+
+from .api import Application, Metadata
+from .codec import decode, encode
+from .launch import Launcher
+from .registry import module_for
+from .server import base_parser
+
+MODES = ("process", "inprocess")
+
+
+class LocalProxy:
+    """An in-process app behind the proxy interface; arguments and results cross the codec."""
+
+    def __init__(self, app: Application, name: str):
+        self._app = app
+        self.name = name
+
+    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        args, kwargs = decode(encode([list(args), kwargs]), copy=True)
+        result = getattr(self._app, method)(*args, **kwargs)
+        if isinstance(result, Metadata):
+            return result
+        return decode(encode(result), copy=True)
+
+    def initialize(self, **params: Any) -> None:
+        return self._call("initialize", **params)
+
+    def solveStep(self, tstep) -> None:
+        return self._call("solveStep", tstep)
+
+    def finishStep(self, tstep) -> None:
+        return self._call("finishStep", tstep)
+
+    def getField(self, fieldID: str, time: float, objectID: int | str = 0):
+        return self._call("getField", fieldID, time, objectID)
+
+    def setField(self, field, objectID: int | str = 0) -> None:
+        return self._call("setField", field, objectID)
+
+    def getProperty(self, propID: str, time: float, objectID: int | str = 0):
+        return self._call("getProperty", propID, time, objectID)
+
+    def setProperty(self, prop, objectID: int | str = 0) -> None:
+        return self._call("setProperty", prop, objectID)
+
+    def getCriticalTimeStep(self) -> float:
+        return self._call("getCriticalTimeStep")
+
+    def getMetadata(self) -> Metadata:
+        return self._app.getMetadata()
+
+    def terminate(self) -> None:
+        return self._call("terminate")
+
+    def with_timeout(self, seconds: float) -> "LocalProxy":
+        return self
+
+
+def create_local_app(kind: str, args: list[str] | tuple[str, ...] = ()) -> Application:
+    """Build an app of ``kind`` in this process from the same options its process would get."""
+    module = module_for(kind)
+    spec = importlib.util.find_spec(module)
+    main = importlib.import_module(module + ".__main__" if spec and spec.submodule_search_locations else module)
+    parser = base_parser(f"{kind} app")
+    if hasattr(main, "add_arguments"):
+        main.add_arguments(parser)
+    return main.make_app(parser.parse_args(list(args)))
+
+
+class AppSet:
+    def __init__(self, mode: str = "process", run_dir: str | os.PathLike | None = None):
+        if mode not in MODES:
+            raise ValueError(f"AppSet.mode: expected one of {MODES}, got {mode!r}")
+        self.mode = mode
+        self.launcher = Launcher(run_dir) if mode == "process" else None
+        self.local: list[LocalProxy] = []
+
+    @property
+    def run_dir(self):
+        return self.launcher.run_dir if self.launcher else None
+
+    def get(self, kind: str, name: str | None = None, args: list[str] | tuple[str, ...] = (), **options: Any):
+        if self.launcher is not None:
+            return self.launcher.start(kind, name=name, args=args, **options)
+        proxy = LocalProxy(create_local_app(kind, args), name or f"{kind}-{len(self.local)}")
+        self.local.append(proxy)
+        return proxy
+
+    def close(self) -> None:
+        if self.launcher is not None:
+            self.launcher.stop_all()
+        for proxy in self.local:
+            try:
+                proxy._app.terminate()
+            except Exception:
+                pass
+        self.local.clear()
+
+    def __enter__(self) -> "AppSet":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
