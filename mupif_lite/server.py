@@ -122,6 +122,16 @@ class Server:
     def _dispatch(self, method: str, args: list, kwargs: dict) -> Any:
         if method == "ping":
             return time.time()
+        if method == "batch":
+            if len(args) != 1 or not isinstance(args[0], list) or not all(
+                    isinstance(c, list) and len(c) == 2 and isinstance(c[0], str) and isinstance(c[1], list) for c in args[0]):
+                raise InvalidInput("batch: expected one list of [method, args] pairs")
+            results = []
+            for sub_method, sub_args in args[0]:
+                if sub_method not in API_METHODS:
+                    raise InvalidInput(f"batch: {sub_method!r} is not an API method; the API has: {', '.join(API_METHODS)}")
+                results.append(self._dispatch(sub_method, sub_args, {}))
+            return results
         result = getattr(self.app, method)(*args, **kwargs)
         if isinstance(result, Metadata):
             result = result.to_dict()

@@ -23,6 +23,7 @@ import socket
 import threading
 import time
 import traceback
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -37,7 +38,7 @@ from .shm import remove_own_segments
 DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
 API_METHODS = ("initialize", "solveStep", "finishStep", "getField", "setField", "getProperty", "setProperty",
                "getCriticalTimeStep", "getMetadata", "terminate")
-CONTROL_METHODS = ("ping",)
+CONTROL_METHODS = ("ping", "batch")
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
 QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when something hangs
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
@@ -161,6 +162,18 @@ class Node:
                 remove_own_segments()
 
 
+_pool: ThreadPoolExecutor | None = None
+
+
+def _executor() -> ThreadPoolExecutor:
+    global _pool
+    with _node_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=int(os.environ.get("MUPIF_LITE_CALL_THREADS", 64)),
+                                       thread_name_prefix="mupif-call")
+        return _pool
+
+
 _node: Node | None = None
 _node_lock = threading.Lock()
 
@@ -279,6 +292,15 @@ class AppProxy:
 
     def ping(self) -> float:
         return self.call("ping")
+
+    def batch(self, calls: list[tuple]) -> list[Any]:
+        """Several API calls in one round trip, run in order; the first error is raised (the calls
+        before it have run). ``calls``: ``[("setField", field), ("solveStep", ts), ("getField", "displacement", t)]``."""
+        return self.call("batch", [[c[0], list(c[1:])] for c in calls])
+
+    def call_async(self, method: str, *args: Any, **kwargs: Any) -> Future:
+        """Start a call and return a Future: how a workflow drives many apps (an RVE farm) at once."""
+        return _executor().submit(self.call, method, *args, **kwargs)
 
     # plumbing ---------------------------------------------------------------------------------------
     def with_timeout(self, seconds: float) -> "AppProxy":

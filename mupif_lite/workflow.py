@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+from concurrent.futures import Future
 from typing import Any
 
 from .api import Application, Metadata
@@ -71,6 +72,17 @@ class LocalProxy:
 
     def with_timeout(self, seconds: float) -> "LocalProxy":
         return self
+
+    def batch(self, calls: list[tuple]) -> list[Any]:
+        return [self._call(c[0], *c[1:]) for c in calls]
+
+    def call_async(self, method: str, *args: Any, **kwargs: Any) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(self._call(method, *args, **kwargs))
+        except Exception as exc:
+            future.set_exception(exc)
+        return future
 
 
 def create_local_app(kind: str, args: list[str] | tuple[str, ...] = ()) -> Application:

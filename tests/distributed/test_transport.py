@@ -176,3 +176,23 @@ def test_a_workflow_cannot_tell_local_from_remote(mode, tmp_path):
             app.initialize(fail_at_step=1)
             app.solveStep(TimeStep(1, 1.0, 1.0))
         assert app.getMetadata().status == "failed"
+
+
+def test_batch_runs_several_calls_in_one_round_trip(echo):
+    f = Field("external_force", np.full((2, 3), 7.0))
+    results = echo.batch([("setField", f), ("solveStep", TimeStep(5, 5.0, 1.0)), ("getField", "external_force", 5.0)])
+    assert results[0] is None and results[1] is None
+    np.testing.assert_array_equal(results[2].values, f.values)
+    with pytest.raises(UnknownQuantity):
+        echo.batch([("getField", "velocity", 0.0)])
+
+
+def test_calls_to_several_apps_run_concurrently(run):
+    apps = [run.start("echo", name=f"echo-par{i}-{os.getpid()}") for i in range(3)]
+    for a in apps:
+        a.initialize(sleep_in_solve=True)
+    t0 = time.monotonic()
+    futures = [a.call_async("solveStep", TimeStep(1, 0.5, 0.5)) for a in apps]
+    for fut in futures:
+        assert fut.result(timeout=10) is None
+    assert time.monotonic() - t0 < 1.2  # three 0.5 s solves overlap instead of taking 1.5 s

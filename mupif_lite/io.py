@@ -1,0 +1,165 @@
+"""Files: VTU time series with a PVD index (ParaView), and HDF5 checkpoints to resume a run from disk.
+
+A checkpoint holds a tree of plain values, arrays, Fields, Meshes, TimeSteps and Properties (the same
+types the codec carries). Meshes are stored once under ``/meshes/<hash>`` and referred to by hash.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+from xml.sax.saxutils import quoteattr
+
+import h5py
+import numpy as np
+
+from .field import Field
+from .mesh import Mesh
+from .property import Property
+from .timestep import TimeStep
+
+
+class PvdSeries:
+    """``<dir>/<name>_NNNN.vtu`` files, one per written time, indexed by ``<dir>/<name>.pvd``."""
+
+    def __init__(self, directory: str | os.PathLike, name: str):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.name = name
+        self.entries: list[tuple[float, str]] = []
+
+    @property
+    def pvd_path(self) -> Path:
+        return self.directory / f"{self.name}.pvd"
+
+    def write(self, time: float, points: np.ndarray, cells: list[tuple[str, np.ndarray]],
+              point_data: dict[str, np.ndarray] | None = None,
+              cell_data: dict[str, list[np.ndarray]] | None = None) -> Path:
+        import meshio
+        fname = f"{self.name}_{len(self.entries):04d}.vtu"
+        meshio.write(self.directory / fname, meshio.Mesh(np.asarray(points, float), cells,
+                                                         point_data=point_data or {}, cell_data=cell_data or {}))
+        self.entries.append((float(time), fname))
+        self._write_index()
+        return self.directory / fname
+
+    def _write_index(self) -> None:
+        lines = ['<?xml version="1.0"?>', '<VTKFile type="Collection" version="0.1">', "  <Collection>"]
+        lines += [f'    <DataSet timestep="{t!r}" part="0" file={quoteattr(f)}/>' for t, f in self.entries]
+        lines += ["  </Collection>", "</VTKFile>", ""]
+        tmp = self.pvd_path.with_suffix(".pvd.tmp")
+        tmp.write_text("\n".join(lines))
+        tmp.replace(self.pvd_path)
+
+
+# --- checkpoints -------------------------------------------------------------------------------------
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
+    """Write ``state`` atomically (a temporary file renamed over ``path``)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with h5py.File(tmp, "w") as h5:
+        h5.attrs["format"] = "mupif-lite-checkpoint-1"
+        meshes = h5.create_group("meshes")
+        _write_node(h5.create_group("state"), state, meshes)
+    tmp.replace(path)
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    with h5py.File(path, "r") as h5:
+        if h5.attrs.get("format") != "mupif-lite-checkpoint-1":
+            raise ValueError(f"{path}: not a mupif-lite checkpoint (format attribute {h5.attrs.get('format')!r})")
+        cache: dict[str, Mesh] = {}
+        return _read_node(h5["state"], h5["meshes"], cache)
+
+
+def _write_mesh(mesh: Mesh, meshes: h5py.Group) -> str:
+    h = mesh.content_hash
+    if h not in meshes:
+        g = meshes.create_group(h)
+        g.create_dataset("points", data=mesh.points)
+        g.attrs["cell_types"] = json.dumps([name for name, _ in mesh.cells])
+        for i, (_, conn) in enumerate(mesh.cells):
+            g.create_dataset(f"cells_{i}", data=conn)
+    return h
+
+
+def _write_node(g: h5py.Group, obj: Any, meshes: h5py.Group) -> None:
+    if isinstance(obj, dict):
+        g.attrs["type"] = "dict"
+        for k, v in obj.items():
+            if not isinstance(k, str) or "/" in k:
+                raise ValueError(f"checkpoint keys must be str without '/', got {k!r}")
+            _write_child(g, k, v, meshes)
+    elif isinstance(obj, (list, tuple)):
+        g.attrs["type"] = "list" if isinstance(obj, list) else "tuple"
+        g.attrs["length"] = len(obj)
+        for i, v in enumerate(obj):
+            _write_child(g, str(i), v, meshes)
+    elif isinstance(obj, Field):
+        g.attrs.update(type="field", quantity=obj.quantity, location=obj.location.value, unit=obj.unit,
+                       time=obj.time, meta=json.dumps(obj.meta))
+        g.create_dataset("values", data=obj.values)
+        if obj.indices is not None:
+            g.create_dataset("indices", data=obj.indices)
+        if obj.mesh is not None:
+            g.attrs["mesh"] = _write_mesh(obj.mesh, meshes)
+    elif isinstance(obj, Mesh):
+        g.attrs.update(type="mesh", mesh=_write_mesh(obj, meshes))
+    elif isinstance(obj, TimeStep):
+        g.attrs.update(type="timestep", number=obj.number, time=obj.time, dt=obj.dt, targetTime=obj.targetTime)
+    elif isinstance(obj, Property):
+        g.attrs.update(type="property", quantity=obj.quantity, unit=obj.unit, time=obj.time)
+        _write_child(g, "value", obj.value, meshes)
+    else:
+        raise TypeError(f"cannot checkpoint a {type(obj).__name__}")
+
+
+def _write_child(g: h5py.Group, key: str, v: Any, meshes: h5py.Group) -> None:
+    if isinstance(v, np.ndarray):
+        g.create_dataset(key, data=v)
+    elif v is None:
+        g.create_group(key).attrs["type"] = "none"
+    elif isinstance(v, (bool, np.bool_, int, np.integer, float, np.floating, str)):
+        sub = g.create_group(key)
+        sub.attrs["type"] = "scalar"
+        sub.attrs["json"] = json.dumps(v.item() if isinstance(v, np.generic) else v)
+    else:
+        _write_node(g.create_group(key), v, meshes)
+
+
+def _read_mesh(h: str, meshes: h5py.Group, cache: dict[str, Mesh]) -> Mesh:
+    if h not in cache:
+        g = meshes[h]
+        names = json.loads(g.attrs["cell_types"])
+        cache[h] = Mesh(g["points"][()], [(n, g[f"cells_{i}"][()]) for i, n in enumerate(names)])
+    return cache[h]
+
+
+def _read_node(node: h5py.Group | h5py.Dataset, meshes: h5py.Group, cache: dict[str, Mesh]) -> Any:
+    if isinstance(node, h5py.Dataset):
+        return node[()]
+    kind = node.attrs["type"]
+    if kind == "dict":
+        return {k: _read_node(node[k], meshes, cache) for k in node}
+    if kind in ("list", "tuple"):
+        items = [_read_node(node[str(i)], meshes, cache) for i in range(int(node.attrs["length"]))]
+        return items if kind == "list" else tuple(items)
+    if kind == "none":
+        return None
+    if kind == "scalar":
+        return json.loads(node.attrs["json"])
+    if kind == "field":
+        mesh = _read_mesh(node.attrs["mesh"], meshes, cache) if "mesh" in node.attrs else None
+        return Field(str(node.attrs["quantity"]), node["values"][()], str(node.attrs["location"]),
+                     str(node.attrs["unit"]), float(node.attrs["time"]), mesh,
+                     node["indices"][()] if "indices" in node else None, json.loads(node.attrs["meta"]))
+    if kind == "mesh":
+        return _read_mesh(node.attrs["mesh"], meshes, cache)
+    if kind == "timestep":
+        a = node.attrs
+        return TimeStep(int(a["number"]), float(a["time"]), float(a["dt"]), float(a["targetTime"]))
+    if kind == "property":
+        return Property(str(node.attrs["quantity"]), _read_node(node["value"], meshes, cache),
+                        str(node.attrs["unit"]), float(node.attrs["time"]))
+    raise ValueError(f"checkpoint node {node.name}: unknown type {kind!r}")
