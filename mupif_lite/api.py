@@ -100,8 +100,12 @@ class Application:
     def solveStep(self, tstep: TimeStep) -> None:
         if not isinstance(tstep, TimeStep):
             raise InvalidInput(f"solveStep: expected a TimeStep, got {type(tstep).__name__}")
-        self.status = ExecutionStatus.RUNNING
-        self._run(self._solve_step, tstep)
+        previous, self.status = self.status, ExecutionStatus.RUNNING
+        try:
+            self._run(self._solve_step, tstep)
+        except InvalidInput:
+            self.status = previous
+            raise
 
     def finishStep(self, tstep: TimeStep) -> None:
         self._run(self._finish_step, tstep)

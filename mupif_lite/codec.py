@@ -33,6 +33,7 @@ _ALLOWED_DTYPES = {np.dtype(t).str for t in (
     np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64,
     np.float32, np.float64, np.complex64, np.complex128)}
 _MAX_HEADER = 64 * 1024 * 1024
+_MAX_DIMS = 32  # numpy's limit is 64
 
 
 class MeshMissing(CodecError):
@@ -56,7 +57,7 @@ class _Writer:
                 a = a.astype(a.dtype.newbyteorder("<"))
             if a.dtype.str not in _ALLOWED_DTYPES:
                 raise CodecError(f"cannot encode arrays of dtype {a.dtype} (only numeric and bool)")
-        self.buffers.append(np.ascontiguousarray(a))
+        self.buffers.append(np.ascontiguousarray(a).reshape(a.shape))  # ascontiguousarray makes 0-d arrays 1-d
         return {"$nd": len(self.buffers) - 1}
 
     def tree(self, obj: Any) -> Any:
@@ -147,8 +148,9 @@ class _Reader:
         dt, shape, off, nb = d["dtype"], d["shape"], d["offset"], d["nbytes"]
         if dt not in _ALLOWED_DTYPES:
             raise CodecError(f"buffer {i}: dtype {dt!r} not allowed")
-        if not (isinstance(shape, list) and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-            raise CodecError(f"buffer {i}: shape must be a list of non-negative ints, got {shape!r}")
+        if not (isinstance(shape, list) and len(shape) <= _MAX_DIMS
+                and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+            raise CodecError(f"buffer {i}: shape must be a list of at most {_MAX_DIMS} non-negative ints, got {str(shape)[:80]}")
         if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in (off, nb)):
             raise CodecError(f"buffer {i}: offset and nbytes must be non-negative ints")
         dtype = np.dtype(dt)
@@ -157,7 +159,7 @@ class _Reader:
         start = self.base + off
         if start + nb > len(self.data):
             raise CodecError(f"buffer {i}: bytes {start}..{start + nb} lie beyond the message end {len(self.data)}")
-        a = np.frombuffer(self.data, dtype=dtype, count=math.prod(shape), offset=start).reshape(shape)
+        a = np.frombuffer(self.data, dtype=dtype, count=math.prod(shape), offset=start).reshape(tuple(shape))
         return a.copy() if self.copy else a
 
     def tree(self, node: Any) -> Any:
@@ -239,12 +241,13 @@ class _Reader:
             if tag == "$prop":
                 v = self._obj(val, {"quantity", "value", "unit", "time"}, "$prop")
                 time = self.tree(v["time"])
-                if not isinstance(v["quantity"], str) or not isinstance(time, (int, float)):
-                    raise CodecError("$prop: quantity must be a string and time a number")
+                if not isinstance(v["quantity"], str) or not isinstance(v["unit"], (str, type(None))) \
+                        or not isinstance(time, (int, float)):
+                    raise CodecError("$prop: quantity and unit must be strings and time a number")
                 return Property(v["quantity"], self.tree(v["value"]), v["unit"], float(time))
         except CodecError:
             raise
-        except (ValueError, TypeError, KeyError) as exc:  # e.g. a Field that fails its own validation
+        except (ValueError, TypeError, KeyError, OverflowError) as exc:  # e.g. a Field failing its validation
             raise CodecError(f"{tag}: {exc}") from exc
         raise CodecError(f"unknown tag {tag!r}")
 
@@ -259,7 +262,7 @@ def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | N
         raise CodecError(f"header length {hlen} exceeds the message ({len(mv)} bytes)")
     try:
         header = json.loads(bytes(mv[8:8 + hlen]).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, int longer than 4300 digits
         raise CodecError(f"header is not valid UTF-8 JSON: {exc}") from None
     if not isinstance(header, dict) or set(header) != {"v", "body", "buffers"} or header["v"] != 1:
         raise CodecError("header must be {v: 1, body, buffers}")

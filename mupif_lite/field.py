@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import InvalidInput
 from .mesh import Mesh
 from .quantities import quantity
 
@@ -45,20 +46,20 @@ class Field:
         self.values = np.asarray(self.values)
         shape = q.component_shape
         if shape is not None and self.values.shape[1:] != shape:
-            raise ValueError(
+            raise InvalidInput(
                 f"Field {self.quantity!r}: a {q.kind} quantity needs values of shape (rows, {', '.join(map(str, shape))})"
                 f"{'' if shape else ''}, got {self.values.shape}")
         if self.indices is not None:
             self.indices = np.asarray(self.indices, dtype=np.int64)
             if self.indices.shape != (len(self.values),):
-                raise ValueError(f"Field {self.quantity!r}: indices must have shape ({len(self.values)},), got {self.indices.shape}")
+                raise InvalidInput(f"Field {self.quantity!r}: indices must have shape ({len(self.values)},), got {self.indices.shape}")
 
     def evaluate(self, points: np.ndarray) -> np.ndarray:
         """Interpolate a nodal field at arbitrary points of its mesh."""
         if self.mesh is None or self.location is not Location.NODE:
-            raise ValueError(f"Field {self.quantity!r}: evaluate needs a nodal field with a mesh")
+            raise InvalidInput(f"Field {self.quantity!r}: evaluate needs a nodal field with a mesh")
         if self.indices is not None:
-            raise ValueError(f"Field {self.quantity!r}: evaluate needs values at all nodes, not a subset")
+            raise InvalidInput(f"Field {self.quantity!r}: evaluate needs values at all nodes, not a subset")
         return self.mesh.evaluate(self.values, points)
 
     def __repr__(self) -> str:

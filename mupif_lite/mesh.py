@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import InvalidInput
+
 CELL_ALIASES = {
     "tri3": "triangle", "triangle": "triangle",
     "quad4": "quad", "quad": "quad",
@@ -33,7 +35,7 @@ class Mesh:
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] not in (2, 3):
-            raise ValueError(f"Mesh.points: expected shape (n, 3) or (n, 2), got {pts.shape}")
+            raise InvalidInput(f"Mesh.points: expected shape (n, 3) or (n, 2), got {pts.shape}")
         if pts.shape[1] == 2:
             pts = np.hstack([pts, np.zeros((len(pts), 1))])
         self.points = np.ascontiguousarray(pts)
@@ -41,13 +43,13 @@ class Mesh:
         for cell_type, conn in self.cells:
             name = CELL_ALIASES.get(cell_type)
             if name is None:
-                raise ValueError(f"Mesh.cells: cell type {cell_type!r} not supported; expected one of {sorted(CELL_ALIASES)}")
+                raise InvalidInput(f"Mesh.cells: cell type {cell_type!r} not supported; expected one of {sorted(CELL_ALIASES)}")
             conn = np.ascontiguousarray(conn, dtype=np.int64)
             k = NODES_PER_CELL[name]
             if conn.ndim != 2 or conn.shape[1] != k:
-                raise ValueError(f"Mesh.cells: {name} connectivity must have shape (m, {k}), got {conn.shape}")
+                raise InvalidInput(f"Mesh.cells: {name} connectivity must have shape (m, {k}), got {conn.shape}")
             if conn.size and (conn.min() < 0 or conn.max() >= len(pts)):
-                raise ValueError(f"Mesh.cells: {name} connectivity refers to nodes outside 0..{len(pts) - 1}")
+                raise InvalidInput(f"Mesh.cells: {name} connectivity refers to nodes outside 0..{len(pts) - 1}")
             blocks.append((name, conn))
         self.cells = blocks
 
@@ -71,22 +73,27 @@ class Mesh:
             self._hash = h.hexdigest()
         return self._hash
 
-    def evaluate(self, values: np.ndarray, points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-        """Interpolate the nodal field ``values`` (n_points, ...) at ``points`` (p, 3)."""
+    def evaluate(self, values: np.ndarray, points: np.ndarray, tol: float = 1e-9, *, normal_tol: float | None = None,
+                 allow_outside: bool = False) -> np.ndarray:
+        """Interpolate the nodal field ``values`` (n_points, ...) at ``points`` (p, 3); see :func:`locate`
+        (:mod:`mupif_lite.interpolation`) for the tolerances. Points outside get NaN if ``allow_outside``."""
         from .interpolation import locate, interpolate
-        loc = locate(self, np.asarray(points, dtype=float), tol=tol)
+        loc = locate(self, points, tol=tol, normal_tol=normal_tol, allow_outside=allow_outside)
         return interpolate(self, loc, values)
 
-    def locate(self, points: np.ndarray, tol: float = 1e-9):
+    def locate(self, points: np.ndarray, tol: float = 1e-9, *, normal_tol: float | None = None,
+               allow_outside: bool = False):
         """Find the cell and reference coordinates of each point (see :mod:`mupif_lite.interpolation`)."""
         from .interpolation import locate
-        return locate(self, np.asarray(points, dtype=float), tol=tol)
+        return locate(self, points, tol=tol, normal_tol=normal_tol, allow_outside=allow_outside)
 
-    def spread(self, points: np.ndarray, forces: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-        """Transpose of :meth:`evaluate`: point forces (p, d) -> nodal forces (n_points, d), force-conservative."""
+    def spread(self, points: np.ndarray, forces: np.ndarray, tol: float = 1e-9, *, normal_tol: float | None = None,
+               allow_outside: bool = False) -> np.ndarray:
+        """Transpose of :meth:`evaluate`: point forces (p, ...) -> nodal forces (n_points, ...), conserving force
+        and moment. Forces at points outside are dropped if ``allow_outside``, else an error."""
         from .interpolation import locate, spread
-        loc = locate(self, np.asarray(points, dtype=float), tol=tol)
-        return spread(self, loc, forces)
+        loc = locate(self, points, tol=tol, normal_tol=normal_tol, allow_outside=allow_outside)
+        return spread(self, loc, forces, drop_outside=allow_outside)
 
     def to_meshio(self):
         import meshio

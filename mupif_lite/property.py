@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import InvalidInput
 from .quantities import quantity
 
 
@@ -22,7 +23,7 @@ class Property:
             self.unit = q.unit
         if isinstance(self.value, np.ndarray) and q.component_shape not in (None, ()):
             if self.value.shape[-len(q.component_shape):] != q.component_shape:
-                raise ValueError(f"Property {self.quantity!r}: a {q.kind} needs shape (..., {q.component_shape}), got {self.value.shape}")
+                raise InvalidInput(f"Property {self.quantity!r}: a {q.kind} needs shape (..., {q.component_shape}), got {self.value.shape}")
 
     def __float__(self) -> float:
         return float(self.value)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .errors import UnknownQuantity
+from .errors import InvalidInput, UnknownQuantity
 
 KIND_SHAPES: dict[str, tuple[int, ...] | None] = {
     "scalar": (),
@@ -39,11 +39,11 @@ _REGISTRY: dict[str, Quantity] = {}
 def register_quantity(name: str, kind: str, unit: str, description: str = "") -> Quantity:
     """Add a quantity id; registering the same id twice with a different definition is an error."""
     if kind not in KIND_SHAPES:
-        raise ValueError(f"quantity {name!r}: kind {kind!r} is not one of {sorted(KIND_SHAPES)}")
+        raise InvalidInput(f"quantity {name!r}: kind {kind!r} is not one of {sorted(KIND_SHAPES)}")
     q = Quantity(name, kind, unit, description)
     old = _REGISTRY.get(name)
     if old is not None and (old.kind, old.unit) != (kind, unit):
-        raise ValueError(f"quantity {name!r} already registered as {old.kind} [{old.unit}]")
+        raise InvalidInput(f"quantity {name!r} already registered as {old.kind} [{old.unit}]")
     _REGISTRY.setdefault(name, q)
     return _REGISTRY[name]
 

@@ -19,7 +19,7 @@ import numpy as np
 from .errors import InvalidInput
 from .mesh import CELL_ALIASES
 
-_TET10_EDGES = ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))
+TET10_EDGES = ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))
 _QUAD_SIGNS = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float)
 _HEX_SIGNS = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
                        [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=float)
@@ -44,19 +44,25 @@ def _linear_simplex_dn(xi: np.ndarray) -> np.ndarray:
     return np.broadcast_to(g, (len(xi),) + g.shape).copy()
 
 
+_E0 = np.array([i for i, _ in TET10_EDGES])
+_E1 = np.array([j for _, j in TET10_EDGES])
+_G3 = _barycentric_gradient(3)  # (4, 3)
+
+
 def _tet10_n(xi: np.ndarray) -> np.ndarray:
     lam = _barycentric(xi)
-    vertices = lam * (2.0 * lam - 1.0)
-    edges = np.stack([4.0 * lam[:, i] * lam[:, j] for i, j in _TET10_EDGES], axis=1)
-    return np.hstack([vertices, edges])
+    out = np.empty((len(xi), 10))
+    out[:, :4] = lam * (2.0 * lam - 1.0)
+    out[:, 4:] = 4.0 * lam[:, _E0] * lam[:, _E1]
+    return out
 
 
 def _tet10_dn(xi: np.ndarray) -> np.ndarray:
-    lam = _barycentric(xi)                       # (p, 4)
-    g = _barycentric_gradient(3)                 # (4, 3)
-    vertices = (4.0 * lam - 1.0)[:, :, None] * g[None, :, :]
-    edges = np.stack([4.0 * (lam[:, j, None] * g[i] + lam[:, i, None] * g[j]) for i, j in _TET10_EDGES], axis=1)
-    return np.concatenate([vertices, edges], axis=1)
+    lam = _barycentric(xi)
+    out = np.empty((len(xi), 10, 3))
+    out[:, :4] = (4.0 * lam - 1.0)[:, :, None] * _G3
+    out[:, 4:] = 4.0 * (lam[:, _E1, None] * _G3[_E0] + lam[:, _E0, None] * _G3[_E1])
+    return out
 
 
 def _tensor_factors(signs: np.ndarray, xi: np.ndarray) -> list[np.ndarray]:
@@ -112,7 +118,7 @@ class ReferenceCell:
 
 def _tet10_nodes() -> np.ndarray:
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
-    return np.vstack([v, [(v[i] + v[j]) / 2 for i, j in _TET10_EDGES]])
+    return np.vstack([v, [(v[i] + v[j]) / 2 for i, j in TET10_EDGES]])
 
 
 REFERENCE_CELLS: dict[str, ReferenceCell] = {
