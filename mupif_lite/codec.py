@@ -26,6 +26,7 @@ from .errors import CodecError
 from .field import Field
 from .mesh import Mesh
 from .property import Property
+from .quantities import KIND_SHAPES, quantities, register_quantity
 from .timestep import TimeStep
 
 MAGIC = b"MPL1"
@@ -230,7 +231,9 @@ class _Reader:
                 if not isinstance(v["quantity"], str) or not isinstance(v["unit"], (str, type(None))) \
                         or not isinstance(time, (int, float)):
                     raise CodecError("$field: quantity and unit must be strings, time a number")
-                return Field(v["quantity"], self.nd(v["values"]), v["location"], v["unit"], float(time), mesh,
+                values = self.nd(v["values"])
+                _learn_quantity(v["quantity"], v["unit"], values.shape[1:])
+                return Field(v["quantity"], values, v["location"], v["unit"], float(time), mesh,
                              None if v["indices"] is None else self.nd(v["indices"]), meta)
             if tag == "$ts":
                 v = self._obj(val, {"number", "time", "dt", "targetTime"}, "$ts")
@@ -244,12 +247,25 @@ class _Reader:
                 if not isinstance(v["quantity"], str) or not isinstance(v["unit"], (str, type(None))) \
                         or not isinstance(time, (int, float)):
                     raise CodecError("$prop: quantity and unit must be strings and time a number")
-                return Property(v["quantity"], self.tree(v["value"]), v["unit"], float(time))
+                value = self.tree(v["value"])
+                _learn_quantity(v["quantity"], v["unit"], np.shape(value) if isinstance(value, np.ndarray) else ())
+                return Property(v["quantity"], value, v["unit"], float(time))
         except CodecError:
             raise
         except (ValueError, TypeError, KeyError, OverflowError) as exc:  # e.g. a Field failing its validation
             raise CodecError(f"{tag}: {exc}") from exc
         raise CodecError(f"unknown tag {tag!r}")
+
+
+def _learn_quantity(name: str, unit: Any, component_shape: tuple[int, ...] | None) -> None:
+    """A quantity registered by the sender but not here (an app's own id): register it with the unit it
+    came with and the kind its values have, so the registry extends itself across processes."""
+    if name in quantities():
+        return
+    if not (0 < len(name) <= 64 and name.replace("_", "").isalnum()):
+        raise CodecError(f"quantity id {name[:80]!r} is not a short identifier")
+    kind = next((k for k, shape in KIND_SHAPES.items() if shape is not None and shape == component_shape), "array")
+    register_quantity(name, kind, unit if isinstance(unit, str) else "1", "learnt from a message")
 
 
 def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | None = None, copy: bool = False) -> Any:

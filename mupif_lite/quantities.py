@@ -83,6 +83,7 @@ for _name, _kind, _unit, _desc in [
     ("particle_radius", "scalar", "m", "particle radii"),
     ("facet_force", "vector", "N", "force on facets (or on facet nodes)"),
     ("facet_moment", "vector", "N*m", "moment on facets"),
+    ("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes"),
     ("facet_node_position", "vector", "m", "positions of facet nodes (a moving FEM surface)"),
     ("facet_node_velocity", "vector", "m/s", "velocities of facet nodes"),
     ("kinetic_energy", "scalar", "J", "kinetic energy"),

@@ -221,7 +221,7 @@ def test_bit_flips_raise_codec_error_or_decode(obj, data):
     {"v": 1, "body": {"$ts": {"number": 1, "time": 10 ** 400, "dt": 1, "targetTime": 1}}, "buffers": []},
     {"v": 1, "body": {"$prop": {"quantity": "porosity", "value": 1, "unit": "1", "time": 10 ** 400}}, "buffers": []},
     {"v": 1, "body": {"$prop": {"quantity": "porosity", "value": 1, "unit": [1], "time": 0}}, "buffers": []},
-    {"v": 1, "body": {"$field": {"quantity": "nope", "values": {"$nd": 0}, "location": "node", "unit": None,
+    {"v": 1, "body": {"$field": {"quantity": "no pe!", "values": {"$nd": 0}, "location": "node", "unit": None,
                                  "time": 0, "mesh": None, "indices": None, "meta": {}}},
      "buffers": [{"dtype": "<f8", "shape": [1, 3], "offset": 0, "nbytes": 24}]},
     {"v": 1, "body": {"$field": {"quantity": "displacement", "values": {"$nd": 0}, "location": "moon", "unit": None,
@@ -250,3 +250,19 @@ def test_oversized_numbers_and_deep_nesting_raise_codec_error():
         h = b'{"v":1,"body":' + body + b',"buffers":[]}'
         with pytest.raises(CodecError):
             decode(b"MPL1" + struct.pack("<I", len(h)) + h)
+
+
+def test_a_quantity_unknown_here_is_learnt_from_the_message():
+    from mupif_lite.quantities import quantity
+    from mupif_lite import codec
+    import json as _json
+    values = np.ones((4, 6))
+    header = {"v": 1, "body": {"$field": {"quantity": "app_specific_stress", "values": {"$nd": 0}, "location": "gauss",
+                                          "unit": "kPa", "time": 0.0, "mesh": None, "indices": None, "meta": {}}},
+              "buffers": [{"dtype": "<f8", "shape": [4, 6], "offset": 0, "nbytes": values.nbytes}]}
+    h = _json.dumps(header).encode()
+    pad = (-(8 + len(h))) % 8
+    msg = codec.MAGIC + len(h).to_bytes(4, "little") + h + b"\0" * pad + values.tobytes()
+    f = codec.decode(msg)
+    assert f.quantity == "app_specific_stress" and f.unit == "kPa"
+    assert quantity("app_specific_stress").kind == "voigt"

@@ -1,0 +1,144 @@
+"""Demo: DEM spheres settle on an elastic FEM block (the simplest surface coupling), as two processes.
+
+The top face of the FEM block is the floor of the DEM box: its boundary triangles become DEM facets.
+Every coupling step (a staggered scheme):
+
+1. DEM: facet nodes moved to the FEM top surface (x0 + u), ``substeps`` DEM steps, facet node forces out;
+2. FEM: those forces as external nodal forces on the top nodes, a quasi-static solve (the block's
+   stiffness is factorised once; each step is one back-substitution), top displacements out.
+
+Each app is asked in ONE round trip per step (``batch``). What is known and checked at the end: once
+the spheres are at rest, the force the DEM puts on the FEM surface equals their weight, and the FEM
+reaction at the clamped base balances it (Newton's third law across the interface, and equilibrium).
+
+    mupif-lite run demo [--spheres 400] [--steps 1200] [--substeps 10] [--inprocess] [--out DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from mupif_lite import Field, TimeStep
+from mupif_lite.meshgen import box_mesh
+from mupif_lite.workflow import AppSet
+
+BLOCK = (0.2, 0.2, 0.04)          # m
+YOUNG_BLOCK, POISSON_BLOCK = 2e7, 0.3
+SPHERE_DENSITY, SPHERE_YOUNG = 2600.0, 1e6
+G = 9.81
+WEIGHT_TOL = 0.02  # at rest the side walls hold ~1 % of the weight by friction (measured 0.9 %)
+
+
+def sphere_cloud(n: int, r_min: float, r_max: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Non-overlapping spheres on a jittered lattice above the block (centres at least 2 r_max apart)."""
+    rng = np.random.default_rng(seed)
+    pitch = 2.2 * r_max
+    nx = int((BLOCK[0] - 2 * r_max) // pitch) + 1
+    layers = -(-n // (nx * nx))
+    ijk = np.stack(np.meshgrid(np.arange(nx), np.arange(nx), np.arange(layers), indexing="ij"), -1).reshape(-1, 3)[:n]
+    centres = r_max * 1.05 + ijk * pitch + rng.uniform(-0.05, 0.05, (n, 3)) * r_max
+    centres[:, 2] += BLOCK[2] + 0.2 * r_max
+    return centres, rng.uniform(r_min, r_max, n)
+
+
+def top_surface(surface: Field, z_top: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The triangles of the FEM boundary that lie on the top face: (node coords, triangles, FEM node ids)."""
+    pts, tris = surface.mesh.points, surface.mesh.cells[0][1]
+    on_top = np.all(np.abs(pts[tris, 2] - z_top) < 1e-9, axis=1)
+    used, local = np.unique(tris[on_top], return_inverse=True)
+    return pts[used], local.reshape(-1, 3), surface.indices[used]
+
+
+def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str = "process",
+        out_dir: str | None = None, report_every: int = 50) -> dict[str, float]:
+    mesh = box_mesh("hex8", BLOCK, (8, 8, 2))
+    problem = {
+        "mesh": {"points": mesh.points, "cells": [[n, c] for n, c in mesh.cells]},
+        "materials": {"block": {"young": YOUNG_BLOCK, "poisson": POISSON_BLOCK, "density": 1000.0}},
+        "material": "block",
+        "sets": {"base": {"box": [[-1, -1, -1e-9], [1, 1, 1e-9]]},
+                 "top": {"box": [[-1, -1, BLOCK[2] - 1e-9], [1, 1, BLOCK[2] + 1e-9]]}},
+        "bcs": [{"set": "base", "dofs": ["x", "y", "z"], "values": [0, 0, 0]}],
+        "analysis": {"type": "linear_static", "nsteps": steps},
+    }
+    centres, radii = sphere_cloud(n_spheres, 0.004, 0.006)
+    weight = float(np.sum(SPHERE_DENSITY * 4 / 3 * np.pi * radii ** 3) * G)
+
+    with AppSet(mode, run_dir=out_dir) as apps:
+        fem = apps.get("fem", name="demo-fem")
+        dem = apps.get("dem", name="demo-dem")
+        fem.initialize(problem=problem, out_dir=out_dir)
+        nodes, tris, fem_ids = top_surface(fem.getField("position", 0.0, objectID="surface"), BLOCK[2])
+        scene = {
+            "materials": [{"type": "FrictMat", "young": SPHERE_YOUNG, "poisson": 0.3,
+                           "friction_angle": float(np.radians(30)), "density": SPHERE_DENSITY}],
+            "spheres": {"center": centres, "radius": radii},
+            "facets": {"nodes": nodes, "triangles": tris},
+            "walls": [{"axis": a, "position": p} for a in (0, 1) for p in (0.0, BLOCK[a])],
+            "engines": {"gravity": (0.0, 0.0, -G), "damping": 0.4},
+        }
+        dem.initialize(scene=scene, out_dir=out_dir, vtk_every=report_every)
+        dt_dem = float(dem.getProperty("time_step", 0.0).value)
+        dt = substeps * dt_dem
+        print(f"demo: {n_spheres} spheres (weight {weight:.4f} N) on an FEM block of {len(mesh.points)} nodes; "
+              f"{len(tris)} facets; DEM dt {dt_dem:.3g} s, coupling dt {dt:.3g} s, {steps} steps "
+              f"({'processes over Zenoh' if mode == 'process' else 'in-process'})")
+        print(f"{'step':>5} {'time s':>8} {'DEM KE J':>10} {'F_surface/W':>11} {'R_base/W':>9} {'max |u_z| m':>12}")
+        x0 = nodes.copy()
+        u_top = np.zeros_like(nodes)
+        t0 = time.perf_counter()
+        row: dict[str, float] = {}
+        for k in range(1, steps + 1):
+            ts = TimeStep(k, k * dt, dt, steps * dt)
+            _, _, f_nodes = dem.batch([("setField", Field("facet_node_position", x0 + u_top, time=ts.time)),
+                                       ("solveStep", ts), ("getField", "facet_node_force", ts.time)])
+            force = Field("external_force", f_nodes.values, indices=fem_ids, meta={"mode": "replace"}, time=ts.time)
+            _, _, u = fem.batch([("setField", force), ("solveStep", ts), ("getField", "displacement", ts.time, "top")])
+            u_top = _rows_for(u, fem_ids)
+            if k % report_every == 0 or k == steps:
+                fem.finishStep(ts)
+                dem.finishStep(ts)
+                ke = float(dem.getProperty("kinetic_energy", ts.time).value)
+                reaction = fem.getField("reaction_force", ts.time).values
+                row = {"step": k, "time": ts.time, "kinetic_energy": ke,
+                       "surface_force_ratio": float(-f_nodes.values[:, 2].sum() / weight),
+                       "reaction_ratio": float(reaction[:, 2].sum() / weight),
+                       "max_deflection": float(np.abs(u_top[:, 2]).max())}
+                print(f"{k:5d} {ts.time:8.4f} {ke:10.3e} {row['surface_force_ratio']:11.5f} "
+                      f"{row['reaction_ratio']:9.5f} {row['max_deflection']:12.4e}")
+        row["wall_s"] = time.perf_counter() - t0
+    balance = abs(row["surface_force_ratio"] - 1.0)
+    equilibrium = abs(row["reaction_ratio"] - row["surface_force_ratio"])
+    print(f"demo: {row['wall_s']:.2f} s; at the end the surface carries {row['surface_force_ratio']:.4f} W "
+          f"(|1 - F/W| = {balance:.2e}, the part of the weight still in motion or on the side walls) and the "
+          f"base reaction balances it to {equilibrium:.1e} W")
+    return row
+
+
+def _rows_for(u: Field, fem_ids: np.ndarray) -> np.ndarray:
+    """Displacements of ``fem_ids`` from a nodal field of a node subset (its ``indices``)."""
+    where = {int(n): i for i, n in enumerate(u.indices)} if u.indices is not None else None
+    rows = [where[int(n)] for n in fem_ids] if where is not None else fem_ids
+    return np.asarray(u.values)[rows]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="mupif-lite run demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--spheres", type=int, default=400)
+    p.add_argument("--steps", type=int, default=1200, help="coupling steps")
+    p.add_argument("--substeps", type=int, default=10, help="DEM steps per coupling step")
+    p.add_argument("--inprocess", action="store_true", help="apps in this process instead of separate processes")
+    p.add_argument("--out", help="folder for logs and VTU/PVD output")
+    a = p.parse_args(argv)
+    row = run(a.spheres, a.steps, a.substeps, "inprocess" if a.inprocess else "process", a.out)
+    ok = abs(row["surface_force_ratio"] - 1.0) < WEIGHT_TOL and abs(row["reaction_ratio"] - row["surface_force_ratio"]) < 1e-9
+    print(f"demo: {'PASS' if ok else 'FAIL'}: surface force within {WEIGHT_TOL:.0%} of the weight, reaction equal to it")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
