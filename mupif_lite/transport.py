@@ -108,6 +108,7 @@ class Node:
         self._closed = False
         self._shm_provider = None
         self._shm_lock = threading.Lock()
+        self.shm_fallbacks = 0  # large payloads sent as plain bytes because the SHM pool was full
 
     def payload(self, data: bytes) -> bytes | zenoh.ZBytes:
         """Large payloads go out in an explicit SHM buffer (measured 2-4x faster than implicit SHM for
@@ -118,7 +119,13 @@ class Node:
         with self._shm_lock:
             if self._shm_provider is None:
                 self._shm_provider = zshm.ShmProvider.default_backend(self.config.shm_pool_bytes)
-            buf = self._shm_provider.alloc(len(data), zshm.BlockOn(zshm.GarbageCollect()))
+            try:
+                # never block: chunks still referenced by a receiver that was killed are never released,
+                # so a blocking allocation could wait forever once they fill the pool
+                buf = self._shm_provider.alloc(len(data), zshm.Defragment(zshm.GarbageCollect()))
+            except zenoh.ZError:
+                self.shm_fallbacks += 1
+                return data
         buf[0:len(data)] = data
         return zenoh.ZBytes(buf)
 

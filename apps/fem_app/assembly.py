@@ -41,23 +41,42 @@ class BlockGeometry:
 def jacobians(etype: ElementType, xe: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """J (ne, nq, 3, 3) with J_ik = dx_i/dxi_k, and dN/dxi (nq, nn, 3), at reference points ``xi``."""
     dn = etype.dshape(xi)
-    return np.einsum("qak,eai->eqik", dn, xe, optimize=True), dn
+    jac = np.tensordot(xe, dn, axes=([1], [1]))               # (ne, i, nq, k)
+    return np.ascontiguousarray(jac.transpose(0, 2, 1, 3)), dn
+
+
+def det_inv3(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Determinant and inverse of stacked 3x3 matrices by cofactors (faster than LAPACK for tiny blocks)."""
+    c00 = a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1]
+    c01 = a[..., 1, 2] * a[..., 2, 0] - a[..., 1, 0] * a[..., 2, 2]
+    c02 = a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]
+    det = a[..., 0, 0] * c00 + a[..., 0, 1] * c01 + a[..., 0, 2] * c02
+    inv = np.empty_like(a)
+    inv[..., 0, 0], inv[..., 1, 0], inv[..., 2, 0] = c00, c01, c02
+    inv[..., 0, 1] = a[..., 0, 2] * a[..., 2, 1] - a[..., 0, 1] * a[..., 2, 2]
+    inv[..., 1, 1] = a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0]
+    inv[..., 2, 1] = a[..., 0, 1] * a[..., 2, 0] - a[..., 0, 0] * a[..., 2, 1]
+    inv[..., 0, 2] = a[..., 0, 1] * a[..., 1, 2] - a[..., 0, 2] * a[..., 1, 1]
+    inv[..., 1, 2] = a[..., 0, 2] * a[..., 1, 0] - a[..., 0, 0] * a[..., 1, 2]
+    inv[..., 2, 2] = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv /= det[..., None, None]
+    return det, inv
 
 
 def block_geometry(points: np.ndarray, conn: np.ndarray, etype: ElementType, labels: np.ndarray | None = None) -> BlockGeometry:
     xe = points[conn]
     jac, dn = jacobians(etype, xe, etype.gauss_points)
-    det = np.linalg.det(jac)
+    det, jinv = det_inv3(jac)                                  # jinv[..., k, i] = dxi_k/dx_i
     scale = np.abs(xe.max(axis=1) - xe.min(axis=1)).max(axis=1)
     bad = np.abs(det).min(axis=1) <= 1e-12 * scale ** 3
     if bad.any():
         e = int(np.argmax(bad))
         name = f"element {int(labels[e])}" if labels is not None else f"element index {e}"
         raise InvalidInput(f"{etype.oofem_name} {name}: degenerate geometry (det J = {det[e].min():.3e}); nodes {conn[e].tolist()}")
-    jinv = np.linalg.inv(jac)                                  # (ne, nq, 3, 3): dxi_k/dx_i
-    dndx = np.einsum("qak,eqki->eqai", dn, jinv, optimize=True)
-    gauss_xyz = np.einsum("qa,eai->eqi", etype.shape(etype.gauss_points), xe, optimize=True)
-    return BlockGeometry(etype, conn, dndx, np.abs(det) * etype.gauss_weights, gauss_xyz)
+    dndx = np.matmul(dn[None], jinv)                           # (ne, nq, nn, 3)
+    gauss_xyz = np.tensordot(xe, etype.shape(etype.gauss_points), axes=([1], [1])).transpose(0, 2, 1)
+    return BlockGeometry(etype, conn, dndx, np.abs(det) * etype.gauss_weights, np.ascontiguousarray(gauss_xyz))
 
 
 def strain_matrix(dndx: np.ndarray) -> np.ndarray:
@@ -96,6 +115,62 @@ def element_stiffness(geom: BlockGeometry, d: np.ndarray, out: np.ndarray | None
         c = b.shape[0]
         ke[sl] = np.matmul(b.reshape(c, nq * 6, ndof).transpose(0, 2, 1), db.reshape(c, nq * 6, ndof))
     return ke
+
+
+def element_stiffness_isotropic(geom: BlockGeometry, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """K_e for isotropic elasticity without B: with P[a i, b j] = sum_q w dN_a/dx_i dN_b/dx_j,
+    K[a i, b j] = lam P[a i, b j] + mu P[a j, b i] + mu delta_ij sum_k P[a k, b k]. ``lam``, ``mu`` (ne,)."""
+    ne, nq = geom.wdet.shape
+    nn = geom.etype.n_nodes
+    ke = np.empty((ne, 3 * nn, 3 * nn))
+    for s in range(0, ne, CHUNK):
+        sl = slice(s, min(s + CHUNK, ne))
+        g = geom.dndx[sl].reshape(-1, nq, 3 * nn)
+        p = np.matmul((g * geom.wdet[sl][:, :, None]).transpose(0, 2, 1), g).reshape(-1, nn, 3, nn, 3)
+        lap = np.einsum("eakbk->eab", p)
+        k = lam[sl, None, None, None, None] * p + mu[sl, None, None, None, None] * p.transpose(0, 1, 4, 3, 2)
+        for i in range(3):
+            k[:, :, i, :, i] += mu[sl, None, None] * lap
+        ke[sl] = k.reshape(-1, 3 * nn, 3 * nn)
+    return ke
+
+
+class NodePattern:
+    """The sparsity of K as 3x3 node blocks: built once per mesh; summing element matrices into it is
+    nine bincounts plus scipy's BSR-to-CSR conversion (no sort of the DOF-level entries)."""
+
+    def __init__(self, conns: list[np.ndarray], n_nodes: int):
+        self.n_nodes = n_nodes
+        keys = [(c[:, :, None] * n_nodes + c[:, None, :]).ravel() for c in conns]
+        uniq, inv = np.unique(np.concatenate(keys), return_inverse=True)
+        self.block_rows, self.block_cols = np.divmod(uniq, n_nodes)
+        self.indptr = np.searchsorted(self.block_rows, np.arange(n_nodes + 1)).astype(np.int64)
+        self.indices = self.block_cols.astype(np.int64)
+        self.n_blocks = len(uniq)
+        self.maps, start = [], 0
+        for k in keys:
+            self.maps.append(inv[start:start + len(k)])
+            start += len(k)
+
+    def assemble(self, local: list[np.ndarray]) -> sp.csr_matrix:
+        """local[i]: (ne, 3 nn, 3 nn) element matrices of block i, node-major DOFs."""
+        data = np.zeros((self.n_blocks, 3, 3))
+        idx = np.concatenate(self.maps)
+        for i in range(3):
+            for j in range(3):
+                vals = np.concatenate([self._blocks(k)[..., i, j].ravel() for k in local])
+                data[:, i, j] = np.bincount(idx, weights=vals, minlength=self.n_blocks)
+        n = 3 * self.n_nodes
+        bsr = sp.bsr_matrix((data, self.indices, self.indptr), shape=(n, n))
+        csr = bsr.tocsr()
+        csr.has_sorted_indices = True
+        return csr
+
+    @staticmethod
+    def _blocks(ke: np.ndarray) -> np.ndarray:
+        ne, nd, _ = ke.shape
+        nn = nd // 3
+        return ke.reshape(ne, nn, 3, nn, 3).transpose(0, 1, 3, 2, 4)   # (ne, a, b, i, j)
 
 
 def scatter_matrix(dofs: list[np.ndarray], local: list[np.ndarray], n_dofs: int) -> sp.csr_matrix:

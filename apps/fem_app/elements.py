@@ -6,6 +6,9 @@
 - ``hexahedron`` (OOFEM LSpace = VTK_HEXAHEDRON): OOFEM's natural coordinates of the nodes, 2x2x2
   Gauss-Legendre with the first natural coordinate varying slowest and the third fastest (OOFEM's
   Gauss point numbering, so ``#ELEMENT ... gp g`` checks address the same point).
+- ``hexahedron27`` (VTK_TRIQUADRATIC_HEXAHEDRON, meshio ``hexahedron27``; no OOFEM deck record): corners,
+  the 12 mid-edge nodes, the face centres of x=-1, x=+1, y=-1, y=+1, z=-1, z=+1, the body centre;
+  3x3x3 Gauss-Legendre in the same order as the hex8 rule.
 
 Faces are listed in OOFEM's surface numbering (surface ``s`` of a deck is ``faces[s - 1]``) with their
 local node indices; every face type comes with its own shape functions and rule for surface loads.
@@ -138,6 +141,49 @@ def _hex8_dshape(xi: np.ndarray) -> np.ndarray:
     return 0.125 * d
 
 
+# ---- hex27 (VTK_TRIQUADRATIC_HEXAHEDRON order, VTK parameters mapped to [-1, 1]) -------------------
+_HEX27_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
+_VTK_HEX_CORNERS = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                             [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=float)
+_HEX27_NODES = np.vstack([
+    _VTK_HEX_CORNERS,
+    [(_VTK_HEX_CORNERS[a] + _VTK_HEX_CORNERS[b]) / 2 for a, b in _HEX27_EDGES],
+    [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]],   # face centres 20..25
+    [[0, 0, 0]]])
+_HEX27_INDEX = (_HEX27_NODES + 1).astype(int)          # 0, 1, 2 per direction
+
+
+def _lagrange2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """1-D quadratic Lagrange functions on nodes -1, 0, 1 and their derivatives: (m, 3) each."""
+    n = np.stack([0.5 * x * (x - 1), 1 - x * x, 0.5 * x * (x + 1)], axis=-1)
+    d = np.stack([x - 0.5, -2 * x, x + 0.5], axis=-1)
+    return n, d
+
+
+def _hex27_shape(xi: np.ndarray) -> np.ndarray:
+    l = [_lagrange2(xi[:, k])[0] for k in range(3)]
+    return l[0][:, _HEX27_INDEX[:, 0]] * l[1][:, _HEX27_INDEX[:, 1]] * l[2][:, _HEX27_INDEX[:, 2]]
+
+
+def _hex27_dshape(xi: np.ndarray) -> np.ndarray:
+    nd = [_lagrange2(xi[:, k]) for k in range(3)]
+    f = [nd[k][0][:, _HEX27_INDEX[:, k]] for k in range(3)]
+    g = [nd[k][1][:, _HEX27_INDEX[:, k]] for k in range(3)]
+    return np.stack([g[0] * f[1] * f[2], f[0] * g[1] * f[2], f[0] * f[1] * g[2]], axis=2)
+
+
+def _hex27_faces() -> tuple[tuple[int, ...], ...]:
+    """quad9 faces: the hex8 corner loops (outward), then their mid-edge nodes, then the face centre."""
+    edge_node = {frozenset(e): 8 + i for i, e in enumerate(_HEX27_EDGES)}
+    loops = ((0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
+    faces = []
+    for loop in loops:
+        centre = int(np.flatnonzero(np.all(_HEX27_NODES == _VTK_HEX_CORNERS[list(loop)].mean(axis=0), axis=1))[0])
+        mids = [edge_node[frozenset((loop[i], loop[(i + 1) % 4]))] for i in range(4)]
+        faces.append(tuple(loop) + tuple(mids) + (centre,))
+    return tuple(faces)
+
+
 # ---- faces ----------------------------------------------------------------------------------------
 def _tri_rule() -> tuple[np.ndarray, np.ndarray]:
     return np.array([[1 / 6, 1 / 6], [2 / 3, 1 / 6], [1 / 6, 2 / 3]]), np.full(3, 1 / 6)
@@ -173,6 +219,18 @@ def _make_quad4() -> FaceType:
     return FaceType("quad4", 4, p, w, n, dn, np.array([[0, 1, 2], [0, 2, 3]]))
 
 
+def _make_quad9() -> FaceType:
+    g, gw = np.polynomial.legendre.leggauss(3)
+    p = np.array([[a, b] for a in g for b in g])
+    w = np.array([wa * wb for wa in gw for wb in gw])
+    nodes = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [0, -1], [1, 0], [0, 1], [-1, 0], [0, 0]]) + 1
+    (nr, dr), (ns, ds) = _lagrange2(p[:, 0]), _lagrange2(p[:, 1])
+    n = nr[:, nodes[:, 0]] * ns[:, nodes[:, 1]]
+    dn = np.stack([dr[:, nodes[:, 0]] * ns[:, nodes[:, 1]], nr[:, nodes[:, 0]] * ds[:, nodes[:, 1]]], axis=2)
+    tris = np.array([[0, 4, 8], [0, 8, 7], [4, 1, 5], [4, 5, 8], [8, 5, 2], [8, 2, 6], [7, 8, 6], [7, 6, 3]])
+    return FaceType("quad9", 9, p, w, n, dn, tris)
+
+
 def _ref_nodes_tet10() -> np.ndarray:
     c = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     return np.vstack([c, [(c[i] + c[j]) / 2 for i, j in _TET10_EDGES]])
@@ -191,7 +249,11 @@ HEX8 = ElementType(
     "hexahedron", "lspace", 8, *gauss_legendre_cube(2), _hex8_shape, _hex8_dshape, _HEX8_NODES,
     ((0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)), _make_quad4(), 2)
 
-ELEMENT_TYPES: dict[str, ElementType] = {e.name: e for e in (TET4, TET10, HEX8)}
+HEX27 = ElementType(
+    "hexahedron27", "hex27", 27, *gauss_legendre_cube(3), _hex27_shape, _hex27_dshape, _HEX27_NODES,
+    _hex27_faces(), _make_quad9(), 4)
+
+ELEMENT_TYPES: dict[str, ElementType] = {e.name: e for e in (TET4, TET10, HEX8, HEX27)}
 
 
 def element_type(name: str) -> ElementType:
@@ -207,5 +269,7 @@ def element_type(name: str) -> ElementType:
 def _mass_rule(name: str) -> tuple[np.ndarray, np.ndarray]:
     et = ELEMENT_TYPES[name]
     if name == "hexahedron":
-        return gauss_legendre_cube(2)  # N_a N_b is biquadratic per direction: 2 points are exact
+        return gauss_legendre_cube(2)  # N_a N_b is quadratic per direction: 2 points are exact
+    if name == "hexahedron27":
+        return gauss_legendre_cube(3)  # quartic per direction: 3 points
     return collapsed_tet_rule(et.mass_degree)

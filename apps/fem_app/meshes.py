@@ -51,8 +51,22 @@ def tet4_to_tet10(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.
     return np.vstack([points, mid]), conn
 
 
+def box_hex27(size: tuple[float, float, float], divisions: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Triquadratic bricks (straight edges) in VTK_TRIQUADRATIC_HEXAHEDRON order."""
+    from .elements import HEX27
+    nx, ny, nz = (int(n) for n in divisions)
+    points, _ = box_hex8(size, (2 * nx, 2 * ny, 2 * nz))
+    node = np.arange(len(points)).reshape(2 * nx + 1, 2 * ny + 1, 2 * nz + 1)
+    off = (HEX27.node_coords + 1).astype(int)                      # (27, 3) in 0, 1, 2
+    i, j, k = (2 * a.ravel() for a in np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"))
+    conn = node[i[:, None] + off[:, 0], j[:, None] + off[:, 1], k[:, None] + off[:, 2]]
+    return points, conn
+
+
 def box_mesh(element: str, size: tuple[float, float, float], divisions: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Points and connectivity of a box in ``hexahedron``, ``tetra`` or ``tetra10`` cells."""
+    if element in ("hexahedron27", "hex27"):
+        return box_hex27(size, divisions)
     points, hexes = box_hex8(size, divisions)
     if element in ("hexahedron", "hex8"):
         return points, hexes
@@ -61,4 +75,4 @@ def box_mesh(element: str, size: tuple[float, float, float], divisions: tuple[in
         return points, tets
     if element in ("tetra10", "tet10"):
         return tet4_to_tet10(points, tets)
-    raise InvalidInput(f"box mesh: element {element!r} is not one of hexahedron, tetra, tetra10")
+    raise InvalidInput(f"box mesh: element {element!r} is not one of hexahedron, hexahedron27, tetra, tetra10")

@@ -196,3 +196,17 @@ def test_calls_to_several_apps_run_concurrently(run):
     for fut in futures:
         assert fut.result(timeout=10) is None
     assert time.monotonic() - t0 < 1.2  # three 0.5 s solves overlap instead of taking 1.5 s
+
+
+def test_a_full_shm_pool_falls_back_to_plain_bytes_instead_of_blocking():
+    from mupif_lite.transport import Node, TransportConfig
+    node = Node(TransportConfig(mode="peer", shm_pool_bytes=1 << 20))
+    try:
+        held = node.payload(b"x" * (400 << 10))         # in SHM, still referenced
+        assert not isinstance(held, bytes)
+        second = node.payload(b"y" * (400 << 10))
+        third = node.payload(b"z" * (400 << 10))         # the pool (1 MiB) is full: returns at once
+        assert isinstance(third, bytes) and node.shm_fallbacks == 1
+        del held, second
+    finally:
+        node.close()

@@ -1,0 +1,203 @@
+"""Linear algebra of the three analyses: a kept factorisation, the stable explicit step, central differences.
+
+- :class:`Factor` factorises once (CHOLMOD through scikit-sparse when importable, else SuperLU) and
+  back-substitutes for every new right-hand side.
+- :class:`ConstrainedSystem` partitions K into free / prescribed DOFs and keeps the factor of K_ff.
+- :func:`stable_time_step` gives 2 / omega_max with omega_max^2 = lambda_max(M^-1 K) on the free DOFs, from
+  Lanczos (scipy ``eigsh``); if Lanczos does not converge it falls back to the Gershgorin bound, which is
+  an upper bound of lambda_max and therefore a safe (smaller) step. Mass-proportional damping C = c M
+  does not change the central-difference limit (the Jury conditions give omega dt < 2 for every c >= 0).
+- :class:`CentralDifference` is OOFEM DEIDynamic's update written in increments:
+  ``w_{n+1/2} = c1 w_{n-1/2} + dt^2 / ((1 + c dt/2) m) (f - K u_n)``, ``u_{n+1} = u_n + w_{n+1/2}``,
+  ``c1 = (1 - c dt/2) / (1 + c dt/2)``; this is algebraically the same as OOFEM's three-level formula.
+  The mass scaling is folded into the rows of K once, so a step is one in-place sparse product plus
+  three vector operations.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from mupif_lite.errors import InstabilityError, InvalidInput
+
+try:
+    from sksparse.cholmod import cholesky as _cholmod_cholesky, CholmodNotPositiveDefiniteError
+    HAVE_CHOLMOD = True
+except ImportError:  # scikit-sparse not installed: SuperLU
+    HAVE_CHOLMOD = False
+
+try:
+    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec  # y += A x, in place
+except ImportError:  # pragma: no cover - private scipy API moved
+    _csr_matvec = None
+
+
+class Factor:
+    """A factorisation of a symmetric positive definite matrix, kept for repeated solves."""
+
+    def __init__(self, a: sp.spmatrix, method: str = "auto"):
+        a = sp.csc_matrix(a)
+        if method == "auto":
+            method = "cholmod" if HAVE_CHOLMOD else "superlu"
+        if a.shape[0] == 0:
+            self.method, self._solve = method, lambda b: np.zeros_like(b)
+            return
+        self.method = method
+        if method == "cholmod":
+            if not HAVE_CHOLMOD:
+                raise InvalidInput("solver 'cholmod' needs scikit-sparse (pip install scikit-sparse==0.4.16)")
+            asym = abs(a - a.T).max() if a.nnz else 0.0
+            if asym <= 1e-12 * abs(a).max():
+                try:
+                    self._solve = _cholmod_cholesky(a)
+                    return
+                except CholmodNotPositiveDefiniteError:
+                    pass  # an indefinite tangent (softening) may still be regular: LU below
+            method = self.method = "superlu"
+        if method == "superlu":
+            try:
+                self._solve = spla.splu(a).solve
+            except RuntimeError as exc:
+                raise InstabilityError(f"stiffness matrix is singular (is the body fixed against rigid motions?): {exc}") from exc
+        else:
+            raise InvalidInput(f"solver {method!r} is not one of auto, cholmod, superlu")
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        x = self._solve(np.asarray(b, float))
+        if not np.all(np.isfinite(x)):
+            raise InstabilityError("linear solve produced non-finite values (singular stiffness: missing supports?)")
+        return x
+
+
+class ConstrainedSystem:
+    """K u = f with u prescribed on ``fixed`` DOFs: u_f = K_ff^-1 (f_f - K_fp u_p); the factor is kept."""
+
+    def __init__(self, k: sp.csr_matrix, fixed: np.ndarray, method: str = "auto"):
+        n = k.shape[0]
+        self.k = k
+        self.fixed = np.asarray(fixed, np.int64)
+        mask = np.ones(n, bool)
+        mask[self.fixed] = False
+        self.free = np.flatnonzero(mask)
+        self.k_ff = k[self.free][:, self.free]
+        self.k_fp = k[self.free][:, self.fixed]
+        self.method = method
+        self._factor: Factor | None = None
+        self.factorisations = 0
+
+    @property
+    def factor(self) -> Factor:
+        if self._factor is None:
+            self._factor = Factor(self.k_ff, self.method)
+            self.factorisations += 1
+        return self._factor
+
+    def solve(self, f: np.ndarray, u_fixed: np.ndarray) -> np.ndarray:
+        u = np.zeros(self.k.shape[0])
+        u[self.fixed] = u_fixed
+        rhs = f[self.free]
+        if len(self.fixed):
+            rhs = rhs - self.k_fp @ u_fixed
+        u[self.free] = self.factor.solve(rhs)
+        return u
+
+
+def stable_time_step(k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray) -> tuple[float, float, str]:
+    """(dt_crit, lambda_max, method) for central differences with the diagonal mass ``mass``."""
+    n = k.shape[0]
+    mask = np.ones(n, bool)
+    mask[fixed] = False
+    free = np.flatnonzero(mask)
+    if len(free) == 0:
+        return float("inf"), 0.0, "no free DOFs"
+    m = mass[free]
+    if np.any(m <= 0):
+        node = int(free[np.argmax(m <= 0)] // 3)
+        raise InvalidInput(f"explicit dynamics needs mass at every free DOF; node row {node} has zero mass "
+                           f"(is the density 0, e.g. 'IsoLE ... d 0.'?)")
+    s = 1.0 / np.sqrt(m)
+    a = sp.diags(s) @ k[free][:, free] @ sp.diags(s)
+    a = sp.csr_matrix(a)
+    if len(free) <= 200:
+        lam, method = float(np.linalg.eigvalsh(a.toarray())[-1]), "dense eigenvalues"
+    else:
+        try:
+            tol = 1e-8  # ARPACK's residual tolerance bounds |lambda - theta| <= tol * theta: use the upper end
+            theta = float(spla.eigsh(a, k=1, which="LA", tol=tol, ncv=min(len(free), 48),
+                                     maxiter=20 * len(free), return_eigenvectors=False)[0])
+            lam, method = theta * (1.0 + tol), "Lanczos (eigsh)"
+        except spla.ArpackNoConvergence:
+            lam, method = float(np.abs(a).sum(axis=1).max()), "Gershgorin bound"
+    if not lam > 0:
+        return float("inf"), lam, method
+    return 2.0 / np.sqrt(lam), lam, method
+
+
+class CentralDifference:
+    """Explicit central differences with a lumped mass and mass damping on a fixed DOF set."""
+
+    def __init__(self, k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray, dt: float, damping: float,
+                 u0: np.ndarray, v0: np.ndarray):
+        self.k = sp.csr_matrix(k)
+        self.n = k.shape[0]
+        self.fixed = np.asarray(fixed, np.int64)
+        free_mask = np.ones(self.n, bool)
+        free_mask[self.fixed] = False
+        if np.any(mass[free_mask] <= 0):
+            node = int(np.flatnonzero(free_mask & (mass <= 0))[0] // 3)
+            raise InvalidInput(f"explicit dynamics needs mass at every free DOF; node row {node} has zero mass "
+                               f"(is the density 0, e.g. 'IsoLE ... d 0.'?)")
+        self.inv_mass = np.where(free_mask, 1.0 / np.where(free_mask, mass, 1.0), 0.0)
+        self.mass = mass
+        self.damping = float(damping)
+        self.u = np.array(u0, float)
+        self.dt = 0.0
+        self.w = np.array(v0, float)          # rescaled to dt * v0 by set_dt: u_{-1} = u_0 - dt v_0
+        self.w[self.fixed] = 0.0
+        self._y = np.empty(self.n)
+        self._force = np.zeros(self.n)
+        self._g = np.zeros(self.n)
+        self.set_dt(dt)
+
+    def set_dt(self, dt: float) -> None:
+        """(Re)build the mass-scaled operator for a step ``dt``; the increment keeps the velocity."""
+        a = 0.5 * self.damping * dt
+        self.c1 = (1.0 - a) / (1.0 + a)
+        self.scale = dt * dt / (1.0 + a) * self.inv_mass        # zero on fixed rows
+        rows = sp.diags(-self.scale) @ self.k
+        self.a_mat = sp.csr_matrix(rows)
+        self.a_mat.eliminate_zeros()
+        self.w *= (dt / self.dt) if self.dt > 0 else dt
+        self.dt = dt
+        self._g = self.scale * self._force
+
+    def set_force(self, f: np.ndarray) -> None:
+        self._force = np.array(f, float)
+        np.multiply(self.scale, self._force, out=self._g)
+
+    def _increment(self, out: np.ndarray) -> np.ndarray:
+        """dt^2/((1+a) m) (f - K u) into ``out``: one in-place sparse product."""
+        if _csr_matvec is None:  # pragma: no cover
+            np.add(self._g, self.a_mat @ self.u, out=out)
+            return out
+        out[:] = self._g
+        a = self.a_mat
+        _csr_matvec(self.n, self.n, a.indptr, a.indices, a.data, self.u, out)
+        return out
+
+    def step(self, u_fixed_next: np.ndarray | None = None) -> None:
+        y = self._increment(self._y)
+        if self.c1 != 1.0:
+            self.w *= self.c1
+        self.w += y
+        if u_fixed_next is not None:
+            self.w[self.fixed] = u_fixed_next - self.u[self.fixed]
+        self.u += self.w
+
+    def velocity(self, u_fixed_next: np.ndarray | None = None) -> np.ndarray:
+        """v_n = (u_{n+1} - u_{n-1}) / (2 dt), with u_{n+1} from the next increment (not stored)."""
+        nxt = self.c1 * self.w + self._increment(np.empty(self.n))
+        if u_fixed_next is not None:
+            nxt[self.fixed] = u_fixed_next - self.u[self.fixed]
+        return (self.w + nxt) / (2.0 * self.dt)
