@@ -99,7 +99,7 @@ class Server:
                 level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
                 log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
                 out = encode({"error": error_payload(exc)})
-            query.reply(self.key, self.node.payload(out), congestion_control=zenoh.CongestionControl.BLOCK)
+            query.reply(self.key, self.node.payload(out))  # replies inherit the query's congestion control
         finally:
             query.drop()
         if method == "terminate":

@@ -79,6 +79,8 @@ class TransportConfig:
         c.insert_json5("listen/endpoints", json.dumps(self.listen))
         c.insert_json5("transport/shared_memory/enabled", "true")
         c.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(self.shm_pool_bytes))
+        # below this size a message is cheaper to copy through the socket than to stage in SHM
+        c.insert_json5("transport/shared_memory/transport_optimization/message_size_threshold", str(SHM_PAYLOAD_MIN))
         # larger socket buffers and rx batches measured ~1.5x faster for MB-sized fields (anchors/zenoh.md)
         c.insert_json5("transport/link/rx/buffer_size", str(16 << 20))
         if self.lease_ms:

@@ -83,6 +83,62 @@ class Backend(ABC):
     def prescribe_displacements(self, ids: np.ndarray, displacements: np.ndarray) -> None:
         """Slave spheres: their translations are blocked and they move to ref + displacement over the next step."""
 
+    # --- optional extensions (added for the builtin engine; defaults raise or derive) ----------------
+    def radii(self) -> np.ndarray:
+        """(n,) sphere radii in scene order."""
+        return np.asarray(self.scene.spheres.radius, float).copy()
+
+    def angular_velocities(self) -> np.ndarray:
+        raise NotImplementedError(f"{self.name}: angular_velocities")
+
+    def facet_node_positions(self) -> np.ndarray:
+        """(m, 3) current facet node positions."""
+        raise NotImplementedError(f"{self.name}: facet_node_positions")
+
+    def facet_node_velocities(self) -> np.ndarray:
+        """(m, 3) persistent facet node velocities (as last set)."""
+        raise NotImplementedError(f"{self.name}: facet_node_velocities")
+
+    def facet_moments(self) -> np.ndarray:
+        """(k, 3) moment of the sphere forces on each facet about the facet's centroid (not YADE's
+        facet position, which is the incentre: M_centroid = M_p + (p - centroid) x F)."""
+        raise NotImplementedError(f"{self.name}: facet_moments")
+
+    def unbalanced_force(self) -> float:
+        """YADE's unbalancedForce: mean |resultant (contacts + external + gravity)| over free spheres
+        divided by the mean |contact force| over real contacts (sphere, wall and facet contacts)."""
+        raise NotImplementedError(f"{self.name}: unbalanced_force")
+
+    def contacts(self) -> dict[str, np.ndarray]:
+        """Real sphere-sphere contacts: ``id1``, ``id2`` (scene sphere ids), ``branch`` (c, 3) = x2 + h k - x1
+        (k the integer image ``shift``, zero without a cell), ``normal`` (unit, from 1 to 2), ``kn``, ``ks``,
+        ``force`` (c, 3) = the force on sphere id2 (normal + shear), ``shift`` (c, 3)."""
+        raise NotImplementedError(f"{self.name}: contacts")
+
+    def snapshot(self) -> object:
+        """Opaque copy of the dynamic state (positions, velocities, contacts with history, cell)."""
+        raise NotImplementedError(f"{self.name}: snapshot")
+
+    def restore(self, snap: object) -> None:
+        raise NotImplementedError(f"{self.name}: restore")
+
+    def porosity(self) -> float:
+        """1 - solid volume / cell volume (periodic) or / bounding box of the spheres."""
+        r = self.radii()
+        vs = float((4.0 / 3.0 * np.pi * r ** 3).sum())
+        if self.scene.cell is not None:
+            return 1.0 - vs / abs(float(np.linalg.det(self.cell())))
+        x = self.positions()
+        if len(x) == 0:
+            return 1.0
+        box = np.prod((x + r[:, None]).max(0) - (x - r[:, None]).min(0))
+        return 1.0 - vs / float(box)
+
+    def coordination_number(self) -> float:
+        """2 x sphere-sphere real contacts / number of spheres (YADE avgNumInteractions)."""
+        n = len(self.scene.spheres)
+        return 2.0 * self.contact_counts()["sphere_sphere"] / n if n else 0.0
+
     # --- periodic cell (RVE) ------------------------------------------------------------------------
     def set_vel_grad(self, vel_grad: np.ndarray) -> None:
         raise NotImplementedError(f"{self.name}: this scene has no periodic cell")

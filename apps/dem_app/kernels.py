@@ -11,30 +11,35 @@ that both backends agree (see ``scene.py``):
 
 Data layout (all float64 / int64, C-contiguous):
 - sphere pairs: ``pij (m, 3)`` = (i, j, touching) with i < j, rows sorted by i (CSR by i through
-  ``start``); ``pf (m, 12)`` = shear force (3), previous normal (3), kN, kT, tan(phi), image shift (3,
-  integer cell multiples of a periodic cell, else 0);
-- facet pairs: ``fij (q, 3)`` = (sphere, facet, touching); ``ff (q, 9)`` = shear (3), normal (3), kN, kT, tan phi;
-- walls: ``wfs (n, nw, 3)`` shear force and ``won (n, nw)`` touching flags per sphere and wall.
+  ``start``); ``pf (m, 13)`` = shear force (3), normal (3), kN, kT, tan(phi), image shift (3,
+  integer cell multiples of a periodic cell, else 0), normal force magnitude;
+- facet pairs: ``fij (q, 3)`` = (sphere, facet, touching); ``ff (q, 10)`` = shear (3), normal (3), kN, kT,
+  tan phi, normal force;
+- walls: ``wfs (n, nw, 4)`` shear force and normal force, ``won (n, nw)`` touching flags per sphere and wall.
 The step loop returns a status (0 ok, 1 non-finite value, 2 velocity blow-up, 3 coincident centres)
 with the step, body and value that caused it.
 """
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
+
+# fast-math for the contact kernels only (FMA contraction, reciprocals, reassociation; no nnan/ninf): ~15 %
+# faster. The integrator, which holds the NaN checks, stays strict (reassoc would fold x - x to 0).
+FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 # params indices
 P_DT, P_DAMP, P_GX, P_GY, P_GZ, P_SKIN = 0, 1, 2, 3, 4, 5
 # flags indices
-F_WALLS, F_FACETS, F_ROT, F_PERIODIC, F_ENERGY, F_DAMP = 0, 1, 2, 3, 4, 5
+F_WALLS, F_FACETS, F_ROT, F_PERIODIC, F_ENERGY, F_DAMP, F_THREADS = 0, 1, 2, 3, 4, 5, 6
 # energy accumulator indices
 E_KIN, E_CONTACT, E_FRICTION, E_DAMPING = 0, 1, 2, 3
 # status
 OK, NONFINITE, BLOWUP, COINCIDENT = 0, 1, 2, 3
-PF_W, FF_W = 12, 9
+PF_W, FF_W = 13, 10
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def pair_stiffness(e1, r1, nu1, e2, r2, nu2):
     """YADE Ip2_FrictMat_FrictMat_FrictPhys: harmonic means of E r and of E r nu."""
     kn = 2.0 * e1 * r1 * e2 * r2 / (e1 * r1 + e2 * r2)
@@ -43,7 +48,7 @@ def pair_stiffness(e1, r1, nu1, e2, r2, nu2):
     return kn, ks
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _grow_i(a, need):
     if need <= a.shape[0]:
         return a
@@ -52,7 +57,7 @@ def _grow_i(a, need):
     return b
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _grid_setup(frac, cell_w, n, nc_max):
     """Counting sort of points ``frac`` (n, 3) into a grid of cells of width ``cell_w`` (3,)."""
     lo = np.empty(3)
@@ -70,7 +75,7 @@ def _grid_setup(frac, cell_w, n, nc_max):
     return lo, nc
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cell_index(p, lo, cw, nc, periodic):
     c = np.empty(3, np.int64)
     for a in range(3):
@@ -83,7 +88,7 @@ def _cell_index(p, lo, cw, nc, periodic):
     return c
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _bin(frac, lo, cw, nc, periodic):
     n = frac.shape[0]
     ncell = nc[0] * nc[1] * nc[2]
@@ -105,14 +110,14 @@ def _bin(frac, lo, cw, nc, periodic):
     return cell_of, count, order
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _stencil(nc_a, periodic):
     if periodic and nc_a < 3:
         return 0, nc_a - 1          # every distinct cell once
     return -1, 1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, old_pij, old_pf, old_start):
     """Candidate pairs i < j with gap < skin, keeping the shear history of old pairs.
 
@@ -152,9 +157,10 @@ def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, ol
             if n:
                 cw[a] = max(cut, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
     cell_of, count, order = _bin(frac, lo, cw, nc, periodic)
-    cap = max(16, 8 * n)
-    pij = np.zeros((cap, 3), np.int64)
-    pf = np.zeros((cap, PF_W))
+    # the list changes little between rebuilds: size it from the old one (it grows if needed)
+    cap = int(1.25 * old_pij.shape[0]) + 64 if old_start.shape[0] == n + 1 else max(16, 8 * n)
+    pij = np.empty((cap, 3), np.int64)
+    pf = np.empty((cap, PF_W))
     start = np.zeros(n + 1, np.int64)
     m = 0
     lo0, hi0 = _stencil(nc[0], periodic)
@@ -233,115 +239,23 @@ def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, ol
     return pij[:m].copy(), pf[:m].copy(), start
 
 
-@njit(cache=True)
-def closest_on_triangle(p, a, b, c):
-    """Closest point to p on triangle abc and its barycentric weights (Ericson, RTCD 5.1.5)."""
-    ab = b - a
-    ac = c - a
-    ap = p - a
-    d1 = ab @ ap
-    d2 = ac @ ap
-    if d1 <= 0.0 and d2 <= 0.0:
-        return a.copy(), 1.0, 0.0, 0.0
-    bp = p - b
-    d3 = ab @ bp
-    d4 = ac @ bp
-    if d3 >= 0.0 and d4 <= d3:
-        return b.copy(), 0.0, 1.0, 0.0
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-        v = d1 / (d1 - d3)
-        return a + v * ab, 1.0 - v, v, 0.0
-    cp = p - c
-    d5 = ab @ cp
-    d6 = ac @ cp
-    if d6 >= 0.0 and d5 <= d6:
-        return c.copy(), 0.0, 0.0, 1.0
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-        w = d2 / (d2 - d6)
-        return a + w * ac, 1.0 - w, 0.0, w
-    va = d3 * d6 - d5 * d4
-    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return b + w * (c - b), 0.0, 1.0 - w, w
-    den = 1.0 / (va + vb + vc)
-    v = vb * den
-    w = vc * den
-    return a + ab * v + ac * w, 1.0 - v - w, v, w
-
-
-@njit(cache=True)
-def build_facet_pairs(pos, rad, young, pois, tanphi, mat, nodes, tris, fmat, skin, old_fij, old_ff):
-    """Candidate (sphere, facet) pairs: sphere within skin of the facet's bounding box."""
+@njit(cache=True, error_model="numpy")
+def wall_candidates(pos, rad, waxis, wpos, skin, won):
+    """(sphere, wall) pairs within the skin of the wall plane (or touching): the wall pass loops over these."""
     n = pos.shape[0]
-    k = tris.shape[0]
-    rmax = 0.0
-    for i in range(n):
-        rmax = max(rmax, rad[i])
-    cut = rmax + skin
-    # grid of spheres; each facet scans the cells its enlarged box covers
-    cw = np.full(3, max(cut, 1e-300))
-    nc_max = max(1, int(round((4.0 * n) ** (1.0 / 3.0))) + 1)
-    lo, nc = _grid_setup(pos, cw, n, nc_max)
-    for a in range(3):
-        mx = -1e300
-        for i in range(n):
-            mx = max(mx, pos[i, a])
-        if n:
-            cw[a] = max(cut, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
-    cell_of, count, order = _bin(pos, lo, cw, nc, False)
-    cap = max(16, 4 * k)
-    fij = np.zeros((cap, 3), np.int64)
-    ff = np.zeros((cap, FF_W))
+    nw = waxis.shape[0]
+    out = np.empty((n * nw, 2), np.int64)
     m = 0
-    cmin = np.empty(3, np.int64)
-    cmax = np.empty(3, np.int64)
-    for f in range(k):
-        for a in range(3):
-            bmin = min(nodes[tris[f, 0], a], nodes[tris[f, 1], a], nodes[tris[f, 2], a]) - cut
-            bmax = max(nodes[tris[f, 0], a], nodes[tris[f, 1], a], nodes[tris[f, 2], a]) + cut
-            cmin[a] = min(max(int(np.floor((bmin - lo[a]) / cw[a])), 0), nc[a] - 1)
-            cmax[a] = min(max(int(np.floor((bmax - lo[a]) / cw[a])), 0), nc[a] - 1)
-            if bmax < lo[a] or bmin > lo[a] + nc[a] * cw[a]:
-                cmax[a] = cmin[a] - 1           # box misses the grid
-        for x in range(cmin[0], cmax[0] + 1):
-            for y in range(cmin[1], cmax[1] + 1):
-                for z in range(cmin[2], cmax[2] + 1):
-                    kk = (x * nc[1] + y) * nc[2] + z
-                    for t in range(count[kk], count[kk + 1]):
-                        i = order[t]
-                        cp, w0, w1, w2 = closest_on_triangle(pos[i], nodes[tris[f, 0]], nodes[tris[f, 1]],
-                                                             nodes[tris[f, 2]])
-                        dd = pos[i] - cp
-                        lim = rad[i] + skin
-                        if dd @ dd >= lim * lim:
-                            continue
-                        if m >= fij.shape[0]:
-                            fij = _grow_i(fij, m + 1)
-                            ff = _grow_i(ff, m + 1)
-                        fij[m, 0] = i
-                        fij[m, 1] = f
-                        fij[m, 2] = 0
-                        for a in range(FF_W):
-                            ff[m, a] = 0.0
-                        mi = mat[i]
-                        # YADE Ig2_Facet_Sphere_ScGeom: refR1 = 2 r (facet), refR2 = r
-                        kn, ks = pair_stiffness(young[fmat], 2.0 * rad[i], pois[fmat], young[mi], rad[i], pois[mi])
-                        ff[m, 6] = kn
-                        ff[m, 7] = ks
-                        ff[m, 8] = min(tanphi[fmat], tanphi[mi])
-                        for q in range(old_fij.shape[0]):
-                            if old_fij[q, 0] == i and old_fij[q, 1] == f and old_fij[q, 2] != 0:
-                                fij[m, 2] = 1
-                                for a in range(6):
-                                    ff[m, a] = old_ff[q, a]
-                                break
-                        m += 1
-    return fij[:m].copy(), ff[:m].copy()
+    for i in range(n):
+        for w in range(nw):
+            if won[i, w] != 0 or abs(pos[i, waxis[w]] - wpos[w]) < rad[i] + skin:
+                out[m, 0] = i
+                out[m, 1] = w
+                m += 1
+    return out[:m].copy()
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _shear_update(fs0, fs1, fs2, no0, no1, no2, n0, n1, n2, tw, vt0, vt1, vt2, ks, dt):
     """ScGeom::rotate (normal change and twist about the old normal), then fs -= kT v_t dt."""
     o0 = no1 * n2 - no2 * n1
@@ -363,13 +277,14 @@ def _shear_update(fs0, fs1, fs2, no0, no1, no2, n0, n1, n2, tw, vt0, vt1, vt2, k
     return fs0, fs1, fs2
 
 
-@njit(cache=True)
-def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy):
-    """Sphere-sphere contacts. Returns (status, body, other) — status COINCIDENT when centres coincide."""
-    rot = flags[F_ROT] != 0
-    periodic = flags[F_PERIODIC] != 0
-    track = flags[F_ENERGY] != 0
-    for k in range(pij.shape[0]):
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _touching(pos, rad, pij, pf, h, periodic):
+    """Indices of the touching candidate pairs, compacted without a data-dependent branch (about half
+    of the candidates touch, in no predictable order); contacts that opened lose their history."""
+    m = pij.shape[0]
+    idx = np.empty(m, np.int64)
+    cnt = 0
+    for k in range(m):
         i = pij[k, 0]
         j = pij[k, 1]
         d0 = pos[j, 0] - pos[i, 0]
@@ -380,17 +295,58 @@ def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad
             d0 += h[0, 0] * s0 + h[0, 1] * s1 + h[0, 2] * s2
             d1 += h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2
             d2 += h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2
-        ri = rad[i]
+        rr = rad[i] + rad[j]
+        touch = d0 * d0 + d1 * d1 + d2 * d2 < rr * rr
+        idx[cnt] = k
+        cnt += touch
+        if pij[k, 2] > touch:
+            pij[k, 2] = 0
+            pf[k, 0] = 0.0
+            pf[k, 1] = 0.0
+            pf[k, 2] = 0.0
+            pf[k, 12] = 0.0
+    return idx, cnt
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _pair_chunk(q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy):
+    """Contact law for the touching pairs idx[q0:q1] (whole rows), adding into force / torque / energy."""
+    rot = flags[F_ROT] != 0
+    periodic = flags[F_PERIODIC] != 0
+    track = flags[F_ENERGY] != 0
+    # rows are sorted by i: sphere i's data and force/torque sums stay in registers along its row
+    cur = -1
+    xi0 = xi1 = xi2 = vi0 = vi1 = vi2 = wi0 = wi1 = wi2 = ri = 0.0
+    fi0 = fi1 = fi2 = ti0 = ti1 = ti2 = 0.0
+    for q in range(q0, q1):
+        k = idx[q]
+        i = pij[k, 0]
+        if i != cur:
+            if cur >= 0:
+                force[cur, 0] += fi0
+                force[cur, 1] += fi1
+                force[cur, 2] += fi2
+                torque[cur, 0] += ti0
+                torque[cur, 1] += ti1
+                torque[cur, 2] += ti2
+            fi0 = fi1 = fi2 = ti0 = ti1 = ti2 = 0.0
+            cur = i
+            xi0, xi1, xi2 = pos[i, 0], pos[i, 1], pos[i, 2]
+            vi0, vi1, vi2 = vel[i, 0], vel[i, 1], vel[i, 2]
+            wi0, wi1, wi2 = angvel[i, 0], angvel[i, 1], angvel[i, 2]
+            ri = rad[i]
+        j = pij[k, 1]
+        d0 = pos[j, 0] - xi0
+        d1 = pos[j, 1] - xi1
+        d2 = pos[j, 2] - xi2
+        if periodic:
+            s0, s1, s2 = pf[k, 9], pf[k, 10], pf[k, 11]
+            d0 += h[0, 0] * s0 + h[0, 1] * s1 + h[0, 2] * s2
+            d1 += h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2
+            d2 += h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2
         rj = rad[j]
         dist2 = d0 * d0 + d1 * d1 + d2 * d2
         rr = ri + rj
-        if dist2 >= rr * rr:
-            if pij[k, 2] != 0:
-                pij[k, 2] = 0
-                pf[k, 0] = 0.0
-                pf[k, 1] = 0.0
-                pf[k, 2] = 0.0
-            continue
         if dist2 == 0.0:
             return COINCIDENT, i, j
         dist = np.sqrt(dist2)
@@ -398,18 +354,18 @@ def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad
         n0, n1, n2 = d0 * inv, d1 * inv, d2 * inv
         pen = rr - dist
         # relative velocity of the contact point (2 relative to 1), lever arms r1 n and -r2 n
-        v0 = vel[j, 0] - vel[i, 0]
-        v1 = vel[j, 1] - vel[i, 1]
-        v2 = vel[j, 2] - vel[i, 2]
+        v0 = vel[j, 0] - vi0
+        v1 = vel[j, 1] - vi1
+        v2 = vel[j, 2] - vi2
         if periodic:
             v0 += velgrad[0, 0] * d0 + velgrad[0, 1] * d1 + velgrad[0, 2] * d2
             v1 += velgrad[1, 0] * d0 + velgrad[1, 1] * d1 + velgrad[1, 2] * d2
             v2 += velgrad[2, 0] * d0 + velgrad[2, 1] * d1 + velgrad[2, 2] * d2
         tw = 0.0
         if rot:
-            w0 = ri * angvel[i, 0] + rj * angvel[j, 0]
-            w1 = ri * angvel[i, 1] + rj * angvel[j, 1]
-            w2 = ri * angvel[i, 2] + rj * angvel[j, 2]
+            w0 = ri * wi0 + rj * angvel[j, 0]
+            w1 = ri * wi1 + rj * angvel[j, 1]
+            w2 = ri * wi2 + rj * angvel[j, 2]
             # -(w x n): omega_j x (-rj n) - omega_i x (ri n) = -(ri wi + rj wj) x n
             v0 -= w1 * n2 - w2 * n1
             v1 -= w2 * n0 - w0 * n2
@@ -418,33 +374,31 @@ def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad
         vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
         kn = pf[k, 6]
         ks = pf[k, 7]
-        if pij[k, 2] != 0:
-            no0, no1, no2 = pf[k, 3], pf[k, 4], pf[k, 5]
-            if rot:
-                tw = 0.5 * dt * (no0 * (angvel[i, 0] + angvel[j, 0]) + no1 * (angvel[i, 1] + angvel[j, 1])
-                                 + no2 * (angvel[i, 2] + angvel[j, 2]))
-            fs0, fs1, fs2 = _shear_update(pf[k, 0], pf[k, 1], pf[k, 2], no0, no1, no2, n0, n1, n2, tw,
-                                          vt0, vt1, vt2, ks, dt)
-        else:
-            pij[k, 2] = 1
-            fs0, fs1, fs2 = -ks * vt0 * dt, -ks * vt1 * dt, -ks * vt2 * dt
+        # a new contact has zero shear force, which the rotation leaves at zero: no branch needed
+        pij[k, 2] = 1
+        no0, no1, no2 = pf[k, 3], pf[k, 4], pf[k, 5]
+        if rot:
+            tw = 0.5 * dt * (no0 * (wi0 + angvel[j, 0]) + no1 * (wi1 + angvel[j, 1]) + no2 * (wi2 + angvel[j, 2]))
+        fs0, fs1, fs2 = _shear_update(pf[k, 0], pf[k, 1], pf[k, 2], no0, no1, no2, n0, n1, n2, tw,
+                                      vt0, vt1, vt2, ks, dt)
         fn = kn * pen
         fsq = fs0 * fs0 + fs1 * fs1 + fs2 * fs2
         fmax = fn * pf[k, 8]
-        if fsq > fmax * fmax:
-            ratio = fmax / np.sqrt(fsq)
-            if track and ks > 0.0:
-                # YADE's plastic dissipation: (trial - capped) . capped / kT
-                energy[E_FRICTION] += (1.0 - ratio) * ratio * fsq / ks
-            fs0 *= ratio
-            fs1 *= ratio
-            fs2 *= ratio
+        # Coulomb cap without a branch (sliding contacts come in no predictable order)
+        ratio = min(1.0, fmax / np.sqrt(fsq + 1e-300))
+        if track and ks > 0.0:
+            # YADE's plastic dissipation: (trial - capped) . capped / kT
+            energy[E_FRICTION] += (1.0 - ratio) * ratio * fsq / ks
+        fs0 *= ratio
+        fs1 *= ratio
+        fs2 *= ratio
         pf[k, 0] = fs0
         pf[k, 1] = fs1
         pf[k, 2] = fs2
         pf[k, 3] = n0
         pf[k, 4] = n1
         pf[k, 5] = n2
+        pf[k, 12] = fn
         if track:
             energy[E_CONTACT] += 0.5 * fn * fn / kn
             if ks > 0.0:
@@ -453,9 +407,9 @@ def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad
         f0 = -fn * n0 - fs0
         f1 = -fn * n1 - fs1
         f2 = -fn * n2 - fs2
-        force[i, 0] += f0
-        force[i, 1] += f1
-        force[i, 2] += f2
+        fi0 += f0
+        fi1 += f1
+        fi2 += f2
         force[j, 0] -= f0
         force[j, 1] -= f1
         force[j, 2] -= f2
@@ -466,16 +420,68 @@ def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad
             c2 = n0 * f1 - n1 * f0
             ai = ri - 0.5 * pen
             aj = rj - 0.5 * pen
-            torque[i, 0] += ai * c0
-            torque[i, 1] += ai * c1
-            torque[i, 2] += ai * c2
+            ti0 += ai * c0
+            ti1 += ai * c1
+            ti2 += ai * c2
             torque[j, 0] += aj * c0
             torque[j, 1] += aj * c1
             torque[j, 2] += aj * c2
+    if cur >= 0:
+        force[cur, 0] += fi0
+        force[cur, 1] += fi1
+        force[cur, 2] += fi2
+        torque[cur, 0] += ti0
+        torque[cur, 1] += ti1
+        torque[cur, 2] += ti2
     return OK, -1, -1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy):
+    """Sphere-sphere contacts. Returns (status, body, other) — status COINCIDENT when centres coincide."""
+    idx, cnt = _touching(pos, rad, pij, pf, h, flags[F_PERIODIC] != 0)
+    return _pair_chunk(0, cnt, idx, pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy)
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def sphere_pair_forces_parallel(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy,
+                                nthreads):
+    """sphere_pair_forces on ``nthreads`` threads: whole rows per thread, each into its own force /
+    torque / energy buffer, summed afterwards (no atomics, same arithmetic per contact)."""
+    idx, cnt = _touching(pos, rad, pij, pf, h, flags[F_PERIODIC] != 0)
+    n = pos.shape[0]
+    bounds = np.zeros(nthreads + 1, np.int64)
+    for t in range(1, nthreads):
+        q = max(bounds[t - 1], (cnt * t) // nthreads)
+        while 0 < q < cnt and pij[idx[q], 0] == pij[idx[q - 1], 0]:
+            q += 1
+        bounds[t] = q
+    bounds[nthreads] = cnt
+    fb = np.zeros((nthreads, n, 3))
+    tb = np.zeros((nthreads, n, 3))
+    eb = np.zeros((nthreads, energy.shape[0]))
+    st = np.zeros((nthreads, 3), np.int64)
+    for t in prange(nthreads):
+        c, b1, b2 = _pair_chunk(bounds[t], bounds[t + 1], idx, pos, vel, angvel, rad, fb[t], tb[t], pij, pf, h,
+                                velgrad, dt, flags, eb[t])
+        st[t, 0] = c
+        st[t, 1] = b1
+        st[t, 2] = b2
+    for t in range(nthreads):
+        if st[t, 0] != OK:
+            return st[t, 0], st[t, 1], st[t, 2]
+    for i in prange(n):
+        for t in range(nthreads):
+            for a in range(3):
+                force[i, a] += fb[t, i, a]
+                torque[i, a] += tb[t, i, a]
+    for t in range(nthreads):
+        energy[E_CONTACT] += eb[t, E_CONTACT]
+        energy[E_FRICTION] += eb[t, E_FRICTION]
+    return OK, -1, -1
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot):
     """Force Fn n + Fs on sphere i (n from the wall/facet to the sphere); torque from contact point."""
     f0 = fn * n0 + fs0
@@ -492,7 +498,7 @@ def _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, 
     return f0, f1, f2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _sphere_point_vel(vel, angvel, i, n0, n1, n2, arm, rot):
     """Velocity of the point x_i - arm n of sphere i."""
     v0, v1, v2 = vel[i, 0], vel[i, 1], vel[i, 2]
@@ -503,15 +509,16 @@ def _sphere_point_vel(vel, angvel, i, n0, n1, n2, arm, rot):
     return v0, v1, v2
 
 
-@njit(cache=True)
-def wall_forces(pos, vel, angvel, rad, mat, force, torque, waxis, wpos, wsense, wkn, wks, wmu, wfs, won, dt,
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def wall_forces(pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn, wks, wmu, wfs, won, dt,
                 flags, energy):
     """Sphere-wall contacts (YADE Ig2_Wall_Sphere_ScGeom: normal from the wall to the sphere)."""
     rot = flags[F_ROT] != 0
     track = flags[F_ENERGY] != 0
-    n = pos.shape[0]
-    for i in range(n):
-        for w in range(waxis.shape[0]):
+    for q in range(wcand.shape[0]):
+        if True:
+            i = wcand[q, 0]
+            w = wcand[q, 1]
             ax = waxis[w]
             dist = pos[i, ax] - wpos[w]
             sgn = wsense[w]
@@ -525,6 +532,7 @@ def wall_forces(pos, vel, angvel, rad, mat, force, torque, waxis, wpos, wsense, 
                     wfs[i, w, 0] = 0.0
                     wfs[i, w, 1] = 0.0
                     wfs[i, w, 2] = 0.0
+                    wfs[i, w, 3] = 0.0
                 continue
             n0 = n1 = n2 = 0.0
             if ax == 0:
@@ -561,96 +569,11 @@ def wall_forces(pos, vel, angvel, rad, mat, force, torque, waxis, wpos, wsense, 
             wfs[i, w, 0] = fs0
             wfs[i, w, 1] = fs1
             wfs[i, w, 2] = fs2
+            wfs[i, w, 3] = fn
             if track:
                 energy[E_CONTACT] += 0.5 * fn * fn / kn
                 if ks > 0.0:
                     energy[E_CONTACT] += 0.5 * (fs0 * fs0 + fs1 * fs1 + fs2 * fs2) / ks
             # relative velocity was sphere - wall, i.e. body 2 - body 1, as in ScGeom; shear sign follows
             _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot)
-    return OK
-
-
-@njit(cache=True)
-def facet_forces(pos, vel, angvel, rad, force, torque, nodes, node_vel, tris, fij, ff, facet_f, facet_m,
-                 node_f, dt, flags, energy):
-    """Sphere-facet contacts; accumulates the force and moment (about the centroid) on each facet and the
-    force on its nodes (barycentric weights of the contact point)."""
-    rot = flags[F_ROT] != 0
-    track = flags[F_ENERGY] != 0
-    facet_f[:] = 0.0
-    facet_m[:] = 0.0
-    node_f[:] = 0.0
-    for k in range(fij.shape[0]):
-        i = fij[k, 0]
-        f = fij[k, 1]
-        a, b, c = tris[f, 0], tris[f, 1], tris[f, 2]
-        cp, w0, w1, w2 = closest_on_triangle(pos[i], nodes[a], nodes[b], nodes[c])
-        d0, d1, d2 = pos[i, 0] - cp[0], pos[i, 1] - cp[1], pos[i, 2] - cp[2]
-        dist2 = d0 * d0 + d1 * d1 + d2 * d2
-        r = rad[i]
-        if dist2 >= r * r or dist2 == 0.0:
-            if fij[k, 2] != 0:
-                fij[k, 2] = 0
-                ff[k, 0] = 0.0
-                ff[k, 1] = 0.0
-                ff[k, 2] = 0.0
-            continue
-        dist = np.sqrt(dist2)
-        n0, n1, n2 = d0 / dist, d1 / dist, d2 / dist
-        pen = r - dist
-        v0, v1, v2 = _sphere_point_vel(vel, angvel, i, n0, n1, n2, r - 0.5 * pen, rot)
-        v0 -= w0 * node_vel[a, 0] + w1 * node_vel[b, 0] + w2 * node_vel[c, 0]
-        v1 -= w0 * node_vel[a, 1] + w1 * node_vel[b, 1] + w2 * node_vel[c, 1]
-        v2 -= w0 * node_vel[a, 2] + w1 * node_vel[b, 2] + w2 * node_vel[c, 2]
-        vn = v0 * n0 + v1 * n1 + v2 * n2
-        vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
-        kn = ff[k, 6]
-        ks = ff[k, 7]
-        if fij[k, 2] != 0:
-            no0, no1, no2 = ff[k, 3], ff[k, 4], ff[k, 5]
-            tw = 0.0
-            if rot:
-                tw = 0.5 * dt * (no0 * angvel[i, 0] + no1 * angvel[i, 1] + no2 * angvel[i, 2])
-            fs0, fs1, fs2 = _shear_update(ff[k, 0], ff[k, 1], ff[k, 2], no0, no1, no2, n0, n1, n2, tw,
-                                          vt0, vt1, vt2, ks, dt)
-        else:
-            fij[k, 2] = 1
-            fs0, fs1, fs2 = -ks * vt0 * dt, -ks * vt1 * dt, -ks * vt2 * dt
-        fn = kn * pen
-        fsq = fs0 * fs0 + fs1 * fs1 + fs2 * fs2
-        fmax = fn * ff[k, 8]
-        if fsq > fmax * fmax:
-            ratio = fmax / np.sqrt(fsq)
-            if track and ks > 0.0:
-                energy[E_FRICTION] += (1.0 - ratio) * ratio * fsq / ks
-            fs0 *= ratio
-            fs1 *= ratio
-            fs2 *= ratio
-        ff[k, 0] = fs0
-        ff[k, 1] = fs1
-        ff[k, 2] = fs2
-        ff[k, 3] = n0
-        ff[k, 4] = n1
-        ff[k, 5] = n2
-        if track:
-            energy[E_CONTACT] += 0.5 * fn * fn / kn
-            if ks > 0.0:
-                energy[E_CONTACT] += 0.5 * (fs0 * fs0 + fs1 * fs1 + fs2 * fs2) / ks
-        g0, g1, g2 = _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot)
-        # reaction on the facet at the contact point x - (r - pen/2) n
-        arm = r - 0.5 * pen
-        p0 = pos[i, 0] - arm * n0 - (nodes[a, 0] + nodes[b, 0] + nodes[c, 0]) / 3.0
-        p1 = pos[i, 1] - arm * n1 - (nodes[a, 1] + nodes[b, 1] + nodes[c, 1]) / 3.0
-        p2 = pos[i, 2] - arm * n2 - (nodes[a, 2] + nodes[b, 2] + nodes[c, 2]) / 3.0
-        facet_f[f, 0] -= g0
-        facet_f[f, 1] -= g1
-        facet_f[f, 2] -= g2
-        facet_m[f, 0] -= p1 * g2 - p2 * g1
-        facet_m[f, 1] -= p2 * g0 - p0 * g2
-        facet_m[f, 2] -= p0 * g1 - p1 * g0
-        for q in range(3):
-            gq = g0 if q == 0 else (g1 if q == 1 else g2)
-            node_f[a, q] -= w0 * gq
-            node_f[b, q] -= w1 * gq
-            node_f[c, q] -= w2 * gq
     return OK

@@ -3,8 +3,10 @@
 Conventions follow YADE so that both backends build the same physics from one description:
 - ``FrictMat``: ``young`` [Pa], ``poisson`` = ks/kn ratio (YADE's meaning, not Poisson's ratio),
   ``friction_angle`` [rad], ``density`` [kg/m3]. Contact stiffness kN = 2 E1 r1 E2 r2 / (E1 r1 + E2 r2)
-  (for a facet or wall, whose radius is taken as the sphere's, kN = E r when both E are equal);
-  kT = kN * poisson; friction coefficient tan(min(phi1, phi2)).
+  (YADE Ip2_FrictMat_FrictMat_FrictPhys). A wall takes the sphere's radius (kN = E r when both E are
+  equal); a facet takes twice the sphere's radius (YADE Ig2_Facet_Sphere_ScGeom sets refR1 = 2 r, so
+  kN = 4/3 E r for equal E; both checked in YADE 2023.02a). kT is the same harmonic mean of E r poisson
+  (= kN * poisson for equal materials); friction coefficient tan(min(phi1, phi2)).
 - ``CohFrictMat`` adds bonds with ``normal_cohesion`` / ``shear_cohesion`` [Pa] (strength = cohesion *
   r_min**2, YADE's CohFrictPhys convention) between spheres touching at the start (``bond_at_start``).
 - Walls are YADE's ``utils.wall``: an infinite plane normal to ``axis`` at ``position``; ``sense`` 0 acts
@@ -126,6 +128,7 @@ class Engines:
     dt_safety: float = 0.5
     verlet_skin: float = 0.5                 # Verlet distance as a fraction of the smallest radius
     vel_grad: np.ndarray | None = None       # (3, 3) velocity gradient of a periodic cell
+    track_energy: bool = False               # accumulate kinetic (at the step), friction and damping energies
 
 
 @dataclass

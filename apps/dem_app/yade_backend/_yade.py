@@ -6,6 +6,7 @@ the import prints "Using python version ..." to stdout, which is swallowed (stdo
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import sys
 from types import SimpleNamespace
@@ -27,7 +28,7 @@ def yade_modules() -> SimpleNamespace:
             sys.path.append(path)
         try:
             with contextlib.redirect_stdout(io.StringIO()):
-                import yade  # noqa: F401
+                importlib.import_module("yade")
         except ImportError as e:
             raise YadeUnavailable(
                 f"YADE backend: cannot import yade in {sys.executable} ({e}); YADE runs in Debian's /usr/bin/python3 "

@@ -6,9 +6,11 @@ YADE 2023.02a from Debian (``apt-get install yade python3-yade``) lives in Debia
 
     /usr/bin/python3 -m venv --system-site-packages VENV
     echo /usr/lib/x86_64-linux-gnu/yade-double/py > VENV/lib/python3.11/site-packages/yade-double.pth
-    VENV/bin/pip install 'eclipse-zenoh==<the main environment's version>'
+    VENV/bin/pip install 'eclipse-zenoh==<the main environment's version>' numba h5py meshio  (numpy pinned)
 
 plus a ``.pth`` line with this repository's root so ``mupif_lite`` / ``apps`` import from the checkout.
+numba (the builtin engine, so one DEM process can hold scenes of both backends), h5py and meshio
+(mupif_lite.io) are installed with Debian's numpy pinned (``-c`` constraint): YADE is built against it.
 
 One command does all of it, idempotently::
 
@@ -35,6 +37,7 @@ REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_SYSTEM_PYTHON = "/usr/bin/python3"
 DEFAULT_YADE_PY = "/usr/lib/x86_64-linux-gnu/yade-double/py"
 DEFAULT_ZENOH = "eclipse-zenoh>=1.10,<1.11"
+EXTRA_REQUIREMENTS = ("numba>=0.58", "h5py>=3.8", "meshio>=5.3")
 INSTALL_HINT = "apt-get install yade python3-yade"
 STAMP_NAME = "mupif-lite-yade.json"
 _STAMP_VERSION = 1
@@ -82,6 +85,15 @@ def yade_importable_here() -> bool:
         return False
 
 
+def yade_missing_reason() -> str | None:
+    """None if YADE is installed here, else why not (with the apt-get command): for skip messages."""
+    try:
+        _check_prerequisites()
+    except YadeUnavailable as e:
+        return str(e)
+    return None
+
+
 def _zenoh_requirement() -> str:
     """The main environment's zenoh version, pinned exactly, so both sides speak the same protocol."""
     try:
@@ -115,15 +127,15 @@ _VERIFY = (
     "os.environ.setdefault('OMP_NUM_THREADS', '1'); os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')\n"
     "with contextlib.redirect_stdout(io.StringIO()):\n"
     "    import yade\n"
-    "import zenoh, numpy, mupif_lite, mupif_lite.codec, mupif_lite.voigt, apps.dem_app.scene\n"
+    "import zenoh, numpy, numba, h5py, mupif_lite, mupif_lite.codec, mupif_lite.voigt, apps.dem_app.scene\n"
     "from importlib.metadata import version\n"
-    "print(json.dumps({'python': sys.executable, 'yade': yade.__file__, 'numpy': numpy.__version__,\n"
+    "print(json.dumps({'python': sys.executable, 'yade': yade.__file__, 'numpy': numpy.__version__, 'numba': numba.__version__,\n"
     "                  'zenoh': version('eclipse-zenoh'), 'mupif_lite': mupif_lite.__file__}))\n"
 )
 
 
 def verify(python: Path | str | None = None) -> dict:
-    """Import yade, zenoh and mupif_lite in ``python`` (default: the venv's); raise YadeUnavailable if not."""
+    """Import yade, zenoh, numba, h5py and mupif_lite in ``python`` (default: the venv's); raise YadeUnavailable if not."""
     py = str(python or venv_python())
     if not os.path.exists(py):
         raise YadeUnavailable(f"YADE backend: no venv python at {py}; run `python -m apps.dem_app.yade_backend.env setup`")
@@ -137,7 +149,7 @@ def verify(python: Path | str | None = None) -> dict:
 
 def _stamp() -> dict:
     return {"v": _STAMP_VERSION, "repo": str(REPO_ROOT), "yade_py": yade_py_dir(), "zenoh": _zenoh_requirement(),
-            "system_python": system_python()}
+            "extra": list(EXTRA_REQUIREMENTS), "system_python": system_python()}
 
 
 def _read_stamp() -> dict | None:
@@ -161,17 +173,22 @@ def setup(force: bool = False, quiet: bool = False) -> Path:
     (site / "mupif-lite-repo.pth").write_text(str(REPO_ROOT) + "\n")
     want = _stamp()
     have = _read_stamp() or {}
-    if force or have.get("zenoh") != want["zenoh"] or not _has_zenoh(py):
-        log(f"pip install {want['zenoh']} into {vdir}")
-        subprocess.run([str(py), "-m", "pip", "install", "--quiet", want["zenoh"]], check=True)
+    if force or any(have.get(k) != want[k] for k in ("zenoh", "extra")) or not _imports(py, "zenoh", "numba", "h5py"):
+        numpy_version = subprocess.run([str(py), "-c", "import numpy; print(numpy.__version__)"], check=True,
+                                       capture_output=True, text=True).stdout.strip()
+        pin = vdir / "numpy-constraint.txt"
+        pin.write_text(f"numpy=={numpy_version}\n")
+        reqs = [want["zenoh"], *EXTRA_REQUIREMENTS]
+        log(f"pip install {' '.join(reqs)} into {vdir} (numpy pinned to Debian's {numpy_version})")
+        subprocess.run([str(py), "-m", "pip", "install", "--quiet", "-c", str(pin), *reqs], check=True)
     info = verify(py)
     (vdir / STAMP_NAME).write_text(json.dumps(dict(want, verified=info), indent=1))
     log(f"ok: {json.dumps(info)}")
     return py
 
 
-def _has_zenoh(py: Path) -> bool:
-    return subprocess.run([str(py), "-c", "import zenoh"], capture_output=True).returncode == 0
+def _imports(py: Path, *modules: str) -> bool:
+    return subprocess.run([str(py), "-c", "import " + ", ".join(modules)], capture_output=True).returncode == 0
 
 
 def ensure_yade_python() -> str:

@@ -27,3 +27,21 @@ def barycentric(tri: np.ndarray, point: np.ndarray) -> np.ndarray:
     w = np.clip(np.array([1.0 - u - v, u, v]), 0.0, None)
     s = w.sum()
     return w / s if s > 0 else np.full(3, 1.0 / 3.0)
+
+
+def rigid_fit(points: np.ndarray, velocities: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid motion of triangles: (k, 3, 3) node positions and velocities, (k, 3) reference
+    points -> (k, 3) velocity of the reference point and (k, 3) angular velocity, minimising
+    sum_i |v_i - (v_ref + w x (x_i - ref))|^2. Exact for a rigidly moving triangle (translation + rotation)."""
+    r = points - ref[:, None, :]
+    k = len(points)
+    a = np.zeros((k, 9, 6))
+    for i in range(3):
+        a[:, 3 * i:3 * i + 3, :3] = np.eye(3)
+        x, y, z = r[:, i, 0], r[:, i, 1], r[:, i, 2]
+        # -[r]x, so that a @ (v, w) = v + w x r
+        a[:, 3 * i, 4], a[:, 3 * i, 5] = z, -y
+        a[:, 3 * i + 1, 3], a[:, 3 * i + 1, 5] = -z, x
+        a[:, 3 * i + 2, 3], a[:, 3 * i + 2, 4] = y, -x
+    sol = np.einsum("kij,kj->ki", np.linalg.pinv(a), velocities.reshape(k, 9))
+    return sol[:, :3], sol[:, 3:]

@@ -1,0 +1,259 @@
+"""DemApp: DEM scenes (builtin numba engine or YADE) behind the mupif_lite Application API.
+
+initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, vtk_every=1,
+           strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
+           tangent_delta=1e-5)
+  ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
+  pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
+
+solveStep(tstep) advances every scene: a periodic scene with a pending ``macro_strain`` is brought to it
+(strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; any
+other scene integrates round((tstep.time - time) / dt) steps (at least one).
+
+Fields (``objectID`` selects the scene):
+- out: particle_position / particle_velocity / particle_force / particle_radius (particle rows = sphere
+  ids), facet_force / facet_moment (cell rows = facet triangles; moment about the facet centroid),
+  facet_node_force (node rows: facet forces spread with barycentric weights), facet_node_position,
+  rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17).
+- in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
+  (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
+  permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
+Properties out: kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
+coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mupif_lite.api import Application, QuantitySpec
+from mupif_lite.errors import InvalidInput
+from mupif_lite.field import Field, Location
+from mupif_lite.property import Property
+from mupif_lite.quantities import register_quantity
+from mupif_lite.timestep import TimeStep
+
+from . import periodic as P
+from .backend import Backend
+from .scene import Scene
+
+register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
+
+BACKENDS = ("builtin", "yade")
+
+
+def make_backend(scene: Scene, backend: str = "builtin") -> Backend:
+    if backend == "builtin":
+        from .engine import BuiltinBackend
+        return BuiltinBackend(scene)
+    if backend == "yade":
+        from .yade_backend import YadeBackend  # lazy: YADE is optional
+        return YadeBackend(scene)
+    raise InvalidInput(f"dem.initialize: backend {backend!r} is not one of {BACKENDS}")
+
+
+def _key(object_id: int | str) -> int | str:
+    if isinstance(object_id, str) and object_id.lstrip("-").isdigit():
+        return int(object_id)
+    return object_id
+
+
+class _Slot:
+    """One scene and its options."""
+
+    def __init__(self, backend: Backend, opts: dict[str, Any]):
+        self.backend = backend
+        self.opts = opts
+        self.pending_strain: np.ndarray | None = None
+        self.series = None
+        self.steps_done = 0
+
+
+class DemApp(Application):
+    app_name = "dem"
+    description = "DEM spheres, facets, walls and periodic RVEs (builtin numba engine or YADE)"
+    version = "0.1"
+    fields_out = [
+        QuantitySpec("particle_position", "particle"), QuantitySpec("particle_velocity", "particle"),
+        QuantitySpec("particle_force", "particle", "contact + external force of the last step"),
+        QuantitySpec("particle_radius", "particle"),
+        QuantitySpec("facet_force", "cell", "force of the spheres on each facet"),
+        QuantitySpec("facet_moment", "cell", "moment about each facet's centroid"),
+        QuantitySpec("facet_node_force", "node", "facet forces on the facet nodes (barycentric)"),
+        QuantitySpec("facet_node_position", "node"),
+        QuantitySpec("rve_stress", "global", "Love-Weber stress of a periodic cell (eq. 15)"),
+        QuantitySpec("rve_tangent", "global", "numerical (strain perturbation) or analytical (eq. 17) tangent"),
+    ]
+    fields_in = [
+        QuantitySpec("facet_node_position", "node", "reached at the end of the next solveStep"),
+        QuantitySpec("facet_node_velocity", "node", "kept until changed"),
+        QuantitySpec("prescribed_displacement", "particle", "indices = sphere ids (slaves)"),
+        QuantitySpec("external_force", "particle", "indices = sphere ids; permanent until replaced"),
+        QuantitySpec("macro_strain", "global", "total RVE strain (Voigt, engineering shear)"),
+    ]
+    properties_out = [QuantitySpec(q, "global") for q in (
+        "kinetic_energy", "contact_energy", "dissipated_energy", "critical_time_step", "time_step", "porosity",
+        "coordination_number", "unbalanced_force", "stiffness")]
+    properties_in: list[QuantitySpec] = []
+
+    def __init__(self, default_backend: str = "builtin") -> None:
+        super().__init__()
+        self.default_backend = default_backend
+        self.slots: dict[int | str, _Slot] = {}
+
+    # --- setup ---------------------------------------------------------------------------------------
+    def _initialize(self, scene: dict | None = None, scenes: dict | None = None, objectID: int | str = 0,
+                    backend: str | None = None, out_dir: str | None = None, vtk_every: int = 1,
+                    strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
+                    tangent: str = "numerical", tangent_delta: float = 1e-5) -> None:
+        if (scene is None) == (scenes is None):
+            raise InvalidInput("dem.initialize: give exactly one of scene (a Scene.to_dict()) or scenes {objectID: dict}")
+        if tangent not in ("numerical", "analytical"):
+            raise InvalidInput(f"dem.initialize: tangent {tangent!r} is not 'numerical' or 'analytical'")
+        opts = dict(out_dir=out_dir, vtk_every=int(vtk_every), strain_steps=int(strain_steps),
+                    relax_tol=float(relax_tol), relax_max_steps=int(relax_max_steps), tangent=tangent,
+                    tangent_delta=float(tangent_delta))
+        todo = {objectID: scene} if scene is not None else dict(scenes)
+        for oid, sd in todo.items():
+            if not isinstance(sd, dict):
+                raise InvalidInput(f"dem.initialize: scene for objectID {oid!r} must be a dict (Scene.to_dict())")
+            sc = Scene.from_dict(sd)
+            self.slots[_key(oid)] = _Slot(make_backend(sc, backend or self.default_backend), dict(opts, name=oid))
+
+    def slot(self, object_id: int | str) -> _Slot:
+        try:
+            return self.slots[_key(object_id)]
+        except KeyError:
+            raise InvalidInput(f"dem: no scene with objectID {object_id!r}; scenes: {sorted(map(str, self.slots))}") from None
+
+    def _objects(self) -> list[Any]:
+        return list(self.slots)
+
+    def _extra_metadata(self) -> dict[str, Any]:
+        return {"backends": {str(k): s.backend.name for k, s in self.slots.items()},
+                "conventions": "YADE FrictMat/FrictPhys/CundallStrack; Voigt xx,yy,zz,yz,zx,xy, tension positive"}
+
+    # --- stepping ------------------------------------------------------------------------------------
+    def _solve_step(self, tstep: TimeStep) -> None:
+        if not self.slots:
+            raise InvalidInput("dem.solveStep: no scene; call initialize(scene=...) first")
+        for slot in self.slots.values():
+            b = slot.backend
+            if slot.pending_strain is not None:
+                P.apply_macro_strain(b, slot.pending_strain, slot.opts["strain_steps"])
+                slot.pending_strain = None
+                P.relax_or_raise(b, slot.opts["relax_tol"], slot.opts["relax_max_steps"])
+            else:
+                n = max(1, int(round((tstep.time - b.time) / b.dt)))
+                b.step(n)
+
+    def _finish_step(self, tstep: TimeStep) -> None:
+        for oid, slot in self.slots.items():
+            slot.steps_done += 1
+            if slot.opts["out_dir"] and slot.steps_done % max(1, slot.opts["vtk_every"]) == 0:
+                from .vtk_out import write_step
+                if slot.series is None:
+                    from mupif_lite.io import PvdSeries
+                    slot.series = PvdSeries(slot.opts["out_dir"], f"dem_{oid}")
+                write_step(slot.series, slot.backend, tstep.time)
+
+    def _critical_time_step(self) -> float:
+        return min((s.backend.critical_time_step() for s in self.slots.values()), default=float("inf"))
+
+    # --- fields --------------------------------------------------------------------------------------
+    def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:
+        b = self.slot(objectID).backend
+        if fieldID == "particle_position":
+            return Field(fieldID, b.positions(), Location.PARTICLE, time=time)
+        if fieldID == "particle_velocity":
+            return Field(fieldID, b.velocities(), Location.PARTICLE, time=time)
+        if fieldID == "particle_force":
+            return Field(fieldID, b.forces(), Location.PARTICLE, time=time)
+        if fieldID == "particle_radius":
+            return Field(fieldID, b.radii(), Location.PARTICLE, time=time)
+        if fieldID == "facet_force":
+            return Field(fieldID, b.facet_forces(), Location.CELL, time=time)
+        if fieldID == "facet_moment":
+            return Field(fieldID, b.facet_moments(), Location.CELL, time=time)
+        if fieldID == "facet_node_force":
+            return Field(fieldID, b.facet_node_forces(), Location.NODE, time=time)
+        if fieldID == "facet_node_position":
+            return Field(fieldID, self._facet_nodes(b), Location.NODE, time=time)
+        if fieldID == "rve_stress":
+            return Field(fieldID, b.stress().reshape(1, 6), Location.GLOBAL, time=time)
+        if fieldID == "rve_tangent":
+            return Field(fieldID, self._tangent(self.slot(objectID)).reshape(1, 6, 6), Location.GLOBAL, time=time)
+        raise InvalidInput(f"dem.getField: {fieldID!r} not handled")  # unreachable: checked by the API
+
+    @staticmethod
+    def _facet_nodes(b: Backend) -> np.ndarray:
+        if b.scene.facets is None:
+            raise InvalidInput("dem: this scene has no facets")
+        return np.asarray(b.facet_node_positions(), float)
+
+    def _tangent(self, slot: _Slot) -> np.ndarray:
+        b = slot.backend
+        if slot.opts["tangent"] == "analytical":
+            return P.analytical_stiffness(b.contacts(), abs(float(np.linalg.det(b.cell()))))
+        return P.numerical_tangent(b, slot.opts["tangent_delta"], slot.opts["strain_steps"], slot.opts["relax_tol"],
+                                   slot.opts["relax_max_steps"])
+
+    def _set_field(self, field: Field, objectID: int | str) -> None:
+        slot = self.slot(objectID)
+        b = slot.backend
+        q = field.quantity
+        vals = np.array(field.values, float)
+        if q in ("facet_node_position", "facet_node_velocity"):
+            nodes = self._facet_nodes(b)
+            full = nodes if q == "facet_node_position" else np.asarray(b.facet_node_velocities(), float)
+            if field.indices is not None:
+                full = full.copy()
+                full[field.indices] = vals
+            elif vals.shape != full.shape:
+                raise InvalidInput(f"dem.setField({q}): expected {full.shape} values (all facet nodes) or indices")
+            else:
+                full = vals
+            b.set_facet_nodes(**({"positions": full} if q == "facet_node_position" else {"velocities": full}))
+        elif q in ("prescribed_displacement", "external_force"):
+            n = len(b.scene.spheres)
+            ids = np.arange(n) if field.indices is None else field.indices
+            if len(ids) != len(vals):
+                raise InvalidInput(f"dem.setField({q}): {len(vals)} rows for {len(ids)} sphere ids")
+            if q == "external_force":
+                if field.meta.get("mode", "replace") == "replace":
+                    b.set_external_forces(np.arange(n), np.zeros((n, 3)))
+                b.set_external_forces(ids, vals)
+            else:
+                b.prescribe_displacements(ids, vals)
+        elif q == "macro_strain":
+            if b.scene.cell is None:
+                raise InvalidInput(f"dem.setField(macro_strain): scene {objectID!r} has no periodic cell")
+            slot.pending_strain = vals.reshape(6)
+
+    # --- properties ----------------------------------------------------------------------------------
+    def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:
+        b = self.slot(objectID).backend
+        if propID in ("kinetic_energy", "contact_energy", "dissipated_energy"):
+            return Property(propID, b.energies()[propID.split("_")[0]], time=time)
+        value: Any
+        if propID == "critical_time_step":
+            value = b.critical_time_step()
+        elif propID == "time_step":
+            value = b.dt
+        elif propID == "porosity":
+            value = b.porosity()
+        elif propID == "coordination_number":
+            value = b.coordination_number()
+        elif propID == "unbalanced_force":
+            value = b.unbalanced_force()
+        else:  # stiffness
+            value = P.analytical_stiffness(b.contacts(), abs(float(np.linalg.det(b.cell()))))
+        return Property(propID, value, time=time)
+
+    def _terminate(self) -> None:
+        for slot in self.slots.values():
+            close = getattr(slot.backend, "close", None)
+            if close is not None:
+                close()
+        self.slots.clear()

@@ -1,0 +1,422 @@
+"""BuiltinBackend: the numba DEM engine behind the backend-neutral interface."""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from mupif_lite.errors import InstabilityError, InvalidInput
+
+from . import kernels as K
+from .backend import Backend
+from .scene import DOF_LETTERS, Scene
+from .steploop import run_steps
+
+
+def blocked_mask(letters: str) -> int:
+    return sum(1 << DOF_LETTERS.index(c) for c in set(letters))
+
+
+def spatial_order(pos: np.ndarray, cell_size: float) -> np.ndarray:
+    """A Morton (Z-order) permutation of points on a grid of ``cell_size``: neighbours end up close in
+    memory, so the contact loop hits the cache (YADE keeps the creation order)."""
+    if len(pos) == 0:
+        return np.zeros(0, np.int64)
+    c = np.floor((pos - pos.min(0)) / cell_size).astype(np.int64)
+    c = np.clip(c, 0, (1 << 20) - 1)
+    code = np.zeros(len(pos), np.int64)
+    for bit in range(20):
+        for a in range(3):
+            code |= ((c[:, a] >> bit) & 1) << (3 * bit + a)
+    return np.argsort(code, kind="stable")
+
+
+def pwave_time_step(radius: np.ndarray, density: np.ndarray, young: np.ndarray) -> float:
+    """YADE's PWaveTimeStep: min over spheres of r * sqrt(density / young)."""
+    if len(radius) == 0:
+        return float("inf")
+    return float(np.min(radius * np.sqrt(density / young)))
+
+
+class BuiltinBackend(Backend):
+    name = "builtin"
+    threads = 1        # threads of the contact pass (set by the CLI / app entry; needs numba.set_num_threads)
+
+    def __init__(self, scene: Scene):
+        super().__init__(scene)
+        sp = scene.spheres
+        n = len(sp)
+        mats = scene.materials
+        self.young = np.array([m.young for m in mats])
+        self.pois = np.array([m.poisson for m in mats])
+        self.tanphi = np.tan(np.array([m.friction_angle for m in mats]))
+        self.density = np.array([m.density for m in mats])
+        if any(m.type != "FrictMat" for m in mats):
+            raise InvalidInput("builtin backend: only Material.type 'FrictMat' is implemented "
+                               "(CohFrictMat bonds are not)")
+        # internal sphere k is the scene's sphere perm[k]; every array in/out is mapped at the API
+        self.perm = spatial_order(sp.center, 2.0 * float(sp.radius.max()) if n else 1.0)
+        self.inv = np.argsort(self.perm)
+        self.mat = np.ascontiguousarray(sp.material[self.perm], np.int64)
+        self.rad = sp.radius[self.perm].copy()
+        self.pos = sp.center[self.perm].copy()
+        self.vel = sp.velocity[self.perm].copy()
+        self.angvel = sp.angular_velocity[self.perm].copy()
+        rho = self.density[self.mat]
+        self.mass = rho * 4.0 / 3.0 * np.pi * self.rad ** 3
+        self.inv_mass = 1.0 / self.mass
+        self.inv_inertia = 1.0 / (0.4 * self.mass * self.rad ** 2)
+        self.blocked = np.array([blocked_mask(sp.blocked[e]) for e in self.perm], np.int64).reshape(n)
+        self.force = np.zeros((n, 3))
+        self.torque = np.zeros((n, 3))
+        self.ext_force = np.zeros((n, 3))
+        self.pos_ref = self.pos.copy()
+        # pair lists start empty: the first step builds them
+        self.pij = np.zeros((0, 3), np.int64)
+        self.pf = np.zeros((0, K.PF_W))
+        self.start = np.zeros(0, np.int64)
+        self._setup_walls(scene)
+        self._setup_facets(scene)
+        periodic = scene.cell is not None
+        self.h = np.array(scene.cell, float) if periodic else np.eye(3)
+        self.h_ref = self.h.copy()
+        self.h0 = self.h.copy()
+        vg = scene.engines.vel_grad
+        self.velgrad = np.zeros((3, 3)) if vg is None else np.array(vg, float).reshape(3, 3)
+        if not periodic and np.any(self.velgrad != 0):
+            raise InvalidInput("Engines.vel_grad: a velocity gradient needs a periodic Scene.cell")
+        eng = scene.engines
+        self.params = np.zeros(6)
+        self.params[K.P_DAMP] = eng.damping
+        self.params[K.P_GX:K.P_GZ + 1] = eng.gravity
+        rmin = self.rad.min() if n else 1.0
+        self.params[K.P_SKIN] = eng.verlet_skin * rmin
+        self.flags = np.zeros(7, np.int64)
+        self.flags[K.F_WALLS] = len(scene.walls) > 0
+        self.flags[K.F_FACETS] = self.tris.shape[0] > 0
+        self.flags[K.F_ROT] = bool(np.any((self.blocked & 56) != 56))
+        self.flags[K.F_PERIODIC] = periodic
+        self.flags[K.F_ENERGY] = bool(getattr(eng, "track_energy", False))
+        self.flags[K.F_DAMP] = eng.damping != 0
+        self.energy = np.zeros(4)
+        self.status = np.zeros(4)
+        self.counters = np.zeros(2, np.int64)
+        self._time = 0.0
+        self._slaves: tuple[np.ndarray, np.ndarray] | None = None
+        self._node_target: np.ndarray | None = None
+        self.set_dt(eng.dt if eng.dt is not None else eng.dt_safety * self.pwave_time_step())
+
+    # --- setup ---------------------------------------------------------------------------------------
+    def _setup_walls(self, scene: Scene) -> None:
+        nw, n = len(scene.walls), len(self.rad)
+        self.waxis = np.array([w.axis for w in scene.walls], np.int64)
+        self.wpos = np.array([w.position for w in scene.walls], float)
+        self.wsense = np.array([w.sense for w in scene.walls], np.int64)
+        self.wkn = np.zeros((n, nw))
+        self.wks = np.zeros((n, nw))
+        self.wmu = np.zeros((n, nw))
+        for w, wall in enumerate(scene.walls):
+            ew, nuw, tw = self.young[wall.material], self.pois[wall.material], self.tanphi[wall.material]
+            es, nus = self.young[self.mat], self.pois[self.mat]
+            # YADE's wall ScGeom takes the sphere radius for both sides
+            self.wkn[:, w] = 2 * ew * self.rad * es * self.rad / (ew * self.rad + es * self.rad)
+            a, b = ew * self.rad * nuw, es * self.rad * nus
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self.wks[:, w] = np.where(a + b > 0, 2 * a * b / np.where(a + b > 0, a + b, 1), 0.0)
+            self.wmu[:, w] = np.minimum(tw, self.tanphi[self.mat])
+        self.wfs = np.zeros((n, nw, 4))
+        self.wcand = np.zeros((0, 2), np.int64)
+        self.won = np.zeros((n, nw), np.int64)
+
+    def _setup_facets(self, scene: Scene) -> None:
+        fc = scene.facets
+        if fc is None or len(fc) == 0:
+            self.nodes = np.zeros((0, 3))
+            self.node_vel = np.zeros((0, 3))
+            self.tris = np.zeros((0, 3), np.int64)
+            self.fmat = 0
+        else:
+            self.nodes = fc.nodes.copy()
+            self.node_vel = fc.node_velocity.copy()
+            self.tris = fc.triangles.copy()
+            self.fmat = int(fc.material)
+            if not 0 <= self.fmat < len(self.young):
+                raise InvalidInput(f"Facets.material: {self.fmat} is not in 0..{len(self.young) - 1}")
+        self.nodes_ref = self.nodes.copy()
+        self.fij = np.zeros((0, 3), np.int64)
+        self.ff = np.zeros((0, K.FF_W))
+        k = self.tris.shape[0]
+        self.facet_f = np.zeros((k, 3))
+        self.facet_m = np.zeros((k, 3))
+        self.node_f = np.zeros_like(self.nodes)
+
+    # --- time ----------------------------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return float(self.params[K.P_DT])
+
+    def set_dt(self, dt: float) -> None:
+        crit = self.critical_time_step()
+        if not (dt > 0 and np.isfinite(dt)):
+            raise InvalidInput(f"time step: must be a positive finite number, got {dt}")
+        if dt > crit:
+            raise InstabilityError(f"time step {dt:.6g} s is above the critical step {crit:.6g} s; "
+                                   f"use dt <= {crit:.6g} s (e.g. {0.5 * crit:.6g} s)")
+        self.params[K.P_DT] = dt
+
+    def set_damping(self, damping: float) -> None:
+        """Cundall damping coefficient from now on (YADE NewtonIntegrator.damping)."""
+        if not 0 <= damping < 1:
+            raise InvalidInput(f"damping: must be in [0, 1), got {damping}")
+        self.params[K.P_DAMP] = damping
+        self.flags[K.F_DAMP] = damping != 0
+
+    def track_energy(self, on: bool = True) -> None:
+        """Accumulate kinetic energy at the step and the friction / damping dissipation from now on."""
+        self.flags[K.F_ENERGY] = bool(on)
+
+    @property
+    def time(self) -> float:
+        return self._time
+
+    @property
+    def iteration(self) -> int:
+        return int(self.counters[0])
+
+    def pwave_time_step(self) -> float:
+        return pwave_time_step(self.rad, self.density[self.mat], self.young[self.mat])
+
+    def stiffness_time_step(self) -> float:
+        """min over bodies of sqrt(m / K) with K the summed contact stiffness along each axis
+        (YADE's GlobalStiffnessTimeStepper), rotations included; inf without contacts."""
+        n = len(self.rad)
+        kt = np.zeros((n, 3))
+        kr = np.zeros((n, 3))
+        on = self.pij[:, 2] != 0
+        if on.any():
+            i, j = self.pij[on, 0], self.pij[on, 1]
+            nrm = self.pf[on, 3:6]
+            kn, ks = self.pf[on, 6:7], self.pf[on, 7:8]
+            kk = kn * nrm ** 2 + ks * (1 - nrm ** 2)
+            np.add.at(kt, i, kk)
+            np.add.at(kt, j, kk)
+            np.add.at(kr, i, ks * (1 - nrm ** 2) * self.rad[i, None] ** 2)
+            np.add.at(kr, j, ks * (1 - nrm ** 2) * self.rad[j, None] ** 2)
+        won = self.won != 0
+        if won.any():
+            ii, ww = np.nonzero(won)
+            e = np.zeros((len(ii), 3))
+            e[np.arange(len(ii)), self.waxis[ww]] = 1.0
+            kk = self.wkn[ii, ww, None] * e + self.wks[ii, ww, None] * (1 - e)
+            np.add.at(kt, ii, kk)
+            np.add.at(kr, ii, self.wks[ii, ww, None] * (1 - e) * self.rad[ii, None] ** 2)
+        with np.errstate(divide="ignore"):
+            dt_t = np.sqrt(self.mass[:, None] / kt)
+            dt_r = np.sqrt((1.0 / self.inv_inertia)[:, None] / kr)
+        free = (self.blocked & 7) != 7
+        vals = [float(dt_t[free].min()) if free.any() else np.inf]
+        free_rot = (self.blocked & 56) != 56
+        if self.flags[K.F_ROT] and free_rot.any():
+            vals.append(float(dt_r[free_rot].min()))
+        return min(vals)
+
+    def critical_time_step(self) -> float:
+        return min(self.pwave_time_step(), self.stiffness_time_step())
+
+    def step(self, n: int = 1) -> None:
+        n = int(n)
+        if n <= 0:
+            return
+        dt = self.dt
+        if self._slaves is not None:
+            ids, target = self._slaves
+            self.vel[ids] = (target - self.pos[ids]) / (n * dt)
+        keep_vel = None
+        if self._node_target is not None:
+            keep_vel = self.node_vel.copy()
+            self.node_vel[:] = (self._node_target - self.nodes) / (n * dt)
+        steps0 = int(self.counters[0])
+        self.status[:] = 0
+        # the contact pass runs on `threads` numba threads (omp layer) when asked for more than one
+        self.flags[K.F_THREADS] = max(1, min(int(self.threads), numba.get_num_threads()))
+        self.pij, self.pf, self.start, self.wcand, self.fij, self.ff = run_steps(
+            n, self.pos, self.vel, self.angvel, self.force, self.torque, self.ext_force, self.mass, self.inv_mass,
+            self.inv_inertia, self.rad, self.blocked, self.mat, self.young, self.pois, self.tanphi, self.params,
+            self.flags, self.h, self.velgrad, self.energy, self.pos_ref, self.h_ref, self.pij, self.pf, self.start,
+            self.wcand, self.waxis, self.wpos, self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes,
+            self.node_vel, self.nodes_ref, self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m,
+            self.node_f, self.status, self.counters)
+        self._time += (int(self.counters[0]) - steps0) * dt
+        if self.status[0] != K.OK:
+            self._raise_instability()
+        if self._slaves is not None:
+            ids, target = self._slaves
+            self.pos[ids] = target
+            self.vel[ids] = 0.0
+        if self._node_target is not None:
+            self.nodes[:] = self._node_target
+            self.node_vel[:] = keep_vel
+            self._node_target = None
+
+    def _raise_instability(self) -> None:
+        code, stp, body, value = int(self.status[0]), int(self.status[1]), int(self.status[2]), self.status[3]
+        rad = self.rad[body]
+        body = int(self.perm[body])
+        if code == K.COINCIDENT:
+            cause = f"spheres {body} and {int(self.perm[int(value)])} have coincident centres (contact normal undefined, NaN)"
+        elif code == K.NONFINITE:
+            cause = f"non-finite force or torque ({value}) on sphere {body}"
+        else:
+            cause = (f"velocity blow-up: sphere {body} moves {value * self.dt:.3g} m per step (> half its radius "
+                     f"{rad:.3g} m); dt {self.dt:.3g} s vs critical {self.critical_time_step():.3g} s")
+        raise InstabilityError(f"builtin DEM stopped at step {stp}: {cause}")
+
+    # --- state out -----------------------------------------------------------------------------------
+    def positions(self) -> np.ndarray:
+        return self.pos[self.inv]
+
+    def velocities(self) -> np.ndarray:
+        v = self.vel + self.pos @ self.velgrad.T if self.flags[K.F_PERIODIC] else self.vel
+        return v[self.inv]
+
+    def angular_velocities(self) -> np.ndarray:
+        return self.angvel[self.inv]
+
+    def forces(self) -> np.ndarray:
+        return (self.force + self.ext_force)[self.inv]
+
+    def radii(self) -> np.ndarray:
+        return self.rad[self.inv]
+
+    def facet_forces(self) -> np.ndarray:
+        return self.facet_f.copy()
+
+    def facet_moments(self) -> np.ndarray:
+        return self.facet_m.copy()
+
+    def facet_node_positions(self) -> np.ndarray:
+        return self.nodes.copy()
+
+    def facet_node_velocities(self) -> np.ndarray:
+        return self.node_vel.copy()
+
+    def facet_node_forces(self) -> np.ndarray:
+        return self.node_f.copy()
+
+    def energies(self) -> dict[str, float]:
+        on = self.pij[:, 2] != 0
+        fn, fs = self.pf[on, 12], self.pf[on, 0:3]
+        ks = self.pf[on, 7]
+        ec = 0.5 * np.sum(fn ** 2 / self.pf[on, 6]) + 0.5 * np.sum(np.where(ks > 0, (fs ** 2).sum(1) / np.where(ks > 0, ks, 1), 0))
+        w = self.won != 0
+        if w.any():
+            fnw, fsw, ksw = self.wfs[w][:, 3], self.wfs[w][:, :3], self.wks[w]
+            ec += 0.5 * np.sum(fnw ** 2 / self.wkn[w]) + 0.5 * np.sum(np.where(ksw > 0, (fsw ** 2).sum(1) / np.where(ksw > 0, ksw, 1), 0))
+        f = self.fij[:, 2] != 0
+        if f.any():
+            ksf = self.ff[f, 7]
+            ec += 0.5 * np.sum(self.ff[f, 9] ** 2 / self.ff[f, 6]) + 0.5 * np.sum(
+                np.where(ksf > 0, (self.ff[f, 0:3] ** 2).sum(1) / np.where(ksf > 0, ksf, 1), 0))
+        if self.flags[K.F_ENERGY] and self.iteration > 0:
+            ek = float(self.energy[K.E_KIN])      # at the step (mean of the two half-step velocities)
+        else:
+            ek = 0.5 * float(np.sum(self.mass[:, None] * self.vel ** 2)
+                             + np.sum(self.angvel ** 2 / self.inv_inertia[:, None]))
+        return {"kinetic": ek, "contact": float(ec),
+                "dissipated": float(self.energy[K.E_FRICTION] + self.energy[K.E_DAMPING]),
+                "friction": float(self.energy[K.E_FRICTION]), "damping": float(self.energy[K.E_DAMPING])}
+
+    def contact_counts(self) -> dict[str, int]:
+        return {"sphere_sphere": int(np.count_nonzero(self.pij[:, 2])),
+                "sphere_wall": int(np.count_nonzero(self.won)),
+                "sphere_facet": int(np.count_nonzero(self.fij[:, 2]))}
+
+    def contacts(self) -> dict[str, np.ndarray]:
+        on = self.pij[:, 2] != 0
+        i, j = self.pij[on, 0], self.pij[on, 1]
+        branch = self.pos[j] - self.pos[i] + self.pf[on, 9:12] @ self.h.T
+        nrm = self.pf[on, 3:6]
+        # force on sphere 2 (j): Fn n + Fs
+        f2 = self.pf[on, 12:13] * nrm + self.pf[on, 0:3]
+        return {"id1": self.perm[i], "id2": self.perm[j], "branch": branch, "normal": nrm, "kn": self.pf[on, 6].copy(),
+                "ks": self.pf[on, 7].copy(), "force": f2, "shift": self.pf[on, 9:12].copy()}
+
+    def unbalanced_force(self) -> float:
+        free = (self.blocked & 7) != 7
+        g = self.params[K.P_GX:K.P_GZ + 1]
+        res = self.force + self.ext_force + self.mass[:, None] * g
+        num = np.linalg.norm(res[free], axis=1).mean() if free.any() else 0.0
+        on = self.pij[:, 2] != 0
+        mags = [np.hypot(self.pf[on, 12], np.linalg.norm(self.pf[on, 0:3], axis=1))]
+        w = self.won != 0
+        if w.any():
+            mags.append(np.hypot(self.wfs[w][:, 3], np.linalg.norm(self.wfs[w][:, :3], axis=1)))
+        f = self.fij[:, 2] != 0
+        if f.any():
+            mags.append(np.hypot(self.ff[f, 9], np.linalg.norm(self.ff[f, 0:3], axis=1)))
+        allm = np.concatenate(mags)
+        if len(allm) == 0 or allm.mean() == 0:
+            return float("inf") if num > 0 else 0.0
+        return float(num / allm.mean())
+
+    # --- state in ------------------------------------------------------------------------------------
+    def set_facet_nodes(self, positions: np.ndarray | None = None, velocities: np.ndarray | None = None) -> None:
+        m = len(self.nodes)
+        if velocities is not None:
+            self.node_vel[:] = np.asarray(velocities, float).reshape(m, 3)
+        if positions is not None:
+            self._node_target = np.array(positions, float).reshape(m, 3)
+
+    def set_external_forces(self, ids: np.ndarray, forces: np.ndarray) -> None:
+        ids = self._check_ids(ids, "set_external_forces")
+        self.ext_force[self.inv[ids]] = np.asarray(forces, float).reshape(len(ids), 3)
+
+    def prescribe_displacements(self, ids: np.ndarray, displacements: np.ndarray) -> None:
+        ids = self._check_ids(ids, "prescribe_displacements")
+        target = self.scene.spheres.center[ids] + np.asarray(displacements, float).reshape(len(ids), 3)
+        ids = self.inv[ids]
+        self.blocked[ids] |= 7
+        if self._slaves is not None:
+            old_ids, old_t = self._slaves
+            keep = ~np.isin(old_ids, ids)
+            ids, target = np.concatenate([old_ids[keep], ids]), np.concatenate([old_t[keep], target])
+        self._slaves = (ids, target)
+
+    def _check_ids(self, ids: np.ndarray, where: str) -> np.ndarray:
+        ids = np.asarray(ids, np.int64).reshape(-1)
+        if ids.size and (ids.min() < 0 or ids.max() >= len(self.rad)):
+            raise InvalidInput(f"{where}: sphere ids must be in 0..{len(self.rad) - 1}")
+        return ids
+
+    # --- periodic cell -------------------------------------------------------------------------------
+    def _need_cell(self, what: str) -> None:
+        if not self.flags[K.F_PERIODIC]:
+            raise NotImplementedError(f"{self.name}.{what}: this scene has no periodic cell")
+
+    def set_vel_grad(self, vel_grad: np.ndarray) -> None:
+        self._need_cell("set_vel_grad")
+        self.velgrad[:] = np.asarray(vel_grad, float).reshape(3, 3)
+
+    def cell(self) -> np.ndarray:
+        self._need_cell("cell")
+        return self.h.copy()
+
+    def stress(self) -> np.ndarray:
+        self._need_cell("stress")
+        from .periodic import love_weber_stress
+        return love_weber_stress(self.contacts(), float(np.linalg.det(self.h)))
+
+    def snapshot(self) -> dict:
+        names = ["pos", "vel", "angvel", "force", "torque", "pos_ref", "pij", "pf", "start", "wfs", "won", "wcand", "nodes",
+                 "node_vel", "nodes_ref", "fij", "ff", "h", "h_ref", "velgrad", "energy", "counters"]
+        snap = {k: getattr(self, k).copy() for k in names}
+        snap["_time"] = self._time
+        return snap
+
+    def restore(self, snap: dict) -> None:
+        for k, v in snap.items():
+            if k == "_time":
+                self._time = v
+            elif getattr(self, k).shape == v.shape:
+                getattr(self, k)[...] = v
+            else:
+                setattr(self, k, v.copy())

@@ -1,0 +1,93 @@
+"""DemApp through the Application API: in-process (several scenes, fields in/out, RVE strain -> stress,
+VTU output), as a process through the proxy (launch("dem")), and the bench function on a tiny scene."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from apps.dem_app.app import DemApp
+from apps.dem_app.packing import simple_cubic
+from apps.dem_app.scene import Engines, Facets, Material, Scene, Spheres, Wall
+from mupif_lite.errors import InvalidInput, UnknownQuantity
+from mupif_lite.field import Field, Location
+from mupif_lite.timestep import TimeStep
+
+R, E, RHO = 0.01, 1e7, 2600.0
+MASS = RHO * 4 / 3 * math.pi * R ** 3
+
+
+def _resting_scene() -> Scene:
+    nodes = np.array([[-0.05, -0.05, 0], [0.05, -0.05, 0], [0.0, 0.05, 0]])
+    return Scene(materials=[Material(young=E, density=RHO)], spheres=Spheres([[0, 0, R], [0.3, 0, R]], [R, R]),
+                 facets=Facets(nodes, [[0, 1, 2]]), walls=[Wall(2, -1.0)],
+                 engines=Engines(gravity=(0, 0, -9.81), damping=0.4, dt_safety=0.3))
+
+
+def _lattice_scene() -> Scene:
+    sp, cell = simple_cubic(3, R)
+    return Scene(materials=[Material(young=1e8, poisson=0.0)], spheres=sp, cell=cell, engines=Engines(damping=0.4))
+
+
+def test_app_in_process_scenes_fields_and_rve(tmp_path):
+    app = DemApp()
+    app.initialize(scene=_resting_scene().to_dict(), objectID=0, out_dir=str(tmp_path))
+    app.initialize(scene=_lattice_scene().to_dict(), objectID="rve")
+    assert set(app.getMetadata().objects) == {0, "rve"}
+    # a slave sphere (id 1) and the facet loaded by the resting sphere (id 0)
+    app.setField(Field("prescribed_displacement", np.array([[0.0, 0.0, 0.005]]), Location.PARTICLE,
+                       indices=np.array([1])), objectID=0)
+    app.setField(Field("macro_strain", np.array([[-1e-6, 0, 0, 0, 0, 0]]), Location.GLOBAL), objectID="rve")
+    t = 0.0
+    for k in range(1, 6):
+        t += 0.2
+        ts = TimeStep(k, t, 0.2)
+        app.solveStep(ts)
+        app.finishStep(ts)
+    x = app.getField("particle_position", t, 0).values
+    assert x[1] == pytest.approx([0.3, 0, R + 0.005], abs=1e-12)
+    ff = app.getField("facet_force", t, 0).values
+    assert ff[0, 2] == pytest.approx(-MASS * 9.81, rel=1e-3)
+    assert app.getField("facet_node_force", t, 0).values.sum(0) == pytest.approx(ff[0], abs=1e-12)
+    sigma = app.getField("rve_stress", t, "rve").values[0]
+    assert sigma[0] / -1e-6 == pytest.approx(1e8 * R / (2 * R), rel=1e-6)
+    d17 = app.getProperty("stiffness", t, "rve").value
+    assert d17[0, 0] == pytest.approx(1e8 * R / (2 * R), rel=1e-5)
+    assert app.getProperty("coordination_number", t, "rve").value >= 2.0   # x chains; y, z only touch
+    assert app.getProperty("critical_time_step", t, 0).value > app.getProperty("time_step", t, 0).value
+    assert app.getProperty("contact_energy", t, 0).value > 0
+    with pytest.raises(UnknownQuantity, match="particle_position"):
+        app.getField("displacement", t, 0)
+    with pytest.raises(InvalidInput, match="objectID 7"):
+        app.getField("particle_position", t, 7)
+    with pytest.raises(InvalidInput, match="no periodic cell"):
+        app.setField(Field("macro_strain", np.zeros((1, 6)), Location.GLOBAL), objectID=0)
+    pvd = (tmp_path / "dem_0.pvd").read_text()
+    assert pvd.count("<DataSet") == 5
+    import meshio
+    m = meshio.read(tmp_path / "dem_0_0004.vtu")
+    assert m.point_data["radius"][:2] == pytest.approx([R, R])
+    assert {c.type for c in m.cells} == {"vertex", "triangle"}
+    app.terminate()
+
+
+def test_app_as_process_through_proxy():
+    launch = pytest.importorskip("mupif_lite.launch").launch
+    with launch("dem", args=["--backend", "builtin"]) as dem:
+        dem.initialize(scene=_resting_scene().to_dict(), objectID=0)
+        dem.solveStep(TimeStep(1, 0.5, 0.5))
+        f = dem.getField("facet_force", 0.5, 0)
+        assert f.values[0, 2] == pytest.approx(-MASS * 9.81, rel=1e-2)
+        assert dem.getProperty("kinetic_energy", 0.5, 0).value >= 0
+        assert "particle_position" in dem.getMetadata().names("fields_out")
+
+
+def test_bench_deposition_function_runs_on_builtin_backend():
+    from apps.dem_app.bench import run_deposition
+    from apps.dem_app.engine import BuiltinBackend
+    row = run_deposition(BuiltinBackend, 200, steps=100, warmup=300, chunks=2)
+    assert row["N"] == 200 and row["steps"] == 100
+    assert row["particle_steps_per_s"] > 0
+    assert 0 < row["contacts_per_particle_avg"] < 12
+    assert row["dt"] == pytest.approx(0.5 * 0.008 * math.sqrt(2600 / 1e7), rel=1e-2)
