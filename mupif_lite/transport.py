@@ -33,6 +33,7 @@ from . import errors as _errors
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .mesh import Mesh
+from .proxy_api import ApplicationCalls
 from .shm import remove_own_segments
 
 DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
@@ -247,7 +248,7 @@ def rebuild_error(err: dict[str, Any]) -> BaseException:
 
 
 # --- proxy -------------------------------------------------------------------------------------------
-class AppProxy:
+class AppProxy(ApplicationCalls):
     """A remote Application with exactly the Application API.
 
     ``timeout`` is the default per call; ``timeouts`` overrides it per method; :meth:`with_timeout`
@@ -267,37 +268,8 @@ class AppProxy:
         self._app_has: set[str] = set()            # mesh hashes the app is known to hold
         self._lock = threading.Lock()
 
-    # the Application API ----------------------------------------------------------------------------
-    def initialize(self, **params: Any) -> None:
-        return self.call("initialize", kwargs=params)
-
-    def solveStep(self, tstep) -> None:
-        return self.call("solveStep", tstep)
-
-    def finishStep(self, tstep) -> None:
-        return self.call("finishStep", tstep)
-
-    def getField(self, fieldID: str, time: float, objectID: int | str = 0):
-        return self.call("getField", fieldID, time, objectID)
-
-    def setField(self, field, objectID: int | str = 0) -> None:
-        return self.call("setField", field, objectID)
-
-    def getProperty(self, propID: str, time: float, objectID: int | str = 0):
-        return self.call("getProperty", propID, time, objectID)
-
-    def setProperty(self, prop, objectID: int | str = 0) -> None:
-        return self.call("setProperty", prop, objectID)
-
-    def getCriticalTimeStep(self) -> float:
-        return self.call("getCriticalTimeStep")
-
-    def getMetadata(self):
-        from .api import Metadata
-        return Metadata.from_dict(self.call("getMetadata"))
-
-    def terminate(self) -> None:
-        return self.call("terminate")
+    def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
+        return self.call(method, *args, kwargs=kwargs)
 
     def ping(self) -> float:
         return self.call("ping")

@@ -20,55 +20,29 @@ from typing import Any
 from .api import Application, Metadata
 from .codec import decode, encode
 from .launch import Launcher
+from .proxy_api import ApplicationCalls
 from .registry import module_for
 from .server import base_parser
 
 MODES = ("process", "inprocess")
 
 
-class LocalProxy:
+class LocalProxy(ApplicationCalls):
     """An in-process app behind the proxy interface; arguments and results cross the codec."""
 
     def __init__(self, app: Application, name: str):
         self._app = app
         self.name = name
 
-    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+    def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         args, kwargs = decode(encode([list(args), kwargs]), copy=True)
         result = getattr(self._app, method)(*args, **kwargs)
         if isinstance(result, Metadata):
             return result
         return decode(encode(result), copy=True)
 
-    def initialize(self, **params: Any) -> None:
-        return self._call("initialize", **params)
-
-    def solveStep(self, tstep) -> None:
-        return self._call("solveStep", tstep)
-
-    def finishStep(self, tstep) -> None:
-        return self._call("finishStep", tstep)
-
-    def getField(self, fieldID: str, time: float, objectID: int | str = 0):
-        return self._call("getField", fieldID, time, objectID)
-
-    def setField(self, field, objectID: int | str = 0) -> None:
-        return self._call("setField", field, objectID)
-
-    def getProperty(self, propID: str, time: float, objectID: int | str = 0):
-        return self._call("getProperty", propID, time, objectID)
-
-    def setProperty(self, prop, objectID: int | str = 0) -> None:
-        return self._call("setProperty", prop, objectID)
-
-    def getCriticalTimeStep(self) -> float:
-        return self._call("getCriticalTimeStep")
-
-    def getMetadata(self) -> Metadata:
-        return self._app.getMetadata()
-
-    def terminate(self) -> None:
-        return self._call("terminate")
+    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        return self._invoke(method, args, kwargs)
 
     def with_timeout(self, seconds: float) -> "LocalProxy":
         return self
