@@ -8,6 +8,7 @@ from mupif_lite.errors import InstabilityError, InvalidInput
 
 from . import kernels as K
 from .backend import Backend
+from .bond_kernels import initial_bonds
 from .scene import DOF_LETTERS, Scene
 from .steploop import run_steps
 
@@ -50,9 +51,9 @@ class BuiltinBackend(Backend):
         self.pois = np.array([m.poisson for m in mats])
         self.tanphi = np.tan(np.array([m.friction_angle for m in mats]))
         self.density = np.array([m.density for m in mats])
-        if any(m.type != "FrictMat" for m in mats):
-            raise InvalidInput("builtin backend: only Material.type 'FrictMat' is implemented "
-                               "(CohFrictMat bonds are not)")
+        bad = [f"materials[{k}]: {m.type!r}" for k, m in enumerate(mats) if m.type not in ("FrictMat", "CohFrictMat")]
+        if bad:
+            raise InvalidInput(f"builtin backend: Material.type must be 'FrictMat' or 'CohFrictMat' ({', '.join(bad)})")
         # internal sphere k is the scene's sphere perm[k]; every array in/out is mapped at the API
         self.perm = spatial_order(sp.center, 2.0 * float(sp.radius.max()) if n else 1.0)
         self.inv = np.argsort(self.perm)
@@ -99,7 +100,8 @@ class BuiltinBackend(Backend):
         self.flags[K.F_DAMP] = eng.damping != 0
         self.energy = np.zeros(4)
         self.status = np.zeros(4)
-        self.counters = np.zeros(2, np.int64)
+        self.counters = np.zeros(3, np.int64)      # steps, neighbour-list rebuilds, bonds broken since
+        self._setup_bonds(scene)
         self._time = 0.0
         self._slaves: tuple[np.ndarray, np.ndarray] | None = None
         self._node_target: np.ndarray | None = None
@@ -126,6 +128,39 @@ class BuiltinBackend(Backend):
         self.wfs = np.zeros((n, nw, 4))
         self.wcand = np.zeros((0, 2), np.int64)
         self.won = np.zeros((n, nw), np.int64)
+
+    def _setup_bonds(self, scene: Scene) -> None:
+        """CohFrictMat bonds between the spheres touching now (YADE setCohesionNow at the first step)."""
+        n = len(self.rad)
+        mats = scene.materials
+        bonding = np.array([m.type == "CohFrictMat" and m.bond_at_start for m in mats])
+        self.bij = np.zeros((0, 3), np.int64)
+        self.bf = np.zeros((0, K.BF_W))
+        self.bstart = np.zeros(n + 1, np.int64)
+        if n == 0 or not bonding.any():
+            return
+        if self.flags[K.F_PERIODIC]:
+            raise InvalidInput("builtin backend: CohFrictMat bonds (bond_at_start) in a periodic Scene.cell are not "
+                               "implemented; use FrictMat or bond_at_start=False")
+        tiny = 1e-9 * float(self.rad.min())       # candidates a hair beyond touching; initial_bonds tests <=
+        pij, pf, _ = K.build_sphere_pairs(self.pos, self.rad, self.young, self.pois, self.tanphi, self.mat, tiny, self.h,
+                                          False, self.pij, self.pf, self.start, self.bij, self.bf, self.bstart)
+        self.bij, self.bf, self.bstart = initial_bonds(
+            pij, pf, self.pos, self.rad, self.mat, bonding, np.array([m.normal_cohesion for m in mats], float),
+            np.array([m.shear_cohesion for m in mats], float))
+
+    def bond_count(self) -> int:
+        """Intact cohesive bonds now."""
+        return int(np.count_nonzero(self.bij[:, 2] == K.BOND_ON))
+
+    def _sphere_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(i, j, pf-layout rows) of the real sphere-sphere contacts: touching pairs and live bonds."""
+        on = self.pij[:, 2] != 0
+        if not self.bij.shape[0]:
+            return self.pij[on, 0], self.pij[on, 1], self.pf[on]
+        b = self.bij[:, 2] != K.BOND_GONE
+        return (np.concatenate([self.pij[on, 0], self.bij[b, 0]]), np.concatenate([self.pij[on, 1], self.bij[b, 1]]),
+                np.concatenate([self.pf[on], self.bf[b, :K.PF_W]]))
 
     def _setup_facets(self, scene: Scene) -> None:
         fc = scene.facets
@@ -191,11 +226,10 @@ class BuiltinBackend(Backend):
         n = len(self.rad)
         kt = np.zeros((n, 3))
         kr = np.zeros((n, 3))
-        on = self.pij[:, 2] != 0
-        if on.any():
-            i, j = self.pij[on, 0], self.pij[on, 1]
-            nrm = self.pf[on, 3:6]
-            kn, ks = self.pf[on, 6:7], self.pf[on, 7:8]
+        i, j, rows = self._sphere_rows()
+        if len(i):
+            nrm = rows[:, 3:6]
+            kn, ks = rows[:, 6:7], rows[:, 7:8]
             kk = kn * nrm ** 2 + ks * (1 - nrm ** 2)
             np.add.at(kt, i, kk)
             np.add.at(kt, j, kk)
@@ -238,13 +272,14 @@ class BuiltinBackend(Backend):
         self.status[:] = 0
         # the contact pass runs on `threads` numba threads (omp layer) when asked for more than one
         self.flags[K.F_THREADS] = max(1, min(int(self.threads), numba.get_num_threads()))
-        self.pij, self.pf, self.start, self.wcand, self.fij, self.ff = run_steps(
+        (self.pij, self.pf, self.start, self.wcand, self.fij, self.ff, self.bij, self.bf,
+         self.bstart) = run_steps(
             n, self.pos, self.vel, self.angvel, self.force, self.torque, self.ext_force, self.mass, self.inv_mass,
             self.inv_inertia, self.rad, self.blocked, self.mat, self.young, self.pois, self.tanphi, self.params,
             self.flags, self.h, self.velgrad, self.energy, self.pos_ref, self.h_ref, self.pij, self.pf, self.start,
             self.wcand, self.waxis, self.wpos, self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes,
             self.node_vel, self.nodes_ref, self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m,
-            self.node_f, self.status, self.counters)
+            self.node_f, self.bij, self.bf, self.bstart, self.status, self.counters)
         self._time += (int(self.counters[0]) - steps0) * dt
         if self.status[0] != K.OK:
             self._raise_instability()
@@ -303,10 +338,9 @@ class BuiltinBackend(Backend):
         return self.node_f.copy()
 
     def energies(self) -> dict[str, float]:
-        on = self.pij[:, 2] != 0
-        fn, fs = self.pf[on, 12], self.pf[on, 0:3]
-        ks = self.pf[on, 7]
-        ec = 0.5 * np.sum(fn ** 2 / self.pf[on, 6]) + 0.5 * np.sum(np.where(ks > 0, (fs ** 2).sum(1) / np.where(ks > 0, ks, 1), 0))
+        _, _, rows = self._sphere_rows()
+        fn, fs, ks = rows[:, 12], rows[:, 0:3], rows[:, 7]
+        ec = 0.5 * np.sum(fn ** 2 / rows[:, 6]) + 0.5 * np.sum(np.where(ks > 0, (fs ** 2).sum(1) / np.where(ks > 0, ks, 1), 0))
         w = self.won != 0
         if w.any():
             fnw, fsw, ksw = self.wfs[w][:, 3], self.wfs[w][:, :3], self.wks[w]
@@ -326,27 +360,26 @@ class BuiltinBackend(Backend):
                 "friction": float(self.energy[K.E_FRICTION]), "damping": float(self.energy[K.E_DAMPING])}
 
     def contact_counts(self) -> dict[str, int]:
-        return {"sphere_sphere": int(np.count_nonzero(self.pij[:, 2])),
+        return {"sphere_sphere": int(np.count_nonzero(self.pij[:, 2]) + np.count_nonzero(self.bij[:, 2])),
                 "sphere_wall": int(np.count_nonzero(self.won)),
                 "sphere_facet": int(np.count_nonzero(self.fij[:, 2]))}
 
     def contacts(self) -> dict[str, np.ndarray]:
-        on = self.pij[:, 2] != 0
-        i, j = self.pij[on, 0], self.pij[on, 1]
-        branch = self.pos[j] - self.pos[i] + self.pf[on, 9:12] @ self.h.T
-        nrm = self.pf[on, 3:6]
+        i, j, rows = self._sphere_rows()
+        branch = self.pos[j] - self.pos[i] + rows[:, 9:12] @ self.h.T
+        nrm = rows[:, 3:6]
         # force on sphere 2 (j): Fn n + Fs
-        f2 = self.pf[on, 12:13] * nrm + self.pf[on, 0:3]
-        return {"id1": self.perm[i], "id2": self.perm[j], "branch": branch, "normal": nrm, "kn": self.pf[on, 6].copy(),
-                "ks": self.pf[on, 7].copy(), "force": f2, "shift": self.pf[on, 9:12].copy()}
+        f2 = rows[:, 12:13] * nrm + rows[:, 0:3]
+        return {"id1": self.perm[i], "id2": self.perm[j], "branch": branch, "normal": nrm, "kn": rows[:, 6].copy(),
+                "ks": rows[:, 7].copy(), "force": f2, "shift": rows[:, 9:12].copy()}
 
     def unbalanced_force(self) -> float:
         free = (self.blocked & 7) != 7
         g = self.params[K.P_GX:K.P_GZ + 1]
         res = self.force + self.ext_force + self.mass[:, None] * g
         num = np.linalg.norm(res[free], axis=1).mean() if free.any() else 0.0
-        on = self.pij[:, 2] != 0
-        mags = [np.hypot(self.pf[on, 12], np.linalg.norm(self.pf[on, 0:3], axis=1))]
+        _, _, rows = self._sphere_rows()
+        mags = [np.hypot(rows[:, 12], np.linalg.norm(rows[:, 0:3], axis=1))]
         w = self.won != 0
         if w.any():
             mags.append(np.hypot(self.wfs[w][:, 3], np.linalg.norm(self.wfs[w][:, :3], axis=1)))
@@ -407,7 +440,7 @@ class BuiltinBackend(Backend):
 
     def snapshot(self) -> dict:
         names = ["pos", "vel", "angvel", "force", "torque", "pos_ref", "pij", "pf", "start", "wfs", "won", "wcand", "nodes",
-                 "node_vel", "nodes_ref", "fij", "ff", "h", "h_ref", "velgrad", "energy", "counters"]
+                 "node_vel", "nodes_ref", "fij", "ff", "bij", "bf", "bstart", "h", "h_ref", "velgrad", "energy", "counters"]
         snap = {k: getattr(self, k).copy() for k in names}
         snap["_time"] = self._time
         return snap

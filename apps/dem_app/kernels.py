@@ -15,7 +15,9 @@ Data layout (all float64 / int64, C-contiguous):
   integer cell multiples of a periodic cell, else 0), normal force magnitude;
 - facet pairs: ``fij (q, 3)`` = (sphere, facet, touching); ``ff (q, 10)`` = shear (3), normal (3), kN, kT,
   tan phi, normal force;
-- walls: ``wfs (n, nw, 4)`` shear force and normal force, ``won (n, nw)`` touching flags per sphere and wall.
+- walls: ``wfs (n, nw, 4)`` shear force and normal force, ``won (n, nw)`` touching flags per sphere and wall;
+- cohesive bonds (CohFrictMat, ``bond_kernels.py``): ``bij (b, 3)`` = (i, j, state), ``bf (b, BF_W)`` = a
+  ``pf`` row + normal and shear strength; bonded pairs are kept out of ``pij``.
 The step loop returns a status (0 ok, 1 non-finite value, 2 velocity blow-up, 3 coincident centres)
 with the step, body and value that caused it.
 """
@@ -37,6 +39,9 @@ E_KIN, E_CONTACT, E_FRICTION, E_DAMPING = 0, 1, 2, 3
 # status
 OK, NONFINITE, BLOWUP, COINCIDENT = 0, 1, 2, 3
 PF_W, FF_W = 13, 10
+# cohesive bonds (bond_kernels.py): bij[:, 2] state; bf rows = a pf row + normal and shear strength
+BOND_GONE, BOND_ON, BOND_HANDOFF = 0, 1, 2
+BF_W = PF_W + 2
 
 
 @njit(cache=True, error_model="numpy")
@@ -118,12 +123,25 @@ def _stencil(nc_a, periodic):
 
 
 @njit(cache=True, error_model="numpy")
-def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, old_pij, old_pf, old_start):
+def find_bond(bij, bstart, i, j):
+    """Row of bond (i, j) in the bond list (CSR by i through ``bstart``), or -1."""
+    for q in range(bstart[i], bstart[i + 1]):
+        if bij[q, 1] == j:
+            return q
+    return -1
+
+
+@njit(cache=True, error_model="numpy")
+def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, old_pij, old_pf, old_start,
+                       bij, bf, bstart):
     """Candidate pairs i < j with gap < skin, keeping the shear history of old pairs.
 
     Periodic: ``pos`` must be wrapped into the cell; the pair's image shift k (integer cell
     multiples) makes ``pos[j] + h k`` the image nearest to ``pos[i]``.
+    Bonded pairs (``bij`` state BOND_ON) stay out: the bond pass handles them; a bond that broke in
+    shear while in compression (BOND_HANDOFF) enters as a touching frictional contact with its history.
     """
+    bonds = bij.shape[0] > 0
     n = pos.shape[0]
     rmax = 0.0
     for i in range(n):
@@ -209,6 +227,9 @@ def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, ol
                         lim = rad[i] + rad[j] + skin
                         if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] >= lim * lim:
                             continue
+                        qb = find_bond(bij, bstart, i, j) if bonds else -1
+                        if qb >= 0 and bij[qb, 2] == BOND_ON:
+                            continue
                         if m >= pij.shape[0]:
                             pij = _grow_i(pij, m + 1)
                             pf = _grow_i(pf, m + 1)
@@ -234,6 +255,11 @@ def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, ol
                                     for a in range(6):
                                         pf[m, a] = old_pf[q, a]
                                     break
+                        if qb >= 0 and bij[qb, 2] == BOND_HANDOFF:
+                            pij[m, 2] = 1
+                            for a in range(6):
+                                pf[m, a] = bf[qb, a]
+                            pf[m, 12] = bf[qb, 12]
                         m += 1
     start[n] = m
     return pij[:m].copy(), pf[:m].copy(), start

@@ -3,7 +3,8 @@
 One call advances many steps without returning to Python, so the per-step overhead is that of the
 kernels alone. Passes a scene does not need are skipped by flags (no wall pass without walls, no facet
 pass without facets, no torque / rotation update when every rotation is blocked, no cell update or
-wrap without a periodic cell).
+wrap without a periodic cell, no bond pass without intact CohFrictMat bonds; a broken bond forces one
+rebuild, which hands a still-touching contact to the frictional list).
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from .kernels import (BLOWUP, E_CONTACT, E_DAMPING, E_KIN, F_DAMP, F_ENERGY, F_F
                       F_THREADS, F_WALLS, NONFINITE, OK, P_DAMP, P_DT, P_GX, P_GY, P_GZ, P_SKIN, build_sphere_pairs,
                       sphere_pair_forces, sphere_pair_forces_parallel, wall_candidates, wall_forces)
 from .facet_kernels import build_facet_pairs, facet_forces
+from .bond_kernels import bond_forces, compact_bonds
 
 BLOCK_ROT = 8 | 16 | 32
 
@@ -115,9 +117,11 @@ def wrap_into_cell(pos, h):
 def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
               mat, young, pois, tanphi, params, flags, h, velgrad, energy, pos_ref, h_ref,
               pij, pf, start, wcand, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
-              nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, status, counters):
-    """Advance ``nsteps``. ``status`` (4,) gets (code, step, body, value); ``counters`` (2,) counts
-    steps and neighbour-list rebuilds. Returns the (possibly reallocated) pair and candidate arrays."""
+              nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, bij, bf, bstart, status,
+              counters):
+    """Advance ``nsteps``. ``status`` (4,) gets (code, step, body, value); ``counters`` (3,) counts
+    steps, neighbour-list rebuilds and bonds broken since the last rebuild (each forces one). Returns the
+    (possibly reallocated) pair, candidate and bond arrays."""
     dt = params[P_DT]
     skin = params[P_SKIN]
     walls = flags[F_WALLS] != 0
@@ -129,7 +133,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         dmax = max(dmax, d)
     for s in range(nsteps):
         # neighbour lists are valid while no two bodies can have closed the skin
-        need = start.shape[0] != pos.shape[0] + 1
+        need = start.shape[0] != pos.shape[0] + 1 or counters[2] != 0
         if not need:
             drift = 2.0 * np.sqrt(dmax)
             if periodic:
@@ -147,7 +151,11 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         if need:
             if periodic:
                 wrap_into_cell(pos, h)
-            pij, pf, start = build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, pij, pf, start)
+            pij, pf, start = build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, pij, pf, start,
+                                                bij, bf, bstart)
+            if counters[2] != 0:
+                bij, bf, bstart = compact_bonds(bij, bf, pos.shape[0])
+                counters[2] = 0
             if facets:
                 fij, ff = build_facet_pairs(pos, rad, young, pois, tanphi, mat, nodes, tris, fmat, skin, fij, ff)
                 nodes_ref[:] = nodes
@@ -170,7 +178,16 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             status[1] = counters[0]
             status[2] = b1
             status[3] = b2
-            return pij, pf, start, wcand, fij, ff
+            return pij, pf, start, wcand, fij, ff, bij, bf, bstart
+        if bij.shape[0] > 0:
+            code, b1, b2, broke = bond_forces(pos, vel, angvel, rad, force, torque, bij, bf, dt, flags, energy)
+            counters[2] += broke
+            if code != OK:
+                status[0] = code
+                status[1] = counters[0]
+                status[2] = b1
+                status[3] = b2
+                return pij, pf, start, wcand, fij, ff, bij, bf, bstart
         if walls:
             wall_forces(pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
                         dt, flags, energy)
@@ -184,7 +201,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             status[1] = counters[0]
             status[2] = body
             status[3] = value
-            return pij, pf, start, wcand, fij, ff
+            return pij, pf, start, wcand, fij, ff, bij, bf, bstart
         if facets:
             for q in range(nodes.shape[0]):
                 for a in range(3):
@@ -193,4 +210,4 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             h[:] = h + dt * (velgrad @ h)
         counters[0] += 1
     status[0] = OK
-    return pij, pf, start, wcand, fij, ff
+    return pij, pf, start, wcand, fij, ff, bij, bf, bstart
