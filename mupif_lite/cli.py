@@ -129,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if argv and argv[0] in TOOL_MODULES:
         return _forward(TOOL_MODULES[argv[0]], argv[1:])
+    if len(argv) >= 2 and argv[0] == "bench" and argv[1] in ("transport", *TOOL_MODULES):
+        return cmd_bench(argparse.Namespace(what=argv[1]), argv[2:])  # the benchmark's own --help
     if argv[:1] == ["serve"] and (len(argv) == 1 or argv[1] in ("-h", "--help")):
         s.print_help()
         return 0

@@ -9,7 +9,7 @@ from mupif_lite.errors import InstabilityError, InvalidInput
 from . import kernels as K
 from .backend import Backend
 from .bond_kernels import initial_bonds
-from .scene import DOF_LETTERS, Scene
+from .scene import DOF_LETTERS, Scene, check_supported
 from .steploop import run_steps
 
 
@@ -51,9 +51,7 @@ class BuiltinBackend(Backend):
         self.pois = np.array([m.poisson for m in mats])
         self.tanphi = np.tan(np.array([m.friction_angle for m in mats]))
         self.density = np.array([m.density for m in mats])
-        bad = [f"materials[{k}]: {m.type!r}" for k, m in enumerate(mats) if m.type not in ("FrictMat", "CohFrictMat")]
-        if bad:
-            raise InvalidInput(f"builtin backend: Material.type must be 'FrictMat' or 'CohFrictMat' ({', '.join(bad)})")
+        check_supported(scene, "builtin")
         # internal sphere k is the scene's sphere perm[k]; every array in/out is mapped at the API
         self.perm = spatial_order(sp.center, 2.0 * float(sp.radius.max()) if n else 1.0)
         self.inv = np.argsort(self.perm)

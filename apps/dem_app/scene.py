@@ -8,7 +8,15 @@ Conventions follow YADE so that both backends build the same physics from one de
   kN = 4/3 E r for equal E; both checked in YADE 2023.02a). kT is the same harmonic mean of E r poisson
   (= kN * poisson for equal materials); friction coefficient tan(min(phi1, phi2)).
 - ``CohFrictMat`` adds bonds with ``normal_cohesion`` / ``shear_cohesion`` [Pa] (strength = cohesion *
-  r_min**2, YADE's CohFrictPhys convention) between spheres touching at the start (``bond_at_start``).
+  r_min**2, YADE's CohFrictPhys convention) between spheres touching at the start (``bond_at_start``); a bond
+  breaks for good in tension above the normal strength or in shear above shear strength + Fn tan(phi)
+  (YADE's cohesionDisablesFriction=False), after which the contact is a plain frictional one.
+- ``CpmMat`` is YADE's concrete law (Ip2_CpmMat_CpmMat_CpmPhys + Law2_ScGeom_CpmPhys_Cpm): ``sigma_t``
+  [Pa] tensile strength, ``eps_crack_onset`` strain, ``rel_ductility``, ``never_damage`` (YADE's sigmaT,
+  epsCrackOnset, relDuctility, neverDamage); pairs closer than ``bond_factor`` * (r1 + r2) at the first
+  step are bonded (YADE's aabbEnlargeFactor = interactionDetectionFactor, 1 = touching only).
+- Not every backend has every material: :func:`check_supported` is the refusal a backend calls
+  (``BACKEND_MATERIALS``: the builtin engine has no CpmMat).
 - Walls are YADE's ``utils.wall``: an infinite plane normal to ``axis`` at ``position``; ``sense`` 0 acts
   on both sides, +1 / -1 only on the positive / negative side.
 - ``blocked`` uses YADE's ``blockedDOFs`` letters: ``"xyz"`` translations, ``"XYZ"`` rotations.
@@ -29,7 +37,8 @@ import numpy as np
 
 from mupif_lite.errors import InvalidInput
 
-MATERIAL_TYPES = ("FrictMat", "CohFrictMat")
+MATERIAL_TYPES = ("FrictMat", "CohFrictMat", "CpmMat")
+BACKEND_MATERIALS = {"builtin": ("FrictMat", "CohFrictMat"), "yade": MATERIAL_TYPES}
 DOF_LETTERS = "xyzXYZ"
 
 
@@ -43,17 +52,39 @@ class Material:
     normal_cohesion: float = 0.0
     shear_cohesion: float = 0.0
     bond_at_start: bool = True
+    sigma_t: float = 3.5e6                   # CpmMat only, from here on
+    eps_crack_onset: float = 1e-4
+    rel_ductility: float = 30.0
+    never_damage: bool = False
+    bond_factor: float = 1.0
 
     def __post_init__(self) -> None:
         if self.type not in MATERIAL_TYPES:
             raise InvalidInput(f"Material.type: {self.type!r} is not one of {MATERIAL_TYPES}")
-        for name in ("young", "density"):
+        for name in ("young", "density", "sigma_t", "eps_crack_onset", "rel_ductility"):
             if not getattr(self, name) > 0:
                 raise InvalidInput(f"Material.{name}: must be > 0, got {getattr(self, name)}")
+        if not self.bond_factor >= 1.0:
+            raise InvalidInput(f"Material.bond_factor: must be >= 1 (1 = bond touching pairs only), got {self.bond_factor}")
         if not self.poisson >= 0:
             raise InvalidInput(f"Material.poisson (ks/kn): must be >= 0, got {self.poisson}")
         if not 0 <= self.friction_angle < np.pi / 2:
             raise InvalidInput(f"Material.friction_angle: must be in [0, pi/2) rad, got {self.friction_angle}")
+
+
+def check_supported(scene: "Scene", backend: str, supported: tuple[str, ...] | None = None) -> None:
+    """Raise InvalidInput naming the first material that ``backend`` cannot run and a backend that can.
+
+    ``supported`` defaults to ``BACKEND_MATERIALS[backend]``."""
+    have = BACKEND_MATERIALS.get(backend) if supported is None else supported
+    if have is None:
+        raise InvalidInput(f"check_supported: unknown backend {backend!r}; expected one of {sorted(BACKEND_MATERIALS)}")
+    for i, m in enumerate(scene.materials):
+        if m.type not in have:
+            others = [b for b, types in BACKEND_MATERIALS.items() if b != backend and m.type in types]
+            hint = f"; use backend {' or '.join(others)} for it" if others else ""
+            raise InvalidInput(f"scene.materials[{i}]: Material.type {m.type!r} is not implemented by the {backend} "
+                               f"backend (it has {', '.join(have)}){hint}")
 
 
 @dataclass

@@ -169,9 +169,8 @@ def test_unbonded_cohfrictmat_is_frictmat():
 
 
 def test_refusals_name_the_problem():
-    cpm = Material(young=1e7)
-    cpm.type = "CpmMat"
-    with pytest.raises(InvalidInput, match=r"materials\[0\]: 'CpmMat'"):
+    cpm = Material(type="CpmMat", young=1e7)
+    with pytest.raises(InvalidInput, match=r"materials\[0\]: Material.type 'CpmMat' .* use backend yade"):
         BuiltinBackend(Scene(materials=[cpm], spheres=Spheres(np.zeros((1, 3)), np.array([0.01]))))
     with pytest.raises(InvalidInput, match="periodic"):
         BuiltinBackend(Scene(materials=[coh_mat(1e5)], spheres=Spheres(np.array([[0.01, 0.01, 0.01]]), np.array([0.01])),

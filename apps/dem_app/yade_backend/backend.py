@@ -49,15 +49,12 @@ def _yade_material(W, m: Material):
     if m.type == "FrictMat":
         return W.FrictMat(**common)
     if m.type == "CohFrictMat":
-        return W.CohFrictMat(normalCohesion=m.normal_cohesion, shearCohesion=m.shear_cohesion, isCohesive=True,
+        return W.CohFrictMat(normalCohesion=m.normal_cohesion, shearCohesion=m.shear_cohesion, isCohesive=bool(m.bond_at_start),
                              momentRotationLaw=False, **common)
     if m.type == "CpmMat":
-        # concrete-like CPM law of the seed's codes; fields named like YADE's CpmMat, in snake case
-        # (Scene.Material needs the type "CpmMat" and these fields; see the YADE backend report)
-        return W.CpmMat(sigmaT=float(getattr(m, "sigma_t", 3.5e6)),
-                        epsCrackOnset=float(getattr(m, "eps_crack_onset", 1e-4)),
-                        relDuctility=float(getattr(m, "rel_ductility", 30.0)),
-                        neverDamage=bool(getattr(m, "never_damage", False)), **common)
+        # the seed codes' concrete-like CPM law; Scene.Material's snake-case names of YADE's CpmMat fields
+        return W.CpmMat(sigmaT=float(m.sigma_t), epsCrackOnset=float(m.eps_crack_onset),
+                        relDuctility=float(m.rel_ductility), neverDamage=bool(m.never_damage), **common)
     raise InvalidInput(f"YadeBackend: material type {m.type!r} is not supported (FrictMat, CohFrictMat, CpmMat)")
 
 
@@ -136,8 +133,7 @@ class YadeBackend(Backend):
         geom6d = self._cohesive
         # CpmMat bonds pairs closer than bond_factor * (r1 + r2) in the first step, then detection returns to
         # touching pairs (the seed's aabbEnlargeFactor = distFactor = 1.5, reset to -1 after O.step())
-        self._bond_factor = max([float(getattr(m, "bond_factor", 1.0)) for m in self.scene.materials if m.type == "CpmMat"]
-                                or [1.0])
+        self._bond_factor = max([float(m.bond_factor) for m in self.scene.materials if m.type == "CpmMat"] or [1.0])
         f = self._bond_factor if self._bond_factor > 1.0 else -1.0
         self._sphere_bound = W.Bo1_Sphere_Aabb(aabbEnlargeFactor=f)
         self._ss_geom = (W.Ig2_Sphere_Sphere_ScGeom6D(interactionDetectionFactor=f) if geom6d

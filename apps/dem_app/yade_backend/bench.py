@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -110,13 +111,29 @@ def dem_bench_row(n: int, steps: int, warmup: int = 6000, threads: int = 1, seed
     return row
 
 
+def yade_launcher() -> str:
+    return os.environ.get("MUPIF_LITE_YADE_LAUNCHER", "yade")
+
+
+def raw_missing_reason() -> str | None:
+    """None if the raw script can run here, else why not (for the bench's skip message)."""
+    if shutil.which(yade_launcher()) is None:
+        return f"the yade launcher {yade_launcher()!r} is not on PATH (apt-get install yade)"
+    if not RAW_SCRIPT.is_file():
+        return f"the raw reference script {RAW_SCRIPT} is missing"
+    return None
+
+
 def raw_row(n: int, warmup: int = 6000, steps: int = 2000, threads: int = 1, timeout: float = 900) -> dict:
     """The same deposition by the raw reference script under the ``yade`` launcher (prep, then time)."""
-    yade = os.environ.get("MUPIF_LITE_YADE_LAUNCHER", "yade")
+    yade = yade_launcher()
     with tempfile.TemporaryDirectory(prefix="mupif-lite-ydep-") as tmp:
         env = _yade_env(threads)
         env.update(YDEP_FILE=os.path.join(tmp, f"ydep_{n}.yade.gz"), BENCH_OUT=os.path.join(tmp, "out.jsonl"))
+        t0 = time.perf_counter()
         for mode, count in (("prep", warmup), ("time", steps)):
+            if mode == "time":
+                prep_s = time.perf_counter() - t0
             out = subprocess.run([yade, "-n", "-x", f"-j{threads}", str(RAW_SCRIPT), mode, str(n), str(count)],
                                  capture_output=True, text=True, env=env, timeout=timeout, cwd=tmp,
                                  stdin=subprocess.DEVNULL)
@@ -126,7 +143,9 @@ def raw_row(n: int, warmup: int = 6000, steps: int = 2000, threads: int = 1, tim
     return {"engine": "yade raw bench_deposit.py", "N": res["N"], "threads": res["threads"], "warmup": warmup,
             "steps": res["steps"], "ms_per_step": res["ms_per_step"], "ms_median": res["ms_median"],
             "particle_steps_per_s": res["particle_steps_per_s"],
-            "contacts_per_particle": res["contacts_per_particle_avg"], "wall_s": res["wall_s"], "dt": res["dt"]}
+            "contacts_per_particle": res["contacts_per_particle_avg"], "wall_s": res["wall_s"], "dt": res["dt"],
+            "ms_min": res["ms_min"], "prep_s": prep_s, "collider_runs_per_step": res["collider_runs_per_step"],
+            "other_procs_cores": res["other_procs_cores"]}
 
 
 def yade_rows(n: int, warmup: int = 6000, steps: int = 2000, threads: int = 1, raw: bool = True) -> list[dict]:

@@ -355,12 +355,9 @@ def run_cohesive_bond(make_backend: MakeBackend, cohesion: float = 1e5) -> dict[
 
 # --- CPM (concrete) bond: the seed's material, YADE only ------------------------------------------------
 def cpm_material(young: float = 1e9, eps_crack_onset: float = 1e-4) -> Material:
-    """A CpmMat material. Scene.Material does not list "CpmMat" yet, so the type and the CPM fields are
-    set after construction (the YADE backend reads sigma_t, eps_crack_onset, rel_ductility, bond_factor)."""
-    m = Material(young=young, poisson=0.2, density=2600.0)
-    m.type = "CpmMat"
-    m.sigma_t, m.eps_crack_onset, m.rel_ductility, m.bond_factor = 3e6, eps_crack_onset, 5.0, 1.0
-    return m
+    """A CpmMat material (YADE backend only; bonds touching pairs: bond_factor 1)."""
+    return Material(type="CpmMat", young=young, poisson=0.2, density=2600.0, sigma_t=3e6,
+                    eps_crack_onset=eps_crack_onset, rel_ductility=5.0, bond_factor=1.0)
 
 
 def run_cpm_bond(make_backend: MakeBackend, n_inc: int = 400) -> dict[str, float]:
