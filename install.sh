@@ -16,6 +16,9 @@ if [[ $FULL -eq 1 ]]; then
     fi
 fi
 $PY -m pip install -q --disable-pip-version-check -e ".[test]"
+# pyenv only puts new console scripts (mupif-lite) on PATH after a rehash
+if command -v pyenv >/dev/null 2>&1; then pyenv rehash; fi
+command -v mupif-lite >/dev/null 2>&1 || echo "install.sh: mupif-lite was installed into $($PY -c 'import sysconfig; print(sysconfig.get_path("scripts"))'), which is not on PATH" >&2
 if [[ $FULL -eq 1 ]]; then
     $PY -m pip install -q --disable-pip-version-check "scikit-sparse==0.4.16" \
         || echo "install.sh: scikit-sparse did not build; the FEM app falls back to SuperLU" >&2

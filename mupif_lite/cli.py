@@ -16,7 +16,6 @@ import argparse
 import os
 import runpy
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,10 +29,15 @@ DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def _forward(module: str, argv: list[str]) -> int:
+    """Become ``python -m module argv`` (exec, not a child): signals such as SIGTERM then reach the app
+    itself, and no process is left behind when this one is stopped."""
     if not is_available(module):
         print(f"mupif-lite: {module} is not installed in this environment", file=sys.stderr)
         return 2
-    return subprocess.call([sys.executable, "-m", module, *argv])
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, [sys.executable, "-m", module, *argv])
+    return 0  # not reached
 
 
 def cmd_router(args: argparse.Namespace) -> int:

@@ -14,6 +14,14 @@ from mupif_lite.transport import free_tcp_port
 CLI = [sys.executable, "-m", "mupif_lite.cli"]
 
 
+def _cmdline(pid: str) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
 @pytest.mark.parametrize("args", [["--help"], ["router", "--help"], ["serve", "--help"], ["serve", "echo", "--help"],
                                   ["ps", "--help"], ["run", "--help"], ["bench", "--help"], ["fem", "--help"],
                                   ["dem", "--help"], ["bench", "transport", "--help"]])
@@ -39,6 +47,9 @@ def test_router_serve_and_ps_list_the_live_app():
                                     timeout=30).stdout
             time.sleep(0.2)
         assert "cli-echo" in listed
+        app.send_signal(signal.SIGTERM)  # `serve` execs the app: the signal reaches it, nothing is left behind
+        assert app.wait(10) is not None
+        assert not [pid for pid in os.listdir("/proc") if "--name cli-echo" in _cmdline(pid)]
     finally:
         for p in (app, router):
             if p is not None:
