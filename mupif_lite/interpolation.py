@@ -23,7 +23,7 @@ import numpy as np
 
 from .errors import InvalidInput
 from .mesh import Mesh
-from .shapes import TET10_EDGES, REFERENCE_CELLS, ReferenceCell
+from .shapes import HEX27_GRID_INDEX, TET10_EDGES, REFERENCE_CELLS, ReferenceCell
 
 _NEWTON_MAX_ITER = 30
 # Newton's last step, in reference units. Volume cells: x(xi) = x is solved with quadratic convergence, so
@@ -110,6 +110,12 @@ def _cell_boxes(mesh: Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
             # A curved edge can bulge beyond its nodes; its Bernstein control point 2 m - (a + b) / 2 cannot.
             edges = np.array(TET10_EDGES)
             xyz = np.concatenate([xyz[:, :4], 2 * xyz[:, 4:] - 0.5 * (xyz[:, edges[:, 0]] + xyz[:, edges[:, 1]])], axis=1)
+        elif name == "hexahedron27":
+            # the same for the triquadratic brick: its Bernstein control net (convex hull property)
+            grid = np.empty((len(conn), 3, 3, 3, 3))
+            grid[:, HEX27_GRID_INDEX[:, 0], HEX27_GRID_INDEX[:, 1], HEX27_GRID_INDEX[:, 2]] = xyz
+            to_bernstein = np.array([[1.0, 0.0, 0.0], [-0.5, 2.0, -0.5], [0.0, 0.0, 1.0]])
+            xyz = np.einsum("ai,bj,ck,mijkd->mabcd", to_bernstein, to_bernstein, to_bernstein, grid).reshape(-1, 27, 3)
         los.append(xyz.min(axis=1))
         his.append(xyz.max(axis=1))
         blocks.append(np.full(len(conn), b, dtype=np.int64))

@@ -1,7 +1,8 @@
 """Mesh: points plus blocks of cells, with point location, interpolation and its transpose.
 
 Cell types use meshio's names and VTK node order (which is OOFEM's LTRSpace/LSpace order):
-``triangle`` (tri3), ``quad`` (quad4), ``tetra`` (tet4), ``tetra10`` (tet10), ``hexahedron`` (hex8).
+``triangle`` (tri3), ``quad`` (quad4), ``tetra`` (tet4), ``tetra10`` (tet10), ``hexahedron`` (hex8),
+``hexahedron27`` (hex27).
 A mesh is immutable by convention; its :attr:`content_hash` lets the transport send it once and refer
 to it afterwards.
 """
@@ -20,8 +21,9 @@ CELL_ALIASES = {
     "tet4": "tetra", "tetra": "tetra",
     "tet10": "tetra10", "tetra10": "tetra10",
     "hex8": "hexahedron", "hexahedron": "hexahedron",
+    "hex27": "hexahedron27", "hexahedron27": "hexahedron27",
 }
-NODES_PER_CELL = {"triangle": 3, "quad": 4, "tetra": 4, "tetra10": 10, "hexahedron": 8}
+NODES_PER_CELL = {"triangle": 3, "quad": 4, "tetra": 4, "tetra10": 10, "hexahedron": 8, "hexahedron27": 27}
 
 
 @dataclass(eq=False)

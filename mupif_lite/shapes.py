@@ -116,6 +116,31 @@ class ReferenceCell:
         return self.nodes[: self.dim + 1].mean(axis=0) if self.family == "simplex" else np.zeros(self.dim)
 
 
+# hex27: VTK_TRIQUADRATIC_HEXAHEDRON order (corners, the 12 edge midpoints, the 6 face centres, the centre)
+HEX27_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
+HEX27_NODES = np.vstack([_HEX_SIGNS, [(_HEX_SIGNS[a] + _HEX_SIGNS[b]) / 2 for a, b in HEX27_EDGES],
+                         [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], [[0, 0, 0]]])
+HEX27_GRID_INDEX = (HEX27_NODES + 1).astype(int)  # each node's position 0, 1, 2 along each axis
+
+
+def quadratic_lagrange_1d(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """1D quadratic Lagrange functions on -1, 0, 1 and their derivatives, (m, 3) each."""
+    return (np.stack([0.5 * x * (x - 1), 1 - x * x, 0.5 * x * (x + 1)], axis=-1),
+            np.stack([x - 0.5, -2 * x, x + 0.5], axis=-1))
+
+
+def _hex27_n(xi: np.ndarray) -> np.ndarray:
+    f = [quadratic_lagrange_1d(xi[:, k])[0][:, HEX27_GRID_INDEX[:, k]] for k in range(3)]
+    return f[0] * f[1] * f[2]
+
+
+def _hex27_dn(xi: np.ndarray) -> np.ndarray:
+    fg = [quadratic_lagrange_1d(xi[:, k]) for k in range(3)]
+    f = [fg[k][0][:, HEX27_GRID_INDEX[:, k]] for k in range(3)]
+    g = [fg[k][1][:, HEX27_GRID_INDEX[:, k]] for k in range(3)]
+    return np.stack([g[0] * f[1] * f[2], f[0] * g[1] * f[2], f[0] * f[1] * g[2]], axis=2)
+
+
 def _tet10_nodes() -> np.ndarray:
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
     return np.vstack([v, [(v[i] + v[j]) / 2 for i, j in TET10_EDGES]])
@@ -130,6 +155,7 @@ REFERENCE_CELLS: dict[str, ReferenceCell] = {
     "quad": ReferenceCell("quad", 2, "cube", _QUAD_SIGNS.copy(), False, _tensor_n(_QUAD_SIGNS), _tensor_dn(_QUAD_SIGNS)),
     "hexahedron": ReferenceCell("hexahedron", 3, "cube", _HEX_SIGNS.copy(), False, _tensor_n(_HEX_SIGNS),
                                 _tensor_dn(_HEX_SIGNS)),
+    "hexahedron27": ReferenceCell("hexahedron27", 3, "cube", HEX27_NODES.copy(), False, _hex27_n, _hex27_dn),
 }
 
 

@@ -8,7 +8,7 @@ initialize(deck=TEXT | deck_path=PATH | problem=DICT, out_dir=None, solver="auto
 
 Conventions (see also getMetadata()["extra"]):
 - Node ids are 0-based rows of the mesh points (OOFEM labels are used only inside decks and checks).
-  Full nodal fields carry the volume mesh (None for hexahedron27, a cell type mupif_lite.Mesh lacks).
+  Full nodal fields carry the volume mesh (every element type here, hexahedron27 included).
 - Gauss rows: blocks in mesh order, each cell-major (row = cell * n_gauss + q); Voigt order and
   engineering shear of :mod:`mupif_lite.voigt`; OOFEM's Gauss point order inside a cell.
 - The boundary surface is ``getField("position", t, objectID="surface")``: a nodal Field whose mesh is
@@ -303,7 +303,7 @@ class FemApp(Application):
 
     @property
     def volume_mesh(self) -> Mesh | None:
-        """The mesh attached to full nodal fields; None when mupif_lite.Mesh lacks a cell type (hexahedron27)."""
+        """The mesh attached to full nodal fields (None only if mupif_lite.Mesh lacked one of the cell types)."""
         from mupif_lite.mesh import NODES_PER_CELL
         if self._volume_mesh is None and all(b.etype.name in NODES_PER_CELL for b in self.problem.blocks):
             self._volume_mesh = Mesh(self.problem.points, [(b.etype.name, b.conn) for b in self.problem.blocks])

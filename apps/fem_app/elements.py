@@ -20,6 +20,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from mupif_lite.shapes import HEX27_EDGES, HEX27_NODES, REFERENCE_CELLS, quadratic_lagrange_1d
+
 
 @dataclass(frozen=True)
 class FaceType:
@@ -142,34 +144,11 @@ def _hex8_dshape(xi: np.ndarray) -> np.ndarray:
 
 
 # ---- hex27 (VTK_TRIQUADRATIC_HEXAHEDRON order, VTK parameters mapped to [-1, 1]) -------------------
-_HEX27_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
-_VTK_HEX_CORNERS = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
-                             [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=float)
-_HEX27_NODES = np.vstack([
-    _VTK_HEX_CORNERS,
-    [(_VTK_HEX_CORNERS[a] + _VTK_HEX_CORNERS[b]) / 2 for a, b in _HEX27_EDGES],
-    [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]],   # face centres 20..25
-    [[0, 0, 0]]])
-_HEX27_INDEX = (_HEX27_NODES + 1).astype(int)          # 0, 1, 2 per direction
-
-
-def _lagrange2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """1-D quadratic Lagrange functions on nodes -1, 0, 1 and their derivatives: (m, 3) each."""
-    n = np.stack([0.5 * x * (x - 1), 1 - x * x, 0.5 * x * (x + 1)], axis=-1)
-    d = np.stack([x - 0.5, -2 * x, x + 0.5], axis=-1)
-    return n, d
-
-
-def _hex27_shape(xi: np.ndarray) -> np.ndarray:
-    l = [_lagrange2(xi[:, k])[0] for k in range(3)]
-    return l[0][:, _HEX27_INDEX[:, 0]] * l[1][:, _HEX27_INDEX[:, 1]] * l[2][:, _HEX27_INDEX[:, 2]]
-
-
-def _hex27_dshape(xi: np.ndarray) -> np.ndarray:
-    nd = [_lagrange2(xi[:, k]) for k in range(3)]
-    f = [nd[k][0][:, _HEX27_INDEX[:, k]] for k in range(3)]
-    g = [nd[k][1][:, _HEX27_INDEX[:, k]] for k in range(3)]
-    return np.stack([g[0] * f[1] * f[2], f[0] * g[1] * f[2], f[0] * f[1] * g[2]], axis=2)
+_HEX27_EDGES = HEX27_EDGES
+_HEX27_NODES = HEX27_NODES
+_VTK_HEX_CORNERS = HEX27_NODES[:8]
+_hex27_shape = REFERENCE_CELLS["hexahedron27"].n
+_hex27_dshape = REFERENCE_CELLS["hexahedron27"].dn
 
 
 def _hex27_faces() -> tuple[tuple[int, ...], ...]:
@@ -224,7 +203,7 @@ def _make_quad9() -> FaceType:
     p = np.array([[a, b] for a in g for b in g])
     w = np.array([wa * wb for wa in gw for wb in gw])
     nodes = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [0, -1], [1, 0], [0, 1], [-1, 0], [0, 0]]) + 1
-    (nr, dr), (ns, ds) = _lagrange2(p[:, 0]), _lagrange2(p[:, 1])
+    (nr, dr), (ns, ds) = quadratic_lagrange_1d(p[:, 0]), quadratic_lagrange_1d(p[:, 1])
     n = nr[:, nodes[:, 0]] * ns[:, nodes[:, 1]]
     dn = np.stack([dr[:, nodes[:, 0]] * ns[:, nodes[:, 1]], nr[:, nodes[:, 0]] * ds[:, nodes[:, 1]]], axis=2)
     tris = np.array([[0, 4, 8], [0, 8, 7], [4, 1, 5], [4, 5, 8], [8, 5, 2], [8, 2, 6], [7, 8, 6], [7, 6, 3]])
