@@ -10,9 +10,9 @@ PY=${PYTHON:-python3}
 SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO="sudo"
 if [[ $FULL -eq 1 ]]; then
     export DEBIAN_FRONTEND=noninteractive
-    if ! dpkg -s yade python3-yade libsuitesparse-dev >/dev/null 2>&1; then
+    if ! dpkg -s yade python3-yade python3-venv libsuitesparse-dev >/dev/null 2>&1; then
         $SUDO apt-get update -qq
-        $SUDO apt-get install -y -qq libsuitesparse-dev yade python3-yade >/dev/null
+        $SUDO apt-get install -y -qq libsuitesparse-dev yade python3-yade python3-venv >/dev/null
     fi
 fi
 $PY -m pip install -q --disable-pip-version-check -e ".[test]"
