@@ -12,6 +12,7 @@ the spheres are at rest, the force the DEM puts on the FEM surface equals their 
 reaction at the clamped base balances it (Newton's third law across the interface, and equilibrium).
 
     mupif-lite run demo [--spheres 400] [--steps 1200] [--substeps 10] [--inprocess] [--out DIR]
+    mupif-lite run demo --sweep [5 10 20 40]      # wall time vs error over the coupling interval
 """
 from __future__ import annotations
 
@@ -53,7 +54,8 @@ def top_surface(surface: Field, z_top: float) -> tuple[np.ndarray, np.ndarray, n
 
 
 def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str = "process",
-        out_dir: str | None = None, report_every: int = 50) -> dict[str, float]:
+        out_dir: str | None = None, report_every: int = 50, duration: float | None = None) -> dict[str, float]:
+    """``duration`` (s), when given, sets the number of coupling steps from the DEM time step."""
     mesh = box_mesh("hex8", BLOCK, (8, 8, 2))
     problem = {
         "mesh": {"points": mesh.points, "cells": [[n, c] for n, c in mesh.cells]},
@@ -83,6 +85,9 @@ def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str =
         dem.initialize(scene=scene, out_dir=out_dir, vtk_every=report_every)
         dt_dem = float(dem.getProperty("time_step", 0.0).value)
         dt = substeps * dt_dem
+        if duration is not None:
+            steps = max(1, int(round(duration / dt)))
+            report_every = min(report_every, steps)
         print(f"demo: {n_spheres} spheres (weight {weight:.4f} N) on an FEM block of {len(mesh.points)} nodes; "
               f"{len(tris)} facets; DEM dt {dt_dem:.3g} s, coupling dt {dt:.3g} s, {steps} steps "
               f"({'processes over Zenoh' if mode == 'process' else 'in-process'})")
@@ -125,6 +130,25 @@ def _rows_for(u: Field, fem_ids: np.ndarray) -> np.ndarray:
     return np.asarray(u.values)[rows]
 
 
+def sweep(n_spheres: int, duration: float, substeps_list: list[int], mode: str = "inprocess") -> list[dict]:
+    """Speed against error over the coupling interval (the knob): the same physical time with fewer or
+    more DEM steps between exchanges. Errors: the interface equilibrium |1 - F/W| at the end, and the
+    final mean top deflection against the run with the shortest interval (the reference)."""
+    rows = []
+    for sub in sorted(substeps_list):
+        row = run(n_spheres, 1, sub, mode, report_every=10 ** 9, duration=duration)
+        row["substeps"] = sub
+        rows.append(row)
+    ref = rows[0]["max_deflection"]
+    print(f"\n{'substeps':>8} {'coupling steps':>14} {'wall s':>8} {'|1-F/W|':>9} {'deflection err':>14}")
+    for r in rows:
+        r["deflection_error"] = abs(r["max_deflection"] - ref) / ref
+        print(f"{r['substeps']:8d} {r['step']:14d} {r['wall_s']:8.2f} {abs(1 - r['surface_force_ratio']):9.2e} "
+              f"{r['deflection_error']:14.2e}")
+    print(f"(reference: substeps {rows[0]['substeps']}; a larger interval is faster, the error shows what it costs)")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mupif-lite run demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -133,7 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--substeps", type=int, default=10, help="DEM steps per coupling step")
     p.add_argument("--inprocess", action="store_true", help="apps in this process instead of separate processes")
     p.add_argument("--out", help="folder for logs and VTU/PVD output")
+    p.add_argument("--duration", type=float, default=0.5, help="simulated time of each --sweep run, s")
+    p.add_argument("--sweep", nargs="*", type=int, metavar="SUBSTEPS",
+                   help="time vs error over the coupling interval (default 5 10 20 40), same physical time")
     a = p.parse_args(argv)
+    if a.sweep is not None:
+        sweep(a.spheres, a.duration, a.sweep or [5, 10, 20, 40], "inprocess" if a.inprocess else "process")
+        return 0
     row = run(a.spheres, a.steps, a.substeps, "inprocess" if a.inprocess else "process", a.out)
     ok = abs(row["surface_force_ratio"] - 1.0) < WEIGHT_TOL and abs(row["reaction_ratio"] - row["surface_force_ratio"]) < 1e-9
     print(f"demo: {'PASS' if ok else 'FAIL'}: surface force within {WEIGHT_TOL:.0%} of the weight, reaction equal to it")
