@@ -10,7 +10,7 @@ import numpy as np
 
 from .api import Application, QuantitySpec
 from .errors import InstabilityError, InvalidInput
-from .field import Field, Location
+from .field import Field
 from .property import Property
 from .server import app_main
 from .timestep import TimeStep

@@ -30,7 +30,7 @@ from typing import Any, Callable
 import zenoh
 
 from . import errors as _errors
-from .codec import CodecError, MeshMissing, decode, encode
+from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .mesh import Mesh
 from .proxy_api import ApplicationCalls
@@ -223,10 +223,9 @@ def error_payload(exc: BaseException) -> dict[str, Any]:
 
 _KNOWN_ERRORS: dict[str, type[BaseException]] = {
     name: obj for name, obj in vars(_errors).items() if isinstance(obj, type) and issubclass(obj, Exception)}
+_UNBUILDABLE = ("UnicodeDecodeError", "UnicodeEncodeError", "UnicodeTranslateError")  # need more than a message
 _BUILTIN_ERRORS = {name: obj for name, obj in vars(builtins).items()
-                   if isinstance(obj, type) and issubclass(obj, Exception)
-                   and obj.__init__ is not None and name not in ("UnicodeDecodeError", "UnicodeEncodeError",
-                                                                 "UnicodeTranslateError")}
+                   if isinstance(obj, type) and issubclass(obj, Exception) and name not in _UNBUILDABLE}
 
 
 def rebuild_error(err: dict[str, Any]) -> BaseException:
@@ -266,7 +265,6 @@ class AppProxy(ApplicationCalls):
         self.log_path = log_path
         self._mesh_cache: dict[str, Mesh] = {}     # meshes received from the app
         self._app_has: set[str] = set()            # mesh hashes the app is known to hold
-        self._lock = threading.Lock()
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         return self.call(method, *args, kwargs=kwargs)

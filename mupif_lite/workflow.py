@@ -41,19 +41,16 @@ class LocalProxy(ApplicationCalls):
             return result
         return decode(encode(result), copy=True)
 
-    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
-        return self._invoke(method, args, kwargs)
-
     def with_timeout(self, seconds: float) -> "LocalProxy":
         return self
 
     def batch(self, calls: list[tuple]) -> list[Any]:
-        return [self._call(c[0], *c[1:]) for c in calls]
+        return [self._invoke(c[0], tuple(c[1:]), {}) for c in calls]
 
     def call_async(self, method: str, *args: Any, **kwargs: Any) -> Future:
         future: Future = Future()
         try:
-            future.set_result(self._call(method, *args, **kwargs))
+            future.set_result(self._invoke(method, args, kwargs))
         except Exception as exc:
             future.set_exception(exc)
         return future

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mupif_lite.errors import InvalidInput
-from mupif_lite.meshgen import box_hex8, hex_to_tet4, orient_tets, tet4_to_tet10  # noqa: F401 (re-exported)
+from mupif_lite.meshgen import box_hex8, hex_to_tet4, tet4_to_tet10  # noqa: F401 (re-exported)
 
 
 def box_hex27(size: tuple[float, float, float], divisions: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:

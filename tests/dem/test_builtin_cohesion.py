@@ -6,7 +6,6 @@ plain frictional contact for good. The pulls are in apps/dem_app/bond_checks.py 
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -53,7 +52,6 @@ def test_broken_bond_never_reforms():
     scene = bc.bonded_pair_scene()
     b = BuiltinBackend(scene)
     kn, strength = bc.YOUNG * bc.R, 1e5 * bc.R ** 2
-    x0 = scene.spheres.center[1]
     path = np.concatenate([np.linspace(0, 1.2, 120), np.linspace(1.2, -0.5, 170), np.linspace(-0.5, 1.2, 170)])
     fx, gap = [], []
     for u in path * strength / kn:

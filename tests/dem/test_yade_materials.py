@@ -2,7 +2,6 @@
 Pure Python, no YADE needed (the CpmMat physics on YADE: tests/dem/test_yade_scenes.py)."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from apps.dem_app.scene import BACKEND_MATERIALS, Material, Scene, Spheres, check_supported

@@ -11,7 +11,6 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from mupif_lite import (AppDied, CallTimeout, Field, InstabilityError, InvalidInput, Mesh, Property, TimeStep,
                         UnknownQuantity)
