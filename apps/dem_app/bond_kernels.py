@@ -20,10 +20,11 @@ the contact list with its shear history; ``compact_bonds`` then drops the broken
 from __future__ import annotations
 
 import numpy as np
+from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
-from .kernels import (BF_W, BOND_GONE, BOND_HANDOFF, BOND_ON, COINCIDENT, E_CONTACT, E_FRICTION, F_ENERGY, F_ROT,
-                      FAST, OK, _shear_update)
+from .kernels import (BF_W, BOND_GONE, BOND_HANDOFF, BOND_ON, COINCIDENT, E_FRICTION, F_ENERGY, F_ROT,
+                      FAST, OK, _count_elastic_energy, _keep_contact_state, _shear_update)
 
 BF_NSTRENGTH, BF_SSTRENGTH = BF_W - 2, BF_W - 1
 
@@ -96,17 +97,9 @@ def bond_forces(pos, vel, angvel, rad, force, torque, bij, bf, dt, flags, energy
             fs0 *= ratio
             fs1 *= ratio
             fs2 *= ratio
-        bf[k, 0] = fs0
-        bf[k, 1] = fs1
-        bf[k, 2] = fs2
-        bf[k, 3] = n0
-        bf[k, 4] = n1
-        bf[k, 5] = n2
-        bf[k, 12] = fn
+        _keep_contact_state(bf, k, fs0, fs1, fs2, n0, n1, n2, fn, 12)
         if track:
-            energy[E_CONTACT] += 0.5 * fn * fn / kn
-            if ks > 0.0:
-                energy[E_CONTACT] += 0.5 * (fs0 * fs0 + fs1 * fs1 + fs2 * fs2) / ks
+            _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
         f0 = -fn * n0 - fs0          # on sphere i
         f1 = -fn * n1 - fs1
         f2 = -fn * n2 - fs2

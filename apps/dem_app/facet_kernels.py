@@ -6,10 +6,11 @@ the closest point of the triangle to the sphere centre; refR1 = 2 r for the face
 from __future__ import annotations
 
 import numpy as np
+from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
-from .kernels import (E_CONTACT, E_FRICTION, F_ENERGY, F_ROT, FF_W, OK, _apply_on_sphere, _bin, _grid_setup,
-                      _grow_i, _shear_update, _sphere_point_vel, pair_stiffness)
+from .kernels import (E_FRICTION, F_ENERGY, F_ROT, FF_W, OK, _apply_on_sphere, _bin, _count_elastic_energy,
+                      _grid_setup, _grow_i, _keep_contact_state, _shear_update, _sphere_point_vel, pair_stiffness)
 
 
 @njit(cache=True, error_model="numpy")
@@ -177,17 +178,9 @@ def facet_forces(pos, vel, angvel, rad, force, torque, nodes, node_vel, tris, fi
             fs0 *= ratio
             fs1 *= ratio
             fs2 *= ratio
-        ff[k, 0] = fs0
-        ff[k, 1] = fs1
-        ff[k, 2] = fs2
-        ff[k, 3] = n0
-        ff[k, 4] = n1
-        ff[k, 5] = n2
-        ff[k, 9] = fn
+        _keep_contact_state(ff, k, fs0, fs1, fs2, n0, n1, n2, fn, 9)
         if track:
-            energy[E_CONTACT] += 0.5 * fn * fn / kn
-            if ks > 0.0:
-                energy[E_CONTACT] += 0.5 * (fs0 * fs0 + fs1 * fs1 + fs2 * fs2) / ks
+            _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
         g0, g1, g2 = _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot)
         # reaction on the facet at the contact point x - (r - pen/2) n
         arm = r - 0.5 * pen

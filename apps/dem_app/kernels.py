@@ -24,6 +24,7 @@ with the step, body and value that caused it.
 from __future__ import annotations
 
 import numpy as np
+from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit, prange
 
 # fast-math for the contact kernels only (FMA contraction, reciprocals, reassociation; no nnan/ninf): ~15 %
@@ -282,6 +283,26 @@ def wall_candidates(pos, rad, waxis, wpos, skin, won):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
+def _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks):
+    """Add a linear contact's stored energy, Fn^2/2kN + |Fs|^2/2kT, to the contact energy."""
+    energy[E_CONTACT] += 0.5 * fn * fn / kn
+    if ks > 0.0:
+        energy[E_CONTACT] += 0.5 * (fs0 * fs0 + fs1 * fs1 + fs2 * fs2) / ks
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _keep_contact_state(hist, k, fs0, fs1, fs2, n0, n1, n2, fn, fn_col):
+    """Store a contact's shear force and normal (for the next step's shear update) and its normal force."""
+    hist[k, 0] = fs0
+    hist[k, 1] = fs1
+    hist[k, 2] = fs2
+    hist[k, 3] = n0
+    hist[k, 4] = n1
+    hist[k, 5] = n2
+    hist[k, fn_col] = fn
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _shear_update(fs0, fs1, fs2, no0, no1, no2, n0, n1, n2, tw, vt0, vt1, vt2, ks, dt):
     """ScGeom::rotate (normal change and twist about the old normal), then fs -= kT v_t dt."""
     o0 = no1 * n2 - no2 * n1
@@ -418,17 +439,9 @@ def _pair_chunk(q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, h, v
         fs0 *= ratio
         fs1 *= ratio
         fs2 *= ratio
-        pf[k, 0] = fs0
-        pf[k, 1] = fs1
-        pf[k, 2] = fs2
-        pf[k, 3] = n0
-        pf[k, 4] = n1
-        pf[k, 5] = n2
-        pf[k, 12] = fn
+        _keep_contact_state(pf, k, fs0, fs1, fs2, n0, n1, n2, fn, 12)
         if track:
-            energy[E_CONTACT] += 0.5 * fn * fn / kn
-            if ks > 0.0:
-                energy[E_CONTACT] += 0.5 * (fs0 * fs0 + fs1 * fs1 + fs2 * fs2) / ks
+            _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
         # force on sphere 1 (i): -Fn n - Fs
         f0 = -fn * n0 - fs0
         f1 = -fn * n1 - fs1
@@ -597,9 +610,7 @@ def wall_forces(pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense
             wfs[i, w, 2] = fs2
             wfs[i, w, 3] = fn
             if track:
-                energy[E_CONTACT] += 0.5 * fn * fn / kn
-                if ks > 0.0:
-                    energy[E_CONTACT] += 0.5 * (fs0 * fs0 + fs1 * fs1 + fs2 * fs2) / ks
+                _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
             # relative velocity was sphere - wall, i.e. body 2 - body 1, as in ScGeom; shear sign follows
             _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot)
     return OK

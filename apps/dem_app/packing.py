@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
 from mupif_lite.errors import InvalidInput

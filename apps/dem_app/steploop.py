@@ -9,6 +9,7 @@ rebuild, which hands a still-touching contact to the frictional list).
 from __future__ import annotations
 
 import numpy as np
+from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
 from .kernels import (BLOWUP, E_CONTACT, E_DAMPING, E_KIN, F_DAMP, F_ENERGY, F_FACETS, F_PERIODIC, F_ROT,
@@ -113,6 +114,15 @@ def wrap_into_cell(pos, h):
         pos[i] = h @ s
 
 
+@njit(cache=True)
+def _report(status, code, step, body, value):
+    """Why the loop stopped: (code, step, body, value) for the backend to turn into a message."""
+    status[0] = code
+    status[1] = step
+    status[2] = body
+    status[3] = value
+
+
 @njit(cache=True, error_model="numpy")
 def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
               mat, young, pois, tanphi, params, flags, h, velgrad, energy, pos_ref, h_ref,
@@ -174,19 +184,13 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             code, b1, b2 = sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags,
                                               energy)
         if code != OK:
-            status[0] = code
-            status[1] = counters[0]
-            status[2] = b1
-            status[3] = b2
+            _report(status, code, counters[0], b1, b2)
             return pij, pf, start, wcand, fij, ff, bij, bf, bstart
         if bij.shape[0] > 0:
             code, b1, b2, broke = bond_forces(pos, vel, angvel, rad, force, torque, bij, bf, dt, flags, energy)
             counters[2] += broke
             if code != OK:
-                status[0] = code
-                status[1] = counters[0]
-                status[2] = b1
-                status[3] = b2
+                _report(status, code, counters[0], b1, b2)
                 return pij, pf, start, wcand, fij, ff, bij, bf, bstart
         if walls:
             wall_forces(pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
@@ -197,10 +201,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         code, body, value, dmax = integrate(pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia,
                                          rad, blocked, params, flags, velgrad, energy, pos_ref)
         if code != OK:
-            status[0] = code
-            status[1] = counters[0]
-            status[2] = body
-            status[3] = value
+            _report(status, code, counters[0], body, value)
             return pij, pf, start, wcand, fij, ff, bij, bf, bstart
         if facets:
             for q in range(nodes.shape[0]):
