@@ -7,6 +7,7 @@ execution status. The same object serves in-process and, through :mod:`mupif_lit
 """
 from __future__ import annotations
 
+import time as _time
 import traceback
 from dataclasses import asdict, dataclass, field
 from enum import Enum
@@ -77,8 +78,22 @@ def _names(specs: list[QuantitySpec]) -> list[str]:
     return [s.name for s in specs]
 
 
+# Declared by the base class for every app (the subclass lists need not repeat them).
+COMPUTE_TIME = QuantitySpec("compute_time", "global", "cumulative wall time spent inside solveStep, s")
+STATE_ACTION = QuantitySpec("state_action", "global", "'snapshot' | 'restore' | 'drop' the state of objectID "
+                            "(in memory; restore keeps the snapshot, so it can be restored again)")
+STATE_ACTIONS = ("snapshot", "restore", "drop")
+
+
 class Application:
-    """Base class of every app. Subclasses set the four spec lists and implement the ``_`` hooks."""
+    """Base class of every app. Subclasses set the four spec lists and implement the ``_`` hooks.
+
+    Every app returns ``getProperty("compute_time")``: the cumulative wall time of its solveStep calls,
+    measured here, so a workflow can split its own wall time into app compute and everything else.
+    An app that implements ``_snapshot_state`` / ``_restore_state`` accepts
+    ``setProperty(Property("state_action", "snapshot" | "restore" | "drop"), objectID)``: an in-memory
+    copy of that object's state to roll back to (an implicit coupling iterates a step from the same start).
+    """
 
     app_name: str = "application"
     description: str = ""
@@ -91,6 +106,8 @@ class Application:
     def __init__(self) -> None:
         self.status = ExecutionStatus.CREATED
         self.last_error = ""
+        self.compute_time = 0.0
+        self._snapshots: dict[Any, Any] = {}
 
     # --- the API -----------------------------------------------------------------------------------
     def initialize(self, **params: Any) -> None:
@@ -101,11 +118,14 @@ class Application:
         if not isinstance(tstep, TimeStep):
             raise InvalidInput(f"solveStep: expected a TimeStep, got {type(tstep).__name__}")
         previous, self.status = self.status, ExecutionStatus.RUNNING
+        start = _time.perf_counter()
         try:
             self._run(self._solve_step, tstep)
         except InvalidInput:
             self.status = previous
             raise
+        finally:
+            self.compute_time += _time.perf_counter() - start
 
     def finishStep(self, tstep: TimeStep) -> None:
         self._run(self._finish_step, tstep)
@@ -121,14 +141,46 @@ class Application:
         self._set_field(field, objectID)
 
     def getProperty(self, propID: str, time: float, objectID: int | str = 0) -> Property:
-        self._check(propID, self.properties_out, "getProperty", "returns")
+        self._check(propID, self._properties_out(), "getProperty", "returns")
+        if propID == COMPUTE_TIME.name:
+            return Property(propID, float(self.compute_time), time=float(time))
         return self._get_property(propID, float(time), objectID)
 
     def setProperty(self, prop: Property, objectID: int | str = 0) -> None:
         if not isinstance(prop, Property):
             raise InvalidInput(f"setProperty: expected a Property, got {type(prop).__name__}")
-        self._check(prop.quantity, self.properties_in, "setProperty", "accepts")
+        self._check(prop.quantity, self._properties_in(), "setProperty", "accepts")
+        if prop.quantity == STATE_ACTION.name:
+            self._state_action(str(prop.value), objectID)
+            return
         self._set_property(prop, objectID)
+
+    @property
+    def supports_state(self) -> bool:
+        """True when the app can snapshot and restore an object's state (it overrides both hooks)."""
+        cls = type(self)
+        return (cls._snapshot_state is not Application._snapshot_state
+                and cls._restore_state is not Application._restore_state)
+
+    def _properties_out(self) -> list[QuantitySpec]:
+        return [*self.properties_out, COMPUTE_TIME]
+
+    def _properties_in(self) -> list[QuantitySpec]:
+        return [*self.properties_in, STATE_ACTION] if self.supports_state else list(self.properties_in)
+
+    def _state_action(self, action: str, objectID: int | str) -> None:
+        key = str(objectID)
+        if action == "snapshot":
+            self._snapshots[key] = self._snapshot_state(objectID)
+        elif action == "restore":
+            if key not in self._snapshots:
+                raise InvalidInput(f"{self.app_name}.setProperty(state_action='restore'): no snapshot of objectID "
+                                   f"{objectID!r}; take one with state_action='snapshot' first")
+            self._restore_state(objectID, self._snapshots[key])
+        elif action == "drop":
+            self._snapshots.pop(key, None)
+        else:
+            raise InvalidInput(f"{self.app_name}.setProperty(state_action): {action!r} is not one of {STATE_ACTIONS}")
 
     def getCriticalTimeStep(self) -> float:
         return float(self._critical_time_step())
@@ -138,12 +190,13 @@ class Application:
             name=self.app_name, description=self.description, version=self.version,
             status=self.status.value,
             fields_out=[s.to_dict() for s in self.fields_out], fields_in=[s.to_dict() for s in self.fields_in],
-            properties_out=[s.to_dict() for s in self.properties_out],
-            properties_in=[s.to_dict() for s in self.properties_in],
+            properties_out=[s.to_dict() for s in self._properties_out()],
+            properties_in=[s.to_dict() for s in self._properties_in()],
             objects=list(self._objects()), extra=self._extra_metadata(), last_error=self.last_error,
         )
 
     def terminate(self) -> None:
+        self._snapshots.clear()
         self._terminate()
         if self.status is not ExecutionStatus.FAILED:
             self.status = ExecutionStatus.FINISHED
@@ -173,6 +226,13 @@ class Application:
 
     def _critical_time_step(self) -> float:
         return float("inf")
+
+    def _snapshot_state(self, objectID: int | str) -> Any:
+        """An in-memory copy of objectID's state (override together with _restore_state)."""
+        raise NotImplementedError
+
+    def _restore_state(self, objectID: int | str, snapshot: Any) -> None:
+        raise NotImplementedError
 
     def _objects(self) -> list[Any]:
         return [0]

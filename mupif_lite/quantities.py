@@ -96,5 +96,7 @@ for _name, _kind, _unit, _desc in [
     ("coordination_number", "scalar", "1", "mean contacts per particle"),
     ("unbalanced_force", "scalar", "1", "unbalanced force ratio"),
     ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
+    ("compute_time", "scalar", "s", "cumulative wall time an app spent inside solveStep"),
+    ("state_action", "array", "1", "'snapshot' | 'restore' | 'drop' an object's state (in memory)"),
 ]:
     register_quantity(_name, _kind, _unit, _desc)

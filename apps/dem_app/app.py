@@ -18,7 +18,8 @@ Fields (``objectID`` selects the scene):
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
-Properties out: kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
+Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
+mupif_lite.api.Application). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
 coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
 """
 from __future__ import annotations
@@ -160,6 +161,17 @@ class DemApp(Application):
 
     def _critical_time_step(self) -> float:
         return min((s.backend.critical_time_step() for s in self.slots.values()), default=float("inf"))
+
+    def _snapshot_state(self, objectID: int | str) -> Any:
+        """The backend's in-memory snapshot (both backends have one), for state_action snapshot/restore."""
+        slot = self.slot(objectID)
+        return slot.backend.snapshot(), slot.pending_strain
+
+    def _restore_state(self, objectID: int | str, snapshot: Any) -> None:
+        slot = self.slot(objectID)
+        state, pending = snapshot
+        slot.backend.restore(state)
+        slot.pending_strain = pending
 
     # --- fields --------------------------------------------------------------------------------------
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:

@@ -6,7 +6,8 @@ file, a :class:`mupif_lite.Mesh`, or ``{"points", "cells"}``) plus a small descr
     {"mesh": "beam.vtu",
      "materials": {"steel": {"young": 2.1e11, "poisson": 0.3, "density": 7850}},
      "material": "steel",                              # every element (or a list, one name per block)
-     "sets": {"clamp": {"box": [[-1, -1, -1], [0, 2, 2]]}, "tip": {"nodes": [3, 7]}},
+     "sets": {"clamp": {"box": [[-1, -1, -1], [0, 2, 2]]}, "tip": {"nodes": [3, 7]},
+              "contact": {"box": [[-1, -1, -1], [1, 0, 1]], "boundary": True}},  # only its boundary nodes
      "functions": {"ramp": {"type": "piecewise_linear", "t": [0, 1], "f": [0, 1]}},  # "constant" -> value
      "bcs": [{"set": "clamp", "dofs": ["x", "y", "z"], "values": [0, 0, 0], "function": "ramp"}],
      "loads": [{"type": "nodal", "set": "tip", "force": [0, 0, -1]},
@@ -365,6 +366,11 @@ def problem_from_dict(desc: dict[str, Any]) -> Problem:
                       initial_displacement=desc.get("initial", {}).get("displacement"),
                       initial_velocity=desc.get("initial", {}).get("velocity"),
                       output_every=int(desc.get("output_every", 0)), title=desc.get("title", ""))
+    on_boundary = [k for k, v in desc.get("sets", {}).items() if isinstance(v, dict) and v.get("boundary")]
+    if on_boundary:  # e.g. the part of the surface a coupling exchanges (no interior rows on the wire)
+        boundary_nodes = np.unique(surface_triangles(problem))
+        for k in on_boundary:
+            sets[k] = np.intersect1d(sets[k], boundary_nodes)
 
     def set_nodes(item: dict, where: str) -> np.ndarray:
         if item.get("set") not in sets:
