@@ -19,6 +19,18 @@ from .mesh import Mesh
 from .property import Property
 from .timestep import TimeStep
 
+OUTPUT_RULE = "a VTU at finishStep(tstep) when output_every == 0 or tstep.number % output_every == 0"
+
+
+def output_due(step_number: int, output_every: int) -> bool:
+    """The one output-interval rule of every app: with the same TimeSteps and the same ``output_every``,
+    apps write at the same steps (so their PVD series are time-aligned). 0 means every finishStep.
+
+    >>> [n for n in range(1, 8) if output_due(n, 3)], output_due(5, 0)
+    ([3, 6], True)
+    """
+    return output_every == 0 or step_number % output_every == 0
+
 
 class PvdSeries:
     """``<dir>/<name>_NNNN.vtu`` files, one per written time, indexed by ``<dir>/<name>.pvd``."""

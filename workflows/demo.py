@@ -12,6 +12,7 @@ the spheres are at rest, the force the DEM puts on the FEM surface equals their 
 reaction at the clamped base balances it (Newton's third law across the interface, and equilibrium).
 
     mupif-lite run demo [--spheres 400] [--steps 1200] [--substeps 10] [--inprocess] [--out DIR]
+                        [--dem-backend builtin|yade]
     mupif-lite run demo --sweep [5 10 20 40]      # wall time vs error over the coupling interval
 """
 from __future__ import annotations
@@ -23,6 +24,7 @@ import time
 import numpy as np
 
 from mupif_lite import Field, TimeStep
+from mupif_lite.errors import InvalidInput
 from mupif_lite.meshgen import box_mesh
 from mupif_lite.workflow import AppSet
 
@@ -54,8 +56,15 @@ def top_surface(surface: Field, z_top: float) -> tuple[np.ndarray, np.ndarray, n
 
 
 def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str = "process",
-        out_dir: str | None = None, report_every: int = 50, duration: float | None = None) -> dict[str, float]:
-    """``duration`` (s), when given, sets the number of coupling steps from the DEM time step."""
+        out_dir: str | None = None, report_every: int = 50, duration: float | None = None,
+        dem_backend: str = "builtin") -> dict[str, float]:
+    """``duration`` (s), when given, sets the number of coupling steps from the DEM time step. Every
+    ``report_every`` coupling steps a row is printed and, with ``out_dir``, both apps write a VTU (the
+    same output_every: time-aligned fem.pvd and dem_0.pvd). ``dem_backend`` "yade" needs mode "process"
+    (YADE runs in its own python)."""
+    if dem_backend == "yade" and mode != "process":
+        raise InvalidInput("demo: dem_backend 'yade' runs the DEM app as a process (YADE has its own python); "
+                           "use mode 'process' (drop --inprocess)")
     mesh = box_mesh("hex8", BLOCK, (8, 8, 2))
     problem = {
         "mesh": {"points": mesh.points, "cells": [[n, c] for n, c in mesh.cells]},
@@ -71,8 +80,8 @@ def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str =
 
     with AppSet(mode, run_dir=out_dir) as apps:
         fem = apps.get("fem", name="demo-fem")
-        dem = apps.get("dem", name="demo-dem")
-        fem.initialize(problem=problem, out_dir=out_dir)
+        dem = apps.get("dem", name="demo-dem", args=["--backend", dem_backend])
+        fem.initialize(problem=problem, out_dir=out_dir, output_every=report_every)
         nodes, tris, fem_ids = top_surface(fem.getField("position", 0.0, objectID="surface"), BLOCK[2])
         scene = {
             "materials": [{"type": "FrictMat", "young": SPHERE_YOUNG, "poisson": 0.3,
@@ -82,14 +91,14 @@ def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str =
             "walls": [{"axis": a, "position": p} for a in (0, 1) for p in (0.0, BLOCK[a])],
             "engines": {"gravity": (0.0, 0.0, -G), "damping": 0.4},
         }
-        dem.initialize(scene=scene, out_dir=out_dir, vtk_every=report_every)
+        dem.initialize(scene=scene, out_dir=out_dir, output_every=report_every)
         dt_dem = float(dem.getProperty("time_step", 0.0).value)
         dt = substeps * dt_dem
         if duration is not None:
             steps = max(1, int(round(duration / dt)))
             report_every = min(report_every, steps)
         print(f"demo: {n_spheres} spheres (weight {weight:.4f} N) on an FEM block of {len(mesh.points)} nodes; "
-              f"{len(tris)} facets; DEM dt {dt_dem:.3g} s, coupling dt {dt:.3g} s, {steps} steps "
+              f"{len(tris)} facets; DEM ({dem_backend}) dt {dt_dem:.3g} s, coupling dt {dt:.3g} s, {steps} steps "
               f"({'processes over Zenoh' if mode == 'process' else 'in-process'})")
         print(f"{'step':>5} {'time s':>8} {'DEM KE J':>10} {'F_surface/W':>11} {'R_base/W':>9} {'max |u_z| m':>12}")
         x0 = nodes.copy()
@@ -156,7 +165,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=1200, help="coupling steps")
     p.add_argument("--substeps", type=int, default=10, help="DEM steps per coupling step")
     p.add_argument("--inprocess", action="store_true", help="apps in this process instead of separate processes")
-    p.add_argument("--out", help="folder for logs and VTU/PVD output")
+    p.add_argument("--out", help="folder for logs and VTU/PVD output (both apps every --report-every steps)")
+    p.add_argument("--report-every", type=int, default=50, help="coupling steps between printed rows and VTU files")
+    p.add_argument("--dem-backend", choices=("builtin", "yade"), default="builtin",
+                   help="DEM engine: the builtin numba engine or YADE (as a process under the YADE python)")
     p.add_argument("--duration", type=float, default=0.5, help="simulated time of each --sweep run, s")
     p.add_argument("--sweep", nargs="*", type=int, metavar="SUBSTEPS",
                    help="time vs error over the coupling interval (default 5 10 20 40), same physical time")
@@ -164,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.sweep is not None:
         sweep(a.spheres, a.duration, a.sweep or [5, 10, 20, 40], "inprocess" if a.inprocess else "process")
         return 0
-    row = run(a.spheres, a.steps, a.substeps, "inprocess" if a.inprocess else "process", a.out)
+    row = run(a.spheres, a.steps, a.substeps, "inprocess" if a.inprocess else "process", a.out, a.report_every,
+              dem_backend=a.dem_backend)
     ok = abs(row["surface_force_ratio"] - 1.0) < WEIGHT_TOL and abs(row["reaction_ratio"] - row["surface_force_ratio"]) < 1e-9
     print(f"demo: {'PASS' if ok else 'FAIL'}: surface force within {WEIGHT_TOL:.0%} of the weight, reaction equal to it")
     return 0 if ok else 1

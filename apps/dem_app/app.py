@@ -1,10 +1,13 @@
 """DemApp: DEM scenes (builtin numba engine or YADE) behind the mupif_lite Application API.
 
-initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, vtk_every=1,
+initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, output_every=0,
            strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
            tangent_delta=1e-5)
   ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
   pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
+  Output (``out_dir``): finishStep(tstep) writes one VTU per scene (PVD ``dem_<objectID>.pvd``) when
+  ``output_every`` is 0 or divides ``tstep.number`` -- the FEM app's rule, so apps given the same TimeSteps
+  and the same output_every write at the same steps and times. ``vtk_every`` is the old name of output_every.
 
 solveStep(tstep) advances every scene: a periodic scene with a pending ``macro_strain`` is brought to it
 (strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; any
@@ -30,6 +33,7 @@ import numpy as np
 from mupif_lite.api import Application, QuantitySpec
 from mupif_lite.errors import InvalidInput
 from mupif_lite.field import Field, Location
+from mupif_lite.io import OUTPUT_RULE, PvdSeries, output_due
 from mupif_lite.property import Property
 from mupif_lite.quantities import register_quantity
 from mupif_lite.timestep import TimeStep
@@ -67,7 +71,6 @@ class _Slot:
         self.opts = opts
         self.pending_strain: np.ndarray | None = None
         self.series = None
-        self.steps_done = 0
 
 
 class DemApp(Application):
@@ -104,14 +107,18 @@ class DemApp(Application):
 
     # --- setup ---------------------------------------------------------------------------------------
     def _initialize(self, scene: dict | None = None, scenes: dict | None = None, objectID: int | str = 0,
-                    backend: str | None = None, out_dir: str | None = None, vtk_every: int = 1,
+                    backend: str | None = None, out_dir: str | None = None, output_every: int = 0,
+                    vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
                     tangent: str = "numerical", tangent_delta: float = 1e-5) -> None:
         if (scene is None) == (scenes is None):
             raise InvalidInput("dem.initialize: give exactly one of scene (a Scene.to_dict()) or scenes {objectID: dict}")
         if tangent not in ("numerical", "analytical"):
             raise InvalidInput(f"dem.initialize: tangent {tangent!r} is not 'numerical' or 'analytical'")
-        opts = dict(out_dir=out_dir, vtk_every=int(vtk_every), strain_steps=int(strain_steps),
+        output_every = int(output_every if vtk_every is None else vtk_every)
+        if output_every < 0:
+            raise InvalidInput(f"dem.initialize: output_every must be >= 0 (0: at every finishStep), got {output_every}")
+        opts = dict(out_dir=out_dir, output_every=output_every, strain_steps=int(strain_steps),
                     relax_tol=float(relax_tol), relax_max_steps=int(relax_max_steps), tangent=tangent,
                     tangent_delta=float(tangent_delta))
         todo = {objectID: scene} if scene is not None else dict(scenes)
@@ -132,6 +139,7 @@ class DemApp(Application):
 
     def _extra_metadata(self) -> dict[str, Any]:
         return {"backends": {str(k): s.backend.name for k, s in self.slots.items()},
+                "output": OUTPUT_RULE, "output_every": {str(k): s.opts["output_every"] for k, s in self.slots.items()},
                 "conventions": "YADE FrictMat/FrictPhys/CundallStrack; Voigt xx,yy,zz,yz,zx,xy, tension positive"}
 
     # --- stepping ------------------------------------------------------------------------------------
@@ -150,11 +158,10 @@ class DemApp(Application):
 
     def _finish_step(self, tstep: TimeStep) -> None:
         for oid, slot in self.slots.items():
-            slot.steps_done += 1
-            if slot.opts["out_dir"] and slot.steps_done % max(1, slot.opts["vtk_every"]) == 0:
+            every = slot.opts["output_every"]
+            if slot.opts["out_dir"] and output_due(tstep.number, every):
                 from .vtk_out import write_step
                 if slot.series is None:
-                    from mupif_lite.io import PvdSeries
                     slot.series = PvdSeries(slot.opts["out_dir"], f"dem_{oid}")
                 write_step(slot.series, slot.backend, tstep.time)
 

@@ -1,6 +1,10 @@
 """FemApp: small-strain linear elasticity (tet4, tet10, hex8, hex27) behind the mupif_lite Application API.
 
-initialize(deck=TEXT | deck_path=PATH | problem=DICT, out_dir=None, solver="auto"|"cholmod"|"superlu")
+initialize(deck=TEXT | deck_path=PATH | problem=DICT, out_dir=None, solver="auto"|"cholmod"|"superlu",
+           output_every=None)
+  Output (``out_dir``): finishStep(tstep) writes a VTU (PVD ``fem.pvd``) when output_every is 0 or divides
+  ``tstep.number`` -- the DEM app's rule. ``output_every=None`` keeps the deck's / problem's value (OOFEM
+  vtkxml ``tstep_step``; 0 when none is given).
   ``problem`` is the description of :func:`.problem.problem_from_dict` (its mesh may be a file name, a
   Mesh or {"points", "cells"}). Analyses: linear_static (one factor, one back-substitution per step),
   nonlinear_static (Newton; Gauss-point stress + tangent from setField or the built-in elastic law),
@@ -31,6 +35,7 @@ import numpy as np
 from mupif_lite.api import Application, QuantitySpec
 from mupif_lite.errors import InstabilityError, InvalidInput
 from mupif_lite.field import Field, Location
+from mupif_lite.io import OUTPUT_RULE, output_due
 from mupif_lite.mesh import Mesh
 from mupif_lite.property import Property
 from mupif_lite.quantities import register_quantity
@@ -73,7 +78,8 @@ class FemApp(Application):
 
     # ---- setup --------------------------------------------------------------------------------------
     def _initialize(self, deck: str | None = None, deck_path: str | None = None, problem: dict | None = None,
-                    out_dir: str | None = None, solver: str | None = None, deck_name: str = "<deck>") -> None:
+                    out_dir: str | None = None, solver: str | None = None, deck_name: str = "<deck>",
+                    output_every: int | None = None) -> None:
         from . import oofem_deck
         given = [x is not None for x in (deck, deck_path, problem)]
         if sum(given) != 1:
@@ -86,6 +92,10 @@ class FemApp(Application):
             pb = self.deck.problem
         else:
             pb = problem if isinstance(problem, Problem) else problem_from_dict(dict(problem))
+        if output_every is not None:
+            if int(output_every) < 0:
+                raise InvalidInput(f"fem.initialize: output_every must be >= 0 (0: at every finishStep), got {output_every}")
+            pb.output_every = int(output_every)
         solver = solver or self.default_solver
         if solver not in ("auto", "cholmod", "superlu"):
             raise InvalidInput(f"fem.initialize: solver {solver!r} is not one of auto, cholmod, superlu")
@@ -266,7 +276,7 @@ class FemApp(Application):
 
     def _finish_step(self, tstep: TimeStep) -> None:
         pb = self.problem
-        if self._vtk is not None and (pb.output_every == 0 or tstep.number % max(pb.output_every, 1) == 0):
+        if self._vtk is not None and output_due(tstep.number, pb.output_every):
             self.write_vtu(tstep.number, tstep.time)
 
     def write_vtu(self, step: int, time: float) -> str:
@@ -456,4 +466,6 @@ class FemApp(Application):
             "surface": "getField('position', t, objectID='surface'): mesh = surface triangles, indices = FEM node ids",
             "gauss_rows": "blocks in order, cell-major: row = cell * n_gauss + q",
             "node_sets": [str(k) for k in pb.node_sets], "newton_iterations": self.newton_iterations,
+            "output": OUTPUT_RULE,
+            "output_every": pb.output_every,
         }

@@ -238,6 +238,10 @@ class YadeBackend(Backend):
         if has_facets and self._node_target is not None:
             self._nodes[:] = self._node_target
             self._node_target = None
+        if has_facets and deforming.any():
+            # Newton moved these by their rigid fit: give them their nodes' shape (what the next step, VTU
+            # output and facet_vertices_in_yade see)
+            self._set_facet_geometries(np.flatnonzero(deforming))
         for i, x in zip(self._slave_ids, self._slave_target):
             st = bodies[int(i)].state
             st.pos, st.vel = tuple(x), (0.0, 0.0, 0.0)
@@ -341,15 +345,27 @@ class YadeBackend(Backend):
             out[j] = np.array(O.forces.t(int(fid))) + np.cross(p - centroids[j], np.array(O.forces.f(int(fid))))
         return out
 
-    @property
-    def nodes(self) -> np.ndarray:
-        """(m, 3) current facet node positions (what the DEM app reports as facet_node_position)."""
+    def facet_node_positions(self) -> np.ndarray:
+        """(m, 3) current facet node positions; after every step() YADE's facet bodies hold exactly these
+        vertices (state.pos + state.ori * shape.vertices, see :meth:`facet_vertices_in_yade`)."""
         return self._nodes.copy()
 
-    @property
-    def node_vel(self) -> np.ndarray:
-        """(m, 3) the persistent facet node velocities."""
+    def facet_node_velocities(self) -> np.ndarray:
+        """(m, 3) the persistent facet node velocities (as last set; a positions target moves the nodes at
+        its own velocity for one step() call and leaves these unchanged, as the builtin engine does)."""
         return self._node_vel.copy()
+
+    def facet_vertices_in_yade(self) -> np.ndarray:
+        """(k, 3, 3) world coordinates of each facet's vertices as YADE holds them (to check that YADE's rigid
+        bodies and the node array agree)."""
+        self._activate()
+        bodies = self._y.O.bodies
+        out = np.zeros((len(self._facet_ids), 3, 3))
+        for j, fid in enumerate(self._facet_ids):
+            b = bodies[int(fid)]
+            pos, ori = b.state.pos, b.state.ori
+            out[j] = [np.array(pos + ori * v) for v in b.shape.vertices]
+        return out
 
     # --- state out --------------------------------------------------------------------------------------
     def _sphere_attr(self, get) -> np.ndarray:
