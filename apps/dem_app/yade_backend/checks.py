@@ -423,15 +423,16 @@ def run_farm(make_backend: MakeBackend) -> dict[str, float]:
     return {"solo": solo, "interleaved": inter, "iterations": [bk.iteration for bk in backs]}
 
 
-def start_in_yade(case: str, *args: str):
-    """Start ``case`` of this module with YadeBackend in the YADE venv python (a Popen; see :func:`collect`)."""
+def start_in_yade(case: str, *args: str, module: str = "apps.dem_app.yade_backend.checks"):
+    """Start ``case`` of ``module`` (this one by default) in the YADE venv python (a Popen; see :func:`collect`)."""
     import os
     import subprocess
-    from .env import ensure_yade_python
+    from .env import REPO_ROOT, ensure_yade_python
     py = ensure_yade_python()
-    env = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
-    env.pop("PYTHONPATH", None)
-    proc = subprocess.Popen([py, "-m", "apps.dem_app.yade_backend.checks", case, *args], stdout=subprocess.PIPE,
+    # this checkout's code, whichever checkout last wrote the venv's repo .pth (only this path: the caller's
+    # PYTHONPATH may name another python's packages)
+    env = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE", PYTHONPATH=str(REPO_ROOT))
+    proc = subprocess.Popen([py, "-m", module, case, *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
     proc.what = f"{case} {' '.join(args)}"
     return proc
@@ -451,9 +452,9 @@ def collect(proc, timeout: float = 300.0) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def run_in_yade(case: str, *args: str, timeout: float = 300.0) -> dict:
-    """Run ``case`` of this module with YadeBackend in the YADE venv python; return its JSON result."""
-    return collect(start_in_yade(case, *args), timeout)
+def run_in_yade(case: str, *args: str, timeout: float = 300.0, module: str = "apps.dem_app.yade_backend.checks") -> dict:
+    """Run ``case`` of ``module`` (this one by default) in the YADE venv python; return its JSON result."""
+    return collect(start_in_yade(case, *args, module=module), timeout)
 
 
 # --- command line (run under the YADE python by the tests) ------------------------------------------------
