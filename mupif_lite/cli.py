@@ -3,7 +3,7 @@
     mupif-lite router [--listen tcp/127.0.0.1:7447]      a Zenoh router for apps and workflows
     mupif-lite serve KIND [--name N] [app options]       serve an app (fem, dem, echo) in this process
     mupif-lite ps                                        live apps in the namespace
-    mupif-lite run WORKFLOW [args]                       a workflow script or a built-in scene
+    mupif-lite run [--debug] WORKFLOW [args]             a workflow script or a built-in scene
     mupif-lite bench transport|fem|dem [--json FILE]     benchmarks, each printing a table
     mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
 
@@ -18,6 +18,7 @@ import runpy
 import signal
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from .registry import APP_KINDS, TOOL_MODULES, is_available, module_for
@@ -81,17 +82,57 @@ def cmd_ps(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
+    """Run a workflow; an error ends it with one line on stderr (what failed, at which step, the app's log
+    for an app that died) and exit status 1; ``--debug`` prints the traceback first."""
     target = args.workflow
     sys.argv = [target, *rest]
-    if target in SCENES:
-        runpy.run_module(SCENES[target], run_name="__main__", alter_sys=True)
-    elif Path(target).is_file():
-        runpy.run_path(target, run_name="__main__")
-    else:
+    if target not in SCENES and not Path(target).is_file():
         print(f"mupif-lite run: {target!r} is neither a workflow file nor a built-in scene ({', '.join(SCENES)})",
               file=sys.stderr)
         return 2
+    try:
+        if target in SCENES:
+            runpy.run_module(SCENES[target], run_name="__main__", alter_sys=True)
+        else:
+            runpy.run_path(target, run_name="__main__")
+    except KeyboardInterrupt:
+        print(f"mupif-lite run {target}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - every failure of a run ends in one line (the traceback on --debug)
+        if args.debug:
+            traceback.print_exc()
+        print(run_error_line(target, exc, hint=not args.debug), file=sys.stderr)
+        return 1
     return 0
+
+
+def run_error_line(target: str, exc: BaseException, hint: bool = True) -> str:
+    """``mupif-lite run T: step N (t = X s): Type: message`` -- the step is the TimeStep held by the innermost
+    frame of the failure that has one (a workflow's loop variable or its solveStep argument). Errors that
+    are not mupif_lite's (a bug rather than a failed app or a refused input) also name where they arose."""
+    from .errors import MupifError
+    where, ts = "", failing_time_step(exc)
+    if ts is not None:
+        where = f"step {ts.number} (t = {ts.time:.6g} s): "
+    line = f"mupif-lite run {target}: {where}{type(exc).__name__}: {exc}"
+    if not isinstance(exc, MupifError):
+        frame = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
+        line += "".join(f" [at {f.filename}:{f.lineno}]" for f in frame)
+        if hint:
+            line += "; --debug shows the traceback"
+    return line
+
+
+def failing_time_step(exc: BaseException):
+    """The TimeStep local of the innermost traceback frame that holds one (None if no frame does)."""
+    from .timestep import TimeStep
+    found, tb = None, exc.__traceback__
+    while tb is not None:
+        steps = [v for v in tb.tb_frame.f_locals.values() if isinstance(v, TimeStep)]
+        if steps:
+            found = steps[0]
+        tb = tb.tb_next
+    return found
 
 
 def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
@@ -120,9 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     ps.add_argument("--connect", action="append", help=f"router endpoint (default {DEFAULT_ROUTER_LISTEN})")
     ps.add_argument("--timeout", type=float, default=1.0)
 
-    ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
+    ru = sub.add_parser("run", help="run a workflow", allow_abbrev=False, description="Run a workflow script or a built-in scene "
                         f"({', '.join(SCENES)}); further arguments go to it.")
     ru.add_argument("workflow")
+    ru.add_argument("--debug", action="store_true", help="on an error, print the Python traceback before the "
+                    "one-line summary (the option is taken by `run`, not passed to the workflow)")
 
     b = sub.add_parser("bench", help="benchmarks", description="Benchmarks; each prints a table and writes "
                        "{rows, metrics} JSON with --json FILE. Options after WHAT go to the benchmark.")
