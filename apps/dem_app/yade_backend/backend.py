@@ -220,10 +220,11 @@ class YadeBackend(Backend):
             node_vel = self._node_vel if self._node_target is None else (self._node_target - self._nodes) / (n * dt)
             deforming = self._apply_facet_motion(node_vel)
             move = float(np.abs(node_vel).max(initial=0.0)) * dt
-        for _ in range(n):
+        reshape = np.flatnonzero(deforming) if has_facets else np.zeros(0, np.int64)
+        for k in range(n):
             if has_facets:
-                if deforming.any():
-                    self._set_facet_geometries(np.flatnonzero(deforming))
+                if k and len(reshape):    # YADE's facets hold the nodes at the start of this call already
+                    self._set_facet_geometries(reshape)
                 if move:
                     self._moved_since_sort += move
                     if self._moved_since_sort > 0.3 * self._verlet:
@@ -238,10 +239,10 @@ class YadeBackend(Backend):
         if has_facets and self._node_target is not None:
             self._nodes[:] = self._node_target
             self._node_target = None
-        if has_facets and deforming.any():
+        if len(reshape):
             # Newton moved these by their rigid fit: give them their nodes' shape (what the next step, VTU
             # output and facet_vertices_in_yade see)
-            self._set_facet_geometries(np.flatnonzero(deforming))
+            self._set_facet_geometries(reshape)
         for i, x in zip(self._slave_ids, self._slave_target):
             st = bodies[int(i)].state
             st.pos, st.vel = tuple(x), (0.0, 0.0, 0.0)
@@ -283,17 +284,20 @@ class YadeBackend(Backend):
         return deforming
 
     def _set_facet_geometries(self, which: np.ndarray) -> None:
+        """Rewrite facets ``which`` from the node array: position = incentre, orientation = identity,
+        vertices relative to the incentre (the arithmetic in numpy; only the assignments cross into YADE)."""
         if not len(which):
             return
         y = self._y
         tri = self._nodes[self._tris[which]]
         centres = np.einsum("kn,knd->kd", incenter_weights(tri), tri)
-        bodies = y.O.bodies
-        for j, t, c in zip(which, tri, centres):
-            b = bodies[int(self._facet_ids[j])]
-            b.state.pos = tuple(c)
-            b.state.ori = y.Quaternion((1, 0, 0), 0)
-            b.shape.vertices = [y.Vector3(*(p - c)) for p in t]
+        rel = (tri - centres[:, None, :]).tolist()
+        bodies, vec, identity = y.O.bodies, y.Vector3, y.Quaternion((1, 0, 0), 0)
+        for fid, c, (p0, p1, p2) in zip(self._facet_ids[which].tolist(), centres.tolist(), rel):
+            b = bodies[fid]
+            st = b.state
+            st.pos, st.ori = c, identity
+            b.shape.vertices = [vec(*p0), vec(*p1), vec(*p2)]
 
     def set_facet_nodes(self, positions: np.ndarray | None = None, velocities: np.ndarray | None = None) -> None:
         if not len(self._facet_ids):
@@ -309,8 +313,6 @@ class YadeBackend(Backend):
             if x.shape != (m, 3):
                 raise InvalidInput(f"YadeBackend.set_facet_nodes: positions must have shape ({m}, 3), got {x.shape}")
             self._node_target = x.copy()
-        self._activate()
-        self._set_facet_geometries(np.arange(len(self._tris)))    # resynchronise with our node array (drift)
 
     def facet_forces(self) -> np.ndarray:
         self._activate()
@@ -320,17 +322,21 @@ class YadeBackend(Backend):
     def facet_node_forces(self) -> np.ndarray:
         self._activate()
         O = self._y.O
-        out = np.zeros_like(self._nodes)
-        for j, fid in enumerate(self._facet_ids):
-            tri_nodes = self._tris[j]
-            tri = self._nodes[tri_nodes]
-            for i in O.bodies[int(fid)].intrs():
+        rows, points, forces = [], [], []
+        for j, fid in enumerate(self._facet_ids.tolist()):
+            for i in O.bodies[fid].intrs():
                 if not i.isReal:
                     continue
-                f = np.array(i.phys.normalForce) + np.array(i.phys.shearForce)
-                f_on_facet = -f if i.id1 == fid else f
-                w = barycentric(tri, np.array(i.geom.contactPoint))
-                out[tri_nodes] += w[:, None] * f_on_facet[None, :]
+                f = i.phys.normalForce + i.phys.shearForce
+                rows.append(j)
+                points.append(tuple(i.geom.contactPoint))
+                forces.append(tuple(-f if i.id1 == fid else f))
+        out = np.zeros_like(self._nodes)
+        if rows:
+            rows_a = np.asarray(rows)
+            tri_nodes = self._tris[rows_a]
+            w = barycentric(self._nodes[tri_nodes], np.asarray(points))
+            np.add.at(out, tri_nodes, w[:, :, None] * np.asarray(forces)[:, None, :])
         return out
 
     def facet_moments(self) -> np.ndarray:

@@ -18,15 +18,22 @@ def incenter_weights(tri: np.ndarray) -> np.ndarray:
 
 
 def barycentric(tri: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """Barycentric weights (3,) of ``point`` projected onto triangle ``tri`` (3, 3), clipped to the triangle
-    (a contact on an edge or vertex region may lie just outside) and renormalised to sum to 1."""
-    e1, e2 = tri[1] - tri[0], tri[2] - tri[0]
-    d = point - tri[0]
-    g = np.array([[e1 @ e1, e1 @ e2], [e1 @ e2, e2 @ e2]])
-    u, v = np.linalg.solve(g, np.array([d @ e1, d @ e2]))
-    w = np.clip(np.array([1.0 - u - v, u, v]), 0.0, None)
-    s = w.sum()
-    return w / s if s > 0 else np.full(3, 1.0 / 3.0)
+    """Barycentric weights of points projected onto triangles, clipped to the triangle (a contact on an
+    edge or vertex region may lie just outside) and renormalised to sum to 1: ``tri`` (3, 3) and ``point``
+    (3,) give (3,); ``tri`` (k, 3, 3) and ``point`` (k, 3) give (k, 3)."""
+    tri, point = np.asarray(tri, float), np.asarray(point, float)
+    if tri.ndim == 2:
+        return barycentric(tri[None], point[None])[0]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    d = point - tri[:, 0]
+    dot = lambda a, b: np.einsum("kd,kd->k", a, b)
+    g11, g12, g22 = dot(e1, e1), dot(e1, e2), dot(e2, e2)
+    r1, r2 = dot(d, e1), dot(d, e2)
+    det = g11 * g22 - g12 * g12
+    u, v = (g22 * r1 - g12 * r2) / det, (g11 * r2 - g12 * r1) / det
+    w = np.clip(np.stack([1.0 - u - v, u, v], axis=1), 0.0, None)
+    s = w.sum(axis=1, keepdims=True)
+    return np.where(s > 0, w / np.where(s > 0, s, 1.0), 1.0 / 3.0)
 
 
 def rigid_fit(points: np.ndarray, velocities: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
