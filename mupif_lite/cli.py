@@ -142,6 +142,17 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
     return _forward(TOOL_MODULES[args.what], ["bench", *rest])
 
 
+def _split_run(argv: list[str]) -> tuple[list[str], list[str]] | None:
+    """For ``[--namespace NS] run [run options] WORKFLOW ARGS``: (everything up to WORKFLOW, ARGS); else None."""
+    k = 0
+    while k < len(argv) and argv[k].startswith("-"):
+        k += 2 if argv[k] == "--namespace" else 1
+    if argv[k:k + 1] != ["run"]:
+        return None
+    j = next((i for i in range(k + 1, len(argv)) if not argv[i].startswith("-")), None)
+    return None if j is None else (argv[:j + 1], argv[j + 1:])
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(prog="mupif-lite", description="mupif_lite: solvers behind one API over Zenoh")
@@ -161,11 +172,12 @@ def main(argv: list[str] | None = None) -> int:
     ps.add_argument("--connect", action="append", help=f"router endpoint (default {DEFAULT_ROUTER_LISTEN})")
     ps.add_argument("--timeout", type=float, default=1.0)
 
-    ru = sub.add_parser("run", help="run a workflow", allow_abbrev=False, description="Run a workflow script or a built-in scene "
-                        f"({', '.join(SCENES)}); further arguments go to it.")
+    ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
+                        f"({', '.join(SCENES)}); the arguments after WORKFLOW go to it (`mupif-lite run demo --help`). A failed run "
+                        "ends with one line: the step, the error, the log of an app that died; exit status 1.")
     ru.add_argument("workflow")
     ru.add_argument("--debug", action="store_true", help="on an error, print the Python traceback before the "
-                    "one-line summary (the option is taken by `run`, not passed to the workflow)")
+                    "one-line summary (taken by `run` also after WORKFLOW, never passed to the workflow)")
 
     b = sub.add_parser("bench", help="benchmarks", description="Benchmarks; each prints a table and writes "
                        "{rows, metrics} JSON with --json FILE. Options after WHAT go to the benchmark.")
@@ -181,6 +193,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["serve"] and (len(argv) == 1 or argv[1] in ("-h", "--help")):
         s.print_help()
         return 0
+    run_split = _split_run(argv)
+    if run_split is not None:                 # `run [--debug] WORKFLOW ARGS`: ARGS (and their --help) are the workflow's
+        head, workflow_args = run_split
+        args = p.parse_args(head)
+        args.debug = args.debug or "--debug" in workflow_args
+        return cmd_run(args, [a for a in workflow_args if a != "--debug"])
     args, rest = p.parse_known_args(argv)
     if args.cmd == "router":
         return cmd_router(args)

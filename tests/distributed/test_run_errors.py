@@ -112,3 +112,16 @@ def test_any_workflow_error_is_one_line_naming_the_step(tmp_path, error, expect)
                          env=ENV, cwd=REPO, timeout=60)
     assert res.returncode == 1
     assert res.stderr.strip() == expect.format(f=script)
+
+
+def test_debug_after_the_workflow_name_is_taken_by_run_and_help_goes_to_the_workflow(tmp_path):
+    script = tmp_path / "wf.py"
+    script.write_text(WORKFLOW.format(error="ZeroDivisionError('division by zero')"))
+    res = subprocess.run([sys.executable, "-m", "mupif_lite.cli", "run", str(script), "--debug"], capture_output=True,
+                         text=True, env=ENV, cwd=REPO, timeout=60)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 1 and lines[0] == "Traceback (most recent call last):"
+    assert lines[-1] == f"mupif-lite run {script}: step 3 (t = 1.5 s): ZeroDivisionError: division by zero [at {script}:8]"
+    res = subprocess.run([sys.executable, "-m", "mupif_lite.cli", "run", "demo", "--help"], capture_output=True,
+                         text=True, env=ENV, cwd=REPO, timeout=60)
+    assert res.returncode == 0 and "--dem-backend" in res.stdout and "--report-every" in res.stdout
