@@ -63,6 +63,14 @@ class Backend(ABC):
         """(m, 3) facet forces spread onto facet nodes with the contact point's barycentric weights."""
 
     @abstractmethod
+    def facet_node_positions(self) -> np.ndarray:
+        """(m, 3) current facet node positions (what getField("facet_node_position") and the VTU show)."""
+
+    @abstractmethod
+    def facet_node_velocities(self) -> np.ndarray:
+        """(m, 3) persistent facet node velocities (as last set; a positions target does not change them)."""
+
+    @abstractmethod
     def energies(self) -> dict[str, float]:
         """{'kinetic', 'contact' (elastic, in contacts), 'dissipated' (damping + friction)} in J."""
 
@@ -90,14 +98,6 @@ class Backend(ABC):
 
     def angular_velocities(self) -> np.ndarray:
         raise NotImplementedError(f"{self.name}: angular_velocities")
-
-    def facet_node_positions(self) -> np.ndarray:
-        """(m, 3) current facet node positions."""
-        raise NotImplementedError(f"{self.name}: facet_node_positions")
-
-    def facet_node_velocities(self) -> np.ndarray:
-        """(m, 3) persistent facet node velocities (as last set)."""
-        raise NotImplementedError(f"{self.name}: facet_node_velocities")
 
     def facet_moments(self) -> np.ndarray:
         """(k, 3) moment of the sphere forces on each facet about the facet's centroid (not YADE's
