@@ -93,12 +93,13 @@ def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str =
         }
         dem.initialize(scene=scene, out_dir=out_dir, output_every=report_every)
         dt_dem = float(dem.getProperty("time_step", 0.0).value)
+        engine = dem.getMetadata().extra["backends"]["0"]          # what the DEM app really runs
         dt = substeps * dt_dem
         if duration is not None:
             steps = max(1, int(round(duration / dt)))
             report_every = min(report_every, steps)
         print(f"demo: {n_spheres} spheres (weight {weight:.4f} N) on an FEM block of {len(mesh.points)} nodes; "
-              f"{len(tris)} facets; DEM ({dem_backend}) dt {dt_dem:.3g} s, coupling dt {dt:.3g} s, {steps} steps "
+              f"{len(tris)} facets; DEM ({engine}) dt {dt_dem:.3g} s, coupling dt {dt:.3g} s, {steps} steps "
               f"({'processes over Zenoh' if mode == 'process' else 'in-process'})")
         print(f"{'step':>5} {'time s':>8} {'DEM KE J':>10} {'F_surface/W':>11} {'R_base/W':>9} {'max |u_z| m':>12}")
         x0 = nodes.copy()
