@@ -140,13 +140,14 @@ def _rows_for(u: Field, fem_ids: np.ndarray) -> np.ndarray:
     return np.asarray(u.values)[rows]
 
 
-def sweep(n_spheres: int, duration: float, substeps_list: list[int], mode: str = "inprocess") -> list[dict]:
+def sweep(n_spheres: int, duration: float, substeps_list: list[int], mode: str = "inprocess",
+          dem_backend: str = "builtin") -> list[dict]:
     """Speed against error over the coupling interval (the knob): the same physical time with fewer or
     more DEM steps between exchanges. Errors: the interface equilibrium |1 - F/W| at the end, and the
     final mean top deflection against the run with the shortest interval (the reference)."""
     rows = []
     for sub in sorted(substeps_list):
-        row = run(n_spheres, 1, sub, mode, report_every=10 ** 9, duration=duration)
+        row = run(n_spheres, 1, sub, mode, report_every=10 ** 9, duration=duration, dem_backend=dem_backend)
         row["substeps"] = sub
         rows.append(row)
     ref = rows[0]["max_deflection"]
@@ -175,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="time vs error over the coupling interval (default 5 10 20 40), same physical time")
     a = p.parse_args(argv)
     if a.sweep is not None:
-        sweep(a.spheres, a.duration, a.sweep or [5, 10, 20, 40], "inprocess" if a.inprocess else "process")
+        sweep(a.spheres, a.duration, a.sweep or [5, 10, 20, 40], "inprocess" if a.inprocess else "process",
+              a.dem_backend)
         return 0
     row = run(a.spheres, a.steps, a.substeps, "inprocess" if a.inprocess else "process", a.out, a.report_every,
               dem_backend=a.dem_backend)
