@@ -4,7 +4,7 @@
     mupif-lite serve KIND [--name N] [app options]       serve an app (fem, dem, echo) in this process
     mupif-lite ps                                        live apps in the namespace
     mupif-lite run WORKFLOW [args]                       a workflow script or a built-in scene
-    mupif-lite bench transport|fem|dem [--json FILE]     benchmarks, each printing a table
+    mupif-lite bench transport|fem|dem|scene [--json FILE]  benchmarks, each printing a table
     mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
 
 App kinds and tools are reached through :mod:`mupif_lite.registry` by module name, in a child process,
@@ -20,11 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from .registry import APP_KINDS, TOOL_MODULES, is_available, module_for
+from .registry import APP_KINDS, SCENES, TOOL_MODULES, is_available, module_for
 
-SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
-    "demo": "workflows.demo",
-}
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
 
@@ -126,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
 
     b = sub.add_parser("bench", help="benchmarks", description="Benchmarks; each prints a table and writes "
                        "{rows, metrics} JSON with --json FILE. Options after WHAT go to the benchmark.")
-    b.add_argument("what", choices=("transport", "fem", "dem"))
+    b.add_argument("what", choices=("transport", *TOOL_MODULES))
 
     for kind in TOOL_MODULES:
         sub.add_parser(kind, help=f"{kind} app tools (forwarded to python -m {TOOL_MODULES[kind]})", add_help=False)

@@ -13,6 +13,11 @@ APP_KINDS: dict[str, str] = {
 TOOL_MODULES: dict[str, str] = {  # `mupif-lite <kind> ...` and `mupif-lite bench <kind>` forward here
     "fem": "apps.fem_app.cli",
     "dem": "apps.dem_app.cli",
+    "scene": "workflows.scenes.cli",  # `mupif-lite bench scene NAME`: speed against error of a scene
+}
+SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
+    "demo": "workflows.demo",
+    "soil-tire": "workflows.scenes.soil_tire",
 }
 
 

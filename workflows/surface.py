@@ -10,15 +10,19 @@ interface (``"boundary": True`` in the FEM problem's set), the DEM facet nodes a
 Schemes (``scheme=``):
 - ``staggered``: DEM with the facets at the last FEM displacement, then FEM with those forces (one round
   trip per app per step). It is unstable when the FEM interface compliance exceeds the contact compliance
-  (the interface gain |G| > 1): each interface increment then reverses the previous one and the residual
-  does not decay (it grows until contacts open). That is detected (``detect_window`` steps running with a
-  mean reversal gain >= ``detect_gain``) and the run stops with :class:`CouplingDiverged` naming the
-  implicit scheme.
-- ``implicit``: per coupling step, fixed-point iterations on the interface displacement with Aitken
-  relaxation until ``|u_FEM - u_DEM|_inf <= atol + rtol * |u_FEM - u_step_start|_inf``; before each
-  iteration after the first the DEM is rolled back to the start of the step through the Application API
-  (``state_action`` snapshot / restore: in memory, in the same batch as the iteration's other calls, so
-  still one round trip per app per iteration).
+  (the interface gain |G| > 1): the interface residual grows, or each increment reverses the previous
+  one without decaying (a limit cycle bounded by contacts opening). Both are detected
+  (:meth:`SurfaceCoupling._detect_oscillation`) and the run stops with :class:`CouplingDiverged` naming
+  the implicit scheme.
+- ``implicit``: per coupling step, fixed-point iterations on the interface displacement (linear
+  predictor, then Aitken relaxation, or IQN-ILS with ``accelerator="iqn-ils"``) until
+  ``|u_FEM - u_DEM|_inf <= atol + rtol * |u_FEM|_inf`` (default rtol 1e-2; the soil-tire scene uses 1e-3).
+  Each iteration after the first rolls the DEM back to the start of the step through the Application
+  API (``state_action`` snapshot / restore: in memory, in the same batch as the iteration's other calls,
+  so still one round trip per app per iteration). The tolerance is relative to the interface
+  displacement, not the step's increment: frictional contacts switching between stick and slip make
+  the DEM's response piecewise linear on a fine scale (measured on the demo block at rest: the force
+  slope varies +-30 % between 1e-8 m perturbations), which leaves a residual floor near 0.4 % of |u|.
 
 Checks kept per step (summary metrics): force and moment balance between the DEM facet forces/moments
 and the FEM nodal loads, the interface work on both sides (trapezoidal rule over the steps).
@@ -38,7 +42,7 @@ from .base import CouplingDiverged, Workflow, subcycling
 SCHEMES = ("staggered", "implicit")
 INTERFACE_SET = "coupling_interface"
 DETECT_VISIBLE = 0.01
-DEBUG = False
+DETECT_GROWTH_STEPS = 3
 OMEGA_MIN = 1e-4
 
 
@@ -99,15 +103,17 @@ class SurfaceCoupling(Workflow):
     description = "FEM boundary facets in a DEM scene: staggered or implicit (Aitken) surface coupling"
 
     def __init__(self, fem: Any, dem: Any, *, interface: None | str | Box = None, scheme: str = "staggered",
-                 substeps: int | None = None, dt_coupling: float | None = None, rtol: float = 1e-3,
-                 atol: float = 1e-12, max_iter: int = 60, detect_window: int = 8, detect_gain: float = 0.9, output_every: int = 0,
+                 substeps: int | None = None, dt_coupling: float | None = None, rtol: float = 1e-2,
+                 atol: float = 1e-12, max_iter: int = 60, detect_window: int = 8, detect_gain: float = 0.9, accelerator: str = "aitken", output_every: int = 0,
                  out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if scheme not in SCHEMES:
             raise InvalidInput(f"SurfaceCoupling.scheme: {scheme!r} is not one of {SCHEMES}")
         if not (rtol > 0 and atol >= 0 and int(max_iter) >= 1 and int(detect_window) >= 2):
             raise InvalidInput("SurfaceCoupling: needs rtol > 0, atol >= 0, max_iter >= 1 and detect_window >= 2")
-        self.interface, self.scheme = interface, scheme
+        if accelerator not in ACCELERATORS:
+            raise InvalidInput(f"SurfaceCoupling.accelerator: {accelerator!r} is not one of {sorted(ACCELERATORS)}")
+        self.interface, self.scheme, self.accelerator_name = interface, scheme, accelerator
         self.k_given, self.dt_given = substeps, dt_coupling
         self.rtol, self.atol, self.max_iter = float(rtol), float(atol), int(max_iter)
         self.detect_window, self.detect_gain, self.output_every = int(detect_window), float(detect_gain), int(output_every)
@@ -145,11 +151,12 @@ class SurfaceCoupling(Workflow):
         self.u_dem_prev = np.zeros((m, 3))
         self.u_fem = np.zeros((m, 3))       # the FEM's interface displacement
         self.f_prev = np.zeros((m, 3))
-        self.omega = 0.5
+        self.accelerator = ACCELERATORS[self.accelerator_name]()
         self.work_dem = self.work_fem = 0.0
         self._last_increment: np.ndarray | None = None
         self._gains: list[float] = []
         self._residuals: list[float] = []
+        self._growth = 0
 
     def dem_time_step(self, n: int) -> TimeStep:
         dt = self.sub.dt
@@ -212,60 +219,66 @@ class SurfaceCoupling(Workflow):
     def _implicit(self, n: int) -> dict[str, Any]:
         u_start = self.u_dem.copy()
         u = u_start + (u_start - self.u_dem_prev)        # linear predictor
-        r_old = u_old = None
-        omega = min(max(self.omega, OMEGA_MIN), 1.0)
+        acc = self.accelerator
+        acc.start()
         for it in range(1, self.max_iter + 1):
             dem = self._dem(n, u, "snapshot" if it == 1 else "restore")
             u_fem, probes = self._fem(n, dem["node_f"], self.fem_probes(n))
             r = u_fem - u
             residual = float(np.abs(r).max())
-            limit = self.atol + self.rtol * float(np.abs(u_fem - u_start).max())
-            if DEBUG:
-                print(n, it, f"{residual:.3e} {limit:.3e} om={omega:.3f}")
+            limit = self.atol + self.rtol * float(np.abs(u_fem).max())
             if residual <= limit:
                 break
-            if r_old is not None and residual > float(np.abs(r_old).max()):
-                # the residual grew (a contact opened or closed): back to the last iterate, half the step
-                omega = max(OMEGA_MIN, 0.5 * omega)
-                u = u_old + omega * r_old
-                continue
-            omega = aitken(omega, r, r_old)
-            u_old, r_old = u, r
-            u = u + omega * r
+            u = acc.next(u, u_fem, r)
         else:
             raise CouplingDiverged(
-                f"implicit surface coupling: not converged at coupling step {n} after {self.max_iter} iterations "
-                f"(interface residual {residual:.3e} m > {limit:.3e} m); raise max_iter, loosen rtol or take "
-                f"smaller coupling steps")
-        self.omega = omega
+                f"implicit surface coupling ({acc.name}): not converged at coupling step {n} after {self.max_iter} "
+                f"iterations (interface residual {residual:.3e} m > {limit:.3e} m); raise max_iter, loosen rtol, "
+                f"take smaller coupling steps or use another accelerator ({', '.join(ACCELERATORS)})")
+        acc.finish()
         if self._output_step(n):
             self.exchange("dem", [("finishStep", self.dem_time_step(n))])
             self.exchange("fem", [("finishStep", self.fem_time_step(n))])
         return dict(u_start=u_start, u_dem=u, u_fem=u_fem, dem=dem, probes=probes, iterations=it, residual=residual)
 
     def _detect_oscillation(self, n: int, increment: np.ndarray) -> None:
-        """Staggered instability: each interface increment reverses the previous one with a gain
-        g = -(d_n . d_n-1) / |d_n-1|^2 near or above 1 for ``detect_window`` steps running. A convergent
-        staggered scheme has |G| < 1, so its alternating part decays; DEM transients (impacts) give
-        scattered gains, not a sustained run (measured on the demo block: window means 0.4-0.7 stable,
-        0.97-1.03 at E = 2e6, where the contact loss bounds the oscillation). Only an oscillation whose
-        amplitude is a visible part of the answer (> DETECT_VISIBLE of the interface displacement) stops
-        the run: at rest the DEM noise alone (1e-10 m against 5e-7) can reverse with gain ~0.9."""
+        """Staggered instability, two signatures (either stops the run):
+
+        - growth: the interface residual (here the increment d_n) grew by > 10 % for
+          ``DETECT_GROWTH_STEPS`` steps running and now exceeds the interface displacement itself
+          (measured: a soft tire, E = 1e6, reaches 1.4x at step 6 and 10 m at step 13; a stable run stays
+          near 1/steps of it);
+        - sustained reversal: each increment reverses the previous one with a gain
+          g = -(d_n . d_n-1) / |d_n-1|^2, mean >= ``detect_gain`` and all >= 0.5 over ``detect_window``
+          steps, with an amplitude above DETECT_VISIBLE of the interface displacement (a limit cycle
+          bounded by contacts opening: the demo block at E = 2e6 gives window means 0.97-1.03, stable
+          E = 2e7 0.4-0.7; at rest the DEM noise alone, 1e-10 m against 5e-7, can reverse with gain 0.9).
+        """
         prev = self._last_increment
         self._last_increment = increment.copy()
+        size, scale = float(np.abs(increment).max()), float(np.abs(self.u_fem + increment).max())
+        grew = bool(self._residuals) and size > 1.1 * self._residuals[-1]
+        self._growth = self._growth + 1 if grew else 0
+        self._residuals = (self._residuals + [size])[-max(self.detect_window, DETECT_GROWTH_STEPS + 1):]
+        if self._growth >= DETECT_GROWTH_STEPS and size > scale:
+            start = self._residuals[-DETECT_GROWTH_STEPS - 1]
+            self._diverged(n, f"the interface residual grew from {start:.3e} to {size:.3e} m over "
+                              f"{DETECT_GROWTH_STEPS} steps and exceeds the interface displacement ({scale:.3e} m)")
         norm_prev = float(np.vdot(prev, prev)) if prev is not None else 0.0
         if norm_prev <= self.atol ** 2:
             return
         self._gains = (self._gains + [-float(np.vdot(increment, prev)) / norm_prev])[-self.detect_window:]
-        self._residuals = (self._residuals + [float(np.abs(increment).max())])[-self.detect_window:]
         g = np.array(self._gains)
-        visible = self._residuals[-1] > DETECT_VISIBLE * float(np.abs(self.u_fem).max())
-        if len(g) == self.detect_window and g.mean() >= self.detect_gain and g.min() >= 0.5 and visible:
-            raise CouplingDiverged(
-                f"staggered surface coupling oscillates at coupling step {n}: over the last {self.detect_window} steps "
-                f"every interface increment reversed the previous one (mean gain {g.mean():.2f}, residual "
-                f"{self._residuals[0]:.3e} -> {self._residuals[-1]:.3e} m, not decaying): the FEM interface compliance "
-                f"exceeds the contact compliance. Use the implicit scheme (scheme='implicit', --scheme implicit)")
+        if (len(g) == self.detect_window and g.mean() >= self.detect_gain and g.min() >= 0.5
+                and size > DETECT_VISIBLE * scale):
+            self._diverged(n, f"over the last {self.detect_window} steps every interface increment reversed the "
+                              f"previous one (mean gain {g.mean():.2f}, residual {self._residuals[-self.detect_window]:.3e}"
+                              f" -> {size:.3e} m, not decaying)")
+
+    def _diverged(self, n: int, what: str) -> None:
+        raise CouplingDiverged(
+            f"staggered surface coupling oscillates at coupling step {n}: {what}; the FEM interface compliance "
+            f"exceeds the contact compliance. Use the implicit scheme (scheme='implicit', --scheme implicit)")
 
     def _finish(self, n: int, res: dict[str, Any]) -> dict[str, Any]:
         f, facet_f, facet_m = res["dem"]["node_f"], res["dem"]["facet_f"], res["dem"]["facet_m"]
@@ -302,15 +315,75 @@ class SurfaceCoupling(Workflow):
         return out
 
 
-def aitken(omega: float, r: np.ndarray, r_old: np.ndarray | None) -> float:
-    """Aitken's relaxation factor from two successive residuals, kept in [OMEGA_MIN, 1]."""
-    if r_old is None:
-        return omega
-    dr = (r - r_old).ravel()
-    denom = float(dr @ dr)
-    if denom > 0:
-        omega = -omega * float(r_old.ravel() @ dr) / denom
-    return min(max(omega, OMEGA_MIN), 1.0)
+class Aitken:
+    """Fixed-point iterations with Aitken's dynamic relaxation (Irons-Tuck / Kuettler-Wall): one scalar
+    factor from two successive residuals, kept in [OMEGA_MIN, 1]; the last factor starts the next step."""
+
+    name = "aitken"
+
+    def __init__(self, omega: float = 0.5):
+        self.omega = omega
+
+    def start(self) -> None:
+        self.r_old: np.ndarray | None = None
+        self.omega = min(max(self.omega, OMEGA_MIN), 1.0)
+
+    def next(self, u: np.ndarray, u_fem: np.ndarray, r: np.ndarray) -> np.ndarray:
+        if self.r_old is not None:
+            dr = (r - self.r_old).ravel()
+            denom = float(dr @ dr)
+            if denom > 0:
+                self.omega = min(max(-self.omega * float(self.r_old.ravel() @ dr) / denom, OMEGA_MIN), 1.0)
+        self.r_old = r
+        return u + self.omega * r
+
+    def finish(self) -> None:
+        pass
+
+
+class IQNILS:
+    """Interface quasi-Newton with an inverse Jacobian from least squares (IQN-ILS, Degroote et al. 2009):
+    the residual and FEM-output differences of this step and the last ``reuse`` steps give the update
+    u = u_fem + W c with c = argmin |V c + r|. Unlike one Aitken factor it damps every interface mode at
+    its own rate, which a soft body whose contacts open and close needs."""
+
+    name = "iqn-ils"
+
+    def __init__(self, omega: float = 0.1, reuse: int = 4):
+        self.omega, self.reuse = omega, reuse
+        self.old: list[tuple[list[np.ndarray], list[np.ndarray]]] = []
+
+    def start(self) -> None:
+        self.v: list[np.ndarray] = []
+        self.w: list[np.ndarray] = []
+        self.prev: tuple[np.ndarray, np.ndarray] | None = None
+
+    def next(self, u: np.ndarray, u_fem: np.ndarray, r: np.ndarray) -> np.ndarray:
+        if self.prev is not None:
+            self.v.insert(0, (r - self.prev[0]).ravel())
+            self.w.insert(0, (u_fem - self.prev[1]).ravel())
+        self.prev = (r, u_fem)
+        v = self.v + [c for vs, _ in self.old for c in vs]
+        w = self.w + [c for _, ws in self.old for c in ws]
+        if not v:
+            return u + self.omega * r
+        keep = min(len(v), r.size)
+        vm, wm = np.stack(v[:keep], 1), np.stack(w[:keep], 1)
+        c = np.linalg.lstsq(vm, -r.ravel(), rcond=1e-12)[0]
+        u_new = u_fem + (wm @ c).reshape(u.shape)
+        if np.abs(u_new - u).max() < 1e-3 * np.abs(r).max():
+            # the differences went linearly dependent (the model's fixed point is the current iterate while
+            # the residual is not zero): restart from a relaxed step
+            self.v, self.w, self.old = [], [], []
+            return u + self.omega * r
+        return u_new
+
+    def finish(self) -> None:
+        if self.v and self.reuse > 0:
+            self.old = ([(self.v, self.w)] + self.old)[:self.reuse]
+
+
+ACCELERATORS = {"aitken": Aitken, "iqn-ils": IQNILS}
 
 
 def nodal_loads(nodes: np.ndarray, tris: np.ndarray, facet_f: np.ndarray, facet_m: np.ndarray) -> np.ndarray:

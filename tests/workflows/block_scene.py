@@ -28,3 +28,19 @@ def sphere_scene(n: int = 100, seed: int = 1) -> tuple[dict, float]:
              "walls": [{"axis": a, "position": p} for a in (0, 1) for p in (0.0, BLOCK[a])],
              "engines": {"gravity": (0.0, 0.0, -G), "damping": 0.4}}
     return scene, weight
+
+
+def settled_scene(n: int = 100, seed: int = 1, steps: int = 3000) -> tuple[dict, float]:
+    """``sphere_scene`` brought to rest on a rigid floor at the block's top (the DEM alone), so that the
+    coupled run starts from spheres resting on the interface (the demo's soft-block finding is at rest)."""
+    from mupif_lite import TimeStep
+    from mupif_lite.workflow import AppSet
+    scene, weight = sphere_scene(n, seed)
+    floor = dict(scene, walls=scene["walls"] + [{"axis": 2, "position": BLOCK[2], "sense": 1}])
+    with AppSet("inprocess") as apps:
+        dem = apps.get("dem")
+        dem.initialize(scene=floor)
+        dt = float(dem.getProperty("time_step", 0.0).value)
+        dem.solveStep(TimeStep(1, steps * dt, steps * dt))
+        centres = dem.getField("particle_position", 0.0).values
+    return dict(scene, spheres=dict(scene["spheres"], center=np.array(centres))), weight
