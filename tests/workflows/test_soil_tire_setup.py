@@ -131,3 +131,96 @@ def test_blocked_band_is_the_sides_and_bottom_not_the_top():
     assert mask.tolist() == expected
     with pytest.raises(InvalidInput, match="centers"):
         S.blocked_particles(np.zeros((3, 2)))
+
+
+# --- the soil packing ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def packing(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("packings")
+    centers, radii, info = S.soil_packing(radius=S.QUICK_SPHERE_RADIUS, cache_dir=cache, return_info=True)
+    return centers, radii, info, cache
+
+
+def test_packing_is_dense_random_and_inside_the_box(packing):
+    centers, radii, info, _ = packing
+    lo, hi = np.array(S.SOIL_LO), np.array(S.SOIL_HI)
+    r = S.QUICK_SPHERE_RADIUS
+    # porosity of the bulk (2 r_max inside the walls and the top) on a regular grid, independent of the
+    # Monte Carlo estimate: a dense random packing lies between random close (0.36 for equal spheres,
+    # ~0.355 at 10 % polydispersity) and random loose (~0.44); a crystal would be below 0.30 (FCC 0.26)
+    from scipy.spatial import cKDTree
+    m = 2.2 * r
+    axes = [np.linspace(lo[a] + m, hi[a] - m, 60) for a in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    dist, idx = cKDTree(centers).query(grid, k=8)
+    porosity = 1 - np.any(dist < radii[idx], axis=1).mean()
+    assert 0.35 <= porosity <= 0.40                                     # measured 0.371
+    assert abs(porosity - info["porosity_bulk"]) < 0.01                 # MC vs grid: measured 2e-3
+    # no sphere-sphere overlap beyond contact (< 1 % of the radii sum; measured 0.2 %)
+    pairs = cKDTree(centers).query_pairs(2.5 * r, output_type="ndarray")
+    gap = np.linalg.norm(centers[pairs[:, 0]] - centers[pairs[:, 1]], axis=1) / radii[pairs].sum(1)
+    assert gap.min() > 0.99
+    # inside the walls up to a contact overlap (measured 1.5 % of r), top at or below the box top
+    below = min((centers - radii[:, None] - lo).min(), (hi - centers - radii[:, None])[:, [0, 2]].min())
+    assert below > -0.03 * r
+    top = centers[:, 1] + radii
+    assert top.max() <= hi[1]
+    # filled: the highest sphere top of every 4r x 4r column is within 2r of the box top (measured 1.8 r)
+    col = np.floor((centers[:, [0, 2]] - lo[[0, 2]]) / (4 * r)).astype(int)
+    _, cid = np.unique(col, axis=0, return_inverse=True)
+    col_top = np.full(cid.max() + 1, -np.inf)
+    np.maximum.at(col_top, cid.ravel(), top)
+    assert col_top.min() > hi[1] - 2 * r
+
+
+def test_packing_is_at_rest_and_the_blocked_band_carries_the_weight(packing):
+    """Stepped further as the soil scene, the packing does not move, and the force of the free particles
+    on the blocked ones equals their weight (Newton's third law at equilibrium)."""
+    from mupif_lite import TimeStep
+    from mupif_lite.workflow import AppSet
+    centers, radii, _, _ = packing
+    lo, hi = np.array(S.SOIL_LO), np.array(S.SOIL_HI)
+    blocked = S.blocked_particles(centers, lo, hi, 3 * S.QUICK_SPHERE_RADIUS)
+    with AppSet("inprocess") as apps:
+        dem = apps.get("dem")
+        dem.initialize(scene=S.dem_scene(centers, radii, blocked))
+        dt = dem.getProperty("time_step", 0.0).value
+        dem.solveStep(TimeStep(1, 1000 * dt, 1000 * dt))
+        moved = np.linalg.norm(dem.getField("particle_position", 0.0).values - centers, axis=1)
+        ub = dem.getProperty("unbalanced_force", 0.0).value
+        force = dem.getField("particle_force", 0.0).values
+    # the bulk does not move; a few surface spheres perched on others (no rolling resistance) roll on
+    r = S.QUICK_SPHERE_RADIUS
+    assert np.quantile(moved, 0.99) < 0.02 * r                           # measured 0.005 r
+    assert moved.max() < 0.2 * r                                         # measured 0.04 r
+    assert ub < S.REST_TOL                                               # measured 0.003
+    density = S.SOIL_MATERIAL["density"]
+    weight = density * 4 / 3 * np.pi * (radii[~blocked] ** 3).sum() * S.GRAVITY[1]
+    on_band = force[blocked].sum(0)
+    assert on_band[1] == pytest.approx(weight, rel=5e-3)                 # measured 9e-4
+    assert np.abs(on_band[[0, 2]]).max() < 5e-3 * abs(weight)
+
+
+def test_packing_is_cached_by_its_inputs(packing):
+    centers, radii, info, cache = packing
+    assert not info["cached"]
+    again_c, again_r, again = S.soil_packing(radius=S.QUICK_SPHERE_RADIUS, cache_dir=cache, return_info=True)
+    assert again["cached"] and again["cache"] == info["cache"]
+    assert np.array_equal(again_c, centers) and np.array_equal(again_r, radii)
+    assert len(list(cache.glob("soil_packing_*.h5"))) == 1
+
+
+def test_packing_is_the_same_with_the_dem_app_as_a_process(tmp_path):
+    small = dict(lo=(0.0, 0.0, 0.0), hi=(0.08, 0.07, 0.08), radius=0.008, seed=3)
+    local = S.soil_packing(**small, cache_dir=tmp_path / "a")
+    remote = S.soil_packing(**small, cache_dir=tmp_path / "b", mode="process")
+    assert np.array_equal(local[0], remote[0]) and np.array_equal(local[1], remote[1])
+
+
+def test_packing_refuses_bad_inputs(tmp_path):
+    with pytest.raises(InvalidInput, match="radius"):
+        S.soil_packing(radius=0.05, cache_dir=tmp_path)
+    with pytest.raises(InvalidInput, match="hi > lo"):
+        S.soil_packing(lo=(0, 0, 0), hi=(1, -1, 1), cache_dir=tmp_path)
+    with pytest.raises(InvalidInput, match="rel_fuzz"):
+        S.soil_packing(rel_fuzz=0.7, cache_dir=tmp_path)

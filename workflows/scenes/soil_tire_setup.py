@@ -30,13 +30,21 @@ The scene
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from mupif_lite.errors import InvalidInput
+from mupif_lite.io import load_checkpoint, save_checkpoint
 from mupif_lite.mesh import Mesh
 from mupif_lite.meshgen import hex_to_tet4
+from mupif_lite.timestep import TimeStep
 
 # --- tire (code 1) ---------------------------------------------------------------------------------
 TIRE_YOUNG = 100e9                   # Pa, IsoLE of code 1
@@ -63,6 +71,35 @@ BLOCKED_WIDTH_FACTOR = 3.0           # code 5: bcw = 3 * rad
 GRAVITY = (0.0, -9.81, 0.0)
 SOIL_MATERIAL = {"type": "FrictMat", "young": 1e8, "poisson": 0.3, "friction_angle": math.radians(30.0),
                  "density": 2650.0}
+SOIL_DAMPING = 0.4                   # Cundall non-viscous damping of the soil scene (YADE's usual 0.4)
+REL_FUZZ = 0.1                       # radii uniform in r (1 -+ fuzz)
+REST_TOL = 0.01                      # unbalanced-force ratio of the packing at rest
+REST_SPEED = 1e-3                    # m/s, mean particle speed of the packing at rest
+
+# --- how the packing is made (part of the cache key) -----------------------------------------------
+# Stage 1 deposits a loose cloud frictionless under DEPOSIT_G: frictionless spheres pack near random
+# close packing, and 30 g settles the pile 5x faster than 1 g while the static overlaps stay below
+# ~0.2 % of r (2 rho g_dep H / E). Then, still frictionless but at 1 g, the pile is trimmed to the
+# spheres below the box top and relaxed (to TRIM_TOL) so that the energy released by the drop from 30 g
+# (it lifted top spheres by up to 0.3 mm) and the spheres uncovered by the trim settle into pockets;
+# trim and relax again until none is above the top. Stage 2 gives the spheres their friction, blocks
+# the band of :func:`blocked_particles`, removes the walls and relaxes with REST_DAMPING until the
+# unbalanced-force ratio is below REST_TOL and the mean speed below REST_SPEED (a few surface spheres,
+# perched on others, without rolling resistance, may still roll slowly: see the tests).
+DEPOSIT_G = 294.3
+DEPOSIT_FRICTION = 0.0
+DEPOSIT_DAMPING = 0.5
+DEPOSIT_TOL = 0.1
+TRIM_TOL = 0.2                       # frictionless at 1 g after trimming (0.1: 3x the time, 1/3 of the movers)
+REST_DAMPING = 0.8
+DEPOSIT_FILL_FRACTION = 0.64         # solid fraction used to count the spheres (the densest one expected)
+DEPOSIT_MARGIN = 3.0                 # fill this many radii above the box top, trimmed afterwards
+CLOUD_PITCH = 2.1                    # lattice pitch of the initial cloud, in largest radii
+CLOUD_SPEED = 0.5                    # m/s, spread of the cloud's random initial velocities
+CHUNK_STEPS = 500
+MAX_STEPS = 400_000
+MAX_TRIMS = 6
+PACKING_VERSION = 3                  # bump when the procedure changes: old cache files are then not reused
 
 
 # --- tire mesh -------------------------------------------------------------------------------------
@@ -231,3 +268,213 @@ def blocked_particles(centers: np.ndarray, lo=SOIL_LO, hi=SOIL_HI, width: float 
     near_x = (c[:, 0] < lo[0] + width) | (c[:, 0] > hi[0] - width)
     near_z = (c[:, 2] < lo[2] + width) | (c[:, 2] > hi[2] - width)
     return near_x | near_z | (c[:, 1] < lo[1] + width)
+
+
+# --- soil packing ----------------------------------------------------------------------------------
+def dem_scene(centers: np.ndarray, radii: np.ndarray, blocked: np.ndarray | None = None,
+              material: dict | None = None, gravity=GRAVITY, damping: float = SOIL_DAMPING,
+              walls: list[dict] | None = None, facets: dict | None = None,
+              velocities: np.ndarray | None = None) -> dict[str, Any]:
+    """The DEM app's scene dict (``initialize(scene=...)``) of the soil: one material (default
+    SOIL_MATERIAL), spheres, ``blocked`` (bool mask: all six DOFs fixed), optional walls and facets
+    (``{"nodes": (m, 3), "triangles": (k, 3)}``, made of the same material).
+
+    >>> scene = dem_scene(np.zeros((1, 3)), [0.005], blocked=[True])
+    >>> scene["spheres"]["blocked"], scene["materials"][0]["type"], scene["engines"]["gravity"]
+    (['xyzXYZ'], 'FrictMat', (0.0, -9.81, 0.0))
+    """
+    centers = np.asarray(centers, float)
+    n = len(centers)
+    spheres: dict[str, Any] = {"center": centers, "radius": np.asarray(radii, float)}
+    if blocked is not None:
+        spheres["blocked"] = ["xyzXYZ" if b else "" for b in np.asarray(blocked, bool).reshape(n)]
+    if velocities is not None:
+        spheres["velocity"] = np.asarray(velocities, float)
+    scene: dict[str, Any] = {"materials": [dict(material or SOIL_MATERIAL)], "spheres": spheres,
+                             "walls": list(walls or []),
+                             "engines": {"gravity": tuple(float(g) for g in gravity), "damping": float(damping)}}
+    if facets is not None:
+        scene["facets"] = facets
+    return scene
+
+
+def _box_walls(lo: np.ndarray, hi: np.ndarray) -> list[dict]:
+    """Walls on the x and z sides and the bottom (y = lo); the top stays open."""
+    return ([{"axis": a, "position": float(v)} for a in (0, 2) for v in (lo[a], hi[a])]
+            + [{"axis": 1, "position": float(lo[1])}])
+
+
+def _loose_cloud(lo: np.ndarray, hi: np.ndarray, radius: float, rel_fuzz: float,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Enough spheres to fill the box DEPOSIT_MARGIN radii above its top at DEPOSIT_FILL_FRACTION, on a
+    jittered lattice of pitch CLOUD_PITCH r_max above the bottom (each sphere stays inside its lattice
+    cell, so none overlap and none cross a wall), in random order."""
+    r_max = radius * (1 + rel_fuzz)
+    ext = hi - lo
+    mean_volume = 4 / 3 * np.pi * radius ** 3 * (1 + rel_fuzz ** 2)          # E[r^3] of the uniform psd
+    n = int(math.ceil(DEPOSIT_FILL_FRACTION * ext[0] * ext[2] * (ext[1] + DEPOSIT_MARGIN * radius) / mean_volume))
+    pitch = CLOUD_PITCH * r_max
+    nx, nz = (int((ext[a] - 2 * r_max) // pitch) + 1 for a in (0, 2))
+    if min(nx, nz) < 1:
+        raise InvalidInput(f"soil_packing: the box {ext.tolist()} is narrower than one sphere of radius {r_max}")
+    layers = -(-n // (nx * nz))
+    site = np.stack(np.meshgrid(np.arange(nx), np.arange(layers), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
+    site = site[np.lexsort((rng.random(len(site)), site[:, 1]))][:n]     # lowest layers, random in the last
+    jitter = rng.uniform(-1, 1, (n, 3)) * (0.5 * pitch - r_max)
+    centers = lo + r_max + site * pitch + jitter
+    radii = radius * (1 + rel_fuzz * (2 * rng.random(n) - 1))
+    order = rng.permutation(n)
+    return centers[order], radii[order]
+
+
+def _relax(dem, tol: float, stage: str, speed_tol: float = math.inf) -> dict[str, float]:
+    """Step ``dem`` in chunks until its unbalanced-force ratio is below ``tol`` and its mean particle speed
+    below ``speed_tol``; InvalidInput if not by MAX_STEPS."""
+    dt = float(dem.getProperty("time_step", 0.0).value)
+    steps, t = 0, 0.0
+    while True:
+        t += CHUNK_STEPS * dt
+        steps += CHUNK_STEPS
+        dem.solveStep(TimeStep(steps // CHUNK_STEPS, t, CHUNK_STEPS * dt))
+        ub = float(dem.getProperty("unbalanced_force", t).value)
+        speed = float(np.linalg.norm(dem.getField("particle_velocity", t).values, axis=1).mean())
+        if ub < tol and speed < speed_tol:
+            return {"steps": steps, "unbalanced_force": ub, "mean_speed": speed, "time_step": dt}
+        if steps >= MAX_STEPS:
+            raise InvalidInput(f"soil_packing ({stage}): unbalanced force {ub:.3g} (limit {tol}) and mean speed "
+                               f"{speed:.3g} m/s (limit {speed_tol}) after {steps} steps of {dt:.3g} s")
+
+
+def packing_porosity(centers: np.ndarray, radii: np.ndarray, lo, hi, margin: float = 0.0,
+                     samples: int = 200_000, seed: int = 0) -> float:
+    """Porosity of the region ``lo + margin`` .. ``hi - margin`` by Monte Carlo (``samples`` points:
+    standard error ~ 0.5 / sqrt(samples) = 1e-3).
+
+    >>> round(packing_porosity(np.zeros((1, 3)), np.array([0.5]), (-0.5,) * 3, (0.5,) * 3), 2)   # 1 - pi/6
+    0.48
+    """
+    from scipy.spatial import cKDTree
+    lo, hi = np.asarray(lo, float) + margin, np.asarray(hi, float) - margin
+    if not (hi > lo).all():
+        raise InvalidInput(f"packing_porosity: the margin {margin} leaves no region inside the box")
+    points = np.random.default_rng(seed).uniform(lo, hi, (samples, 3))
+    k = min(8, len(centers))
+    dist, idx = cKDTree(centers).query(points, k=k)
+    dist, idx = dist.reshape(samples, k), idx.reshape(samples, k)
+    return float(1.0 - np.any(dist < radii[idx], axis=1).mean())
+
+
+def _cache_key(**inputs: Any) -> str:
+    text = json.dumps({**inputs, "version": PACKING_VERSION, "material": SOIL_MATERIAL, "gravity": GRAVITY,
+                       "deposit": [DEPOSIT_G, DEPOSIT_FRICTION, DEPOSIT_DAMPING, DEPOSIT_TOL, TRIM_TOL, DEPOSIT_FILL_FRACTION,
+                                   DEPOSIT_MARGIN, CLOUD_PITCH, CLOUD_SPEED, REST_DAMPING, REST_TOL, REST_SPEED]}, sort_keys=True)
+    return hashlib.blake2b(text.encode(), digest_size=10).hexdigest()
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("MUPIF_LITE_CACHE", Path.home() / ".cache" / "mupif-lite")) / "soil_packings"
+
+
+def soil_packing(lo=SOIL_LO, hi=SOIL_HI, radius: float = SPHERE_RADIUS, seed: int = 1,
+                 rel_fuzz: float = REL_FUZZ, cache_dir: str | os.PathLike | None = None, mode: str = "inprocess",
+                 return_info: bool = False):
+    """A dense random packing of spheres (radii uniform in radius (1 -+ rel_fuzz)) filling the box
+    ``lo``-``hi``, at rest under GRAVITY with the band of :func:`blocked_particles` blocked and its top
+    free surface at hi[1]. Returns (centers (n, 3), radii (n,)), or with ``return_info`` also a dict
+    (porosity of the box and of its bulk 2 r_max inside the walls, unbalanced force, steps, build time).
+
+    Made through the DEM app's Application API (``mode`` "inprocess" or "process"): a loose jittered
+    lattice with random velocities is deposited frictionless under DEPOSIT_G in a box of walls, trimmed
+    to the spheres that lie inside the box, then relaxed as the soil scene (SOIL_MATERIAL, GRAVITY, the
+    band blocked, no walls) to REST_TOL. Cached as HDF5 in ``cache_dir`` (default
+    :func:`default_cache_dir`) under a hash of the inputs and the procedure's constants, so a rerun and
+    the YADE comparison use the same packing. Measured (2 shared cores): r = 9 mm (--quick) 1593
+    spheres, bulk porosity 0.369, 8 s; r = 5 mm 9870 spheres, bulk porosity 0.373, 74 s.
+
+    >>> import tempfile
+    >>> centers, radii = soil_packing((0, 0, 0), (0.08, 0.07, 0.08), radius=0.008, cache_dir=tempfile.mkdtemp())
+    >>> len(centers), bool(np.all(centers[:, 1] + radii <= 0.07))
+    (95, True)
+    """
+    lo_a, hi_a = np.asarray(lo, float), np.asarray(hi, float)
+    if lo_a.shape != (3,) or hi_a.shape != (3,) or not (hi_a > lo_a).all():
+        raise InvalidInput(f"soil_packing: need lo, hi of 3 numbers with hi > lo, got {lo}, {hi}")
+    if not (isinstance(radius, (int, float)) and 0 < radius and 8 * radius < (hi_a - lo_a).min()):
+        raise InvalidInput(f"soil_packing: radius must be > 0 and below 1/8 of the smallest box side, got {radius!r}")
+    if not 0 <= rel_fuzz < 0.5:
+        raise InvalidInput(f"soil_packing: rel_fuzz must be in [0, 0.5), got {rel_fuzz!r}")
+    key = _cache_key(lo=lo_a.tolist(), hi=hi_a.tolist(), radius=float(radius), seed=int(seed),
+                     rel_fuzz=float(rel_fuzz))
+    path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"soil_packing_{key}.h5"
+    if path.exists():
+        state = load_checkpoint(path)
+        info = dict(state["info"], cache=str(path), cached=True)
+        return (state["centers"], state["radii"], info) if return_info else (state["centers"], state["radii"])
+    centers, radii, info = _build_packing(lo_a, hi_a, float(radius), int(seed), float(rel_fuzz), mode)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, {"centers": centers, "radii": radii, "info": info})
+    info = dict(info, cache=str(path), cached=False)
+    return (centers, radii, info) if return_info else (centers, radii)
+
+
+def _settle_below_top(dem, centers: np.ndarray, radii: np.ndarray, top: float, make_scene, tol: float,
+                      speed_tol: float, stage: str) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Drop the spheres that reach above ``top``, build ``make_scene(centers, radii)`` afresh from the rest
+    (zero velocities, no contact history) and relax it; repeat until a relaxation leaves none above."""
+    steps, trimmed = 0, 0
+    for _ in range(MAX_TRIMS):
+        below = centers[:, 1] + radii <= top
+        if steps and below.all():
+            return centers, radii, dict(last, steps=steps, trimmed=trimmed)
+        trimmed += int((~below).sum())
+        centers, radii = centers[below], radii[below]
+        dem.initialize(scene=make_scene(centers, radii), objectID=0)    # replaces the previous scene
+        last = _relax(dem, tol, stage, speed_tol)
+        steps += last["steps"]
+        centers = dem.getField("particle_position", 0.0).values
+    raise InvalidInput(f"soil_packing ({stage}): spheres still rise above y = {top} after {MAX_TRIMS} trims")
+
+
+def _build_packing(lo: np.ndarray, hi: np.ndarray, radius: float, seed: int, rel_fuzz: float,
+                   mode: str) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    from mupif_lite.workflow import AppSet
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    centers, radii = _loose_cloud(lo, hi, radius, rel_fuzz, rng)
+    frictionless = dict(SOIL_MATERIAL, friction_angle=DEPOSIT_FRICTION)
+    walls = _box_walls(lo, hi)
+
+    def pile(c: np.ndarray, r: np.ndarray, g: float = -GRAVITY[1], v: np.ndarray | None = None) -> dict[str, Any]:
+        return dem_scene(c, r, material=frictionless, gravity=(0.0, -g, 0.0), damping=DEPOSIT_DAMPING,
+                         walls=walls, velocities=v)
+
+    def soil(c: np.ndarray, r: np.ndarray) -> dict[str, Any]:
+        return dem_scene(c, r, blocked_particles(c, lo, hi, BLOCKED_WIDTH_FACTOR * radius), damping=REST_DAMPING)
+
+    with AppSet(mode) as apps:
+        dem = apps.get("dem", name="soil-packing")
+        dem.initialize(scene=pile(centers, radii, DEPOSIT_G, rng.normal(0.0, CLOUD_SPEED, centers.shape)))
+        stage1 = _relax(dem, DEPOSIT_TOL, "deposition")
+        centers = dem.getField("particle_position", 0.0).values
+        # still frictionless, at 1 g: trim to the box top and let the top spheres find their pockets
+        centers, radii, stage1b = _settle_below_top(dem, centers, radii, hi[1], pile, TRIM_TOL, math.inf, "trim")
+        # the soil: friction, the band blocked, no walls; nothing should move
+        centers, radii, stage2 = _settle_below_top(dem, centers, radii, hi[1], soil, REST_TOL, REST_SPEED, "rest")
+    blocked = blocked_particles(centers, lo, hi, BLOCKED_WIDTH_FACTOR * radius)
+    build_s = time.perf_counter() - t0
+    top = centers[:, 1] + radii
+    column = np.floor((centers[:, [0, 2]] - lo[[0, 2]]) / (4 * radius)).astype(np.int64)
+    _, col_id = np.unique(column, axis=0, return_inverse=True)
+    column_top = np.full(col_id.max() + 1, -np.inf)
+    np.maximum.at(column_top, col_id.ravel(), top)
+    info = {"particles": len(centers), "blocked": int(blocked.sum()), "radius": radius, "rel_fuzz": rel_fuzz,
+            "seed": seed, "porosity_box": packing_porosity(centers, radii, lo, hi),
+            "porosity_bulk": packing_porosity(centers, radii, lo, hi, margin=2 * radius * (1 + rel_fuzz)),
+            "unbalanced_force": stage2["unbalanced_force"], "mean_speed": stage2["mean_speed"],
+            "deposit_steps": stage1["steps"], "trim_steps": stage1b["steps"], "trimmed": stage1b["trimmed"],
+            "rest_steps": stage2["steps"], "trimmed_at_rest": stage2["trimmed"], "time_step": stage2["time_step"], "build_s": build_s,
+            "top_max": float(top.max()), "top_column_min": float(column_top.min()),
+            "top_column_mean": float(column_top.mean()),
+            "wall_gap_min": float(min((centers - radii[:, None] - lo).min(),
+                                      (hi - centers - radii[:, None])[:, [0, 2]].min()))}
+    return centers, radii, info
