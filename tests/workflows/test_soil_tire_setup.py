@@ -40,9 +40,9 @@ def test_tire_volume_is_the_inscribed_polygon_times_the_width(tire):
     dtheta = np.diff(np.append(theta, theta[0] + 2 * np.pi))
     polygon = 0.5 * S.TIRE_RADIUS ** 2 * np.sin(dtheta).sum()
     volume = _tet_volumes(mesh).sum()
-    assert volume == pytest.approx(polygon * S.TIRE_WIDTH, rel=1e-12)    # measured 1e-15 (round-off)
+    assert volume == pytest.approx(polygon * S.TIRE_WIDTH, rel=1e-12)    # measured 0 (round-off level)
     disc = np.pi * S.TIRE_RADIUS ** 2 * S.TIRE_WIDTH
-    polygon_error = disc - polygon * S.TIRE_WIDTH                       # 1.1 % (quick), 0.19 % (default)
+    polygon_error = disc - polygon * S.TIRE_WIDTH                       # 0.75 % (quick), 0.19 % (default)
     assert 0 < disc - volume <= polygon_error * (1 + 1e-9)
 
 
@@ -66,7 +66,7 @@ def test_tire_tets_are_positive_and_conforming_with_a_closed_outer_surface(tire)
     theta = _rim_angles(mesh)
     dtheta = np.diff(np.append(theta, theta[0] + 2 * np.pi))
     expected = S.TIRE_RADIUS ** 2 * np.sin(dtheta).sum() + 2 * S.TIRE_RADIUS * np.sin(dtheta / 2).sum() * S.TIRE_WIDTH
-    assert area == pytest.approx(expected, rel=1e-12)                    # measured 2e-16
+    assert area == pytest.approx(expected, rel=1e-12)                    # measured 0 (round-off level)
 
 
 def test_hub_nodes_are_exactly_those_within_the_hub_radius(tire):
@@ -86,7 +86,7 @@ def test_rim_is_refined_where_the_tire_meets_the_soil(tire):
     arc = S.TIRE_RADIUS * np.diff(theta)
     mid = 0.5 * (theta[1:] + theta[:-1])
     contact = np.abs(mid + 0.5 * np.pi) < S.CONTACT_HALF_ANGLE
-    assert arc[contact].max() <= h / 3 * (1 + 1e-3)                       # graded by interpolation: 1e-4
+    assert arc[contact].max() <= h / 3 * (1 + 1e-3)                       # measured 4e-4 below h/3 (default)
     assert arc.max() <= h * (1 + 1e-9)
     z = np.unique(mesh.points[:, 2])
     assert np.diff(z).max() <= min(h, 2 * h / 3) + 1e-15
@@ -150,27 +150,29 @@ def test_packing_is_dense_random_and_inside_the_box(packing):
     # ~0.355 at 10 % polydispersity) and random loose (~0.44); a crystal would be below 0.30 (FCC 0.26)
     from scipy.spatial import cKDTree
     m = 2.2 * r
-    axes = [np.linspace(lo[a] + m, hi[a] - m, 60) for a in range(3)]
+    h = r / 4                                                           # cell-centred grid, 260k points
+    axes = [np.arange(lo[a] + m + h / 2, hi[a] - m, h) for a in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     dist, idx = cKDTree(centers).query(grid, k=8)
     porosity = 1 - np.any(dist < radii[idx], axis=1).mean()
-    assert 0.35 <= porosity <= 0.40                                     # measured 0.371
-    assert abs(porosity - info["porosity_bulk"]) < 0.01                 # MC vs grid: measured 2e-3
-    # no sphere-sphere overlap beyond contact (< 1 % of the radii sum; measured 0.2 %)
+    assert 0.35 <= porosity <= 0.40                                     # measured 0.369
+    assert abs(porosity - info["porosity_bulk"]) < 5e-3                 # MC vs grid: measured 7e-5 (1e-3 over seeds)
+    # no sphere-sphere overlap beyond contact (measured 1e-4 of the radii sum)
     pairs = cKDTree(centers).query_pairs(2.5 * r, output_type="ndarray")
     gap = np.linalg.norm(centers[pairs[:, 0]] - centers[pairs[:, 1]], axis=1) / radii[pairs].sum(1)
-    assert gap.min() > 0.99
-    # inside the walls up to a contact overlap (measured 1.5 % of r), top at or below the box top
+    assert gap.min() > 0.999
+    # inside the walls up to a contact overlap (measured 2e-4 r), every top at or below the box top
     below = min((centers - radii[:, None] - lo).min(), (hi - centers - radii[:, None])[:, [0, 2]].min())
-    assert below > -0.03 * r
+    assert below > -2e-3 * r
     top = centers[:, 1] + radii
     assert top.max() <= hi[1]
-    # filled: the highest sphere top of every 4r x 4r column is within 2r of the box top (measured 1.8 r)
+    # filled: the highest sphere top of each 4r x 4r column is near the box top (measured: mean 0.5 r
+    # below, lowest 1.85 r below)
     col = np.floor((centers[:, [0, 2]] - lo[[0, 2]]) / (4 * r)).astype(int)
     _, cid = np.unique(col, axis=0, return_inverse=True)
     col_top = np.full(cid.max() + 1, -np.inf)
     np.maximum.at(col_top, cid.ravel(), top)
-    assert col_top.min() > hi[1] - 2 * r
+    assert hi[1] - col_top.mean() < r and hi[1] - col_top.min() < 3 * r
 
 
 def test_packing_is_at_rest_and_the_blocked_band_carries_the_weight(packing):
@@ -198,7 +200,7 @@ def test_packing_is_at_rest_and_the_blocked_band_carries_the_weight(packing):
     weight = density * 4 / 3 * np.pi * (radii[~blocked] ** 3).sum() * S.GRAVITY[1]
     on_band = force[blocked].sum(0)
     assert on_band[1] == pytest.approx(weight, rel=5e-3)                 # measured 9e-4
-    assert np.abs(on_band[[0, 2]]).max() < 5e-3 * abs(weight)
+    assert np.abs(on_band[[0, 2]]).max() < 3e-3 * abs(weight)           # measured 4e-4
 
 
 def test_packing_is_cached_by_its_inputs(packing):

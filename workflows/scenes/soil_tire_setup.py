@@ -478,3 +478,33 @@ def _build_packing(lo: np.ndarray, hi: np.ndarray, radius: float, seed: int, rel
             "wall_gap_min": float(min((centers - radii[:, None] - lo).min(),
                                       (hi - centers - radii[:, None])[:, [0, 2]].min()))}
     return centers, radii, info
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m workflows.scenes.soil_tire_setup [--radius R ...] [--element-size H ...]``: the tire mesh
+    sizes and the soil packings (built or read from the cache) with their porosity and build time."""
+    import argparse
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--element-size", type=float, nargs="+", default=[QUICK_ELEMENT_SIZE, ELEMENT_SIZE])
+    parser.add_argument("--radius", type=float, nargs="+", default=[QUICK_SPHERE_RADIUS, SPHERE_RADIUS])
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--cache-dir", default=None)
+    args = parser.parse_args(argv)
+    print(f"{'element_size':>12} {'nodes':>7} {'tets':>7} {'hub nodes':>9} {'build s':>8}")
+    for h in args.element_size:
+        t0 = time.perf_counter()
+        mesh, hub = tire_mesh(h)
+        print(f"{h:12.4g} {mesh.n_points:7d} {mesh.n_cells:7d} {len(hub):9d} {time.perf_counter() - t0:8.3f}")
+    print(f"{'radius':>8} {'spheres':>7} {'blocked':>7} {'porosity bulk':>13} {'box':>6} {'unbalanced':>10} "
+          f"{'steps':>6} {'build s':>8} cached")
+    for r in args.radius:
+        _, _, info = soil_packing(radius=r, seed=args.seed, cache_dir=args.cache_dir, return_info=True)
+        steps = info["deposit_steps"] + info["trim_steps"] + info["rest_steps"]
+        print(f"{r:8.4g} {info['particles']:7d} {info['blocked']:7d} {info['porosity_bulk']:13.4f} "
+              f"{info['porosity_box']:6.3f} {info['unbalanced_force']:10.2e} {steps:6d} {info['build_s']:8.1f} "
+              f"{info['cached']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
