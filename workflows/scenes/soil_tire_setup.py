@@ -13,6 +13,10 @@ The scene
   nodes makes a line load, whose stress is singular and grows without bound as the mesh is refined.
   (Code 1's ``BoundaryCondition 2 ... prescribedvalue 1.0`` reads as +y as printed; the soil is below
   the tire, so the push is in -y as issue 8 says.)
+  Mesher: meshgen (a structured O-grid split into tets), not gmsh: ldd finds every library of the
+  libgmsh in gmsh 4.15.2's wheel here (not tried further), but it is a 90 MB dependency for a disc that
+  an O-grid meshes with an exact hub circle, a conforming Kuhn split and a refinement placed where the
+  contact stress is wanted.
 - Soil (code 5): spheres r = 5 mm filling the box (-0.15, -0.4, -0.15)-(0.15, -0.3, 0.15) densely
   (:func:`soil_packing`); the particles within 3 r of the box sides and bottom are blocked
   (:func:`blocked_particles`).
