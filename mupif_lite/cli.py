@@ -3,7 +3,7 @@
     mupif-lite router [--listen tcp/127.0.0.1:7447]      a Zenoh router for apps and workflows
     mupif-lite serve KIND [--name N] [app options]       serve an app (fem, dem, echo) in this process
     mupif-lite ps                                        live apps in the namespace
-    mupif-lite run WORKFLOW [args]                       a workflow script or a built-in scene
+    mupif-lite run [--debug] WORKFLOW [args]             a workflow script or a built-in scene
     mupif-lite bench transport|fem|dem|scene [--json FILE]  benchmarks, each printing a table
     mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
 
@@ -18,6 +18,7 @@ import runpy
 import signal
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from .registry import APP_KINDS, SCENES, TOOL_MODULES, is_available, module_for
@@ -78,17 +79,57 @@ def cmd_ps(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
+    """Run a workflow; an error ends it with one line on stderr (what failed, at which step, the app's log
+    for an app that died) and exit status 1; ``--debug`` prints the traceback first."""
     target = args.workflow
     sys.argv = [target, *rest]
-    if target in SCENES:
-        runpy.run_module(SCENES[target], run_name="__main__", alter_sys=True)
-    elif Path(target).is_file():
-        runpy.run_path(target, run_name="__main__")
-    else:
+    if target not in SCENES and not Path(target).is_file():
         print(f"mupif-lite run: {target!r} is neither a workflow file nor a built-in scene ({', '.join(SCENES)})",
               file=sys.stderr)
         return 2
+    try:
+        if target in SCENES:
+            runpy.run_module(SCENES[target], run_name="__main__", alter_sys=True)
+        else:
+            runpy.run_path(target, run_name="__main__")
+    except KeyboardInterrupt:
+        print(f"mupif-lite run {target}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - every failure of a run ends in one line (the traceback on --debug)
+        if args.debug:
+            traceback.print_exc()
+        print(run_error_line(target, exc, hint=not args.debug), file=sys.stderr)
+        return 1
     return 0
+
+
+def run_error_line(target: str, exc: BaseException, hint: bool = True) -> str:
+    """``mupif-lite run T: step N (t = X s): Type: message`` -- the step is the TimeStep held by the innermost
+    frame of the failure that has one (a workflow's loop variable or its solveStep argument). Errors that
+    are not mupif_lite's (a bug rather than a failed app or a refused input) also name where they arose."""
+    from .errors import MupifError
+    where, ts = "", failing_time_step(exc)
+    if ts is not None:
+        where = f"step {ts.number} (t = {ts.time:.6g} s): "
+    line = f"mupif-lite run {target}: {where}{type(exc).__name__}: {exc}"
+    if not isinstance(exc, MupifError):
+        frame = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
+        line += "".join(f" [at {f.filename}:{f.lineno}]" for f in frame)
+        if hint:
+            line += "; --debug shows the traceback"
+    return line
+
+
+def failing_time_step(exc: BaseException):
+    """The TimeStep local of the innermost traceback frame that holds one (None if no frame does)."""
+    from .timestep import TimeStep
+    found, tb = None, exc.__traceback__
+    while tb is not None:
+        steps = [v for v in tb.tb_frame.f_locals.values() if isinstance(v, TimeStep)]
+        if steps:
+            found = steps[0]
+        tb = tb.tb_next
+    return found
 
 
 def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
@@ -96,6 +137,17 @@ def cmd_bench(args: argparse.Namespace, rest: list[str]) -> int:
         from .bench_transport import main as bench_transport
         return bench_transport(rest)
     return _forward(TOOL_MODULES[args.what], ["bench", *rest])
+
+
+def _split_run(argv: list[str]) -> tuple[list[str], list[str]] | None:
+    """For ``[--namespace NS] run [run options] WORKFLOW ARGS``: (everything up to WORKFLOW, ARGS); else None."""
+    k = 0
+    while k < len(argv) and argv[k].startswith("-"):
+        k += 2 if argv[k] == "--namespace" else 1
+    if argv[k:k + 1] != ["run"]:
+        return None
+    j = next((i for i in range(k + 1, len(argv)) if not argv[i].startswith("-")), None)
+    return None if j is None else (argv[:j + 1], argv[j + 1:])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,8 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     ps.add_argument("--timeout", type=float, default=1.0)
 
     ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
-                        f"({', '.join(SCENES)}); further arguments go to it.")
+                        f"({', '.join(SCENES)}); the arguments after WORKFLOW go to it (`mupif-lite run demo --help`). A failed run "
+                        "ends with one line: the step, the error, the log of an app that died; exit status 1.")
     ru.add_argument("workflow")
+    ru.add_argument("--debug", action="store_true", help="on an error, print the Python traceback before the "
+                    "one-line summary (taken by `run` also after WORKFLOW, never passed to the workflow)")
 
     b = sub.add_parser("bench", help="benchmarks", description="Benchmarks; each prints a table and writes "
                        "{rows, metrics} JSON with --json FILE. Options after WHAT go to the benchmark.")
@@ -135,6 +190,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["serve"] and (len(argv) == 1 or argv[1] in ("-h", "--help")):
         s.print_help()
         return 0
+    run_split = _split_run(argv)
+    if run_split is not None:                 # `run [--debug] WORKFLOW ARGS`: ARGS (and their --help) are the workflow's
+        head, workflow_args = run_split
+        args = p.parse_args(head)
+        args.debug = args.debug or "--debug" in workflow_args
+        return cmd_run(args, [a for a in workflow_args if a != "--debug"])
     args, rest = p.parse_known_args(argv)
     if args.cmd == "router":
         return cmd_router(args)
