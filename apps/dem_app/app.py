@@ -17,7 +17,8 @@ Fields (``objectID`` selects the scene):
 - out: particle_position / particle_velocity / particle_force / particle_radius (particle rows = sphere
   ids), facet_force / facet_moment (cell rows = facet triangles; moment about the facet centroid),
   facet_node_force (node rows: facet forces spread with barycentric weights), facet_node_position,
-  rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17).
+  contact_force / contact_ids (point rows = real sphere-sphere contacts: the force on id2, and (id1, id2);
+  ask both in one batch, their rows match), rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17).
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
@@ -44,6 +45,8 @@ from .backend import Backend
 from .scene import Scene
 
 register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
+register_quantity("contact_force", "vector", "N", "force on the second sphere (id2) of each real sphere-sphere contact")
+register_quantity("contact_ids", "array", "1", "(id1, id2) scene sphere ids of each real sphere-sphere contact")
 
 BACKENDS = ("builtin", "yade")
 
@@ -86,6 +89,8 @@ class DemApp(Application):
         QuantitySpec("facet_moment", "cell", "moment about each facet's centroid"),
         QuantitySpec("facet_node_force", "node", "facet forces on the facet nodes (barycentric)"),
         QuantitySpec("facet_node_position", "node"),
+        QuantitySpec("contact_force", "point", "force on id2 of each real sphere-sphere contact (rows as contact_ids)"),
+        QuantitySpec("contact_ids", "point", "(id1, id2) of each real sphere-sphere contact, same rows as contact_force"),
         QuantitySpec("rve_stress", "global", "Love-Weber stress of a periodic cell (eq. 15)"),
         QuantitySpec("rve_tangent", "global", "numerical (strain perturbation) or analytical (eq. 17) tangent"),
     ]
@@ -199,6 +204,10 @@ class DemApp(Application):
             return Field(fieldID, b.facet_node_forces(), Location.NODE, time=time)
         if fieldID == "facet_node_position":
             return Field(fieldID, self._facet_nodes(b), Location.NODE, time=time)
+        if fieldID in ("contact_force", "contact_ids"):
+            c = b.contacts()
+            values = c["force"] if fieldID == "contact_force" else np.stack([c["id1"], c["id2"]], axis=1).astype(np.int64)
+            return Field(fieldID, values, Location.POINT, time=time)
         if fieldID == "rve_stress":
             return Field(fieldID, b.stress().reshape(1, 6), Location.GLOBAL, time=time)
         if fieldID == "rve_tangent":

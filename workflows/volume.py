@@ -1,0 +1,411 @@
+"""Volume coupling (seed §2.4, Fig. 4a): a DEM region inside the FEM domain, master/slave ("hanging nodes").
+
+Geometry. The DEM region is a box ``region`` inside the FEM mesh. Its faces that lie on the FEM's outer
+boundary stay free surfaces; the others are shrunk by the slave layer thickness ``layer`` (default
+:data:`DEFAULT_LAYER_RADII` particle radii) to a target core. The FEM elements lying wholly in that core
+are the *removed* elements; ``core`` is their bounding box (a box on the structured meshes of the scenes;
+it is checked). Particles whose centre is not strictly inside ``core`` are *slaves*: every DEM step they
+sit at their initial position plus the FEM displacement interpolated there (``Mesh.locate`` once, its
+sparse matrix ``P`` reused); the others are free.
+
+What the FEM does in the core: its elements are removed from the equilibrium (their Gauss-point stress is
+set to zero through the FEM app's external-stress input, so they carry nothing) but their elastic stiffness
+stays in the matrix the FEM factorises once. Each coupling iteration is therefore one modified-Newton step
+``u += K_full^-1 (f_ext + P^T F_DEM(u) - f_int,outside core(u))``: the removed elements stand in for the
+DEM's tangent (their E is the packing's). Its fixed point is the coupled equilibrium of the FEM outside the
+core plus the DEM; when the packing's stiffness matches the FEM it converges in a few iterations, where the
+plain fixed point (FEM with a hole, DEM forces as loads) has a gain of the order of the DEM/hole stiffness
+ratio (> 1 near the hole's faces) and needs heavy relaxation. Why removed rather than scaled: the patch test
+(tests/workflows/test_volume_patch.py) — with any stiffness left in the core the DEM and the FEM both carry
+it and a uniform strain is not an equilibrium.
+
+Energy partition (no ghost forces). The DEM's energy counts once: a contact with a free particle belongs
+to the DEM wholly (its force acts on the free particle in the DEM, so it must reach the FEM wholly); a
+contact between two slaves counts with the fraction of its branch inside ``core`` (1/2 for a branch lying
+in a face of the core, 1/4 on an edge; 0 outside, where the FEM's own elements carry that material). The
+slave forces sent to the FEM are ``F_s = sum_c w_c f_c`` from the DEM's contact list; they reach the FEM
+nodes through ``P^T`` (``spread``), which conserves force and moment exactly (partition of unity and exact
+interpolation of x). On a simple cubic lattice whose planes lie on the core's faces and on the element
+faces, this partition is exact: ``sum_c w_c (N_i(x2) - N_i(x1)) f_c = integral over the core of grad N_i . sigma``
+(trapezoidal rule of a piecewise linear function with its kinks on the particle planes), so a uniform strain
+is an equilibrium of the coupled model (the patch test, to round-off). Slave rotations are blocked (the FEM
+has no rotation field to give them); under a uniform strain the lattice's spins are zero anyway, in bending
+this adds a little rotational stiffness at the slave layer.
+
+Each coupling step (a load step of the FEM's own load functions, TimeStep n, time n): iterate
+FEM correction -> slave displacements -> DEM relaxed until its unbalanced force ratio (YADE's
+unbalancedForce: mean resultant on free particles / mean contact force) is below ``relax_tol`` -> weighted
+slave forces -> FEM nodal loads, until the slave displacements change by less than ``rtol`` and the nodal
+loads by less than ``ftol`` (relative to their largest entry; the loads carry the relaxation's noise). The DEM is elastic and relaxed to equilibrium, so it needs no rollback
+between iterations. Per step the summary row holds the iterations, the DEM steps, the unbalanced force,
+the force and moment balance of the transfer (``force_balance_rel``, ``moment_balance_rel``) and the
+FEM reaction at the prescribed nodes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mupif_lite import Field, TimeStep
+from mupif_lite.errors import InvalidInput
+from mupif_lite.field import Location
+from mupif_lite.mesh import Mesh
+
+from .base import CouplingDiverged, Workflow
+
+DEFAULT_LAYER_RADII = 2.5
+COUPLING_SET = "volume_coupling_nodes"
+GEOM_TOL = 1e-9          # relative to the region size: "on a face"
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box [lo, hi]."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.lo, float), np.asarray(self.hi, float)
+
+
+def branch_fraction_inside(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float) -> np.ndarray:
+    """For segments a->b (c, 3): the fraction of each inside the box [lo, hi], where a segment lying in a face
+    plane counts 1/2 per such plane (the mean of the inside and outside limits: the share of a contact's
+    cross-section inside the box for a lattice bond in that face)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    t0, t1 = np.zeros(len(a)), np.ones(len(a))
+    factor = np.ones(len(a))
+    for k in range(3):
+        d = b[:, k] - a[:, k]
+        par = np.abs(d) <= tol
+        x = a[:, k]
+        chi = np.where((x > lo[k] + tol) & (x < hi[k] - tol), 1.0,
+                       np.where((np.abs(x - lo[k]) <= tol) | (np.abs(x - hi[k]) <= tol), 0.5, 0.0))
+        factor = np.where(par, factor * chi, factor)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta, tb = (lo[k] - x) / d, (hi[k] - x) / d
+        t0 = np.where(par, t0, np.maximum(t0, np.minimum(ta, tb)))
+        t1 = np.where(par, t1, np.minimum(t1, np.maximum(ta, tb)))
+    return factor * np.clip(t1 - t0, 0.0, 1.0)
+
+
+def _mesh_of(problem: dict[str, Any]) -> Mesh:
+    spec = problem.get("mesh")
+    if isinstance(spec, Mesh):
+        return spec
+    if isinstance(spec, dict) and "points" in spec and "cells" in spec:
+        return Mesh(np.asarray(spec["points"], float), [(str(t), np.asarray(c)) for t, c in spec["cells"]])
+    raise InvalidInput("MasterSlaveCoupling: fem_problem['mesh'] must be a Mesh or {'points', 'cells'} "
+                       "(the workflow locates the particles in it)")
+
+
+class MasterSlaveCoupling(Workflow):
+    """FEM everywhere, DEM in a box; the DEM's boundary layer is slaved to the FEM (quasi-static).
+
+    A small in-process example: an 8 x 8 x 8 hex8 block stretched by 1e-4, an 8 x 8 x 8 bonded simple cubic
+    lattice (E = kN/d) in the middle, slave layer of 1.5 particles:
+
+    >>> import numpy as np
+    >>> from mupif_lite.meshgen import box_mesh
+    >>> from mupif_lite.workflow import AppSet
+    >>> from workflows.volume import MasterSlaveCoupling, Box, lattice_scene
+    >>> mesh = box_mesh("hex8", (0.4, 0.4, 0.4), (8, 8, 8))
+    >>> problem = {"mesh": mesh, "materials": {"m": {"young": 1e9, "poisson": 0.0}},
+    ...            "sets": {"x0": {"box": [[-1, -1, -1], [1e-9, 1, 1]]}, "x1": {"box": [[0.4 - 1e-9, -1, -1], [1, 1, 1]]}},
+    ...            "bcs": [{"set": "x0", "dofs": ["x", "y", "z"], "values": [0, 0, 0]},
+    ...                    {"set": "x1", "dofs": ["x"], "values": [4e-5], "function": "ramp"}],
+    ...            "functions": {"ramp": {"type": "piecewise_linear", "t": [0, 1], "f": [0, 1]}}}
+    >>> scene = lattice_scene((0.1, 0.1, 0.1), (0.3, 0.3, 0.3), radius=0.0125, young_modulus=1e9)
+    >>> with AppSet("inprocess") as apps:
+    ...     wf = MasterSlaveCoupling(apps.get("fem"), apps.get("dem"), region=Box((0.1,) * 3, (0.3,) * 3), progress=False)
+    ...     wf.initialize(fem_problem=problem, dem_scene=scene, steps=1)
+    ...     s = wf.run()
+    >>> s["metrics"]["force_balance_rel_max"] < 1e-10, s["rows"][-1]["iterations"] < 20
+    (True, True)
+    """
+
+    app_name = "volume-master-slave"
+    description = "FEM with a DEM region whose boundary layer is slaved to the FEM (master/slave, quasi-static)"
+
+    def __init__(self, fem: Any, dem: Any, *, region: Box, layer: float | None = None, rtol: float = 1e-6,
+                 ftol: float = 1e-4, relax_tol: float = 1e-5, relax_chunk: int = 200, relax_max_steps: int = 400_000,
+                 max_iter: int = 50, out_dir: Any = None, progress: bool | None = None):
+        super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
+        if not isinstance(region, Box):
+            raise InvalidInput(f"MasterSlaveCoupling.region: expected a Box, got {type(region).__name__}")
+        lo, hi = region.arrays()
+        if not np.all(hi > lo):
+            raise InvalidInput(f"MasterSlaveCoupling.region: hi must exceed lo on every axis, got {region}")
+        if not (rtol > 0 and relax_tol > 0 and int(relax_chunk) >= 1 and int(max_iter) >= 1):
+            raise InvalidInput("MasterSlaveCoupling: needs rtol > 0, relax_tol > 0, relax_chunk >= 1, max_iter >= 1")
+        if layer is not None and not layer >= 0:
+            raise InvalidInput(f"MasterSlaveCoupling.layer: the slave layer thickness must be >= 0, got {layer}")
+        self.region, self.layer = region, layer
+        self.rtol, self.ftol, self.relax_tol = float(rtol), float(ftol), float(relax_tol)
+        self.relax_chunk, self.relax_max_steps, self.max_iter = int(relax_chunk), int(relax_max_steps), int(max_iter)
+
+    # --- setup ---------------------------------------------------------------------------------------
+    def _setup(self, fem_problem: dict[str, Any], dem_scene: dict[str, Any]) -> None:
+        fem, dem = self.apps["fem"], self.apps["dem"]
+        mesh = _mesh_of(fem_problem)
+        if len(mesh.cells) != 1 or mesh.cells[0][0] not in ("hexahedron", "tetra"):
+            raise InvalidInput("MasterSlaveCoupling: the FEM mesh must be one block of hexahedron or tetra cells")
+        spheres = dem_scene.get("spheres") or {}
+        x0 = np.asarray(spheres.get("center"), float).reshape(-1, 3)
+        rad = np.asarray(spheres.get("radius"), float).reshape(-1)
+        if not len(x0):
+            raise InvalidInput("MasterSlaveCoupling: dem_scene has no spheres")
+        lo, hi = self.region.arrays()
+        size = float(np.max(hi - lo))
+        tol = GEOM_TOL * size
+        if np.any(x0 < lo - tol) or np.any(x0 > hi + tol):
+            raise InvalidInput(f"MasterSlaveCoupling: sphere centres lie outside region {self.region}; "
+                               f"the DEM spheres must fill the region box")
+        r_max = float(rad.max())
+        layer = DEFAULT_LAYER_RADII * r_max if self.layer is None else float(self.layer)
+        pts = np.asarray(mesh.points, float)
+        m_lo, m_hi = pts.min(0), pts.max(0)
+        outer_lo = np.abs(lo - m_lo) <= tol          # region faces on the FEM's outer boundary stay free surfaces
+        outer_hi = np.abs(hi - m_hi) <= tol
+        if np.any(lo < m_lo - tol) or np.any(hi > m_hi + tol):
+            raise InvalidInput(f"MasterSlaveCoupling.region {self.region} reaches outside the FEM mesh "
+                               f"[{m_lo.tolist()}, {m_hi.tolist()}]")
+        if layer < 2 * r_max and self.layer is not None:
+            raise InvalidInput(f"MasterSlaveCoupling.layer: the slave layer ({layer:.4g}) is thinner than one particle "
+                               f"(diameter {2 * r_max:.4g}): free particles would touch the FEM-only material through no "
+                               f"slave; use layer >= {2 * r_max:.4g} (default {DEFAULT_LAYER_RADII} radii)")
+        t_lo = np.where(outer_lo, lo, lo + layer)
+        t_hi = np.where(outer_hi, hi, hi - layer)
+        conn = np.asarray(mesh.cells[0][1], np.int64)
+        inside = np.all((pts >= t_lo - tol) & (pts <= t_hi + tol), axis=1)
+        core_cells = np.flatnonzero(inside[conn].all(axis=1))
+        if not len(core_cells):
+            raise InvalidInput(f"MasterSlaveCoupling: no whole FEM element lies in the DEM core {t_lo.tolist()}-"
+                               f"{t_hi.tolist()} (region shrunk by the slave layer {layer:.4g}): use a thinner layer, a "
+                               f"larger region or a finer FEM mesh")
+        c_lo, c_hi = pts[conn[core_cells]].reshape(-1, 3).min(0), pts[conn[core_cells]].reshape(-1, 3).max(0)
+        centroid = pts[conn].mean(axis=1)
+        in_box = np.all((centroid > c_lo) & (centroid < c_hi), axis=1)
+        if in_box.sum() != len(core_cells):
+            raise InvalidInput("MasterSlaveCoupling: the removed FEM elements do not fill a box (the energy partition "
+                               "needs a box-shaped core): use a structured mesh in the DEM region")
+        self.core = Box(tuple(c_lo), tuple(c_hi))
+        free = np.all((x0 > c_lo + tol) | (outer_lo & (np.abs(x0 - c_lo) <= tol)), axis=1) & \
+            np.all((x0 < c_hi - tol) | (outer_hi & (np.abs(x0 - c_hi) <= tol)), axis=1)
+        self.slaves = np.flatnonzero(~free)
+        self.free = np.flatnonzero(free)
+        if not len(self.free):
+            raise InvalidInput("MasterSlaveCoupling: no free particle (every centre is in the slave layer): use a thinner "
+                               "layer or a larger region")
+        kept = np.ones(len(conn), bool)
+        kept[core_cells] = False
+        kept_nodes = np.zeros(len(pts), bool)
+        kept_nodes[conn[kept]] = True
+        self.ghost_nodes = np.flatnonzero(~kept_nodes)        # nodes of removed elements only
+        self._check_supports(fem_problem, pts)
+        kept_mesh = Mesh(pts, [(mesh.cells[0][0], conn[kept])])   # slaves live in the kept elements
+        loc = kept_mesh.locate(x0[self.slaves])
+        if not loc.found.all():
+            raise InvalidInput(f"MasterSlaveCoupling: {int((~loc.found).sum())} slave particles are outside the kept FEM "
+                               f"elements (outside the mesh, or inside the removed core)")
+        p = loc.matrix().tocsc()
+        self.nodes = np.flatnonzero(np.asarray(abs(p).sum(axis=0)).ravel() > 0)
+        self.P = p[:, self.nodes].tocsr()                    # slave rows x coupling-node columns
+        self.x_nodes = pts[self.nodes]
+        self.x0, self.rad, self.mesh, self.core_cells = x0, rad, mesh, core_cells
+        self.layer_used = layer
+        scene = self._slaved_scene(dem_scene)
+        problem = dict(fem_problem, mesh={"points": pts, "cells": [[mesh.cells[0][0], conn]]},
+                       sets=dict(fem_problem.get("sets", {}), **{COUPLING_SET: {"nodes": self.nodes}}),
+                       analysis={"type": "nonlinear_static", "stiffness_mode": "elastic", "nsteps": self.steps})
+        out = str(self.out_dir) if self.out_dir is not None else None
+        fem.initialize(problem=problem, out_dir=out)
+        gp = fem.getField("gauss_position", 0.0)
+        ng = len(gp.values) // len(conn)
+        rows = (core_cells[:, None] * ng + np.arange(ng)).ravel()
+        fem.setField(Field("stress", np.zeros((len(rows), 6)), Location.GAUSS, indices=rows))
+        self.gauss_position = np.asarray(gp.values)
+        dem.initialize(scene=scene, out_dir=out)
+        self.dt_dem = float(dem.getProperty("time_step", 0.0).value)
+        self.t_dem = 0.0
+        self.f_nodes = np.zeros((len(self.nodes), 3))
+        self.u_slaves = np.zeros((len(self.slaves), 3))
+        self.is_slave = np.zeros(len(x0), bool)
+        self.is_slave[self.slaves] = True
+        self.slave_row = np.full(len(x0), -1)
+        self.slave_row[self.slaves] = np.arange(len(self.slaves))
+        self.prescribed = self._prescribed_nodes(fem_problem, pts)
+        self.contacts: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _check_supports(self, problem: dict[str, Any], pts: np.ndarray) -> None:
+        ghost = np.zeros(len(pts), bool)
+        ghost[self.ghost_nodes] = True
+        hit = self._prescribed_nodes(problem, pts)
+        if ghost[hit].any():
+            raise InvalidInput(f"MasterSlaveCoupling: {int(ghost[hit].sum())} prescribed FEM nodes (supports or imposed "
+                               f"displacements) lie inside the DEM core {self.core}, where the FEM elements are removed, so "
+                               f"they would hold nothing: move the region away from them, or prescribe the DEM there")
+
+    @staticmethod
+    def _prescribed_nodes(problem: dict[str, Any], pts: np.ndarray) -> np.ndarray:
+        sets = problem.get("sets", {})
+        out = []
+        for bc in problem.get("bcs", []):
+            spec = sets.get(bc.get("set"))
+            if spec is None:
+                continue
+            if isinstance(spec, dict) and "box" in spec:
+                blo, bhi = (np.asarray(v, float) for v in spec["box"])
+                t = 1e-9 * max(1.0, float(np.ptp(pts, axis=0).max()))
+                out.append(np.flatnonzero(np.all((pts >= blo - t) & (pts <= bhi + t), axis=1)))
+            else:
+                out.append(np.asarray(spec["nodes"] if isinstance(spec, dict) else spec, np.int64).ravel())
+        return np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)
+
+    def _slaved_scene(self, scene: dict[str, Any]) -> dict[str, Any]:
+        """Slave rotations blocked (the FEM gives no rotations), translations prescribed from the first step."""
+        sp = dict(scene["spheres"])
+        blocked = list(sp.get("blocked") or [""] * len(self.x0))
+        for i in self.slaves:
+            blocked[i] = "".join(c for c in "xyzXYZ" if c in set(blocked[i]) | set("XYZ"))
+        sp["blocked"] = blocked
+        return dict(scene, spheres=sp)
+
+    def time_step(self, n: int) -> TimeStep:
+        return TimeStep(n, float(n), 1.0, float(self.steps))
+
+    # --- one coupling step ---------------------------------------------------------------------------
+    def coupling_step(self, n: int) -> dict[str, Any]:
+        ts = self.time_step(n)
+        dem_steps, unb = 0, 0.0
+        for it in range(1, self.max_iter + 1):
+            u_nodes = self._fem_correction(ts)
+            u_s = self.P @ u_nodes
+            steps, unb = self._relax_dem(u_s)
+            dem_steps += steps
+            f_s = self._slave_forces()
+            f_nodes = self.P.T @ f_s
+            du = np.abs(u_s - self.u_slaves).max() / max(np.abs(u_s).max(), 1e-300)
+            df = np.abs(f_nodes - self.f_nodes).max() / max(np.abs(f_nodes).max(), 1e-300)
+            self.u_slaves, self.f_nodes, self.f_slaves = u_s, f_nodes, f_s
+            if du <= self.rtol and df <= self.ftol:
+                break
+        else:
+            raise CouplingDiverged(f"{self.app_name}: step {n}: no convergence in {self.max_iter} iterations "
+                                   f"(last change: displacement {du:.3g} (rtol {self.rtol:g}), force {df:.3g} (ftol {self.ftol:g})); raise "
+                                   f"max_iter, or check that the packing's modulus matches the FEM's")
+        # the loads of the last iteration's forces go in with one more correction (FEM equilibrium with them)
+        self._fem_correction(ts)
+        reaction = self.exchange("fem", [("getField", "reaction_force", ts.time)])[0]
+        r = np.asarray(reaction.values)
+        return dict(step=n, iterations=it, dem_steps=dem_steps, unbalanced_force=unb, change_u=du, change_f=df,
+                    reaction=r[self.prescribed].sum(axis=0).tolist(), **self._balance(f_s, f_nodes))
+
+    def _fem_correction(self, ts: TimeStep) -> np.ndarray:
+        load = Field("external_force", self.f_nodes, Location.NODE, indices=self.nodes, meta={"mode": "replace"})
+        out = self.exchange("fem", [("setField", load), ("solveStep", ts),
+                                    ("getField", "displacement", ts.time, COUPLING_SET)])
+        return np.asarray(out[-1].values, float)
+
+    def _relax_dem(self, u_s: np.ndarray) -> tuple[int, float]:
+        """Slaves to x0 + u_s, then DEM steps until the unbalanced force ratio is below relax_tol."""
+        calls: list[tuple] = [("setField", Field("prescribed_displacement", u_s, Location.PARTICLE, indices=self.slaves))]
+        steps = 0
+        while True:
+            self.t_dem += self.relax_chunk * self.dt_dem
+            ts = TimeStep(self.n, self.t_dem, self.relax_chunk * self.dt_dem)
+            out = self.exchange("dem", [*calls, ("solveStep", ts), ("getProperty", "unbalanced_force", self.t_dem)])
+            calls = []
+            steps += self.relax_chunk
+            unb = float(out[-1].value)
+            if unb <= self.relax_tol:
+                return steps, unb
+            if steps >= self.relax_max_steps:
+                raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
+                                       f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); raise relax_max_steps or "
+                                       f"the DEM damping")
+
+    def _slave_forces(self) -> np.ndarray:
+        """F_s = sum_c w_c f_c on each slave: w_c = 1 for contacts with a free particle, else the branch's share
+        inside the core (computed once per contact list: bonded contacts do not change)."""
+        force, ids = self.exchange("dem", [("getField", "contact_force", self.t_dem), ("getField", "contact_ids", self.t_dem)])
+        ids = np.asarray(ids.values, np.int64).reshape(-1, 2)
+        f = np.asarray(force.values, float)
+        if self.contacts is None or not np.array_equal(self.contacts[0], ids):
+            lo, hi = self.core.arrays()
+            both = self.is_slave[ids[:, 0]] & self.is_slave[ids[:, 1]]
+            w = np.ones(len(ids))
+            tol = GEOM_TOL * float(np.max(hi - lo))
+            w[both] = branch_fraction_inside(self.x0[ids[both, 0]], self.x0[ids[both, 1]], lo, hi, tol)
+            self.contacts = (ids, w)
+        w = self.contacts[1]
+        wf = w[:, None] * f
+        out = np.zeros((len(self.slaves), 3))
+        for col, sign in ((1, 1.0), (0, -1.0)):           # force on id2, minus it on id1
+            rows = self.slave_row[ids[:, col]]
+            ok = rows >= 0
+            np.add.at(out, rows[ok], sign * wf[ok])
+        self.contact_forces = (ids, f)
+        return out
+
+    def _balance(self, f_s: np.ndarray, f_nodes: np.ndarray) -> dict[str, float]:
+        """Force and moment (about the origin, reference positions) the DEM puts on the slaves against what the
+        FEM nodes receive."""
+        ref = max(np.abs(f_s).sum(axis=0).max(), 1e-300)
+        df = np.abs(f_s.sum(0) - f_nodes.sum(0)).max() / ref
+        m_s = np.cross(self.x0[self.slaves], f_s).sum(0)
+        m_n = np.cross(self.x_nodes, f_nodes).sum(0)
+        mref = max(np.abs(np.cross(self.x0[self.slaves], f_s)).sum(axis=0).max(), 1e-300)
+        return {"force_balance_rel": float(df), "moment_balance_rel": float(np.abs(m_s - m_n).max() / mref),
+                "slave_force_sum": np.abs(f_s).sum(axis=0).max()}
+
+    # --- results -------------------------------------------------------------------------------------
+    def particle_stress(self, volume_per_particle: float) -> np.ndarray:
+        """Love-Weber stress of each particle (Voigt, 6) from the last contact forces: each contact gives half of
+        -f (x) l to each of its particles, over ``volume_per_particle``."""
+        from mupif_lite.voigt import stress_to_voigt
+        ids, f = self.contact_forces
+        branch = self.x0[ids[:, 1]] - self.x0[ids[:, 0]]
+        s = -0.5 * np.einsum("ci,cj->cij", f, branch) / volume_per_particle
+        out = np.zeros((len(self.x0), 3, 3))
+        np.add.at(out, ids[:, 0], s)
+        np.add.at(out, ids[:, 1], s)
+        return np.array([stress_to_voigt(0.5 * (t + t.T)) for t in out])
+
+    def metrics(self) -> dict[str, Any]:
+        out = super().metrics()
+        if self.rows:
+            out["force_balance_rel_max"] = max(r["force_balance_rel"] for r in self.rows)
+            out["moment_balance_rel_max"] = max(r["moment_balance_rel"] for r in self.rows)
+            out["iterations_mean"] = float(np.mean([r["iterations"] for r in self.rows]))
+            out["dem_steps"] = int(sum(r["dem_steps"] for r in self.rows))
+        out.update(slaves=len(getattr(self, "slaves", [])), free=len(getattr(self, "free", [])),
+                   removed_elements=len(getattr(self, "core_cells", [])))
+        return out
+
+
+def lattice_scene(lo: tuple[float, float, float], hi: tuple[float, float, float], radius: float, young_modulus: float,
+                  shear_ratio: float = 1.0, damping: float = 0.7, density: float = 2500.0,
+                  offset: tuple[float, float, float] | None = None) -> dict[str, Any]:
+    """A bonded simple cubic lattice of touching spheres (spacing d = 2 r) filling the box [lo, hi] with its
+    centre planes at lo + offset + k d (default offset r: the spheres touch the box faces), as a DEM scene dict.
+    The contact stiffness is calibrated to the continuum: kN = young_modulus * d (E_lattice = kN / d; YADE's
+    kN = E_mat r for equal spheres, so E_mat = 2 young_modulus), kT = shear_ratio * kN (G_lattice = kT / (2 d),
+    so shear_ratio = 1 matches nu = 0 and 1 / (1 + nu) matches a continuum's G); Poisson's ratio is 0.
+    Bonds (CohFrictMat) never break (cohesion 1e30); Cundall damping ``damping`` for the relaxation."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    d = 2.0 * radius
+    off = np.full(3, radius) if offset is None else np.asarray(offset, float)
+    axes = [np.arange(lo[k] + off[k], hi[k] - radius * (1 - 1e-9) + 1e-12 * d, d) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    # half the largest neighbour distance as it comes out in floating point: every lattice pair bonds and the
+    # initial overlaps are rounding (~1e-16 d), not a prestress
+    gaps = [np.diff(a).max() for a in axes if len(a) > 1]
+    r_touch = 0.5 * max(gaps) if gaps else radius
+    mat = {"type": "CohFrictMat", "young": 2.0 * young_modulus, "poisson": float(shear_ratio), "density": density,
+           "friction_angle": 0.5, "normal_cohesion": 1e30, "shear_cohesion": 1e30}
+    return {"materials": [mat], "spheres": {"center": grid, "radius": np.full(len(grid), r_touch)},
+            "engines": {"damping": damping}}
