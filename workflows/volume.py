@@ -58,6 +58,7 @@ from .base import CouplingDiverged, Workflow
 DEFAULT_LAYER_RADII = 2.5
 COUPLING_SET = "volume_coupling_nodes"
 GEOM_TOL = 1e-9          # relative to the region size: "on a face"
+OMEGA_MIN, OMEGA_MAX = 0.01, 1.0
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,7 @@ class MasterSlaveCoupling(Workflow):
 
     def __init__(self, fem: Any, dem: Any, *, region: Box, layer: float | None = None, rtol: float = 1e-6,
                  ftol: float = 1e-4, relax_tol: float = 1e-5, relax_chunk: int = 200, relax_max_steps: int = 400_000,
-                 max_iter: int = 50, out_dir: Any = None, progress: bool | None = None):
+                 max_iter: int = 100, omega0: float = 0.3, aitken: bool = False, slave_spins: str = "free", out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not isinstance(region, Box):
             raise InvalidInput(f"MasterSlaveCoupling.region: expected a Box, got {type(region).__name__}")
@@ -143,7 +144,12 @@ class MasterSlaveCoupling(Workflow):
             raise InvalidInput("MasterSlaveCoupling: needs rtol > 0, relax_tol > 0, relax_chunk >= 1, max_iter >= 1")
         if layer is not None and not layer >= 0:
             raise InvalidInput(f"MasterSlaveCoupling.layer: the slave layer thickness must be >= 0, got {layer}")
-        self.region, self.layer = region, layer
+        if slave_spins not in ("free", "blocked"):
+            raise InvalidInput(f"MasterSlaveCoupling.slave_spins: {slave_spins!r} is not 'free' or 'blocked'")
+        if not 0 < omega0 <= OMEGA_MAX:
+            raise InvalidInput(f"MasterSlaveCoupling.omega0: the relaxation factor must be in (0, {OMEGA_MAX}], got {omega0}")
+        self.region, self.layer, self.omega0, self.slave_spins = region, layer, float(omega0), slave_spins
+        self.aitken = bool(aitken)
         self.rtol, self.ftol, self.relax_tol = float(rtol), float(ftol), float(relax_tol)
         self.relax_chunk, self.relax_max_steps, self.max_iter = int(relax_chunk), int(relax_max_steps), int(max_iter)
 
@@ -232,6 +238,7 @@ class MasterSlaveCoupling(Workflow):
         self.dt_dem = float(dem.getProperty("time_step", 0.0).value)
         self.t_dem = 0.0
         self.f_nodes = np.zeros((len(self.nodes), 3))
+        self.load_history: list[np.ndarray] = [self.f_nodes.copy()]
         self.u_slaves = np.zeros((len(self.slaves), 3))
         self.is_slave = np.zeros(len(x0), bool)
         self.is_slave[self.slaves] = True
@@ -243,30 +250,36 @@ class MasterSlaveCoupling(Workflow):
     def _check_supports(self, problem: dict[str, Any], pts: np.ndarray) -> None:
         ghost = np.zeros(len(pts), bool)
         ghost[self.ghost_nodes] = True
-        hit = self._prescribed_nodes(problem, pts)
-        if ghost[hit].any():
-            raise InvalidInput(f"MasterSlaveCoupling: {int(ghost[hit].sum())} prescribed FEM nodes (supports or imposed "
-                               f"displacements) lie inside the DEM core {self.core}, where the FEM elements are removed, so "
-                               f"they would hold nothing: move the region away from them, or prescribe the DEM there")
+        for name, nodes in self._prescribed_nodes(problem, pts).items():
+            if ghost[nodes].any():
+                raise InvalidInput(f"MasterSlaveCoupling: {int(ghost[nodes].sum())} nodes of the prescribed set {name!r} "
+                                   f"(a support or an imposed displacement) lie in the DEM core {self.core.lo}-{self.core.hi}, "
+                                   f"where the FEM elements are removed, so they would hold nothing: move the DEM region "
+                                   f"away from them (or shrink it), or keep the set outside the region")
 
     @staticmethod
-    def _prescribed_nodes(problem: dict[str, Any], pts: np.ndarray) -> np.ndarray:
+    def _prescribed_nodes(problem: dict[str, Any], pts: np.ndarray) -> dict[str, np.ndarray]:
+        """Node rows of every set that carries a bc (the reaction sums of the summary rows)."""
         sets = problem.get("sets", {})
-        out = []
+        out: dict[str, np.ndarray] = {}
         for bc in problem.get("bcs", []):
-            spec = sets.get(bc.get("set"))
-            if spec is None:
+            name = bc.get("set")
+            spec = sets.get(name)
+            if spec is None or name in out:
                 continue
             if isinstance(spec, dict) and "box" in spec:
                 blo, bhi = (np.asarray(v, float) for v in spec["box"])
                 t = 1e-9 * max(1.0, float(np.ptp(pts, axis=0).max()))
-                out.append(np.flatnonzero(np.all((pts >= blo - t) & (pts <= bhi + t), axis=1)))
+                out[name] = np.flatnonzero(np.all((pts >= blo - t) & (pts <= bhi + t), axis=1))
             else:
-                out.append(np.asarray(spec["nodes"] if isinstance(spec, dict) else spec, np.int64).ravel())
-        return np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)
+                out[name] = np.asarray(spec["nodes"] if isinstance(spec, dict) else spec, np.int64).ravel()
+        return out
 
     def _slaved_scene(self, scene: dict[str, Any]) -> dict[str, Any]:
-        """Slave rotations blocked (the FEM gives no rotations), translations prescribed from the first step."""
+        """Slave rotations blocked when ``slave_spins`` is "blocked" (else free: they settle where their moments
+        balance); translations are prescribed from the first step."""
+        if self.slave_spins == "free":
+            return scene
         sp = dict(scene["spheres"])
         blocked = list(sp.get("blocked") or [""] * len(self.x0))
         for i in self.slaves:
@@ -281,28 +294,40 @@ class MasterSlaveCoupling(Workflow):
     def coupling_step(self, n: int) -> dict[str, Any]:
         ts = self.time_step(n)
         dem_steps, unb = 0, 0.0
+        if len(self.load_history) >= 2:       # predictor: linear in the load history (exact for a ramp)
+            self.f_nodes = 2 * self.load_history[-1] - self.load_history[-2]
+        omega, r_prev = self.omega0, None
         for it in range(1, self.max_iter + 1):
             u_nodes = self._fem_correction(ts)
             u_s = self.P @ u_nodes
             steps, unb = self._relax_dem(u_s)
             dem_steps += steps
             f_s = self._slave_forces()
-            f_nodes = self.P.T @ f_s
+            f_dem = self.P.T @ f_s
+            r = f_dem - self.f_nodes                   # DEM response minus the load the FEM last had
+            if self.aitken and r_prev is not None:     # Aitken: the relaxation factor from the last two residuals
+                dr = r - r_prev
+                denom = float(np.sum(dr * dr))
+                if denom > 0:
+                    omega = float(np.clip(-omega * np.sum(r_prev * dr) / denom, OMEGA_MIN, OMEGA_MAX))
             du = np.abs(u_s - self.u_slaves).max() / max(np.abs(u_s).max(), 1e-300)
-            df = np.abs(f_nodes - self.f_nodes).max() / max(np.abs(f_nodes).max(), 1e-300)
-            self.u_slaves, self.f_nodes, self.f_slaves = u_s, f_nodes, f_s
+            df = np.abs(r).max() / max(np.abs(f_dem).max(), 1e-300)
+            self.u_slaves, self.f_slaves, r_prev = u_s, f_s, r
             if du <= self.rtol and df <= self.ftol:
+                self.f_nodes = f_dem
                 break
+            self.f_nodes = self.f_nodes + omega * r
         else:
             raise CouplingDiverged(f"{self.app_name}: step {n}: no convergence in {self.max_iter} iterations "
                                    f"(last change: displacement {du:.3g} (rtol {self.rtol:g}), force {df:.3g} (ftol {self.ftol:g})); raise "
                                    f"max_iter, or check that the packing's modulus matches the FEM's")
         # the loads of the last iteration's forces go in with one more correction (FEM equilibrium with them)
         self._fem_correction(ts)
-        reaction = self.exchange("fem", [("getField", "reaction_force", ts.time)])[0]
-        r = np.asarray(reaction.values)
+        self.load_history = [*self.load_history[-1:], self.f_nodes.copy()]
+        reaction = np.asarray(self.exchange("fem", [("getField", "reaction_force", ts.time)])[0].values)
+        sums = {name: reaction[nodes].sum(axis=0).tolist() for name, nodes in self.prescribed.items()}
         return dict(step=n, iterations=it, dem_steps=dem_steps, unbalanced_force=unb, change_u=du, change_f=df,
-                    reaction=r[self.prescribed].sum(axis=0).tolist(), **self._balance(f_s, f_nodes))
+                    reaction=sums, omega=omega, **self._balance(f_s, f_dem))
 
     def _fem_correction(self, ts: TimeStep) -> np.ndarray:
         load = Field("external_force", self.f_nodes, Location.NODE, indices=self.nodes, meta={"mode": "replace"})
