@@ -133,7 +133,7 @@ class MasterSlaveCoupling(Workflow):
 
     def __init__(self, fem: Any, dem: Any, *, region: Box, layer: float | None = None, rtol: float = 1e-6,
                  ftol: float = 1e-4, relax_tol: float = 1e-5, relax_chunk: int = 200, relax_max_steps: int = 400_000,
-                 max_iter: int = 100, omega0: float = 0.3, aitken: bool = False, slave_spins: str = "free", out_dir: Any = None, progress: bool | None = None):
+                 max_iter: int = 100, omega0: float = 0.3, aitken: bool = False, slave_spins: str = "blocked", out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not isinstance(region, Box):
             raise InvalidInput(f"MasterSlaveCoupling.region: expected a Box, got {type(region).__name__}")
