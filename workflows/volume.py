@@ -124,7 +124,8 @@ class MasterSlaveCoupling(Workflow):
     ...     wf = MasterSlaveCoupling(apps.get("fem"), apps.get("dem"), region=Box((0.1,) * 3, (0.3,) * 3), progress=False)
     ...     wf.initialize(fem_problem=problem, dem_scene=scene, steps=1)
     ...     s = wf.run()
-    >>> s["metrics"]["force_balance_rel_max"] < 1e-10, s["rows"][-1]["iterations"] < 20
+    >>> force = s["rows"][-1]["reaction"]["x1"][0]      # E A e = 1e9 * 0.16 * 1e-4 = 16 kN for the FEM alone
+    >>> s["metrics"]["force_balance_rel_max"] < 1e-10, abs(force / 16e3 - 1) < 0.01
     (True, True)
     """
 

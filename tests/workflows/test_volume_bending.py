@@ -1,0 +1,40 @@
+"""Three-point bending (seed §4.2) with master/slave volume coupling, the --quick variant (5 load steps to the
+full 1e-2 m deflection; same mesh and packing as the default run). Known answers: the same beam without DEM
+(same mesh, same run) and Timoshenko beam theory; the lattice's E and nu measured through the DEM app against
+their design values (E = kN / d, nu = 0)."""
+from __future__ import annotations
+
+import pytest
+
+from workflows.scenes import three_point_bending as tpb
+
+
+@pytest.fixture(scope="module")
+def quick():
+    return tpb.run(quick=True, mode="inprocess", progress=False)
+
+
+def test_midspan_force_against_fem_alone_and_theory(quick):
+    m = quick["metrics"]
+    # measured 3.2e-5: the lattice's E equals the beam's and its G too (kT = kN / (1 + nu)); only nu differs
+    # (0 against 0.2) over 0.4 m of a 6 m span
+    assert m["force_error_vs_fem"] < 3e-4          # issue: 5 %
+    # measured 3.83 % (FEM alone) / 3.83 % (coupled): hex8 with 6 elements over the depth is stiffer than the
+    # beam (parasitic shear); the coupling adds nothing to that
+    assert m["fem_alone_error_vs_theory"] < 0.05 and m["force_error_vs_theory"] < 0.05
+    assert m["midspan_force"] == pytest.approx(m["midspan_force_fem_alone"], rel=3e-4)
+
+
+def test_packing_measured_modulus(quick):
+    m = quick["metrics"]
+    assert m["packing_E"] == pytest.approx(tpb.YOUNG, rel=1e-6)       # measured exact to 1e-9
+    assert abs(m["packing_nu"]) < 1e-6                                 # measured 2.3e-11
+
+
+def test_force_and_moment_balance_every_step(quick):
+    rows = quick["rows"]
+    assert len(rows) == tpb.QUICK_STEPS
+    assert max(r["force_balance_rel"] for r in rows) < 1e-10          # measured 2.7e-16
+    assert max(r["moment_balance_rel"] for r in rows) < 1e-10
+    forces = [r["midspan_force"] for r in rows]                       # linear: proportional to the deflection
+    assert forces[-1] / forces[0] == pytest.approx(tpb.QUICK_STEPS, rel=1e-3)
