@@ -187,10 +187,11 @@ class MasterSlaveCoupling(Workflow):
         t_lo = np.where(outer_lo, lo, lo + layer)
         t_hi = np.where(outer_hi, hi, hi - layer)
         conn = np.asarray(mesh.cells[0][1], np.int64)
-        inside = np.all((pts >= t_lo - tol) & (pts <= t_hi + tol), axis=1)
-        core_cells = np.flatnonzero(inside[conn].all(axis=1))
+        self.alpha = self._element_alpha(pts, conn, t_lo, t_hi, (lo, hi, outer_lo, outer_hi), tol)
+        core_cells = np.flatnonzero(self.alpha >= 1.0 - 1e-12)
+        self.zone_cells = np.flatnonzero((self.alpha > 1e-12) & (self.alpha < 1.0 - 1e-12))
         if not len(core_cells):
-            raise InvalidInput(f"MasterSlaveCoupling: no whole FEM element lies in the DEM core {t_lo.tolist()}-"
+            raise InvalidInput(f"{type(self).__name__}: no whole FEM element lies in the DEM core {t_lo.tolist()}-"
                                f"{t_hi.tolist()} (region shrunk by the slave layer {layer:.4g}): use a thinner layer, a "
                                f"larger region or a finer FEM mesh")
         c_lo, c_hi = pts[conn[core_cells]].reshape(-1, 3).min(0), pts[conn[core_cells]].reshape(-1, 3).max(0)
@@ -225,14 +226,14 @@ class MasterSlaveCoupling(Workflow):
         self.x0, self.rad, self.mesh, self.core_cells = x0, rad, mesh, core_cells
         self.layer_used = layer
         scene = self._slaved_scene(dem_scene)
-        problem = dict(fem_problem, mesh={"points": pts, "cells": [[mesh.cells[0][0], conn]]},
-                       sets=dict(fem_problem.get("sets", {}), **{COUPLING_SET: {"nodes": self.nodes}}),
-                       analysis={"type": "nonlinear_static", "stiffness_mode": "elastic", "nsteps": self.steps})
+        problem = self._weighted_problem(fem_problem, pts, mesh.cells[0][0], conn)
         out = str(self.out_dir) if self.out_dir is not None else None
         fem.initialize(problem=problem, out_dir=out)
         gp = fem.getField("gauss_position", 0.0)
         ng = len(gp.values) // len(conn)
-        rows = (core_cells[:, None] * ng + np.arange(ng)).ravel()
+        position = np.empty(len(conn), np.int64)
+        position[self.cell_order] = np.arange(len(conn))     # my cell -> its row in the FEM's block order
+        rows = (position[core_cells][:, None] * ng + np.arange(ng)).ravel()
         fem.setField(Field("stress", np.zeros((len(rows), 6)), Location.GAUSS, indices=rows))
         self.gauss_position = np.asarray(gp.values)
         dem.initialize(scene=scene, out_dir=out)
@@ -247,6 +248,47 @@ class MasterSlaveCoupling(Workflow):
         self.slave_row[self.slaves] = np.arange(len(self.slaves))
         self.prescribed = self._prescribed_nodes(fem_problem, pts)
         self.contacts: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _element_alpha(self, pts: np.ndarray, conn: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray,
+                       region: tuple, tol: float) -> np.ndarray:
+        """alpha_DEM of each element: 1 for the removed core (every node inside the target core), else 0."""
+        inside = np.all((pts >= t_lo - tol) & (pts <= t_hi + tol), axis=1)
+        return inside[conn].all(axis=1).astype(float)
+
+    def _weighted_problem(self, fem_problem: dict[str, Any], pts: np.ndarray, kind: str, conn: np.ndarray) -> dict:
+        """The FEM problem: the coupling-node set, nonlinear_static with the elastic factor kept, and the elements
+        of a bridging zone (0 < alpha_DEM < 1) in blocks of their own whose E is scaled by alpha_FEM = 1 - alpha_DEM.
+        ``cell_order`` lists my cells in the FEM's block order."""
+        materials = dict(fem_problem.get("materials", {}))
+        base = fem_problem.get("material", next(iter(materials)))
+        if isinstance(base, (list, tuple)):
+            raise InvalidInput(f"{type(self).__name__}: the FEM problem must have one material for its one block")
+        levels = np.unique(np.round(self.alpha[self.zone_cells], 12))
+        plain = np.setdiff1d(np.arange(len(conn)), self.zone_cells)
+        blocks, names, order = [[kind, conn[plain]]], [base], [plain]
+        for k, a in enumerate(levels):
+            cells = self.zone_cells[np.abs(self.alpha[self.zone_cells] - a) < 1e-12]
+            name = f"{base}__alpha_fem_{k}"
+            materials[name] = dict(materials[base], young=materials[base]["young"] * (1.0 - a))
+            blocks.append([kind, conn[cells]])
+            names.append(name)
+            order.append(cells)
+        self.cell_order = np.concatenate(order)
+        return dict(fem_problem, mesh={"points": pts, "cells": blocks}, materials=materials, material=names,
+                    sets=dict(fem_problem.get("sets", {}), **{COUPLING_SET: {"nodes": self.nodes}}),
+                    analysis={"type": "nonlinear_static", "stiffness_mode": "elastic", "nsteps": self.steps})
+
+    def _contact_weights(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Weight of slave-slave contacts a->b: sum over weighted elements of alpha_DEM x the branch's share in it
+        (the core counted as one box of weight 1)."""
+        lo, hi = self.core.arrays()
+        tol = GEOM_TOL * float(np.max(hi - lo))
+        w = branch_fraction_inside(a, b, lo, hi, tol)
+        pts, conn = np.asarray(self.mesh.points), np.asarray(self.mesh.cells[0][1])
+        for e in self.zone_cells:
+            x = pts[conn[e]]
+            w += self.alpha[e] * branch_fraction_inside(a, b, x.min(0), x.max(0), tol)
+        return w
 
     def _check_supports(self, problem: dict[str, Any], pts: np.ndarray) -> None:
         ghost = np.zeros(len(pts), bool)
@@ -361,11 +403,9 @@ class MasterSlaveCoupling(Workflow):
         ids = np.asarray(ids.values, np.int64).reshape(-1, 2)
         f = np.asarray(force.values, float)
         if self.contacts is None or not np.array_equal(self.contacts[0], ids):
-            lo, hi = self.core.arrays()
             both = self.is_slave[ids[:, 0]] & self.is_slave[ids[:, 1]]
             w = np.ones(len(ids))
-            tol = GEOM_TOL * float(np.max(hi - lo))
-            w[both] = branch_fraction_inside(self.x0[ids[both, 0]], self.x0[ids[both, 1]], lo, hi, tol)
+            w[both] = self._contact_weights(self.x0[ids[both, 0]], self.x0[ids[both, 1]])
             self.contacts = (ids, w)
         w = self.contacts[1]
         wf = w[:, None] * f
@@ -421,7 +461,8 @@ def lattice_scene(lo: tuple[float, float, float], hi: tuple[float, float, float]
     The contact stiffness is calibrated to the continuum: kN = young_modulus * d (E_lattice = kN / d; YADE's
     kN = E_mat r for equal spheres, so E_mat = 2 young_modulus), kT = shear_ratio * kN (G_lattice = kT / (2 d),
     so shear_ratio = 1 matches nu = 0 and 1 / (1 + nu) matches a continuum's G); Poisson's ratio is 0.
-    Bonds (CohFrictMat) never break (cohesion 1e30); Cundall damping ``damping`` for the relaxation."""
+    Bonds (CohFrictMat) never break (cohesion 1e30); Cundall damping ``damping`` for the relaxation; the time step
+    0.3 x the P-wave step (0.5 x is above the stiffness-critical step of this bonded lattice with kT = kN)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     d = 2.0 * radius
     off = np.full(3, radius) if offset is None else np.asarray(offset, float)
@@ -434,4 +475,4 @@ def lattice_scene(lo: tuple[float, float, float], hi: tuple[float, float, float]
     mat = {"type": "CohFrictMat", "young": 2.0 * young_modulus, "poisson": float(shear_ratio), "density": density,
            "friction_angle": 0.5, "normal_cohesion": 1e30, "shear_cohesion": 1e30}
     return {"materials": [mat], "spheres": {"center": grid, "radius": np.full(len(grid), r_touch)},
-            "engines": {"damping": damping}}
+            "engines": {"damping": damping, "dt_safety": 0.3}}

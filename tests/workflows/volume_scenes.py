@@ -51,3 +51,14 @@ def exact(mode: str, strain: float, x: np.ndarray) -> np.ndarray:
 
 def patch_scene() -> dict[str, Any]:
     return lattice_scene(REGION.lo, REGION.hi, radius=R, young_modulus=E, shear_ratio=1.0)
+
+
+# Arlequin: a region two elements wider on each side: planes 0.075 ... 0.325 (11^3 spheres); elements inside
+# it: [0.1, 0.3]^3; with a zone of 0.1 the centroid ramp gives alpha_DEM = 0.625 to the outer element layer
+# [0.1, 0.15] (0.39 on its edges, 0.24 at its corners) and 1 to the core [0.15, 0.25]^3.
+ARLEQUIN_REGION = Box((0.0625,) * 3, (0.3375,) * 3)
+ARLEQUIN_ZONE = 0.1
+
+
+def arlequin_scene() -> dict[str, Any]:
+    return lattice_scene(ARLEQUIN_REGION.lo, ARLEQUIN_REGION.hi, radius=R, young_modulus=E, shear_ratio=1.0)

@@ -1,8 +1,8 @@
 """`mupif-lite run three-point-bending`: the seed's §4.2 (codes 2 and 6) — a simply supported concrete beam,
 FEM everywhere, DEM in the region of largest tensile stress at midspan, coupled by volume (master/slave).
 
-    mupif-lite run three-point-bending [--method master-slave] [--quick] [--dem-backend builtin|yade]
-                                       [--inprocess] [--out DIR] [--json FILE] [--radius R] [--layer T]
+    mupif-lite run three-point-bending [--method master-slave|arlequin] [--quick] [--dem-backend builtin|yade]
+                                       [--inprocess] [--out DIR] [--json FILE] [--radius R] [--layer T] [--zone W]
 
 Beam 6 x 0.3 x 0.4 m, E = 40 GPa, nu = 0.2, hex8 50 x 6 x 6 (1800 elements; the seed's deck has 1764 of a
 mesh it does not list). Supports: the bottom edges at x = 0 (pinned: x, y, z) and x = 6 (roller: z). The
@@ -32,11 +32,13 @@ from typing import Any
 import numpy as np
 
 from mupif_lite import Field, TimeStep
+from mupif_lite.errors import InvalidInput
 from mupif_lite.field import Location
 from mupif_lite.meshgen import box_mesh
 from mupif_lite.workflow import AppSet
 
 from ..base import _plain
+from ..arlequin import ArlequinCoupling
 from ..volume import Box, MasterSlaveCoupling, lattice_scene
 
 LENGTH, WIDTH, DEPTH = 6.0, 0.3, 0.4
@@ -46,7 +48,9 @@ DEFLECTION, STEPS, QUICK_STEPS = 1e-2, 50, 5
 RADIUS = 0.02
 DEM_BOX = Box((2.8, 0.0, 0.0), (3.2, 0.3, 0.28))
 KAPPA = 5.0 / 6.0
-METHODS = ("master-slave",)
+METHODS = ("master-slave", "arlequin")
+ZONE = 0.1     # Arlequin bridging zone, m (alpha at element centroids: the top element layer of the box, alpha_DEM 0.47)
+ARLEQUIN_OMEGA = 0.15   # the zone elements enter the FEM matrix with alpha_FEM E only: a smaller relaxation
 # coupling iterations until the slave displacements change by < 1e-5 of the largest and the slave loads by
 # < 1e-2; each DEM relaxation to an unbalanced force ratio < 1e-6 (the midspan force then moves by < 1e-4
 # between iterations: see the rows' change_f)
@@ -83,8 +87,8 @@ def midspan_nodes(problem: dict[str, Any]) -> np.ndarray:
     return np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
 
 
-class ThreePointBending(MasterSlaveCoupling):
-    """The coupled beam plus its per-step midspan force (FEM reaction of the loaded section)."""
+class BeamRows:
+    """The coupled beam's per-step midspan force (FEM reaction of the loaded section) and figure."""
 
     app_name = "three-point-bending"
 
@@ -118,6 +122,14 @@ class ThreePointBending(MasterSlaveCoupling):
                       title="sigma_xx: FEM elements (squares, y-middle layer), DEM particles (dots, y-middle plane)")
         fig.tight_layout()
         return fig
+
+
+class MasterSlaveBeam(BeamRows, MasterSlaveCoupling):
+    pass
+
+
+class ArlequinBeam(BeamRows, ArlequinCoupling):
+    pass
 
 
 def measure_packing(dem: Any, radius: float, young: float, shear_ratio: float, n: int = 5,
@@ -167,10 +179,10 @@ def measure_packing(dem: Any, radius: float, young: float, shear_ratio: float, n
 
 
 def build(apps: AppSet, quick: bool = False, method: str = "master-slave", radius: float = RADIUS,
-          layer: float | None = None, steps: int | None = None, dem_backend: str = "builtin", out_dir: Any = None,
-          progress: bool | None = None) -> ThreePointBending:
+          layer: float | None = None, zone: float = ZONE, steps: int | None = None, dem_backend: str = "builtin", out_dir: Any = None,
+          progress: bool | None = None) -> BeamRows:
     if method not in METHODS:
-        raise SystemExit(f"three-point-bending: --method {method!r} is not implemented (have: {', '.join(METHODS)})")
+        raise InvalidInput(f"three-point-bending: method {method!r} is not one of {', '.join(METHODS)}")
     steps = steps or (QUICK_STEPS if quick else STEPS)
     problem = beam_problem(steps, load_top=DEM_BOX.hi[2])
     shear_ratio = 1.0 / (1.0 + POISSON)
@@ -178,7 +190,11 @@ def build(apps: AppSet, quick: bool = False, method: str = "master-slave", radiu
                           offset=(radius, (WIDTH - 2 * radius * int(WIDTH / (2 * radius))) / 2 + radius, radius))
     fem = apps.get("fem", name="tpb-fem")
     dem = apps.get("dem", name="tpb-dem", args=["--backend", dem_backend])
-    wf = ThreePointBending(fem, dem, region=DEM_BOX, layer=layer, out_dir=out_dir, progress=progress, **TOLERANCES)
+    if method == "arlequin":
+        wf = ArlequinBeam(fem, dem, region=DEM_BOX, zone=zone, out_dir=out_dir, progress=progress, **TOLERANCES,
+                          omega0=ARLEQUIN_OMEGA)
+    else:
+        wf = MasterSlaveBeam(fem, dem, region=DEM_BOX, layer=layer, out_dir=out_dir, progress=progress, **TOLERANCES)
     wf.method = method
     wf.initialize(fem_problem=problem, dem_scene=scene, steps=steps)
     wf.packing = measure_packing(apps.get("dem", name="tpb-calibration", args=["--backend", dem_backend]), radius,
@@ -221,14 +237,15 @@ def run(quick: bool = False, mode: str = "process", out_dir: Any = None, **optio
     return summary
 
 
-def _final_stresses(wf: ThreePointBending) -> None:
+def _final_stresses(wf: BeamRows) -> None:
     """sigma_xx at the end: FEM cell means of the middle element layer in y, DEM particles of the middle plane."""
     fem = wf.apps["fem"]
     t = float(wf.steps)
     stress = np.asarray(fem.getField("stress", t).values)
     conn = np.asarray(wf.mesh.cells[0][1])
     ng = len(stress) // len(conn)
-    cell_sxx = stress[:, 0].reshape(len(conn), ng).mean(axis=1)
+    cell_sxx = np.empty(len(conn))
+    cell_sxx[wf.cell_order] = stress[:, 0].reshape(len(conn), ng).mean(axis=1)   # FEM block order -> mine
     centroid = np.asarray(wf.mesh.points)[conn].mean(axis=1)
     keep = np.ones(len(conn), bool)
     keep[wf.core_cells] = False
@@ -254,12 +271,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dem-backend", choices=("builtin", "yade"), default="builtin")
     p.add_argument("--inprocess", action="store_true", help="apps in this process instead of separate processes")
     p.add_argument("--radius", type=float, default=RADIUS, help="sphere radius, m")
-    p.add_argument("--layer", type=float, help="slave layer thickness, m (default 2.5 radii)")
+    p.add_argument("--layer", type=float, help="master-slave: slave layer thickness, m (default 2.5 radii)")
+    p.add_argument("--zone", type=float, default=ZONE, help=f"arlequin: bridging zone width, m (default {ZONE})")
     p.add_argument("--out", help="run folder (summary.json, figure.png, app logs)")
     p.add_argument("--json", help="write the summary {rows, metrics} here too")
     a = p.parse_args(argv)
     summary = run(quick=a.quick, mode="inprocess" if a.inprocess else "process", out_dir=a.out, method=a.method,
-                  radius=a.radius, layer=a.layer, steps=a.steps, dem_backend=a.dem_backend)
+                  radius=a.radius, layer=a.layer, zone=a.zone, steps=a.steps, dem_backend=a.dem_backend)
     m = summary["metrics"]
     print(f"{'step':>5} {'deflection mm':>13} {'force kN':>10} {'iterations':>10} {'unbalanced':>10} {'balance':>9}")
     for r in summary["rows"]:
