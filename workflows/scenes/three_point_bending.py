@@ -50,7 +50,7 @@ DEM_BOX = Box((2.8, 0.0, 0.0), (3.2, 0.3, 0.28))
 KAPPA = 5.0 / 6.0
 METHODS = ("master-slave", "arlequin")
 ZONE = 0.1     # Arlequin bridging zone, m (alpha at element centroids: the top element layer of the box, alpha_DEM 0.47)
-ARLEQUIN_OMEGA = 0.15   # the zone elements enter the FEM matrix with alpha_FEM E only: a smaller relaxation
+ARLEQUIN_OMEGA = 0.05   # the zone elements enter the FEM matrix with alpha_FEM E only: 0.15 and Aitken oscillate and grow
 # coupling iterations until the slave displacements change by < 1e-5 of the largest and the slave loads by
 # < 1e-2; each DEM relaxation to an unbalanced force ratio < 1e-6 (the midspan force then moves by < 1e-4
 # between iterations: see the rows' change_f)
