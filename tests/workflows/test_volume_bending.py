@@ -38,3 +38,12 @@ def test_force_and_moment_balance_every_step(quick):
     assert max(r["moment_balance_rel"] for r in rows) < 1e-10
     forces = [r["midspan_force"] for r in rows]                       # linear: proportional to the deflection
     assert forces[-1] / forces[0] == pytest.approx(tpb.QUICK_STEPS, rel=1e-3)
+
+
+def test_arlequin_midspan_force_against_fem_alone():
+    """--method arlequin --quick: measured 0.41 % above the FEM alone (the zone is the top element layer of the box,
+    alpha_DEM 0.47: there the lattice's nu = 0 and the weighted hex8 share the load); issue: 5 %."""
+    m = tpb.run(quick=True, mode="inprocess", method="arlequin", progress=False)["metrics"]
+    assert m["force_error_vs_fem"] < 0.02
+    assert m["force_balance_rel"] < 1e-10
+    assert m["bridging_elements"] == 12

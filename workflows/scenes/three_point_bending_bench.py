@@ -1,0 +1,71 @@
+"""`mupif-lite bench scene three-point-bending`: speed against error of the volume-coupled beam.
+
+    mupif-lite bench scene three-point-bending [--steps 5] [--radii 0.02 0.01] [--layers ...] [--zones ...]
+                                               [--methods master-slave arlequin] [--inprocess] [--json FILE]
+
+Knobs: particle radius, slave layer (master/slave) or bridging zone width (Arlequin), method. Every row is one
+run (apps as processes unless --inprocess) over ``--steps`` load steps to the full deflection: wall time,
+FEM and DEM compute, overhead_fraction, coupling iterations, the midspan force and its error against the same
+mesh without DEM (same run) and against Timoshenko beam theory.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from ..base import _plain
+from . import three_point_bending as tpb
+
+
+def rows_for(plan: list[dict[str, Any]], steps: int, mode: str) -> list[dict[str, Any]]:
+    rows = []
+    for knobs in plan:
+        m = tpb.run(quick=False, mode=mode, steps=steps, progress=False, **knobs)["metrics"]
+        row = dict(knobs, spheres=m["spheres"], wall_s=m["wall_s"], fem_s=m["fem_s"], dem_s=m["dem_s"],
+                   overhead_fraction=m["overhead_fraction"], iterations_mean=m["iterations_mean"],
+                   midspan_force=m["midspan_force"], force_error_vs_fem=m["force_error_vs_fem"],
+                   force_error_vs_theory=m["force_error_vs_theory"])
+        rows.append(row)
+        print(f"  done: {knobs}: {m['wall_s']:.1f} s, F {m['midspan_force']:.6g} N", flush=True)
+    return rows
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    print(f"\n{'method':>12} {'radius':>7} {'layer/zone':>10} {'spheres':>7} {'wall s':>7} {'fem s':>6} {'dem s':>6} "
+          f"{'overhead':>8} {'it/step':>7} {'force N':>10} {'vs FEM':>8} {'vs theory':>9}")
+    for r in rows:
+        width = r.get("zone") if r["method"] == "arlequin" else r.get("layer")
+        print(f"{r['method']:>12} {r['radius']:7.3f} {('default' if width is None else f'{width:.3f}'):>10} "
+              f"{r['spheres']:7d} {r['wall_s']:7.1f} {r['fem_s']:6.1f} {r['dem_s']:6.1f} {r['overhead_fraction']:8.3f} "
+              f"{r['iterations_mean']:7.1f} {r['midspan_force']:10.6g} {r['force_error_vs_fem']:8.3%} "
+              f"{r['force_error_vs_theory']:9.3%}")
+
+
+def bench(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="mupif-lite bench scene three-point-bending", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scene", choices=("three-point-bending",))
+    p.add_argument("--steps", type=int, default=tpb.QUICK_STEPS, help="load steps of every run")
+    p.add_argument("--radii", type=float, nargs="+", default=[tpb.RADIUS, tpb.RADIUS / 2])
+    p.add_argument("--layers", type=float, nargs="+", default=[0.05, 0.09], help="master/slave slave layers, m")
+    p.add_argument("--zones", type=float, nargs="+", default=[tpb.ZONE], help="Arlequin zone widths, m")
+    p.add_argument("--methods", nargs="+", choices=tpb.METHODS, default=list(tpb.METHODS))
+    p.add_argument("--inprocess", action="store_true")
+    p.add_argument("--json", help="write {rows, metrics} here")
+    a = p.parse_args(argv)
+    plan: list[dict[str, Any]] = []
+    for method in a.methods:
+        for radius in a.radii:
+            widths = a.layers if method == "master-slave" else a.zones
+            key = "layer" if method == "master-slave" else "zone"
+            plan += [{"method": method, "radius": radius, key: w} for w in widths]
+    rows = rows_for(plan, a.steps, "inprocess" if a.inprocess else "process")
+    print_table(rows)
+    metrics = {"overhead_fraction_max": max(r["overhead_fraction"] for r in rows),
+               "force_error_vs_fem_max": max(r["force_error_vs_fem"] for r in rows)}
+    print(f"\nmetrics: {metrics}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(_plain({"rows": rows, "metrics": metrics}), indent=1))
+    return 0
