@@ -15,7 +15,7 @@ if [[ $FULL -eq 1 ]]; then
         $SUDO apt-get install -y -qq libsuitesparse-dev yade python3-yade python3-venv >/dev/null
     fi
 fi
-$PY -m pip install -q --disable-pip-version-check -e ".[test]"
+$PY -m pip install -q --disable-pip-version-check -e ".[test,plot]"
 # pyenv only puts new console scripts (mupif-lite) on PATH after a rehash
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash; fi
 command -v mupif-lite >/dev/null 2>&1 || echo "install.sh: mupif-lite was installed into $($PY -c 'import sysconfig; print(sysconfig.get_path("scripts"))'), which is not on PATH" >&2

@@ -207,7 +207,7 @@ class Workflow(Application):
             from tqdm import tqdm
         except ImportError:
             return None
-        return tqdm(total=total, desc=self.app_name, unit="step", delay=PROGRESS_DELAY_S, file=sys.stderr,
+        return tqdm(total=total, desc=self.app_name, unit="step", delay=PROGRESS_DELAY_S, file=sys.stderr, disable=None,
                     leave=False, dynamic_ncols=True)
 
     def progress_text(self, row: dict[str, Any]) -> str:

@@ -26,7 +26,7 @@ import numpy as np
 
 from mupif_lite import TimeStep
 from mupif_lite.workflow import AppSet
-from workflows.surface import Box, SurfaceCoupling
+from workflows.surface import Box, SurfaceCoupling, interface_energy_rel
 
 from . import soil_tire_setup as setup
 
@@ -68,17 +68,25 @@ class SoilTire(SurfaceCoupling):
     app_name = "soil-tire"
 
     def fem_probes(self, n: int) -> list[tuple]:
+        """The hub reaction (4374 rows on the default mesh) only where it is checked: at output steps, the
+        peak and whenever ``probe_every`` asks (the per-step hub force is the interface force, equal to it
+        in a static FEM); the tire stress at the peak."""
         t = self.fem_time_step(n).time
-        probes = [("getField", "reaction_force", t, "hub")]
+        probes = []
+        if n == self.steps // 2 or self._output_step(n) or (self.probe_every and n % self.probe_every == 0):
+            probes.append(("getField", "reaction_force", t, "hub"))
         if n == self.steps // 2:
             probes.append(("getField", "nodal_stress", t))
         return probes
 
+    probe_every = 0
+
     def record_probes(self, row: dict[str, Any], results: list[Any]) -> None:
-        reaction = np.asarray(results[0].values).sum(axis=0)
-        row["hub_reaction_y"] = float(reaction[1])
         row["hub_displacement"] = float(np.interp(self.fem_time_step(row["step"]).time,
                                                   [0, 0.5 * self.fem_steps, self.fem_steps], [0, setup.HUB_PEAK, 0]))
+        if results:
+            reaction = np.asarray(results[0].values).sum(axis=0)
+            row["hub_reaction_x"], row["hub_reaction_y"], row["hub_reaction_z"] = (float(v) for v in reaction)
         if len(results) > 1:
             self.peak_stress = np.asarray(results[1].values)
 
@@ -86,7 +94,16 @@ class SoilTire(SurfaceCoupling):
         out = super().metrics()
         if self.rows:
             out["hub_force_peak"] = max(r["force_y"] for r in self.rows)
-            out["hub_reaction_peak"] = max(-r["hub_reaction_y"] for r in self.rows)
+            checked = [r for r in self.rows if "hub_reaction_y" in r]
+            scale = max(abs(out["hub_force_peak"]), 1e-300)
+            out["hub_reaction_vs_interface_rel"] = max(
+                (abs(r["hub_reaction_y"] + r["force_y"]) / scale for r in checked), default=0.0)
+            # the issue's figure: over the loading (0 -> peak); over the whole cycle the net work is the
+            # small hysteresis loop, against which the staggered scheme's one-step lag is not small
+            peak = self.rows[min(len(self.rows), self.steps // 2) - 1]
+            out["interface_energy_rel_cycle"] = out["interface_energy_rel"]
+            out["interface_energy_rel"] = interface_energy_rel(peak["work_dem"], peak["work_fem"])
+            out["work_loading_dem"], out["work_loading_fem"] = peak["work_dem"], peak["work_fem"]
         return out
 
     def plot(self, plt):
@@ -168,8 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     m = summary["metrics"]
     print(f"soil-tire: hub force peak {m['hub_force_peak']:.4g} N; wall {m['wall_s']:.2f} s = fem {m['fem_s']:.2f} + "
           f"dem {m['dem_s']:.2f} + rest (overhead_fraction {m['overhead_fraction']:.3f}); force/moment balance "
-          f"{m['force_balance_rel']:.1e}/{m['moment_balance_rel']:.1e}; interface work DEM {m['work_dem']:.4g} J vs "
-          f"FEM {m['work_fem']:.4g} J (rel {m['interface_energy_rel']:.2e}); unbalanced force max "
+          f"{m['force_balance_rel']:.1e}/{m['moment_balance_rel']:.1e}; interface work over the loading DEM "
+          f"{m['work_loading_dem']:.4g} J vs FEM {m['work_loading_fem']:.4g} J (rel {m['interface_energy_rel']:.2e}, "
+          f"whole cycle {m['interface_energy_rel_cycle']:.2e}); unbalanced force max "
           f"{m['unbalanced_force_max']:.3g}; iterations/step mean {m['iterations_mean']:.2f} max {m['iterations_max']}; "
           f"run folder {out}")
     if a.json:

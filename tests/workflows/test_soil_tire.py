@@ -1,0 +1,104 @@
+"""The soil-tire scene (seed §4.1) in its --quick form: the command through processes, the interface
+balances, the interface work, the global equilibrium at peak load, the soft tire, YADE beside builtin.
+
+Known answers: Newton's third law across the interface (the FEM loads carry the DEM facet forces and
+moments), energy passed through the interface (work on the DEM side = minus the work on the FEM side),
+the equilibrium of the whole soil at rest (hub reaction = forces on the blocked particles minus the
+weight of the free ones), and YADE on the same packing.
+"""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from apps.dem_app.yade_backend.env import yade_missing_reason
+from mupif_lite import TimeStep
+from mupif_lite.workflow import AppSet
+from workflows.base import CouplingDiverged
+from workflows.scenes import soil_tire
+from workflows.scenes import soil_tire_setup as setup
+
+
+@pytest.fixture(scope="module")
+def quick_cli(tmp_path_factory):
+    """`mupif-lite run soil-tire --quick` as a user runs it: apps as processes (the default)."""
+    out = tmp_path_factory.mktemp("soil_tire_quick")
+    done = subprocess.run([sys.executable, "-m", "mupif_lite.cli", "run", "soil-tire", "--quick", "--out", str(out),
+                           "--json", str(out / "cli.json")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return out, json.loads((out / "cli.json").read_text())
+
+
+def test_quick_run_writes_both_codes_and_balances_every_step(quick_cli):
+    out, summary = quick_cli
+    m = summary["metrics"]
+    for key in ("wall_s", "fem_s", "dem_s", "overhead_fraction", "hub_force_peak", "force_balance_rel",
+                "moment_balance_rel", "interface_energy_rel", "coupling_steps", "dem_steps", "particles"):
+        assert key in m, key
+    # max over every step, relative to the sum of facet force magnitudes: measured 1.6e-15 / 5e-16
+    assert m["force_balance_rel"] < 1e-10 and m["moment_balance_rel"] < 1e-10
+    assert all(r["force_balance_rel"] < 1e-10 for r in summary["rows"])
+    assert m["hub_force_peak"] > 0 and m["coupling_steps"] == soil_tire.QUICK_STEPS
+    # the FEM's hub reaction balances the interface loads (static FEM), where checked: measured 6.7e-11
+    assert m["hub_reaction_vs_interface_rel"] < 1e-9
+    assert (out / "fem.pvd").exists() and (out / "dem_0.pvd").exists() and (out / "summary.json").exists()
+    import meshio
+    fem_vtu = sorted(out.glob("fem*.vtu"))[-1]
+    assert "stress" in meshio.read(fem_vtu).point_data
+    assert "displacement" in meshio.read(sorted(out.glob("dem_0_*.vtu"))[-1]).point_data
+    pytest.importorskip("matplotlib")
+    assert (out / "figure.png").stat().st_size > 10_000
+
+
+def test_implicit_passes_the_interface_work_and_agrees_with_staggered(quick_cli):
+    _, staggered = quick_cli
+    implicit = soil_tire.run(quick=True, mode="inprocess", scheme="implicit")["metrics"]
+    # over the loading: measured 1.5e-3 (rtol 1e-3); the staggered scheme's one-step lag gives ~3 % here
+    assert implicit["interface_energy_rel"] < 0.01
+    # a stiff tire: both schemes work; peak hub force measured 0.3 % apart (staggered lags one step)
+    assert abs(implicit["hub_force_peak"] / staggered["metrics"]["hub_force_peak"] - 1) < 0.01
+
+
+def test_soft_tire_staggered_stops_and_implicit_converges():
+    soft = 1e7   # the FEM interface compliance ~10x the contact compliance
+    with pytest.raises(CouplingDiverged, match="--scheme implicit"):
+        soil_tire.run(quick=True, mode="inprocess", scheme="staggered", young=soft)
+    m = soil_tire.run(quick=True, mode="inprocess", scheme="implicit", young=soft)["metrics"]
+    assert m["iterations_mean"] > 1.5          # measured 8.3 mean, 32 max (Aitken, rtol 1e-3)
+    assert m["interface_energy_rel"] < 0.01    # measured 7e-4
+
+
+def test_global_equilibrium_after_settling_at_peak_load():
+    with AppSet("inprocess") as apps:
+        wf = soil_tire.build(apps, quick=True, progress=False)
+        wf.probe_every = 1
+        half = wf.steps // 2
+        wf.run(half)
+        peak = wf.fem_time_step(half)
+        wf.fem_time_step = lambda n: TimeStep(n, peak.time, peak.dt, peak.targetTime)   # hold the hub
+        for _ in range(1000):
+            wf.steps += 1
+            row = wf.step()
+            if row["unbalanced_force"] < SETTLED:
+                break
+        dem = apps.local[1]
+        contact = dem.getField("particle_force", 0.0).values
+        radius = dem.getField("particle_radius", 0.0).values
+    weight = setup.SOIL_MATERIAL["density"] * 4 / 3 * np.pi * radius ** 3
+    free = ~wf.blocked
+    on_blocked = contact[wf.blocked].sum(0) - (weight[free, None] * np.asarray(setup.GRAVITY)).sum(0)
+    hub = np.array([row["hub_reaction_x"], row["hub_reaction_y"], row["hub_reaction_z"]])
+    assert row["unbalanced_force"] < SETTLED
+    assert np.linalg.norm(on_blocked - hub) < 1e-3 * np.linalg.norm(hub)   # measured 1.1e-4 (460 steps to 1.5e-3)
+
+
+SETTLED = 1.5e-3
+
+
+@pytest.mark.skipif(yade_missing_reason() is not None, reason=f"YADE not installed: {yade_missing_reason()}")
+def test_yade_backend_peak_hub_force_within_5_percent(quick_cli):
+    _, builtin = quick_cli
+    yade = soil_tire.run(quick=True, mode="process", dem_backend="yade")["metrics"]
+    assert abs(yade["hub_force_peak"] / builtin["metrics"]["hub_force_peak"] - 1) < 0.05
