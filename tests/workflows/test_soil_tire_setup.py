@@ -175,16 +175,26 @@ def test_packing_is_dense_random_and_inside_the_box(packing):
     assert hi[1] - col_top.mean() < r and hi[1] - col_top.min() < 3 * r
 
 
-def test_packing_is_at_rest_and_the_blocked_band_carries_the_weight(packing):
-    """Stepped further as the soil scene, the packing does not move, and the force of the free particles
-    on the blocked ones equals their weight (Newton's third law at equilibrium)."""
+def _yade_missing():
+    from apps.dem_app.yade_backend.env import yade_missing_reason
+    return yade_missing_reason()
+
+
+@pytest.mark.parametrize("backend", ["builtin", pytest.param("yade", marks=pytest.mark.slow)])
+def test_packing_is_at_rest_and_the_blocked_band_carries_the_weight(packing, backend):
+    """Stepped further as the soil scene (by our engine, and by YADE as an independent code), the packing
+    does not move, and the force of the free particles on the blocked ones equals their weight (Newton's
+    third law at equilibrium)."""
     from mupif_lite import TimeStep
     from mupif_lite.workflow import AppSet
+    if backend == "yade" and _yade_missing() is not None:
+        pytest.skip(f"YADE not installed: {_yade_missing()}")
     centers, radii, _, _ = packing
     lo, hi = np.array(S.SOIL_LO), np.array(S.SOIL_HI)
     blocked = S.blocked_particles(centers, lo, hi, 3 * S.QUICK_SPHERE_RADIUS)
-    with AppSet("inprocess") as apps:
-        dem = apps.get("dem")
+    mode, args = ("inprocess", []) if backend == "builtin" else ("process", ["--backend", "yade"])
+    with AppSet(mode) as apps:
+        dem = apps.get("dem", args=args)
         dem.initialize(scene=S.dem_scene(centers, radii, blocked))
         dt = dem.getProperty("time_step", 0.0).value
         dem.solveStep(TimeStep(1, 1000 * dt, 1000 * dt))
@@ -193,13 +203,13 @@ def test_packing_is_at_rest_and_the_blocked_band_carries_the_weight(packing):
         force = dem.getField("particle_force", 0.0).values
     # the bulk does not move; a few surface spheres perched on others (no rolling resistance) roll on
     r = S.QUICK_SPHERE_RADIUS
-    assert np.quantile(moved, 0.99) < 0.02 * r                           # measured 0.005 r
-    assert moved.max() < 0.2 * r                                         # measured 0.04 r
-    assert ub < S.REST_TOL                                               # measured 0.003
+    assert np.quantile(moved, 0.99) < 0.02 * r                           # measured 0.005 r (both backends)
+    assert moved.max() < 0.2 * r                                         # measured 0.04 r (both)
+    assert ub < S.REST_TOL                                               # measured 0.003 (both)
     density = S.SOIL_MATERIAL["density"]
     weight = density * 4 / 3 * np.pi * (radii[~blocked] ** 3).sum() * S.GRAVITY[1]
     on_band = force[blocked].sum(0)
-    assert on_band[1] == pytest.approx(weight, rel=5e-3)                 # measured 9e-4
+    assert on_band[1] == pytest.approx(weight, rel=5e-3)                 # measured 9e-4 (both)
     assert np.abs(on_band[[0, 2]]).max() < 3e-3 * abs(weight)           # measured 4e-4
 
 
@@ -212,6 +222,7 @@ def test_packing_is_cached_by_its_inputs(packing):
     assert len(list(cache.glob("soil_packing_*.h5"))) == 1
 
 
+@pytest.mark.slow
 def test_packing_is_the_same_with_the_dem_app_as_a_process(tmp_path):
     small = dict(lo=(0.0, 0.0, 0.0), hi=(0.08, 0.07, 0.08), radius=0.008, seed=3)
     local = S.soil_packing(**small, cache_dir=tmp_path / "a")
