@@ -61,6 +61,7 @@ def test_implicit_passes_the_interface_work_and_agrees_with_staggered(quick_cli)
     assert abs(implicit["hub_force_peak"] / staggered["metrics"]["hub_force_peak"] - 1) < 0.01
 
 
+@pytest.mark.slow
 def test_soft_tire_staggered_stops_and_implicit_converges():
     soft = 1e7   # the FEM interface compliance ~10x the contact compliance
     with pytest.raises(CouplingDiverged, match="--scheme implicit"):
@@ -70,6 +71,7 @@ def test_soft_tire_staggered_stops_and_implicit_converges():
     assert m["interface_energy_rel"] < 0.01    # measured 7e-4
 
 
+@pytest.mark.slow
 def test_global_equilibrium_after_settling_at_peak_load():
     with AppSet("inprocess") as apps:
         wf = soil_tire.build(apps, quick=True, progress=False)
@@ -97,8 +99,12 @@ def test_global_equilibrium_after_settling_at_peak_load():
 SETTLED = 1.5e-3
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(yade_missing_reason() is not None, reason=f"YADE not installed: {yade_missing_reason()}")
 def test_yade_backend_peak_hub_force_within_5_percent(quick_cli):
     _, builtin = quick_cli
-    yade = soil_tire.run(quick=True, mode="process", dem_backend="yade")["metrics"]
+    from workflows.scenes.cli import run_scene
+    yade = run_scene(setup.QUICK_SPHERE_RADIUS, soil_tire.DEFAULT_SUBSTEPS, "staggered", "yade", soil_tire.QUICK_STEPS,
+                     inprocess=False)
+    # measured 0.6 % (29.81 vs 29.62 kN): same packing and contact laws, YADE's rigid facets per step
     assert abs(yade["hub_force_peak"] / builtin["metrics"]["hub_force_peak"] - 1) < 0.05

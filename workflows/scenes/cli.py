@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -21,16 +23,29 @@ from .soil_tire_setup import QUICK_SPHERE_RADIUS, SPHERE_RADIUS
 SCENES = ("soil-tire",)
 
 
-def soil_tire_rows(steps: int, mode: str, yade: bool, radii: list[float], substeps: list[int]) -> list[dict]:
-    from . import soil_tire
+def run_scene(radius: float, k: int, scheme: str, backend: str, steps: int, inprocess: bool) -> dict[str, Any]:
+    """One `mupif-lite run soil-tire --quick ...` in a fresh process (fair timings, no state shared
+    between runs; a second process-mode AppSet in one process can hang in its first large call, see the
+    README), its metrics from --json."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "summary.json"
+        cmd = [sys.executable, "-m", "workflows.scenes.soil_tire", "--quick", "--steps", str(steps), "--substeps",
+               str(k), "--radius", str(radius), "--scheme", scheme, "--dem-backend", backend, "--out", tmp,
+               "--json", str(out)] + (["--inprocess"] if inprocess else [])
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"bench scene: {' '.join(cmd[2:])} failed: {done.stderr.strip().splitlines()[-1:]}")
+        return json.loads(out.read_text())["metrics"]
+
+
+def soil_tire_rows(steps: int, inprocess: bool, yade: bool, radii: list[float], substeps: list[int]) -> list[dict]:
     plan = [(r, k, "staggered", "builtin") for r in radii for k in substeps]
     plan += [(radii[0], substeps[0], "implicit", "builtin"), (radii[-1], substeps[-1], "implicit", "builtin")]
     if yade:
         plan.append((radii[0], substeps[0], "staggered", "yade"))
     rows = []
     for radius, k, scheme, backend in plan:
-        m = soil_tire.run(quick=True, mode=mode, steps=steps, substeps=k, radius=radius, scheme=scheme,
-                          dem_backend=backend, progress=False)["metrics"]
+        m = run_scene(radius, k, scheme, backend, steps, inprocess and backend == "builtin")
         row = {"radius": radius, "substeps": k, "scheme": scheme, "backend": backend, "wall_s": m["wall_s"],
                "fem_s": m["fem_s"], "dem_s": m["dem_s"], "overhead_fraction": m["overhead_fraction"],
                "hub_force_peak": m["hub_force_peak"], "particles": m["particles"],
@@ -50,10 +65,11 @@ def print_table(rows: list[dict]) -> None:
     print(f"\n{'radius mm':>9} {'k':>4} {'scheme':>9} {'backend':>7} {'particles':>9} {'wall s':>8} {'dem s':>7} "
           f"{'overhead':>8} {'it/step':>7} {'unbal max':>9} {'peak N':>10} {'error':>8}")
     for r in rows:
+        error = "(ref)" if r["reference"] else f"{r['peak_error']:.2%}"
         print(f"{r['radius'] * 1e3:9.1f} {r['substeps']:4d} {r['scheme']:>9} {r['backend']:>7} {r['particles']:9d} "
               f"{r['wall_s']:8.2f} {r['dem_s']:7.2f} {r['overhead_fraction']:8.3f} {r['iterations_mean']:7.2f} "
               f"{r['unbalanced_force_max']:9.3g} {r['hub_force_peak']:10.4g} "
-              f"{'(ref)' if r['reference'] else f'{r['peak_error']:.2%}':>8}")
+              f"{error:>8}")
 
 
 def bench(argv: list[str]) -> int:
@@ -75,7 +91,7 @@ def bench(argv: list[str]) -> int:
             print(f"bench scene: no YADE row ({reason})")
             yade = False
     radii = sorted(a.radii, reverse=True)
-    rows = soil_tire_rows(a.steps, "inprocess" if a.inprocess else "process", yade, radii, sorted(a.substeps))
+    rows = soil_tire_rows(a.steps, a.inprocess, yade, radii, sorted(a.substeps))
     print_table(rows)
     metrics: dict[str, Any] = {}
     yrows = [r for r in rows if r["backend"] == "yade"]

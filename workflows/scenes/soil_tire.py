@@ -17,7 +17,9 @@ plane at peak load, the unbalanced force and iterations per step) and summary.js
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -59,6 +61,7 @@ def soil_scene(radius: float, seed: int) -> tuple[dict[str, Any], np.ndarray]:
     return scene, blocked
 
 
+_RUN_IDS = itertools.count()
 SOIL_DAMPING = 0.4         # Cundall damping of the soil (YADE's default NewtonIntegrator.damping is 0.2)
 
 
@@ -139,8 +142,9 @@ def build(apps: AppSet, quick: bool = False, scheme: str = "staggered", young: f
     radius = radius or (setup.QUICK_SPHERE_RADIUS if quick else setup.SPHERE_RADIUS)
     mesh, hub = setup.tire_mesh(element_size or (setup.QUICK_ELEMENT_SIZE if quick else setup.ELEMENT_SIZE))
     scene, blocked = soil_scene(radius, seed)
-    fem = apps.get("fem", name="soil-tire-fem")
-    dem = apps.get("dem", name="soil-tire-dem", args=["--backend", dem_backend])
+    run_id = next(_RUN_IDS)   # unique app names: a second run in the same process must not meet the first's
+    fem = apps.get("fem", name=f"soil-tire-fem-{os.getpid()}-{run_id}")
+    dem = apps.get("dem", name=f"soil-tire-dem-{os.getpid()}-{run_id}", args=["--backend", dem_backend])
     wf = SoilTire(fem, dem, interface=CONTACT_BOX, scheme=scheme, substeps=substeps, out_dir=out_dir,
                   progress=progress, output_every=max(1, steps // 10), rtol=rtol, **coupling)
     wf.initialize(fem_problem=fem_problem(mesh, hub, young, steps), dem_scene=scene, steps=steps)
