@@ -140,3 +140,20 @@ def test_nan_in_an_app_stops_the_run_naming_app_step_and_cause(resting, tmp_path
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert len(saved["rows"]) == 4 and saved["metrics"]["failure"] == msg
     assert len(list(tmp_path.glob("dem_0_*.vtu"))) == 2 and len(list(tmp_path.glob("fem*.vtu"))) == 2
+
+
+@pytest.mark.parametrize("interface, facets", [(None, 240), ("top", 72), (TOP, 72)])
+def test_interface_is_all_the_boundary_a_node_set_or_a_box(resting, interface, facets):
+    """The (6, 6, 2) hex8 block: 2 x (2 x 36 + 4 x 12) boundary triangles, 72 of them on the top face; only
+    the interface nodes cross the wire (49 on the top face; 7 x 7 x 3 - 5 x 5 x 1 = 122 on the whole boundary)."""
+    scene, _ = resting
+    problem = block_problem(STIFF)
+    problem["sets"]["top"] = {"box": [[-1, -1, 0.04 - 1e-9], [1, 1, 1]]}   # interior nodes too: filtered
+    with AppSet("inprocess") as apps:
+        wf = SurfaceCoupling(apps.get("fem"), apps.get("dem"), interface=interface, substeps=10, progress=False)
+        wf.initialize(fem_problem=problem, dem_scene=scene, steps=1)
+        assert len(wf.tris) == facets
+        assert len(wf.fem_ids) == (122 if interface is None else 49)
+        with pytest.raises(InvalidInput, match="not in the FEM problem's sets"):
+            SurfaceCoupling(apps.get("fem"), apps.get("dem"), interface="nope").initialize(
+                fem_problem=problem, dem_scene=scene, steps=1)

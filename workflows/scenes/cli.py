@@ -5,8 +5,8 @@
 Knobs: particle radius, DEM steps per coupling step (substeps), staggered vs implicit. Every row is one
 run (apps as processes unless --inprocess) with its wall time, overhead_fraction and peak hub force; the
 error is the peak hub force against the finest run of the same table (smallest radius, most substeps,
-implicit). The same scene through the YADE backend (radius and substeps of the first row) is run in the
-same session, its wall time and peak beside builtin's.
+implicit). The same scene through the YADE backend (the smallest radius, the fewest substeps) is run in
+the same session, its wall time, DEM compute time and peak beside builtin's.
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def soil_tire_rows(steps: int, inprocess: bool, yade: bool, radii: list[float], 
     plan = [(r, k, "staggered", "builtin") for r in radii for k in substeps]
     plan += [(radii[0], substeps[0], "implicit", "builtin"), (radii[-1], substeps[-1], "implicit", "builtin")]
     if yade:
-        plan.append((radii[0], substeps[0], "staggered", "yade"))
+        plan.append((radii[-1], substeps[0], "staggered", "yade"))   # the scene's own radius
     rows = []
     for radius, k, scheme, backend in plan:
         m = run_scene(radius, k, scheme, backend, steps, inprocess and backend == "builtin")
