@@ -385,11 +385,14 @@ class MasterSlaveCoupling(Workflow):
         while True:
             self.t_dem += self.relax_chunk * self.dt_dem
             ts = TimeStep(self.n, self.t_dem, self.relax_chunk * self.dt_dem)
-            out = self.exchange("dem", [*calls, ("solveStep", ts), ("getProperty", "unbalanced_force", self.t_dem)])
+            # the contact forces come along in every batch (a few kB): the batch that ends the relaxation has them
+            out = self.exchange("dem", [*calls, ("solveStep", ts), ("getProperty", "unbalanced_force", self.t_dem),
+                                        ("getField", "contact_force", self.t_dem), ("getField", "contact_ids", self.t_dem)])
             calls = []
             steps += self.relax_chunk
-            unb = float(out[-1].value)
+            unb = float(out[-3].value)
             if unb <= self.relax_tol:
+                self._last_contacts = (out[-2], out[-1])
                 return steps, unb
             if steps >= self.relax_max_steps:
                 raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
@@ -399,7 +402,7 @@ class MasterSlaveCoupling(Workflow):
     def _slave_forces(self) -> np.ndarray:
         """F_s = sum_c w_c f_c on each slave: w_c = 1 for contacts with a free particle, else the branch's share
         inside the core (computed once per contact list: bonded contacts do not change)."""
-        force, ids = self.exchange("dem", [("getField", "contact_force", self.t_dem), ("getField", "contact_ids", self.t_dem)])
+        force, ids = self._last_contacts
         ids = np.asarray(ids.values, np.int64).reshape(-1, 2)
         f = np.asarray(force.values, float)
         if self.contacts is None or not np.array_equal(self.contacts[0], ids):

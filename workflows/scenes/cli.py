@@ -115,8 +115,11 @@ def bench(argv: list[str]) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] != "bench":
-        print("usage: mupif-lite bench scene soil-tire [options]  (see --help)", file=sys.stderr)
+        print("usage: mupif-lite bench scene soil-tire|three-point-bending [options]  (see --help)", file=sys.stderr)
         return 2
+    if argv[1:2] == ["three-point-bending"]:
+        from .three_point_bending_bench import bench as bending_bench
+        return bending_bench(argv[1:])
     return bench(argv[1:])
 
 

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -19,10 +22,30 @@ from ..base import _plain
 from . import three_point_bending as tpb
 
 
-def rows_for(plan: list[dict[str, Any]], steps: int, mode: str) -> list[dict[str, Any]]:
+def run_row(knobs: dict[str, Any], steps: int, inprocess: bool) -> dict[str, Any]:
+    """One `mupif-lite run three-point-bending` in a fresh process (fair timings; a second process-mode AppSet in
+    one process can hang, see workflows/scenes/cli.py), its metrics from --json."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "summary.json"
+        cmd = [sys.executable, "-m", "workflows.scenes.three_point_bending", "--steps", str(steps), "--json", str(out),
+               "--method", knobs["method"], "--radius", str(knobs["radius"])]
+        for key in ("layer", "zone"):
+            if knobs.get(key) is not None:
+                cmd += [f"--{key}", str(knobs[key])]
+        done = subprocess.run(cmd + (["--inprocess"] if inprocess else []), capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"bench scene: {' '.join(cmd[2:])} failed: {done.stderr.strip().splitlines()[-1:]}")
+        return json.loads(out.read_text())["metrics"]
+
+
+def rows_for(plan: list[dict[str, Any]], steps: int, inprocess: bool) -> list[dict[str, Any]]:
     rows = []
     for knobs in plan:
-        m = tpb.run(quick=False, mode=mode, steps=steps, progress=False, **knobs)["metrics"]
+        try:
+            m = run_row(knobs, steps, inprocess)
+        except RuntimeError as exc:          # a refused setup (e.g. no core element left): say so, go on
+            print(f"  refused: {knobs}: {exc}", flush=True)
+            continue
         row = dict(knobs, spheres=m["spheres"], wall_s=m["wall_s"], fem_s=m["fem_s"], dem_s=m["dem_s"],
                    overhead_fraction=m["overhead_fraction"], iterations_mean=m["iterations_mean"],
                    midspan_force=m["midspan_force"], force_error_vs_fem=m["force_error_vs_fem"],
@@ -49,7 +72,7 @@ def bench(argv: list[str]) -> int:
     p.add_argument("scene", choices=("three-point-bending",))
     p.add_argument("--steps", type=int, default=tpb.QUICK_STEPS, help="load steps of every run")
     p.add_argument("--radii", type=float, nargs="+", default=[tpb.RADIUS, tpb.RADIUS / 2])
-    p.add_argument("--layers", type=float, nargs="+", default=[0.05, 0.09], help="master/slave slave layers, m")
+    p.add_argument("--layers", type=float, nargs="+", default=[0.05, 0.08], help="master/slave slave layers, m")
     p.add_argument("--zones", type=float, nargs="+", default=[tpb.ZONE], help="Arlequin zone widths, m")
     p.add_argument("--methods", nargs="+", choices=tpb.METHODS, default=list(tpb.METHODS))
     p.add_argument("--inprocess", action="store_true")
@@ -61,7 +84,7 @@ def bench(argv: list[str]) -> int:
             widths = a.layers if method == "master-slave" else a.zones
             key = "layer" if method == "master-slave" else "zone"
             plan += [{"method": method, "radius": radius, key: w} for w in widths]
-    rows = rows_for(plan, a.steps, "inprocess" if a.inprocess else "process")
+    rows = rows_for(plan, a.steps, a.inprocess)
     print_table(rows)
     metrics = {"overhead_fraction_max": max(r["overhead_fraction"] for r in rows),
                "force_error_vs_fem_max": max(r["force_error_vs_fem"] for r in rows)}
