@@ -13,11 +13,13 @@ set to zero through the FEM app's external-stress input, so they carry nothing) 
 stays in the matrix the FEM factorises once. Each coupling iteration is therefore one modified-Newton step
 ``u += K_full^-1 (f_ext + P^T F_DEM(u) - f_int,outside core(u))``: the removed elements stand in for the
 DEM's tangent (their E is the packing's). Its fixed point is the coupled equilibrium of the FEM outside the
-core plus the DEM; when the packing's stiffness matches the FEM it converges in a few iterations, where the
-plain fixed point (FEM with a hole, DEM forces as loads) has a gain of the order of the DEM/hole stiffness
-ratio (> 1 near the hole's faces) and needs heavy relaxation. Why removed rather than scaled: the patch test
-(tests/workflows/test_volume_patch.py) — with any stiffness left in the core the DEM and the FEM both carry
-it and a uniform strain is not an equilibrium.
+core plus the DEM. The DEM forces enter as loads relaxed by ``omega0`` (default 0.3; ``aitken=True`` adapts it):
+the matrix lacks the DEM's stiffness where slaves sit in kept elements, so the unrelaxed iteration (omega 1)
+diverges on the beam (it converges on the patch block, 13 iterations); with 0.3 the beam takes ~20 iterations
+per load step, Arlequin's zone (E scaled down in the matrix) needs 0.05. Why removed rather than scaled down:
+any stiffness left in the core is carried twice, by the DEM and by the FEM, so the core would be stiffer than
+the material and a uniform strain would not stay uniform (this follows from the energy count; it is not a
+separate test).
 
 Energy partition (no ghost forces). The DEM's energy counts once: a contact with a free particle belongs
 to the DEM wholly (its force acts on the free particle in the DEM, so it must reach the FEM wholly); a
@@ -28,16 +30,19 @@ nodes through ``P^T`` (``spread``), which conserves force and moment exactly (pa
 interpolation of x). On a simple cubic lattice whose planes lie on the core's faces and on the element
 faces, this partition is exact: ``sum_c w_c (N_i(x2) - N_i(x1)) f_c = integral over the core of grad N_i . sigma``
 (trapezoidal rule of a piecewise linear function with its kinks on the particle planes), so a uniform strain
-is an equilibrium of the coupled model (the patch test, to round-off). Slave rotations are blocked (the FEM
-has no rotation field to give them); under a uniform strain the lattice's spins are zero anyway, in bending
-this adds a little rotational stiffness at the slave layer.
+is an equilibrium of the coupled model (the patch test, to round-off). Slave rotations are blocked
+(``slave_spins="blocked"``; the FEM has no rotation field to give them): under a uniform strain the
+continuum's rotation is zero, and free slave spins give ghost forces (1.3e-3 relative in the shear patch);
+in bending the material rotates (~6e-4 rad at the box), and blocked against free spins moves the quick
+beam's midspan force by 0.1 %.
 
 Each coupling step (a load step of the FEM's own load functions, TimeStep n, time n): iterate
 FEM correction -> slave displacements -> DEM relaxed until its unbalanced force ratio (YADE's
 unbalancedForce: mean resultant on free particles / mean contact force) is below ``relax_tol`` -> weighted
 slave forces -> FEM nodal loads, until the slave displacements change by less than ``rtol`` and the nodal
-loads by less than ``ftol`` (relative to their largest entry; the loads carry the relaxation's noise). The DEM is elastic and relaxed to equilibrium, so it needs no rollback
-between iterations. Per step the summary row holds the iterations, the DEM steps, the unbalanced force,
+loads by less than ``ftol`` (relative to their largest entry; the loads carry the relaxation's noise).
+The DEM is elastic and relaxed to equilibrium, so it needs no rollback between iterations. Per step the
+summary row holds the iterations, the DEM steps, the unbalanced force,
 the force and moment balance of the transfer (``force_balance_rel``, ``moment_balance_rel``) and the
 FEM reaction at the prescribed nodes.
 """
@@ -134,7 +139,8 @@ class MasterSlaveCoupling(Workflow):
 
     def __init__(self, fem: Any, dem: Any, *, region: Box, layer: float | None = None, rtol: float = 1e-6,
                  ftol: float = 1e-4, relax_tol: float = 1e-5, relax_chunk: int = 200, relax_max_steps: int = 400_000,
-                 max_iter: int = 100, omega0: float = 0.3, aitken: bool = False, slave_spins: str = "blocked", out_dir: Any = None, progress: bool | None = None):
+                 max_iter: int = 100, omega0: float = 0.3, aitken: bool = False, slave_spins: str = "blocked",
+                 out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not isinstance(region, Box):
             raise InvalidInput(f"MasterSlaveCoupling.region: expected a Box, got {type(region).__name__}")
@@ -362,7 +368,8 @@ class MasterSlaveCoupling(Workflow):
             self.f_nodes = self.f_nodes + omega * r
         else:
             raise CouplingDiverged(f"{self.app_name}: step {n}: no convergence in {self.max_iter} iterations "
-                                   f"(last change: displacement {du:.3g} (rtol {self.rtol:g}), force {df:.3g} (ftol {self.ftol:g})); raise "
+                                   f"(last change: displacement {du:.3g} (rtol {self.rtol:g}), force {df:.3g} "
+                                   f"(ftol {self.ftol:g})); raise "
                                    f"max_iter, or check that the packing's modulus matches the FEM's")
         # the loads of the last iteration's forces go in with one more correction (FEM equilibrium with them)
         self._fem_correction(ts)

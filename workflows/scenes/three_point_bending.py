@@ -107,7 +107,8 @@ class BeamRows:
         d = np.array([0.0] + [r["deflection"] for r in rows])
         ax[0].plot(d * 1e3, [0.0] + [r["midspan_force"] / 1e3 for r in rows], "o-", ms=3, label=f"FEM + DEM ({self.method})")
         if getattr(self, "reference_force", None) is not None:
-            ax[0].plot(d * 1e3, np.concatenate([[0.0], self.reference_force[:len(rows)]]) / 1e3, "--", label="FEM alone (same mesh)")
+            ref = np.concatenate([[0.0], self.reference_force[:len(rows)]])
+            ax[0].plot(d * 1e3, ref / 1e3, "--", label="FEM alone (same mesh)")
         ax[0].plot(d * 1e3, [timoshenko_force(x) / 1e3 for x in d], ":", label="Timoshenko beam")
         ax[0].set(xlabel="midspan deflection [mm]", ylabel="midspan force [kN]", title="force against deflection")
         ax[0].legend()
@@ -179,7 +180,8 @@ def measure_packing(dem: Any, radius: float, young: float, shear_ratio: float, n
 
 
 def build(apps: AppSet, quick: bool = False, method: str = "master-slave", radius: float = RADIUS,
-          layer: float | None = None, zone: float = ZONE, steps: int | None = None, dem_backend: str = "builtin", out_dir: Any = None,
+          layer: float | None = None, zone: float = ZONE, steps: int | None = None, dem_backend: str = "builtin",
+          out_dir: Any = None,
           progress: bool | None = None) -> BeamRows:
     if method not in METHODS:
         raise InvalidInput(f"three-point-bending: method {method!r} is not one of {', '.join(METHODS)}")
