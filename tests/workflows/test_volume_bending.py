@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 
+from apps.dem_app.yade_backend.env import yade_missing_reason
 from workflows.scenes import three_point_bending as tpb
 
 
@@ -47,3 +48,16 @@ def test_arlequin_midspan_force_against_fem_alone():
     assert m["force_error_vs_fem"] < 0.02
     assert m["force_balance_rel"] < 1e-10
     assert m["bridging_elements"] == 12
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(yade_missing_reason() is not None, reason=f"YADE not installed: {yade_missing_reason()}")
+def test_yade_backend_midspan_force_matches_builtin(quick):
+    """Master/slave --quick with the DEM app under YADE (apps as processes, a fresh process as the bench does):
+    measured 1.1e-9 and 4.7e-7 from the builtin engine in two runs (145811.80 vs 145811.73 N), packing E 4e10 and
+    nu 3e-10 there too; issue: 2 %. What varies is where the coupling iterations stop (rtol 1e-5), not the engines."""
+    from workflows.scenes.three_point_bending_bench import run_row
+    yade = run_row({"method": "master-slave", "radius": tpb.RADIUS, "dem_backend": "yade"}, tpb.QUICK_STEPS, False)
+    assert yade["midspan_force"] == pytest.approx(quick["metrics"]["midspan_force"], rel=3e-6)
+    assert yade["packing_E"] == pytest.approx(tpb.YOUNG, rel=1e-6)
+    assert yade["force_balance_rel"] < 1e-10

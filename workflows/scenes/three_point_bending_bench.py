@@ -29,9 +29,9 @@ def run_row(knobs: dict[str, Any], steps: int, inprocess: bool) -> dict[str, Any
         out = Path(tmp) / "summary.json"
         cmd = [sys.executable, "-m", "workflows.scenes.three_point_bending", "--steps", str(steps), "--json", str(out),
                "--method", knobs["method"], "--radius", str(knobs["radius"])]
-        for key in ("layer", "zone"):
+        for key in ("layer", "zone", "dem_backend"):
             if knobs.get(key) is not None:
-                cmd += [f"--{key}", str(knobs[key])]
+                cmd += [f"--{key.replace('_', '-')}", str(knobs[key])]
         done = subprocess.run(cmd + (["--inprocess"] if inprocess else []), capture_output=True, text=True)
         if done.returncode != 0:
             raise RuntimeError(f"bench scene: {' '.join(cmd[2:])} failed: {done.stderr.strip().splitlines()[-1:]}")
