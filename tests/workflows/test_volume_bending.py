@@ -41,6 +41,7 @@ def test_force_and_moment_balance_every_step(quick):
     assert forces[-1] / forces[0] == pytest.approx(tpb.QUICK_STEPS, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_arlequin_midspan_force_against_fem_alone():
     """--method arlequin --quick: measured 0.41 % above the FEM alone (the zone is the top element layer of the box,
     alpha_DEM 0.47: there the lattice's nu = 0 and the weighted hex8 share the load); issue: 5 %."""
