@@ -71,21 +71,24 @@ def test_soft_tire_staggered_stops_and_implicit_converges():
     assert m["interface_energy_rel"] < 0.01    # measured 7e-4
 
 
-@pytest.mark.slow
 def test_global_equilibrium_after_settling_at_peak_load():
     with AppSet("inprocess") as apps:
         wf = soil_tire.build(apps, quick=True, progress=False)
         wf.probe_every = 1
         half = wf.steps // 2
         wf.run(half)
+        dem = apps.local[1]
         peak = wf.fem_time_step(half)
         wf.fem_time_step = lambda n: TimeStep(n, peak.time, peak.dt, peak.targetTime)   # hold the hub
-        for _ in range(1000):
-            wf.steps += 1
-            row = wf.step()
-            if row["unbalanced_force"] < SETTLED:
-                break
-        dem = apps.local[1]
+        wf.steps += 2
+        wf.step()   # the staggered DEM follows the FEM one step later: the facets reach the peak now
+        # settle the soil under the held tire with the DEM alone (its facets stay where they are), then one
+        # more coupled step at the same load, so that the FEM reaction is that of the settled forces
+        dt = float(dem.getProperty("time_step", 0.0).value)
+        t_settle = wf.dem_time_step(half + 1).time + SETTLE_STEPS * dt
+        dem.solveStep(TimeStep(half + 1, t_settle, SETTLE_STEPS * dt))
+        wf.dem_time_step = lambda n: TimeStep(n, t_settle + (n - half - 1) * wf.sub.dt, wf.sub.dt)
+        row = wf.step()
         contact = dem.getField("particle_force", 0.0).values
         radius = dem.getField("particle_radius", 0.0).values
     weight = setup.SOIL_MATERIAL["density"] * 4 / 3 * np.pi * radius ** 3
@@ -93,9 +96,11 @@ def test_global_equilibrium_after_settling_at_peak_load():
     on_blocked = contact[wf.blocked].sum(0) - (weight[free, None] * np.asarray(setup.GRAVITY)).sum(0)
     hub = np.array([row["hub_reaction_x"], row["hub_reaction_y"], row["hub_reaction_z"]])
     assert row["unbalanced_force"] < SETTLED
-    assert np.linalg.norm(on_blocked - hub) < 1e-3 * np.linalg.norm(hub)   # measured 1.1e-4 (460 steps to 1.5e-3)
+    # measured 1.6e-4 (unbalanced force 2e-4 after 10 000 DEM steps; 1.4e-4 after 20 000)
+    assert np.linalg.norm(on_blocked - hub) < 1e-3 * np.linalg.norm(hub)
 
 
+SETTLE_STEPS = 10_000
 SETTLED = 1.5e-3
 
 
