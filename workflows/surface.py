@@ -104,8 +104,8 @@ class SurfaceCoupling(Workflow):
 
     def __init__(self, fem: Any, dem: Any, *, interface: None | str | Box = None, scheme: str = "staggered",
                  substeps: int | None = None, dt_coupling: float | None = None, rtol: float = 1e-2,
-                 atol: float = 1e-12, max_iter: int = 60, detect_window: int = 8, detect_gain: float = 0.9, accelerator: str = "aitken", output_every: int = 0,
-                 out_dir: Any = None, progress: bool | None = None):
+                 atol: float = 1e-12, max_iter: int = 60, accelerator: str = "aitken", detect_window: int = 8,
+                 detect_gain: float = 0.9, output_every: int = 0, out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if scheme not in SCHEMES:
             raise InvalidInput(f"SurfaceCoupling.scheme: {scheme!r} is not one of {SCHEMES}")
@@ -116,7 +116,8 @@ class SurfaceCoupling(Workflow):
         self.interface, self.scheme, self.accelerator_name = interface, scheme, accelerator
         self.k_given, self.dt_given = substeps, dt_coupling
         self.rtol, self.atol, self.max_iter = float(rtol), float(atol), int(max_iter)
-        self.detect_window, self.detect_gain, self.output_every = int(detect_window), float(detect_gain), int(output_every)
+        self.detect_window, self.detect_gain = int(detect_window), float(detect_gain)
+        self.output_every = int(output_every)
 
     # --- setup ---------------------------------------------------------------------------------------
     def _setup(self, fem_problem: dict[str, Any], dem_scene: dict[str, Any], fem_steps: int | None = None) -> None:

@@ -52,6 +52,13 @@ def test_quick_run_writes_both_codes_and_balances_every_step(quick_cli):
     assert (out / "figure.png").stat().st_size > 10_000
 
 
+def test_inprocess_gives_the_numbers_of_the_processes(quick_cli):
+    _, processes = quick_cli
+    inprocess = soil_tire.run(quick=True, mode="inprocess")
+    keys = ("force_x", "force_y", "force_z", "interface_residual", "unbalanced_force", "work_dem")
+    assert [[r[k] for k in keys] for r in inprocess["rows"]] == [[r[k] for k in keys] for r in processes["rows"]]
+
+
 def test_implicit_passes_the_interface_work_and_agrees_with_staggered(quick_cli):
     _, staggered = quick_cli
     implicit = soil_tire.run(quick=True, mode="inprocess", scheme="implicit")["metrics"]
