@@ -16,8 +16,9 @@ MASS = RHO * 4 / 3 * math.pi * R ** 3
 
 def test_head_on_collision_restitution_and_duration():
     """Linear spring, no damping: e = 1 and T = pi sqrt(m*/kN), kN = E r (equal spheres), m* = m/2.
-    dt = T/2000 and the contact start / end are interpolated linearly in the gap, so both are
-    resolved far below the 1 % tolerance the issue states."""
+    dt = T/2000 and the contact start / end are interpolated linearly in the gap: the duration error is
+    O((dt/T)^2) (measured -1.03e-7), the restitution is 1 up to round-off of the symplectic integrator
+    (measured 1 - 2.2e-10)."""
     v0 = 0.1
     gap0 = 1e-4
     sp = Spheres([[0, 0, 0], [2 * R + gap0, 0, 0]], [R, R], velocity=[[v0, 0, 0], [-v0, 0, 0]])
@@ -43,8 +44,8 @@ def test_head_on_collision_restitution_and_duration():
     t_in = times[a - 1] + (times[a] - times[a - 1]) * gaps[a - 1] / (gaps[a - 1] - gaps[a])
     t_out = times[z] + (times[z + 1] - times[z]) * gaps[z] / (gaps[z] - gaps[z + 1])
     v_after = np.diff(b.velocities()[:, 0])[0]
-    assert abs((t_out - t_in) / t_analytic - 1) < 0.01
-    assert abs(-v_after / v_before - 1) < 0.01
+    assert abs((t_out - t_in) / t_analytic - 1) < 5e-7      # measured 1.03e-7 (5x)
+    assert abs(-v_after / v_before - 1) < 1e-9              # measured 2.2e-10 (4.5x)
     assert v_before == pytest.approx(-2 * v0, rel=1e-12)
 
 

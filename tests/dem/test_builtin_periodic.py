@@ -17,18 +17,19 @@ R, E = 0.01, 1e8
 
 def test_simple_cubic_lattice_young_modulus_is_kn_over_d():
     """Normal springs only (ks/kn = 0), spheres touching: a uniaxial strain of -1e-6 reached exactly by
-    the cell gives sigma_xx / eps_xx = kN / d with kN = E r, d = 2 r; exact up to rounding (1e-8).
-    eq. 17 gives the same C11 for this lattice and no lateral stress appears."""
+    the cell gives sigma_xx / eps_xx = kN / d with kN = E r, d = 2 r; exact up to rounding.
+    eq. 17 gives the same C11 for this lattice (times 1 + eps_xx: l^2 / V shrinks with the cell) and no
+    lateral stress appears."""
     sp, cell = simple_cubic(4, R)
     scene = Scene(materials=[Material(young=E, poisson=0.0)], spheres=sp, cell=cell, engines=Engines(damping=0.0))
     b = BuiltinBackend(scene)
     eps = P.apply_strain_increment(b, np.array([-1e-6, 0, 0, 0, 0, 0]), nsteps=10)
     sigma = b.stress()
     kn_over_d = E * R / (2 * R)
-    assert abs(sigma[0] / eps[0, 0] / kn_over_d - 1) < 1e-8
-    assert np.abs(sigma[1:]).max() < 1e-8 * abs(sigma[0]) * 1e3   # rounding of the touching y/z pairs
+    assert abs(sigma[0] / eps[0, 0] / kn_over_d - 1) < 1e-10       # measured 2.3e-11 (4.4x)
+    assert np.abs(sigma[1:]).max() < 5e-10 * abs(sigma[0])          # measured 8.7e-11 (5.7x): touching y/z pairs
     d17 = P.analytical_stiffness(b.contacts(), np.linalg.det(b.cell()))
-    assert d17[0, 0] == pytest.approx(kn_over_d, rel=1e-5)        # branch length shortened by 1e-6
+    assert d17[0, 0] == pytest.approx(kn_over_d * (1 + eps[0, 0]), rel=5e-15)   # measured 5.6e-16 (9x)
 
 
 @pytest.fixture(scope="module")

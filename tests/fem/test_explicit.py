@@ -69,8 +69,9 @@ def test_undamped_bar_conserves_energy_and_refuses_an_unstable_step():
             worst = max(worst, abs(total_energy(app) / e0 - 1))
             moved = max(moved, app.getProperty("kinetic_energy", app.time).value / e0)
     # central differences conserve a modified energy exactly; the physical one oscillates by
-    # O((omega dt)^2) per mode: the smooth release keeps it well below 1e-3 (measured ~2e-5)
-    assert worst < 1e-3
+    # O((omega dt)^2) per mode: the smooth release keeps it small; measured 2.07e-5 every 50 steps
+    # (2.29e-5 checked at every step): 1e-4 is 4.8x above
+    assert worst < 1e-4
     assert moved > 0.5  # the energy really went back and forth between strain and kinetic
 
 
