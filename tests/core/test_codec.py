@@ -11,7 +11,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -177,10 +177,21 @@ def test_garbage_raises_codec_error(data):
         decode(data)
 
 
+# headers shaped like real ones but unusable: at least one buffer of >= 1 byte and no data region after the
+# header, so no buffer can fit; plus JSON that is not a header and bytes that are not JSON
+_bad_buffers = st.lists(st.fixed_dictionaries({
+    "dtype": st.sampled_from(["<f8", "|u1", "|b1", "|O", "<f2", "x"]), "shape": st.lists(st.integers(-1, 4), max_size=3),
+    "offset": st.integers(-8, 64), "nbytes": st.integers(1, 64)}), min_size=1, max_size=2)
+_bad_headers = (st.fixed_dictionaries({"v": st.integers(0, 2), "body": json_trees, "buffers": _bad_buffers})
+                | json_trees.filter(lambda t: not (isinstance(t, dict) and set(t) == {"v", "body", "buffers"})))
+_bad_tails = st.binary(max_size=200) | _bad_headers.map(lambda h: json.dumps(h).encode())
+
+
 @SETTINGS
-@given(st.binary(max_size=200))
-def test_garbage_after_a_valid_prefix_is_only_ever_a_codec_error(tail):
-    _decode_or_codec_error(b"MPL1" + struct.pack("<I", len(tail)) + tail)
+@given(_bad_tails)
+def test_garbage_after_a_valid_prefix_raises_codec_error(tail):
+    with pytest.raises(CodecError):
+        decode(b"MPL1" + struct.pack("<I", len(tail)) + tail)
 
 
 def _data_end(msg: bytes) -> int:
@@ -203,17 +214,57 @@ def test_truncated_messages_raise_codec_error(obj, data):
         assert same(decode(msg[:cut]), obj)
 
 
-@SETTINGS
+def _regions(msg: bytes) -> list[tuple[str, int, int]]:
+    """The message's byte ranges by role: magic/length, header, data (one per buffer), padding."""
+    (hlen,) = struct.unpack("<I", msg[4:8])
+    header = json.loads(msg[8:8 + hlen])
+    base = 8 + hlen + ((-(8 + hlen)) & 7)
+    data = sorted((base + b["offset"], base + b["offset"] + b["nbytes"]) for b in header["buffers"])
+    out, at = [("magic", 0, 8), ("header", 8, 8 + hlen)], 8 + hlen
+    for lo, hi in data:
+        out += [("padding", at, lo), ("data", lo, hi)]
+        at = hi
+    out.append(("padding", at, len(msg)))
+    order = {"data": 0, "header": 1, "padding": 2, "magic": 3}    # hypothesis favours the first choices
+    return sorted((r for r in out if r[2] > r[1]), key=lambda r: order[r[0]])
+
+
+@settings(SETTINGS, max_examples=200)
 @given(anything, st.data())
 def test_bit_flips_raise_codec_error_or_decode(obj, data):
-    """A flip in the magic, length or JSON structure is an error; one in a number or an array element
-    changes the value and cannot be noticed without a checksum (the transport's TCP/SHM carry it intact)."""
-    msg = bytearray(encode(obj))
-    pos = data.draw(st.integers(0, len(msg) - 1))
-    msg[pos] ^= 1 << data.draw(st.integers(0, 7))
-    result = _decode_or_codec_error(bytes(msg))
-    if pos < 8:
-        assert result is None
+    """Where the flipped bit lies decides what must happen:
+    - magic or header length: CodecError;
+    - JSON header: CodecError, or a well-formed object (a flipped digit is a changed number that no
+      decoder can notice without a checksum; the transport's TCP/SHM carry bytes intact);
+    - array data: the message decodes to the changed array (re-encoding gives the flipped bytes back),
+      except in a mesh, whose content hash (or connectivity check) catches it;
+    - alignment padding: ignored, the object decodes unchanged."""
+    msg = encode(obj)
+    role, lo, hi = data.draw(st.sampled_from(_regions(msg)))
+    pos = data.draw(st.integers(lo, hi - 1))
+    flipped = bytearray(msg)
+    flipped[pos] ^= 1 << data.draw(st.integers(0, 7))
+    flipped = bytes(flipped)
+    if role == "magic":
+        with pytest.raises(CodecError):
+            decode(flipped)
+    elif role == "header":
+        result = _decode_or_codec_error(flipped)
+        event("header: " + ("error" if result is None else "decoded"))
+        if result is not None:
+            assert same(decode(encode(result)), result)
+    elif role == "data":
+        try:
+            result = decode(flipped)
+        except CodecError as e:              # a mesh's hash or its connectivity check caught it
+            event("data: mesh refused")
+            assert b'"$mesh"' in msg and ("hash" in str(e) or str(e).startswith("$mesh:")), e
+        else:
+            event("data: decoded")
+            assert encode(result) == flipped
+    else:
+        assert same(decode(flipped), obj)
+    event(role)
 
 
 @pytest.mark.parametrize("header", [
