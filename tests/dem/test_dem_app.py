@@ -73,7 +73,7 @@ def test_app_in_process_scenes_fields_and_rve(tmp_path):
 
 
 def test_app_as_process_through_proxy():
-    launch = pytest.importorskip("mupif_lite.launch").launch
+    from mupif_lite.launch import launch
     with launch("dem", args=["--backend", "builtin"]) as dem:
         dem.initialize(scene=_resting_scene().to_dict(), objectID=0)
         dem.solveStep(TimeStep(1, 0.5, 0.5))
@@ -83,11 +83,22 @@ def test_app_as_process_through_proxy():
         assert "particle_position" in dem.getMetadata().names("fields_out")
 
 
-def test_bench_deposition_function_runs_on_builtin_backend():
-    from apps.dem_app.bench import run_deposition
+def test_bench_deposition_row_is_what_it_says():
+    """The row's rate is N x steps / wall time, its ms/step the same timing, and its contact count the
+    one of the same scene stepped the same way outside the bench (the engine is deterministic)."""
+    from apps.dem_app.bench import contacts_per_particle, run_deposition
     from apps.dem_app.engine import BuiltinBackend
-    row = run_deposition(BuiltinBackend, 200, steps=100, warmup=300, chunks=2)
-    assert row["N"] == 200 and row["steps"] == 100
-    assert row["particle_steps_per_s"] > 0
-    assert 0 < row["contacts_per_particle_avg"] < 12
+    from apps.dem_app.packing import deposition_scene
+    warmup, steps, chunks = 300, 100, 2
+    row = run_deposition(BuiltinBackend, 200, steps=steps, warmup=warmup, chunks=chunks)
+    assert row["N"] == 200 and row["steps"] == steps and row["engine"] == "builtin"
+    assert row["wall_s"] > 0
+    assert row["particle_steps_per_s"] == pytest.approx(200 * steps / row["wall_s"], rel=1e-12)
+    assert row["ms_per_step"] * row["particle_steps_per_s"] == pytest.approx(1e3 * 200, rel=1e-12)
+    assert row["ms_min"] <= row["ms_median"]
+    b = BuiltinBackend(deposition_scene(200, seed=1)[0])
+    b.step(warmup + 50)
+    before = contacts_per_particle(b, 200)
+    b.step(steps)
+    assert row["contacts_per_particle_avg"] == pytest.approx(0.5 * (before + contacts_per_particle(b, 200)), rel=1e-12)
     assert row["dt"] == pytest.approx(0.5 * 0.008 * math.sqrt(2600 / 1e7), rel=1e-2)

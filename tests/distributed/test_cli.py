@@ -48,7 +48,12 @@ def test_router_serve_and_ps_list_the_live_app():
             time.sleep(0.2)
         assert "cli-echo" in listed
         app.send_signal(signal.SIGTERM)  # `serve` execs the app: the signal reaches it, nothing is left behind
-        assert app.wait(10) is not None
+        rc = app.wait(10)                # raises TimeoutExpired if it did not stop
+        err = app.stderr.read()
+        # the app's own clean stop (SIGTERM -> SystemExit -> exit 0, its log says so); a CLI parent killed
+        # by the signal would give -15 and leave the app running
+        assert rc == 0, err
+        assert "cli-echo stopped after" in err, err
         assert not [pid for pid in os.listdir("/proc") if "--name cli-echo" in _cmdline(pid)]
     finally:
         for p in (app, router):

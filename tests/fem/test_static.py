@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from apps.fem_app.app import FemApp
 from apps.fem_app.bench import REFERENCE_W, cantilever
@@ -83,13 +84,15 @@ def test_prescribed_displacement_of_a_node_set():
 
 def test_superlu_fallback_gives_the_same_answer():
     from apps.fem_app.solvers import HAVE_CHOLMOD
+    if not HAVE_CHOLMOD:
+        pytest.skip("CHOLMOD (scikit-sparse) not installed: nothing to compare SuperLU with")
     answers = {}
-    for solver in ("superlu",) + (("cholmod",) if HAVE_CHOLMOD else ()):
+    for solver in ("superlu", "cholmod"):
         app = FemApp()
         app.initialize(problem=cantilever("tetra10", 1), solver=solver)
         app.solveStep(TimeStep(1, 1.0, 1.0))
         answers[solver] = app.u.copy()
         assert app.getMetadata().extra["solver"] == solver
     ref = answers["superlu"]
-    for u in answers.values():
-        assert np.abs(u - ref).max() < 1e-10 * np.abs(ref).max()  # direct solvers: round-off apart
+    diff = np.abs(answers["cholmod"] - ref).max() / np.abs(ref).max()
+    assert diff < 1e-11  # direct solvers, round-off apart: measured 2.8e-12 (3.5x)
