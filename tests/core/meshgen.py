@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from mupif_lite import Mesh
-from mupif_lite.shapes import REFERENCE_CELLS
+from mupif_lite.shapes import HEX27_GRID_INDEX, REFERENCE_CELLS
 
 # Node order of the 6 tetrahedra of a cube around its 0-6 diagonal (Kuhn split), on hex8 (VTK) corners.
 _KUHN = np.array([[0, 1, 2, 6], [0, 2, 3, 6], [0, 3, 7, 6], [0, 7, 4, 6], [0, 4, 5, 6], [0, 5, 1, 6]])
@@ -50,6 +50,19 @@ def tet10_mesh(n: int = 2, rng: np.random.Generator | None = None, distortion: f
     return Mesh(np.vstack([t.points, mid]), [("tetra10", conn)])
 
 
+def hex27_mesh(n: int = 2, rng: np.random.Generator | None = None, distortion: float = 0.06) -> Mesh:
+    """n^3 triquadratic bricks on a unit box: every node of the (2n+1)^3 grid (corners, edge, face and
+    centre nodes alike) moved by up to ``distortion`` cell widths, so edges and faces are curved."""
+    rng = rng or np.random.default_rng(0)
+    m = 2 * n + 1
+    g = np.linspace(0.0, 1.0, m)
+    pts = np.stack([a.ravel() for a in np.meshgrid(g, g, g, indexing="ij")], axis=1)
+    pts = pts + rng.uniform(-distortion, distortion, pts.shape) / n
+    i, j, k = (a.ravel() for a in np.meshgrid(*([np.arange(n)] * 3), indexing="ij"))
+    gx, gy, gz = (2 * c[:, None] + HEX27_GRID_INDEX[None, :, a] for a, c in enumerate((i, j, k)))
+    return Mesh(pts, [("hexahedron27", (gx * m + gy) * m + gz)])
+
+
 def _surface(n: int, rng: np.random.Generator, distortion: float) -> tuple[np.ndarray, np.ndarray]:
     """Points of a bumpy surface z = f(x, y) over an n x n grid, and its quads (counter-clockwise)."""
     pts2 = _grid_points(n, rng, distortion, dim=2)
@@ -79,6 +92,7 @@ MESHES = {
     "tetra": tet_mesh,
     "tetra10": lambda rng=None: tet10_mesh(rng=rng, curvature=0.04),
     "hexahedron": hex_mesh,
+    "hexahedron27": hex27_mesh,
 }
 
 

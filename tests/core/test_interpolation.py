@@ -382,7 +382,7 @@ def _brute_force_inside(mesh: Mesh, x: np.ndarray, tol: float) -> np.ndarray:
     return inside.reshape(m, p).any(axis=0)
 
 
-@pytest.mark.parametrize("cell_type", ["tetra", "tetra10", "hexahedron"])
+@pytest.mark.parametrize("cell_type", ["tetra", "tetra10", "hexahedron", "hexahedron27"])
 def test_search_agrees_with_brute_force(cell_type):
     rng = np.random.default_rng(50)
     mesh = MESHES[cell_type](rng=rng)
