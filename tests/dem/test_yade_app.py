@@ -7,7 +7,6 @@ explicitly, so it checks the backend through the process layer whatever __main__
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,11 +14,10 @@ import pytest
 from apps.dem_app.yade_backend import checks
 from apps.dem_app.yade_backend.env import ensure_yade_python, yade_missing_reason
 from mupif_lite import Field, Location, TimeStep
+from mupif_lite import launch as launch_mod
 
 MISSING = yade_missing_reason()
 pytestmark = pytest.mark.skipif(MISSING is not None, reason=f"YADE not installed: {MISSING}")
-launch_mod = pytest.importorskip("mupif_lite.launch")
-MAIN = Path(__file__).resolve().parents[2] / "apps" / "dem_app" / "__main__.py"
 
 
 def test_yade_dem_app_process_rve_farm_and_facets(tmp_path):
@@ -55,8 +53,6 @@ def test_yade_dem_app_process_rve_farm_and_facets(tmp_path):
     assert -f_facets[:, 2].sum() == pytest.approx(weight, rel=1e-6)
 
 
-@pytest.mark.skipif("reexec_under_yade_python" not in MAIN.read_text(),
-                    reason="apps/dem_app/__main__.py does not call reexec_under_yade_python yet")
 def test_yade_dem_app_reexecs_itself_under_the_yade_python(tmp_path):
     ensure_yade_python()
     with launch_mod.launch("dem", name=f"dem-reexec-{os.getpid()}", args=["--backend", "yade"],
@@ -66,3 +62,91 @@ def test_yade_dem_app_reexecs_itself_under_the_yade_python(tmp_path):
         v = dem.getField("particle_velocity", 2e-3).values
         assert dem.getMetadata().extra["backends"] == {"0": "yade"}
     assert (v[1, 0] - v[0, 0]) / 0.2 == pytest.approx(checks.collision_analytic(1e5, 1.0, 0.2)["restitution"], rel=1e-3)
+
+
+# --- facet nodes through the app, on both backends -----------------------------------------------------------
+# The facet scene's nodes move at the constant velocity v of checks.facet_scene, so where they are is known
+# exactly; the API promises that a position sent is reached at the end of the next solveStep and that a
+# velocity sent is kept until changed. The builtin cases check the test itself.
+FACET_NODES_YADE = pytest.mark.xfail(strict=True, raises=NotImplementedError,
+                                     reason="facet nodes in YADE backend: branch yade")
+BACKENDS = ["builtin", pytest.param("yade", marks=FACET_NODES_YADE)]
+# node coordinates ~0.1 m: the builtin engine's worst difference here is 4.7e-16 (0 for a position sent)
+ROUND_OFF = 3e-15
+
+
+on_both_backends = pytest.mark.parametrize("facet_app", BACKENDS, indirect=True)
+
+
+@pytest.fixture(scope="module")
+def facet_app(request, tmp_path_factory):
+    """One DEM app process per backend (each test initialises its own objectID in it)."""
+    backend = request.param
+    extra = {"python": ensure_yade_python()} if backend == "yade" else {}
+    with launch_mod.launch("dem", name=f"dem-facets-{backend}-{os.getpid()}", args=["--backend", backend],
+                           run_dir=tmp_path_factory.mktemp(f"facets-{backend}"), **extra) as dem:
+        yield dem
+
+
+def _facet_case(dem, oid: str, **init):
+    scene = checks.facet_scene()
+    dem.initialize(scene=scene.to_dict(), objectID=oid, **init)
+    return scene, dem.getProperty("time_step", 0.0, objectID=oid).value
+
+
+def _solve(dem, oid, steps: int, dt: float, t0: float = 0.0) -> float:
+    t = t0 + steps * dt
+    dem.solveStep(TimeStep(1, t, steps * dt))
+    return t
+
+
+@on_both_backends
+def test_facet_node_positions_follow_the_node_velocity(facet_app):
+    dem = facet_app
+    scene, dt = _facet_case(dem, "get")
+    t = _solve(dem, "get", 200, dt)
+    x = dem.getField("facet_node_position", t, objectID="get").values
+    # 200 steps of dt at v: exact up to round-off of the summed increments
+    np.testing.assert_allclose(x, scene.facets.nodes + scene.facets.node_velocity * t, rtol=0, atol=ROUND_OFF)
+
+
+@on_both_backends
+def test_facet_node_positions_sent_are_reached_after_the_next_step(facet_app):
+    dem = facet_app
+    scene, dt = _facet_case(dem, "set-pos")
+    t = _solve(dem, "set-pos", 10, dt)
+    target = dem.getField("facet_node_position", t, objectID="set-pos").values + [0.0, 0.0, 1e-4]
+    dem.setField(Field("facet_node_position", target, Location.NODE), objectID="set-pos")
+    t = _solve(dem, "set-pos", 20, dt, t)
+    got = dem.getField("facet_node_position", t, objectID="set-pos").values
+    np.testing.assert_allclose(got, target, rtol=0, atol=ROUND_OFF)
+
+
+@on_both_backends
+def test_facet_node_velocity_sent_is_kept(facet_app):
+    dem = facet_app
+    scene, dt = _facet_case(dem, "set-vel")
+    t = _solve(dem, "set-vel", 10, dt)
+    x0 = dem.getField("facet_node_position", t, objectID="set-vel").values
+    v = np.tile([0.0, 0.02, -0.01], (len(x0), 1))
+    dem.setField(Field("facet_node_velocity", v, Location.NODE), objectID="set-vel")
+    for k in range(3):                                      # kept over several solveSteps
+        t = _solve(dem, "set-vel", 50, dt, t)
+    x = dem.getField("facet_node_position", t, objectID="set-vel").values
+    np.testing.assert_allclose(x, x0 + v * 150 * dt, rtol=0, atol=ROUND_OFF)
+
+
+@on_both_backends
+def test_facet_scene_vtu_holds_the_facets(facet_app, tmp_path):
+    import meshio
+    dem = facet_app
+    scene, dt = _facet_case(dem, "vtu", out_dir=str(tmp_path))
+    t = _solve(dem, "vtu", 100, dt)
+    dem.finishStep(TimeStep(1, t, 100 * dt))
+    m = meshio.read(tmp_path / "dem_vtu_0000.vtu")
+    tri = dict((c.type, c.data) for c in m.cells)["triangle"]
+    np.testing.assert_array_equal(tri - len(scene.spheres), scene.facets.triangles)
+    np.testing.assert_allclose(m.points[len(scene.spheres):], scene.facets.nodes + scene.facets.node_velocity * t,
+                               rtol=0, atol=ROUND_OFF)
+    assert -m.cell_data["facet_force"][1][:, 2].sum() == pytest.approx(
+        checks.sphere_mass(float(scene.spheres.radius[0]), 2600.0) * 9.81, rel=1e-6)

@@ -36,13 +36,8 @@ def runs():
     procs = {seed: checks.start_in_yade("deposition", "--n", "1000", "--seed", str(seed), "--settle-time", SETTLE)
              for seed in (1, 2)}
     try:
-        builtin = None
-        try:
-            from apps.dem_app.engine import BuiltinBackend
-        except ImportError as e:
-            builtin = f"builtin DEM engine not importable: {e}"
-        else:
-            builtin = checks.run_deposition(BuiltinBackend, 1000, 1, float(SETTLE))
+        from apps.dem_app.engine import BuiltinBackend      # our own module: an import error fails the tests
+        builtin = checks.run_deposition(BuiltinBackend, 1000, 1, float(SETTLE))
         yade = {seed: checks.collect(p, timeout=400) for seed, p in procs.items()}
     finally:
         for p in procs.values():
@@ -72,8 +67,6 @@ def test_yade_deposition_realisation_spread_is_below_2_percent(runs):
 
 def test_yade_deposition_same_as_builtin(runs):
     b = runs["builtin"]
-    if isinstance(b, str):
-        pytest.skip(b)
     y = runs["yade"][1]
     assert rel(b["floor_pressure"], b["weight_pressure"]) < TOL, b
     assert rel(b["porosity"], y["porosity"]) < TOL, (b, y)

@@ -40,6 +40,6 @@ def test_builtin_refuses_cpm_and_names_the_yade_backend():
 
 
 def test_builtin_engine_refuses_cpm():
-    engine = pytest.importorskip("apps.dem_app.engine")
+    from apps.dem_app.engine import BuiltinBackend
     with pytest.raises(InvalidInput, match="CpmMat"):
-        engine.BuiltinBackend(cpm_scene())
+        BuiltinBackend(cpm_scene())

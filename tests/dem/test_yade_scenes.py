@@ -2,7 +2,8 @@
 
 YADE runs in its own interpreter (Debian's python via the venv of apps.dem_app.yade_backend.env), so each
 scene is run there as ``python -m apps.dem_app.yade_backend.checks <case>``; the builtin engine runs the
-same function (apps/dem_app/yade_backend/checks.py) in this process. Skipped where YADE is not installed.
+same function (apps/dem_app/yade_backend/checks.py) in this process. Skipped where YADE is not installed;
+anything else that goes wrong (an import error of our modules, a NotImplementedError) fails.
 """
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import functools
 
 import pytest
 
+from apps.dem_app.engine import BuiltinBackend
 from apps.dem_app.yade_backend import checks
 from apps.dem_app.yade_backend.env import yade_missing_reason
 
@@ -20,14 +22,6 @@ pytestmark = pytest.mark.skipif(MISSING is not None, reason=f"YADE not installed
 @functools.lru_cache(maxsize=None)
 def yade(case: str, *args: str) -> dict:
     return checks.run_in_yade(case, *args)
-
-
-def builtin_backend():
-    try:
-        from apps.dem_app.engine import BuiltinBackend
-    except ImportError as e:  # the builtin engine (numba) is not importable here
-        pytest.skip(f"builtin DEM engine not importable: {e}")
-    return BuiltinBackend
 
 
 def rel(a: float, b: float) -> float:
@@ -47,7 +41,7 @@ def test_yade_two_sphere_collision_matches_analysis(damping):
 
 @pytest.mark.parametrize("damping", [0.0, 0.2])
 def test_yade_two_sphere_collision_same_as_builtin(damping):
-    b = checks.run_collision(builtin_backend(), damping)
+    b = checks.run_collision(BuiltinBackend, damping)
     y = yade("collision", "--damping", str(damping))
     assert rel(b["duration"], b["analytic_duration"]) < 1e-3
     # same law, same integrator, two bodies (no chaos): the codes agree far below the discretisation error
@@ -72,7 +66,7 @@ def test_yade_sphere_on_moving_facet_matches_analysis():
 
 
 def test_yade_sphere_on_moving_facet_same_as_builtin():
-    b = checks.run_moving_facet(builtin_backend())
+    b = checks.run_moving_facet(BuiltinBackend)
     _check_facet(b)
     y = yade("facet")
     assert rel(b["pos_sphere_z"], y["pos_sphere_z"]) < 1e-9
@@ -91,7 +85,7 @@ def test_yade_rotating_facet_friction_direction():
 
 
 def test_yade_rotating_facet_same_as_builtin():
-    b = checks.run_rotating_facet(builtin_backend())
+    b = checks.run_rotating_facet(BuiltinBackend)
     _check_rotating(b)
     y = yade("rotating-facet")
     assert abs(b["direction_error"] - y["direction_error"]) < 1e-4
@@ -112,10 +106,7 @@ def test_yade_cubic_rve_stiffness_matches_analysis():
 
 
 def test_yade_cubic_rve_stiffness_same_as_builtin():
-    try:
-        b = checks.run_cubic_rve(builtin_backend())
-    except (ImportError, NotImplementedError) as e:
-        pytest.skip(f"builtin periodic cell not available yet: {e}")
+    b = checks.run_cubic_rve(BuiltinBackend)
     _check_rve(b)
     y = yade("rve")
     for k in ("D11", "D66", "sigma0"):
@@ -135,7 +126,7 @@ def test_yade_external_forces_and_slaves():
 
 
 def test_yade_external_forces_and_slaves_same_as_builtin():
-    _check_loads(checks.run_loads(builtin_backend()))
+    _check_loads(checks.run_loads(BuiltinBackend))
 
 
 # --- YADE-only physics: cohesive bond, several scenes per process -------------------------------------------

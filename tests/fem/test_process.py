@@ -10,7 +10,7 @@ from apps.fem_app.app import FemApp
 from apps.fem_app.meshes import box_mesh
 from mupif_lite import Field, InstabilityError, TimeStep, UnknownQuantity
 
-launch_mod = pytest.importorskip("mupif_lite.launch")
+from mupif_lite import launch as launch_mod
 
 E, LENGTH, N = 2.0e5, 4.0, 3
 
