@@ -248,3 +248,20 @@ def test_piecewise_function_before_its_first_point_returns_the_time_value():
     # OOFEM's quirk (OOFEM_FORMAT.md): before the first point the *time* value comes back, with a warning
     assert pb.function_value(1, 1.0) == 2.0 and pb.function_value(1, 3.0) == 2.0 and pb.function_value(1, 9.0) == 3.0
     assert any("before its first point" in w for w in pb.warnings)
+
+
+def test_deadweight02_reactions_carry_the_weight_on_its_computed_step():
+    """The deck's only reaction check names tStep 5, which its one step never reaches (skipped above). On
+    step 1: the supports carry the weight d V g = 2 x 8 x 10 = 160 (the deck's Set 3 = nodes 5-8, its z
+    supports, in OOFEM's counted-array syntax); the x / y supports (nodes 5, 8) only remove rigid motions,
+    so their reactions vanish and the problem is symmetric about x = 1 and y = 1: 40 on each base node."""
+    results, app = check_deck(DEADWEIGHT)
+    assert app.time == 1.0 and [r.status for r in results].count("pass") == 8
+    r = app.getField("reaction_force", app.time).values
+    weight = 2.0 * 8.0 * 10.0
+    base = [app.problem.node_index(n, "test") for n in (5, 6, 7, 8)]
+    assert r[:, 2].sum() == pytest.approx(weight, rel=2e-15)        # measured 0 (round-off only)
+    assert r[base, 2] == pytest.approx(np.full(4, weight / 4), rel=2e-15)   # measured 2.2e-16 (9x)
+    assert np.abs(r[:, :2]).max() < 1e-16 * weight                  # measured 1.4e-17 of the weight (7x)
+    others = np.setdiff1d(np.arange(len(r)), base)
+    assert not r[others].any()                                      # top nodes are free
