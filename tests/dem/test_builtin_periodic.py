@@ -1,5 +1,11 @@
 """Periodic RVEs of the builtin engine: simple cubic lattice (E = kN/d), a random isotropic packing
-(eq. 15 vs boundary stress, numerical tangent vs eq. 17), energy conservation in a dense packing."""
+(eq. 15 vs boundary stress, numerical tangent vs eq. 17), energy conservation in a dense packing.
+
+The independent checks use a frictionless random packing copied with every DOF blocked, so a cell
+deformation F moves every centre affinely (x -> F x, exactly: positions and cell take the same update) and
+nothing relaxes: the stress after F is then a closed-form function of the initial geometry, and the
+forces are a function of the current geometry (kN (r1 + r2 - d), no history), computed here without the
+engine's contact list."""
 from __future__ import annotations
 
 import math
@@ -10,7 +16,8 @@ import pytest
 from apps.dem_app import periodic as P
 from apps.dem_app.engine import BuiltinBackend
 from apps.dem_app.packing import periodic_packing, simple_cubic
-from apps.dem_app.scene import Engines, Material, Scene
+from apps.dem_app.scene import Engines, Material, Scene, Spheres
+from mupif_lite.voigt import stress_to_voigt, tangent_to_voigt, voigt_to_strain, voigt_to_stress
 
 R, E = 0.01, 1e8
 
@@ -115,3 +122,115 @@ def test_gravity_deposition_gives_a_dense_packing_at_rest():
     # solid fraction up to the highest sphere top: a lower bound (the pile is only ~3 layers thick)
     solid = (4 / 3 * np.pi * r ** 3).sum() / (side * side * (x[:, 2] + r).max())
     assert 0.4 < solid < 0.66                                 # far denser than the 0.30 cloud
+
+
+# --- independent checks on an affinely deformed frictionless random packing -----------------------------------
+@pytest.fixture(scope="module")
+def affine_rve():
+    """300 spheres, ks = 0 and no friction (linear normal springs only), compressed to 100 kPa and relaxed
+    to unbalanced force < 1e-4, then copied into a scene whose spheres have every DOF blocked."""
+    mat = Material(young=E, poisson=0.0, friction_angle=0.0)
+    pk = periodic_packing(300, R, 0.2, mat, pressure=1e5, tol=1e-4, seed=2)
+    n = len(pk.radii())
+    b = BuiltinBackend(Scene(materials=[mat], spheres=Spheres(pk.positions(), pk.radii(), blocked=["xyzXYZ"] * n),
+                             cell=pk.cell(), engines=Engines(damping=0.0, dt=pk.dt)))
+    b.step(1)                      # contacts and forces of this (unmoving) geometry
+    return b
+
+
+def _stress_after_affine(contacts: dict, volume: float, f: np.ndarray) -> np.ndarray:
+    """Love-Weber stress once every branch l became F l: normal force kN (r1 + r2 - |F l|) along F l, over
+    det(F) V (r1 + r2 = |l| + fn / kN from the initial state)."""
+    l = contacts["branch"]
+    length = np.linalg.norm(l, axis=1)
+    fn = np.einsum("ci,ci->c", contacts["force"], contacts["normal"])
+    a = l @ np.asarray(f).T
+    la = np.linalg.norm(a, axis=1)
+    fn_new = np.maximum(contacts["kn"] * (length + fn / contacts["kn"] - la), 0.0)
+    return stress_to_voigt(-np.einsum("c,ci,cj->ij", fn_new / la, a, a) / (volume * np.linalg.det(f)))
+
+
+def _prestress_tangent(contacts: dict, volume: float, sigma0: np.ndarray) -> np.ndarray:
+    """What eq. 17 leaves out: the linearised change of the Love-Weber stress due to the forces already
+    there, -(1/V) sum fn |l| [(eps n) n + n (eps n) - (n.eps.n) n n] - tr(eps) sigma0, as 6x6."""
+    l = contacts["branch"]
+    length = np.linalg.norm(l, axis=1)
+    n = l / length[:, None]
+    w = np.einsum("ci,ci->c", contacts["force"], contacts["normal"]) * length / volume
+    d = np.eye(3)
+    c4 = -(np.einsum("c,ik,cl,cj->ijkl", w, d, n, n) + np.einsum("c,ci,jk,cl->ijkl", w, n, d, n)
+           - np.einsum("c,ci,cj,ck,cl->ijkl", w, n, n, n, n)) - np.einsum("ij,kl->ijkl", voigt_to_stress(sigma0), d)
+    c4 = 0.25 * (c4 + c4.transpose(0, 1, 3, 2) + c4.transpose(1, 0, 2, 3) + c4.transpose(1, 0, 3, 2))
+    return tangent_to_voigt(c4)
+
+
+def test_affine_tangent_is_the_exact_stress_increment_and_eq17_plus_prestress(affine_rve):
+    """Relaxation off and affine motion: the numerical tangent (one-sided, delta 1e-5) is the closed-form
+    stress increment of the initial geometry to round-off (measured 6.8e-12 of max |D17|). Its derivative
+    (central difference, delta 1e-6) is eq. 17 plus the prestress terms to 5.5e-11. eq. 17 alone misses
+    by those terms, 3.1e-3 of max |D17| at 100 kPa: it linearises about a stress-free packing (no bug:
+    the difference is the prestress term above, proportional to the contact forces)."""
+    b = affine_rve
+    c = b.contacts()
+    vol = abs(np.linalg.det(b.cell()))
+    sigma0 = b.stress()
+    d17 = P.analytical_stiffness(c, vol)
+    scale = np.abs(d17).max()
+    assert np.abs(_stress_after_affine(c, vol, np.eye(3)) - sigma0).max() < 1e-15 * scale   # same state
+    delta = 1e-5
+    d_num = P.numerical_tangent(b, delta=delta, nsteps=10, relax_each=False)
+    d_exact = np.stack([(_stress_after_affine(c, vol, np.eye(3) + voigt_to_strain(np.eye(6)[j] * delta)) - sigma0)
+                        / delta for j in range(6)], axis=1)
+    assert np.abs(d_num - d_exact).max() < 5e-11 * scale          # measured 6.8e-12 (7x)
+    h = 1e-6
+    d_central = 0.5 * (P.numerical_tangent(b, delta=h, nsteps=10, relax_each=False)
+                       + P.numerical_tangent(b, delta=-h, nsteps=10, relax_each=False))
+    d_geo = _prestress_tangent(c, vol, sigma0)
+    assert np.abs(d_central - d17 - d_geo).max() < 3e-10 * scale  # measured 5.5e-11 (5.5x)
+    assert 2e-3 < np.abs(d_geo).max() / scale < 5e-3              # measured 3.06e-3: why eq. 17 alone is off
+    assert np.array_equal(b.stress(), sigma0)                      # the state is restored afterwards
+
+
+def _pair_forces_from_geometry(x: np.ndarray, r: np.ndarray, cell: np.ndarray, young: float):
+    """All touching pairs by brute force (minimum image), force on j from i = kN (ri + rj - d) along d with
+    kN = 2 E ri E rj / (E ri + E rj): no contact list, no stored force."""
+    i, j = np.triu_indices(len(r), 1)
+    ds = np.linalg.solve(cell, (x[j] - x[i]).T).T
+    d = (ds - np.round(ds)) @ np.asarray(cell).T
+    dist = np.linalg.norm(d, axis=1)
+    touch = dist < r[i] + r[j]
+    i, j, d, dist = i[touch], j[touch], d[touch], dist[touch]
+    kn = 2 * young * r[i] * young * r[j] / (young * r[i] + young * r[j])
+    return i, j, d, (kn * (r[i] + r[j] - dist) / dist)[:, None] * d
+
+
+def test_stress_from_forces_crossing_cut_planes(affine_rve):
+    """sigma . e_a on a plane x_a = c is the force the spheres beyond the plane exert, through the contacts
+    whose branch crosses it, on those before it, per area. From the geometry alone, on 4 planes per axis,
+    against the engine's eq. 15 stress: they differ by the net force on the slab between planes, bounded
+    by sum |resultant| / A (5.6e-4 p here); measured 1.4e-5 p."""
+    b = affine_rve
+    cell = b.cell()
+    assert np.count_nonzero(cell - np.diag(np.diag(cell))) == 0     # isotropic compression keeps it a box
+    x = (np.linalg.solve(cell, b.positions().T).T % 1.0) @ cell.T
+    i, j, d, f = _pair_forces_from_geometry(x, b.radii(), cell, E)
+    assert len(i) == len(b.contacts()["force"])                     # the same contacts found
+    resultant = np.zeros_like(x)
+    np.add.at(resultant, j, f)
+    np.add.at(resultant, i, -f)
+    sigma = voigt_to_stress(b.stress())
+    pressure = -np.trace(sigma) / 3
+    for axis in range(3):
+        length = cell[axis, axis]
+        area = abs(np.linalg.det(cell)) / length
+        bound = np.linalg.norm(resultant, axis=1).sum() / area
+        xa, xb = x[i, axis], x[i, axis] + d[:, axis]
+        lo, hi = np.minimum(xa, xb), np.maximum(xa, xb)
+        for c in np.linspace(0.05, 0.95, 4) * length:
+            plane = c + np.floor((hi - c) / length) * length        # the image of the plane below hi
+            crossing = (plane >= lo) & (plane < hi)
+            before_is_i = np.sign(xb - xa)[crossing, None]          # +1: sphere i lies before the plane
+            traction = -(before_is_i * f[crossing]).sum(axis=0) / area
+            diff = np.abs(traction - sigma[axis]).max()
+            assert diff <= bound
+            assert diff < 5e-5 * pressure                            # measured 1.4e-5 p (3.5x)

@@ -150,3 +150,41 @@ def test_facet_scene_vtu_holds_the_facets(facet_app, tmp_path):
                                rtol=0, atol=ROUND_OFF)
     assert -m.cell_data["facet_force"][1][:, 2].sum() == pytest.approx(
         checks.sphere_mass(float(scene.spheres.radius[0]), 2600.0) * 9.81, rel=1e-6)
+
+
+# --- a random RVE's tangent on both backends -------------------------------------------------------------------
+def test_random_rve_affine_tangent_same_as_builtin(tmp_path):
+    """The same random frictional packing (200 spheres, ks/kn 0.3, 30 deg, 100 kPa) with every DOF blocked
+    (affine motion, nothing relaxes) in the builtin engine and in YADE: their numerical tangents differ by
+    4.1e-4 of max |D| — exactly YADE's avoidGranularRatcheting factor alpha = (r1 + r2) / d on the relative
+    translational velocity in the shear increment (ScGeom::getIncidentVel), which the builtin law omits:
+    the eq. 17 shear part with kT (alpha - 1) per contact. With that term added they agree to 4.9e-9
+    (delta 1e-7; O(delta))."""
+    from apps.dem_app import periodic as P
+    from apps.dem_app.engine import BuiltinBackend
+    from apps.dem_app.packing import periodic_packing
+    from apps.dem_app.scene import Engines, Material, Scene, Spheres
+    mat = Material(young=1e8, poisson=0.3, friction_angle=np.radians(30))
+    pk = periodic_packing(200, 0.01, 0.2, mat, pressure=1e5, tol=1e-3, seed=2)
+    n = len(pk.radii())
+    scene = Scene(materials=[mat], spheres=Spheres(pk.positions(), pk.radii(), blocked=["xyzXYZ"] * n),
+                  cell=pk.cell(), engines=Engines(damping=0.4, dt=pk.dt))
+    delta = 1e-7
+    b = BuiltinBackend(scene)
+    b.step(1)
+    c = b.contacts()
+    d_builtin = P.numerical_tangent(b, delta=delta, nsteps=10, relax_each=False)
+    with launch_mod.launch("dem", name=f"dem-yade-tangent-{os.getpid()}", args=["--backend", "yade"],
+                           run_dir=tmp_path, python=ensure_yade_python()) as dem:
+        dem.initialize(scene=scene.to_dict(), tangent_delta=delta, strain_steps=10)
+        dem.solveStep(TimeStep(1, 0.0, 0.0))                # one step: contacts, as on the builtin side
+        stress_yade = dem.getField("rve_stress", 0.0).values[0]
+        d_yade = dem.getField("rve_tangent", 0.0).values[0]  # all DOFs blocked: the relaxation has nothing to do
+    scale = np.abs(d_builtin).max()
+    assert np.abs(stress_yade - b.stress()).max() < 1e-13 * np.abs(b.stress()).max()   # measured 1.1e-14
+    length = np.linalg.norm(c["branch"], axis=1)
+    alpha = 1 + np.einsum("ci,ci->c", c["force"], c["normal"]) / c["kn"] / length   # (r1 + r2) / d
+    ratcheting = P.analytical_stiffness(dict(c, kn=np.zeros(len(alpha)), ks=c["ks"] * (alpha - 1)),
+                                        abs(np.linalg.det(b.cell())))
+    assert 2e-4 < np.abs(d_yade - d_builtin).max() / scale < 8e-4    # measured 4.1e-4: the alpha term
+    assert np.abs(d_yade - d_builtin - ratcheting).max() < 3e-8 * scale   # measured 4.9e-9 (6x)
