@@ -75,33 +75,46 @@ def test_random_rve_measured_tangent_below_eq17(rve):
     assert -np.mean(rve.stress()[:3]) == pytest.approx(1e5, rel=0.011)
 
 
-def test_energy_conserved_without_damping_in_dense_packing(rve):
-    """Damping off, small random velocities (2 mm/s: the packing vibrates, it does not collapse),
-    dt = 0.5 x critical, 10^4 steps: kinetic (at the step) + elastic contact energy + friction
-    dissipation stays within 1e-3 of its start."""
+def _energy_drift(rve, dt_fraction: float, steps: int) -> tuple[float, dict]:
+    """Damping off, small random velocities (2 mm/s: the packing vibrates, it does not collapse), the given
+    fraction of the critical step: the largest |E / E0 - 1| of kinetic (at the step) + elastic contact
+    energy + friction dissipation, checked every 100 steps; the state is restored afterwards."""
     snap = rve.snapshot()
     dt0 = rve.dt
     try:
         rve.set_damping(0.0)
         rve.track_energy(True)
         rve.vel += np.random.default_rng(3).normal(size=rve.vel.shape) * 0.002
-        rve.set_dt(0.5 * rve.critical_time_step())
+        rve.set_dt(dt_fraction * rve.critical_time_step())
         rve.step(1)
         e = rve.energies()
         e0 = e["kinetic"] + e["contact"] + e["dissipated"]
-        drift = []
-        for _ in range(100):
+        worst = 0.0
+        for _ in range(steps // 100):
             rve.step(100)
             e = rve.energies()
-            drift.append((e["kinetic"] + e["contact"] + e["dissipated"]) / e0 - 1)
-        assert e["kinetic"] > 0 and e["contact"] > 0
-        assert e["friction"] > 0                      # some contacts slide: their dissipation is counted
-        assert np.abs(drift).max() <= 1e-3
+            worst = max(worst, abs((e["kinetic"] + e["contact"] + e["dissipated"]) / e0 - 1))
+        return worst, e
     finally:
         rve.restore(snap)
         rve.track_energy(False)
         rve.set_damping(0.4)
         rve.set_dt(dt0)
+
+
+def test_energy_conserved_without_damping_in_dense_packing(rve):
+    """10^4 steps at 0.5 x critical: drift measured 3.9e-4 (not the 2e-5 the closing note of the DEM
+    issue claimed: that is the figure up to step ~9500). Near step 9600 a slip avalanche releases 0.042 J
+    of contact energy (2 % of E0) into friction and kinetic energy, and the leapfrog's O((omega dt)^2)
+    energy error acts on the energy that moves (the drift is ~2 % of it). YADE's plastic-dissipation
+    formula is not the cause: the trapezoidal work of the shear spring gives 3.4e-4. The same simulated
+    time at 0.25 x critical (2 x 10^4 steps): 2.7e-5."""
+    worst, e = _energy_drift(rve, 0.5, 10_000)
+    assert e["kinetic"] > 0 and e["contact"] > 0
+    assert e["friction"] > 0                      # some contacts slide: their dissipation is counted
+    assert worst <= 1e-3                          # measured 3.9e-4 (2.6x)
+    worst_half_dt, _ = _energy_drift(rve, 0.25, 20_000)
+    assert worst_half_dt <= 1e-4                  # measured 2.7e-5 (3.7x)
 
 
 def test_periodic_packing_at_target_porosity():
