@@ -20,6 +20,12 @@ from .timestep import TimeStep
 
 
 class ExecutionStatus(str, Enum):
+    """An app's life: created -> initialized -> running (solveStep) -> finished (terminate), or failed.
+
+    >>> ExecutionStatus("running") is ExecutionStatus.RUNNING
+    True
+    """
+
     CREATED = "created"
     INITIALIZED = "initialized"
     RUNNING = "running"
@@ -29,7 +35,11 @@ class ExecutionStatus(str, Enum):
 
 @dataclass(frozen=True)
 class QuantitySpec:
-    """One field or property an app returns or accepts."""
+    """One field or property an app returns or accepts; unit and kind come from the quantity registry.
+
+    >>> QuantitySpec("stress", "gauss", "Cauchy stress").to_dict()
+    {'name': 'stress', 'location': 'gauss', 'unit': 'Pa', 'kind': 'voigt', 'description': 'Cauchy stress'}
+    """
 
     name: str
     location: str = "node"
@@ -50,6 +60,16 @@ class QuantitySpec:
 
 @dataclass
 class Metadata:
+    """What :meth:`Application.getMetadata` returns: identity, status, the declared quantities and more.
+
+    >>> md = Metadata("echo", "test app", "0.1", "created", fields_out=[QuantitySpec("stress", "gauss").to_dict()],
+    ...               fields_in=[], properties_out=[], properties_in=[])
+    >>> md.names("fields_out")
+    ['stress']
+    >>> Metadata.from_dict(md.to_dict()) == md
+    True
+    """
+
     name: str
     description: str
     version: str
@@ -78,7 +98,35 @@ def _names(specs: list[QuantitySpec]) -> list[str]:
 
 
 class Application:
-    """Base class of every app. Subclasses set the four spec lists and implement the ``_`` hooks."""
+    """Base class of every app. Subclasses set the four spec lists and implement the ``_`` hooks.
+
+    >>> class Clock(Application):
+    ...     app_name = "clock"
+    ...     properties_out = [QuantitySpec("time_step", "global")]
+    ...     def _solve_step(self, tstep):
+    ...         self.dt = tstep.dt
+    ...     def _get_property(self, propID, time, objectID):
+    ...         return Property("time_step", self.dt, time=time)
+    >>> app = Clock()
+    >>> app.initialize()
+    >>> app.solveStep(TimeStep(1, 0.5, 0.5))
+    >>> app.getProperty("time_step", 0.5).value, app.status.value
+    (0.5, 'running')
+
+    Every request is checked against the declaration, and a refused one names what is accepted:
+
+    >>> app.getField("stress", 0.5)
+    Traceback (most recent call last):
+    ...
+    mupif_lite.errors.UnknownQuantity: clock.getField: 'stress' is not one it returns; it returns: nothing
+    >>> app.initialize(mesh="box")
+    Traceback (most recent call last):
+    ...
+    mupif_lite.errors.InvalidInput: clock.initialize: takes no parameters, got ['mesh']
+    >>> app.terminate()
+    >>> app.getMetadata().status
+    'finished'
+    """
 
     app_name: str = "application"
     description: str = ""

@@ -17,6 +17,17 @@ from .timestep import TimeStep
 
 
 class EchoApp(Application):
+    """Stores what it is given and returns it (``python -m mupif_lite.echo_app`` serves it).
+
+    >>> app = EchoApp()
+    >>> app.initialize(rows=2)
+    >>> app.getField("displacement", 0.0).values
+    array([[0., 1., 2.],
+           [3., 4., 5.]])
+    >>> app.getProperty("kinetic_energy", 0.0).value     # the sum of the squared values, for checks
+    55.0
+    """
+
     app_name = "echo"
     description = "stores fields and properties, returns fields of a requested size; for tests and benchmarks"
     fields_out = [QuantitySpec("displacement", "node"), QuantitySpec("stress", "gauss"),

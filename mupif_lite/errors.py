@@ -8,7 +8,13 @@ from __future__ import annotations
 
 
 class MupifError(Exception):
-    """Base of all mupif_lite errors."""
+    """Base of all mupif_lite errors; each also derives from the builtin a caller would catch.
+
+    >>> issubclass(InvalidInput, ValueError), issubclass(UnknownQuantity, KeyError)
+    (True, True)
+    >>> str(UnknownQuantity("unknown quantity id 'x'"))      # not quoted as a KeyError would be
+    "unknown quantity id 'x'"
+    """
 
 
 class CodecError(MupifError, ValueError):

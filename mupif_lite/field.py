@@ -13,6 +13,12 @@ from .quantities import quantity
 
 
 class Location(str, Enum):
+    """Where a Field's rows live; a plain string is accepted wherever a Location is.
+
+    >>> Location("gauss") is Location.GAUSS
+    True
+    """
+
     NODE = "node"          # one row per mesh point
     CELL = "cell"          # one row per cell (all blocks in order)
     GAUSS = "gauss"        # one row per Gauss point, cell-major: row = cell * n_gauss + q
@@ -27,6 +33,24 @@ class Field:
 
     ``indices`` (optional) names the rows: node / cell / particle ids of a subset, so that only what
     changed crosses the wire. ``meta`` holds small JSON values (e.g. ``{"mode": "add"}``).
+
+    The unit defaults to the quantity's SI unit and the shape is checked against its kind:
+
+    >>> import numpy as np
+    >>> u = Field("displacement", np.zeros((4, 3)), Location.NODE, time=1.0)
+    >>> u
+    Field('displacement', node, shape=(4, 3), unit='m', time=1.0)
+    >>> Field("displacement", np.zeros((4, 2)))
+    Traceback (most recent call last):
+    ...
+    mupif_lite.errors.InvalidInput: Field 'displacement': a vector quantity needs values of shape (rows, 3), got (4, 2)
+
+    A nodal field with its mesh interpolates at points inside it:
+
+    >>> mesh = Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], [("tetra", [[0, 1, 2, 3]])])
+    >>> phi = Field("porosity", np.array([0.1, 0.2, 0.3, 0.4]), mesh=mesh)
+    >>> phi.evaluate(np.array([[0.25, 0.25, 0.25]]))
+    array([0.25])
     """
 
     quantity: str

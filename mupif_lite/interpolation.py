@@ -43,7 +43,18 @@ class CellLocation:
     """Where each of p points lies: ``block`` (index into ``mesh.cells``, -1 if not found), ``cell`` (row in
     that block), ``xi`` (p, 3) reference coordinates (unused trailing ones are 0), ``distance`` (signed
     normal distance to a surface cell, 0 for volume cells), and the interpolation weights ``weights``
-    (p, k_max) on mesh nodes ``nodes`` (p, k_max) (padded with weight 0)."""
+    (p, k_max) on mesh nodes ``nodes`` (p, k_max) (padded with weight 0).
+
+    >>> import numpy as np
+    >>> mesh = Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], [("tetra", [[0, 1, 2, 3]])])
+    >>> loc = locate(mesh, np.array([[0.1, 0.2, 0.3], [2.0, 0.0, 0.0]]), allow_outside=True)
+    >>> loc.found.tolist(), loc.global_cell.tolist()
+    ([True, False], [0, -1])
+    >>> loc.weights[0].round(12).tolist()       # barycentric weights of the first point
+    [0.4, 0.1, 0.2, 0.3]
+    >>> loc.matrix().shape
+    (2, 4)
+    """
 
     mesh_hash: str
     n_mesh_points: int

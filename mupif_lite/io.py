@@ -21,7 +21,20 @@ from .timestep import TimeStep
 
 
 class PvdSeries:
-    """``<dir>/<name>_NNNN.vtu`` files, one per written time, indexed by ``<dir>/<name>.pvd``."""
+    """``<dir>/<name>_NNNN.vtu`` files, one per written time, indexed by ``<dir>/<name>.pvd``.
+
+    >>> import tempfile
+    >>> tmp = tempfile.TemporaryDirectory()
+    >>> series = PvdSeries(tmp.name, "block")
+    >>> pts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> series.write(0.5, pts, [("tetra", np.array([[0, 1, 2, 3]]))], point_data={"u": pts}).name
+    'block_0000.vtu'
+    >>> series.write(1.0, pts, [("tetra", np.array([[0, 1, 2, 3]]))]).name
+    'block_0001.vtu'
+    >>> series.pvd_path.read_text().count("<DataSet")
+    2
+    >>> tmp.cleanup()
+    """
 
     def __init__(self, directory: str | os.PathLike, name: str):
         self.directory = Path(directory)

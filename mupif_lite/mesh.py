@@ -28,7 +28,24 @@ NODES_PER_CELL = {"triangle": 3, "quad": 4, "tetra": 4, "tetra10": 10, "hexahedr
 
 @dataclass(eq=False)
 class Mesh:
-    """``points`` (n, 3) float64; ``cells`` a list of ``(cell_type, connectivity (m, k) int64)``."""
+    """``points`` (n, 3) float64; ``cells`` a list of ``(cell_type, connectivity (m, k) int64)``.
+
+    Two tetrahedra of a unit cube's corner; a point force spread onto the nodes keeps its resultant:
+
+    >>> import numpy as np
+    >>> mesh = Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], [("tet4", [[0, 1, 2, 3], [1, 2, 3, 4]])])
+    >>> mesh.n_points, mesh.n_cells, mesh.cells[0][0]
+    (5, 2, 'tetra')
+    >>> x = np.array([[0.2, 0.2, 0.2], [0.6, 0.6, 0.6]])
+    >>> mesh.evaluate(mesh.points, x)           # interpolating the coordinates is exact
+    array([[0.2, 0.2, 0.2],
+           [0.6, 0.6, 0.6]])
+    >>> nodal = mesh.spread(x, np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -2.0]]))
+    >>> nodal.sum(axis=0)
+    array([ 0.,  0., -3.])
+    >>> len(mesh.content_hash)                  # the same in every process: meshes travel once, then by hash
+    32
+    """
 
     points: np.ndarray
     cells: list[tuple[str, np.ndarray]]

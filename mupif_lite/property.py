@@ -12,6 +12,16 @@ from .quantities import quantity
 
 @dataclass(eq=False)
 class Property:
+    """A value that is not a field; the unit defaults to the quantity's, array shapes are checked.
+
+    >>> p = Property("kinetic_energy", 2.5, time=1.0)
+    >>> p.unit, float(p)
+    ('J', 2.5)
+    >>> import numpy as np
+    >>> Property("rve_tangent", np.eye(6)).value.shape
+    (6, 6)
+    """
+
     quantity: str
     value: Any  # float, int, str, bool, list or numpy array
     unit: str | None = None

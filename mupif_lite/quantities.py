@@ -22,6 +22,18 @@ KIND_SHAPES: dict[str, tuple[int, ...] | None] = {
 
 @dataclass(frozen=True)
 class Quantity:
+    """One registered id: its kind decides the shape of one value.
+
+    >>> quantity("stress").component_shape
+    (6,)
+    >>> register_quantity("pore_pressure", "scalar", "Pa", "fluid pressure in the pores")
+    Quantity(name='pore_pressure', kind='scalar', unit='Pa', description='fluid pressure in the pores')
+    >>> register_quantity("pore_pressure", "vector", "Pa")
+    Traceback (most recent call last):
+    ...
+    mupif_lite.errors.InvalidInput: quantity 'pore_pressure' already registered as scalar [Pa]
+    """
+
     name: str
     kind: str
     unit: str

@@ -97,7 +97,18 @@ def _tensor_dn(signs: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
 
 @dataclass(frozen=True)
 class ReferenceCell:
-    """One cell type: its reference dimension, node coordinates and shape functions."""
+    """One cell type: its reference dimension, node coordinates and shape functions.
+
+    >>> import numpy as np
+    >>> tet = REFERENCE_CELLS["tetra"]
+    >>> tet.n_nodes, tet.family, tet.affine
+    (4, 'simplex', True)
+    >>> tet.n(tet.centroid[None, :])            # (points, nodes): equal weights at the centroid
+    array([[0.25, 0.25, 0.25, 0.25]])
+    >>> hex27 = REFERENCE_CELLS["hexahedron27"]
+    >>> bool(np.allclose(hex27.n(hex27.nodes), np.eye(27)))   # 1 at its own node, 0 at the others
+    True
+    """
 
     name: str
     dim: int

@@ -28,7 +28,20 @@ MODES = ("process", "inprocess")
 
 
 class LocalProxy(ApplicationCalls):
-    """An in-process app behind the proxy interface; arguments and results cross the codec."""
+    """An in-process app behind the proxy interface; arguments and results cross the codec.
+
+    >>> import numpy as np
+    >>> from mupif_lite import Field
+    >>> from mupif_lite.echo_app import EchoApp
+    >>> echo = LocalProxy(EchoApp(), "echo-0")
+    >>> sent = np.ones((2, 3))
+    >>> echo.setField(Field("displacement", sent))
+    >>> back = echo.getField("displacement", 0.0)
+    >>> back.values is sent, np.array_equal(back.values, sent)    # a copy, as over the wire
+    (False, True)
+    >>> echo.call_async("getCriticalTimeStep").result()
+    0.5
+    """
 
     def __init__(self, app: Application, name: str):
         self._app = app
@@ -68,6 +81,18 @@ def create_local_app(kind: str, args: list[str] | tuple[str, ...] = ()) -> Appli
 
 
 class AppSet:
+    """The apps of one workflow, started by kind; ``close`` (or the end of the ``with``) stops them all.
+
+    ``mode="process"`` starts each app as a process behind a Zenoh proxy; ``"inprocess"`` builds it here
+    behind a :class:`LocalProxy` (same calls, same codec round trip):
+
+    >>> with AppSet(mode="inprocess") as apps:
+    ...     echo = apps.get("echo")
+    ...     echo.initialize(rows=1)
+    ...     echo.getField("displacement", 0.0).values
+    array([[0., 1., 2.]])
+    """
+
     def __init__(self, mode: str = "process", run_dir: str | os.PathLike | None = None):
         if mode not in MODES:
             raise ValueError(f"AppSet.mode: expected one of {MODES}, got {mode!r}")
