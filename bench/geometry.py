@@ -35,7 +35,8 @@ def _timed(fn, *args):
 def _reference_rows(mesh: Mesh, x: np.ndarray) -> dict[str, float]:
     """Ours and scikit-fem's point location + P1 interpolation matrix on the same tetrahedra, cold then warm
     (scikit-fem's hexahedron finder splits cells into tetrahedra, which misses points of distorted trilinear
-    cells, so tets only); warm is the best of 3 repeats. scikit-fem needs ~0.7 GB per 1000 points here, hence a small subset."""
+    cells, so tets only); warm is the best of 3 repeats. scikit-fem needs ~0.7 GB per 1000 points here,
+    hence a small subset."""
     import skfem
     interpolation._CACHE.pop(mesh, None)
     ours_cold, _ = _timed(locate, mesh, x)

@@ -43,7 +43,7 @@ class Field:
     >>> Field("displacement", np.zeros((4, 2)))
     Traceback (most recent call last):
     ...
-    mupif_lite.errors.InvalidInput: Field 'displacement': a vector quantity needs values of shape (rows, 3), got (4, 2)
+    mupif_lite.errors.InvalidInput: Field 'displacement': a vector quantity needs values of shape (rows, 3)...
 
     A nodal field with its mesh interpolates at points inside it:
 

@@ -33,7 +33,8 @@ class Mesh:
     Two tetrahedra of a unit cube's corner; a point force spread onto the nodes keeps its resultant:
 
     >>> import numpy as np
-    >>> mesh = Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], [("tet4", [[0, 1, 2, 3], [1, 2, 3, 4]])])
+    >>> corners = [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]]
+    >>> mesh = Mesh(corners, [("tet4", [[0, 1, 2, 3], [1, 2, 3, 4]])])
     >>> mesh.n_points, mesh.n_cells, mesh.cells[0][0]
     (5, 2, 'tetra')
     >>> x = np.array([[0.2, 0.2, 0.2], [0.6, 0.6, 0.6]])

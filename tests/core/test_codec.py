@@ -180,7 +180,8 @@ def test_garbage_raises_codec_error(data):
 # headers shaped like real ones but unusable: at least one buffer of >= 1 byte and no data region after the
 # header, so no buffer can fit; plus JSON that is not a header and bytes that are not JSON
 _bad_buffers = st.lists(st.fixed_dictionaries({
-    "dtype": st.sampled_from(["<f8", "|u1", "|b1", "|O", "<f2", "x"]), "shape": st.lists(st.integers(-1, 4), max_size=3),
+    "dtype": st.sampled_from(["<f8", "|u1", "|b1", "|O", "<f2", "x"]),
+    "shape": st.lists(st.integers(-1, 4), max_size=3),
     "offset": st.integers(-8, 64), "nbytes": st.integers(1, 64)}), min_size=1, max_size=2)
 _bad_headers = (st.fixed_dictionaries({"v": st.integers(0, 2), "body": json_trees, "buffers": _bad_buffers})
                 | json_trees.filter(lambda t: not (isinstance(t, dict) and set(t) == {"v", "body", "buffers"})))
