@@ -68,9 +68,7 @@ def test_yade_dem_app_reexecs_itself_under_the_yade_python(tmp_path):
 # The facet scene's nodes move at the constant velocity v of checks.facet_scene, so where they are is known
 # exactly; the API promises that a position sent is reached at the end of the next solveStep and that a
 # velocity sent is kept until changed. The builtin cases check the test itself.
-FACET_NODES_YADE = pytest.mark.xfail(strict=True, raises=NotImplementedError,
-                                     reason="facet nodes in YADE backend: branch yade")
-BACKENDS = ["builtin", pytest.param("yade", marks=FACET_NODES_YADE)]
+BACKENDS = ["builtin", "yade"]
 # node coordinates ~0.1 m: the builtin engine's worst difference here is 4.7e-16 (0 for a position sent)
 ROUND_OFF = 3e-15
 
