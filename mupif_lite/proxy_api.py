@@ -1,19 +1,73 @@
 """The Application API as seen from a workflow: one set of methods shared by the remote proxy
 (:class:`mupif_lite.transport.AppProxy`) and the in-process one (:class:`mupif_lite.workflow.LocalProxy`),
-so both have exactly the same signatures. Subclasses implement :meth:`_invoke`."""
+so both have exactly the same signatures. Subclasses implement :meth:`_invoke`, :meth:`_run_batch` and
+:meth:`call_async`."""
 from __future__ import annotations
 
-from typing import Any
+from concurrent.futures import Future
+from typing import Any, Callable
 
 from .api import Metadata
+from .errors import InvalidInput
 from .field import Field
 from .property import Property
 from .timestep import TimeStep
+
+API_METHODS = ("initialize", "solveStep", "finishStep", "getField", "setField", "getProperty", "setProperty",
+               "getCriticalTimeStep", "getMetadata", "terminate")
+CONTROL_METHODS = ("ping", "batch")
+
+
+def batch_entries(calls: list[tuple] | tuple) -> list[list]:
+    """``[(method, *args[, {keyword: value}]), ...]`` -> ``[[method, [args], {kwargs}], ...]``.
+
+    A trailing dict is taken as the keyword arguments (no API method takes a dict positionally), so
+    ``("initialize", {"rows": 3})`` batches ``initialize(rows=3)``.
+
+    >>> batch_entries([("solveStep", 1), ("initialize", {"rows": 3})])
+    [['solveStep', [1], {}], ['initialize', [], {'rows': 3}]]
+    """
+    if not isinstance(calls, (list, tuple)):
+        raise InvalidInput(f"batch: expected a list of (method, *args[, kwargs]) tuples, got {type(calls).__name__}")
+    entries = []
+    for i, call in enumerate(calls):
+        if not isinstance(call, (list, tuple)) or not call or not isinstance(call[0], str):
+            raise InvalidInput(f"batch: call {i} must be a (method, *args[, kwargs]) tuple, got {str(call)[:80]}")
+        if call[0] not in API_METHODS:
+            raise InvalidInput(f"batch: {call[0]!r} is not an API method; the API has: {', '.join(API_METHODS)}")
+        args, kwargs = list(call[1:]), {}
+        if args and isinstance(args[-1], dict):
+            kwargs = args.pop()
+            if not all(isinstance(k, str) for k in kwargs):
+                raise InvalidInput(f"batch: call {i} ({call[0]}): keyword names must be str")
+        entries.append([call[0], args, kwargs])
+    return entries
 
 
 class ApplicationCalls:
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         raise NotImplementedError
+
+    def _run_batch(self, entries: list[list]) -> list[Any]:
+        raise NotImplementedError
+
+    def call_async(self, method: str, *args: Any, **kwargs: Any) -> Future:
+        """Start ``method(*args, **kwargs)`` (an API method, ``batch`` or ``ping``) and return a Future."""
+        raise NotImplementedError
+
+    def _bound(self, method: str) -> Callable[..., Any]:
+        if method not in API_METHODS and method not in CONTROL_METHODS:
+            raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
+        return getattr(self, method)
+
+    def batch(self, calls: list[tuple]) -> list[Any]:
+        """Several API calls in one round trip, run in order; the first error is raised (the calls
+        before it have run). ``calls``: ``[("initialize", {"rows": 3}), ("setField", field),
+        ("solveStep", ts), ("getField", "displacement", t)]`` (a trailing dict holds keyword arguments)."""
+        entries = batch_entries(calls)
+        results = self._run_batch(entries)
+        return [Metadata.from_dict(r) if m == "getMetadata" and isinstance(r, dict) else r
+                for (m, _, _), r in zip(entries, results)]
 
     def initialize(self, **params: Any) -> None:
         return self._invoke("initialize", (), params)

@@ -124,13 +124,14 @@ class Server:
             return time.time()
         if method == "batch":
             if len(args) != 1 or not isinstance(args[0], list) or not all(
-                    isinstance(c, list) and len(c) == 2 and isinstance(c[0], str) and isinstance(c[1], list) for c in args[0]):
-                raise InvalidInput("batch: expected one list of [method, args] pairs")
+                    isinstance(c, list) and len(c) == 3 and isinstance(c[0], str) and isinstance(c[1], list)
+                    and isinstance(c[2], dict) for c in args[0]):
+                raise InvalidInput("batch: expected one list of [method, args, kwargs] triples")
             results = []
-            for sub_method, sub_args in args[0]:
+            for sub_method, sub_args, sub_kwargs in args[0]:
                 if sub_method not in API_METHODS:
                     raise InvalidInput(f"batch: {sub_method!r} is not an API method; the API has: {', '.join(API_METHODS)}")
-                results.append(self._dispatch(sub_method, sub_args, {}))
+                results.append(self._dispatch(sub_method, sub_args, sub_kwargs))
             return results
         result = getattr(self.app, method)(*args, **kwargs)
         if isinstance(result, Metadata):

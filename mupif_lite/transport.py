@@ -33,13 +33,10 @@ from . import errors as _errors
 from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .mesh import Mesh
-from .proxy_api import ApplicationCalls
+from .proxy_api import API_METHODS, CONTROL_METHODS, ApplicationCalls
 from .shm import remove_own_segments
 
 DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
-API_METHODS = ("initialize", "solveStep", "finishStep", "getField", "setField", "getProperty", "setProperty",
-               "getCriticalTimeStep", "getMetadata", "terminate")
-CONTROL_METHODS = ("ping", "batch")
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
 QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when something hangs
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
@@ -272,14 +269,12 @@ class AppProxy(ApplicationCalls):
     def ping(self) -> float:
         return self.call("ping")
 
-    def batch(self, calls: list[tuple]) -> list[Any]:
-        """Several API calls in one round trip, run in order; the first error is raised (the calls
-        before it have run). ``calls``: ``[("setField", field), ("solveStep", ts), ("getField", "displacement", t)]``."""
-        return self.call("batch", [[c[0], list(c[1:])] for c in calls])
+    def _run_batch(self, entries: list[list]) -> list[Any]:
+        return self.call("batch", entries)
 
     def call_async(self, method: str, *args: Any, **kwargs: Any) -> Future:
         """Start a call and return a Future: how a workflow drives many apps (an RVE farm) at once."""
-        return _executor().submit(self.call, method, *args, **kwargs)
+        return _executor().submit(self._bound(method), *args, **kwargs)
 
     # plumbing ---------------------------------------------------------------------------------------
     def with_timeout(self, seconds: float) -> "AppProxy":

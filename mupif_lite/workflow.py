@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import time
 from concurrent.futures import Future
 from typing import Any
 
@@ -44,13 +45,17 @@ class LocalProxy(ApplicationCalls):
     def with_timeout(self, seconds: float) -> "LocalProxy":
         return self
 
-    def batch(self, calls: list[tuple]) -> list[Any]:
-        return [self._invoke(c[0], tuple(c[1:]), {}) for c in calls]
+    def _run_batch(self, entries: list[list]) -> list[Any]:
+        return [self._invoke(method, tuple(args), kwargs) for method, args, kwargs in entries]
+
+    def ping(self) -> float:
+        return time.time()
 
     def call_async(self, method: str, *args: Any, **kwargs: Any) -> Future:
+        """Runs the call at once (an in-process app has no other thread) and returns its Future."""
         future: Future = Future()
         try:
-            future.set_result(self._invoke(method, args, kwargs))
+            future.set_result(self._bound(method)(*args, **kwargs))
         except Exception as exc:
             future.set_exception(exc)
         return future

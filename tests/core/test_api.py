@@ -134,3 +134,22 @@ def test_metadata_lists_units_and_survives_the_codec():
                                  "description": ""}
     back = Metadata.from_dict(codec.decode(codec.encode(meta)))
     assert back == meta
+
+
+def test_a_local_proxy_batches_keyword_arguments_and_runs_a_batch_asynchronously():
+    from mupif_lite.workflow import LocalProxy
+    proxy = LocalProxy(SpringApp(), "spring")
+    force = Field("external_force", np.full((3, 3), 4.0))
+    results = proxy.batch([("initialize", {"stiffness": 2.0, "n": 3}), ("setField", force),
+                           ("solveStep", TimeStep(1, 1.0, 1.0)), ("getField", "displacement", 1.0)])
+    assert results[:3] == [None, None, None]
+    np.testing.assert_array_equal(results[3].values, np.full((3, 3), 2.0))  # u = f / k = 4 / 2
+    future = proxy.call_async("batch", [("getProperty", "strain_energy", 1.0), ("getMetadata",)])
+    energy, meta = future.result(timeout=5)
+    assert energy.value == 0.5 * 2.0 * 9 * 2.0 ** 2 and isinstance(meta, Metadata) and meta.status == "running"
+    with pytest.raises(InvalidInput, match="stiffness must be > 0"):  # keyword arguments reach the app
+        proxy.batch([("initialize", {"stiffness": -1.0})])
+    with pytest.raises(InvalidInput, match="'bogus' is not an API method"):
+        proxy.batch([("bogus",)])
+    with pytest.raises(InvalidInput, match="unknown method 'bogus'"):
+        proxy.call_async("bogus").result(timeout=5)

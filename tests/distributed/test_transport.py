@@ -186,6 +186,19 @@ def test_batch_runs_several_calls_in_one_round_trip(echo):
         echo.batch([("getField", "velocity", 0.0)])
 
 
+def test_batch_carries_keyword_arguments_and_runs_through_call_async(run):
+    app = run.start("echo", name=f"echo-batch-{os.getpid()}")
+    _, f, meta = app.batch([("initialize", {"rows": 2}), ("getField", "displacement", 0.0), ("getMetadata",)])
+    np.testing.assert_array_equal(f.values, np.arange(6.0).reshape(2, 3))  # rows=2 reached the app
+    assert meta.status == "initialized"
+    with pytest.raises(InvalidInput, match="unknown parameters"):
+        app.batch([("initialize", {"bogus": 1})])
+    f, steps = app.call_async("batch", [("initialize", {"rows": 1}), ("getField", "displacement", 0.0)]).result(timeout=10)
+    assert f is None and steps.values.shape == (1, 3)
+    assert app.call_async("initialize", rows=3).result(timeout=10) is None
+    assert app.getField("displacement", 0.0).values.shape == (3, 3)
+
+
 def test_calls_to_several_apps_run_concurrently(run):
     apps = [run.start("echo", name=f"echo-par{i}-{os.getpid()}") for i in range(3)]
     for a in apps:
