@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 import struct
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -35,6 +35,7 @@ _ALLOWED_DTYPES = {np.dtype(t).str for t in (
     np.float32, np.float64, np.complex64, np.complex128)}
 _MAX_HEADER = 64 * 1024 * 1024
 _MAX_DIMS = 32  # numpy's limit is 64
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)  # built once: json.dumps(**options) builds one per call
 
 
 class MeshMissing(CodecError):
@@ -62,7 +63,31 @@ class _Writer:
         return {"$nd": len(self.buffers) - 1}
 
     def tree(self, obj: Any) -> Any:
-        if obj is None or isinstance(obj, (bool, str)):
+        t = type(obj)  # exact-type fast path for what small calls are made of (isinstance chains cost ~2x)
+        if t is str or t is bool or obj is None:
+            return obj
+        if t is int:
+            return obj
+        if t is float:
+            return obj if math.isfinite(obj) else {"$f": repr(obj)}
+        if t is list:
+            return [self.tree(x) for x in obj]
+        if t is dict:
+            return self.mapping(obj)
+        return self.other(obj)
+
+    def mapping(self, obj: dict) -> dict[str, Any]:
+        out = {}
+        for k, v in obj.items():
+            if type(k) is not str:
+                raise CodecError(f"dict keys must be str, got {type(k).__name__} ({k!r})")
+            if k[:1] == "$":
+                raise CodecError(f"dict keys must not start with '$' ({k!r})")
+            out[k] = self.tree(v)
+        return out
+
+    def other(self, obj: Any) -> Any:
+        if isinstance(obj, (bool, str)):
             return obj
         if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
             return int(obj)
@@ -77,14 +102,7 @@ class _Writer:
             items = [self.tree(x) for x in obj]
             return items if isinstance(obj, list) else {"$t": items}
         if isinstance(obj, dict):
-            out = {}
-            for k, v in obj.items():
-                if not isinstance(k, str):
-                    raise CodecError(f"dict keys must be str, got {type(k).__name__} ({k!r})")
-                if k.startswith("$"):
-                    raise CodecError(f"dict keys must not start with '$' ({k!r})")
-                out[k] = self.tree(v)
-            return out
+            return self.mapping(obj)
         if isinstance(obj, Field):
             return {"$field": {
                 "quantity": obj.quantity, "values": self.array(obj.values), "location": obj.location.value,
@@ -113,8 +131,12 @@ class _Writer:
                           "cells": [[name, self.array(conn)] for name, conn in mesh.cells]}}
 
 
-def encode(obj: Any, known_meshes: set[str] | None = None) -> bytes:
-    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference."""
+def encode(obj: Any, known_meshes: set[str] | None = None,
+           shm: Callable[[int], tuple[dict[str, Any], memoryview] | None] | None = None) -> bytes:
+    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference.
+
+    ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view)`` for the array buffers: they
+    are written there (the only copy) and the message carries ``ref`` instead of the buffers."""
     w = _Writer(known_meshes)
     body = w.tree(obj)
     offset = 0
@@ -122,7 +144,15 @@ def encode(obj: Any, known_meshes: set[str] | None = None) -> bytes:
     for a in w.buffers:
         descs.append({"dtype": a.dtype.str, "shape": list(a.shape), "offset": offset, "nbytes": a.nbytes})
         offset += (a.nbytes + 7) & ~7
-    header = json.dumps({"v": 1, "body": body, "buffers": descs}, separators=(",", ":"), allow_nan=False).encode()
+    chunk = shm(offset) if shm is not None and offset else None
+    if chunk is not None:
+        ref, view = chunk
+        for a, d in zip(w.buffers, descs):
+            if a.nbytes:
+                view[d["offset"]:d["offset"] + a.nbytes] = memoryview(a).cast("B")
+        header = _JSON.encode({"v": 1, "body": body, "buffers": descs, "shm": ref}).encode()
+        return b"".join((MAGIC, struct.pack("<I", len(header)), header))
+    header = _JSON.encode({"v": 1, "body": body, "buffers": descs}).encode()
     start = len(MAGIC) + 4 + len(header)
     pad0 = (-start) & 7
     parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, b"\0" * pad0]
@@ -164,17 +194,18 @@ class _Reader:
         return a.copy() if self.copy else a
 
     def tree(self, node: Any) -> Any:
-        if node is None or isinstance(node, (bool, int, float, str)):
-            return node
-        if isinstance(node, list):
+        t = type(node)  # json.loads makes only these types
+        if t is dict:
+            if len(node) == 1:
+                (tag, val), = node.items()
+                if tag[:1] == "$":
+                    return self.tagged(tag, val)
+            return {k: self.tree(v) for k, v in node.items()}
+        if t is list:
             return [self.tree(x) for x in node]
-        if not isinstance(node, dict):
-            raise CodecError(f"unexpected JSON value of type {type(node).__name__}")
-        if len(node) == 1:
-            (tag, val), = node.items()
-            if tag.startswith("$"):
-                return self.tagged(tag, val)
-        return {k: self.tree(v) for k, v in node.items()}
+        if node is None or t is str or t is float or t is int or t is bool:
+            return node
+        raise CodecError(f"unexpected JSON value of type {t.__name__}")
 
     def nd(self, node: Any) -> np.ndarray:
         if not (isinstance(node, dict) and set(node) == {"$nd"} and isinstance(node["$nd"], int)
@@ -268,21 +299,35 @@ def _learn_quantity(name: str, unit: Any, component_shape: tuple[int, ...] | Non
     register_quantity(name, kind, unit if isinstance(unit, str) else "1", "learnt from a message")
 
 
-def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | None = None, copy: bool = False) -> Any:
-    """Decode one message. Arrays are views on ``data`` (read-only for bytes) unless ``copy``."""
+_HEADER_KEYS = ({"v", "body", "buffers"}, {"v", "body", "buffers", "shm"})
+
+
+def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | None = None, copy: bool = False,
+           shm: Callable[[Any], np.ndarray] | None = None) -> Any:
+    """Decode one message. Arrays are views on ``data`` (read-only for bytes) unless ``copy``.
+
+    A message whose buffers are in shared memory needs ``shm(ref)``, which returns the chunk as a
+    read-only array; the decoded arrays are then views on it (no copy unless ``copy``)."""
     mv = memoryview(data)
     if len(mv) < 8 or bytes(mv[:4]) != MAGIC:
         raise CodecError("not a mupif_lite message (bad magic or shorter than 8 bytes)")
     (hlen,) = struct.unpack("<I", mv[4:8])
     if hlen > _MAX_HEADER or 8 + hlen > len(mv):
         raise CodecError(f"header length {hlen} exceeds the message ({len(mv)} bytes)")
+    raw = bytes(mv[8:8 + hlen])
     try:
-        header = json.loads(bytes(mv[8:8 + hlen]).decode("utf-8"))
+        header = json.loads(raw.decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, int longer than 4300 digits
         raise CodecError(f"header is not valid UTF-8 JSON: {exc}") from None
-    if not isinstance(header, dict) or set(header) != {"v", "body", "buffers"} or header["v"] != 1:
-        raise CodecError("header must be {v: 1, body, buffers}")
+    if type(header) is not dict or set(header) not in _HEADER_KEYS or header["v"] != 1:
+        raise CodecError("header must be {v: 1, body, buffers[, shm]}")
+    if header["buffers"] == [] and b"$" not in raw:
+        return header["body"]  # no tags anywhere: the JSON tree is the value (the tiny-call path)
     base = 8 + hlen + ((-(8 + hlen)) & 7)
+    if "shm" in header:
+        if shm is None:
+            raise CodecError("the message's buffers are in shared memory, which this receiver does not read")
+        mv, base = memoryview(shm(header["shm"])), 0
     reader = _Reader(mv, header["buffers"], base, mesh_cache, copy)
     try:
         return reader.tree(header["body"])

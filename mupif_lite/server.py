@@ -24,12 +24,14 @@ from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import InvalidInput
 from .mesh import Mesh
-from .transport import (API_METHODS, CONTROL_METHODS, DEFAULT_NAMESPACE, Node, TransportConfig, alive_key,
-                        config_from_env, error_payload, rpc_key)
+from .shm import SHM_TOKEN
+from .transport import (API_METHODS, CONTROL_METHODS, DEFAULT_NAMESPACE, REPLY_PICKUP_S, Node, TransportConfig,
+                        alive_key, config_from_env, error_payload, rpc_key)
 
 log = logging.getLogger("mupif_lite.server")
 MESH_CACHE_SIZE = 32
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+_REQUEST_KEYS = {"method", "args", "kwargs", "meshes"}
 
 
 class _MeshCache(OrderedDict):
@@ -90,34 +92,37 @@ class Server:
         method = "?"
         try:
             try:
-                method, args, kwargs, caller_meshes = self._parse(query)
+                method, args, kwargs, caller_meshes, reply_shm = self._parse(query)
                 result = self._dispatch(method, args, kwargs)
-                out = encode({"ok": result}, known_meshes=caller_meshes)
+                out = encode({"ok": result}, known_meshes=caller_meshes,
+                             shm=self.node.shm_alloc(REPLY_PICKUP_S) if reply_shm else None)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:
                 level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
                 log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
                 out = encode({"error": error_payload(exc)})
-            query.reply(self.key, self.node.payload(out))  # replies inherit the query's congestion control
+            query.reply(query.key_expr, out)  # replies inherit the query's congestion control
         finally:
             query.drop()
         if method == "terminate":
             self._stop.set()
 
-    def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str]]:
+    def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str], bool]:
         if query.payload is None:
             raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
-        req = decode(query.payload.to_bytes(), mesh_cache=self.mesh_cache)
-        if not isinstance(req, dict) or set(req) != {"method", "args", "kwargs", "meshes"}:
-            raise CodecError("request must be {method, args, kwargs, meshes}")
+        req = decode(query.payload.to_bytes(), mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
+        if type(req) is not dict or not _REQUEST_KEYS <= set(req) <= _REQUEST_KEYS | {"shm"}:
+            raise CodecError("request must be {method, args, kwargs, meshes[, shm]}")
         method, args, kwargs, meshes = req["method"], req["args"], req["kwargs"], req["meshes"]
         if not isinstance(method, str) or not isinstance(args, list) or not isinstance(kwargs, dict) \
                 or not isinstance(meshes, list) or not all(isinstance(h, str) for h in meshes):
             raise CodecError("request: method must be a str, args a list, kwargs a dict, meshes a list of str")
         if method not in API_METHODS and method not in CONTROL_METHODS:
             raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
-        return method, args, kwargs, set(meshes)
+        # the caller can open our segments exactly when it has our token (same host, /dev/shm and user)
+        reply_shm = self.node.shm_enabled and req.get("shm") == SHM_TOKEN
+        return method, args, kwargs, set(meshes), reply_shm
 
     def _dispatch(self, method: str, args: list, kwargs: dict) -> Any:
         if method == "ping":

@@ -34,7 +34,7 @@ from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .mesh import Mesh
 from .proxy_api import API_METHODS, CONTROL_METHODS, ApplicationCalls
-from .shm import remove_own_segments
+from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmUnavailable, remove_own_segments
 
 DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
@@ -42,6 +42,7 @@ QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when somet
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
 SHM_PAYLOAD_MIN = 256 << 10
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
+REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
 
 
 def rpc_key(ns: str, name: str) -> str:
@@ -75,10 +76,9 @@ class TransportConfig:
         c.insert_json5("scouting/gossip/enabled", "false")
         c.insert_json5("connect/endpoints", json.dumps(self.connect))
         c.insert_json5("listen/endpoints", json.dumps(self.listen))
-        c.insert_json5("transport/shared_memory/enabled", "true")
-        c.insert_json5("transport/shared_memory/transport_optimization/pool_size", str(self.shm_pool_bytes))
-        # below this size a message is cheaper to copy through the socket than to stage in SHM
-        c.insert_json5("transport/shared_memory/transport_optimization/message_size_threshold", str(SHM_PAYLOAD_MIN))
+        # large payloads travel in our own shared memory (mupif_lite.shm), which Zenoh's Python API cannot
+        # hand out without a copy; Zenoh carries only the messages
+        c.insert_json5("transport/shared_memory/enabled", "false")
         # larger socket buffers and rx batches measured ~1.5x faster for MB-sized fields (anchors/zenoh.md)
         c.insert_json5("transport/link/rx/buffer_size", str(16 << 20))
         if self.lease_ms:
@@ -106,28 +106,50 @@ class Node:
             where = ", ".join(config.connect or config.listen) or "(no endpoint)"
             raise AppNotFound(f"cannot open a Zenoh {config.mode} session on {where}: {exc}") from None
         self._closed = False
-        self._shm_provider = None
-        self._shm_lock = threading.Lock()
-        self.shm_fallbacks = 0  # large payloads sent as plain bytes because the SHM pool was full
+        self._arena: ShmArena | None = None
+        self._arena_lock = threading.Lock()
+        self.shm_maps = ShmMaps()
+        self.shm_fallbacks = 0  # large payloads sent inline because the arena was full
 
-    def payload(self, data: bytes) -> bytes | zenoh.ZBytes:
-        """Large payloads go out in an explicit SHM buffer (measured 2-4x faster than implicit SHM for
-        query payloads); small ones as bytes."""
-        if len(data) < SHM_PAYLOAD_MIN or not self.config.shm_pool_bytes or len(data) > self.config.shm_pool_bytes // 2:
-            return data
-        import zenoh.shm as zshm
-        with self._shm_lock:
-            if self._shm_provider is None:
-                self._shm_provider = zshm.ShmProvider.default_backend(self.config.shm_pool_bytes)
-            try:
-                # never block: chunks still referenced by a receiver that was killed are never released,
-                # so a blocking allocation could wait forever once they fill the pool
-                buf = self._shm_provider.alloc(len(data), zshm.Defragment(zshm.GarbageCollect()))
-            except zenoh.ZError:
+    @property
+    def shm_enabled(self) -> bool:
+        return bool(self.config.shm_pool_bytes) and bool(SHM_TOKEN)
+
+    @property
+    def shm_sent(self) -> int:
+        """Messages whose buffers this process sent through shared memory."""
+        return self._arena.sent if self._arena is not None else 0
+
+    @property
+    def shm_received(self) -> int:
+        """Messages whose buffers this process received through shared memory (decoded without a copy)."""
+        return self.shm_maps.received
+
+    def shm_alloc(self, expires_s: float | None = None, refs: list | None = None):
+        """The ``shm`` argument of :func:`codec.encode`: a chunk of this process's arena for payloads of
+        at least ``SHM_PAYLOAD_MIN`` bytes (smaller ones are cheaper inline); ``refs`` collects the chunks
+        handed out, so a caller can take them back when the receiver never picks them up."""
+        if not self.shm_enabled:
+            return None
+
+        def alloc(nbytes: int):
+            if nbytes < SHM_PAYLOAD_MIN:
+                return None
+            with self._arena_lock:
+                if self._arena is None:
+                    self._arena = ShmArena(self.config.shm_pool_bytes)
+            chunk = self._arena.alloc(nbytes, expires_s)
+            if chunk is None:
                 self.shm_fallbacks += 1
-                return data
-        buf[0:len(data)] = data
-        return zenoh.ZBytes(buf)
+            elif refs is not None:
+                refs.append(chunk[0])
+            return chunk
+        return alloc
+
+    def shm_abandon(self, refs: list) -> None:
+        if self._arena is not None:
+            for ref in refs:
+                self._arena.abandon(ref)
 
     @property
     def endpoints(self) -> list[str]:
@@ -166,6 +188,8 @@ class Node:
             try:
                 self.session.close()
             finally:
+                if self._arena is not None:
+                    self._arena.close()
                 remove_own_segments()
 
 
@@ -262,6 +286,7 @@ class AppProxy(ApplicationCalls):
         self.log_path = log_path
         self._mesh_cache: dict[str, Mesh] = {}     # meshes received from the app
         self._app_has: set[str] = set()            # mesh hashes the app is known to hold
+        self._shm_ok = True                        # False once the app said it cannot open our segments
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         return self.call(method, *args, kwargs=kwargs)
@@ -286,21 +311,35 @@ class AppProxy(ApplicationCalls):
 
     def call(self, method: str, *args: Any, kwargs: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         timeout = timeout if timeout is not None else self.timeouts.get(method, self.timeout)
-        request = {"method": method, "args": list(args), "kwargs": kwargs or {}, "meshes": sorted(self._mesh_cache)}
-        for attempt in range(2):
-            payload = encode(request, known_meshes=self._app_has)
-            reply = self._get(payload, method, timeout)
-            if "error" in reply and reply["error"].get("type") == "MeshMissing" and attempt == 0:
+        request = {"method": method, "args": list(args), "kwargs": kwargs or {}, "meshes": list(self._mesh_cache)}
+        if self.node.shm_enabled:
+            request["shm"] = SHM_TOKEN  # the app may reply through shared memory when it has the same token
+        for attempt in range(3):
+            refs: list = []
+            shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None
+            payload = encode(request, known_meshes=self._app_has, shm=shm)
+            try:
+                reply = self._get(payload, method, timeout)
+            except AppDied:
+                self.node.shm_abandon(refs)
+                raise
+            error_type = reply["error"].get("type") if "error" in reply else None
+            if error_type == "ShmUnavailable" and self._shm_ok:
+                self.node.shm_abandon(refs)
+                self._shm_ok = False  # the app cannot open our segments (another host or container)
+                continue
+            if error_type == "MeshMissing" and self._app_has:
                 self._app_has.clear()  # the app lost its cache (restarted): resend meshes in full
                 continue
             break
-        self._app_has.update(_mesh_hashes(request))
+        if args or kwargs:  # meshes travel only in arguments
+            self._app_has.update(_mesh_hashes(request))
         if "error" in reply:
             raise rebuild_error(reply["error"])
         return reply.get("ok")
 
     def _get(self, payload: bytes, method: str, timeout: float) -> dict[str, Any]:
-        replies = self.node.session.get(self.key, payload=self.node.payload(payload), timeout=timeout,
+        replies = self.node.session.get(self.key, payload=payload, timeout=timeout,
                                         congestion_control=zenoh.CongestionControl.BLOCK,
                                         consolidation=zenoh.ConsolidationMode.NONE)
         got = None
@@ -315,10 +354,10 @@ class AppProxy(ApplicationCalls):
         if got is None:
             raise AppDied(f"{self.name}.{method}: the app is gone (no reply from {self.key}){self._log_hint()}")
         try:
-            reply = decode(got, mesh_cache=self._mesh_cache)
+            reply = decode(got, mesh_cache=self._mesh_cache, shm=self.node.shm_maps.resolve)
         except CodecError as exc:
             raise CodecError(f"{self.name}.{method}: malformed reply: {exc}") from None
-        if not isinstance(reply, dict) or not ({"ok"} == set(reply) or {"error"} == set(reply)):
+        if type(reply) is not dict or len(reply) != 1 or not ("ok" in reply or "error" in reply):
             raise CodecError(f"{self.name}.{method}: reply must be {{ok}} or {{error}}")
         return reply
 

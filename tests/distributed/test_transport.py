@@ -61,12 +61,18 @@ def test_unknown_field_names_what_is_accepted(echo):
         echo.initialize(bogus=1)
 
 
-def test_field_of_64_MB_round_trips(echo):
+def test_field_of_64_MB_round_trips_through_shared_memory(run, echo):
+    node = run.node
+    sent, received, fallbacks = node.shm_sent, node.shm_received, node.shm_fallbacks
     values = np.random.rand(64 * 1024 * 1024 // 24, 3)
     echo.setField(Field("displacement", values))
     back = echo.getField("displacement", 0.0)
     assert back.values.nbytes >= 64 * 1e6
     np.testing.assert_array_equal(back.values, values)
+    # both ways through shared memory, none fell back to bytes; the received array is a read-only view
+    assert (node.shm_sent - sent, node.shm_received - received, node.shm_fallbacks - fallbacks) == (1, 1, 0)
+    assert not back.values.flags.writeable and not back.values.flags.owndata
+    del back
 
 
 def test_mesh_is_sent_once_then_by_hash(echo):
@@ -210,15 +216,44 @@ def test_calls_to_several_apps_run_concurrently(run):
     assert time.monotonic() - t0 < 1.2  # three 0.5 s solves overlap instead of taking 1.5 s
 
 
-def test_a_full_shm_pool_falls_back_to_plain_bytes_instead_of_blocking():
+def test_a_full_shm_arena_falls_back_to_plain_bytes_instead_of_blocking():
+    from mupif_lite.codec import decode, encode
+    from mupif_lite.shm import ShmMaps
     from mupif_lite.transport import Node, TransportConfig
     node = Node(TransportConfig(mode="peer", shm_pool_bytes=1 << 20))
+    receiver = ShmMaps()
     try:
-        held = node.payload(b"x" * (400 << 10))         # in SHM, still referenced
-        assert not isinstance(held, bytes)
-        second = node.payload(b"y" * (400 << 10))
-        third = node.payload(b"z" * (400 << 10))         # the pool (1 MiB) is full: returns at once
-        assert isinstance(third, bytes) and node.shm_fallbacks == 1
-        del held, second
+        block = {"a": np.ones(400 << 7)}                # 400 KB
+        messages = [encode(block, shm=node.shm_alloc()) for _ in range(3)]
+        assert [len(m) < 1000 for m in messages] == [True, True, False]  # the third did not fit: inline
+        assert node.shm_sent == 2 and node.shm_fallbacks == 1
+        held = [decode(m, shm=receiver.resolve)["a"] for m in messages]
+        assert all((h == 1).all() for h in held) and receiver.received == 2
+        assert len(encode(block, shm=node.shm_alloc())) > 1000  # still held by the receiver's arrays
+        del held                                        # the receiver lets go: the chunks return
+        assert len(encode(block, shm=node.shm_alloc())) < 1000
     finally:
         node.close()
+
+
+def test_chunks_held_by_a_killed_receiver_are_taken_back(tmp_path):
+    from mupif_lite.codec import encode
+    from mupif_lite.shm import ShmArena
+    arena = ShmArena(1 << 20)
+    try:
+        (tmp_path / "m").write_bytes(encode({"a": np.ones(100_000)}, shm=arena.alloc))
+        holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+            import sys, time
+            from mupif_lite.codec import decode
+            from mupif_lite.shm import ShmMaps
+            held = decode(open({str(tmp_path / "m")!r}, "rb").read(), shm=ShmMaps().resolve)
+            print(held["a"].sum(), flush=True)
+            time.sleep(60)
+        """)], stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+        assert float(holder.stdout.readline()) == 100_000.0
+        assert arena.in_use() > 0                       # held by the live receiver
+        holder.kill()
+        holder.wait()
+        assert arena.in_use() == 0                      # its holder is dead: the chunk is free again
+    finally:
+        arena.close()
