@@ -35,7 +35,37 @@ _ALLOWED_DTYPES = {np.dtype(t).str for t in (
     np.float32, np.float64, np.complex64, np.complex128)}
 _MAX_HEADER = 64 * 1024 * 1024
 _MAX_DIMS = 32  # numpy's limit is 64
-_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)  # built once: json.dumps(**options) builds one per call
+
+
+def _no_default(obj: Any) -> Any:
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+# json.dumps and JSONEncoder.encode build a C encoder on every call (~2 us, a third of a tiny call's
+# encode); this one is built once. Cycles cannot reach it: the writer's walk would recurse first.
+_C_ENCODER = json.encoder.c_make_encoder and json.encoder.c_make_encoder(
+    None, _no_default, json.encoder.encode_basestring_ascii, None, ":", ",", False, False, False)
+_PY_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+_C_SCANNER = json.scanner.c_make_scanner and json.scanner.c_make_scanner(json.JSONDecoder())
+_PADS = [b"\0" * i for i in range(8)]
+
+
+def _json_bytes(obj: Any) -> bytes:
+    if _C_ENCODER is None:
+        return _PY_ENCODER.encode(obj).encode()
+    return "".join(_C_ENCODER(obj, 0)).encode()
+
+
+def _json_value(text: str) -> Any:
+    if _C_SCANNER is None:
+        return json.loads(text)
+    try:
+        value, end = _C_SCANNER(text, 0)
+    except StopIteration as exc:
+        raise json.JSONDecodeError("Expecting value", text, exc.value) from None
+    if end != len(text) and text[end:].strip():
+        raise json.JSONDecodeError("Extra data", text, end)
+    return value
 
 
 class MeshMissing(CodecError):
@@ -150,15 +180,13 @@ def encode(obj: Any, known_meshes: set[str] | None = None,
         for a, d in zip(w.buffers, descs):
             if a.nbytes:
                 view[d["offset"]:d["offset"] + a.nbytes] = memoryview(a).cast("B")
-        header = _JSON.encode({"v": 1, "body": body, "buffers": descs, "shm": ref}).encode()
+        header = _json_bytes({"v": 1, "body": body, "buffers": descs, "shm": ref})
         return b"".join((MAGIC, struct.pack("<I", len(header)), header))
-    header = _JSON.encode({"v": 1, "body": body, "buffers": descs}).encode()
-    start = len(MAGIC) + 4 + len(header)
-    pad0 = (-start) & 7
-    parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, b"\0" * pad0]
+    header = _json_bytes({"v": 1, "body": body, "buffers": descs})
+    parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]]
     for a in w.buffers:
         parts.append(memoryview(a).cast("B") if a.nbytes else b"")
-        parts.append(b"\0" * ((-a.nbytes) & 7))
+        parts.append(_PADS[(-a.nbytes) & 7])
     return b"".join(parts)
 
 
@@ -309,17 +337,17 @@ def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | N
     A message whose buffers are in shared memory needs ``shm(ref)``, which returns the chunk as a
     read-only array; the decoded arrays are then views on it (no copy unless ``copy``)."""
     mv = memoryview(data)
-    if len(mv) < 8 or bytes(mv[:4]) != MAGIC:
+    if len(mv) < 8 or mv[:4] != MAGIC:
         raise CodecError("not a mupif_lite message (bad magic or shorter than 8 bytes)")
-    (hlen,) = struct.unpack("<I", mv[4:8])
+    hlen = int.from_bytes(mv[4:8], "little")
     if hlen > _MAX_HEADER or 8 + hlen > len(mv):
         raise CodecError(f"header length {hlen} exceeds the message ({len(mv)} bytes)")
     raw = bytes(mv[8:8 + hlen])
     try:
-        header = json.loads(raw.decode("utf-8"))
+        header = _json_value(raw.decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, int longer than 4300 digits
         raise CodecError(f"header is not valid UTF-8 JSON: {exc}") from None
-    if type(header) is not dict or set(header) not in _HEADER_KEYS or header["v"] != 1:
+    if type(header) is not dict or header.keys() not in _HEADER_KEYS or header["v"] != 1:
         raise CodecError("header must be {v: 1, body, buffers[, shm]}")
     if header["buffers"] == [] and b"$" not in raw:
         return header["body"]  # no tags anywhere: the JSON tree is the value (the tiny-call path)

@@ -1,7 +1,7 @@
 """Serving an Application over Zenoh, and the process entry every app kind uses (:func:`app_main`).
 
-Queries arrive on Zenoh's callback thread and are queued; the serving thread (the main thread of an
-app process) decodes, dispatches and replies one at a time, so an app never sees two calls at once.
+Queries wait in Zenoh's FIFO; one serving thread decodes, dispatches and replies one at a time, so an
+app never sees two calls at once.
 A malformed request gets an error reply and the server keeps serving; only ``terminate`` (or SIGTERM /
 SIGINT) stops it.
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import queue
 import signal
 import sys
 import threading
@@ -31,7 +30,7 @@ from .transport import (API_METHODS, CONTROL_METHODS, DEFAULT_NAMESPACE, REPLY_P
 log = logging.getLogger("mupif_lite.server")
 MESH_CACHE_SIZE = 32
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
-_REQUEST_KEYS = {"method", "args", "kwargs", "meshes"}
+_REQUEST_KEYS = ({"method", "args", "kwargs", "meshes"}, {"method", "args", "kwargs", "meshes", "shm"})
 
 
 class _MeshCache(OrderedDict):
@@ -45,36 +44,38 @@ class _MeshCache(OrderedDict):
 
 
 class Server:
-    def __init__(self, app: Application, name: str, node: Node, in_main_thread: bool = False):
-        """``in_main_thread``: run calls in the thread of :meth:`serve_forever` (for solvers that need the
-        main thread); otherwise they run on Zenoh's callback thread, which saves ~35 us per call."""
+    def __init__(self, app: Application, name: str, node: Node):
+        """Serve ``app`` at once: queries wait in Zenoh's own FIFO (no Python runs on Zenoh's threads) and
+        one serving thread takes them in order. A callback on Zenoh's thread measured 15-35 us slower per
+        call (it acquires the GIL from a foreign thread); the main thread stays free for signals."""
         self.app = app
-        self.in_main_thread = in_main_thread
         self.name = name
         self.node = node
         self.key = rpc_key(node.namespace, name)
         self.mesh_cache: _MeshCache = _MeshCache()
-        self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.calls = 0
-        self._queryable = node.session.declare_queryable(self.key, self._queue.put if in_main_thread else self.handle)
+        self._queryable = node.session.declare_queryable(self.key)
         self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
+        self._thread = threading.Thread(target=self._serve_queries, name=f"serve-{name}", daemon=True)
+        self._thread.start()
         log.info("serving %s on %s", type(app).__name__, self.key)
 
-    def serve_forever(self) -> None:
-        while not self.in_main_thread and not self._stop.wait(0.2):
-            pass
+    def _serve_queries(self) -> None:
         while not self._stop.is_set():
             try:
-                query = self._queue.get(timeout=0.2)
-            except queue.Empty:
-                continue
+                query = self._queryable.recv()
+            except Exception:  # the queryable was undeclared or the session closed
+                break
             self.handle(query)
 
+    def serve_forever(self) -> None:
+        """Block until ``terminate`` or :meth:`stop` (the serving thread does the work)."""
+        while not self._stop.wait(0.2):
+            pass
+
     def serve_in_thread(self) -> threading.Thread:
-        t = threading.Thread(target=self.serve_forever, name=f"serve-{self.name}", daemon=True)
-        t.start()
-        return t
+        return self._thread
 
     def stop(self) -> None:
         self._stop.set()
@@ -109,14 +110,15 @@ class Server:
             self._stop.set()
 
     def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str], bool]:
-        if query.payload is None:
+        payload = query.payload
+        if payload is None:
             raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
-        req = decode(query.payload.to_bytes(), mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
-        if type(req) is not dict or not _REQUEST_KEYS <= set(req) <= _REQUEST_KEYS | {"shm"}:
+        req = decode(payload.to_bytes(), mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
+        if type(req) is not dict or req.keys() not in _REQUEST_KEYS:
             raise CodecError("request must be {method, args, kwargs, meshes[, shm]}")
         method, args, kwargs, meshes = req["method"], req["args"], req["kwargs"], req["meshes"]
-        if not isinstance(method, str) or not isinstance(args, list) or not isinstance(kwargs, dict) \
-                or not isinstance(meshes, list) or not all(isinstance(h, str) for h in meshes):
+        if type(method) is not str or type(args) is not list or type(kwargs) is not dict \
+                or type(meshes) is not list or not all(type(h) is str for h in meshes):
             raise CodecError("request: method must be a str, args a list, kwargs a dict, meshes a list of str")
         if method not in API_METHODS and method not in CONTROL_METHODS:
             raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
@@ -184,7 +186,7 @@ def app_main(make_app: Callable[[argparse.Namespace], Application],
 
     app = make_app(args)
     node = Node(cfg, args.namespace)
-    server = Server(app, name, node, in_main_thread=bool(getattr(app, "needs_main_thread", False)))
+    server = Server(app, name, node)
     print(f"mupif-lite: {kind} app {name!r} serving on {server.key} via {', '.join(cfg.connect or cfg.listen)}",
           file=sys.stderr, flush=True)
     try:

@@ -109,11 +109,9 @@ class Node:
         self._arena: ShmArena | None = None
         self._arena_lock = threading.Lock()
         self.shm_maps = ShmMaps()
+        self.shm_enabled = bool(config.shm_pool_bytes) and bool(SHM_TOKEN)
         self.shm_fallbacks = 0  # large payloads sent inline because the arena was full
 
-    @property
-    def shm_enabled(self) -> bool:
-        return bool(self.config.shm_pool_bytes) and bool(SHM_TOKEN)
 
     @property
     def shm_sent(self) -> int:
@@ -316,7 +314,7 @@ class AppProxy(ApplicationCalls):
             request["shm"] = SHM_TOKEN  # the app may reply through shared memory when it has the same token
         for attempt in range(3):
             refs: list = []
-            shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None
+            shm = self.node.shm_alloc(refs=refs) if self._shm_ok and (args or kwargs) else None  # arrays travel only in arguments
             payload = encode(request, known_meshes=self._app_has, shm=shm)
             try:
                 reply = self._get(payload, method, timeout)
@@ -344,8 +342,9 @@ class AppProxy(ApplicationCalls):
                                         consolidation=zenoh.ConsolidationMode.NONE)
         got = None
         for reply in replies:
-            if reply.ok is not None:
-                got = reply.ok.payload.to_bytes()
+            ok = reply.ok
+            if ok is not None:
+                got = ok.payload.to_bytes()
             else:
                 text = reply.err.payload.to_bytes().decode("utf-8", "replace")
                 if "timeout" in text.lower():
