@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Install mupif-lite into the current Python (pip, editable) and, with --full, what the whole test
-# suite needs: Debian's libsuitesparse-dev + scikit-sparse 0.4.16 (CHOLMOD) and YADE 2023.02a with
+# suite and the benchmarks need: Pyro5 (the bench extra), Debian's libsuitesparse-dev + scikit-sparse 0.4.16 (CHOLMOD) and YADE 2023.02a with
 # its venv (YADE imports only in Debian's /usr/bin/python3). Idempotent; run as root or with sudo.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -15,7 +15,9 @@ if [[ $FULL -eq 1 ]]; then
         $SUDO apt-get install -y -qq libsuitesparse-dev yade python3-yade python3-venv >/dev/null
     fi
 fi
-$PY -m pip install -q --disable-pip-version-check -e ".[test]"
+EXTRAS="test"
+[[ $FULL -eq 1 ]] && EXTRAS="test,bench"
+$PY -m pip install -q --disable-pip-version-check -e ".[$EXTRAS]"
 # pyenv only puts new console scripts (mupif-lite) on PATH after a rehash
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash; fi
 command -v mupif-lite >/dev/null 2>&1 || echo "install.sh: mupif-lite was installed into $($PY -c 'import sysconfig; print(sysconfig.get_path("scripts"))'), which is not on PATH" >&2

@@ -1,5 +1,7 @@
-"""``mupif-lite bench transport``: getField / setField through the full API against a plain TCP
-socket doing the same bytes, and tiny-call round trips, measured side by side in one run."""
+"""``mupif-lite bench transport``: getField / setField through the full API against a plain TCP socket
+(the best plain version and a naive one) and MuPIF's own Pyro5 transport moving the same bytes, and
+tiny-call round trips against the bare Zenoh get/reply floor of the same topology — all measured
+interleaved in one run, medians reported."""
 from __future__ import annotations
 
 import json
@@ -8,7 +10,7 @@ import socket
 import subprocess
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -18,20 +20,44 @@ from .tcp_reference import Client
 from .transport import free_tcp_port
 
 SIZES = {"8KB": 8 * 1024, "800KB": 800 * 1024, "8MB": 8 * 1024 * 1024, "64MB": 64 * 1024 * 1024}
+PYRO5_MAX_BYTES = 8 * 1024 * 1024  # its tolist path moves ~2 MB/s: 64 MB would take a minute per call
+TARGETS = [("getfield_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0), ("getfield_64MB_ratio", ">=", 1.0),
+           ("setfield_64MB_ratio", ">=", 1.0), ("rpc_p50_ratio", "<=", 1.3), ("getfield_8MB_vs_pyro5", ">=", 300.0)]
 
 
-def _median_time(fn, reps: int) -> float:
-    fn()  # warm-up: first-touch of buffers, SHM pool allocation
-    times = []
-    for _ in range(reps):
+def interleaved_medians(fns: dict[str, Callable[[], Any]], min_reps: int, budget_s: float) -> dict[str, float]:
+    """Median time of each function, run in turns (one call of each per round) so that load changes on a
+    shared machine hit all of them alike. Each runs once to warm up, then ``min_reps`` times or, for
+    fast ones, as often as fits in ``budget_s``; a function slower than ``budget_s`` counts its warm-up."""
+    warm = {}
+    for name, fn in fns.items():
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        warm[name] = time.perf_counter() - t0
+    reps = {name: max(min_reps, min(200, int(budget_s / max(t, 1e-6)))) for name, t in warm.items()}
+    times: dict[str, list[float]] = {name: ([t] if t > budget_s else []) for name, t in warm.items()}
+    for round_ in range(max(reps.values())):
+        for name, fn in fns.items():
+            if len(times[name]) < reps[name]:
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
-def _reps(nbytes: int) -> int:
-    return int(np.clip(2e8 / nbytes, 5, 200))
+def interleaved_latencies(fns: dict[str, Callable[[], Any]], calls: int, block: int = 50) -> dict[str, np.ndarray]:
+    """Round-trip times (s) of ``calls`` calls of each function, in alternating blocks of ``block``."""
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    for fn in fns.values():
+        for _ in range(20):
+            fn()
+    for _ in range(-(-calls // block)):
+        for name, fn in fns.items():
+            for _ in range(block):
+                t0 = time.perf_counter()
+                fn()
+                out[name].append(time.perf_counter() - t0)
+    return {name: np.array(v) for name, v in out.items()}
 
 
 def _start_tcp_reference() -> tuple[subprocess.Popen, Client]:
@@ -46,26 +72,34 @@ def _start_tcp_reference() -> tuple[subprocess.Popen, Client]:
     raise RuntimeError("the TCP reference server did not start")
 
 
-def _raw_zenoh_rtt(node, calls: int) -> list[float]:
-    """The floor: a bare Zenoh get/reply with an 8-byte payload to a replier process with no codec."""
-    key = f"{node.namespace}/bench/raw-{os.getpid()}"
-    proc = subprocess.Popen([sys.executable, "-m", "mupif_lite.bench_transport", "--raw-replier", key,
-                             *node.endpoints])
-    try:
+class BareZenoh:
+    """The floor: a bare Zenoh get/reply (8-byte payloads, no codec, reply from the callback) to a
+    replier process that is a client of this process's router — the topology of the API's echo app —
+    collecting replies until the query ends, as the API does.
+
+    >>> from mupif_lite.transport import Node, TransportConfig, free_tcp_port
+    >>> node = Node(TransportConfig(mode="router", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
+    >>> bare = BareZenoh(node); bare.get(); bare.close(); node.close()
+    """
+
+    def __init__(self, node):
+        self.node = node
+        self.key = f"{node.namespace}/bench/raw-{os.getpid()}"
+        self.proc = subprocess.Popen([sys.executable, "-m", "mupif_lite.bench_transport", "--raw-replier", self.key,
+                                      *node.endpoints])
         deadline = time.monotonic() + 20
-        while not list(node.session.get(key, payload=b"ping")):
+        while not list(node.session.get(self.key, payload=b"ping")):
             if time.monotonic() > deadline:
+                self.close()
                 raise RuntimeError("raw Zenoh replier did not start")
             time.sleep(0.05)
-        out = []
-        for _ in range(calls):
-            t0 = time.perf_counter()
-            list(node.session.get(key, payload=b"12345678"))
-            out.append(time.perf_counter() - t0)
-        return out
-    finally:
-        proc.kill()
-        proc.wait()
+
+    def get(self) -> None:
+        list(self.node.session.get(self.key, payload=b"12345678"))
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
 
 
 def _serve_raw(key: str, endpoints: list[str]) -> None:
@@ -73,7 +107,7 @@ def _serve_raw(key: str, endpoints: list[str]) -> None:
     node = Node(TransportConfig(mode="client", connect=endpoints))
 
     def reply(q) -> None:
-        q.reply(key, b"12345678")
+        q.reply(q.key_expr, b"12345678")
         q.drop()
     node.session.declare_queryable(key, reply)
     try:
@@ -82,64 +116,100 @@ def _serve_raw(key: str, endpoints: list[str]) -> None:
         node.close()
 
 
-def run(sizes: list[str] | None = None, rpc_calls: int = 2000) -> dict[str, Any]:
+def _throughput(app, tcp: Client, pyro, label: str) -> list[dict[str, Any]]:
+    nbytes = SIZES[label]
+    values = np.random.rand(nbytes // 24, 3)
+    field = Field("displacement", values)
+    flat = values.ravel()
+    fns: dict[str, Callable[[], Any]] = {
+        "api_get": lambda: app.getField("displacement", 0.0), "api_set": lambda: app.setField(field),
+        "tcp_get": lambda: tcp.get(flat.nbytes), "tcp_set": lambda: tcp.set(flat),
+        "naive_get": lambda: tcp.get_naive(flat.nbytes), "naive_set": lambda: tcp.set_naive(flat)}
+    if pyro is not None and nbytes <= PYRO5_MAX_BYTES:
+        fns.update({"pyro5_list_get": lambda: pyro.get_list(flat.nbytes), "pyro5_list_set": lambda: pyro.set_list(flat),
+                    "pyro5_bytes_get": lambda: pyro.get_bytes(flat.nbytes), "pyro5_bytes_set": lambda: pyro.set_bytes(flat)})
+    app.setField(field)  # getField returns what was set
+    t = interleaved_medians(fns, min_reps=3 if pyro is not None else 5, budget_s=float(np.clip(nbytes / 4e7, 0.3, 2.0)))
+    rows = []
+    for pattern, op in (("getField", "get"), ("setField", "set")):
+        mbps = {k[:-4]: values.nbytes / v / 1e6 for k, v in t.items() if k.endswith("_" + op)}
+        row = {"pattern": pattern, "size": label, "bytes": values.nbytes, "api_MBps": mbps["api"],
+               "tcp_MBps": mbps["tcp"], "tcp_naive_MBps": mbps["naive"],
+               "pyro5_list_MBps": mbps.get("pyro5_list"), "pyro5_bytes_MBps": mbps.get("pyro5_bytes")}
+        row["ratio"] = row["api_MBps"] / row["tcp_MBps"]
+        row["ratio_naive"] = row["api_MBps"] / row["tcp_naive_MBps"]
+        rows.append(row)
+    return rows
+
+
+def run(sizes: list[str] | None = None, rpc_calls: int = 2000, pyro5: bool = True) -> dict[str, Any]:
+    from . import bench_pyro5
     sizes = sizes or list(SIZES)
     rows: list[dict[str, Any]] = []
     metrics: dict[str, Any] = {}
     tcp_proc, tcp = _start_tcp_reference()
+    pyro = bench_pyro5.Pyro5Peer(free_tcp_port()) if pyro5 and bench_pyro5.available() else None
     try:
         with Launcher() as run_:
             app = run_.start("echo", name=f"bench-echo-{int(time.time() * 1e3) % 100000}")
             app.initialize()
-            for label in sizes:
-                nbytes = SIZES[label]
-                values = np.random.rand(nbytes // 24, 3)
-                field = Field("displacement", values)
-                reps = _reps(nbytes)
-                t_set = _median_time(lambda: app.setField(field), reps)
-                t_get = _median_time(lambda: app.getField("displacement", 0.0), reps)
-                flat = values.ravel()
-                t_tcp_set = _median_time(lambda: tcp.set(flat), reps)
-                t_tcp_get = _median_time(lambda: tcp.get(flat.nbytes), reps)
-                for pattern, t_api, t_tcp in (("getField", t_get, t_tcp_get), ("setField", t_set, t_tcp_set)):
-                    row = {"pattern": pattern, "bytes": values.nbytes, "size": label,
-                           "api_MBps": values.nbytes / t_api / 1e6, "tcp_MBps": values.nbytes / t_tcp / 1e6}
-                    row["ratio"] = row["api_MBps"] / row["tcp_MBps"]
-                    rows.append(row)
-                    metrics[f"{pattern.lower()}_{label}_ratio"] = row["ratio"]
-            api_rtt = []
-            for _ in range(rpc_calls):
-                t0 = time.perf_counter()
-                app.getCriticalTimeStep()
-                api_rtt.append(time.perf_counter() - t0)
-            raw_rtt = _raw_zenoh_rtt(run_.node, rpc_calls)
-            tcp_rtt = []
-            for _ in range(rpc_calls):
-                t0 = time.perf_counter()
-                tcp.ping()
-                tcp_rtt.append(time.perf_counter() - t0)
+            bare = BareZenoh(run_.node)
+            try:
+                for label in sizes:
+                    rows += _throughput(app, tcp, pyro, label)
+                rpc = {"api": app.getCriticalTimeStep, "zenoh": bare.get, "tcp": tcp.ping}
+                if pyro is not None:
+                    rpc["pyro5"] = pyro.tiny
+                lat = interleaved_latencies(rpc, rpc_calls)
+            finally:
+                bare.close()
     finally:
         tcp.close()
         tcp_proc.wait(5)
-    api_us, tcp_us = np.array(api_rtt) * 1e6, np.array(tcp_rtt) * 1e6
-    metrics.update(zenoh_rpc_p50_us=float(np.median(raw_rtt) * 1e6), zenoh_rpc_p99_us=float(np.percentile(raw_rtt, 99) * 1e6))
-    metrics.update(rpc_p50_us=float(np.median(api_us)), rpc_p99_us=float(np.percentile(api_us, 99)),
-                   tcp_rpc_p50_us=float(np.median(tcp_us)), tcp_rpc_p99_us=float(np.percentile(tcp_us, 99)))
+        if pyro is not None:
+            pyro.close()
+    for row in rows:
+        key = f"{row['pattern'].lower()}_{row['size']}"
+        metrics[f"{key}_ratio"] = row["ratio"]
+        metrics[f"{key}_ratio_naive"] = row["ratio_naive"]
+        if row["pyro5_list_MBps"]:
+            metrics[f"{key}_vs_pyro5"] = row["api_MBps"] / row["pyro5_list_MBps"]
+            metrics[f"{key}_vs_pyro5_bytes"] = row["api_MBps"] / row["pyro5_bytes_MBps"]
+    for name, rtt in lat.items():
+        prefix = "rpc" if name == "api" else f"{name}_rpc"
+        metrics[f"{prefix}_p50_us"] = float(np.median(rtt) * 1e6)
+        metrics[f"{prefix}_p99_us"] = float(np.percentile(rtt, 99) * 1e6)
+    metrics["rpc_p50_ratio"] = metrics["rpc_p50_us"] / metrics["zenoh_rpc_p50_us"]
+    metrics["rpc_overhead_us"] = metrics["rpc_p50_us"] - metrics["zenoh_rpc_p50_us"]
+    if "pyro5_rpc_p50_us" in metrics:
+        metrics["rpc_p50_vs_pyro5"] = metrics["rpc_p50_us"] / metrics["pyro5_rpc_p50_us"]
     return {"rows": rows, "metrics": metrics}
 
 
+def _fmt(x: float | None) -> str:
+    return f"{x:9.1f}" if x else f"{'-':>9}"
+
+
 def print_table(result: dict[str, Any]) -> None:
-    print(f"{'pattern':<10} {'size':>6} {'bytes':>10} {'API MB/s':>10} {'TCP MB/s':>10} {'ratio':>7}")
+    print("MB/s; TCP = best plain socket (sendall(memoryview) / recv_into a reused array), naive = tobytes / new "
+          "bytearray; Pyro5 = serpent, {'arr': a.tolist()} and raw bytes")
+    print(f"{'pattern':<9} {'size':>5} {'API':>9} {'TCP':>9} {'naive':>9} {'Pyro5':>9} {'P5 bytes':>9} "
+          f"{'API/TCP':>8} {'API/naive':>9} {'API/Pyro5':>9}")
     for r in result["rows"]:
-        print(f"{r['pattern']:<10} {r['size']:>6} {r['bytes']:>10} {r['api_MBps']:>10.1f} {r['tcp_MBps']:>10.1f} {r['ratio']:>7.2f}")
+        vs_pyro = f"{r['api_MBps'] / r['pyro5_list_MBps']:9.0f}" if r["pyro5_list_MBps"] else f"{'-':>9}"
+        print(f"{r['pattern']:<9} {r['size']:>5} {_fmt(r['api_MBps'])} {_fmt(r['tcp_MBps'])} {_fmt(r['tcp_naive_MBps'])} "
+              f"{_fmt(r['pyro5_list_MBps'])} {_fmt(r['pyro5_bytes_MBps'])} {r['ratio']:8.2f} {r['ratio_naive']:9.2f} {vs_pyro}")
     m = result["metrics"]
-    print(f"tiny call (getCriticalTimeStep) p50 {m['rpc_p50_us']:.0f} us, p99 {m['rpc_p99_us']:.0f} us; "
-          f"bare Zenoh get p50 {m['zenoh_rpc_p50_us']:.0f} us, p99 {m['zenoh_rpc_p99_us']:.0f} us; plain TCP p50 {m['tcp_rpc_p50_us']:.0f} us, p99 {m['tcp_rpc_p99_us']:.0f} us")
-    targets = [("getfield_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0), ("rpc_p50_us", "<=", 120.0)]
-    for key, op, target in targets:
+    print(f"tiny call p50 / p99 (us): API {m['rpc_p50_us']:.0f} / {m['rpc_p99_us']:.0f}; bare Zenoh get/reply, same "
+          f"topology {m['zenoh_rpc_p50_us']:.0f} / {m['zenoh_rpc_p99_us']:.0f}; plain TCP {m['tcp_rpc_p50_us']:.0f} / "
+          f"{m['tcp_rpc_p99_us']:.0f}" + (f"; Pyro5 {m['pyro5_rpc_p50_us']:.0f} / {m['pyro5_rpc_p99_us']:.0f}"
+                                            if "pyro5_rpc_p50_us" in m else " (Pyro5 not installed: pip install '.[bench]')"))
+    print(f"  rpc_overhead_us = {m['rpc_overhead_us']:.0f} (API p50 - bare Zenoh p50)"
+          + (f"; rpc_p50_vs_pyro5 = {m['rpc_p50_vs_pyro5']:.2f} (ours / Pyro5's)" if "rpc_p50_vs_pyro5" in m else ""))
+    for key, op, target in TARGETS:
         if key in m:
             ok = m[key] >= target if op == ">=" else m[key] <= target
-            print(f"  {key} = {m[key]:.2f} (target {op} {target}): {'met' if ok else 'NOT met'}")
+            print(f"  {key} = {m[key]:.2f} (target {op} {target:g}): {'met' if ok else 'NOT met'}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,12 +218,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="write {rows, metrics} to this file")
     p.add_argument("--sizes", nargs="*", choices=list(SIZES), default=None)
     p.add_argument("--rpc-calls", type=int, default=2000)
+    p.add_argument("--no-pyro5", action="store_true", help="skip the Pyro5 rows")
     p.add_argument("--raw-replier", nargs="+", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.raw_replier:
         _serve_raw(a.raw_replier[0], a.raw_replier[1:])
         return 0
-    result = run(a.sizes, a.rpc_calls)
+    result = run(a.sizes, a.rpc_calls, pyro5=not a.no_pyro5)
     print_table(result)
     if a.json:
         with open(a.json, "w") as f:

@@ -109,10 +109,8 @@ class ShmArena:
         ``expires_s``: a chunk not picked up by then is taken back (a reply whose caller stopped waiting)."""
         need = -(-(nbytes + CHUNK_HEADER) // CHUNK_ALIGN) * CHUNK_ALIGN
         with self._lock:
+            self._reclaim()  # first: reusing returned chunks keeps to pages already touched (a fresh page faults)
             off = self._take(need)
-            if off is None:
-                self._reclaim()
-                off = self._take(need)
             if off is None:
                 return None
             gen = next(self._gen)
