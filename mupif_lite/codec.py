@@ -161,12 +161,39 @@ class _Writer:
                           "cells": [[name, self.array(conn)] for name, conn in mesh.cells]}}
 
 
+def _is_plain(obj: Any) -> bool:
+    """True if ``obj`` is its own JSON tree: str, int, bool, None, finite floats, and lists and
+    str-keyed dicts (no '$' keys) of them. Tuples, arrays and objects need the writer."""
+    t = type(obj)
+    if t is str or t is int or t is bool or obj is None:
+        return True
+    if t is float:
+        return math.isfinite(obj)
+    try:
+        if t is list:
+            for x in obj:
+                if not _is_plain(x):
+                    return False
+            return True
+        if t is dict:
+            for k, v in obj.items():
+                if type(k) is not str or k[:1] == "$" or not _is_plain(v):
+                    return False
+            return True
+    except RecursionError:
+        return False  # let the writer report it
+    return False
+
+
 def encode(obj: Any, known_meshes: set[str] | None = None,
            shm: Callable[[int], tuple[dict[str, Any], memoryview] | None] | None = None) -> bytes:
     """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference.
 
     ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view)`` for the array buffers: they
     are written there (the only copy) and the message carries ``ref`` instead of the buffers."""
+    if _is_plain(obj):  # JSON as it is (most small calls): no walk that rebuilds it
+        header = _json_bytes({"v": 1, "body": obj, "buffers": []})
+        return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]))
     w = _Writer(known_meshes)
     body = w.tree(obj)
     offset = 0
@@ -336,13 +363,15 @@ def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | N
 
     A message whose buffers are in shared memory needs ``shm(ref)``, which returns the chunk as a
     read-only array; the decoded arrays are then views on it (no copy unless ``copy``)."""
-    mv = memoryview(data)
-    if len(mv) < 8 or mv[:4] != MAGIC:
+    if type(data) is not bytes:
+        data = memoryview(data).cast("B")
+    n = len(data)
+    if n < 8 or data[:4] != MAGIC:
         raise CodecError("not a mupif_lite message (bad magic or shorter than 8 bytes)")
-    hlen = int.from_bytes(mv[4:8], "little")
-    if hlen > _MAX_HEADER or 8 + hlen > len(mv):
-        raise CodecError(f"header length {hlen} exceeds the message ({len(mv)} bytes)")
-    raw = bytes(mv[8:8 + hlen])
+    hlen = int.from_bytes(data[4:8], "little")
+    if hlen > _MAX_HEADER or 8 + hlen > n:
+        raise CodecError(f"header length {hlen} exceeds the message ({n} bytes)")
+    raw = bytes(data[8:8 + hlen])
     try:
         header = _json_value(raw.decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, int longer than 4300 digits
@@ -351,6 +380,7 @@ def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | N
         raise CodecError("header must be {v: 1, body, buffers[, shm]}")
     if header["buffers"] == [] and b"$" not in raw:
         return header["body"]  # no tags anywhere: the JSON tree is the value (the tiny-call path)
+    mv = memoryview(data)
     base = 8 + hlen + ((-(8 + hlen)) & 7)
     if "shm" in header:
         if shm is None:
