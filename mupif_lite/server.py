@@ -45,9 +45,10 @@ class _MeshCache(OrderedDict):
 
 class Server:
     def __init__(self, app: Application, name: str, node: Node):
-        """Serve ``app`` at once: queries wait in Zenoh's own FIFO (no Python runs on Zenoh's threads) and
-        one serving thread takes them in order. A callback on Zenoh's thread measured 15-35 us slower per
-        call (it acquires the GIL from a foreign thread); the main thread stays free for signals."""
+        """Serve ``app`` at once: queries wait in Zenoh's own FIFO and one serving thread takes them in
+        order, so no Python runs on Zenoh's threads and a long solveStep holds none of them; the main
+        thread stays free for signals. Tiny-call latency is the same as answering from Zenoh's callback
+        thread within noise (three interleaved runs: 354/355, 408/385, 316/326 us)."""
         self.app = app
         self.name = name
         self.node = node

@@ -40,7 +40,7 @@ from .errors import CodecError
 SHM_DIR = "/dev/shm"
 SHM_GLOBS = (f"{SHM_DIR}/*.zenoh", f"{SHM_DIR}/mupif-lite-*.shm")
 SHM_GLOB = SHM_GLOBS[0]
-_SEGMENT_NAME = re.compile(r"mupif-lite-\d+-[0-9a-f]{16}\.shm")
+_SEGMENT_NAME = re.compile(r"mupif-lite-(\d+)-[0-9a-f]{16}\.shm")
 CHUNK_HEADER = 64
 CHUNK_ALIGN = 4096
 _STATE = struct.Struct("<q")
@@ -280,6 +280,9 @@ def remove_orphan_segments(min_age_s: float = 1.0) -> int:
     now = time.time()
     orphans = set()
     for p in all_segments():
+        owner = _SEGMENT_NAME.fullmatch(os.path.basename(p))
+        if owner and _pid_alive(int(owner.group(1))):
+            continue  # an arena of a live process (it may be between creating and mapping it)
         try:
             if p not in live and now - os.stat(p).st_mtime > min_age_s:
                 orphans.add(p)

@@ -112,7 +112,6 @@ class Node:
         self.shm_enabled = bool(config.shm_pool_bytes) and bool(SHM_TOKEN)
         self.shm_fallbacks = 0  # large payloads sent inline because the arena was full
 
-
     @property
     def shm_sent(self) -> int:
         """Messages whose buffers this process sent through shared memory."""
@@ -322,7 +321,7 @@ class AppProxy(ApplicationCalls):
                 self.node.shm_abandon(refs)
                 raise
             error_type = reply["error"].get("type") if "error" in reply else None
-            if error_type == "ShmUnavailable" and self._shm_ok:
+            if error_type == ShmUnavailable.__name__ and self._shm_ok:
                 self.node.shm_abandon(refs)
                 self._shm_ok = False  # the app cannot open our segments (another host or container)
                 continue
