@@ -14,12 +14,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .codec import decode, encode
 from .field import Field
 from .launch import Launcher
 from .tcp_reference import Client
 from .transport import free_tcp_port
 
 SIZES = {"8KB": 8 * 1024, "800KB": 800 * 1024, "8MB": 8 * 1024 * 1024, "64MB": 64 * 1024 * 1024}
+_TINY_REQUEST = {"method": "getCriticalTimeStep", "args": [], "kwargs": {}, "meshes": [], "shm": "0" * 16}
 PYRO5_MAX_BYTES = 8 * 1024 * 1024  # its tolist path moves ~2 MB/s: 64 MB would take a minute per call
 TARGETS = [("getfield_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0), ("getfield_64MB_ratio", ">=", 1.0),
            ("setfield_64MB_ratio", ">=", 1.0), ("rpc_p50_ratio", "<=", 1.3), ("getfield_8MB_vs_pyro5", ">=", 300.0)]
@@ -97,6 +99,12 @@ class BareZenoh:
     def get(self) -> None:
         list(self.node.session.get(self.key, payload=b"12345678"))
 
+    def get_with_codec(self) -> None:
+        """The same get/reply with our codec on both sides (a request like the API's, decoded and
+        answered by the replier): the floor plus the codec, without the API around it."""
+        for reply in self.node.session.get(self.key + "/codec", payload=encode(_TINY_REQUEST)):
+            decode(reply.ok.payload.to_bytes())
+
     def close(self) -> None:
         self.proc.kill()
         self.proc.wait()
@@ -109,7 +117,13 @@ def _serve_raw(key: str, endpoints: list[str]) -> None:
     def reply(q) -> None:
         q.reply(q.key_expr, b"12345678")
         q.drop()
+
+    def reply_with_codec(q) -> None:
+        decode(q.payload.to_bytes())
+        q.reply(q.key_expr, encode({"ok": 0.5}))
+        q.drop()
     node.session.declare_queryable(key, reply)
+    node.session.declare_queryable(key + "/codec", reply_with_codec)
     try:
         time.sleep(600)
     finally:
@@ -157,7 +171,8 @@ def run(sizes: list[str] | None = None, rpc_calls: int = 2000, pyro5: bool = Tru
             try:
                 for label in sizes:
                     rows += _throughput(app, tcp, pyro, label)
-                rpc = {"api": app.getCriticalTimeStep, "zenoh": bare.get, "tcp": tcp.ping}
+                rpc = {"api": app.getCriticalTimeStep, "zenoh": bare.get, "zenoh_codec": bare.get_with_codec,
+                       "tcp": tcp.ping}
                 if pyro is not None:
                     rpc["pyro5"] = pyro.tiny
                 lat = interleaved_latencies(rpc, rpc_calls)
@@ -181,6 +196,7 @@ def run(sizes: list[str] | None = None, rpc_calls: int = 2000, pyro5: bool = Tru
         metrics[f"{prefix}_p99_us"] = float(np.percentile(rtt, 99) * 1e6)
     metrics["rpc_p50_ratio"] = metrics["rpc_p50_us"] / metrics["zenoh_rpc_p50_us"]
     metrics["rpc_overhead_us"] = metrics["rpc_p50_us"] - metrics["zenoh_rpc_p50_us"]
+    metrics["rpc_codec_us"] = metrics["zenoh_codec_rpc_p50_us"] - metrics["zenoh_rpc_p50_us"]  # of the overhead
     if "pyro5_rpc_p50_us" in metrics:
         metrics["rpc_p50_vs_pyro5"] = metrics["rpc_p50_us"] / metrics["pyro5_rpc_p50_us"]
     return {"rows": rows, "metrics": metrics}
@@ -204,7 +220,8 @@ def print_table(result: dict[str, Any]) -> None:
           f"topology {m['zenoh_rpc_p50_us']:.0f} / {m['zenoh_rpc_p99_us']:.0f}; plain TCP {m['tcp_rpc_p50_us']:.0f} / "
           f"{m['tcp_rpc_p99_us']:.0f}" + (f"; Pyro5 {m['pyro5_rpc_p50_us']:.0f} / {m['pyro5_rpc_p99_us']:.0f}"
                                             if "pyro5_rpc_p50_us" in m else " (Pyro5 not installed: pip install '.[bench]')"))
-    print(f"  rpc_overhead_us = {m['rpc_overhead_us']:.0f} (API p50 - bare Zenoh p50)"
+    print(f"  rpc_overhead_us = {m['rpc_overhead_us']:.0f} (API p50 - bare Zenoh p50; of it rpc_codec_us = "
+          f"{m['rpc_codec_us']:.0f}: the same get/reply with our codec on both sides, p50 {m['zenoh_codec_rpc_p50_us']:.0f})"
           + (f"; rpc_p50_vs_pyro5 = {m['rpc_p50_vs_pyro5']:.2f} (ours / Pyro5's)" if "rpc_p50_vs_pyro5" in m else ""))
     for key, op, target in TARGETS:
         if key in m:

@@ -21,7 +21,7 @@ def test_the_references_run_and_the_bench_reports_its_metrics(tmp_path):
     for row in result["rows"]:
         assert all(row[k] > 0 for k in ("api_MBps", "tcp_MBps", "tcp_naive_MBps", "pyro5_list_MBps", "pyro5_bytes_MBps"))
     m = result["metrics"]
-    for key in ("getfield_800KB_ratio", "getfield_800KB_vs_pyro5", "rpc_p50_us", "zenoh_rpc_p50_us", "rpc_p50_ratio",
+    for key in ("getfield_800KB_ratio", "getfield_800KB_vs_pyro5", "rpc_p50_us", "zenoh_rpc_p50_us", "rpc_p50_ratio", "rpc_codec_us",
                 "rpc_overhead_us", "pyro5_rpc_p50_us", "rpc_p50_vs_pyro5", "tcp_rpc_p50_us"):
         assert key in m, key
     assert m["rpc_p50_ratio"] == pytest.approx(m["rpc_p50_us"] / m["zenoh_rpc_p50_us"])
