@@ -47,7 +47,7 @@ def interleaved_medians(fns: dict[str, Callable[[], Any]], min_reps: int, budget
     return {name: float(np.median(t)) for name, t in times.items()}
 
 
-def interleaved_latencies(fns: dict[str, Callable[[], Any]], calls: int, block: int = 50) -> dict[str, np.ndarray]:
+def interleaved_latencies(fns: dict[str, Callable[[], Any]], calls: int, block: int = 10) -> dict[str, np.ndarray]:
     """Round-trip times (s) of ``calls`` calls of each function, in alternating blocks of ``block``."""
     out: dict[str, list[float]] = {name: [] for name in fns}
     for fn in fns.values():
@@ -156,7 +156,7 @@ def _throughput(app, tcp: Client, pyro, label: str) -> list[dict[str, Any]]:
     return rows
 
 
-def run(sizes: list[str] | None = None, rpc_calls: int = 2000, pyro5: bool = True) -> dict[str, Any]:
+def run(sizes: list[str] | None = None, rpc_calls: int = 3000, pyro5: bool = True) -> dict[str, Any]:
     from . import bench_pyro5
     sizes = sizes or list(SIZES)
     rows: list[dict[str, Any]] = []
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mupif-lite bench transport", description=__doc__)
     p.add_argument("--json", help="write {rows, metrics} to this file")
     p.add_argument("--sizes", nargs="*", choices=list(SIZES), default=None)
-    p.add_argument("--rpc-calls", type=int, default=2000)
+    p.add_argument("--rpc-calls", type=int, default=3000)
     p.add_argument("--no-pyro5", action="store_true", help="skip the Pyro5 rows")
     p.add_argument("--raw-replier", nargs="+", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
