@@ -122,6 +122,10 @@ class Node:
         """Messages whose buffers this process received through shared memory (decoded without a copy)."""
         return self.shm_maps.received
 
+    def shm_in_use(self) -> int:
+        """Bytes of this process's arena still held by receivers."""
+        return self._arena.in_use() if self._arena is not None else 0
+
     def shm_alloc(self, expires_s: float | None = None, refs: list | None = None):
         """The ``shm`` argument of :func:`codec.encode`: a chunk of this process's arena for payloads of
         at least ``SHM_PAYLOAD_MIN`` bytes (smaller ones are cheaper inline); ``refs`` collects the chunks

@@ -257,3 +257,35 @@ def test_chunks_held_by_a_killed_receiver_are_taken_back(tmp_path):
         assert arena.in_use() == 0                      # its holder is dead: the chunk is free again
     finally:
         arena.close()
+
+
+def _own_dev_shm_python(tmp_path) -> str | None:
+    """A python that runs in its own mount namespace with a fresh /dev/shm (as in another container),
+    or None where that cannot be made (not root, no unshare)."""
+    import shutil
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        return None
+    wrapper = tmp_path / "python-own-shm"
+    wrapper.write_text("#!/bin/sh\nexec unshare -m sh -c 'mount -t tmpfs tmpfs /dev/shm && exec \"$0\" \"$@\"' "
+                       f"{sys.executable} \"$@\"\n")
+    wrapper.chmod(0o755)
+    probe = subprocess.run([str(wrapper), "-c", "import os; print(os.stat('/dev/shm').st_dev)"],
+                           capture_output=True, text=True)
+    if probe.returncode != 0 or probe.stdout.strip() == str(os.stat("/dev/shm").st_dev):
+        return None
+    return str(wrapper)
+
+
+def test_an_app_that_cannot_see_our_shared_memory_gets_fields_inline(run, tmp_path):
+    python = _own_dev_shm_python(tmp_path)
+    if python is None:
+        pytest.skip("needs root and unshare to give the app its own /dev/shm")
+    app = run.start("echo", name=f"echo-own-shm-{os.getpid()}", python=python)
+    node = run.node
+    received, fallbacks, in_use = node.shm_received, node.shm_fallbacks, node.shm_in_use()
+    values = np.random.rand(100_000, 3)                 # 2.4 MB: would go through shared memory
+    app.setField(Field("displacement", values))        # refused by the app (ShmUnavailable), resent inline
+    back = app.getField("displacement", 0.0)           # the app's token differs: replied inline
+    np.testing.assert_array_equal(back.values, values)
+    assert app._shm_ok is False and node.shm_received == received and node.shm_fallbacks == fallbacks
+    assert node.shm_in_use() == in_use                  # the refused chunk was taken back
