@@ -4,12 +4,12 @@ Layout of one message::
 
     b"MPL1" | uint32 header_len (little endian) | header (UTF-8 JSON) | pad to 8 | buffer 0 | pad | buffer 1 ...
 
-The header is ``{"v": 1, "body": <tree>, "buffers": [{"dtype", "shape", "offset", "nbytes"}, ...]}``;
-with ``"shm": {"seg", "off", "len", "gen"}`` added, the buffers are not in the message but in that
-shared-memory chunk (offsets relative to its start; see :mod:`mupif_lite.shm`)
+The header is ``{"v": 1, "body": <tree>, "buffers": [{"dtype", "shape", "offset", "nbytes"}, ...]}``
 where the tree is JSON with tagged objects: ``{"$nd": i}`` (array buffer i), ``{"$field": {...}}``,
 ``{"$mesh": {...}}``, ``{"$meshref": hash}``, ``{"$ts": {...}}``, ``{"$prop": {...}}``, ``{"$f": "nan"}``
-(non-finite floats), ``{"$t": [...]}`` (tuple). Only numeric and boolean dtypes travel.
+(non-finite floats), ``{"$t": [...]}`` (tuple). Only numeric and boolean dtypes travel. With
+``"shm": {"seg", "off", "len", "gen"}`` in the header the buffers are not in the message but in that
+shared-memory chunk, offsets counted from its start (:mod:`mupif_lite.shm`).
 
 Meshes: :func:`encode` takes ``known_meshes`` (hashes the receiver already holds) and writes a
 ``$meshref`` for those; :func:`decode` resolves references from ``mesh_cache`` and adds every mesh it
