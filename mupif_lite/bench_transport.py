@@ -77,7 +77,7 @@ def _start_tcp_reference() -> tuple[subprocess.Popen, Client]:
 class BareZenoh:
     """The floor: a bare Zenoh get/reply (8-byte payloads, no codec, reply from the callback) to a
     replier process that is a client of this process's router — the topology of the API's echo app —
-    collecting replies until the query ends, as the API does.
+    taking the first reply without waiting for the query's final message, as the API does.
 
     >>> from mupif_lite.transport import Node, TransportConfig, free_tcp_port
     >>> node = Node(TransportConfig(mode="router", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
@@ -97,13 +97,12 @@ class BareZenoh:
             time.sleep(0.05)
 
     def get(self) -> None:
-        list(self.node.session.get(self.key, payload=b"12345678"))
+        self.node.session.get(self.key, payload=b"12345678").recv()
 
     def get_with_codec(self) -> None:
         """The same get/reply with our codec on both sides (a request like the API's, decoded and
         answered by the replier): the floor plus the codec, without the API around it."""
-        for reply in self.node.session.get(self.key + "/codec", payload=encode(_TINY_REQUEST)):
-            decode(reply.ok.payload.to_bytes())
+        decode(self.node.session.get(self.key + "/codec", payload=encode(_TINY_REQUEST)).recv().ok.payload.to_bytes())
 
     def close(self) -> None:
         self.proc.kill()

@@ -343,18 +343,17 @@ class AppProxy(ApplicationCalls):
         replies = self.node.session.get(self.key, payload=payload, timeout=timeout,
                                         congestion_control=zenoh.CongestionControl.BLOCK,
                                         consolidation=zenoh.ConsolidationMode.NONE)
-        got = None
-        for reply in replies:
-            ok = reply.ok
-            if ok is not None:
-                got = ok.payload.to_bytes()
-            else:
-                text = reply.err.payload.to_bytes().decode("utf-8", "replace")
-                if "timeout" in text.lower():
-                    raise CallTimeout(f"{self.name}.{method}: no reply within {timeout:g} s (the app may still be computing)")
-                raise AppDied(f"{self.name}.{method}: transport error: {text}{self._log_hint()}")
-        if got is None:
-            raise AppDied(f"{self.name}.{method}: the app is gone (no reply from {self.key}){self._log_hint()}")
+        try:
+            first = replies.recv()  # one app answers: no need to wait for the query's final message
+        except zenoh.ZError:  # the query ended with no reply
+            raise AppDied(f"{self.name}.{method}: the app is gone (no reply from {self.key}){self._log_hint()}") from None
+        ok = first.ok
+        if ok is None:
+            text = first.err.payload.to_bytes().decode("utf-8", "replace")
+            if "timeout" in text.lower():
+                raise CallTimeout(f"{self.name}.{method}: no reply within {timeout:g} s (the app may still be computing)")
+            raise AppDied(f"{self.name}.{method}: transport error: {text}{self._log_hint()}")
+        got = ok.payload.to_bytes()
         try:
             reply = decode(got, mesh_cache=self._mesh_cache, shm=self.node.shm_maps.resolve)
         except CodecError as exc:
