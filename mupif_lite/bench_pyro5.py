@@ -115,12 +115,8 @@ class Pyro5Peer:
 
 
 def available() -> bool:
-    try:
-        import Pyro5.api  # noqa: F401
-        import serpent  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    import importlib.util
+    return all(importlib.util.find_spec(m) is not None for m in ("Pyro5", "serpent"))
 
 
 if __name__ == "__main__":

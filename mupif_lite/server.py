@@ -23,9 +23,10 @@ from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import InvalidInput
 from .mesh import Mesh
+from .proxy_api import API_METHODS, CONTROL_METHODS
 from .shm import SHM_TOKEN
-from .transport import (API_METHODS, CONTROL_METHODS, DEFAULT_NAMESPACE, REPLY_PICKUP_S, Node, TransportConfig,
-                        alive_key, config_from_env, error_payload, rpc_key)
+from .transport import (DEFAULT_NAMESPACE, REPLY_PICKUP_S, Node, TransportConfig, alive_key, config_from_env,
+                        error_payload, rpc_key)
 
 log = logging.getLogger("mupif_lite.server")
 MESH_CACHE_SIZE = 32

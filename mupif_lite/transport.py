@@ -33,7 +33,7 @@ from . import errors as _errors
 from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .mesh import Mesh
-from .proxy_api import API_METHODS, CONTROL_METHODS, ApplicationCalls
+from .proxy_api import ApplicationCalls
 from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmUnavailable, remove_own_segments
 
 DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
