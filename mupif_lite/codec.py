@@ -7,7 +7,9 @@ Layout of one message::
 The header is ``{"v": 1, "body": <tree>, "buffers": [{"dtype", "shape", "offset", "nbytes"}, ...]}``
 where the tree is JSON with tagged objects: ``{"$nd": i}`` (array buffer i), ``{"$field": {...}}``,
 ``{"$mesh": {...}}``, ``{"$meshref": hash}``, ``{"$ts": {...}}``, ``{"$prop": {...}}``, ``{"$f": "nan"}``
-(non-finite floats), ``{"$t": [...]}`` (tuple). Only numeric and boolean dtypes travel.
+(non-finite floats), ``{"$t": [...]}`` (tuple). Only numeric and boolean dtypes travel. With
+``"shm": {"seg", "off", "len", "gen"}`` in the header the buffers are not in the message but in that
+shared-memory chunk, offsets counted from its start (:mod:`mupif_lite.shm`).
 
 Meshes: :func:`encode` takes ``known_meshes`` (hashes the receiver already holds) and writes a
 ``$meshref`` for those; :func:`decode` resolves references from ``mesh_cache`` and adds every mesh it
@@ -18,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import struct
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -35,6 +37,37 @@ _ALLOWED_DTYPES = {np.dtype(t).str for t in (
     np.float32, np.float64, np.complex64, np.complex128)}
 _MAX_HEADER = 64 * 1024 * 1024
 _MAX_DIMS = 32  # numpy's limit is 64
+
+
+def _no_default(obj: Any) -> Any:
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+# json.dumps and JSONEncoder.encode build a C encoder on every call (~2 us, a third of a tiny call's
+# encode); this one is built once. Cycles cannot reach it: the writer's walk would recurse first.
+_C_ENCODER = json.encoder.c_make_encoder and json.encoder.c_make_encoder(
+    None, _no_default, json.encoder.encode_basestring_ascii, None, ":", ",", False, False, False)
+_PY_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+_C_SCANNER = json.scanner.c_make_scanner and json.scanner.c_make_scanner(json.JSONDecoder())
+_PADS = [b"\0" * i for i in range(8)]
+
+
+def _json_bytes(obj: Any) -> bytes:
+    if _C_ENCODER is None:
+        return _PY_ENCODER.encode(obj).encode()
+    return "".join(_C_ENCODER(obj, 0)).encode()
+
+
+def _json_value(text: str) -> Any:
+    if _C_SCANNER is None:
+        return json.loads(text)
+    try:
+        value, end = _C_SCANNER(text, 0)
+    except StopIteration as exc:
+        raise json.JSONDecodeError("Expecting value", text, exc.value) from None
+    if end != len(text) and text[end:].strip():
+        raise json.JSONDecodeError("Extra data", text, end)
+    return value
 
 
 class MeshMissing(CodecError):
@@ -62,7 +95,31 @@ class _Writer:
         return {"$nd": len(self.buffers) - 1}
 
     def tree(self, obj: Any) -> Any:
-        if obj is None or isinstance(obj, (bool, str)):
+        t = type(obj)  # exact-type fast path for what small calls are made of (isinstance chains cost ~2x)
+        if t is str or t is bool or obj is None:
+            return obj
+        if t is int:
+            return obj
+        if t is float:
+            return obj if math.isfinite(obj) else {"$f": repr(obj)}
+        if t is list:
+            return [self.tree(x) for x in obj]
+        if t is dict:
+            return self.mapping(obj)
+        return self.other(obj)
+
+    def mapping(self, obj: dict) -> dict[str, Any]:
+        out = {}
+        for k, v in obj.items():
+            if type(k) is not str:
+                raise CodecError(f"dict keys must be str, got {type(k).__name__} ({k!r})")
+            if k[:1] == "$":
+                raise CodecError(f"dict keys must not start with '$' ({k!r})")
+            out[k] = self.tree(v)
+        return out
+
+    def other(self, obj: Any) -> Any:
+        if isinstance(obj, (bool, str)):
             return obj
         if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
             return int(obj)
@@ -77,14 +134,7 @@ class _Writer:
             items = [self.tree(x) for x in obj]
             return items if isinstance(obj, list) else {"$t": items}
         if isinstance(obj, dict):
-            out = {}
-            for k, v in obj.items():
-                if not isinstance(k, str):
-                    raise CodecError(f"dict keys must be str, got {type(k).__name__} ({k!r})")
-                if k.startswith("$"):
-                    raise CodecError(f"dict keys must not start with '$' ({k!r})")
-                out[k] = self.tree(v)
-            return out
+            return self.mapping(obj)
         if isinstance(obj, Field):
             return {"$field": {
                 "quantity": obj.quantity, "values": self.array(obj.values), "location": obj.location.value,
@@ -113,8 +163,39 @@ class _Writer:
                           "cells": [[name, self.array(conn)] for name, conn in mesh.cells]}}
 
 
-def encode(obj: Any, known_meshes: set[str] | None = None) -> bytes:
-    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference."""
+def _is_plain(obj: Any) -> bool:
+    """True if ``obj`` is its own JSON tree: str, int, bool, None, finite floats, and lists and
+    str-keyed dicts (no '$' keys) of them. Tuples, arrays and objects need the writer."""
+    t = type(obj)
+    if t is str or t is int or t is bool or obj is None:
+        return True
+    if t is float:
+        return math.isfinite(obj)
+    try:
+        if t is list:
+            for x in obj:
+                if not _is_plain(x):
+                    return False
+            return True
+        if t is dict:
+            for k, v in obj.items():
+                if type(k) is not str or k[:1] == "$" or not _is_plain(v):
+                    return False
+            return True
+    except RecursionError:
+        return False  # let the writer report it
+    return False
+
+
+def encode(obj: Any, known_meshes: set[str] | None = None,
+           shm: Callable[[int], tuple[dict[str, Any], memoryview] | None] | None = None) -> bytes:
+    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference.
+
+    ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view)`` for the array buffers: they
+    are written there (the only copy) and the message carries ``ref`` instead of the buffers."""
+    if _is_plain(obj):  # JSON as it is (most small calls): no walk that rebuilds it
+        header = _json_bytes({"v": 1, "body": obj, "buffers": []})
+        return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]))
     w = _Writer(known_meshes)
     body = w.tree(obj)
     offset = 0
@@ -122,13 +203,19 @@ def encode(obj: Any, known_meshes: set[str] | None = None) -> bytes:
     for a in w.buffers:
         descs.append({"dtype": a.dtype.str, "shape": list(a.shape), "offset": offset, "nbytes": a.nbytes})
         offset += (a.nbytes + 7) & ~7
-    header = json.dumps({"v": 1, "body": body, "buffers": descs}, separators=(",", ":"), allow_nan=False).encode()
-    start = len(MAGIC) + 4 + len(header)
-    pad0 = (-start) & 7
-    parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, b"\0" * pad0]
+    chunk = shm(offset) if shm is not None and offset else None
+    if chunk is not None:
+        ref, view = chunk
+        for a, d in zip(w.buffers, descs):
+            if a.nbytes:
+                view[d["offset"]:d["offset"] + a.nbytes] = memoryview(a).cast("B")
+        header = _json_bytes({"v": 1, "body": body, "buffers": descs, "shm": ref})
+        return b"".join((MAGIC, struct.pack("<I", len(header)), header))
+    header = _json_bytes({"v": 1, "body": body, "buffers": descs})
+    parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]]
     for a in w.buffers:
         parts.append(memoryview(a).cast("B") if a.nbytes else b"")
-        parts.append(b"\0" * ((-a.nbytes) & 7))
+        parts.append(_PADS[(-a.nbytes) & 7])
     return b"".join(parts)
 
 
@@ -164,17 +251,18 @@ class _Reader:
         return a.copy() if self.copy else a
 
     def tree(self, node: Any) -> Any:
-        if node is None or isinstance(node, (bool, int, float, str)):
-            return node
-        if isinstance(node, list):
+        t = type(node)  # json.loads makes only these types
+        if t is dict:
+            if len(node) == 1:
+                (tag, val), = node.items()
+                if tag[:1] == "$":
+                    return self.tagged(tag, val)
+            return {k: self.tree(v) for k, v in node.items()}
+        if t is list:
             return [self.tree(x) for x in node]
-        if not isinstance(node, dict):
-            raise CodecError(f"unexpected JSON value of type {type(node).__name__}")
-        if len(node) == 1:
-            (tag, val), = node.items()
-            if tag.startswith("$"):
-                return self.tagged(tag, val)
-        return {k: self.tree(v) for k, v in node.items()}
+        if node is None or t is str or t is float or t is int or t is bool:
+            return node
+        raise CodecError(f"unexpected JSON value of type {t.__name__}")
 
     def nd(self, node: Any) -> np.ndarray:
         if not (isinstance(node, dict) and set(node) == {"$nd"} and isinstance(node["$nd"], int)
@@ -268,21 +356,38 @@ def _learn_quantity(name: str, unit: Any, component_shape: tuple[int, ...] | Non
     register_quantity(name, kind, unit if isinstance(unit, str) else "1", "learnt from a message")
 
 
-def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | None = None, copy: bool = False) -> Any:
-    """Decode one message. Arrays are views on ``data`` (read-only for bytes) unless ``copy``."""
-    mv = memoryview(data)
-    if len(mv) < 8 or bytes(mv[:4]) != MAGIC:
+_HEADER_KEYS = ({"v", "body", "buffers"}, {"v", "body", "buffers", "shm"})
+
+
+def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | None = None, copy: bool = False,
+           shm: Callable[[Any], np.ndarray] | None = None) -> Any:
+    """Decode one message. Arrays are views on ``data`` (read-only for bytes) unless ``copy``.
+
+    A message whose buffers are in shared memory needs ``shm(ref)``, which returns the chunk as a
+    read-only array; the decoded arrays are then views on it (no copy unless ``copy``)."""
+    if type(data) is not bytes:
+        data = memoryview(data).cast("B")
+    n = len(data)
+    if n < 8 or data[:4] != MAGIC:
         raise CodecError("not a mupif_lite message (bad magic or shorter than 8 bytes)")
-    (hlen,) = struct.unpack("<I", mv[4:8])
-    if hlen > _MAX_HEADER or 8 + hlen > len(mv):
-        raise CodecError(f"header length {hlen} exceeds the message ({len(mv)} bytes)")
+    hlen = int.from_bytes(data[4:8], "little")
+    if hlen > _MAX_HEADER or 8 + hlen > n:
+        raise CodecError(f"header length {hlen} exceeds the message ({n} bytes)")
+    raw = bytes(data[8:8 + hlen])
     try:
-        header = json.loads(bytes(mv[8:8 + hlen]).decode("utf-8"))
+        header = _json_value(raw.decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, int longer than 4300 digits
         raise CodecError(f"header is not valid UTF-8 JSON: {exc}") from None
-    if not isinstance(header, dict) or set(header) != {"v", "body", "buffers"} or header["v"] != 1:
-        raise CodecError("header must be {v: 1, body, buffers}")
+    if type(header) is not dict or header.keys() not in _HEADER_KEYS or header["v"] != 1:
+        raise CodecError("header must be {v: 1, body, buffers[, shm]}")
+    if header["buffers"] == [] and b"$" not in raw:
+        return header["body"]  # no tags anywhere: the JSON tree is the value (the tiny-call path)
+    mv = memoryview(data)
     base = 8 + hlen + ((-(8 + hlen)) & 7)
+    if "shm" in header:
+        if shm is None:
+            raise CodecError("the message's buffers are in shared memory, which this receiver does not read")
+        mv, base = memoryview(shm(header["shm"])), 0
     reader = _Reader(mv, header["buffers"], base, mesh_cache, copy)
     try:
         return reader.tree(header["body"])

@@ -1,5 +1,11 @@
 """Periodic RVEs of the builtin engine: simple cubic lattice (E = kN/d), a random isotropic packing
-(eq. 15 vs boundary stress, numerical tangent vs eq. 17), energy conservation in a dense packing."""
+(eq. 15 vs boundary stress, numerical tangent vs eq. 17), energy conservation in a dense packing.
+
+The independent checks use a frictionless random packing copied with every DOF blocked, so a cell
+deformation F moves every centre affinely (x -> F x, exactly: positions and cell take the same update) and
+nothing relaxes: the stress after F is then a closed-form function of the initial geometry, and the
+forces are a function of the current geometry (kN (r1 + r2 - d), no history), computed here without the
+engine's contact list."""
 from __future__ import annotations
 
 import math
@@ -10,25 +16,27 @@ import pytest
 from apps.dem_app import periodic as P
 from apps.dem_app.engine import BuiltinBackend
 from apps.dem_app.packing import periodic_packing, simple_cubic
-from apps.dem_app.scene import Engines, Material, Scene
+from apps.dem_app.scene import Engines, Material, Scene, Spheres
+from mupif_lite.voigt import stress_to_voigt, tangent_to_voigt, voigt_to_strain, voigt_to_stress
 
 R, E = 0.01, 1e8
 
 
 def test_simple_cubic_lattice_young_modulus_is_kn_over_d():
     """Normal springs only (ks/kn = 0), spheres touching: a uniaxial strain of -1e-6 reached exactly by
-    the cell gives sigma_xx / eps_xx = kN / d with kN = E r, d = 2 r; exact up to rounding (1e-8).
-    eq. 17 gives the same C11 for this lattice and no lateral stress appears."""
+    the cell gives sigma_xx / eps_xx = kN / d with kN = E r, d = 2 r; exact up to rounding.
+    eq. 17 gives the same C11 for this lattice (times 1 + eps_xx: l^2 / V shrinks with the cell) and no
+    lateral stress appears."""
     sp, cell = simple_cubic(4, R)
     scene = Scene(materials=[Material(young=E, poisson=0.0)], spheres=sp, cell=cell, engines=Engines(damping=0.0))
     b = BuiltinBackend(scene)
     eps = P.apply_strain_increment(b, np.array([-1e-6, 0, 0, 0, 0, 0]), nsteps=10)
     sigma = b.stress()
     kn_over_d = E * R / (2 * R)
-    assert abs(sigma[0] / eps[0, 0] / kn_over_d - 1) < 1e-8
-    assert np.abs(sigma[1:]).max() < 1e-8 * abs(sigma[0]) * 1e3   # rounding of the touching y/z pairs
+    assert abs(sigma[0] / eps[0, 0] / kn_over_d - 1) < 1e-10       # measured 2.3e-11 (4.4x)
+    assert np.abs(sigma[1:]).max() < 5e-10 * abs(sigma[0])          # measured 8.7e-11 (5.7x): touching y/z pairs
     d17 = P.analytical_stiffness(b.contacts(), np.linalg.det(b.cell()))
-    assert d17[0, 0] == pytest.approx(kn_over_d, rel=1e-5)        # branch length shortened by 1e-6
+    assert d17[0, 0] == pytest.approx(kn_over_d * (1 + eps[0, 0]), rel=5e-15)   # measured 5.6e-16 (9x)
 
 
 @pytest.fixture(scope="module")
@@ -67,33 +75,46 @@ def test_random_rve_measured_tangent_below_eq17(rve):
     assert -np.mean(rve.stress()[:3]) == pytest.approx(1e5, rel=0.011)
 
 
-def test_energy_conserved_without_damping_in_dense_packing(rve):
-    """Damping off, small random velocities (2 mm/s: the packing vibrates, it does not collapse),
-    dt = 0.5 x critical, 10^4 steps: kinetic (at the step) + elastic contact energy + friction
-    dissipation stays within 1e-3 of its start."""
+def _energy_drift(rve, dt_fraction: float, steps: int) -> tuple[float, dict]:
+    """Damping off, small random velocities (2 mm/s: the packing vibrates, it does not collapse), the given
+    fraction of the critical step: the largest |E / E0 - 1| of kinetic (at the step) + elastic contact
+    energy + friction dissipation, checked every 100 steps; the state is restored afterwards."""
     snap = rve.snapshot()
     dt0 = rve.dt
     try:
         rve.set_damping(0.0)
         rve.track_energy(True)
         rve.vel += np.random.default_rng(3).normal(size=rve.vel.shape) * 0.002
-        rve.set_dt(0.5 * rve.critical_time_step())
+        rve.set_dt(dt_fraction * rve.critical_time_step())
         rve.step(1)
         e = rve.energies()
         e0 = e["kinetic"] + e["contact"] + e["dissipated"]
-        drift = []
-        for _ in range(100):
+        worst = 0.0
+        for _ in range(steps // 100):
             rve.step(100)
             e = rve.energies()
-            drift.append((e["kinetic"] + e["contact"] + e["dissipated"]) / e0 - 1)
-        assert e["kinetic"] > 0 and e["contact"] > 0
-        assert e["friction"] > 0                      # some contacts slide: their dissipation is counted
-        assert np.abs(drift).max() <= 1e-3
+            worst = max(worst, abs((e["kinetic"] + e["contact"] + e["dissipated"]) / e0 - 1))
+        return worst, e
     finally:
         rve.restore(snap)
         rve.track_energy(False)
         rve.set_damping(0.4)
         rve.set_dt(dt0)
+
+
+def test_energy_conserved_without_damping_in_dense_packing(rve):
+    """10^4 steps at 0.5 x critical: drift measured 3.9e-4 (not the 2e-5 the closing note of the DEM
+    issue claimed: that is the figure up to step ~9500). Near step 9600 a slip avalanche releases 0.042 J
+    of contact energy (2 % of E0) into friction and kinetic energy, and the leapfrog's O((omega dt)^2)
+    energy error acts on the energy that moves (the drift is ~2 % of it). YADE's plastic-dissipation
+    formula is not the cause: the trapezoidal work of the shear spring gives 3.4e-4. The same simulated
+    time at 0.25 x critical (2 x 10^4 steps): 2.7e-5."""
+    worst, e = _energy_drift(rve, 0.5, 10_000)
+    assert e["kinetic"] > 0 and e["contact"] > 0
+    assert e["friction"] > 0                      # some contacts slide: their dissipation is counted
+    assert worst <= 1e-3                          # measured 3.9e-4 (2.6x)
+    worst_half_dt, _ = _energy_drift(rve, 0.25, 20_000)
+    assert worst_half_dt <= 1e-4                  # measured 2.7e-5 (3.7x)
 
 
 def test_periodic_packing_at_target_porosity():
@@ -114,3 +135,115 @@ def test_gravity_deposition_gives_a_dense_packing_at_rest():
     # solid fraction up to the highest sphere top: a lower bound (the pile is only ~3 layers thick)
     solid = (4 / 3 * np.pi * r ** 3).sum() / (side * side * (x[:, 2] + r).max())
     assert 0.4 < solid < 0.66                                 # far denser than the 0.30 cloud
+
+
+# --- independent checks on an affinely deformed frictionless random packing -----------------------------------
+@pytest.fixture(scope="module")
+def affine_rve():
+    """300 spheres, ks = 0 and no friction (linear normal springs only), compressed to 100 kPa and relaxed
+    to unbalanced force < 1e-4, then copied into a scene whose spheres have every DOF blocked."""
+    mat = Material(young=E, poisson=0.0, friction_angle=0.0)
+    pk = periodic_packing(300, R, 0.2, mat, pressure=1e5, tol=1e-4, seed=2)
+    n = len(pk.radii())
+    b = BuiltinBackend(Scene(materials=[mat], spheres=Spheres(pk.positions(), pk.radii(), blocked=["xyzXYZ"] * n),
+                             cell=pk.cell(), engines=Engines(damping=0.0, dt=pk.dt)))
+    b.step(1)                      # contacts and forces of this (unmoving) geometry
+    return b
+
+
+def _stress_after_affine(contacts: dict, volume: float, f: np.ndarray) -> np.ndarray:
+    """Love-Weber stress once every branch l became F l: normal force kN (r1 + r2 - |F l|) along F l, over
+    det(F) V (r1 + r2 = |l| + fn / kN from the initial state)."""
+    l = contacts["branch"]
+    length = np.linalg.norm(l, axis=1)
+    fn = np.einsum("ci,ci->c", contacts["force"], contacts["normal"])
+    a = l @ np.asarray(f).T
+    la = np.linalg.norm(a, axis=1)
+    fn_new = np.maximum(contacts["kn"] * (length + fn / contacts["kn"] - la), 0.0)
+    return stress_to_voigt(-np.einsum("c,ci,cj->ij", fn_new / la, a, a) / (volume * np.linalg.det(f)))
+
+
+def _prestress_tangent(contacts: dict, volume: float, sigma0: np.ndarray) -> np.ndarray:
+    """What eq. 17 leaves out: the linearised change of the Love-Weber stress due to the forces already
+    there, -(1/V) sum fn |l| [(eps n) n + n (eps n) - (n.eps.n) n n] - tr(eps) sigma0, as 6x6."""
+    l = contacts["branch"]
+    length = np.linalg.norm(l, axis=1)
+    n = l / length[:, None]
+    w = np.einsum("ci,ci->c", contacts["force"], contacts["normal"]) * length / volume
+    d = np.eye(3)
+    c4 = -(np.einsum("c,ik,cl,cj->ijkl", w, d, n, n) + np.einsum("c,ci,jk,cl->ijkl", w, n, d, n)
+           - np.einsum("c,ci,cj,ck,cl->ijkl", w, n, n, n, n)) - np.einsum("ij,kl->ijkl", voigt_to_stress(sigma0), d)
+    c4 = 0.25 * (c4 + c4.transpose(0, 1, 3, 2) + c4.transpose(1, 0, 2, 3) + c4.transpose(1, 0, 3, 2))
+    return tangent_to_voigt(c4)
+
+
+def test_affine_tangent_is_the_exact_stress_increment_and_eq17_plus_prestress(affine_rve):
+    """Relaxation off and affine motion: the numerical tangent (one-sided, delta 1e-5) is the closed-form
+    stress increment of the initial geometry to round-off (measured 6.8e-12 of max |D17|). Its derivative
+    (central difference, delta 1e-6) is eq. 17 plus the prestress terms to 5.5e-11. eq. 17 alone misses
+    by those terms, 3.1e-3 of max |D17| at 100 kPa: it linearises about a stress-free packing (no bug:
+    the difference is the prestress term above, proportional to the contact forces)."""
+    b = affine_rve
+    c = b.contacts()
+    vol = abs(np.linalg.det(b.cell()))
+    sigma0 = b.stress()
+    d17 = P.analytical_stiffness(c, vol)
+    scale = np.abs(d17).max()
+    assert np.abs(_stress_after_affine(c, vol, np.eye(3)) - sigma0).max() < 1e-15 * scale   # same state
+    delta = 1e-5
+    d_num = P.numerical_tangent(b, delta=delta, nsteps=10, relax_each=False)
+    d_exact = np.stack([(_stress_after_affine(c, vol, np.eye(3) + voigt_to_strain(np.eye(6)[j] * delta)) - sigma0)
+                        / delta for j in range(6)], axis=1)
+    assert np.abs(d_num - d_exact).max() < 5e-11 * scale          # measured 6.8e-12 (7x)
+    h = 1e-6
+    d_central = 0.5 * (P.numerical_tangent(b, delta=h, nsteps=10, relax_each=False)
+                       + P.numerical_tangent(b, delta=-h, nsteps=10, relax_each=False))
+    d_geo = _prestress_tangent(c, vol, sigma0)
+    assert np.abs(d_central - d17 - d_geo).max() < 3e-10 * scale  # measured 5.5e-11 (5.5x)
+    assert 2e-3 < np.abs(d_geo).max() / scale < 5e-3              # measured 3.06e-3: why eq. 17 alone is off
+    assert np.array_equal(b.stress(), sigma0)                      # the state is restored afterwards
+
+
+def _pair_forces_from_geometry(x: np.ndarray, r: np.ndarray, cell: np.ndarray, young: float):
+    """All touching pairs by brute force (minimum image), force on j from i = kN (ri + rj - d) along d with
+    kN = 2 E ri E rj / (E ri + E rj): no contact list, no stored force."""
+    i, j = np.triu_indices(len(r), 1)
+    ds = np.linalg.solve(cell, (x[j] - x[i]).T).T
+    d = (ds - np.round(ds)) @ np.asarray(cell).T
+    dist = np.linalg.norm(d, axis=1)
+    touch = dist < r[i] + r[j]
+    i, j, d, dist = i[touch], j[touch], d[touch], dist[touch]
+    kn = 2 * young * r[i] * young * r[j] / (young * r[i] + young * r[j])
+    return i, j, d, (kn * (r[i] + r[j] - dist) / dist)[:, None] * d
+
+
+def test_stress_from_forces_crossing_cut_planes(affine_rve):
+    """sigma . e_a on a plane x_a = c is the force the spheres beyond the plane exert, through the contacts
+    whose branch crosses it, on those before it, per area. From the geometry alone, on 4 planes per axis,
+    against the engine's eq. 15 stress: they differ by the net force on the slab between planes, bounded
+    by sum |resultant| / A (5.6e-4 p here); measured 1.4e-5 p."""
+    b = affine_rve
+    cell = b.cell()
+    assert np.count_nonzero(cell - np.diag(np.diag(cell))) == 0     # isotropic compression keeps it a box
+    x = (np.linalg.solve(cell, b.positions().T).T % 1.0) @ cell.T
+    i, j, d, f = _pair_forces_from_geometry(x, b.radii(), cell, E)
+    assert len(i) == len(b.contacts()["force"])                     # the same contacts found
+    resultant = np.zeros_like(x)
+    np.add.at(resultant, j, f)
+    np.add.at(resultant, i, -f)
+    sigma = voigt_to_stress(b.stress())
+    pressure = -np.trace(sigma) / 3
+    for axis in range(3):
+        length = cell[axis, axis]
+        area = abs(np.linalg.det(cell)) / length
+        bound = np.linalg.norm(resultant, axis=1).sum() / area
+        xa, xb = x[i, axis], x[i, axis] + d[:, axis]
+        lo, hi = np.minimum(xa, xb), np.maximum(xa, xb)
+        for c in np.linspace(0.05, 0.95, 4) * length:
+            plane = c + np.floor((hi - c) / length) * length        # the image of the plane below hi
+            crossing = (plane >= lo) & (plane < hi)
+            before_is_i = np.sign(xb - xa)[crossing, None]          # +1: sphere i lies before the plane
+            traction = -(before_is_i * f[crossing]).sum(axis=0) / area
+            diff = np.abs(traction - sigma[axis]).max()
+            assert diff <= bound
+            assert diff < 5e-5 * pressure                            # measured 1.4e-5 p (3.5x)
