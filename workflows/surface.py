@@ -105,7 +105,8 @@ class SurfaceCoupling(Workflow):
     def __init__(self, fem: Any, dem: Any, *, interface: None | str | Box = None, scheme: str = "staggered",
                  substeps: int | None = None, dt_coupling: float | None = None, rtol: float = 1e-2,
                  atol: float = 1e-12, max_iter: int = 60, accelerator: str = "aitken", detect_window: int = 8,
-                 detect_gain: float = 0.9, output_every: int = 0, out_dir: Any = None, progress: bool | None = None):
+                 detect_gain: float = 0.9, output_every: int = 0, unbalanced_every: int = 1, out_dir: Any = None,
+                 progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if scheme not in SCHEMES:
             raise InvalidInput(f"SurfaceCoupling.scheme: {scheme!r} is not one of {SCHEMES}")
@@ -117,7 +118,7 @@ class SurfaceCoupling(Workflow):
         self.k_given, self.dt_given = substeps, dt_coupling
         self.rtol, self.atol, self.max_iter = float(rtol), float(atol), int(max_iter)
         self.detect_window, self.detect_gain = int(detect_window), float(detect_gain)
-        self.output_every = int(output_every)
+        self.output_every, self.unbalanced_every = int(output_every), max(1, int(unbalanced_every))
 
     # --- setup ---------------------------------------------------------------------------------------
     def _setup(self, fem_problem: dict[str, Any], dem_scene: dict[str, Any], fem_steps: int | None = None) -> None:
@@ -188,14 +189,16 @@ class SurfaceCoupling(Workflow):
         t = self.dem_time_step(n)
         calls: list[tuple] = [("setProperty", Property("state_action", state))] if state else []
         calls += [("setField", Field("facet_node_position", self.x0 + u, time=t.time)), ("solveStep", t),
-                  ("getField", "facet_force", t.time), ("getField", "facet_moment", t.time),
-                  ("getProperty", "unbalanced_force", t.time)]
-        out = self.exchange("dem", calls + ([("finishStep", t)] if finish else []))[len(calls) - 3:]
+                  ("getField", "facet_force", t.time), ("getField", "facet_moment", t.time)]
+        sample = n % self.unbalanced_every == 0 or n == self.steps
+        if sample:   # a DEM diagnostic over every contact: 5 ms on 9870 particles, outside solveStep
+            calls.append(("getProperty", "unbalanced_force", t.time))
+        out = self.exchange("dem", calls + ([("finishStep", t)] if finish else []))[len(calls) - 2 - sample:]
         facet_f, facet_m = np.asarray(out[0].values), np.asarray(out[1].values)
         # the last DEM step's forces act on the facets before its final move of 1/k of the step's increment
         x_eval = self.x0 + u - (u - self.u_dem) / self.sub.k
         return {"node_f": nodal_loads(x_eval, self.tris, facet_f, facet_m), "facet_f": facet_f, "facet_m": facet_m,
-                "x_eval": x_eval, "unbalanced": float(out[2].value)}
+                "x_eval": x_eval, "unbalanced": float(out[2].value) if sample else None}
 
     def _fem(self, n: int, f: np.ndarray, probes: list[tuple], finish: bool = False) -> tuple[np.ndarray, list[Any]]:
         """One FEM round trip: the facet node forces as nodal loads, a solve, the interface displacement."""
@@ -298,7 +301,8 @@ class SurfaceCoupling(Workflow):
         return row
 
     def progress_text(self, row: dict[str, Any]) -> str:
-        return f"it {row['iterations']} unbal {row['unbalanced_force']:.2g}"
+        unbalanced = row["unbalanced_force"]
+        return f"it {row['iterations']}" + (f" unbal {unbalanced:.2g}" if unbalanced is not None else "")
 
     def metrics(self) -> dict[str, Any]:
         out = super().metrics()
@@ -312,7 +316,7 @@ class SurfaceCoupling(Workflow):
             out["work_dem"], out["work_fem"] = self.work_dem, self.work_fem
             its = [r["iterations"] for r in self.rows]
             out["iterations_mean"], out["iterations_max"] = float(np.mean(its)), int(max(its))
-            out["unbalanced_force_max"] = max(r["unbalanced_force"] for r in self.rows)
+            out["unbalanced_force_max"] = max(r["unbalanced_force"] for r in self.rows if r["unbalanced_force"] is not None)
         return out
 
 

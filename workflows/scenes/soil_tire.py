@@ -125,7 +125,9 @@ class SoilTire(SurfaceCoupling):
             ax[1].set_aspect("equal")
             ax[1].set(title="tire sigma_yy at peak load (z = 0)", xlabel="x [m]", ylabel="y [m]")
         steps = [r["step"] for r in rows]
-        ax[2].semilogy(steps, [max(r["unbalanced_force"], 1e-12) for r in rows], label="unbalanced force ratio")
+        sampled = [r for r in rows if r["unbalanced_force"] is not None]
+        ax[2].semilogy([r["step"] for r in sampled], [max(r["unbalanced_force"], 1e-12) for r in sampled],
+                       label="unbalanced force ratio")
         ax[2].semilogy(steps, [r["iterations"] for r in rows], label="iterations per step")
         ax[2].set(xlabel="coupling step", title=f"soil state, scheme {self.scheme}")
         ax[2].legend()
@@ -181,11 +183,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radius", type=float, help="particle radius, m")
     p.add_argument("--rtol", type=float, default=RTOL, help="implicit: |u_FEM - u_DEM| <= rtol * |u| (interface)")
     p.add_argument("--accelerator", choices=("aitken", "iqn-ils"), default="aitken", help="implicit iterations")
+    p.add_argument("--unbalanced-every", type=int, default=1,
+                   help="read the soil's unbalanced-force ratio every N coupling steps (default every step)")
     a = p.parse_args(argv)
     out = a.out or str(Path("runs") / ("soil-tire-quick" if a.quick else "soil-tire"))
     summary = run(a.quick, "inprocess" if a.inprocess else "process", out, scheme=a.scheme, young=a.young,
                   steps=a.steps, substeps=a.substeps, radius=a.radius, dem_backend=a.dem_backend,
-                  rtol=a.rtol, accelerator=a.accelerator)
+                  rtol=a.rtol, accelerator=a.accelerator, unbalanced_every=a.unbalanced_every)
     m = summary["metrics"]
     print(f"soil-tire: hub force peak {m['hub_force_peak']:.4g} N; wall {m['wall_s']:.2f} s = fem {m['fem_s']:.2f} + "
           f"dem {m['dem_s']:.2f} + rest (overhead_fraction {m['overhead_fraction']:.3f}); force/moment balance "
