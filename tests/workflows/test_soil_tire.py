@@ -41,6 +41,8 @@ def test_quick_run_writes_both_codes_and_balances_every_step(quick_cli):
     assert m["force_balance_rel"] < 1e-10 and m["moment_balance_rel"] < 1e-10
     assert all(r["force_balance_rel"] < 1e-10 for r in summary["rows"])
     assert m["hub_force_peak"] > 0 and m["coupling_steps"] == soil_tire.QUICK_STEPS
+    # work of the interface forces over the loading, DEM side against FEM side: measured 1.4e-5
+    assert m["interface_energy_rel"] < 1e-4
     # the FEM's hub reaction balances the interface loads (static FEM), where checked: measured 6.7e-11
     assert m["hub_reaction_vs_interface_rel"] < 1e-9
     assert (out / "fem.pvd").exists() and (out / "dem_0.pvd").exists() and (out / "summary.json").exists()
