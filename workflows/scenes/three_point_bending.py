@@ -120,7 +120,7 @@ class BeamRows:
                           linewidths=0.3)
             fig.colorbar(sc, ax=ax[1], label="sigma_xx [MPa]")
             ax[1].set(xlim=(1.8, 4.2), aspect="equal", xlabel="x [m]", ylabel="z [m]",
-                      title="sigma_xx: FEM elements (squares, y-middle layer), DEM particles (dots, y-middle plane)")
+                      title="sigma_xx at full deflection: FEM elements (squares), DEM particles (dots), mid-width")
         fig.tight_layout()
         return fig
 
