@@ -88,7 +88,13 @@ def midspan_nodes(problem: dict[str, Any]) -> np.ndarray:
 
 
 class BeamRows:
-    """The coupled beam's per-step midspan force (FEM reaction of the loaded section) and figure."""
+    """The coupled beam's per-step midspan force (FEM reaction of the loaded section) and figure, mixed into
+    either coupling (:class:`MasterSlaveBeam`, :class:`ArlequinBeam`; ``build`` makes them):
+
+    >>> from workflows.scenes.three_point_bending import ArlequinBeam, DEFLECTION, MasterSlaveBeam, timoshenko_force
+    >>> round(timoshenko_force(DEFLECTION)), MasterSlaveBeam.app_name, ArlequinBeam.__mro__[2].__name__
+    (140425, 'three-point-bending', 'ArlequinCoupling')
+    """
 
     app_name = "three-point-bending"
 
@@ -126,11 +132,11 @@ class BeamRows:
 
 
 class MasterSlaveBeam(BeamRows, MasterSlaveCoupling):
-    pass
+    """The beam with master/slave coupling (example: :class:`BeamRows`)."""
 
 
 class ArlequinBeam(BeamRows, ArlequinCoupling):
-    pass
+    """The beam with Arlequin coupling (example: :class:`BeamRows`)."""
 
 
 def measure_packing(dem: Any, radius: float, young: float, shear_ratio: float, n: int = 5,
