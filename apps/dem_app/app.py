@@ -21,6 +21,9 @@ Fields (``objectID`` selects the scene):
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
+Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surface_contact`):
+``initialize(element_surfaces=DICT, objectID=...)``, in: surface_node_position, out: contact_node_force,
+properties contact_energy, max_penetration, contact_count, critical_time_step.
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
 mupif_lite.api.Application). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
 coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
@@ -42,8 +45,13 @@ from mupif_lite.timestep import TimeStep
 from . import periodic as P
 from .backend import Backend
 from .scene import Scene
+from .surface_contact import SURFACE_FIELDS_IN, SURFACE_FIELDS_OUT, SURFACE_PROPERTIES, ElementSurfaceHost
 
 register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
+register_quantity("surface_node_position", "vector", "m", "current positions of FEM surface nodes (element bodies)")
+register_quantity("contact_node_force", "vector", "N", "contact forces on FEM surface nodes (element bodies)")
+register_quantity("max_penetration", "scalar", "m", "deepest contact penetration of the last detection")
+register_quantity("contact_count", "scalar", "1", "number of contacts of the last detection")
 
 BACKENDS = ("builtin", "yade")
 
@@ -74,7 +82,7 @@ class _Slot:
         self.series = None
 
 
-class DemApp(Application):
+class DemApp(ElementSurfaceHost, Application):
     app_name = "dem"
     description = "DEM spheres, facets, walls and periodic RVEs (builtin numba engine or YADE)"
     version = "0.1"
@@ -88,6 +96,7 @@ class DemApp(Application):
         QuantitySpec("facet_node_position", "node"),
         QuantitySpec("rve_stress", "global", "Love-Weber stress of a periodic cell (eq. 15)"),
         QuantitySpec("rve_tangent", "global", "numerical (strain perturbation) or analytical (eq. 17) tangent"),
+        QuantitySpec("contact_node_force", "node", "element surfaces: indices = FEM node ids with a force"),
     ]
     fields_in = [
         QuantitySpec("facet_node_position", "node", "reached at the end of the next solveStep"),
@@ -95,23 +104,30 @@ class DemApp(Application):
         QuantitySpec("prescribed_displacement", "particle", "indices = sphere ids (slaves)"),
         QuantitySpec("external_force", "particle", "indices = sphere ids; permanent until replaced"),
         QuantitySpec("macro_strain", "global", "total RVE strain (Voigt, engineering shear)"),
+        QuantitySpec("surface_node_position", "node", "element surfaces: indices = FEM node ids"),
     ]
     properties_out = [QuantitySpec(q, "global") for q in (
         "kinetic_energy", "contact_energy", "dissipated_energy", "critical_time_step", "time_step", "porosity",
-        "coordination_number", "unbalanced_force", "stiffness")]
+        "coordination_number", "unbalanced_force", "stiffness", *SURFACE_PROPERTIES)]
     properties_in: list[QuantitySpec] = []
 
     def __init__(self, default_backend: str = "builtin") -> None:
         super().__init__()
         self.default_backend = default_backend
         self.slots: dict[int | str, _Slot] = {}
+        self.surfaces: dict = {}
 
     # --- setup ---------------------------------------------------------------------------------------
     def _initialize(self, scene: dict | None = None, scenes: dict | None = None, objectID: int | str = 0,
                     backend: str | None = None, out_dir: str | None = None, output_every: int = 0,
                     vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
-                    tangent: str = "numerical", tangent_delta: float = 1e-5) -> None:
+                    tangent: str = "numerical", tangent_delta: float = 1e-5, element_surfaces: dict | None = None) -> None:
+        if element_surfaces is not None:
+            if scene is not None or scenes is not None:
+                raise InvalidInput("dem.initialize: give element_surfaces or scene(s), one per call (other objectIDs)")
+            self._surfaces_initialize(element_surfaces, _key(objectID), backend or self.default_backend)
+            return
         if (scene is None) == (scenes is None):
             raise InvalidInput("dem.initialize: give exactly one of scene (a Scene.to_dict()) or scenes {objectID: dict}")
         if tangent not in ("numerical", "analytical"):
@@ -136,7 +152,7 @@ class DemApp(Application):
             raise InvalidInput(f"dem: no scene with objectID {object_id!r}; scenes: {sorted(map(str, self.slots))}") from None
 
     def _objects(self) -> list[Any]:
-        return list(self.slots)
+        return list(self.slots) + list(self.surfaces)
 
     def _extra_metadata(self) -> dict[str, Any]:
         return {"backends": {str(k): s.backend.name for k, s in self.slots.items()},
@@ -145,8 +161,9 @@ class DemApp(Application):
 
     # --- stepping ------------------------------------------------------------------------------------
     def _solve_step(self, tstep: TimeStep) -> None:
-        if not self.slots:
+        if not self.slots and not self.surfaces:
             raise InvalidInput("dem.solveStep: no scene; call initialize(scene=...) first")
+        self._surfaces_step(float(tstep.dt))
         for slot in self.slots.values():
             b = slot.backend
             if slot.pending_strain is not None:
@@ -182,6 +199,8 @@ class DemApp(Application):
 
     # --- fields --------------------------------------------------------------------------------------
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:
+        if fieldID in SURFACE_FIELDS_OUT:
+            return self._surfaces_get_field(fieldID, time, _key(objectID))
         b = self.slot(objectID).backend
         if fieldID == "particle_position":
             return Field(fieldID, b.positions(), Location.PARTICLE, time=time)
@@ -219,6 +238,8 @@ class DemApp(Application):
                                    slot.opts["relax_max_steps"])
 
     def _set_field(self, field: Field, objectID: int | str) -> None:
+        if field.quantity in SURFACE_FIELDS_IN:
+            return self._surfaces_set_field(field, _key(objectID))
         slot = self.slot(objectID)
         b = slot.backend
         q = field.quantity
@@ -252,6 +273,9 @@ class DemApp(Application):
 
     # --- properties ----------------------------------------------------------------------------------
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:
+        if _key(objectID) in self.surfaces and (propID in SURFACE_PROPERTIES or propID in ("contact_energy",
+                                                                                         "critical_time_step")):
+            return Property(propID, self._surfaces_property(propID, _key(objectID)), time=time)
         b = self.slot(objectID).backend
         if propID in ("kinetic_energy", "contact_energy", "dissipated_energy"):
             return Property(propID, b.energies()[propID.split("_")[0]], time=time)

@@ -46,6 +46,8 @@ from .problem import Problem, problem_from_dict, surface_triangles
 from .solvers import HAVE_CHOLMOD, CentralDifference, ConstrainedSystem, stable_time_step
 
 register_quantity("residual_norm", "scalar", "1", "relative norm of the out-of-balance force of the free DOFs")
+register_quantity("lumped_mass", "scalar", "kg", "diagonal (lumped) mass of each node")
+register_quantity("load_potential_energy", "scalar", "J", "-f_loads(t) . u: potential of the problem's own loads")
 
 
 class FemApp(Application):
@@ -58,6 +60,7 @@ class FemApp(Application):
         QuantitySpec("nodal_stress", "node", "element means averaged to nodes"),
         QuantitySpec("reaction_force", "node", "K u - f at prescribed DOFs (0 elsewhere)"),
         QuantitySpec("position", "node", "objectID 'surface': boundary triangles + FEM node ids (indices)"),
+        QuantitySpec("lumped_mass", "node", "the explicit analysis' diagonal mass per node"),
     ]
     fields_in = [
         QuantitySpec("external_force", "node", "meta mode replace|add; indices = node ids"),
@@ -66,7 +69,8 @@ class FemApp(Application):
         QuantitySpec("tangent", "gauss", "external Gauss-point 6x6 tangent (nonlinear_static)"),
     ]
     properties_out = [QuantitySpec("kinetic_energy", "global"), QuantitySpec("strain_energy", "global"),
-                      QuantitySpec("critical_time_step", "global"), QuantitySpec("residual_norm", "global")]
+                      QuantitySpec("critical_time_step", "global"), QuantitySpec("residual_norm", "global"),
+                      QuantitySpec("load_potential_energy", "global", "potential of constant loads (gravity)")]
     properties_in: list[QuantitySpec] = []
     default_solver = "auto"
 
@@ -295,7 +299,8 @@ class FemApp(Application):
     # ---- results ------------------------------------------------------------------------------------
     def _velocity(self) -> np.ndarray:
         if self.problem.analysis.kind != "explicit" or self._explicit is None:
-            return np.zeros(self.model.n_dofs)
+            v0 = self.problem.initial_velocity if self.problem.analysis.kind == "explicit" else None
+            return np.zeros(self.model.n_dofs) if v0 is None else v0.ravel().copy()
         if self._velocity_cache is None:
             nxt = self._constraints(self.time + self._explicit.dt)[1] if self._moving else None
             self._velocity_cache = self._explicit.velocity(nxt)
@@ -353,6 +358,11 @@ class FemApp(Application):
             return self._nodal(fieldID, self.u, self.time, objectID)
         if fieldID == "velocity":
             return self._nodal(fieldID, self._velocity(), self.time, objectID)
+        if fieldID == "lumped_mass":
+            rows = self._rows(objectID)
+            mass = m.lumped_mass[::3]
+            return Field(fieldID, mass.copy() if rows is None else mass[rows], Location.NODE, time=self.time,
+                         indices=rows)
         if fieldID == "reaction_force":
             return self._nodal(fieldID, self._reactions(), self.time, objectID)
         if fieldID == "nodal_stress":
@@ -378,7 +388,8 @@ class FemApp(Application):
         m = self._require()
         q = field.quantity
         if q in ("external_force", "prescribed_displacement"):
-            values = np.array(field.values, float).reshape(len(field.values), -1)
+            values = np.array(field.values, float)
+            values = values.reshape(len(values), -1) if values.size else values.reshape(0, 3)  # 0 rows: no load
             if values.shape[1] != 3:
                 raise InvalidInput(f"fem.setField({q!r}): values must be (rows, 3), got {field.values.shape}")
             set_rows = self._rows(objectID) if field.indices is None else None
@@ -444,6 +455,8 @@ class FemApp(Application):
             return Property(propID, float(val), time=self.time)
         if propID == "critical_time_step":
             return Property(propID, self._critical_time_step(), time=self.time)
+        if propID == "load_potential_energy":
+            return Property(propID, float(-m.load(self.time) @ self.u), time=self.time)
         return Property(propID, self._residual_norm(), time=self.time)
 
     def _critical_time_step(self) -> float:

@@ -1,0 +1,223 @@
+"""Element-shaped bodies: the boundary surfaces of FEM bodies as DEM particles (seed §2.6, Fig. 6).
+
+The DEM app holds them as a body type of its own, beside its spheres and facets: each FEM body's
+boundary triangles (the FEM's outward surface triangles, in FEM node ids) with the body each node
+belongs to. Every step the workflow sends the current node positions; :meth:`ElementSurfaces.detect`
+finds the contacts between different bodies (cell grid + Verlet skin broad phase, node-to-face narrow
+phase, two passes since every body is both "slave" and "master": see :mod:`.surface_contact_kernels`)
+and returns penalty forces on the nodes.
+
+Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * A_i / 2``,
+A_i its tributary area facing the face (see the kernels), halved because both bodies' nodes are checked
+against the other's faces, so matching meshes pressed together by w carry ``penalty * area * w`` in total.
+Stable step: with the surface nodes' lumped masses, the contact operator's largest eigenvalue is estimated
+as ``omega_c^2 = 4 max_i k_i / m_i``, k_i from the node's whole tributary area (two coincident nodes of equal mass joined by both passes: 2 k / (m/2)
+with k = 2 k_i, i.e. a factor 2 margin for non-matching meshes); combined with the FEM's by
+``dt = 2 / sqrt(omega_fem^2 + omega_c^2)`` (lambda_max(A + B) <= lambda_max(A) + lambda_max(B)).
+Tunnelling is never silent: a node that moves more than half the capture depth in one step (two bodies
+closing at twice that) stops the step with the largest step that would be safe, and the narrow phase stops
+when a node went from in front of a face to deeper than the capture depth behind it.
+Only the builtin numba engine has this body type; the YADE backend refuses it (:func:`refuse_backend`).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mupif_lite.errors import InstabilityError, InvalidInput
+
+
+def refuse_backend(backend: str) -> None:
+    if backend != "builtin":
+        raise InvalidInput(f"dem.initialize(element_surfaces=...): element-shaped bodies (FEM surfaces) exist only in "
+                           f"the builtin numba engine, not in backend {backend!r}; use backend='builtin'")
+
+
+class ElementSurfaces:
+    """Contact detection between the boundary surfaces of several FEM bodies.
+
+    Two unit cubes, the upper one 1 mm into the lower one:
+
+    >>> import numpy as np
+    >>> cube = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], float)
+    >>> quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]]
+    >>> tris = np.array([[q[0], q[1], q[2]] for q in quads] + [[q[0], q[2], q[3]] for q in quads])
+    >>> x = np.vstack([cube, cube + [0, 0, 0.999]])
+    >>> s = ElementSurfaces(ids=np.arange(16), positions=x, triangles=np.vstack([tris, tris + 8]),
+    ...                     body=np.repeat([0, 1], 8), penalty=1e6)
+    >>> f = s.detect(x)
+    >>> round(float(f[8:, 2].sum()), 6), round(float(f.sum()), 12)   # 1e6 * 1 m^2 * 1e-3 m
+    (1000.0, 0.0)
+    """
+
+    def __init__(self, ids: np.ndarray, positions: np.ndarray, triangles: np.ndarray, body: np.ndarray,
+                 penalty: float, capture: float | None = None, skin: float | None = None,
+                 node_mass: np.ndarray | None = None):
+        self.ids = np.asarray(ids, np.int64).ravel()
+        x = np.ascontiguousarray(positions, float).reshape(-1, 3)
+        tris = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
+        body = np.ascontiguousarray(body, np.int64).ravel()
+        n = len(self.ids)
+        if len(x) != n or len(body) != n:
+            raise InvalidInput(f"element_surfaces: ids ({n}), positions ({len(x)}) and body ({len(body)}) need one row per node")
+        if np.any(np.diff(self.ids) <= 0):
+            raise InvalidInput("element_surfaces: ids (FEM node ids) must increase strictly")
+        if not len(tris) or tris.min() < 0 or tris.max() >= n:
+            raise InvalidInput(f"element_surfaces: triangles must be rows of local node numbers in 0..{n - 1}")
+        if not np.all(body[tris] == body[tris[:, :1]]):
+            raise InvalidInput("element_surfaces: a triangle joins nodes of different bodies")
+        if len(np.unique(body)) < 2:
+            raise InvalidInput("element_surfaces: contact needs at least two bodies (body ids)")
+        if not penalty > 0:
+            raise InvalidInput(f"element_surfaces: penalty (N/m^3) must be > 0, got {penalty}")
+        self.tris, self.body, self.tri_body = tris, body, np.ascontiguousarray(body[tris[:, 0]])
+        e = x[tris] - x[np.roll(tris, 1, axis=1)]
+        edge_min = float(np.sqrt((e ** 2).sum(axis=2)).min())
+        self.capture = float(capture) if capture is not None else 0.5 * edge_min
+        self.skin = float(skin) if skin is not None else 0.5 * self.capture
+        if not (self.capture > 0 and self.skin > 0):
+            raise InvalidInput(f"element_surfaces: capture and skin must be > 0, got {self.capture}, {self.skin}")
+        area = 0.5 * np.linalg.norm(np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]]), axis=1)
+        self.node_area = np.bincount(tris.ravel(), np.repeat(area / 3.0, 3), minlength=n)
+        self.penalty = float(penalty)
+        self.node_k = 0.5 * self.penalty * self.node_area        # the most a node can carry (stable step)
+        owner = np.argsort(tris.ravel(), kind="stable")
+        self.node_tri = np.ascontiguousarray(owner // 3)
+        self.node_tri_ptr = np.concatenate([[0], np.cumsum(np.bincount(tris.ravel(), minlength=n))]).astype(np.int64)
+        self.node_mass = None if node_mass is None else np.asarray(node_mass, float).ravel()
+        if self.node_mass is not None and (len(self.node_mass) != n or np.any(self.node_mass <= 0)):
+            raise InvalidInput(f"element_surfaces: node_mass needs {n} positive values (lumped mass of each node)")
+        self.x = x.copy()
+        self.x_prev = x.copy()
+        self.x_built = x.copy()
+        self.force = np.zeros((n, 3))
+        self.contacts = np.zeros((16, 6))
+        self.n_contacts = 0
+        self.energy = 0.0
+        self.max_depth = 0.0
+        self.rebuilds = 0
+        self.pending = x.copy()     # positions set for the next detection (the DEM app's setField)
+        self.pairs = self._build()
+
+    # --- geometry in ---------------------------------------------------------------------------------
+    def rows_of(self, fem_ids: np.ndarray) -> np.ndarray:
+        fem_ids = np.asarray(fem_ids, np.int64).ravel()
+        rows = np.searchsorted(self.ids, fem_ids)
+        bad = (rows >= len(self.ids)) | (self.ids[np.minimum(rows, len(self.ids) - 1)] != fem_ids)
+        if bad.any():
+            raise InvalidInput(f"element_surfaces: FEM node ids {fem_ids[bad][:5].tolist()} are not surface nodes here")
+        return rows
+
+    def _build(self) -> np.ndarray:
+        from .surface_contact_kernels import build_node_face_pairs
+        self.x_built[:] = self.x
+        self.rebuilds += 1
+        return build_node_face_pairs(self.x, self.body, self.tris, self.tri_body, self.capture + self.skin)
+
+    # --- one detection -------------------------------------------------------------------------------
+    def detect(self, positions: np.ndarray, dt: float | None = None) -> np.ndarray:
+        """Contact forces (n, 3) at ``positions`` (all surface nodes); raises InstabilityError on tunnelling."""
+        from .surface_contact_kernels import CONTACT_TUNNEL, node_face_forces
+        self.x_prev[:] = self.x
+        self.x[:] = positions
+        if not np.all(np.isfinite(self.x)):
+            raise InstabilityError("element_surfaces: non-finite surface node positions (the FEM run blew up?)")
+        step = np.sqrt(((self.x - self.x_prev) ** 2).sum(axis=1))
+        worst = int(np.argmax(step))
+        if 2.0 * step[worst] > self.capture:
+            dt_text = (f"; the step that keeps it below is dt <= {dt * self.capture / (2.0 * step[worst]):.6g} s "
+                       f"(this one {dt:.6g} s)") if dt else ""
+            raise InstabilityError(f"element_surfaces: tunnelling possible: surface node {int(self.ids[worst])} moved "
+                                   f"{step[worst]:.4g} m in one step, two bodies closing that fast pass more than the "
+                                   f"capture depth {self.capture:.4g} m{dt_text}")
+        moved = np.sqrt(((self.x - self.x_built) ** 2).sum(axis=1)).max()
+        if moved > 0.5 * self.skin:
+            self.pairs = self._build()
+        self.contacts, nc, energy, depth, status, node, face = node_face_forces(
+            self.x, self.x_prev, self.tris, self.pairs, self.node_tri_ptr, self.node_tri, self.node_area, 0.5 * self.penalty, self.capture,
+            self.force, self.contacts)
+        if status == CONTACT_TUNNEL:
+            raise InstabilityError(f"element_surfaces: node {int(self.ids[node])} (body {int(self.body[node])}) passed "
+                                   f"through face {int(face)} of body {int(self.tri_body[face])} in one step (deeper "
+                                   f"than the capture depth {self.capture:.4g} m); use a smaller time step")
+        self.n_contacts, self.energy, self.max_depth = int(nc), float(energy), float(depth)
+        return self.force
+
+    # --- answers -------------------------------------------------------------------------------------
+    def omega_squared(self) -> float:
+        """The contact operator's estimated largest eigenvalue (see the module docstring)."""
+        if self.node_mass is None:
+            raise InvalidInput("element_surfaces: the contact stable step needs node_mass (lumped masses)")
+        return float(4.0 * np.max(self.node_k / self.node_mass))
+
+    def critical_time_step(self) -> float:
+        return 2.0 / np.sqrt(self.omega_squared())
+
+    def loaded_rows(self) -> np.ndarray:
+        """Rows carrying a contact force (only those cross the wire)."""
+        return np.flatnonzero(np.any(self.force != 0.0, axis=1))
+
+    def state(self) -> dict[str, Any]:
+        return {"contacts": self.n_contacts, "energy": self.energy, "max_penetration": self.max_depth,
+                "rebuilds": self.rebuilds, "candidates": len(self.pairs)}
+
+
+SURFACE_FIELDS_IN = ("surface_node_position",)
+SURFACE_FIELDS_OUT = ("contact_node_force",)
+SURFACE_PROPERTIES = ("max_penetration", "contact_count")
+
+
+class ElementSurfaceHost:
+    """The DemApp's side of element-shaped bodies: one :class:`ElementSurfaces` per objectID.
+
+    initialize(element_surfaces={"ids", "positions", "triangles", "body", "penalty", optional "capture",
+    "skin", "node_mass"}, objectID=...); setField("surface_node_position", indices = FEM node ids, one
+    row each; all surface nodes once before the first step); solveStep detects at those positions;
+    getField("contact_node_force") -> node rows with indices = the FEM node ids that carry a force;
+    properties contact_energy, max_penetration, contact_count, critical_time_step (with node_mass).
+    """
+
+    surfaces: dict
+
+    def _surfaces_initialize(self, spec: dict, objectID: Any, backend: str) -> None:
+        refuse_backend(backend)
+        if not isinstance(spec, dict):
+            raise InvalidInput("dem.initialize: element_surfaces must be a dict (ids, positions, triangles, body, penalty)")
+        known = {"ids", "positions", "triangles", "body", "penalty", "capture", "skin", "node_mass"}
+        missing = {"ids", "positions", "triangles", "body", "penalty"} - set(spec)
+        if missing or set(spec) - known:
+            raise InvalidInput(f"dem.initialize: element_surfaces needs {sorted(known - {'capture', 'skin', 'node_mass'})} "
+                               f"(optional capture, skin, node_mass); missing {sorted(missing)}, unknown {sorted(set(spec) - known)}")
+        self.surfaces[objectID] = ElementSurfaces(**spec)
+
+    def _surface(self, objectID: Any) -> ElementSurfaces:
+        try:
+            return self.surfaces[objectID]
+        except KeyError:
+            raise InvalidInput(f"dem: no element surfaces with objectID {objectID!r}; have {sorted(map(str, self.surfaces))}") from None
+
+    def _surfaces_set_field(self, field: Any, objectID: Any) -> None:
+        s = self._surface(objectID)
+        vals = np.asarray(field.values, float).reshape(-1, 3)
+        rows = np.arange(len(s.ids)) if field.indices is None else s.rows_of(field.indices)
+        if len(rows) != len(vals):
+            raise InvalidInput(f"dem.setField(surface_node_position): {len(vals)} rows for {len(rows)} nodes "
+                               f"(give indices = FEM node ids, or all {len(s.ids)} surface nodes)")
+        s.pending[rows] = vals
+
+    def _surfaces_step(self, dt: float) -> None:
+        for s in self.surfaces.values():
+            s.detect(s.pending, dt)
+
+    def _surfaces_get_field(self, fieldID: str, time: float, objectID: Any) -> Any:
+        from mupif_lite.field import Field, Location
+        s = self._surface(objectID)
+        rows = s.loaded_rows()
+        return Field(fieldID, s.force[rows].copy(), Location.NODE, time=time, indices=s.ids[rows])
+
+    def _surfaces_property(self, propID: str, objectID: Any) -> float:
+        s = self._surface(objectID)
+        if propID == "critical_time_step":
+            return s.critical_time_step()
+        return {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": float(s.n_contacts)}[propID]

@@ -1,0 +1,185 @@
+"""numba kernels for element-shaped bodies (FEM boundary surfaces): node-to-face contact between bodies.
+
+Broad phase: the surface nodes are binned in a cell grid (the DEM engine's ``_grid_setup`` / ``_bin``);
+each triangle scans the cells its box, enlarged by ``reach`` (capture depth + Verlet skin), covers and
+keeps the nodes of OTHER bodies inside that box. The list is kept until a node has moved more than half
+the skin since it was built (the caller's rule), so its rows stay complete between rebuilds.
+Narrow phase, node-to-face: a node behind a face's outward plane by less than the capture depth, whose
+projection falls inside the triangle (weights >= -INSIDE_TOL), is in contact; of several such faces the least penetrated wins.
+Penalty ``F = k * depth`` along the face normal on the node and ``-w_j F`` on the face's nodes (w =
+barycentric weights of the projection): the forces sum to zero, and because the node and its projection
+lie on one line along F, so do their moments. Only faces the node's own surface faces count (FACING_MIN). ``k = half_penalty * A_i(n)``, A_i(n) the node's tributary
+area facing the face: a third of each incident triangle's area times max(0, -n_t . n) (n_t its outward
+normal, n the face's), so a box corner pressed onto a face counts its bottom only, not its sides.
+"""
+from __future__ import annotations
+
+import numpy as np
+from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
+from numba import njit
+
+from .kernels import _bin, _grid_setup, _grow_i
+
+CONTACT_OK, CONTACT_TUNNEL = 0, 1
+# a node exactly on a face's edge (a box corner on a face of the same size) has a weight ~ -1e-16: without a
+# margin it flickers in and out of contact and each flicker costs its stored energy
+INSIDE_TOL = 1e-6
+# a face counts for a node only if the node's own surface faces it (facing area > this fraction of the
+# node's area): a box corner lying in the plane of a side face of the other box (behind it by round-off)
+# would otherwise be the "least penetrated" choice and let the corner sink through the end face
+FACING_MIN = 1e-3
+CONTACT_W = 6        # contact rows: node, face, depth (<0), w0, w1, w2  (float64; ids as floats)
+
+
+@njit(cache=True, error_model="numpy")
+def build_node_face_pairs(x, node_body, tris, tri_body, reach):
+    """Candidate (node, face) pairs of different bodies, node within ``reach`` of the face's box; sorted by node."""
+    n = x.shape[0]
+    k = tris.shape[0]
+    cw = np.full(3, max(reach, 1e-300))
+    nc_max = max(1, int(round((4.0 * n) ** (1.0 / 3.0))) + 1)
+    lo, nc = _grid_setup(x, cw, n, nc_max)
+    for a in range(3):
+        mx = -1e300
+        for i in range(n):
+            mx = max(mx, x[i, a])
+        if n:
+            cw[a] = max(reach, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
+    cell_of, count, order = _bin(x, lo, cw, nc, False)
+    pairs = np.zeros((max(16, 4 * k), 2), np.int64)
+    m = 0
+    bmin = np.empty(3)
+    bmax = np.empty(3)
+    cmin = np.empty(3, np.int64)
+    cmax = np.empty(3, np.int64)
+    for f in range(k):
+        miss = False
+        for a in range(3):
+            bmin[a] = min(x[tris[f, 0], a], x[tris[f, 1], a], x[tris[f, 2], a]) - reach
+            bmax[a] = max(x[tris[f, 0], a], x[tris[f, 1], a], x[tris[f, 2], a]) + reach
+            cmin[a] = min(max(int(np.floor((bmin[a] - lo[a]) / cw[a])), 0), nc[a] - 1)
+            cmax[a] = min(max(int(np.floor((bmax[a] - lo[a]) / cw[a])), 0), nc[a] - 1)
+            if bmax[a] < lo[a] or bmin[a] > lo[a] + nc[a] * cw[a]:
+                miss = True
+        if miss:
+            continue
+        for cx in range(cmin[0], cmax[0] + 1):
+            for cy in range(cmin[1], cmax[1] + 1):
+                for cz in range(cmin[2], cmax[2] + 1):
+                    kk = (cx * nc[1] + cy) * nc[2] + cz
+                    for t in range(count[kk], count[kk + 1]):
+                        i = order[t]
+                        if node_body[i] == tri_body[f]:
+                            continue
+                        inside = True
+                        for a in range(3):
+                            if x[i, a] < bmin[a] or x[i, a] > bmax[a]:
+                                inside = False
+                        if not inside:
+                            continue
+                        if m >= pairs.shape[0]:
+                            pairs = _grow_i(pairs, m + 1)
+                        pairs[m, 0] = i
+                        pairs[m, 1] = f
+                        m += 1
+    out = pairs[:m]
+    return out[np.argsort(out[:, 0], kind="mergesort")].copy()
+
+
+@njit(cache=True, error_model="numpy")
+def _face_frame(x, tris, f):
+    """Unit outward normal of face f and its first vertex."""
+    a = x[tris[f, 0]]
+    e1 = x[tris[f, 1]] - a
+    e2 = x[tris[f, 2]] - a
+    nrm = np.cross(e1, e2)
+    return nrm / np.sqrt(nrm @ nrm), a
+
+
+@njit(cache=True, error_model="numpy")
+def _weights_in_face(p, x, tris, f, nrm):
+    """Barycentric weights of p (on the face's plane) in triangle f; min weight < 0 means outside."""
+    a, b, c = x[tris[f, 0]], x[tris[f, 1]], x[tris[f, 2]]
+    area = np.cross(b - a, c - a) @ nrm
+    w0 = np.cross(b - p, c - p) @ nrm / area
+    w1 = np.cross(c - p, a - p) @ nrm / area
+    return w0, w1, 1.0 - w0 - w1
+
+
+@njit(cache=True, error_model="numpy")
+def _facing_area(x, tris, node_tri_ptr, node_tri, i, nrm):
+    """A third of the area of node i's triangles, each times max(0, -n_t . nrm)."""
+    s = 0.0
+    for q in range(node_tri_ptr[i], node_tri_ptr[i + 1]):
+        t = node_tri[q]
+        a = x[tris[t, 0]]
+        an = np.cross(x[tris[t, 1]] - a, x[tris[t, 2]] - a)      # 2 A_t n_t
+        s += max(0.0, -(an @ nrm)) / 6.0
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def node_face_forces(x, x_prev, tris, pairs, node_tri_ptr, node_tri, node_area, half_penalty, capture, force,
+                     contacts):
+    """Penalty node-to-face contacts of the candidate ``pairs`` (sorted by node) into ``force`` (zeroed here)
+    and the contact rows into ``contacts`` (grown if needed).
+
+    Returns (contacts, n_contacts, energy, max_depth, status, node, face): status CONTACT_TUNNEL when a node
+    that was in front of a face at ``x_prev`` is behind it by more than the capture depth now (inside the
+    face's outline): the step let it pass through, which must stop the run.
+    """
+    force[:] = 0.0
+    m = pairs.shape[0]
+    nc = 0
+    energy = 0.0
+    max_depth = 0.0
+    q = 0
+    while q < m:
+        i = pairs[q, 0]
+        q_end = q
+        while q_end < m and pairs[q_end, 0] == i:
+            q_end += 1
+        best, best_d, bw0, bw1, bw2, best_a = -1, -1e300, 0.0, 0.0, 0.0, 0.0
+        bn = np.zeros(3)
+        for r in range(q, q_end):
+            f = pairs[r, 1]
+            nrm, a = _face_frame(x, tris, f)
+            d = (x[i] - a) @ nrm
+            if d >= 0.0:
+                continue
+            w0, w1, w2 = _weights_in_face(x[i] - d * nrm, x, tris, f, nrm)
+            if min(w0, w1, w2) < -INSIDE_TOL:
+                continue
+            if d < -capture:
+                nrm_p, a_p = _face_frame(x_prev, tris, f)
+                if (x_prev[i] - a_p) @ nrm_p >= 0.0:
+                    return contacts, nc, energy, max_depth, CONTACT_TUNNEL, i, f
+                continue
+            facing = _facing_area(x, tris, node_tri_ptr, node_tri, i, nrm)
+            if facing <= FACING_MIN * node_area[i]:
+                continue
+            if d > best_d:
+                best, best_d, bw0, bw1, bw2, best_a = f, d, w0, w1, w2, facing
+                bn[:] = nrm
+        if best >= 0:
+            k_i = half_penalty * best_a
+            fn = -k_i * best_d
+            for a in range(3):
+                fa = fn * bn[a]
+                force[i, a] += fa
+                force[tris[best, 0], a] -= bw0 * fa
+                force[tris[best, 1], a] -= bw1 * fa
+                force[tris[best, 2], a] -= bw2 * fa
+            energy += 0.5 * k_i * best_d * best_d
+            max_depth = max(max_depth, -best_d)
+            if nc >= contacts.shape[0]:
+                contacts = _grow_i(contacts, nc + 1)
+            contacts[nc, 0] = i
+            contacts[nc, 1] = best
+            contacts[nc, 2] = best_d
+            contacts[nc, 3] = bw0
+            contacts[nc, 4] = bw1
+            contacts[nc, 5] = bw2
+            nc += 1
+        q = q_end
+    return contacts, nc, energy, max_depth, CONTACT_OK, -1, -1
