@@ -110,5 +110,12 @@ for _name, _kind, _unit, _desc in [
     ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
     ("compute_time", "scalar", "s", "cumulative wall time an app spent inside solveStep"),
     ("state_action", "array", "1", "'snapshot' | 'restore' | 'drop' an object's state (in memory)"),
+    # contact analysis: FEM surfaces as element-shaped DEM bodies, FEM energies a workflow sums
+    ("surface_node_position", "vector", "m", "current positions of FEM surface nodes (element bodies)"),
+    ("contact_node_force", "vector", "N", "contact forces on FEM surface nodes (element bodies)"),
+    ("max_penetration", "scalar", "m", "deepest contact penetration of the last detection"),
+    ("contact_count", "scalar", "1", "number of contacts of the last detection"),
+    ("lumped_mass", "scalar", "kg", "diagonal (lumped) mass of each node"),
+    ("load_potential_energy", "scalar", "J", "-f_loads(t) . u: potential of an FEM problem's own loads"),
 ]:
     register_quantity(_name, _kind, _unit, _desc)

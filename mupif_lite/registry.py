@@ -18,6 +18,7 @@ TOOL_MODULES: dict[str, str] = {  # `mupif-lite <kind> ...` and `mupif-lite benc
 SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
     "demo": "workflows.demo",
     "soil-tire": "workflows.scenes.soil_tire",
+    "cantilever-impact": "workflows.scenes.cantilever_impact",
 }
 
 

@@ -110,10 +110,10 @@ class ContactCoupling(Workflow):
         self.wire_rows = rows
         self.x = np.asarray(wire.values, float)[rows]
         mass = np.asarray(fem.getField("lumped_mass", 0.0, objectID=CONTACT_SET).values, float).ravel()[rows]
+        edges = np.linalg.norm(self.x[self.tris] - self.x[np.roll(self.tris, 1, axis=1)], axis=2)
+        self.capture_depth = float(self.capture) if self.capture is not None else 0.5 * float(edges.min())
         spec = {"ids": self.ids, "positions": self.x, "triangles": self.tris, "body": self.body,
-                "penalty": self.penalty, "node_mass": mass}
-        if self.capture is not None:
-            spec["capture"] = self.capture
+                "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth}
         dem.initialize(element_surfaces=spec, objectID=SURFACE_OBJECT)
         self.dt_fem = float(fem.getCriticalTimeStep())
         self.dt_contact = float(dem.getProperty("critical_time_step", 0.0, SURFACE_OBJECT).value)

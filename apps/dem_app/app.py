@@ -48,10 +48,6 @@ from .scene import Scene
 from .surface_contact import SURFACE_FIELDS_IN, SURFACE_FIELDS_OUT, SURFACE_PROPERTIES, ElementSurfaceHost
 
 register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
-register_quantity("surface_node_position", "vector", "m", "current positions of FEM surface nodes (element bodies)")
-register_quantity("contact_node_force", "vector", "N", "contact forces on FEM surface nodes (element bodies)")
-register_quantity("max_penetration", "scalar", "m", "deepest contact penetration of the last detection")
-register_quantity("contact_count", "scalar", "1", "number of contacts of the last detection")
 
 BACKENDS = ("builtin", "yade")
 

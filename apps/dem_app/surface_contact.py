@@ -135,7 +135,7 @@ class ElementSurfaces:
         if moved > 0.5 * self.skin:
             self.pairs = self._build()
         self.contacts, nc, energy, depth, status, node, face = node_face_forces(
-            self.x, self.x_prev, self.tris, self.pairs, self.node_tri_ptr, self.node_tri, self.node_area, 0.5 * self.penalty, self.capture,
+            self.x, self.x_prev, self.tris, self.tri_body, self.pairs, self.node_tri_ptr, self.node_tri, self.node_area, 0.5 * self.penalty, self.capture,
             self.force, self.contacts)
         if status == CONTACT_TUNNEL:
             raise InstabilityError(f"element_surfaces: node {int(self.ids[node])} (body {int(self.body[node])}) passed "

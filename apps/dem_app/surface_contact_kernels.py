@@ -8,7 +8,8 @@ Narrow phase, node-to-face: a node behind a face's outward plane by less than th
 projection falls inside the triangle (weights >= -INSIDE_TOL), is in contact; of several such faces the least penetrated wins.
 Penalty ``F = k * depth`` along the face normal on the node and ``-w_j F`` on the face's nodes (w =
 barycentric weights of the projection): the forces sum to zero, and because the node and its projection
-lie on one line along F, so do their moments. Only faces the node's own surface faces count (FACING_MIN). ``k = half_penalty * A_i(n)``, A_i(n) the node's tributary
+lie on one line along F, so do their moments. Only faces the node's own surface faces count (FACING_MIN), and none of a body
+the node is in front of (one of that body's faces has the node's projection inside and the node in front). ``k = half_penalty * A_i(n)``, A_i(n) the node's tributary
 area facing the face: a third of each incident triangle's area times max(0, -n_t . n) (n_t its outward
 normal, n the face's), so a box corner pressed onto a face counts its bottom only, not its sides.
 """
@@ -21,13 +22,17 @@ from numba import njit
 from .kernels import _bin, _grid_setup, _grow_i
 
 CONTACT_OK, CONTACT_TUNNEL = 0, 1
-# a node exactly on a face's edge (a box corner on a face of the same size) has a weight ~ -1e-16: without a
-# margin it flickers in and out of contact and each flicker costs its stored energy
-INSIDE_TOL = 1e-6
+# a node on a face's edge (a box corner on a face of the same size, the edges of two crossing beams) leaves
+# the face's outline by round-off or by the other body's Poisson contraction (~1e-4 of the face): without a
+# margin it drops out of contact, sinks unresisted and comes back deep, which injects energy. With it the
+# faces reach 2 % (in barycentric weight) past their edges: the weights of such a contact are >= -0.02 and
+# still sum to 1, so force and moment stay balanced.
+INSIDE_TOL = 0.02
 # a face counts for a node only if the node's own surface faces it (facing area > this fraction of the
 # node's area): a box corner lying in the plane of a side face of the other box (behind it by round-off)
 # would otherwise be the "least penetrated" choice and let the corner sink through the end face
 FACING_MIN = 1e-3
+FRONT_MARGIN = 1e-9   # in front of a face by more than this fraction of the capture depth: outside that body
 CONTACT_W = 6        # contact rows: node, face, depth (<0), w0, w1, w2  (float64; ids as floats)
 
 
@@ -119,8 +124,28 @@ def _facing_area(x, tris, node_tri_ptr, node_tri, i, nrm):
 
 
 @njit(cache=True, error_model="numpy")
-def node_face_forces(x, x_prev, tris, pairs, node_tri_ptr, node_tri, node_area, half_penalty, capture, force,
-                     contacts):
+def _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, body, margin):
+    """Whether node i is in front of one of ``body``'s candidate faces by more than ``margin``, its projection
+    inside that face: then it is outside the body (above a box's top face, though behind the plane of its
+    end face near the edge). The margin keeps a node lying in a side face's plane (a bar's corner pressed
+    on the end of an equal bar: in front by round-off) in contact."""
+    for r in range(q, q_end):
+        f = pairs[r, 1]
+        if tri_body[f] != body:
+            continue
+        nrm, a = _face_frame(x, tris, f)
+        d = (x[i] - a) @ nrm
+        if d <= margin:
+            continue
+        w0, w1, w2 = _weights_in_face(x[i] - d * nrm, x, tris, f, nrm)
+        if min(w0, w1, w2) >= -INSIDE_TOL:
+            return True
+    return False
+
+
+@njit(cache=True, error_model="numpy")
+def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, node_area, half_penalty, capture,
+                     force, contacts):
     """Penalty node-to-face contacts of the candidate ``pairs`` (sorted by node) into ``force`` (zeroed here)
     and the contact rows into ``contacts`` (grown if needed).
 
@@ -161,6 +186,9 @@ def node_face_forces(x, x_prev, tris, pairs, node_tri_ptr, node_tri, node_area, 
             if d > best_d:
                 best, best_d, bw0, bw1, bw2, best_a = f, d, w0, w1, w2, facing
                 bn[:] = nrm
+        margin = FRONT_MARGIN * capture
+        if best >= 0 and _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, tri_body[best], margin):
+            best = -1
         if best >= 0:
             k_i = half_penalty * best_a
             fn = -k_i * best_d

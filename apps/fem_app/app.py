@@ -46,8 +46,6 @@ from .problem import Problem, problem_from_dict, surface_triangles
 from .solvers import HAVE_CHOLMOD, CentralDifference, ConstrainedSystem, stable_time_step
 
 register_quantity("residual_norm", "scalar", "1", "relative norm of the out-of-balance force of the free DOFs")
-register_quantity("lumped_mass", "scalar", "kg", "diagonal (lumped) mass of each node")
-register_quantity("load_potential_energy", "scalar", "J", "-f_loads(t) . u: potential of the problem's own loads")
 
 
 class FemApp(Application):

@@ -1,0 +1,208 @@
+"""Cantilever impact (seed §4.4, codes 4 and 8): a beam falls onto the free end of a clamped cantilever.
+
+    mupif-lite run cantilever-impact [--quick] [--inprocess] [--out DIR] [--json FILE] [--steps N]
+                                     [--penalty K] [--speed V] [--refine R] [--dt DT] [--damping C]
+
+Geometry, from code 4 (testcontact.oofem.in) as far as it can be read: 90 nodes, 32 lspace (hex8)
+elements whose node numbering (1 + i + 3 j + 9 k) gives 3 x 3-node (2 x 2-element) cross-sections
+along both beams, 8 elements along the two axes together; node 1 at the origin, clamped; node 90 at
+(1.7235, 1.744, -0.1); IsoLE d 1000, E 1e8, n 0.2; deadweight 10; DEIDynamic deltaT 1e-4, 12000 steps.
+The deck's other node coordinates are elided in the paper, so the layout here is ours, close to it:
+cantilever 1.6 x 0.2 x 0.2 m along x (clamped at x = 0), impactor 0.2 x 0.6 x 0.2 m lying across its
+free end along y, over x in [1.35, 1.55], y in [-0.15, 0.45], its bottom ``GAP`` = 0.05 m above the
+cantilever's top (it hits at sqrt(2 g GAP) = 1 m/s after 0.1 s; ``--speed`` adds an initial downward
+speed); gravity 10 m/s^2 in -z (the deck's +z with z pointing down). The mesh is finer than the deck's
+(0.1 m cubes: 16 x 2 x 2 and 2 x 6 x 2 elements, 216 nodes, not 5 x 2 x 2 + 3 x 2 x 2): with 0.32 m and
+0.2 m elements no node of either beam lies inside the other's contact face, and node-to-face detection
+(this project has no edge-to-edge pass) lets the crossing edges sink through. The impactor is shifted by
+half an element (``OFFSET``) so that no node of one beam lies on an edge of the other, where it slides
+on and off the face and each switch costs stored energy (measured: energy drift 1.7 % aligned, 0.1 %
+shifted, over the --quick run). ``--refine R`` multiplies every element count by R. Penalty 1e9 N/m^3
+(about E / h), no damping (the seed's DEIDynamic has none).
+Outputs in the run folder: FEM VTU/PVD (every 30 steps, the deck's tstep_step), figure.png (tip
+deflection, contact force, energies against time), stages.png (Fig. 11: the deformed beams at four
+stages, displacement magnified), summary.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mupif_lite.meshgen import box_hex8
+from mupif_lite.workflow import AppSet
+from workflows.contact import ContactCoupling
+
+YOUNG, POISSON, DENSITY, GRAVITY = 1e8, 0.2, 1000.0, 10.0
+DT, STEPS, QUICK_STEPS = 1e-4, 12000, 2500
+PENALTY = 1e9
+GAP = 0.05
+OFFSET = 0.05    # half an element: no node of one beam lies on an edge of the other (see the module docstring)
+LENGTH, SECTION, IMPACTOR_LENGTH = 1.6, 0.2, 0.6
+OUTPUT_EVERY = 30
+
+
+def meshes(refine: int = 1) -> tuple[np.ndarray, np.ndarray, int]:
+    """Points and hex8 cells of both beams (cantilever first) and the cantilever's node count."""
+    r = int(refine)
+    pc, cc = box_hex8((LENGTH, SECTION, SECTION), (16 * r, 2 * r, 2 * r))
+    pi, ci = box_hex8((SECTION, IMPACTOR_LENGTH, SECTION), (2 * r, 6 * r, 2 * r),
+                      origin=(LENGTH - SECTION - OFFSET, 0.5 * SECTION - 0.5 * IMPACTOR_LENGTH + OFFSET, SECTION + GAP))
+    return np.vstack([pc, pi]), np.vstack([cc, ci + len(pc)]), len(pc)
+
+
+def fem_problem(refine: int = 1, speed: float = 0.0, damping: float = 0.0) -> dict[str, Any]:
+    points, cells, n_cant = meshes(refine)
+    eps = 1e-9
+    v0 = np.zeros_like(points)
+    v0[n_cant:, 2] = -speed
+    return {"mesh": {"points": points, "cells": [["hexahedron", cells]]},
+            "materials": {"beam": {"young": YOUNG, "poisson": POISSON, "density": DENSITY}},
+            "sets": {"clamp": {"box": [[-eps, -1, -1], [eps, 1, 1]]},
+                     "tip": {"box": [[LENGTH - eps, -eps, -eps], [LENGTH + eps, SECTION + eps, SECTION + eps]]},
+                     "impactor": {"nodes": np.arange(n_cant, len(points))}},
+            "bcs": [{"set": "clamp", "dofs": ["x", "y", "z"]}],
+            "loads": [{"type": "body", "acceleration": [0.0, 0.0, -GRAVITY]}],
+            "analysis": {"type": "explicit", "nsteps": 1, "dt": DT, "damping": damping},
+            "initial": {"velocity": v0}}
+
+
+CONTACT_BOX = ((LENGTH - 3 * SECTION, -1.0, -1.0), (LENGTH + 1.0, 1.0, 1.0))  # the cantilever's end + impactor
+
+
+class CantileverImpact(ContactCoupling):
+    """ContactCoupling plus the tip deflection every step and the full displacement at output steps."""
+
+    app_name = "cantilever-impact"
+
+    def fem_probes(self, n: int) -> list[tuple]:
+        t = (n - 1) * self.dt
+        probes = [("getField", "displacement", t, "tip")]
+        if self.stage_every and (n - 1) % self.stage_every == 0:
+            probes.append(("getField", "displacement", t))
+        return probes
+
+    stage_every = 0
+
+    def record_probes(self, row: dict[str, Any], results: list[Any]) -> None:
+        row["tip_deflection"] = float(np.asarray(results[0].values)[:, 2].mean())
+        if len(results) > 1:
+            self.stages.append((row["time"], np.asarray(results[1].values).copy()))
+
+    def metrics(self) -> dict[str, Any]:
+        out = super().metrics()
+        if self.rows:
+            out["tip_deflection_min"] = min(r["tip_deflection"] for r in self.rows)
+        return out
+
+    def plot(self, plt):
+        rows = self.rows
+        fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+        t = [r["time"] for r in rows]
+        ax[0].plot(t, [1e3 * r["tip_deflection"] for r in rows])
+        ax[0].set(xlabel="time [s]", ylabel="tip deflection u_z [mm]", title="cantilever tip")
+        ax[1].plot(t, [r["contact_force"] for r in rows])
+        ax[1].set(xlabel="time [s]", ylabel="contact force [N]", title="contact force on the impactor")
+        e = [r for r in rows if "total_energy" in r]
+        for key in ("kinetic", "strain", "potential", "contact_energy", "total_energy"):
+            ax[2].plot([r["time"] for r in e], [r[key] for r in e], label=key)
+        ax[2].set(xlabel="time [s]", ylabel="energy [J]", title="energy (undamped: total constant)")
+        ax[2].legend(fontsize=8)
+        fig.tight_layout()
+        return fig
+
+    def write_stages(self, path: Path, points: np.ndarray, cells: np.ndarray, magnify: float = 10.0) -> Path | None:
+        """Fig. 11: side view (x-z) of both beams at four stages: before, at, after the peak force, at the end."""
+        try:
+            import matplotlib
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:
+            return None
+        if not self.stages:
+            return None
+        times = np.array([s[0] for s in self.stages])
+        peak_t = max(self.rows, key=lambda r: r["contact_force"])["time"]
+        first = next((r["time"] for r in self.rows if r["contacts"]), peak_t)
+        wanted = [0.5 * first, first, peak_t, times[-1]]
+        titles = ["falling", "first contact", "peak contact force", "end"]
+        fig, ax = plt.subplots(1, 4, figsize=(16, 3.6), sharey=True)
+        edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
+        for a, tw, title in zip(ax, wanted, titles):
+            k = int(np.argmin(abs(times - tw)))
+            x = points + magnify * self.stages[k][1]
+            seg = x[cells[:, edges]].reshape(-1, 2, 3)
+            for s in seg:
+                a.plot(s[:, 0], s[:, 2], "k-", lw=0.4)
+            a.set(title=f"{title}, t = {times[k]:.3f} s", xlabel="x [m]")
+            a.set_aspect("equal")
+        ax[0].set_ylabel(f"z [m] (displacement x{magnify:g})")
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return path
+
+
+def build(apps: AppSet, quick: bool = False, steps: int | None = None, penalty: float = PENALTY, speed: float = 0.0,
+          refine: int = 1, dt: float | None = DT, damping: float = 0.0, out_dir: Any = None,
+          progress: bool | None = None, energy_every: int = 1, stages: bool = True) -> CantileverImpact:
+    steps = steps or (QUICK_STEPS if quick else STEPS)
+    wf = CantileverImpact(apps.get("fem", name="cantilever-fem"), apps.get("dem", name="cantilever-dem"),
+                          penalty=penalty, dt=dt, contact_box=CONTACT_BOX, energy_every=energy_every,
+                          output_every=OUTPUT_EVERY if out_dir is not None else 0, out_dir=out_dir, progress=progress)
+    wf.stages = []
+    wf.stage_every = max(1, steps // 40) if stages else 0
+    wf.initialize(fem_problem=fem_problem(refine, speed, damping), steps=steps)
+    return wf
+
+
+def run(quick: bool = False, mode: str = "process", out_dir: Any = None, refine: int = 1, **options: Any) -> dict[str, Any]:
+    with AppSet(mode, run_dir=out_dir) as apps:
+        wf = build(apps, quick=quick, out_dir=out_dir, refine=refine, **options)
+        print(f"cantilever-impact: {wf.steps} steps of {wf.dt:.3g} s (stable {wf.dt_stable:.3g} s: FEM critical "
+              f"{wf.dt_fem:.3g} s, contact critical {wf.dt_contact:.3g} s), {len(wf.ids)} contact surface nodes, "
+              f"penalty {wf.penalty:.3g} N/m^3; {'processes' if mode == 'process' else 'in-process'}", flush=True)
+        summary = wf.run()
+        if out_dir is not None:
+            points, cells, _ = meshes(refine)
+            wf.write_stages(Path(out_dir) / "stages.png", points, cells)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="mupif-lite run cantilever-impact", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help=f"{QUICK_STEPS} steps (the impact and the first swing)")
+    p.add_argument("--inprocess", action="store_true", help="apps in this process instead of separate processes")
+    p.add_argument("--out", help="run folder (VTU/PVD, figure.png, stages.png, summary.json, app logs)")
+    p.add_argument("--json", help="write the metrics here")
+    p.add_argument("--steps", type=int, help=f"time steps (default {STEPS}, --quick {QUICK_STEPS})")
+    p.add_argument("--penalty", type=float, default=PENALTY, help="contact penalty per unit area, N/m^3")
+    p.add_argument("--speed", type=float, default=0.0, help="initial downward speed of the impactor, m/s")
+    p.add_argument("--refine", type=int, default=1, help="element counts times R")
+    p.add_argument("--dt", type=float, default=DT, help="time step (0: the stable step x safety)")
+    p.add_argument("--damping", type=float, default=0.0, help="mass damping C = c M, 1/s")
+    a = p.parse_args(argv)
+    out = a.out or str(Path("runs") / ("cantilever-impact-quick" if a.quick else "cantilever-impact"))
+    summary = run(a.quick, "inprocess" if a.inprocess else "process", out, refine=a.refine, steps=a.steps,
+                  penalty=a.penalty, speed=a.speed, dt=a.dt or None, damping=a.damping)
+    m = summary["metrics"]
+    print(f"cantilever-impact: tip deflection min {1e3 * m['tip_deflection_min']:.3f} mm; contact force peak "
+          f"{m['contact_force_peak']:.4g} N; max penetration {m['max_penetration']:.3g} m; energy drift "
+          f"{m['energy_drift_rel']:.2e} of {m['energy_scale_J']:.4g} J; force/moment balance "
+          f"{m['force_balance_max']:.1e}/{m['moment_balance_max']:.1e}; wall {m['wall_s']:.2f} s = fem {m['fem_s']:.2f} "
+          f"+ dem {m['dem_s']:.2f} + rest (overhead_fraction {m['overhead_fraction']:.3f}); run folder {out}")
+    if a.json:
+        from workflows.base import _plain
+        keys = ("energy_drift_rel", "max_penetration", "contact_force_peak", "wall_s", "overhead_fraction",
+                "tip_deflection_min", "fem_s", "dem_s", "dt", "dt_stable", "force_balance_max", "moment_balance_max")
+        Path(a.json).write_text(json.dumps(_plain({k: m[k] for k in keys if k in m}), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
