@@ -138,7 +138,9 @@ def test_contact_loads_balance_force_and_moment_on_tilted_bodies():
 # --- cantilever impact: undamped energy, no pass-through, an independent reference -------------------------
 def reference_tip_history(steps: int) -> np.ndarray:
     """The same scene with the contact inside one FEM app: every step, every surface node of each beam
-    against every boundary triangle of the other, in numpy (no broad phase, no DEM app, no wire)."""
+    against every boundary triangle of the other (within the scene's contact box), in numpy: no broad phase,
+    no DEM app, no wire. The same contact model (penalty on the facing area, 2 % outline margin, least
+    penetrated face, none of a body the node is in front of), written again independently of the kernels."""
     from apps.fem_app.app import FemApp
     from mupif_lite import Field, TimeStep
     from workflows.scenes import cantilever_impact as ci
@@ -146,6 +148,7 @@ def reference_tip_history(steps: int) -> np.ndarray:
     fem.initialize(problem=ci.fem_problem())
     nodes, tris_local = fem.surface
     tris = nodes[tris_local]
+    tris = tris[(fem.problem.points[tris, 0] >= ci.CONTACT_BOX[0][0]).all(axis=1)]   # the scene's contact region
     n_cant = len(ci.meshes()[0]) - len(box_hex8((0.2, 0.6, 0.2), (2, 6, 2))[0])
     body_of = (np.arange(fem.model.n_nodes) >= n_cant).astype(int)
     tri_body = body_of[tris[:, 0]]
@@ -153,36 +156,45 @@ def reference_tip_history(steps: int) -> np.ndarray:
     edge = np.linalg.norm(x0[tris] - x0[np.roll(tris, 1, axis=1)], axis=2).min()
     capture, tol, half_k = 0.5 * edge, 0.02, 0.5 * ci.PENALTY
     tip = fem.problem.node_sets["tip"]
+    sel = np.unique(tris)                                           # the nodes of those triangles
+    owner = np.searchsorted(sel, tris.ravel())
+    count = np.bincount(owner, minlength=len(sel))
+    node_tris = np.full((len(sel), count.max()), len(tris))         # each node's triangles, padded
+    order = np.argsort(owner, kind="stable")
+    slot = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+    node_tris[owner[order], slot] = order // 3
+    other = body_of[sel][:, None] != tri_body[None, :]
     out = []
     for n in range(1, steps + 1):
         x = x0 + fem.u.reshape(-1, 3)
         out.append(fem.u.reshape(-1, 3)[tip, 2].mean())
-        a, b, c = x[tris[:, 0]], x[tris[:, 1]], x[tris[:, 2]]
-        an = np.cross(b - a, c - a)
+        a, v0, v1 = x[tris[:, 0]], x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]]
+        an = np.cross(v0, v1)                                       # 2 A n per triangle
         nrm = an / np.linalg.norm(an, axis=1)[:, None]
+        xs = x[sel]
+        # einsum, not @: BLAS threads spinning on a loaded 2-core machine made this 7x slower
+        d = np.einsum("ij,tj->it", xs, nrm) - (a * nrm).sum(axis=1)  # node i behind face t if < 0
+        e0 = np.einsum("ij,tj->it", xs, v0) - (a * v0).sum(axis=1)   # (p - a) . v0 = (x - a) . v0 (v0 in the plane)
+        e1 = np.einsum("ij,tj->it", xs, v1) - (a * v1).sum(axis=1)
+        d00, d01, d11 = (v0 * v0).sum(axis=1), (v0 * v1).sum(axis=1), (v1 * v1).sum(axis=1)
+        den = d00 * d11 - d01 ** 2
+        wb, wc = (d11 * e0 - d01 * e1) / den, (d00 * e1 - d01 * e0) / den
+        w = np.stack([1.0 - wb - wc, wb, wc], axis=2)
+        inside = w.min(axis=2) >= -tol
+        pad = np.vstack([np.maximum(0.0, -np.einsum("sj,tj->st", an, nrm)) / 6.0, np.zeros((1, len(tris)))])
+        facing = pad[node_tris].sum(axis=1)                          # (i, t): node i's area facing face t
+        own_area = np.append(np.linalg.norm(an, axis=1) / 6.0, 0.0)[node_tris].sum(axis=1)
+        behind = other & inside & (d < 0) & (d >= -capture) & (facing > 1e-3 * own_area[:, None])
+        front = inside & (d > 1e-9 * capture)                       # in front of face t (inside its outline)
         force = np.zeros_like(x)
-        for i in nodes:
-            other = tri_body != body_of[i]
-            d = np.einsum("tj,tj->t", x[i] - a, nrm)
-            p = x[i] - d[:, None] * nrm
-            area = np.einsum("tj,tj->t", an, nrm)
-            w0 = np.einsum("tj,tj->t", np.cross(b - p, c - p), nrm) / area
-            w1 = np.einsum("tj,tj->t", np.cross(c - p, a - p), nrm) / area
-            w = np.stack([w0, w1, 1 - w0 - w1], axis=1)
-            inside = w.min(axis=1) >= -tol
-            mine = np.flatnonzero(np.any(tris == i, axis=1))
-            own_area = np.abs(np.linalg.norm(an[mine], axis=1)).sum() / 6.0
-            facing = np.array([np.maximum(0.0, -(an[mine] @ nrm[t])).sum() / 6.0 for t in range(len(tris))])
-            behind = other & inside & (d < 0) & (d >= -capture) & (facing > 1e-3 * own_area)
-            if not behind.any():
-                continue
-            t = np.flatnonzero(behind)[np.argmax(d[behind])]
-            margin = 1e-9 * capture
-            if np.any((tri_body == tri_body[t]) & inside & (d > margin)):
+        for i in np.flatnonzero(behind.any(axis=1)):
+            cand = np.flatnonzero(behind[i])
+            t = cand[np.argmax(d[i, cand])]
+            if np.any(front[i] & (tri_body == tri_body[t])):
                 continue                                   # in front of one of that body's faces: outside it
-            f = -half_k * facing[t] * d[t] * nrm[t]
-            force[i] += f
-            force[tris[t]] -= w[t][:, None] * f
+            f = -half_k * facing[i, t] * d[i, t] * nrm[t]
+            force[sel[i]] += f
+            force[tris[t]] -= w[i, t][:, None] * f
         loaded = np.flatnonzero(np.any(force != 0, axis=1))
         fem.setField(Field("external_force", force[loaded], indices=loaded, meta={"mode": "replace"}))
         fem.solveStep(TimeStep(n, n * ci.DT, ci.DT, steps * ci.DT))
@@ -209,9 +221,13 @@ def test_cantilever_impact_undamped_conserves_energy_and_never_passes_through(ca
     assert m["energy_drift_rel"] < 0.01                    # measured 1.1e-3 of the 46 J exchanged (2500 steps)
     assert m["max_penetration"] < 0.1 * wf.capture_depth   # measured 1.3 mm against a 50 mm capture depth
     n_cant = 17 * 9
-    impactor_bottom = x[n_cant:, 2].min()
-    tip_top = x[:n_cant][np.abs(x[:n_cant, 0] - 1.6) < 1e-3 + 0.05, 2].max()
-    assert impactor_bottom > tip_top - 0.005               # above the cantilever's end, within the penetration
+    cant, imp = x[:n_cant], x[n_cant:]
+    top_line = cant[(np.abs(cant[:, 1] - 0.1) < 0.02) & (cant[:, 2] > 0.1)]     # the cantilever's top, y = 0.1
+    top_line = top_line[np.argsort(top_line[:, 0])]
+    over = imp[(imp[:, 1] > 0.0) & (imp[:, 1] < 0.2) & (imp[:, 0] < top_line[-1, 0])]
+    assert len(over)                                        # the impactor still lies on the cantilever's end
+    gap = over[:, 2] - np.interp(over[:, 0], top_line[:, 0], top_line[:, 2])
+    assert gap.min() > -0.005                               # measured ...: above it, within the penetration
     assert m["force_balance_max"] < 1e-12 and m["moment_balance_max"] < 1e-12
 
 
@@ -220,17 +236,23 @@ def test_cantilever_tip_history_matches_an_in_process_node_to_surface_reference(
     ours = np.array([r["tip_deflection"] for r in s["rows"]])
     ref = reference_tip_history(STEPS_IMPACT)
     err = np.abs(ours - ref).max() / np.abs(ref).max()
+    print(f"tip deflection history: max difference {err:.2e} of the largest deflection")
     assert err < 0.02      # measured ...
 
 
-def test_ten_times_the_impact_speed_is_stable_at_the_given_step():
-    """10 m/s at impact: the stable step does not depend on the speed (linear penalty); the tunnelling guard
-    (a node may move half the capture depth per step) allows 250 m/s at dt = 1e-4."""
+def test_ten_times_the_impact_speed_is_stable_and_the_halved_step_conserves_energy():
+    """10 m/s at impact. The stable step does not depend on the speed (linear penalty), and the tunnelling
+    guard (a node may move half the capture depth per step) allows 250 m/s at dt = 1e-4: the run at the
+    scene's step is stable, but its energy error grows as dt^2 (measured 1.5 %, 0.39 %, 0.097 % at
+    dt = 1e-4, 5e-5, 2.5e-5): the halved step brings it under 1 %."""
     from workflows.scenes import cantilever_impact as ci
-    with AppSet("inprocess") as apps:
-        wf = ci.build(apps, steps=400, speed=10.0, progress=False, stages=False)
-        s = wf.run()
-    m = s["metrics"]
-    assert m["contact_force_peak"] > 1e4
-    assert m["energy_drift_rel"] < 0.01        # measured ...
-    assert m["max_penetration"] < 0.2 * wf.capture_depth   # measured ...
+    results = {}
+    for dt, steps in ((1e-4, 400), (5e-5, 800)):
+        with AppSet("inprocess") as apps:
+            wf = ci.build(apps, steps=steps, speed=10.0, dt=dt, progress=False, stages=False)
+            results[dt] = wf.run()["metrics"]
+    for m in results.values():
+        assert m["contact_force_peak"] > 1e4                   # measured 1.1e5 N
+        assert m["max_penetration"] < 0.2 * wf.capture_depth   # measured 3.1 mm against 50 mm
+    assert results[1e-4]["energy_drift_rel"] < 0.05            # measured 1.5e-2
+    assert results[5e-5]["energy_drift_rel"] < 0.01            # measured 3.9e-3

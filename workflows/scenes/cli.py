@@ -1,4 +1,5 @@
-"""`mupif-lite bench scene soil-tire`: speed against error of the soil-tire scene.
+"""`mupif-lite bench scene soil-tire`: speed against error of the soil-tire scene
+(`mupif-lite bench scene cantilever-impact`: see :mod:`.cantilever_bench`).
 
     mupif-lite bench scene soil-tire [--steps 100] [--inprocess] [--no-yade] [--json FILE]
 
@@ -18,7 +19,7 @@ from typing import Any
 
 from .soil_tire_setup import QUICK_SPHERE_RADIUS, SPHERE_RADIUS
 
-SCENES = ("soil-tire",)
+SCENES = ("soil-tire", "cantilever-impact")
 
 
 def soil_tire_rows(steps: int, mode: str, yade: bool, radii: list[float], substeps: list[int]) -> list[dict]:
@@ -53,7 +54,7 @@ def print_table(rows: list[dict]) -> None:
         print(f"{r['radius'] * 1e3:9.1f} {r['substeps']:4d} {r['scheme']:>9} {r['backend']:>7} {r['particles']:9d} "
               f"{r['wall_s']:8.2f} {r['dem_s']:7.2f} {r['overhead_fraction']:8.3f} {r['iterations_mean']:7.2f} "
               f"{r['unbalanced_force_max']:9.3g} {r['hub_force_peak']:10.4g} "
-              f"{'(ref)' if r['reference'] else f'{r['peak_error']:.2%}':>8}")
+              f"{'(ref)' if r['reference'] else format(r['peak_error'], '.2%'):>8}")
 
 
 def bench(argv: list[str]) -> int:
@@ -66,6 +67,9 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--inprocess", action="store_true")
     p.add_argument("--no-yade", action="store_true", help="skip the YADE backend row")
     p.add_argument("--json", help="write {rows, metrics} here")
+    if argv and argv[0] == "cantilever-impact":
+        from .cantilever_bench import bench as cantilever_bench
+        return cantilever_bench(argv)
     a = p.parse_args(argv)
     yade = not a.no_yade
     if yade:
