@@ -40,7 +40,7 @@ def combined_critical_step(dt_fem: float, dt_contact: float) -> float:
     >>> round(combined_critical_step(2e-4, 2e-4) / 2e-4, 6)
     0.707107
     """
-    return 2.0 / np.sqrt((2.0 / dt_fem) ** 2 + (2.0 / dt_contact) ** 2)
+    return float(2.0 / np.sqrt((2.0 / dt_fem) ** 2 + (2.0 / dt_contact) ** 2))
 
 
 def surface_bodies(tris: np.ndarray) -> np.ndarray:
@@ -61,8 +61,8 @@ class ContactCoupling(Workflow):
     >>> from mupif_lite.workflow import AppSet
     >>> from workflows.contact import ContactCoupling, two_bars
     >>> with AppSet("inprocess") as apps:
-    ...     wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=2e10, progress=False)
-    ...     wf.initialize(fem_problem=two_bars(length=0.5, cells=10, speed=1.0), steps=400)
+    ...     wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=4e9, progress=False)
+    ...     wf.initialize(fem_problem=two_bars(length=0.5, cells=20, speed=1.0), steps=200)
     ...     s = wf.run()
     >>> m = s["metrics"]
     >>> m["contact_force_peak"] > 0, m["force_balance_max"] < 1e-12, m["energy_drift_rel"] < 0.01

@@ -256,3 +256,22 @@ def test_ten_times_the_impact_speed_is_stable_and_the_halved_step_conserves_ener
         assert m["max_penetration"] < 0.2 * wf.capture_depth   # measured 3.1 mm against 50 mm
     assert results[1e-4]["energy_drift_rel"] < 0.05            # measured 1.5e-2
     assert results[5e-5]["energy_drift_rel"] < 0.01            # measured 3.9e-3
+
+
+def test_run_cantilever_impact_through_processes_writes_its_outputs(tmp_path):
+    """`mupif-lite run cantilever-impact` as a user runs it (apps as processes), shortened to the impact."""
+    import json
+    import subprocess
+    import sys
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "mupif_lite.cli", "run", "cantilever-impact", "--steps", "1300",
+                           "--out", str(out), "--json", str(tmp_path / "m.json")],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    m = json.loads((tmp_path / "m.json").read_text())
+    for key in ("energy_drift_rel", "max_penetration", "contact_force_peak", "wall_s", "overhead_fraction"):
+        assert key in m, key
+    assert m["contact_force_peak"] > 1e3 and m["energy_drift_rel"] < 0.01
+    for name in ("fem.pvd", "figure.png", "stages.png", "summary.json"):
+        assert (out / name).exists(), name
+    assert len(list(out.glob("fem*.vtu"))) >= 40       # every 30 steps

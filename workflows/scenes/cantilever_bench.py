@@ -8,7 +8,8 @@ at the stable step x 0.9 of its mesh and penalty (the given 1e-4 s is refused ab
 time, the apps' compute, overhead_fraction, energy drift, max penetration, and the tip deflection
 history's largest difference from the finest run (finest mesh, middle penalty), relative to its
 largest deflection. A second table times the contact detection alone per step (the DEM app's
-compute_time over the run's steps) against the number of contact surface nodes, three mesh sizes.
+compute_time over ``--detect-steps`` steps from just before the impact) against the number of contact
+surface nodes, three mesh sizes.
 """
 from __future__ import annotations
 
@@ -21,7 +22,11 @@ import numpy as np
 
 from mupif_lite.workflow import AppSet
 
+from workflows.contact import SURFACE_OBJECT
+
 from . import cantilever_impact as ci
+
+CONTACT_FROM = 0.11     # s: the detection table times the steps from here (the impact is at 0.115 s)
 
 
 def one_run(refine: int, penalty: float, t_end: float, mode: str) -> dict[str, Any]:
@@ -71,18 +76,26 @@ def bench(argv: list[str]) -> int:
               f"{x['fem_s']:6.2f} {x['dem_s']:6.2f} {x['overhead_fraction']:8.3f} {x['energy_drift_rel']:8.2e} "
               f"{1e3 * x['max_penetration']:7.3f} {x['contact_force_peak']:8.4g} {err:>8}")
     detection = []
-    for r in a.detect_sizes:
+    for r in [a.detect_sizes[0], *a.detect_sizes]:    # the first run warms the numba cache up (not kept)
         with AppSet("inprocess") as apps:
-            wf = ci.build(apps, steps=a.detect_steps, refine=r, penalty=mid, dt=None, progress=False, stages=False,
-                          energy_every=a.detect_steps)
-            wf.run()
-            detection.append({"refine": r, "surface_nodes": len(wf.ids),
-                              "dem_us_per_step": 1e6 * wf.timers.compute("dem") / a.detect_steps})
+            wf = ci.build(apps, steps=1, refine=r, penalty=mid, dt=None, progress=False, stages=False,
+                          energy_every=10 ** 9)
+            wf.steps = int(CONTACT_FROM / wf.dt) + a.detect_steps
+            wf.run(int(CONTACT_FROM / wf.dt))                 # to the impact, not timed
+            before, contacts = wf.timers.compute("dem"), []
+            wf.run(on_row=lambda row: contacts.append(row["contacts"]))
+            s = wf.apps["dem"]._app.surfaces[SURFACE_OBJECT]
+            detection.append({"refine": r, "surface_nodes": len(wf.ids), "candidates": len(s.pairs),
+                              "contacts_mean": float(np.mean(contacts)),
+                              "dem_us_per_step": 1e6 * (wf.timers.compute("dem") - before) / a.detect_steps})
+    detection = detection[1:]
     base = detection[0]["dem_us_per_step"] / detection[0]["surface_nodes"]
-    print(f"\n{'refine':>6} {'nodes':>6} {'detect us/step':>14} {'us/node':>8} {'vs linear':>9}   (in-process, DEM compute only)")
+    print(f"\n{'refine':>6} {'nodes':>6} {'pairs':>6} {'contacts':>8} {'detect us/step':>14} {'us/node':>8} {'vs linear':>9}"
+          f"   (in-process, DEM compute only, {a.detect_steps} steps from t = {CONTACT_FROM} s)")
     for d in detection:
         per = d["dem_us_per_step"] / d["surface_nodes"]
-        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['dem_us_per_step']:14.1f} {per:8.3f} {per / base:9.2f}")
+        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['candidates']:6d} {d['contacts_mean']:8.1f} "
+              f"{d['dem_us_per_step']:14.1f} {per:8.3f} {per / base:9.2f}")
     if a.json:
         plain = [{k: v for k, v in x.items() if k not in ("t", "tip")} for x in runs]
         Path(a.json).write_text(json.dumps({"rows": plain, "detection": detection}, indent=1, default=float))
