@@ -108,12 +108,6 @@ STATE_ACTIONS = ("snapshot", "restore", "drop")
 class Application:
     """Base class of every app. Subclasses set the four spec lists and implement the ``_`` hooks.
 
-    Every app returns ``getProperty("compute_time")``: the cumulative wall time of its solveStep calls,
-    measured here, so a workflow can split its own wall time into app compute and everything else.
-    An app that implements ``_snapshot_state`` / ``_restore_state`` accepts
-    ``setProperty(Property("state_action", "snapshot" | "restore" | "drop"), objectID)``: an in-memory
-    copy of that object's state to roll back to (an implicit coupling iterates a step from the same start).
-
     >>> class Clock(Application):
     ...     app_name = "clock"
     ...     properties_out = [QuantitySpec("time_step", "global")]
@@ -140,6 +134,12 @@ class Application:
     >>> app.terminate()
     >>> app.getMetadata().status
     'finished'
+
+    Every app returns ``getProperty("compute_time")``: the cumulative wall time of its solveStep calls,
+    measured here, so a workflow can split its own wall time into app compute and everything else.
+    An app that implements ``_snapshot_state`` / ``_restore_state`` accepts
+    ``setProperty(Property("state_action", "snapshot" | "restore" | "drop"), objectID)``: an in-memory
+    copy of that object's state to roll back to (an implicit coupling iterates a step from the same start).
     """
 
     app_name: str = "application"

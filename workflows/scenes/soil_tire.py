@@ -17,7 +17,9 @@ plane at peak load, the unbalanced force and iterations per step) and summary.js
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -59,6 +61,7 @@ def soil_scene(radius: float, seed: int) -> tuple[dict[str, Any], np.ndarray]:
     return scene, blocked
 
 
+_RUN_IDS = itertools.count()
 SOIL_DAMPING = 0.4         # Cundall damping of the soil (YADE's default NewtonIntegrator.damping is 0.2)
 
 
@@ -122,7 +125,9 @@ class SoilTire(SurfaceCoupling):
             ax[1].set_aspect("equal")
             ax[1].set(title="tire sigma_yy at peak load (z = 0)", xlabel="x [m]", ylabel="y [m]")
         steps = [r["step"] for r in rows]
-        ax[2].semilogy(steps, [max(r["unbalanced_force"], 1e-12) for r in rows], label="unbalanced force ratio")
+        sampled = [r for r in rows if r["unbalanced_force"] is not None]
+        ax[2].semilogy([r["step"] for r in sampled], [max(r["unbalanced_force"], 1e-12) for r in sampled],
+                       label="unbalanced force ratio")
         ax[2].semilogy(steps, [r["iterations"] for r in rows], label="iterations per step")
         ax[2].set(xlabel="coupling step", title=f"soil state, scheme {self.scheme}")
         ax[2].legend()
@@ -139,8 +144,9 @@ def build(apps: AppSet, quick: bool = False, scheme: str = "staggered", young: f
     radius = radius or (setup.QUICK_SPHERE_RADIUS if quick else setup.SPHERE_RADIUS)
     mesh, hub = setup.tire_mesh(element_size or (setup.QUICK_ELEMENT_SIZE if quick else setup.ELEMENT_SIZE))
     scene, blocked = soil_scene(radius, seed)
-    fem = apps.get("fem", name="soil-tire-fem")
-    dem = apps.get("dem", name="soil-tire-dem", args=["--backend", dem_backend])
+    run_id = next(_RUN_IDS)   # unique app names: a second run in the same process must not meet the first's
+    fem = apps.get("fem", name=f"soil-tire-fem-{os.getpid()}-{run_id}")
+    dem = apps.get("dem", name=f"soil-tire-dem-{os.getpid()}-{run_id}", args=["--backend", dem_backend])
     wf = SoilTire(fem, dem, interface=CONTACT_BOX, scheme=scheme, substeps=substeps, out_dir=out_dir,
                   progress=progress, output_every=max(1, steps // 10), rtol=rtol, **coupling)
     wf.initialize(fem_problem=fem_problem(mesh, hub, young, steps), dem_scene=scene, steps=steps)
@@ -177,11 +183,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radius", type=float, help="particle radius, m")
     p.add_argument("--rtol", type=float, default=RTOL, help="implicit: |u_FEM - u_DEM| <= rtol * |u| (interface)")
     p.add_argument("--accelerator", choices=("aitken", "iqn-ils"), default="aitken", help="implicit iterations")
+    p.add_argument("--unbalanced-every", type=int, default=1,
+                   help="read the soil's unbalanced-force ratio every N coupling steps (default every step)")
     a = p.parse_args(argv)
     out = a.out or str(Path("runs") / ("soil-tire-quick" if a.quick else "soil-tire"))
     summary = run(a.quick, "inprocess" if a.inprocess else "process", out, scheme=a.scheme, young=a.young,
                   steps=a.steps, substeps=a.substeps, radius=a.radius, dem_backend=a.dem_backend,
-                  rtol=a.rtol, accelerator=a.accelerator)
+                  rtol=a.rtol, accelerator=a.accelerator, unbalanced_every=a.unbalanced_every)
     m = summary["metrics"]
     print(f"soil-tire: hub force peak {m['hub_force_peak']:.4g} N; wall {m['wall_s']:.2f} s = fem {m['fem_s']:.2f} + "
           f"dem {m['dem_s']:.2f} + rest (overhead_fraction {m['overhead_fraction']:.3f}); force/moment balance "
