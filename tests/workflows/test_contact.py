@@ -264,7 +264,7 @@ def test_run_cantilever_impact_through_processes_writes_its_outputs(tmp_path):
     import subprocess
     import sys
     out = tmp_path / "run"
-    done = subprocess.run([sys.executable, "-m", "mupif_lite.cli", "run", "cantilever-impact", "--steps", "1300",
+    done = subprocess.run([sys.executable, "-m", "mupif_lite.cli", "run", "cantilever-impact", "--steps", "2000",
                            "--out", str(out), "--json", str(tmp_path / "m.json")],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -274,4 +274,4 @@ def test_run_cantilever_impact_through_processes_writes_its_outputs(tmp_path):
     assert m["contact_force_peak"] > 1e3 and m["energy_drift_rel"] < 0.01
     for name in ("fem.pvd", "figure.png", "stages.png", "summary.json"):
         assert (out / name).exists(), name
-    assert len(list(out.glob("fem*.vtu"))) >= 40       # every 30 steps
+    assert len(list(out.glob("fem*.vtu"))) >= 60       # every 30 steps
