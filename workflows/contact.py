@@ -209,8 +209,12 @@ class ContactCoupling(Workflow):
             return out
         e = [r for r in rows if "total_energy" in r]
         if e:
-            scale = max(max(r["kinetic"] + r["strain"] + r["contact_energy"] for r in e), 1e-300)
+            # scale: the largest kinetic + strain + contact energy up to the last contact (a body that leaves
+            # and falls freely afterwards would make it as large as it likes); the drift: over the whole run
+            last = max((r["step"] for r in rows if r["contacts"]), default=rows[-1]["step"])
+            scale = max(max(r["kinetic"] + r["strain"] + r["contact_energy"] for r in e if r["step"] <= last), 1e-300)
             out["energy_drift_rel"] = max(abs(r["total_energy"] - e[0]["total_energy"]) for r in e) / scale
+            out["energy_drift_J"] = out["energy_drift_rel"] * scale
             out["energy_scale_J"] = scale
         out["max_penetration"] = max(r["max_penetration"] for r in rows)
         out["contact_force_peak"] = max(r["contact_force"] for r in rows)

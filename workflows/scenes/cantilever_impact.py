@@ -20,8 +20,8 @@ on and off the face and each switch costs stored energy (measured: energy drift 
 shifted, over the --quick run). ``--refine R`` multiplies every element count by R. Penalty 1e9 N/m^3
 (about E / h), no damping (the seed's DEIDynamic has none).
 Outputs in the run folder: FEM VTU/PVD (every 30 steps, the deck's tstep_step), figure.png (tip
-deflection, contact force, energies against time), stages.png (Fig. 11: the deformed beams at four
-stages, displacement magnified), summary.json.
+deflection, contact force, energies against time), stages.png (Fig. 11: side views of the beams at four
+stages: falling, first contact, peak force, last contact), summary.json.
 """
 from __future__ import annotations
 
@@ -115,8 +115,8 @@ class CantileverImpact(ContactCoupling):
         fig.tight_layout()
         return fig
 
-    def write_stages(self, path: Path, points: np.ndarray, cells: np.ndarray, magnify: float = 10.0) -> Path | None:
-        """Fig. 11: side view (x-z) of both beams at four stages: before, at, after the peak force, at the end."""
+    def write_stages(self, path: Path, points: np.ndarray, cells: np.ndarray, magnify: float = 1.0) -> Path | None:
+        """Fig. 11: side view (x-z) of both beams at four stages: falling, first contact, peak force, last contact."""
         try:
             import matplotlib
             matplotlib.use("Agg")
@@ -127,9 +127,10 @@ class CantileverImpact(ContactCoupling):
             return None
         times = np.array([s[0] for s in self.stages])
         peak_t = max(self.rows, key=lambda r: r["contact_force"])["time"]
-        first = next((r["time"] for r in self.rows if r["contacts"]), peak_t)
-        wanted = [0.5 * first, first, peak_t, times[-1]]
-        titles = ["falling", "first contact", "peak contact force", "end"]
+        touching = [r["time"] for r in self.rows if r["contacts"]]
+        first, last = (touching[0], touching[-1]) if touching else (peak_t, peak_t)
+        wanted = [0.5 * first, first, peak_t, last]
+        titles = ["falling", "first contact", "peak contact force", "last contact"]
         fig, ax = plt.subplots(1, 4, figsize=(16, 3.6), sharey=True)
         edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
         for a, tw, title in zip(ax, wanted, titles):
@@ -138,9 +139,9 @@ class CantileverImpact(ContactCoupling):
             seg = x[cells[:, edges]].reshape(-1, 2, 3)
             for s in seg:
                 a.plot(s[:, 0], s[:, 2], "k-", lw=0.4)
-            a.set(title=f"{title}, t = {times[k]:.3f} s", xlabel="x [m]")
+            a.set(title=f"{title}, t = {times[k]:.3f} s", xlabel="x [m]", xlim=(-0.1, 1.8), ylim=(-0.5, 0.6))
             a.set_aspect("equal")
-        ax[0].set_ylabel(f"z [m] (displacement x{magnify:g})")
+        ax[0].set_ylabel("z [m]" + (f" (displacement x{magnify:g})" if magnify != 1 else ""))
         fig.tight_layout()
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -155,7 +156,7 @@ def build(apps: AppSet, quick: bool = False, steps: int | None = None, penalty: 
                           penalty=penalty, dt=dt, contact_box=CONTACT_BOX, energy_every=energy_every,
                           output_every=OUTPUT_EVERY if out_dir is not None else 0, out_dir=out_dir, progress=progress)
     wf.stages = []
-    wf.stage_every = max(1, steps // 40) if stages else 0
+    wf.stage_every = max(1, steps // 200) if stages else 0
     wf.initialize(fem_problem=fem_problem(refine, speed, damping), steps=steps)
     return wf
 
