@@ -10,8 +10,8 @@ along both beams, 8 elements along the two axes together; node 1 at the origin, 
 The deck's other node coordinates are elided in the paper, so the layout here is ours, close to it:
 cantilever 1.6 x 0.2 x 0.2 m along x (clamped at x = 0), impactor 0.2 x 0.6 x 0.2 m lying across its
 free end along y, over x in [1.35, 1.55], y in [-0.15, 0.45], its bottom ``GAP`` = 0.05 m above the
-cantilever's top (it hits at sqrt(2 g GAP) = 1 m/s after 0.1 s; ``--speed`` adds an initial downward
-speed); gravity 10 m/s^2 in -z (the deck's +z with z pointing down). The mesh is finer than the deck's
+cantilever's top (the cantilever sags under its weight meanwhile: the first contact is at t = 0.130 s,
+at about 1.3 m/s; ``--speed`` adds an initial downward speed); gravity 10 m/s^2 in -z (the deck's +z with z pointing down). The mesh is finer than the deck's
 (0.1 m cubes: 16 x 2 x 2 and 2 x 6 x 2 elements, 216 nodes, not 5 x 2 x 2 + 3 x 2 x 2): with 0.32 m and
 0.2 m elements no node of either beam lies inside the other's contact face, and node-to-face detection
 (this project has no edge-to-edge pass) lets the crossing edges sink through. The impactor is shifted by
