@@ -167,10 +167,11 @@ class ContactCoupling(Workflow):
         if self.out_dir is not None and self.output_every and (n % self.output_every == 0 or n == self.steps):
             calls.append(("finishStep", t))
         fem_out = self.exchange("fem", calls)
+        x_eval = self.x                      # the positions the step's contact forces were found at
         self.x = np.asarray(fem_out[len(calls) - 1 - (calls[-1][0] == "finishStep")].values, float)[self.wire_rows]
         row: dict[str, Any] = {"step": n, "time": t_state, "contact_energy": float(dem_out[1].value),
                                "max_penetration": float(dem_out[2].value), "contacts": int(dem_out[3].value)}
-        row.update(self._balance())
+        row.update(self._balance(x_eval))
         if energy_due:
             kin, strain, pot = (float(o.value) for o in fem_out[1:4])
             row.update(kinetic=kin, strain=strain, potential=pot,
@@ -179,9 +180,8 @@ class ContactCoupling(Workflow):
         self.record_probes(row, fem_out[first:first + len(probes)])
         return row
 
-    def _balance(self) -> dict[str, float]:
+    def _balance(self, x_eval: np.ndarray) -> dict[str, float]:
         """Contact force per body, and the force / moment the contact loads sum to (zero if conservative)."""
-        x_eval = self._x_eval
         per_body = np.array([self.force[self.body == b].sum(axis=0) for b in range(int(self.body.max()) + 1)])
         scale = max(np.abs(self.force).sum(), 1e-300)
         total = self.force.sum(axis=0)
@@ -189,14 +189,6 @@ class ContactCoupling(Workflow):
         return {"contact_force": float(np.linalg.norm(per_body, axis=1).max()),
                 "force_balance": float(np.linalg.norm(total) / scale),
                 "moment_balance": float(np.linalg.norm(moment) / (scale * max(self.extent, 1e-300)))}
-
-    @property
-    def _x_eval(self) -> np.ndarray:
-        return self._x_prev if hasattr(self, "_x_prev") else self.x
-
-    def step(self) -> dict[str, Any]:
-        self._x_prev = self.x.copy()       # the positions the step's contact forces were found at
-        return super().step()
 
     # --- summary -------------------------------------------------------------------------------------
     def metrics(self) -> dict[str, Any]:

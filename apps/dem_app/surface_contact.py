@@ -176,6 +176,21 @@ class ElementSurfaceHost:
     row each; all surface nodes once before the first step); solveStep detects at those positions;
     getField("contact_node_force") -> node rows with indices = the FEM node ids that carry a force;
     properties contact_energy, max_penetration, contact_count, critical_time_step (with node_mass).
+
+    >>> import numpy as np
+    >>> from apps.dem_app.app import DemApp
+    >>> from mupif_lite import Field, TimeStep
+    >>> sq = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    >>> x = np.vstack([sq, sq + [0, 0, -0.001]])     # a lower body's top (+z) and an upper one's bottom (-z),
+    >>> tris = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])            # 1 mm too low
+    >>> dem = DemApp()
+    >>> dem.initialize(element_surfaces={"ids": np.arange(10, 18), "positions": x, "triangles": tris,
+    ...                                  "body": [0] * 4 + [1] * 4, "penalty": 1e6}, objectID="s")
+    >>> dem.setField(Field("surface_node_position", x, indices=np.arange(10, 18)), "s")
+    >>> dem.solveStep(TimeStep(1, 1e-4, 1e-4, 1.0))
+    >>> f = dem.getField("contact_node_force", 0.0, "s")
+    >>> f.indices.tolist(), round(float(f.values[:, 2].sum()), 12)
+    ([10, 11, 12, 13, 14, 15, 16, 17], 0.0)
     """
 
     surfaces: dict

@@ -75,7 +75,15 @@ CONTACT_BOX = ((LENGTH - 3 * SECTION, -1.0, -1.0), (LENGTH + 1.0, 1.0, 1.0))  # 
 
 
 class CantileverImpact(ContactCoupling):
-    """ContactCoupling plus the tip deflection every step and the full displacement at output steps."""
+    """ContactCoupling plus the tip deflection every step and the full displacement at output steps.
+
+    >>> from mupif_lite.workflow import AppSet
+    >>> with AppSet("inprocess") as apps:
+    ...     wf = build(apps, steps=20, progress=False)
+    ...     rows = wf.run()["rows"]
+    >>> len(rows), rows[-1]["tip_deflection"] < 0, rows[-1]["contacts"]      # sagging, not yet hit
+    (20, True, 0)
+    """
 
     app_name = "cantilever-impact"
 
