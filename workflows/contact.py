@@ -7,7 +7,8 @@ through the contact loads, which are plain nodal loads, so one app steps them al
 one round trip, with one stable step for the lot; an app per body would add a round trip per body and
 step for nothing. The DEM app holds the bodies' boundary surfaces as element-shaped particles
 (:mod:`apps.dem_app.surface_contact`: cell grid + Verlet skin broad phase, node-to-face narrow phase
-in both directions, penalty per unit area, no friction).
+in both directions, penalty per unit area, optional Coulomb friction). The total energy counts the
+friction's dissipated work, so it stays constant with friction too.
 
 Per step n (state u_n): the DEM gets the current positions of the contact surfaces' nodes (only those
 rows), detects and returns the contact forces (only loaded rows); the FEM gets them as
@@ -72,7 +73,8 @@ class ContactCoupling(Workflow):
     app_name = "contact"
 
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
-                 contact_box: tuple | None = None, capture: float | None = None, energy_every: int = 1,
+                 contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,
+                 energy_every: int = 1,
                  output_every: int = 0, out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not penalty > 0:
@@ -80,7 +82,7 @@ class ContactCoupling(Workflow):
         if not 0 < safety <= 1:
             raise InvalidInput(f"ContactCoupling: safety must be in (0, 1], got {safety}")
         self.penalty, self.dt_given, self.safety = float(penalty), dt, float(safety)
-        self.contact_box, self.capture = contact_box, capture
+        self.contact_box, self.capture, self.friction = contact_box, capture, float(friction)
         self.energy_every, self.output_every = max(1, int(energy_every)), int(output_every)
 
     # --- setup ---------------------------------------------------------------------------------------
@@ -113,7 +115,7 @@ class ContactCoupling(Workflow):
         edges = np.linalg.norm(self.x[self.tris] - self.x[np.roll(self.tris, 1, axis=1)], axis=2)
         self.capture_depth = float(self.capture) if self.capture is not None else 0.5 * float(edges.min())
         spec = {"ids": self.ids, "positions": self.x, "triangles": self.tris, "body": self.body,
-                "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth}
+                "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth, "friction": self.friction}
         dem.initialize(element_surfaces=spec, objectID=SURFACE_OBJECT)
         self.dt_fem = float(fem.getCriticalTimeStep())
         self.dt_contact = float(dem.getProperty("critical_time_step", 0.0, SURFACE_OBJECT).value)
@@ -151,7 +153,8 @@ class ContactCoupling(Workflow):
             ("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT),
             ("getProperty", "contact_energy", t_state, SURFACE_OBJECT),
             ("getProperty", "max_penetration", t_state, SURFACE_OBJECT),
-            ("getProperty", "contact_count", t_state, SURFACE_OBJECT)])[2:]
+            ("getProperty", "contact_count", t_state, SURFACE_OBJECT),
+            ("getProperty", "dissipated_energy", t_state, SURFACE_OBJECT)])[2:]
         loaded = np.asarray(dem_out[0].indices, np.int64)
         f_loaded = np.asarray(dem_out[0].values, float).reshape(-1, 3)
         self.force[:] = 0.0
@@ -170,12 +173,13 @@ class ContactCoupling(Workflow):
         x_eval = self.x                      # the positions the step's contact forces were found at
         self.x = np.asarray(fem_out[len(calls) - 1 - (calls[-1][0] == "finishStep")].values, float)[self.wire_rows]
         row: dict[str, Any] = {"step": n, "time": t_state, "contact_energy": float(dem_out[1].value),
-                               "max_penetration": float(dem_out[2].value), "contacts": int(dem_out[3].value)}
+                               "max_penetration": float(dem_out[2].value), "contacts": int(dem_out[3].value),
+                               "dissipated": float(dem_out[4].value)}
         row.update(self._balance(x_eval))
         if energy_due:
             kin, strain, pot = (float(o.value) for o in fem_out[1:4])
             row.update(kinetic=kin, strain=strain, potential=pot,
-                       total_energy=kin + strain + pot + row["contact_energy"])
+                       total_energy=kin + strain + pot + row["contact_energy"] + row["dissipated"])
         first = 1 + (3 if energy_due else 0)
         self.record_probes(row, fem_out[first:first + len(probes)])
         return row

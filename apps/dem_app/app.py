@@ -269,8 +269,8 @@ class DemApp(ElementSurfaceHost, Application):
 
     # --- properties ----------------------------------------------------------------------------------
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:
-        if _key(objectID) in self.surfaces and (propID in SURFACE_PROPERTIES or propID in ("contact_energy",
-                                                                                         "critical_time_step")):
+        if _key(objectID) in self.surfaces and (propID in SURFACE_PROPERTIES or propID in (
+                "contact_energy", "critical_time_step", "dissipated_energy")):
             return Property(propID, self._surfaces_property(propID, _key(objectID)), time=time)
         b = self.slot(objectID).backend
         if propID in ("kinetic_energy", "contact_energy", "dissipated_energy"):

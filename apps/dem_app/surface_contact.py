@@ -5,7 +5,9 @@ boundary triangles (the FEM's outward surface triangles, in FEM node ids) with t
 belongs to. Every step the workflow sends the current node positions; :meth:`ElementSurfaces.detect`
 finds the contacts between different bodies (cell grid + Verlet skin broad phase, node-to-face narrow
 phase, two passes since every body is both "slave" and "master": see :mod:`.surface_contact_kernels`)
-and returns penalty forces on the nodes.
+and returns penalty forces on the nodes (optional Coulomb friction: an elastic-slip tangential spring per
+node; its force acts at the node and, with the barycentric weights, at the face's point, a distance
+``depth`` apart along the normal, so the moments of friction balance only to ``depth x friction force``).
 
 Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * A_i / 2``,
 A_i its tributary area facing the face (see the kernels), halved because both bodies' nodes are checked
@@ -53,7 +55,7 @@ class ElementSurfaces:
 
     def __init__(self, ids: np.ndarray, positions: np.ndarray, triangles: np.ndarray, body: np.ndarray,
                  penalty: float, capture: float | None = None, skin: float | None = None,
-                 node_mass: np.ndarray | None = None):
+                 node_mass: np.ndarray | None = None, friction: float = 0.0, shear_ratio: float = 0.5):
         self.ids = np.asarray(ids, np.int64).ravel()
         x = np.ascontiguousarray(positions, float).reshape(-1, 3)
         tris = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
@@ -81,6 +83,12 @@ class ElementSurfaces:
         area = 0.5 * np.linalg.norm(np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]]), axis=1)
         self.node_area = np.bincount(tris.ravel(), np.repeat(area / 3.0, 3), minlength=n)
         self.penalty = float(penalty)
+        if not (friction >= 0 and shear_ratio > 0):
+            raise InvalidInput(f"element_surfaces: friction (Coulomb coefficient) must be >= 0 and shear_ratio "
+                               f"(tangential / normal penalty) > 0, got {friction}, {shear_ratio}")
+        self.friction, self.shear_ratio = float(friction), float(shear_ratio)
+        self.shear = np.zeros((n, 3))
+        self.dissipated = 0.0
         self.node_k = 0.5 * self.penalty * self.node_area        # the most a node can carry (stable step)
         owner = np.argsort(tris.ravel(), kind="stable")
         self.node_tri = np.ascontiguousarray(owner // 3)
@@ -134,9 +142,10 @@ class ElementSurfaces:
         moved = np.sqrt(((self.x - self.x_built) ** 2).sum(axis=1)).max()
         if moved > 0.5 * self.skin:
             self.pairs = self._build()
-        self.contacts, nc, energy, depth, status, node, face = node_face_forces(
-            self.x, self.x_prev, self.tris, self.tri_body, self.pairs, self.node_tri_ptr, self.node_tri, self.node_area, 0.5 * self.penalty, self.capture,
-            self.force, self.contacts)
+        self.contacts, nc, energy, depth, dissipated, status, node, face = node_face_forces(
+            self.x, self.x_prev, self.tris, self.tri_body, self.pairs, self.node_tri_ptr, self.node_tri, self.node_area,
+            0.5 * self.penalty, self.capture, self.friction, self.shear_ratio, self.shear, self.force, self.contacts)
+        self.dissipated += float(dissipated)
         if status == CONTACT_TUNNEL:
             raise InstabilityError(f"element_surfaces: node {int(self.ids[node])} (body {int(self.body[node])}) passed "
                                    f"through face {int(face)} of body {int(self.tri_body[face])} in one step (deeper "
@@ -149,7 +158,8 @@ class ElementSurfaces:
         """The contact operator's estimated largest eigenvalue (see the module docstring)."""
         if self.node_mass is None:
             raise InvalidInput("element_surfaces: the contact stable step needs node_mass (lumped masses)")
-        return float(4.0 * np.max(self.node_k / self.node_mass))
+        tangential = self.shear_ratio if self.friction > 0 else 0.0
+        return float(4.0 * (1.0 + tangential) * np.max(self.node_k / self.node_mass))
 
     def critical_time_step(self) -> float:
         return 2.0 / np.sqrt(self.omega_squared())
@@ -175,7 +185,9 @@ class ElementSurfaceHost:
     "skin", "node_mass"}, objectID=...); setField("surface_node_position", indices = FEM node ids, one
     row each; all surface nodes once before the first step); solveStep detects at those positions;
     getField("contact_node_force") -> node rows with indices = the FEM node ids that carry a force;
-    properties contact_energy, max_penetration, contact_count, critical_time_step (with node_mass).
+    properties contact_energy (normal + tangential springs), dissipated_energy (friction, cumulative),
+    max_penetration, contact_count, critical_time_step (with node_mass). Optional "friction" (Coulomb
+    coefficient, default 0) and "shear_ratio" (tangential / normal penalty, default 0.5).
 
     >>> import numpy as np
     >>> from apps.dem_app.app import DemApp
@@ -199,11 +211,13 @@ class ElementSurfaceHost:
         refuse_backend(backend)
         if not isinstance(spec, dict):
             raise InvalidInput("dem.initialize: element_surfaces must be a dict (ids, positions, triangles, body, penalty)")
-        known = {"ids", "positions", "triangles", "body", "penalty", "capture", "skin", "node_mass"}
+        known = {"ids", "positions", "triangles", "body", "penalty", "capture", "skin", "node_mass", "friction",
+                 "shear_ratio"}
         missing = {"ids", "positions", "triangles", "body", "penalty"} - set(spec)
         if missing or set(spec) - known:
-            raise InvalidInput(f"dem.initialize: element_surfaces needs {sorted(known - {'capture', 'skin', 'node_mass'})} "
-                               f"(optional capture, skin, node_mass); missing {sorted(missing)}, unknown {sorted(set(spec) - known)}")
+            optional = {"capture", "skin", "node_mass", "friction", "shear_ratio"}
+            raise InvalidInput(f"dem.initialize: element_surfaces needs {sorted(known - optional)} "
+                               f"(optional {', '.join(sorted(optional))}); missing {sorted(missing)}, unknown {sorted(set(spec) - known)}")
         self.surfaces[objectID] = ElementSurfaces(**spec)
 
     def _surface(self, objectID: Any) -> ElementSurfaces:
@@ -235,4 +249,5 @@ class ElementSurfaceHost:
         s = self._surface(objectID)
         if propID == "critical_time_step":
             return s.critical_time_step()
-        return {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": float(s.n_contacts)}[propID]
+        return {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": float(s.n_contacts),
+                "dissipated_energy": s.dissipated}[propID]

@@ -145,11 +145,16 @@ def _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, body, margin):
 
 @njit(cache=True, error_model="numpy")
 def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, node_area, half_penalty, capture,
-                     force, contacts):
+                     mu, kt_ratio, shear, force, contacts):
     """Penalty node-to-face contacts of the candidate ``pairs`` (sorted by node) into ``force`` (zeroed here)
     and the contact rows into ``contacts`` (grown if needed).
 
-    Returns (contacts, n_contacts, energy, max_depth, status, node, face): status CONTACT_TUNNEL when a node
+    Coulomb friction (``mu`` > 0): an elastic-slip tangential spring per node, ``shear[i]`` (kept between
+    steps, projected on the current tangent plane), incremented by ``kt_ratio * k * du_t`` (du_t the
+    node's tangential motion over the step relative to the face's point) and capped at ``mu * F_n``; the
+    node gets ``-shear``, the face's nodes ``+w_j shear``. Nodes out of contact lose their spring.
+
+    Returns (contacts, n_contacts, energy, max_depth, dissipated, status, node, face): status CONTACT_TUNNEL when a node
     that was in front of a face at ``x_prev`` is behind it by more than the capture depth now (inside the
     face's outline): the step let it pass through, which must stop the run.
     """
@@ -157,7 +162,9 @@ def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, n
     m = pairs.shape[0]
     nc = 0
     energy = 0.0
+    dissipated = 0.0
     max_depth = 0.0
+    touching = np.zeros(x.shape[0], np.bool_)
     q = 0
     while q < m:
         i = pairs[q, 0]
@@ -178,7 +185,7 @@ def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, n
             if d < -capture:
                 nrm_p, a_p = _face_frame(x_prev, tris, f)
                 if (x_prev[i] - a_p) @ nrm_p >= 0.0:
-                    return contacts, nc, energy, max_depth, CONTACT_TUNNEL, i, f
+                    return contacts, nc, energy, max_depth, dissipated, CONTACT_TUNNEL, i, f
                 continue
             facing = _facing_area(x, tris, node_tri_ptr, node_tri, i, nrm)
             if facing <= FACING_MIN * node_area[i]:
@@ -199,6 +206,10 @@ def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, n
                 force[tris[best, 1], a] -= bw1 * fa
                 force[tris[best, 2], a] -= bw2 * fa
             energy += 0.5 * k_i * best_d * best_d
+            if mu > 0.0:
+                energy, dissipated = _friction(x, x_prev, tris, best, bw0, bw1, bw2, bn, i, fn, mu, kt_ratio * k_i,
+                                               shear, force, energy, dissipated)
+                touching[i] = True
             max_depth = max(max_depth, -best_d)
             if nc >= contacts.shape[0]:
                 contacts = _grow_i(contacts, nc + 1)
@@ -210,4 +221,37 @@ def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, n
             contacts[nc, 5] = bw2
             nc += 1
         q = q_end
-    return contacts, nc, energy, max_depth, CONTACT_OK, -1, -1
+    if mu > 0.0:
+        for i in range(x.shape[0]):
+            if not touching[i]:
+                shear[i, 0], shear[i, 1], shear[i, 2] = 0.0, 0.0, 0.0
+    return contacts, nc, energy, max_depth, dissipated, CONTACT_OK, -1, -1
+
+
+@njit(cache=True, error_model="numpy")
+def _friction(x, x_prev, tris, f, w0, w1, w2, n, i, fn, mu, kt, shear, force, energy, dissipated):
+    """The tangential spring of node i on face f (see node_face_forces); returns energy, dissipated."""
+    du = np.empty(3)
+    for a in range(3):
+        du[a] = (x[i, a] - x_prev[i, a]) - (w0 * (x[tris[f, 0], a] - x_prev[tris[f, 0], a])
+                                           + w1 * (x[tris[f, 1], a] - x_prev[tris[f, 1], a])
+                                           + w2 * (x[tris[f, 2], a] - x_prev[tris[f, 2], a]))
+    dn = du @ n
+    sn = shear[i] @ n
+    st = np.empty(3)
+    for a in range(3):
+        st[a] = shear[i, a] - sn * n[a] + kt * (du[a] - dn * n[a])
+    mag = np.sqrt(st @ st)
+    cap = mu * fn
+    if mag > cap:
+        dissipated += (mag - cap) * cap / kt          # the slip's work at the capped force
+        st *= cap / mag
+        mag = cap
+    energy += 0.5 * mag * mag / kt
+    for a in range(3):
+        shear[i, a] = st[a]
+        force[i, a] -= st[a]
+        force[tris[f, 0], a] += w0 * st[a]
+        force[tris[f, 1], a] += w1 * st[a]
+        force[tris[f, 2], a] += w2 * st[a]
+    return energy, dissipated

@@ -275,3 +275,32 @@ def test_run_cantilever_impact_through_processes_writes_its_outputs(tmp_path):
     for name in ("fem.pvd", "figure.png", "stages.png", "summary.json"):
         assert (out / name).exists(), name
     assert len(list(out.glob("fem*.vtu"))) >= 60       # every 30 steps
+
+
+def test_block_sliding_with_coulomb_friction_stops_after_v2_over_2_mu_g():
+    """A 0.1 m cube launched at 1 m/s along a clamped slab, mu = 0.3: it stops after v^2 / (2 mu g) and the
+    friction dissipates its kinetic energy (the total with the dissipated work stays constant)."""
+    ps, cs = box_hex8((1.0, 0.3, 0.1), (10, 3, 1))
+    pc, cc = box_hex8((0.1, 0.1, 0.1), (1, 1, 1), origin=(0.105, 0.105, 0.1))   # no node on the other's edges
+    points = np.vstack([ps, pc])
+    v0 = np.zeros_like(points)
+    v0[len(ps):, 0] = 1.0
+    desc = {"mesh": {"points": points, "cells": [["hexahedron", np.vstack([cs, cc + len(ps)])]]},
+            "materials": {"m": {"young": E, "poisson": 0.2, "density": RHO}},
+            "sets": {"base": {"box": [[-1, -1, -1e-9], [2, 1, 1e-9]]}, "cube": {"nodes": np.arange(len(ps), len(points))}},
+            "bcs": [{"set": "base", "dofs": ["x", "y", "z"]}],
+            "loads": [{"type": "body", "acceleration": [0, 0, -10.0]}],
+            "analysis": {"type": "explicit", "nsteps": 1, "dt": 1.0}, "initial": {"velocity": v0}}
+    with AppSet("inprocess") as apps:
+        fem = apps.get("fem")
+        wf = ContactCoupling(fem, apps.get("dem"), penalty=1e9, friction=0.3, progress=False)
+        wf.initialize(fem_problem=desc, steps=1)
+        wf.steps = int(0.45 / wf.dt)            # it stops at v / (mu g) = 0.33 s
+        s = wf.run()
+        u = fem.getField("displacement", 0.0, "cube").values[:, 0].mean()
+        v = fem.getField("velocity", 0.0, "cube").values[:, 0].mean()
+    assert u == pytest.approx(1.0 / (2 * 0.3 * 10.0), rel=0.01)     # measured 2.8e-4 (0.16662 m)
+    assert abs(v) < 0.01                                            # measured 2.3e-4 m/s
+    assert s["rows"][-1]["dissipated"] == pytest.approx(0.5, rel=0.01)   # the 0.5 J launched: measured 9e-5
+    assert s["metrics"]["energy_drift_rel"] < 0.01                  # measured 8.0e-4
+    assert s["metrics"]["force_balance_max"] < 1e-12                # forces balance with friction too
