@@ -12,10 +12,11 @@ node; its force acts at the node and, with the barycentric weights, at the face'
 Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * A_i / 2``,
 A_i its tributary area facing the face (see the kernels), halved because both bodies' nodes are checked
 against the other's faces, so matching meshes pressed together by w carry ``penalty * area * w`` in total.
-Stable step: with the surface nodes' lumped masses, the contact operator's largest eigenvalue is estimated
-as ``omega_c^2 = 4 max_i k_i / m_i``, k_i from the node's whole tributary area (two coincident nodes of equal mass joined by both passes: 2 k / (m/2)
-with k = 2 k_i, i.e. a factor 2 margin for non-matching meshes); combined with the FEM's by
-``dt = 2 / sqrt(omega_fem^2 + omega_c^2)`` (lambda_max(A + B) <= lambda_max(A) + lambda_max(B)).
+Stable step: with the surface nodes' lumped masses, the contact operator's largest eigenvalue is estimated as
+``omega_c^2 = 4 max_i k_i / m_i``, k_i from the node's whole tributary area (two coincident nodes of equal
+mass joined by both passes: 2 k / (m/2) with k = 2 k_i, i.e. a factor 2 margin for non-matching meshes);
+combined with the FEM's by ``dt = 2 / sqrt(omega_fem^2 + omega_c^2)`` (lambda_max(A + B) <= lambda_max(A) +
+lambda_max(B)).
 Tunnelling is never silent: a node that moves more than half the capture depth in one step (two bodies
 closing at twice that) stops the step with the largest step that would be safe, and the narrow phase stops
 when a node went from in front of a face to deeper than the capture depth behind it.

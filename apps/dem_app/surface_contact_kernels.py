@@ -5,13 +5,14 @@ each triangle scans the cells its box, enlarged by ``reach`` (capture depth + Ve
 keeps the nodes of OTHER bodies inside that box. The list is kept until a node has moved more than half
 the skin since it was built (the caller's rule), so its rows stay complete between rebuilds.
 Narrow phase, node-to-face: a node behind a face's outward plane by less than the capture depth, whose
-projection falls inside the triangle (weights >= -INSIDE_TOL), is in contact; of several such faces the least penetrated wins.
-Penalty ``F = k * depth`` along the face normal on the node and ``-w_j F`` on the face's nodes (w =
-barycentric weights of the projection): the forces sum to zero, and because the node and its projection
-lie on one line along F, so do their moments. Only faces the node's own surface faces count (FACING_MIN), and none of a body
-the node is in front of (one of that body's faces has the node's projection inside and the node in front). ``k = half_penalty * A_i(n)``, A_i(n) the node's tributary
-area facing the face: a third of each incident triangle's area times max(0, -n_t . n) (n_t its outward
-normal, n the face's), so a box corner pressed onto a face counts its bottom only, not its sides.
+projection falls inside the triangle (weights >= -INSIDE_TOL), is in contact; of several such faces the least
+penetrated wins. Penalty ``F = k * depth`` along the face normal on the node and ``-w_j F`` on the face's
+nodes (w = barycentric weights of the projection): the forces sum to zero, and because the node and its
+projection lie on one line along F, so do their moments. Only faces the node's own surface faces count
+(FACING_MIN), and none of a body the node is in front of (one of that body's faces has the node's projection
+inside and the node in front). ``k = half_penalty * A_i(n)``, A_i(n) the node's tributary area facing the
+face: a third of each incident triangle's area times max(0, -n_t . n) (n_t its outward normal, n the face's),
+so a box corner pressed onto a face counts its bottom only, not its sides.
 """
 from __future__ import annotations
 

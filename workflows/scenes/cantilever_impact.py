@@ -1,7 +1,7 @@
 """Cantilever impact (seed §4.4, codes 4 and 8): a beam falls onto the free end of a clamped cantilever.
 
     mupif-lite run cantilever-impact [--quick] [--inprocess] [--out DIR] [--json FILE] [--steps N]
-                                     [--penalty K] [--speed V] [--refine R] [--dt DT] [--damping C]
+                                     [--penalty K] [--speed V] [--refine R] [--dt DT] [--damping C] [--friction MU]
 
 Geometry, from code 4 (testcontact.oofem.in) as far as it can be read: 90 nodes, 32 lspace (hex8)
 elements whose node numbering (1 + i + 3 j + 9 k) gives 3 x 3-node (2 x 2-element) cross-sections
@@ -11,7 +11,8 @@ The deck's other node coordinates are elided in the paper, so the layout here is
 cantilever 1.6 x 0.2 x 0.2 m along x (clamped at x = 0), impactor 0.2 x 0.6 x 0.2 m lying across its
 free end along y, over x in [1.35, 1.55], y in [-0.15, 0.45], its bottom ``GAP`` = 0.05 m above the
 cantilever's top (the cantilever sags under its weight meanwhile: the first contact is at t = 0.130 s,
-at about 1.3 m/s; ``--speed`` adds an initial downward speed); gravity 10 m/s^2 in -z (the deck's +z with z pointing down). The mesh is finer than the deck's
+at about 1.3 m/s; ``--speed`` adds an initial downward speed); gravity 10 m/s^2 in -z (the deck's +z
+with z pointing down). The mesh is finer than the deck's
 (0.1 m cubes: 16 x 2 x 2 and 2 x 6 x 2 elements, 216 nodes, not 5 x 2 x 2 + 3 x 2 x 2): with 0.32 m and
 0.2 m elements no node of either beam lies inside the other's contact face, and node-to-face detection
 (this project has no edge-to-edge pass) lets the crossing edges sink through. The impactor is shifted by
@@ -157,11 +158,11 @@ class CantileverImpact(ContactCoupling):
 
 
 def build(apps: AppSet, quick: bool = False, steps: int | None = None, penalty: float = PENALTY, speed: float = 0.0,
-          refine: int = 1, dt: float | None = DT, damping: float = 0.0, out_dir: Any = None,
+          refine: int = 1, dt: float | None = DT, damping: float = 0.0, friction: float = 0.0, out_dir: Any = None,
           progress: bool | None = None, energy_every: int = 1, stages: bool = True) -> CantileverImpact:
     steps = steps or (QUICK_STEPS if quick else STEPS)
     wf = CantileverImpact(apps.get("fem", name="cantilever-fem"), apps.get("dem", name="cantilever-dem"),
-                          penalty=penalty, dt=dt, contact_box=CONTACT_BOX, energy_every=energy_every,
+                          penalty=penalty, dt=dt, contact_box=CONTACT_BOX, friction=friction, energy_every=energy_every,
                           output_every=OUTPUT_EVERY if out_dir is not None else 0, out_dir=out_dir, progress=progress)
     wf.stages = []
     wf.stage_every = max(1, steps // 200) if stages else 0
@@ -195,10 +196,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--refine", type=int, default=1, help="element counts times R")
     p.add_argument("--dt", type=float, default=DT, help="time step (0: the stable step x safety)")
     p.add_argument("--damping", type=float, default=0.0, help="mass damping C = c M, 1/s")
+    p.add_argument("--friction", type=float, default=0.0, help="Coulomb friction coefficient of the contact")
     a = p.parse_args(argv)
     out = a.out or str(Path("runs") / ("cantilever-impact-quick" if a.quick else "cantilever-impact"))
     summary = run(a.quick, "inprocess" if a.inprocess else "process", out, refine=a.refine, steps=a.steps,
-                  penalty=a.penalty, speed=a.speed, dt=a.dt or None, damping=a.damping)
+                  penalty=a.penalty, speed=a.speed, dt=a.dt or None, damping=a.damping, friction=a.friction)
     m = summary["metrics"]
     print(f"cantilever-impact: tip deflection min {1e3 * m['tip_deflection_min']:.3f} mm; contact force peak "
           f"{m['contact_force_peak']:.4g} N; max penetration {m['max_penetration']:.3g} m; energy drift "
