@@ -92,35 +92,37 @@ def build_node_face_pairs(x, node_body, tris, tri_body, reach):
     return out[np.argsort(out[:, 0], kind="mergesort")].copy()
 
 
-@njit(cache=True, error_model="numpy")
-def _face_frame(x, tris, f):
-    """Unit outward normal of face f and its first vertex."""
-    a = x[tris[f, 0]]
-    e1 = x[tris[f, 1]] - a
-    e2 = x[tris[f, 2]] - a
-    nrm = np.cross(e1, e2)
-    return nrm / np.sqrt(nrm @ nrm), a
+@njit(cache=True, error_model="numpy", inline="always")
+def _node_face(x, tris, f, xi0, xi1, xi2):
+    """Signed distance of the point xi from face f's plane (along its unit outward normal), the barycentric
+    weights of its projection and the normal. Scalars only: no array is allocated per pair."""
+    a, b, c = tris[f, 0], tris[f, 1], tris[f, 2]
+    ux, uy, uz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+    vx, vy, vz = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
+    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    area2 = np.sqrt(nx * nx + ny * ny + nz * nz)
+    nx, ny, nz = nx / area2, ny / area2, nz / area2
+    d = (xi0 - x[a, 0]) * nx + (xi1 - x[a, 1]) * ny + (xi2 - x[a, 2]) * nz
+    # ((b - p) x (c - p)) . n with p = xi - d n equals ((b - xi) x (c - xi)) . n: the d n parts drop out
+    bx, by, bz = x[b, 0] - xi0, x[b, 1] - xi1, x[b, 2] - xi2
+    cx, cy, cz = x[c, 0] - xi0, x[c, 1] - xi1, x[c, 2] - xi2
+    ax, ay, az = x[a, 0] - xi0, x[a, 1] - xi1, x[a, 2] - xi2
+    w0 = ((by * cz - bz * cy) * nx + (bz * cx - bx * cz) * ny + (bx * cy - by * cx) * nz) / area2
+    w1 = ((cy * az - cz * ay) * nx + (cz * ax - cx * az) * ny + (cx * ay - cy * ax) * nz) / area2
+    return d, w0, w1, 1.0 - w0 - w1, nx, ny, nz
 
 
 @njit(cache=True, error_model="numpy")
-def _weights_in_face(p, x, tris, f, nrm):
-    """Barycentric weights of p (on the face's plane) in triangle f; min weight < 0 means outside."""
-    a, b, c = x[tris[f, 0]], x[tris[f, 1]], x[tris[f, 2]]
-    area = np.cross(b - a, c - a) @ nrm
-    w0 = np.cross(b - p, c - p) @ nrm / area
-    w1 = np.cross(c - p, a - p) @ nrm / area
-    return w0, w1, 1.0 - w0 - w1
-
-
-@njit(cache=True, error_model="numpy")
-def _facing_area(x, tris, node_tri_ptr, node_tri, i, nrm):
-    """A third of the area of node i's triangles, each times max(0, -n_t . nrm)."""
+def _facing_area(x, tris, node_tri_ptr, node_tri, i, nx, ny, nz):
+    """A third of the area of node i's triangles, each times max(0, -n_t . n)."""
     s = 0.0
     for q in range(node_tri_ptr[i], node_tri_ptr[i + 1]):
         t = node_tri[q]
-        a = x[tris[t, 0]]
-        an = np.cross(x[tris[t, 1]] - a, x[tris[t, 2]] - a)      # 2 A_t n_t
-        s += max(0.0, -(an @ nrm)) / 6.0
+        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        ux, uy, uz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
+        vx, vy, vz = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
+        dot = (uy * vz - uz * vy) * nx + (uz * vx - ux * vz) * ny + (ux * vy - uy * vx) * nz   # 2 A_t n_t . n
+        s += max(0.0, -dot) / 6.0
     return s
 
 
@@ -134,11 +136,9 @@ def _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, body, margin):
         f = pairs[r, 1]
         if tri_body[f] != body:
             continue
-        nrm, a = _face_frame(x, tris, f)
-        d = (x[i] - a) @ nrm
+        d, w0, w1, w2, nx, ny, nz = _node_face(x, tris, f, x[i, 0], x[i, 1], x[i, 2])
         if d <= margin:
             continue
-        w0, w1, w2 = _weights_in_face(x[i] - d * nrm, x, tris, f, nrm)
         if min(w0, w1, w2) >= -INSIDE_TOL:
             return True
     return False
@@ -176,24 +176,21 @@ def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, n
         bn = np.zeros(3)
         for r in range(q, q_end):
             f = pairs[r, 1]
-            nrm, a = _face_frame(x, tris, f)
-            d = (x[i] - a) @ nrm
+            d, w0, w1, w2, nx, ny, nz = _node_face(x, tris, f, x[i, 0], x[i, 1], x[i, 2])
             if d >= 0.0:
                 continue
-            w0, w1, w2 = _weights_in_face(x[i] - d * nrm, x, tris, f, nrm)
             if min(w0, w1, w2) < -INSIDE_TOL:
                 continue
             if d < -capture:
-                nrm_p, a_p = _face_frame(x_prev, tris, f)
-                if (x_prev[i] - a_p) @ nrm_p >= 0.0:
+                if _node_face(x_prev, tris, f, x_prev[i, 0], x_prev[i, 1], x_prev[i, 2])[0] >= 0.0:
                     return contacts, nc, energy, max_depth, dissipated, CONTACT_TUNNEL, i, f
                 continue
-            facing = _facing_area(x, tris, node_tri_ptr, node_tri, i, nrm)
+            facing = _facing_area(x, tris, node_tri_ptr, node_tri, i, nx, ny, nz)
             if facing <= FACING_MIN * node_area[i]:
                 continue
             if d > best_d:
                 best, best_d, bw0, bw1, bw2, best_a = f, d, w0, w1, w2, facing
-                bn[:] = nrm
+                bn[0], bn[1], bn[2] = nx, ny, nz
         margin = FRONT_MARGIN * capture
         if best >= 0 and _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, tri_body[best], margin):
             best = -1
