@@ -218,8 +218,8 @@ def test_cantilever_impact_undamped_conserves_energy_and_never_passes_through(ca
     wf, s, x = cantilever_quick
     m = s["metrics"]
     assert m["contact_force_peak"] > 1e3                   # it hit: measured 6.2 kN
-    assert m["energy_drift_rel"] < 0.01                    # measured 1.1e-3 of the 46 J exchanged (2500 steps)
-    assert m["max_penetration"] < 0.1 * wf.capture_depth   # measured 1.3 mm against a 50 mm capture depth
+    assert m["energy_drift_rel"] < 0.01                    # measured 1.07e-3 (2000 steps; the 1 %)
+    assert m["max_penetration"] < 0.1 * wf.capture_depth   # measured 1.1 mm against a 50 mm capture depth
     n_cant = 17 * 9
     cant, imp = x[:n_cant], x[n_cant:]
     top_line = cant[(np.abs(cant[:, 1] - 0.1) < 0.02) & (cant[:, 2] > 0.1)]     # the cantilever's top, y = 0.1
@@ -227,7 +227,7 @@ def test_cantilever_impact_undamped_conserves_energy_and_never_passes_through(ca
     over = imp[(imp[:, 1] > 0.0) & (imp[:, 1] < 0.2) & (imp[:, 0] < top_line[-1, 0])]
     assert len(over)                                        # the impactor still lies on the cantilever's end
     gap = over[:, 2] - np.interp(over[:, 0], top_line[:, 0], top_line[:, 2])
-    assert gap.min() > -0.005                               # measured ...: above it, within the penetration
+    assert gap.min() > -0.002      # measured -0.23 mm: on it, within the penetration (max 1.1 mm in the run)
     assert m["force_balance_max"] < 1e-12 and m["moment_balance_max"] < 1e-12
 
 
@@ -237,7 +237,7 @@ def test_cantilever_tip_history_matches_an_in_process_node_to_surface_reference(
     ref = reference_tip_history(STEPS_IMPACT)
     err = np.abs(ours - ref).max() / np.abs(ref).max()
     print(f"tip deflection history: max difference {err:.2e} of the largest deflection")
-    assert err < 0.02      # measured ...
+    assert err < 0.02      # the 2 %; measured 2e-14 to 7e-14 (the same model, round-off apart)
 
 
 def test_ten_times_the_impact_speed_is_stable_and_the_halved_step_conserves_energy():
