@@ -19,6 +19,7 @@ SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
     "demo": "workflows.demo",
     "soil-tire": "workflows.scenes.soil_tire",
     "three-point-bending": "workflows.scenes.three_point_bending",
+    "cantilever-impact": "workflows.scenes.cantilever_impact",
 }
 
 

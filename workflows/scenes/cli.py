@@ -1,4 +1,6 @@
-"""`mupif-lite bench scene soil-tire`: speed against error of the soil-tire scene.
+"""`mupif-lite bench scene NAME`: speed against error of a seed scene. This module holds the soil-tire
+bench and dispatches the others (`three-point-bending`: :mod:`.three_point_bending_bench`,
+`cantilever-impact`: :mod:`.cantilever_bench`).
 
     mupif-lite bench scene soil-tire [--steps 100] [--inprocess] [--no-yade] [--json FILE]
 
@@ -11,6 +13,7 @@ the same session, its wall time, DEM compute time and peak beside builtin's.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import subprocess
 import sys
@@ -21,6 +24,10 @@ from typing import Any
 from .soil_tire_setup import QUICK_SPHERE_RADIUS, SPHERE_RADIUS
 
 SCENES = ("soil-tire",)
+OTHER_BENCHES = {  # scene -> module whose bench(argv) takes the scene name and its options
+    "three-point-bending": ".three_point_bending_bench",
+    "cantilever-impact": ".cantilever_bench",
+}
 
 
 def run_scene(radius: float, k: int, scheme: str, backend: str, steps: int, inprocess: bool) -> dict[str, Any]:
@@ -114,12 +121,16 @@ def bench(argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] != "bench":
-        print("usage: mupif-lite bench scene soil-tire|three-point-bending [options]  (see --help)", file=sys.stderr)
+    names = ", ".join(["soil-tire", *OTHER_BENCHES])
+    if not argv or argv[0] != "bench" or len(argv) < 2:
+        print(f"usage: mupif-lite bench scene NAME [options]  (NAME: {names}; see NAME --help)", file=sys.stderr)
         return 2
-    if argv[1:2] == ["three-point-bending"]:
-        from .three_point_bending_bench import bench as bending_bench
-        return bending_bench(argv[1:])
+    scene = argv[1]
+    if scene in OTHER_BENCHES:
+        return importlib.import_module(OTHER_BENCHES[scene], __package__).bench(argv[1:])
+    if scene not in SCENES:
+        print(f"mupif-lite bench scene: unknown scene {scene!r}; known: {names}", file=sys.stderr)
+        return 2
     return bench(argv[1:])
 
 
