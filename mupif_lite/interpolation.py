@@ -111,11 +111,12 @@ def _cell_boxes(mesh: Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
             edges = np.array(TET10_EDGES)
             xyz = np.concatenate([xyz[:, :4], 2 * xyz[:, 4:] - 0.5 * (xyz[:, edges[:, 0]] + xyz[:, edges[:, 1]])], axis=1)
         elif name == "hexahedron27":
-            # the same for the triquadratic brick: its Bernstein control net (convex hull property)
-            grid = np.empty((len(conn), 3, 3, 3, 3))
-            grid[:, HEX27_GRID_INDEX[:, 0], HEX27_GRID_INDEX[:, 1], HEX27_GRID_INDEX[:, 2]] = xyz
-            to_bernstein = np.array([[1.0, 0.0, 0.0], [-0.5, 2.0, -0.5], [0.0, 0.0, 1.0]])
-            xyz = np.einsum("ai,bj,ck,mijkd->mabcd", to_bernstein, to_bernstein, to_bernstein, grid).reshape(-1, 27, 3)
+            xyz = _triquadratic_control_net(xyz)
+        elif name == "hexahedron20":
+            # serendipity lies inside the triquadratic space: the brick is the hex27 whose face and body
+            # centres sit where the hex20 map puts them
+            centres = REFERENCE_CELLS["hexahedron20"].n(REFERENCE_CELLS["hexahedron27"].nodes[20:])   # (7, 20)
+            xyz = _triquadratic_control_net(np.concatenate([xyz, np.einsum("cn,mnd->mcd", centres, xyz)], axis=1))
         los.append(xyz.min(axis=1))
         his.append(xyz.max(axis=1))
         blocks.append(np.full(len(conn), b, dtype=np.int64))
@@ -124,6 +125,15 @@ def _cell_boxes(mesh: Mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
         empty = np.zeros((0, 3))
         return empty, empty, np.zeros(0, dtype=np.int64), np.array(offsets, dtype=np.int64)
     return np.vstack(los), np.vstack(his), np.concatenate(blocks), np.array(offsets, dtype=np.int64)
+
+
+def _triquadratic_control_net(xyz: np.ndarray) -> np.ndarray:
+    """The Bernstein control net (m, 27, 3) of triquadratic bricks given by their hex27 nodes (m, 27, 3):
+    the brick lies in the convex hull of its net, so the net's box bounds even a bulging face."""
+    grid = np.empty((len(xyz), 3, 3, 3, 3))
+    grid[:, HEX27_GRID_INDEX[:, 0], HEX27_GRID_INDEX[:, 1], HEX27_GRID_INDEX[:, 2]] = xyz
+    to_bernstein = np.array([[1.0, 0.0, 0.0], [-0.5, 2.0, -0.5], [0.0, 0.0, 1.0]])
+    return np.einsum("ai,bj,ck,mijkd->mabcd", to_bernstein, to_bernstein, to_bernstein, grid).reshape(-1, 27, 3)
 
 
 def _build_grid(mesh: Mesh, margin: float) -> _SearchGrid:

@@ -2,7 +2,7 @@
 
 Cell types use meshio's names and VTK node order (which is OOFEM's LTRSpace/LSpace order):
 ``triangle`` (tri3), ``quad`` (quad4), ``tetra`` (tet4), ``tetra10`` (tet10), ``hexahedron`` (hex8),
-``hexahedron27`` (hex27).
+``hexahedron20`` (hex20, serendipity), ``hexahedron27`` (hex27).
 A mesh is immutable by convention; its :attr:`content_hash` lets the transport send it once and refer
 to it afterwards.
 """
@@ -21,9 +21,11 @@ CELL_ALIASES = {
     "tet4": "tetra", "tetra": "tetra",
     "tet10": "tetra10", "tetra10": "tetra10",
     "hex8": "hexahedron", "hexahedron": "hexahedron",
+    "hex20": "hexahedron20", "hexahedron20": "hexahedron20",
     "hex27": "hexahedron27", "hexahedron27": "hexahedron27",
 }
-NODES_PER_CELL = {"triangle": 3, "quad": 4, "tetra": 4, "tetra10": 10, "hexahedron": 8, "hexahedron27": 27}
+NODES_PER_CELL = {"triangle": 3, "quad": 4, "tetra": 4, "tetra10": 10, "hexahedron": 8, "hexahedron20": 20,
+                  "hexahedron27": 27}
 
 
 @dataclass(eq=False)

@@ -6,6 +6,9 @@ Reference elements:
   tet10 (VTK_QUADRATIC_TETRA): vertices 0..3, then the mid-edge nodes of edges 01, 12, 20, 03, 13, 23.
 - ``quad`` (quad4), ``hexahedron`` (hex8): the cube ``[-1, 1]^d``; VTK order, counter-clockwise bottom face
   first (hex8: nodes 0..3 at ``zeta = -1``, 4..7 above them at ``zeta = +1``).
+- ``hexahedron20`` (VTK_QUADRATIC_HEXAHEDRON, 20-node serendipity): the hex8 corners, then the mid-edge nodes
+  of edges 01, 12, 23, 30, 45, 56, 67, 74, 04, 15, 26, 37 (OOFEM's QSpace numbers its nodes the same way).
+- ``hexahedron27`` (VTK_TRIQUADRATIC_HEXAHEDRON): the hex20 nodes, the six face centres, the body centre.
 
 All functions take reference coordinates ``xi`` of shape (p, d) and return arrays with a leading p axis.
 """
@@ -129,6 +132,55 @@ def quadratic_lagrange_1d(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             np.stack([x - 0.5, -2 * x, x + 0.5], axis=-1))
 
 
+def serendipity20(nodes: np.ndarray) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    """Shape functions and gradients of the 20-node serendipity brick whose reference nodes are ``nodes``
+    (20, 3): 8 corners (all coordinates +-1) and 12 mid-edge nodes (one coordinate 0), in any order.
+
+    Corner: N = (1 + x s_x)(1 + y s_y)(1 + z s_z)(x s_x + y s_y + z s_z - 2) / 8; mid-edge node with s_k = 0:
+    N = (1 - xi_k^2) * prod_{j != k} (1 + xi_j s_j) / 4.
+    """
+    signs = np.asarray(nodes, dtype=float)
+    corner = np.all(signs != 0.0, axis=1)
+    edge_axis = np.argmin(np.abs(signs), axis=1)       # the axis along which a mid-edge node varies
+
+    def n(xi: np.ndarray) -> np.ndarray:
+        f = 1.0 + xi[:, None, :] * signs[None]          # (p, 20, 3)
+        out = np.empty((len(xi), len(signs)))
+        c = corner
+        out[:, c] = 0.125 * f[:, c].prod(axis=2) * ((xi[:, None, :] * signs[None, c]).sum(axis=2) - 2.0)
+        for k in range(3):
+            e = ~corner & (edge_axis == k)
+            others = [j for j in range(3) if j != k]
+            out[:, e] = 0.25 * (1.0 - xi[:, k, None] ** 2) * f[:, e][:, :, others].prod(axis=2)
+        return out
+
+    def dn(xi: np.ndarray) -> np.ndarray:
+        f = 1.0 + xi[:, None, :] * signs[None]
+        out = np.empty((len(xi), len(signs), 3))
+        c = corner
+        sc = signs[c]
+        fc = f[:, c]
+        lin = (xi[:, None, :] * sc[None]).sum(axis=2) - 2.0   # (p, 8)
+        for a in range(3):
+            o = [j for j in range(3) if j != a]
+            rest = fc[:, :, o[0]] * fc[:, :, o[1]]
+            out[:, c, a] = 0.125 * sc[:, a] * rest * (lin + fc[:, :, a])
+        for k in range(3):
+            e = ~corner & (edge_axis == k)
+            se, fe = signs[e], f[:, e]
+            o = [j for j in range(3) if j != k]
+            bubble = 1.0 - xi[:, k, None] ** 2
+            out[:, e, k] = -0.5 * xi[:, k, None] * fe[:, :, o[0]] * fe[:, :, o[1]]
+            out[:, e, o[0]] = 0.25 * bubble * se[:, o[0]] * fe[:, :, o[1]]
+            out[:, e, o[1]] = 0.25 * bubble * se[:, o[1]] * fe[:, :, o[0]]
+        return out
+
+    return n, dn
+
+
+_hex20_n, _hex20_dn = serendipity20(HEX27_NODES[:20])
+
+
 def _hex27_n(xi: np.ndarray) -> np.ndarray:
     f = [quadratic_lagrange_1d(xi[:, k])[0][:, HEX27_GRID_INDEX[:, k]] for k in range(3)]
     return f[0] * f[1] * f[2]
@@ -155,6 +207,7 @@ REFERENCE_CELLS: dict[str, ReferenceCell] = {
     "quad": ReferenceCell("quad", 2, "cube", _QUAD_SIGNS.copy(), False, _tensor_n(_QUAD_SIGNS), _tensor_dn(_QUAD_SIGNS)),
     "hexahedron": ReferenceCell("hexahedron", 3, "cube", _HEX_SIGNS.copy(), False, _tensor_n(_HEX_SIGNS),
                                 _tensor_dn(_HEX_SIGNS)),
+    "hexahedron20": ReferenceCell("hexahedron20", 3, "cube", HEX27_NODES[:20].copy(), False, _hex20_n, _hex20_dn),
     "hexahedron27": ReferenceCell("hexahedron27", 3, "cube", HEX27_NODES.copy(), False, _hex27_n, _hex27_dn),
 }
 

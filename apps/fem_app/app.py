@@ -1,7 +1,9 @@
-"""FemApp: small-strain linear elasticity (tet4, tet10, hex8, hex27) behind the mupif_lite Application API.
+"""FemApp: small-strain linear elasticity (tet4, tet10, hex8, B-bar hex8, hex20, hex27) behind the mupif_lite Application API.
 
-initialize(deck=TEXT | deck_path=PATH | problem=DICT, out_dir=None, solver="auto"|"cholmod"|"superlu",
-           output_every=None)
+initialize(deck=TEXT | deck_path=PATH | problem=DICT, out_dir=None,
+           solver=None|"auto"|"cholmod"|"superlu"|"amg-cg", output_every=None)
+  ``solver`` None keeps the problem's ("solver" in the dict; "auto" for decks); the auto rule is in
+  :mod:`.solvers` (CHOLMOD, else SuperLU for small or many-step problems, else AMG-CG).
   Output (``out_dir``): finishStep(tstep) writes a VTU (PVD ``fem.pvd``) when output_every is 0 or divides
   ``tstep.number`` -- the DEM app's rule. ``output_every=None`` keeps the deck's / problem's value (OOFEM
   vtkxml ``tstep_step``; 0 when none is given).
@@ -43,14 +45,14 @@ from mupif_lite.timestep import TimeStep
 
 from .model import FemModel
 from .problem import Problem, problem_from_dict, surface_triangles
-from .solvers import HAVE_CHOLMOD, CentralDifference, ConstrainedSystem, stable_time_step
+from .solvers import CentralDifference, ConstrainedSystem, check_solver, stable_time_step
 
 register_quantity("residual_norm", "scalar", "1", "relative norm of the out-of-balance force of the free DOFs")
 
 
 class FemApp(Application):
     app_name = "fem"
-    description = "3D small-strain FEM (tet4, tet10, hex8, hex27): linear static, Newton, explicit central differences"
+    description = "3D small-strain FEM (tet4, tet10, hex8, B-bar hex8, hex20, hex27): linear static, Newton, explicit central differences"
     version = "0.1"
     fields_out = [
         QuantitySpec("displacement", "node"), QuantitySpec("velocity", "node"),
@@ -96,10 +98,7 @@ class FemApp(Application):
             if int(output_every) < 0:
                 raise InvalidInput(f"fem.initialize: output_every must be >= 0 (0: at every finishStep), got {output_every}")
             pb.output_every = int(output_every)
-        solver = solver or self.default_solver
-        if solver not in ("auto", "cholmod", "superlu"):
-            raise InvalidInput(f"fem.initialize: solver {solver!r} is not one of auto, cholmod, superlu")
-        self.solver = solver
+        self.solver = check_solver(solver or pb.solver or self.default_solver, "fem.initialize: solver")
         self.problem = pb
         self.model = FemModel(pb)
         n = self.model.n_dofs
@@ -158,7 +157,9 @@ class FemApp(Application):
         key = (fixed.tobytes(), 0 if elastic else self._tangent_version)
         if self._static is None or self._static_key != key:
             k = self.model.stiffness if elastic else self.model.assemble(self._current_tangent())
-            self._static = ConstrainedSystem(k, fixed, self.solver)
+            an = self.problem.analysis
+            solves = an.nsteps if an.kind == "linear_static" or an.stiffness_mode == "elastic" else 1
+            self._static = ConstrainedSystem(k, fixed, self.solver, self.problem.points, expected_solves=solves)
             self._static_key = key
         return self._static
 
@@ -446,6 +447,16 @@ class FemApp(Application):
             return Property(propID, self._critical_time_step(), time=self.time)
         return Property(propID, self._residual_norm(), time=self.time)
 
+    def _solve_info(self) -> dict[str, Any]:
+        """The last static solve: solver, and for amg-cg its iterations, relative residual and setup time."""
+        if self._static is None or self._static._factor is None:
+            return {}
+        f = self._static.factor
+        info: dict[str, Any] = {"method": self._static.method, "free_dofs": int(len(self._static.free))}
+        if self._static.method == "amg-cg":
+            info.update(iterations=f.iterations, relative_residual=f.residual, rtol=f.rtol, setup_s=f.setup_s)
+        return info
+
     def _critical_time_step(self) -> float:
         m = self._require()
         if not np.all(m.lumped_mass > 0):
@@ -460,7 +471,8 @@ class FemApp(Application):
             "analysis": pb.analysis.kind, "n_nodes": m.n_nodes, "n_dofs": m.n_dofs,
             "n_gauss": m.n_gauss_total, "cell_types": [g.etype.name for g in m.geoms],
             "gauss_per_cell": [int(g.wdet.shape[1]) for g in m.geoms],
-            "solver": self.solver if self.solver != "auto" else ("cholmod" if HAVE_CHOLMOD else "superlu"),
+            "solver": self.solver if self._static is None else self._static.method,
+            "linear_solve": self._solve_info(),
             "warnings": list(pb.warnings),
             "node_ids": "0-based rows of the mesh points",
             "surface": "getField('position', t, objectID='surface'): mesh = surface triangles, indices = FEM node ids",

@@ -27,6 +27,11 @@ class BlockGeometry:
     dndx: np.ndarray          # (ne, nq, nn, 3)
     wdet: np.ndarray          # (ne, nq)  |det J| * weight
     gauss_xyz: np.ndarray     # (ne, nq, 3)
+    mean_dndx: np.ndarray | None = None   # (ne, nn, 3) element mean of dN/dx: B-bar elements only
+
+    def subset(self, elems: np.ndarray) -> "BlockGeometry":
+        mean = None if self.mean_dndx is None else self.mean_dndx[elems]
+        return BlockGeometry(self.etype, self.conn[elems], self.dndx[elems], self.wdet[elems], self.gauss_xyz[elems], mean)
 
     @property
     def dofs(self) -> np.ndarray:
@@ -76,17 +81,24 @@ def block_geometry(points: np.ndarray, conn: np.ndarray, etype: ElementType, lab
         raise InvalidInput(f"{etype.oofem_name} {name}: degenerate geometry (det J = {det[e].min():.3e}); nodes {conn[e].tolist()}")
     dndx = np.matmul(dn[None], jinv)                           # (ne, nq, nn, 3)
     gauss_xyz = np.tensordot(xe, etype.shape(etype.gauss_points), axes=([1], [1])).transpose(0, 2, 1)
-    return BlockGeometry(etype, conn, dndx, np.abs(det) * etype.gauss_weights, np.ascontiguousarray(gauss_xyz))
+    wdet = np.abs(det) * etype.gauss_weights
+    mean = None
+    if etype.bbar:  # volume mean of dN/dx: the divergence every Gauss point of the element sees
+        mean = np.einsum("eq,eqai->eai", wdet, dndx) / wdet.sum(axis=1)[:, None, None]
+    return BlockGeometry(etype, conn, dndx, wdet, np.ascontiguousarray(gauss_xyz), mean)
 
 
-def strain_matrix(dndx: np.ndarray) -> np.ndarray:
-    """B (ne, nq, 6, 3 nn) from dN/dx (ne, nq, nn, 3)."""
+def strain_matrix(dndx: np.ndarray, mean_dndx: np.ndarray | None = None) -> np.ndarray:
+    """B (ne, nq, 6, 3 nn) from dN/dx (ne, nq, nn, 3); with ``mean_dndx`` (ne, nn, 3) the B-bar matrix
+    B + m (b_mean - b) / 3, m = [1 1 1 0 0 0]: the dilatation replaced by its element mean."""
     ne, nq, nn, _ = dndx.shape
     b = np.zeros((ne, nq, 6, nn, 3))
     dx, dy, dz = dndx[..., 0], dndx[..., 1], dndx[..., 2]
-    b[:, :, 0, :, 0] = dx
-    b[:, :, 1, :, 1] = dy
-    b[:, :, 2, :, 2] = dz
+    if mean_dndx is not None:
+        b[:, :, :3] = ((mean_dndx[:, None] - dndx) / 3.0)[:, :, None]
+    b[:, :, 0, :, 0] += dx
+    b[:, :, 1, :, 1] += dy
+    b[:, :, 2, :, 2] += dz
     b[:, :, 3, :, 1] = dz
     b[:, :, 3, :, 2] = dy
     b[:, :, 4, :, 0] = dz
@@ -104,7 +116,7 @@ def element_stiffness(geom: BlockGeometry, d: np.ndarray, out: np.ndarray | None
     d = np.asarray(d, float)
     for s in range(0, ne, CHUNK):
         sl = slice(s, min(s + CHUNK, ne))
-        b = strain_matrix(geom.dndx[sl])                              # (c, nq, 6, ndof)
+        b = strain_matrix(geom.dndx[sl], None if geom.mean_dndx is None else geom.mean_dndx[sl])  # (c, nq, 6, ndof)
         if d.ndim == 2:
             db = np.matmul(d, b)
         elif d.ndim == 3:
@@ -119,7 +131,9 @@ def element_stiffness(geom: BlockGeometry, d: np.ndarray, out: np.ndarray | None
 
 def element_stiffness_isotropic(geom: BlockGeometry, lam: np.ndarray, mu: np.ndarray) -> np.ndarray:
     """K_e for isotropic elasticity without B: with P[a i, b j] = sum_q w dN_a/dx_i dN_b/dx_j,
-    K[a i, b j] = lam P[a i, b j] + mu P[a j, b i] + mu delta_ij sum_k P[a k, b k]. ``lam``, ``mu`` (ne,)."""
+    K[a i, b j] = lam P[a i, b j] + mu P[a j, b i] + mu delta_ij sum_k P[a k, b k]. ``lam``, ``mu`` (ne,).
+    B-bar: the energy is 2 mu |dev eps|^2 + kappa (div u)^2 with kappa = lam + 2 mu / 3, so the mean dilatation
+    replaces kappa P (the Gauss-point divergence) by kappa V b_mean b_mean^T."""
     ne, nq = geom.wdet.shape
     nn = geom.etype.n_nodes
     ke = np.empty((ne, 3 * nn, 3 * nn))
@@ -131,7 +145,13 @@ def element_stiffness_isotropic(geom: BlockGeometry, lam: np.ndarray, mu: np.nda
         k = lam[sl, None, None, None, None] * p + mu[sl, None, None, None, None] * p.transpose(0, 1, 4, 3, 2)
         for i in range(3):
             k[:, :, i, :, i] += mu[sl, None, None] * lap
-        ke[sl] = k.reshape(-1, 3 * nn, 3 * nn)
+        k = k.reshape(-1, 3 * nn, 3 * nn)
+        if geom.mean_dndx is not None:
+            kappa = (lam[sl] + 2.0 * mu[sl] / 3.0)[:, None, None]
+            bm = geom.mean_dndx[sl].reshape(-1, 3 * nn)
+            vol = geom.wdet[sl].sum(axis=1)[:, None, None]
+            k += kappa * (vol * bm[:, :, None] * bm[:, None, :] - p.reshape(k.shape))
+        ke[sl] = k
     return ke
 
 
@@ -221,6 +241,9 @@ def gauss_strain(geom: BlockGeometry, u: np.ndarray) -> np.ndarray:
     eps[..., 3] = g[..., 1, 2] + g[..., 2, 1]
     eps[..., 4] = g[..., 2, 0] + g[..., 0, 2]
     eps[..., 5] = g[..., 0, 1] + g[..., 1, 0]
+    if geom.mean_dndx is not None:
+        div_mean = np.einsum("eai,eai->e", geom.mean_dndx, element_displacements(geom, u))
+        eps[..., :3] += ((div_mean[:, None] - np.einsum("eqii->eq", g)) / 3.0)[..., None]
     return eps
 
 
@@ -229,7 +252,11 @@ def internal_force(geom: BlockGeometry, stress: np.ndarray) -> np.ndarray:
     s = stress * geom.wdet[:, :, None]
     sx, sy, sz, syz, szx, sxy = (s[..., i] for i in range(6))
     tensor = np.stack([np.stack([sx, sxy, szx], -1), np.stack([sxy, sy, syz], -1), np.stack([szx, syz, sz], -1)], -2)
-    return np.einsum("eqik,eqak->eai", tensor, geom.dndx, optimize=True)
+    f = np.einsum("eqik,eqak->eai", tensor, geom.dndx, optimize=True)
+    if geom.mean_dndx is not None:  # B-bar^T sigma = B^T sigma + (b_mean - b) tr(sigma) / 3
+        p = (sx + sy + sz) / 3.0
+        f += np.einsum("eq,eqai->eai", p, geom.mean_dndx[:, None] - geom.dndx, optimize=True)
+    return f
 
 
 def scatter_vector(conn: np.ndarray, values: np.ndarray, n_nodes: int) -> np.ndarray:

@@ -134,11 +134,11 @@ def evaluate(check: Check, app: Any) -> CheckResult:
                        f"expected {expected:.9g} |diff| {diff:.2e} {'<=' if ok else '>'} tol {check.tolerance:g}")
 
 
-def check_deck(path: str, out_dir: str | None = None) -> tuple[list[CheckResult], Any]:
+def check_deck(path: str, out_dir: str | None = None, solver: str | None = None) -> tuple[list[CheckResult], Any]:
     """Solve a deck step by step and evaluate its checks after the step they name."""
     from .app import FemApp
     app = FemApp()
-    app.initialize(deck_path=path, out_dir=out_dir)
+    app.initialize(deck_path=path, out_dir=out_dir, solver=solver)
     deck, an = app.deck, app.problem.analysis
     checks = parse_checks(deck.text, deck.checker)
     by_step: dict[int, list[Check]] = {}

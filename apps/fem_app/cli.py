@@ -7,17 +7,21 @@ import sys
 
 from mupif_lite.errors import MupifError
 
+SOLVERS = ("auto", "cholmod", "superlu", "amg-cg")  # = solvers.SOLVERS (not imported: keeps --help fast)
+
 
 def cmd_check(args: argparse.Namespace) -> int:
     from .checks import check_deck, summary
     all_results, failed_decks = [], 0
     for path in args.decks:
         try:
-            results, app = check_deck(path)
+            results, app = check_deck(path, solver=args.solver)
         except MupifError as exc:
             print(f"ERROR {path}: {exc}")
             failed_decks += 1
             continue
+        for note in app.problem.notices:
+            print(f"notice: {note}")
         for w in app.problem.warnings:
             print(f"warning: {w}")
         for r in results:
@@ -37,8 +41,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = args.out or os.path.splitext(os.path.basename(args.deck))[0] + "_vtk"
     app = FemApp()
     try:
-        app.initialize(deck_path=args.deck, out_dir=out)
+        app.initialize(deck_path=args.deck, out_dir=out, solver=args.solver)
         an = app.problem.analysis
+        for note in app.problem.notices:
+            print(f"notice: {note}")
         for w in app.problem.warnings:
             print(f"warning: {w}")
         if app.problem.output_every == 0:
@@ -62,19 +68,23 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("check", help="solve decks and evaluate their #%%BEGIN_CHECK%% blocks")
     c.add_argument("decks", nargs="+", metavar="DECK")
+    c.add_argument("--solver", choices=SOLVERS, default=None, help="linear solver (default: auto)")
     r = sub.add_parser("run", help="solve a deck, write VTU files and a PVD time series")
     r.add_argument("deck", metavar="DECK")
     r.add_argument("--out", metavar="DIR", help="output folder (default: <deck>_vtk)")
+    r.add_argument("--solver", choices=SOLVERS, default=None, help="linear solver (default: auto)")
     b = sub.add_parser("bench", help="cantilever benchmark table, JSON with --json")
     b.add_argument("--json", metavar="FILE")
     b.add_argument("--quick", action="store_true")
+    b.add_argument("--solver", choices=SOLVERS, action="append", help="solver rows to time (repeatable; default all)")
     args = p.parse_args(argv)
     if args.cmd == "check":
         return cmd_check(args)
     if args.cmd == "run":
         return cmd_run(args)
     from .bench import main as bench_main
-    return bench_main((["--json", args.json] if args.json else []) + (["--quick"] if args.quick else []))
+    return bench_main((["--json", args.json] if args.json else []) + (["--quick"] if args.quick else [])
+                      + [a for s in (args.solver or []) for a in ("--solver", s)])
 
 
 if __name__ == "__main__":

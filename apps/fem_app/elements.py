@@ -6,6 +6,13 @@
 - ``hexahedron`` (OOFEM LSpace = VTK_HEXAHEDRON): OOFEM's natural coordinates of the nodes, 2x2x2
   Gauss-Legendre with the first natural coordinate varying slowest and the third fastest (OOFEM's
   Gauss point numbering, so ``#ELEMENT ... gp g`` checks address the same point).
+- ``hexahedron`` with ``bbar`` (OOFEM LSpaceBB): the same brick with a B-bar strain, the volumetric part of
+  B replaced by its element mean (Hughes' mean dilatation: exact for linear fields on any shape, so the
+  patch test holds on distorted bricks; OOFEM takes the centroid value, the same on parallelepipeds).
+- ``hexahedron20`` (OOFEM QSpace = VTK_QUADRATIC_HEXAHEDRON: the hex8 corners, then the mid-edge nodes of
+  edges 1-2, 2-3, 3-4, 4-1, 5-6, 6-7, 7-8, 8-5, 1-5, 2-6, 3-7, 4-8 in OOFEM's numbering -- the same order,
+  so the map is the identity): serendipity functions in OOFEM's natural coordinates, 3x3x3 Gauss-Legendre
+  (QSpace's 27 points, OOFEM's order).
 - ``hexahedron27`` (VTK_TRIQUADRATIC_HEXAHEDRON, meshio ``hexahedron27``; no OOFEM deck record): corners,
   the 12 mid-edge nodes, the face centres of x=-1, x=+1, y=-1, y=+1, z=-1, z=+1, the body centre;
   3x3x3 Gauss-Legendre in the same order as the hex8 rule.
@@ -15,12 +22,12 @@ local node indices; every face type comes with its own shape functions and rule 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
 
-from mupif_lite.shapes import HEX27_EDGES, HEX27_NODES, REFERENCE_CELLS, quadratic_lagrange_1d
+from mupif_lite.shapes import HEX27_EDGES, HEX27_NODES, REFERENCE_CELLS, quadratic_lagrange_1d, serendipity20
 
 
 @dataclass(frozen=True)
@@ -47,6 +54,7 @@ class ElementType:
     faces: tuple[tuple[int, ...], ...]
     face_type: FaceType
     mass_degree: int                # polynomial degree of N_a N_b: rule used for the lumped mass
+    bbar: bool = False              # mean-dilatation B-bar strain (LSpaceBB)
 
     @property
     def n_gauss(self) -> int:
@@ -163,6 +171,18 @@ def _hex27_faces() -> tuple[tuple[int, ...], ...]:
     return tuple(faces)
 
 
+# ---- hex20 (OOFEM QSpace: LSpace corners, mid-edge nodes in VTK_QUADRATIC_HEXAHEDRON's edge order) ------
+_HEX20_NODES = np.vstack([_HEX8_NODES, [(_HEX8_NODES[a] + _HEX8_NODES[b]) / 2 for a, b in HEX27_EDGES]])
+_hex20_shape, _hex20_dshape = serendipity20(_HEX20_NODES)
+
+
+def _quadratic_faces(n_corner_faces: tuple[tuple[int, ...], ...]) -> tuple[tuple[int, ...], ...]:
+    """quad8 faces of hex20: each hex8 corner loop, then the mid-edge nodes of its four edges in loop order."""
+    edge_node = {frozenset(e): 8 + i for i, e in enumerate(HEX27_EDGES)}
+    return tuple(tuple(loop) + tuple(edge_node[frozenset((loop[i], loop[(i + 1) % 4]))] for i in range(4))
+                 for loop in n_corner_faces)
+
+
 # ---- faces ----------------------------------------------------------------------------------------
 def _tri_rule() -> tuple[np.ndarray, np.ndarray]:
     return np.array([[1 / 6, 1 / 6], [2 / 3, 1 / 6], [1 / 6, 2 / 3]]), np.full(3, 1 / 6)
@@ -196,6 +216,30 @@ def _make_quad4() -> FaceType:
     n = 0.25 * f.prod(axis=2)
     dn = 0.25 * np.stack([corners[:, 0] * f[..., 1], corners[:, 1] * f[..., 0]], axis=2)
     return FaceType("quad4", 4, p, w, n, dn, np.array([[0, 1, 2], [0, 2, 3]]))
+
+
+def _make_quad8() -> FaceType:
+    """Serendipity quad8 (corners counter-clockwise, then the mid-side nodes of sides 01, 12, 23, 30), 3x3 Gauss."""
+    g, gw = np.polynomial.legendre.leggauss(3)
+    p = np.array([[a, b] for a in g for b in g])
+    w = np.array([wa * wb for wa in gw for wb in gw])
+    s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [0, -1], [1, 0], [0, 1], [-1, 0]], dtype=float)
+    x, y = p[:, 0, None], p[:, 1, None]
+    fx, fy = 1 + x * s[:, 0], 1 + y * s[:, 1]
+    c, ex, ey = slice(0, 4), [4, 6], [5, 7]            # corners; mid-sides varying along x; along y
+    n = np.empty((len(p), 8))
+    dn = np.empty((len(p), 8, 2))
+    n[:, c] = 0.25 * fx[:, c] * fy[:, c] * (x * s[c, 0] + y * s[c, 1] - 1)
+    dn[:, c, 0] = 0.25 * s[c, 0] * fy[:, c] * (2 * x * s[c, 0] + y * s[c, 1])
+    dn[:, c, 1] = 0.25 * s[c, 1] * fx[:, c] * (x * s[c, 0] + 2 * y * s[c, 1])
+    n[:, ex] = 0.5 * (1 - x * x) * fy[:, ex]
+    dn[:, ex, 0] = -x * fy[:, ex]
+    dn[:, ex, 1] = 0.5 * (1 - x * x) * s[ex, 1]
+    n[:, ey] = 0.5 * (1 - y * y) * fx[:, ey]
+    dn[:, ey, 0] = 0.5 * (1 - y * y) * s[ey, 0]
+    dn[:, ey, 1] = -y * fx[:, ey]
+    tris = np.array([[0, 4, 7], [4, 1, 5], [5, 2, 6], [6, 3, 7], [4, 5, 6], [4, 6, 7]])
+    return FaceType("quad8", 8, p, w, n, dn, tris)
 
 
 def _make_quad9() -> FaceType:
@@ -232,7 +276,14 @@ HEX27 = ElementType(
     "hexahedron27", "hex27", 27, *gauss_legendre_cube(3), _hex27_shape, _hex27_dshape, _HEX27_NODES,
     _hex27_faces(), _make_quad9(), 4)
 
-ELEMENT_TYPES: dict[str, ElementType] = {e.name: e for e in (TET4, TET10, HEX8, HEX27)}
+HEX8_BBAR = replace(HEX8, oofem_name="lspacebb", bbar=True)
+
+_HEX8_FACES = HEX8.faces
+HEX20 = ElementType(
+    "hexahedron20", "qspace", 20, *gauss_legendre_cube(3), _hex20_shape, _hex20_dshape, _HEX20_NODES,
+    _quadratic_faces(_HEX8_FACES), _make_quad8(), 4)
+
+ELEMENT_TYPES: dict[str, ElementType] = {e.name: e for e in (TET4, TET10, HEX8, HEX20, HEX27)}
 
 
 def element_type(name: str) -> ElementType:
@@ -249,6 +300,6 @@ def _mass_rule(name: str) -> tuple[np.ndarray, np.ndarray]:
     et = ELEMENT_TYPES[name]
     if name == "hexahedron":
         return gauss_legendre_cube(2)  # N_a N_b is quadratic per direction: 2 points are exact
-    if name == "hexahedron27":
+    if name in ("hexahedron20", "hexahedron27"):
         return gauss_legendre_cube(3)  # quartic per direction: 3 points
     return collapsed_tet_rule(et.mass_degree)

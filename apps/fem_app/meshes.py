@@ -1,5 +1,5 @@
 """Structured box meshes for tests and benchmarks: the hex8/tet4/tet10 generators of
-:mod:`mupif_lite.meshgen` plus hex27 (an FEM-only element), as (points, connectivity) pairs."""
+:mod:`mupif_lite.meshgen` plus hex20 and hex27, as (points, connectivity) pairs."""
 from __future__ import annotations
 
 import numpy as np
@@ -20,10 +20,23 @@ def box_hex27(size: tuple[float, float, float], divisions: tuple[int, int, int])
     return points, conn
 
 
+def box_hex20(size: tuple[float, float, float], divisions: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Serendipity bricks (VTK_QUADRATIC_HEXAHEDRON order): the hex27 box without face and body centres."""
+    points, conn27 = box_hex27(size, divisions)
+    conn = conn27[:, :20]
+    used = np.unique(conn)
+    renumber = np.full(len(points), -1, np.int64)
+    renumber[used] = np.arange(len(used))
+    return points[used], renumber[conn]
+
+
 def box_mesh(element: str, size: tuple[float, float, float], divisions: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Points and connectivity of a box in ``hexahedron``, ``tetra`` or ``tetra10`` cells."""
+    """Points and connectivity of a box in ``hexahedron``, ``hexahedron20``, ``hexahedron27``, ``tetra`` or
+    ``tetra10`` cells."""
     if element in ("hexahedron27", "hex27"):
         return box_hex27(size, divisions)
+    if element in ("hexahedron20", "hex20"):
+        return box_hex20(size, divisions)
     points, hexes = box_hex8(size, divisions)
     if element in ("hexahedron", "hex8"):
         return points, hexes
@@ -32,4 +45,4 @@ def box_mesh(element: str, size: tuple[float, float, float], divisions: tuple[in
         return points, tets
     if element in ("tetra10", "tet10"):
         return tet4_to_tet10(points, tets)
-    raise InvalidInput(f"box mesh: element {element!r} is not one of hexahedron, hexahedron27, tetra, tetra10")
+    raise InvalidInput(f"box mesh: element {element!r} is not one of hexahedron, hexahedron20, hexahedron27, tetra, tetra10")

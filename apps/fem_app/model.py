@@ -86,7 +86,7 @@ class FemModel:
             vec = np.zeros(self.n_dofs)
             for bi, elems in ld.elements:
                 g = self.geoms[bi]
-                sub = assembly.BlockGeometry(g.etype, g.conn[elems], g.dndx[elems], g.wdet[elems], g.gauss_xyz[elems])
+                sub = g.subset(elems)
                 f = assembly.body_force(sub, self._density[bi][elems], ld.acceleration)
                 vec += assembly.scatter_vector(sub.conn, f, self.n_nodes)
             add(ld.function, vec)

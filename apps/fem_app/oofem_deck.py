@@ -16,14 +16,13 @@ import numpy as np
 
 from mupif_lite.errors import InvalidInput
 
-from .elements import HEX8, TET4
+from .elements import HEX8, HEX8_BBAR, HEX20, TET4, TET10
 from .oofem_lexer import Record, logical_lines, tokenize
-from .problem import (Analysis, Block, BodyLoad, ConstantFunction, Dirichlet, HeavisideFunction, Material,
+from .oofem_records import ANALYSIS_RECORDS, analysis_from_record, expect as _expect, read_module
+from .problem import (Block, BodyLoad, ConstantFunction, Dirichlet, HeavisideFunction, Material,
                       NodalLoad, PeakFunction, PiecewiseLinearFunction, Problem, SurfaceLoad)
 
-ANALYSIS_RECORDS = ("linearstatic", "staticstructural", "nonlinearstatic", "deidynamic")
-MODULE_RECORDS = ("vtk", "vtkxml", "errorcheck")
-ELEMENT_RECORDS = {"lspace": HEX8, "ltrspace": TET4}
+ELEMENT_RECORDS = {"lspace": HEX8, "lspacebb": HEX8_BBAR, "qspace": HEX20, "ltrspace": TET4, "qtrspace": TET10}
 MATERIAL_RECORDS = ("isole", "multiscalesmmat")
 BC_RECORDS = ("boundarycondition", "nodalload", "deadweight", "constantsurfaceload")
 FUNCTION_RECORDS = ("constantfunction", "piecewiselinfunction", "heavisideltf", "peakfunction")
@@ -48,6 +47,7 @@ class _Reader:
         self.lines = logical_lines(text, source, base_dir)
         self.pos = 0
         self.warnings: list[str] = []
+        self.notices: list[str] = []
 
     def raw(self, what: str) -> tuple[str, int]:
         if self.pos >= len(self.lines):
@@ -75,11 +75,6 @@ class _Reader:
             self.warnings.append(f"{rec.where()}: unread token(s) {' '.join(left)}")
 
 
-def _expect(rec: Record, allowed: tuple[str, ...] | dict, group: str) -> None:
-    if rec.keyword not in allowed:
-        raise InvalidInput(f"{rec.where()}: not supported as {group}; supported: {', '.join(allowed)}")
-
-
 def parse_deck(text: str, source: str = "<deck>", base_dir: str | None = None) -> Deck:
     """Parse an OOFEM deck given as text; ``base_dir`` resolves ``@include`` (default: the cwd)."""
     rd = _Reader(text, source, base_dir or os.getcwd())
@@ -93,22 +88,10 @@ def parse_deck(text: str, source: str = "<deck>", base_dir: str | None = None) -
     modules, output_every = [], 0
     for _ in range(an_rec.int("nmodules", 0)):
         mod = rd.record("an export module record")
-        _expect(mod, MODULE_RECORDS, "export module")
+        every = read_module(mod, rd.notices)
+        if every is not None:
+            output_every = every
         modules.append(mod.keyword)
-        if mod.keyword in ("vtk", "vtkxml"):
-            if mod.has("tstep_all"):
-                mod._find("tstep_all")
-                output_every = 1
-            else:
-                output_every = mod.int("tstep_step", 1)
-            for name in ("domain_all",):
-                mod._find(name)
-            for name in ("vars", "primvars", "cellvars", "domain_mask", "regionstoskip"):
-                mod.int_array(name, None)
-            mod.int("stype", 0)
-            mod.range_list("tsteps_out")
-        else:
-            mod.real("tolerance", None)
         rd.done(mod)
 
     dom = rd.record("the domain record")
@@ -158,6 +141,7 @@ def parse_deck(text: str, source: str = "<deck>", base_dir: str | None = None) -
     problem = builder.build(an_rec, nodes, elems, sets, css, mats, bcs, ltfs)
     problem.output_every = output_every
     problem.title = description
+    problem.notices = rd.notices
     checker = "errorcheck" if "errorcheck" in modules else "extractor"
     return Deck(problem, output_file, description, an_rec.keyword, modules, checker, source, text)
 
@@ -489,52 +473,11 @@ class _Builder:
         for rec in bc_recs.values():
             rd.done(rec)
 
-        problem.analysis = self._analysis(an_rec, materials)
+        problem.analysis = analysis_from_record(an_rec, materials, rd.warnings)
+        rd.done(an_rec)
         if problem.analysis.kind == "explicit":
             for mid, m in materials.items():
                 if m.density == 0.0:
                     rd.warnings.append(f"material {mid}: density d = 0 means zero mass: explicit dynamics cannot run")
         problem.node_sets = {sid: set_nodes(set_recs[sid], sid) for sid in set_recs}
         return problem
-
-    def _analysis(self, rec: Record, materials: dict[int, Material]) -> Analysis:
-        kw = rec.keyword
-        nsteps = rec.int("nsteps")
-        rec.int("lstype", None)
-        rec.int("smtype", None)
-        rec.int("renumber", None)
-        rec.int("nmodules", None)
-        rec.int("nmsteps", None)
-        external = any(m.kind == "external" for m in materials.values())
-        if kw == "linearstatic":
-            if external:
-                raise rec.error("LinearStatic cannot use MultiScaleSMMat materials; use NonLinearStatic")
-            an = Analysis("linear_static", nsteps, 1.0, oofem_record=kw)
-        elif kw == "staticstructural":
-            dt = rec.real("deltat", 1.0)
-            rtol = rec.real("rtolv", rec.real("rtolf", 1e-6))
-            an = Analysis("nonlinear_static" if external else "linear_static", nsteps, dt, rtol=rtol,
-                          max_iter=rec.int("maxiter", 30), oofem_record=kw)
-        elif kw == "nonlinearstatic":
-            mode = rec.int("controlmode", None)
-            if mode is None:
-                mode = rec.int("controllmode", 0)
-            if mode == 0:
-                for name in ("psi", "steplength", "initialsteplength"):
-                    rec.real(name, None)
-                for name in ("hpc", "hpcw"):
-                    rec.real_array(name, None)
-                self.rd.warnings.append(f"{rec.where()}: controlmode 0 (indirect, arc-length) is not supported: "
-                                        f"solved with direct load / displacement control (controlmode 1)")
-            stiff = rec.int("stiffmode", 0)
-            for name in ("refloadmode", "nonlinform", "manrmsteps"):
-                rec.int(name, None)
-            an = Analysis("nonlinear_static", nsteps, rec.real("deltat", 1.0), rtol=rec.real("rtolv", 1e-3),
-                          max_iter=rec.int("maxiter", 30), stiffness_mode="elastic" if stiff == 2 else "tangent",
-                          oofem_record=kw)
-        else:
-            if external:
-                raise rec.error("DEIDynamic cannot use MultiScaleSMMat materials")
-            an = Analysis("explicit", nsteps, rec.real("deltat"), damping=rec.real("dumpcoef", 0.0), oofem_record=kw)
-        self.rd.done(rec)
-        return an

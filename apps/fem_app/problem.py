@@ -14,7 +14,9 @@ file, a :class:`mupif_lite.Mesh`, or ``{"points", "cells"}``) plus a small descr
                {"type": "body", "acceleration": [0, 0, -9.81]}],            # optional "set"
      "analysis": {"type": "linear_static" | "nonlinear_static" | "explicit", "nsteps": 1, "dt": 1.0,
                   "damping": 0.0, "rtol": 1e-6, "max_iter": 30, "stiffness_mode": "tangent" | "elastic"},
-     "initial": {"displacement": (n, 3), "velocity": (n, 3)}}
+     "initial": {"displacement": (n, 3), "velocity": (n, 3)},
+     "bbar": False,                 # hexahedron blocks as B-bar bricks (OOFEM LSpaceBB)
+     "solver": "auto"}              # auto | cholmod | superlu | amg-cg (see solvers.py)
 
 Node indices everywhere are 0-based rows of ``points``; OOFEM labels are kept only to read decks and
 checks (``node_labels``, ``Block.labels``). A missing ``function`` means the constant 1.
@@ -29,7 +31,8 @@ import numpy as np
 from mupif_lite.errors import InvalidInput
 from mupif_lite.voigt import isotropic_stiffness
 
-from .elements import ElementType, element_type
+from .elements import HEX8_BBAR, ElementType, element_type
+from .solvers import check_solver
 
 
 # ---- time functions --------------------------------------------------------------------------------
@@ -189,6 +192,8 @@ class Problem:
     output_every: int = 0        # write VTU every k steps (0: only when asked)
     title: str = ""
     warnings: list[str] = field(default_factory=list)
+    notices: list[str] = field(default_factory=list)   # accepted records that do not change the solution
+    solver: str = "auto"         # linear solver: see solvers.SOLVERS
 
     def __post_init__(self) -> None:
         self.points = np.ascontiguousarray(self.points, dtype=float)
@@ -238,7 +243,7 @@ def boundary_faces(problem: Problem) -> list[tuple[int, np.ndarray, np.ndarray]]
     keys, owners = [], []
     for bi, b in enumerate(problem.blocks):
         nf = len(b.etype.faces)
-        ncorner = 4 if b.etype.face_type.name in ("quad4", "quad9") else 3
+        ncorner = 4 if b.etype.face_type.name.startswith("quad") else 3
         local = np.array([f[:ncorner] for f in b.etype.faces])          # (nf, ncorner)
         corners = np.sort(b.conn[:, local], axis=2).reshape(-1, ncorner)  # (ne*nf, ncorner)
         if ncorner == 3:
@@ -337,7 +342,7 @@ def problem_from_dict(desc: dict[str, Any]) -> Problem:
         raise InvalidInput("problem description: 'mesh' is required")
     points, cells = _read_mesh(desc["mesh"])
     known = {k for k in ("mesh", "materials", "material", "sets", "functions", "bcs", "loads", "analysis",
-                         "initial", "output_every", "title")}
+                         "initial", "output_every", "title", "bbar", "solver")}
     unknown = set(desc) - known
     if unknown:
         raise InvalidInput(f"problem description: unknown keys {sorted(unknown)}; known: {sorted(known)}")
@@ -347,14 +352,19 @@ def problem_from_dict(desc: dict[str, Any]) -> Problem:
         raise InvalidInput("problem description: 'materials' must define at least one material")
     mat_spec = desc.get("material", next(iter(materials)))
     blocks = []
-    solid = [(t, c) for t, c in cells if t in ("tetra", "tetra10", "hexahedron", "hexahedron27")]
+    solid_types = ("tetra", "tetra10", "hexahedron", "hexahedron20", "hexahedron27")
+    solid = [(t, c) for t, c in cells if t in solid_types]
     if not solid:
-        raise InvalidInput(f"problem mesh: no tetra, tetra10, hexahedron or hexahedron27 cells (found {[t for t, _ in cells]})")
+        raise InvalidInput(f"problem mesh: no {', '.join(solid_types)} cells (found {[t for t, _ in cells]})")
+    bbar = desc.get("bbar", False)
+    if not isinstance(bbar, bool):
+        raise InvalidInput(f"problem 'bbar': expected true or false (B-bar hexahedron blocks, OOFEM LSpaceBB), got {bbar!r}")
     first = 1
     for i, (t, c) in enumerate(solid):
         mat = mat_spec[i] if isinstance(mat_spec, (list, tuple)) else mat_spec
         c = np.asarray(c, np.int64)
-        blocks.append(Block(element_type(t), c, np.full(len(c), mat, dtype=object), np.arange(first, first + len(c))))
+        et = HEX8_BBAR if bbar and t == "hexahedron" else element_type(t)
+        blocks.append(Block(et, c, np.full(len(c), mat, dtype=object), np.arange(first, first + len(c))))
         first += len(c)
     functions = {k: _function(v, k) for k, v in desc.get("functions", {}).items()}
     sets = {k: _node_set(v, points, k) for k, v in desc.get("sets", {}).items()}
@@ -364,7 +374,8 @@ def problem_from_dict(desc: dict[str, Any]) -> Problem:
     problem = Problem(points, blocks, materials, functions, analysis=analysis, node_sets=sets,
                       initial_displacement=desc.get("initial", {}).get("displacement"),
                       initial_velocity=desc.get("initial", {}).get("velocity"),
-                      output_every=int(desc.get("output_every", 0)), title=desc.get("title", ""))
+                      output_every=int(desc.get("output_every", 0)), title=desc.get("title", ""),
+                      solver=check_solver(desc.get("solver", "auto"), "problem 'solver'"))
 
     def set_nodes(item: dict, where: str) -> np.ndarray:
         if item.get("set") not in sets:

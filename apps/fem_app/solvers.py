@@ -1,7 +1,11 @@
 """Linear algebra of the three analyses: a kept factorisation, the stable explicit step, central differences.
 
-- :class:`Factor` factorises once (CHOLMOD through scikit-sparse when importable, else SuperLU) and
-  back-substitutes for every new right-hand side.
+- :class:`Factor` factorises once (CHOLMOD through scikit-sparse, or SuperLU) and back-substitutes for
+  every new right-hand side; ``amg-cg`` (:mod:`.amg`, pip-only pyamg) keeps an AMG hierarchy instead.
+- :func:`choose_solver` resolves ``auto``: CHOLMOD when importable; else SuperLU for small systems
+  (< AUTO_AMG_MIN_DOFS free DOFs) and for analyses announcing many solves with one matrix (a kept factor
+  then wins: SuperLU took 231 s to factorise 95k hex8 DOFs here and < 1 s per back-substitution, AMG-CG
+  a few seconds per solve); else AMG-CG.
 - :class:`ConstrainedSystem` partitions K into free / prescribed DOFs and keeps the factor of K_ff.
 - :func:`stable_time_step` gives 2 / omega_max with omega_max^2 = lambda_max(M^-1 K) on the free DOFs, from
   Lanczos (scipy ``eigsh``); if Lanczos does not converge it falls back to the Gershgorin bound, which is
@@ -33,6 +37,29 @@ except ImportError:  # pragma: no cover - private scipy API moved
     _csr_matvec = None
 
 
+SOLVERS = ("auto", "cholmod", "superlu", "amg-cg")
+AUTO_AMG_MIN_DOFS = 30_000        # free DOFs from which auto picks AMG-CG over SuperLU (no CHOLMOD)
+AUTO_DIRECT_MIN_SOLVES = 50       # announced solves with one matrix from which auto keeps a SuperLU factor
+
+
+def check_solver(name: str, where: str = "solver") -> str:
+    if name not in SOLVERS:
+        raise InvalidInput(f"{where}: {name!r} is not one of {', '.join(SOLVERS)}")
+    return name
+
+
+def choose_solver(requested: str, n_free: int, expected_solves: int = 1) -> str:
+    """The concrete solver for ``requested`` (see the module docstring for the ``auto`` rule)."""
+    check_solver(requested)
+    if requested != "auto":
+        return requested
+    if HAVE_CHOLMOD:
+        return "cholmod"
+    if n_free < AUTO_AMG_MIN_DOFS or expected_solves >= AUTO_DIRECT_MIN_SOLVES:
+        return "superlu"
+    return "amg-cg"
+
+
 class Factor:
     """A factorisation of a symmetric positive definite matrix, kept for repeated solves."""
 
@@ -61,7 +88,7 @@ class Factor:
             except RuntimeError as exc:
                 raise InstabilityError(f"stiffness matrix is singular (is the body fixed against rigid motions?): {exc}") from exc
         else:
-            raise InvalidInput(f"solver {method!r} is not one of auto, cholmod, superlu")
+            raise InvalidInput(f"solver {method!r} is not a direct solver (cholmod, superlu)")
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         x = self._solve(np.asarray(b, float))
@@ -71,9 +98,12 @@ class Factor:
 
 
 class ConstrainedSystem:
-    """K u = f with u prescribed on ``fixed`` DOFs: u_f = K_ff^-1 (f_f - K_fp u_p); the factor is kept."""
+    """K u = f with u prescribed on ``fixed`` DOFs: u_f = K_ff^-1 (f_f - K_fp u_p); the factor (or the AMG
+    hierarchy) is kept. ``points`` (n_nodes, 3) are needed by amg-cg (rigid-body modes); ``expected_solves``
+    is the number of right-hand sides the caller announces for this matrix (``auto`` weighs it)."""
 
-    def __init__(self, k: sp.csr_matrix, fixed: np.ndarray, method: str = "auto"):
+    def __init__(self, k: sp.csr_matrix, fixed: np.ndarray, method: str = "auto", points: np.ndarray | None = None,
+                 expected_solves: int = 1, rtol: float | None = None):
         n = k.shape[0]
         self.k = k
         self.fixed = np.asarray(fixed, np.int64)
@@ -82,14 +112,23 @@ class ConstrainedSystem:
         self.free = np.flatnonzero(mask)
         self.k_ff = k[self.free][:, self.free]
         self.k_fp = k[self.free][:, self.fixed]
-        self.method = method
+        self.method = choose_solver(method, len(self.free), expected_solves)
+        if self.method == "amg-cg" and points is None:
+            raise InvalidInput("solver 'amg-cg' needs the node coordinates (rigid-body modes)")
+        self.points = points
+        self.rtol = rtol
         self._factor: Factor | None = None
         self.factorisations = 0
 
     @property
-    def factor(self) -> Factor:
+    def factor(self):
+        """The kept Factor, or the AmgCg (same ``solve``) for amg-cg."""
         if self._factor is None:
-            self._factor = Factor(self.k_ff, self.method)
+            if self.method == "amg-cg":
+                from .amg import DEFAULT_RTOL, AmgCg
+                self._factor = AmgCg(self.k, self.fixed, self.points, self.rtol or DEFAULT_RTOL)
+            else:
+                self._factor = Factor(self.k_ff, self.method)
             self.factorisations += 1
         return self._factor
 

@@ -79,7 +79,7 @@ def test_2013_and_current_syntax_give_the_same_problem():
 
 
 @pytest.mark.parametrize("old,new,message", [
-    ("LTRSpace  2 nodes 4 4 5 2 3", "QSpace  2 nodes 4 4 5 2 3", r"patch\.in:14: record 'qspace': not supported as element"),
+    ("LTRSpace  2 nodes 4 4 5 2 3", "LWedge  2 nodes 4 4 5 2 3", r"patch\.in:14: record 'lwedge': not supported as element"),
     ("node 3 coords 3 0. 3. 0. bc 3 1 1 1", "node 3 coords 3 0. 3. bc 3 1 1 1", r"patch\.in:9: record 'node'.*coords"),
     ("node 2 coords 3 3. 0. 0. bc 3 1 1 1", "node 2 coords 3 3. 0. 0. bc 2 1 1", r":8: record 'node': bc size mismatch"),
     ("LinearStatic nsteps 1", "EigenValueDynamic nsteps 1", r":3: record 'eigenvaluedynamic': not supported as analysis"),
