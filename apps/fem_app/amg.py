@@ -9,6 +9,9 @@ iterations. Each solve starts from the Galerkin multiple of the previous solutio
 in the energy norm, never worse than a zero start), which makes a sequence of nearby right-hand sides
 (load steps, coupling iterations) cheap.
 
+CG's dot products and the coarse solve run with one BLAS thread: on a busy machine OpenBLAS threads
+waiting for a core made a 95k-DOF dot product take 15 ms instead of 0.05 ms.
+
 Stopping rule: ||b - A x|| <= rtol ||b|| (relative residual, default :data:`DEFAULT_RTOL`). The error in
 the energy norm is at most sqrt(cond(A)) times that; the bench reports its effect on the tip deflection.
 
@@ -28,11 +31,14 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from threadpoolctl import threadpool_limits
 
 from mupif_lite.errors import InstabilityError
 
-DEFAULT_RTOL = 1e-10
+DEFAULT_RTOL = 1e-8
 MAX_ITER = 2000
+_SMOOTHER = ("gauss_seidel", {"sweep": "symmetric"})
 
 
 def rigid_body_modes(points: np.ndarray) -> np.ndarray:
@@ -75,9 +81,23 @@ class AmgCg:
         self.a = sp.bsr_matrix(a, blocksize=(3, 3))
         b = rigid_body_modes(points)
         b[~mask] = 0.0
-        self.hierarchy = pyamg.smoothed_aggregation_solver(
-            self.a, B=b, symmetry="hermitian", strength="symmetric", smooth=("jacobi", {"omega": 4.0 / 3.0}),
-            max_coarse=600)
+        # Jacobi-smoothed prolongation with the local (row-sum) weighting: no Arnoldi estimate of the
+        # spectral radius (60 % of the setup at 95k DOFs); no candidate improvement (the rigid-body modes
+        # are exact near-null vectors; the smoothing sweeps on them were half of the rest); a sparse LU on
+        # the coarsest level (pyamg's default dense pseudo-inverse slowed every cycle 10x when BLAS threads
+        # competed for the cores of a busy machine).
+        with threadpool_limits(1, user_api="blas"):
+            self.hierarchy = pyamg.smoothed_aggregation_solver(
+                self.a, B=b, symmetry="hermitian", strength="symmetric",
+                smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}),
+                presmoother=_SMOOTHER, postsmoother=_SMOOTHER, improve_candidates=None, max_coarse=500,
+                coarse_solver="splu")
+        for level in self.hierarchy.levels:  # node blocks served the aggregation; CSR relaxes 2x faster
+            for name in ("A", "P", "R"):
+                if hasattr(level, name):
+                    setattr(level, name, sp.csr_matrix(getattr(level, name)))
+        self.a = sp.csr_matrix(self.a)
+        self._preconditioner = self.hierarchy.aspreconditioner(cycle="V")
         self.setup_s = time.perf_counter() - t0
         self.iterations = 0
         self.residual = 0.0
@@ -98,10 +118,15 @@ class AmgCg:
         if norm_b == 0.0:
             self.iterations, self.residual = 0, 0.0
             return np.zeros(len(self.free))
-        residuals: list[float] = []
-        x = self.hierarchy.solve(rhs, x0=self._start(rhs), tol=self.rtol, accel="cg", maxiter=MAX_ITER,
-                                 residuals=residuals)
-        self.iterations = max(len(residuals) - 1, 0)
+        count = [0]
+
+        def counter(_: np.ndarray) -> None:
+            count[0] += 1
+
+        with threadpool_limits(1, user_api="blas"):
+            x, _ = spla.cg(self.a, rhs, x0=self._start(rhs), rtol=self.rtol, atol=0.0, maxiter=MAX_ITER,
+                           M=self._preconditioner, callback=counter)
+        self.iterations = count[0]
         self.residual = float(np.linalg.norm(rhs - self.a @ x)) / norm_b
         if not np.all(np.isfinite(x)) or self.residual > 1e3 * self.rtol:
             raise InstabilityError(f"amg-cg: relative residual {self.residual:.2e} after {self.iterations} iterations "

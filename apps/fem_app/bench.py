@@ -8,6 +8,9 @@ Metrics (ratios of timings taken in the same run, so machine noise mostly cancel
   assembly, same hex8 mesh; target >= 4.
 - resolve_ratio: a re-solve with the kept factor / the first solve (factorise + solve); target <= 0.05.
 - explicit_step_ratio: our central-difference step / a bare scipy CSR ``K @ u``, same mesh; target <= 1.2.
+- amg_over_superlu_95k: AMG-CG (setup + solve) / SuperLU (factorise + solve) on the 95k-DOF hex8
+  cantilever (solver rows, :mod:`.bench_solvers`); target <= 0.05, with the AMG-CG tip deflection within
+  1e-6 (relative) of the direct one.
 """
 from __future__ import annotations
 
@@ -23,12 +26,15 @@ from .app import FemApp
 from .meshes import box_mesh
 from .model import FemModel
 from .problem import problem_from_dict
-from .solvers import HAVE_CHOLMOD, CentralDifference, ConstrainedSystem, stable_time_step
+from .bench_solvers import SOLVER_HEADER, format_solver_row, solver_metrics, solver_rows
+from .solvers import CentralDifference, ConstrainedSystem, stable_time_step
 
 REFERENCE_W = 0.040040
 E, NU, LENGTH = 1e5, 0.3, 10.0
-FULL = {"hexahedron": [6, 10, 14], "tetra": [6, 10, 14], "tetra10": [3, 5, 7], "hexahedron27": [3, 5, 7]}
-QUICK = {"hexahedron": [2, 3], "tetra": [2], "tetra10": [2], "hexahedron27": [1]}
+FULL = {"hexahedron": [6, 10, 14], "tetra": [6, 10, 14], "tetra10": [3, 5, 7], "hexahedron20": [3, 5, 7],
+        "hexahedron27": [3, 5, 7]}
+QUICK = {"hexahedron": [2, 3], "tetra": [2], "tetra10": [2], "hexahedron20": [1], "hexahedron27": [1]}
+SKFEM_ELEMENTS = ("hexahedron", "tetra", "tetra10", "hexahedron27")  # hex20: skfem reads no meshio hexahedron20
 SKFEM_MAX_DOFS = {"hexahedron27": 40_000}  # skfem loops over 81 x 81 local pairs: keep the run short
 SKFEM_MAX_DOFS_DEFAULT = 120_000
 
@@ -79,7 +85,7 @@ def cantilever_row(element: str, n: int, with_skfem: bool) -> tuple[dict, dict]:
     t_solve = time.perf_counter() - t0
     w = float(f @ u / f.sum())
     t_skfem = None
-    if with_skfem and model.n_dofs <= SKFEM_MAX_DOFS.get(element, SKFEM_MAX_DOFS_DEFAULT):
+    if with_skfem and element in SKFEM_ELEMENTS and model.n_dofs <= SKFEM_MAX_DOFS.get(element, SKFEM_MAX_DOFS_DEFAULT):
         pts, conn = desc["mesh"]["points"], desc["mesh"]["cells"][0][1]
         t_skfem = skfem_assembly_time(element, pts, conn)
     resolve = []
@@ -90,7 +96,7 @@ def cantilever_row(element: str, n: int, with_skfem: bool) -> tuple[dict, dict]:
     row = {"element": element, "divisions": [10 * n, n, n], "dofs": model.n_dofs, "assembly_s": t_asm,
            "skfem_asm_s": t_skfem, "solve_s": t_solve, "resolve_s": min(resolve), "w": w,
            "error_pct": 100.0 * (w - REFERENCE_W) / REFERENCE_W,
-           "solver": "cholmod" if HAVE_CHOLMOD else "superlu"}
+           "solver": system.method}
     return row, {"model": model, "system": system}
 
 
@@ -125,7 +131,8 @@ def explicit_ratio(n: int, steps: int, repeats: int) -> dict:
             "app_step_ms": 1e3 * min(via_app), "app_ratio": min(via_app) / min(bare)}
 
 
-def run(quick: bool = False, progress: bool = False) -> dict:
+def run(quick: bool = False, progress: bool = False, solvers: list[str] | None = None,
+        skip_superlu_above: int | None = None) -> dict:
     sizes = QUICK if quick else FULL
     rows, largest_hex = [], None
     if progress:
@@ -149,9 +156,13 @@ def run(quick: bool = False, progress: bool = False) -> dict:
         "explicit_step_ratio": expl["ratio"],
         "explicit_step_ms": expl["step_ms"], "bare_kx_ms": expl["bare_kx_ms"], "explicit_dofs": expl["dofs"],
         "explicit_app_step_ratio": expl["app_ratio"], "explicit_app_step_ms": expl["app_step_ms"],
-        "reference_w": REFERENCE_W, "solver": "cholmod" if HAVE_CHOLMOD else "superlu",
+        "reference_w": REFERENCE_W, "solver": largest_hex["solver"],
     }
-    return {"rows": rows, "metrics": metrics}
+    if progress:
+        print(SOLVER_HEADER, flush=True)
+    srows = solver_rows(quick, solvers, REFERENCE_W, skip_superlu_above, progress)
+    metrics.update(solver_metrics(srows))
+    return {"rows": rows, "solver_rows": srows, "metrics": metrics}
 
 
 HEADER = (f"cantilever 10x1x1, E={E:g}, nu={NU}, unit tip shear traction; reference w = {REFERENCE_W:.6f}\n"
@@ -178,14 +189,31 @@ def print_table(result: dict, rows: bool = True) -> None:
     print(f"explicit_step_ratio    {m['explicit_step_ratio']:.3f}  (step {m['explicit_step_ms']:.4f} ms / bare K@u "
           f"{m['bare_kx_ms']:.4f} ms, {m['explicit_dofs']} DOFs; target <= 1.2)")
     print(f"  through FemApp.solveStep: {m['explicit_app_step_ms']:.4f} ms per step, ratio {m['explicit_app_step_ratio']:.3f}")
+    if rows and result.get("solver_rows"):
+        print(SOLVER_HEADER)
+        for r in result["solver_rows"]:
+            print(format_solver_row(r))
+    tag = "_95k" if "amg_over_superlu_95k" in m or "amg_over_cholmod_95k" in m else ""
+    if "amg_over_superlu" + tag in m:
+        print(f"amg_over_superlu{tag:<6} {m['amg_over_superlu' + tag]:.4f}  (AMG-CG setup+solve / SuperLU factorise+solve, "
+              f"{m['solver_rows_dofs']} DOFs; target <= 0.05 at 95k)")
+    if "amg_over_cholmod" + tag in m:
+        print(f"amg_over_cholmod{tag:<6} {m['amg_over_cholmod' + tag]:.4f}")
+    if m.get("amg_w_rel_diff_direct" + tag) is not None:
+        print(f"amg tip deflection vs direct: {m['amg_w_rel_diff_direct' + tag]:.2e} relative (CG stops at relative "
+              f"residual {m['amg_rtol']:.0e}; target <= 1e-6)")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mupif-lite bench fem", description=__doc__.splitlines()[0])
     p.add_argument("--json", metavar="FILE", help="write {rows, metrics} JSON")
     p.add_argument("--quick", action="store_true", help="small meshes only (a few seconds)")
+    p.add_argument("--solver", action="append", choices=("cholmod", "superlu", "amg-cg"),
+                   help="solver rows to time (repeatable; default: superlu, cholmod where installed, amg-cg)")
+    p.add_argument("--skip-superlu-95k", action="store_true", help="no SuperLU row at 95k DOFs (it takes minutes)")
     args = p.parse_args(argv)
-    result = run(quick=args.quick, progress=True)
+    result = run(quick=args.quick, progress=True, solvers=args.solver,
+                 skip_superlu_above=50_000 if args.skip_superlu_95k else None)
     print_table(result, rows=False)
     if args.json:
         with open(args.json, "w") as fh:

@@ -76,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     b = sub.add_parser("bench", help="cantilever benchmark table, JSON with --json")
     b.add_argument("--json", metavar="FILE")
     b.add_argument("--quick", action="store_true")
-    b.add_argument("--solver", choices=SOLVERS, action="append", help="solver rows to time (repeatable; default all)")
+    b.add_argument("--solver", choices=SOLVERS[1:], action="append", help="solver rows to time (repeatable; default all)")
+    b.add_argument("--skip-superlu-95k", action="store_true")
     args = p.parse_args(argv)
     if args.cmd == "check":
         return cmd_check(args)
@@ -84,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_run(args)
     from .bench import main as bench_main
     return bench_main((["--json", args.json] if args.json else []) + (["--quick"] if args.quick else [])
-                      + [a for s in (args.solver or []) for a in ("--solver", s)])
+                      + [a for s in (args.solver or []) for a in ("--solver", s)]
+                      + (["--skip-superlu-95k"] if args.skip_superlu_95k else []))
 
 
 if __name__ == "__main__":

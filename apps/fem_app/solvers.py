@@ -110,15 +110,24 @@ class ConstrainedSystem:
         mask = np.ones(n, bool)
         mask[self.fixed] = False
         self.free = np.flatnonzero(mask)
-        self.k_ff = k[self.free][:, self.free]
-        self.k_fp = k[self.free][:, self.fixed]
+        rows = k[self.free]
+        self.k_fp = rows[:, self.fixed]
+        self._rows = rows
         self.method = choose_solver(method, len(self.free), expected_solves)
         if self.method == "amg-cg" and points is None:
             raise InvalidInput("solver 'amg-cg' needs the node coordinates (rigid-body modes)")
         self.points = points
         self.rtol = rtol
         self._factor: Factor | None = None
+        self._k_ff: sp.csr_matrix | None = None
         self.factorisations = 0
+
+    @property
+    def k_ff(self) -> sp.csr_matrix:
+        """K on the free DOFs (the direct solvers factorise it; amg-cg works on K with decoupled fixed rows)."""
+        if self._k_ff is None:
+            self._k_ff = self._rows[:, self.free]
+        return self._k_ff
 
     @property
     def factor(self):

@@ -6,7 +6,7 @@ import pytest
 
 from apps.fem_app.app import FemApp
 from apps.fem_app.elements import ELEMENT_TYPES, HEX8, TET4
-from apps.fem_app.meshes import box_hex8, box_hex27, hex_to_tet4, tet4_to_tet10
+from apps.fem_app.meshes import box_hex8, box_hex20, box_hex27, hex_to_tet4, tet4_to_tet10
 from mupif_lite import Field, TimeStep
 from mupif_lite.voigt import isotropic_stiffness
 
@@ -42,11 +42,17 @@ def test_oofem_gauss_order_and_natural_coordinates():
 
 
 def distorted_box(element: str, seed: int = 0):
-    """A 2x2x2 box whose interior vertex is moved off-centre (a non-affine patch for hex8 / hex27)."""
+    """A 2x2x2 box whose interior vertex is moved off-centre (a non-affine patch for hex8 / hex27); hex20:
+    every interior node (the shared corner and the mid-edge nodes) moved, so the edges curve."""
     if element == "hexahedron27":
         points, conn = box_hex27((1.0, 1.2, 0.8), (2, 2, 2))
         inner = np.flatnonzero(np.all(np.isclose(points, [0.5, 0.6, 0.4]), axis=1))
         points[inner] += [0.07, -0.05, 0.04]  # the shared corner node only: its edges curve (isoparametric)
+        return points, conn
+    if element == "hexahedron20":
+        points, conn = box_hex20((1.0, 1.2, 0.8), (2, 2, 2))
+        interior = np.all((points > 1e-9) & (points < np.array([1.0, 1.2, 0.8]) - 1e-9), axis=1)
+        points[interior] += np.random.default_rng(seed).uniform(-0.06, 0.06, (interior.sum(), 3))
         return points, conn
     points, hexes = box_hex8((1.0, 1.2, 0.8), (2, 2, 2))
     interior = np.flatnonzero(np.all((points > 1e-9) & (points < np.array([1.0, 1.2, 0.8]) - 1e-9), axis=1))
@@ -59,15 +65,17 @@ def distorted_box(element: str, seed: int = 0):
     return tet4_to_tet10(points, tets)
 
 
-@pytest.mark.parametrize("element", ALL)
+@pytest.mark.parametrize("element", ALL + ["hexahedron-bbar"])
 def test_constant_strain_patch_is_exact(element):
+    bbar = element == "hexahedron-bbar"
+    element = "hexahedron" if bbar else element
     points, conn = distorted_box(element)
     eps0 = np.array([1e-3, -2e-3, 5e-4, 3e-4, -1e-3, 2e-3])  # Voigt, engineering shear
     grad = np.array([[eps0[0], eps0[5] / 2, eps0[4] / 2], [eps0[5] / 2, eps0[1], eps0[3] / 2],
                      [eps0[4] / 2, eps0[3] / 2, eps0[2]]])
     exact = points @ grad.T
     app = FemApp()
-    app.initialize(problem={"mesh": {"points": points, "cells": [(element, conn)]},
+    app.initialize(problem={"mesh": {"points": points, "cells": [(element, conn)]}, "bbar": bbar,
                             "materials": {"m": {"young": 210.0, "poisson": 0.3}}})
     lo, hi = points.min(axis=0), points.max(axis=0)
     boundary = np.flatnonzero(np.any((np.abs(points - lo) < 1e-9) | (np.abs(points - hi) < 1e-9), axis=1))
