@@ -8,7 +8,8 @@
   Gauss point numbering, so ``#ELEMENT ... gp g`` checks address the same point).
 - ``hexahedron`` with ``bbar`` (OOFEM LSpaceBB): the same brick with a B-bar strain, the volumetric part of
   B replaced by its element mean (Hughes' mean dilatation: exact for linear fields on any shape, so the
-  patch test holds on distorted bricks; OOFEM takes the centroid value, the same on parallelepipeds).
+  patch test holds on distorted bricks; OOFEM takes the centroid value, the same on parallelepipeds, but
+  on a distorted 3x3x3 patch it missed the linear field by 3e-4 in u and 2e-3 in strain, relative).
 - ``hexahedron20`` (OOFEM QSpace = VTK_QUADRATIC_HEXAHEDRON: the hex8 corners, then the mid-edge nodes of
   edges 1-2, 2-3, 3-4, 4-1, 5-6, 6-7, 7-8, 8-5, 1-5, 2-6, 3-7, 4-8 in OOFEM's numbering -- the same order,
   so the map is the identity): serendipity functions in OOFEM's natural coordinates, 3x3x3 Gauss-Legendre

@@ -3,9 +3,10 @@
 - :class:`Factor` factorises once (CHOLMOD through scikit-sparse, or SuperLU) and back-substitutes for
   every new right-hand side; ``amg-cg`` (:mod:`.amg`, pip-only pyamg) keeps an AMG hierarchy instead.
 - :func:`choose_solver` resolves ``auto``: CHOLMOD when importable; else SuperLU for small systems
-  (< AUTO_AMG_MIN_DOFS free DOFs) and for analyses announcing many solves with one matrix (a kept factor
-  then wins: SuperLU took 231 s to factorise 95k hex8 DOFs here and < 1 s per back-substitution, AMG-CG
-  a few seconds per solve); else AMG-CG.
+  (< AUTO_AMG_MIN_DOFS free DOFs) and for analyses announcing many solves with one matrix, else AMG-CG.
+  Measured on the hex8 cantilever (2 shared cores, loaded): first solve SuperLU / AMG-CG 0.38 / 0.41 s at
+  9k DOFs, 1.4 / 0.66 s at 20k, 44 / 2.0 s at 37k; a further right-hand side 0.23 / 0.6 s at 37k, so a
+  kept SuperLU factor pays off after ~100 solves there (SuperLU: 231 s to factorise 95k DOFs).
 - :class:`ConstrainedSystem` partitions K into free / prescribed DOFs and keeps the factor of K_ff.
 - :func:`stable_time_step` gives 2 / omega_max with omega_max^2 = lambda_max(M^-1 K) on the free DOFs, from
   Lanczos (scipy ``eigsh``); if Lanczos does not converge it falls back to the Gershgorin bound, which is
@@ -38,8 +39,8 @@ except ImportError:  # pragma: no cover - private scipy API moved
 
 
 SOLVERS = ("auto", "cholmod", "superlu", "amg-cg")
-AUTO_AMG_MIN_DOFS = 30_000        # free DOFs from which auto picks AMG-CG over SuperLU (no CHOLMOD)
-AUTO_DIRECT_MIN_SOLVES = 50       # announced solves with one matrix from which auto keeps a SuperLU factor
+AUTO_AMG_MIN_DOFS = 15_000        # free DOFs from which auto picks AMG-CG over SuperLU (no CHOLMOD)
+AUTO_DIRECT_MIN_SOLVES = 100      # announced solves with one matrix from which auto keeps a SuperLU factor
 
 
 def check_solver(name: str, where: str = "solver") -> str:
