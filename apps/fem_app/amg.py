@@ -29,12 +29,14 @@ the energy norm is at most sqrt(cond(A)) times that; the bench reports its effec
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
-from mupif_lite.errors import InstabilityError
+from mupif_lite.errors import InstabilityError, InvalidInput
 
 DEFAULT_RTOL = 1e-8
 MAX_ITER = 2000
@@ -64,12 +66,12 @@ class AmgCg:
     method = "amg-cg"
 
     def __init__(self, k: sp.spmatrix, fixed: np.ndarray, points: np.ndarray, rtol: float = DEFAULT_RTOL):
-        import time
-
-        import pyamg
+        import pyamg  # ~1 s to import: only when this solver is used
         n = k.shape[0]
         if n % 3 or len(points) * 3 != n:
-            raise ValueError(f"amg-cg: {n} DOFs do not match 3 x {len(points)} nodes")
+            raise InvalidInput(f"amg-cg: {n} DOFs do not match 3 x {len(points)} nodes")
+        if not 0.0 < rtol < 1.0:
+            raise InvalidInput(f"amg-cg: rtol must be in (0, 1), got {rtol}")
         self.rtol = float(rtol)
         mask = np.ones(n, bool)
         mask[np.asarray(fixed, np.int64)] = False
@@ -130,7 +132,7 @@ class AmgCg:
         self.residual = float(np.linalg.norm(rhs - self.a @ x)) / norm_b
         if not np.all(np.isfinite(x)) or self.residual > 1e3 * self.rtol:
             raise InstabilityError(f"amg-cg: relative residual {self.residual:.2e} after {self.iterations} iterations "
-                                   f"(target {self.rtol:.0e}); is the body fixed against rigid motions? "
+                                   f"(target {self.rtol:.0e}); is the body fixed against rigid motions (or the tangent indefinite)? "
                                    f"A direct solver (--solver superlu) reports a singular matrix")
         self._previous = x
         return x[self.free]

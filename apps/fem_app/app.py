@@ -14,7 +14,7 @@ initialize(deck=TEXT | deck_path=PATH | problem=DICT, out_dir=None,
 
 Conventions (see also getMetadata()["extra"]):
 - Node ids are 0-based rows of the mesh points (OOFEM labels are used only inside decks and checks).
-  Full nodal fields carry the volume mesh (every element type here, hexahedron27 included).
+  Full nodal fields carry the volume mesh (every element type here, hexahedron20 and hexahedron27 included).
 - Gauss rows: blocks in mesh order, each cell-major (row = cell * n_gauss + q); Voigt order and
   engineering shear of :mod:`mupif_lite.voigt`; OOFEM's Gauss point order inside a cell.
 - The boundary surface is ``getField("position", t, objectID="surface")``: a nodal Field whose mesh is
@@ -447,16 +447,6 @@ class FemApp(Application):
             return Property(propID, self._critical_time_step(), time=self.time)
         return Property(propID, self._residual_norm(), time=self.time)
 
-    def _solve_info(self) -> dict[str, Any]:
-        """The last static solve: solver, and for amg-cg its iterations, relative residual and setup time."""
-        if self._static is None or self._static._factor is None:
-            return {}
-        f = self._static.factor
-        info: dict[str, Any] = {"method": self._static.method, "free_dofs": int(len(self._static.free))}
-        if self._static.method == "amg-cg":
-            info.update(iterations=f.iterations, relative_residual=f.residual, rtol=f.rtol, setup_s=f.setup_s)
-        return info
-
     def _critical_time_step(self) -> float:
         m = self._require()
         if not np.all(m.lumped_mass > 0):
@@ -472,7 +462,7 @@ class FemApp(Application):
             "n_gauss": m.n_gauss_total, "cell_types": [g.etype.name for g in m.geoms],
             "gauss_per_cell": [int(g.wdet.shape[1]) for g in m.geoms],
             "solver": self.solver if self._static is None else self._static.method,
-            "linear_solve": self._solve_info(),
+            "linear_solve": {} if self._static is None else self._static.info(),
             "warnings": list(pb.warnings),
             "node_ids": "0-based rows of the mesh points",
             "surface": "getField('position', t, objectID='surface'): mesh = surface triangles, indices = FEM node ids",

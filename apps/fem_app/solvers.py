@@ -142,6 +142,14 @@ class ConstrainedSystem:
             self.factorisations += 1
         return self._factor
 
+    def info(self) -> dict:
+        """The solver of this system and, once amg-cg has solved, its last iterations and residual."""
+        out: dict = {"method": self.method, "free_dofs": int(len(self.free))}
+        if self.method == "amg-cg" and self._factor is not None:
+            f = self._factor
+            out.update(iterations=f.iterations, relative_residual=f.residual, rtol=f.rtol, setup_s=f.setup_s)
+        return out
+
     def solve(self, f: np.ndarray, u_fixed: np.ndarray) -> np.ndarray:
         u = np.zeros(self.k.shape[0])
         u[self.fixed] = u_fixed
