@@ -87,3 +87,13 @@ def test_app_takes_the_solver_from_the_problem_dict_and_reports_iterations():
     assert extra["linear_solve"]["relative_residual"] <= 1e-8
     with pytest.raises(InvalidInput, match="solver"):
         FemApp().initialize(problem=dict(cantilever("hexahedron", 1), solver="gmres"))
+
+
+@pytest.mark.parametrize("nsteps,expected", [(1, "amg-cg"), (150, "superlu")])
+def test_app_auto_weighs_the_announced_number_of_solves(monkeypatch, nsteps, expected):
+    monkeypatch.setattr(solvers, "HAVE_CHOLMOD", False)
+    monkeypatch.setattr(solvers, "AUTO_AMG_MIN_DOFS", 100)     # the 567-DOF cantilever counts as large here
+    app = FemApp()
+    app.initialize(problem=dict(cantilever("hexahedron", 2), analysis={"nsteps": nsteps}))
+    app.solveStep(TimeStep(1, 1.0, 1.0))
+    assert app.getMetadata().extra["solver"] == expected
