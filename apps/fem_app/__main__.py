@@ -7,8 +7,8 @@ from mupif_lite.api import Application
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--solver", choices=("auto", "cholmod", "superlu"), default=None,
-                        help="default linear solver when initialize() does not name one")
+    parser.add_argument("--solver", choices=("auto", "cholmod", "superlu", "amg-cg"), default=None,
+                        help="default linear solver when neither initialize() nor the problem names one")
 
 
 def make_app(args: argparse.Namespace) -> Application:

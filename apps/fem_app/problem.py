@@ -193,7 +193,7 @@ class Problem:
     title: str = ""
     warnings: list[str] = field(default_factory=list)
     notices: list[str] = field(default_factory=list)   # accepted records that do not change the solution
-    solver: str = "auto"         # linear solver: see solvers.SOLVERS
+    solver: str | None = None    # linear solver (solvers.SOLVERS); None: the app's default
 
     def __post_init__(self) -> None:
         self.points = np.ascontiguousarray(self.points, dtype=float)
@@ -375,7 +375,7 @@ def problem_from_dict(desc: dict[str, Any]) -> Problem:
                       initial_displacement=desc.get("initial", {}).get("displacement"),
                       initial_velocity=desc.get("initial", {}).get("velocity"),
                       output_every=int(desc.get("output_every", 0)), title=desc.get("title", ""),
-                      solver=check_solver(desc.get("solver", "auto"), "problem 'solver'"))
+                      solver=check_solver(desc["solver"], "problem 'solver'") if "solver" in desc else None)
 
     def set_nodes(item: dict, where: str) -> np.ndarray:
         if item.get("set") not in sets:

@@ -97,3 +97,14 @@ def test_app_auto_weighs_the_announced_number_of_solves(monkeypatch, nsteps, exp
     app.initialize(problem=dict(cantilever("hexahedron", 2), analysis={"nsteps": nsteps}))
     app.solveStep(TimeStep(1, 1.0, 1.0))
     assert app.getMetadata().extra["solver"] == expected
+
+
+def test_solver_precedence_initialize_then_problem_then_server_default():
+    app = FemApp()
+    app.default_solver = "superlu"                            # `mupif-lite serve fem --solver superlu`
+    app.initialize(problem=cantilever("hexahedron", 1))
+    assert app.solver == "superlu"
+    app.initialize(problem=dict(cantilever("hexahedron", 1), solver="amg-cg"))
+    assert app.solver == "amg-cg"
+    app.initialize(problem=dict(cantilever("hexahedron", 1), solver="amg-cg"), solver="auto")
+    assert app.solver == "auto"
