@@ -136,6 +136,8 @@ def _tet10_dshape(xi: np.ndarray) -> np.ndarray:
 # ---- hex8 (OOFEM natural coordinates, VTK node order) ---------------------------------------------
 _HEX8_NODES = np.array([[-1, -1, 1], [-1, 1, 1], [1, 1, 1], [1, -1, 1],
                         [-1, -1, -1], [-1, 1, -1], [1, 1, -1], [1, -1, -1]], dtype=float)
+# OOFEM's LSpace surfaces 1..6 as outward corner loops (the same node indices in VTK order)
+_HEX_CORNER_LOOPS = ((0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
 
 
 def _hex8_shape(xi: np.ndarray) -> np.ndarray:
@@ -161,15 +163,10 @@ _hex27_dshape = REFERENCE_CELLS["hexahedron27"].dn
 
 
 def _hex27_faces() -> tuple[tuple[int, ...], ...]:
-    """quad9 faces: the hex8 corner loops (outward), then their mid-edge nodes, then the face centre."""
-    edge_node = {frozenset(e): 8 + i for i, e in enumerate(_HEX27_EDGES)}
-    loops = ((0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
-    faces = []
-    for loop in loops:
-        centre = int(np.flatnonzero(np.all(_HEX27_NODES == _VTK_HEX_CORNERS[list(loop)].mean(axis=0), axis=1))[0])
-        mids = [edge_node[frozenset((loop[i], loop[(i + 1) % 4]))] for i in range(4)]
-        faces.append(tuple(loop) + tuple(mids) + (centre,))
-    return tuple(faces)
+    """quad9 faces: the quad8 faces of hex20 (same nodes 0..19), then the face centre."""
+    def centre(loop: tuple[int, ...]) -> int:
+        return int(np.flatnonzero(np.all(_HEX27_NODES == _VTK_HEX_CORNERS[list(loop)].mean(axis=0), axis=1))[0])
+    return tuple(face + (centre(face[:4]),) for face in _quadratic_faces(_HEX_CORNER_LOOPS))
 
 
 # ---- hex20 (OOFEM QSpace: LSpace corners, mid-edge nodes in VTK_QUADRATIC_HEXAHEDRON's edge order) ------
@@ -177,11 +174,11 @@ _HEX20_NODES = np.vstack([_HEX8_NODES, [(_HEX8_NODES[a] + _HEX8_NODES[b]) / 2 fo
 _hex20_shape, _hex20_dshape = serendipity20(_HEX20_NODES)
 
 
-def _quadratic_faces(n_corner_faces: tuple[tuple[int, ...], ...]) -> tuple[tuple[int, ...], ...]:
+def _quadratic_faces(corner_loops: tuple[tuple[int, ...], ...]) -> tuple[tuple[int, ...], ...]:
     """quad8 faces of hex20: each hex8 corner loop, then the mid-edge nodes of its four edges in loop order."""
     edge_node = {frozenset(e): 8 + i for i, e in enumerate(HEX27_EDGES)}
     return tuple(tuple(loop) + tuple(edge_node[frozenset((loop[i], loop[(i + 1) % 4]))] for i in range(4))
-                 for loop in n_corner_faces)
+                 for loop in corner_loops)
 
 
 # ---- faces ----------------------------------------------------------------------------------------
@@ -271,7 +268,7 @@ TET10 = ElementType(
 
 HEX8 = ElementType(
     "hexahedron", "lspace", 8, *gauss_legendre_cube(2), _hex8_shape, _hex8_dshape, _HEX8_NODES,
-    ((0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)), _make_quad4(), 2)
+    _HEX_CORNER_LOOPS, _make_quad4(), 2)
 
 HEX27 = ElementType(
     "hexahedron27", "hex27", 27, *gauss_legendre_cube(3), _hex27_shape, _hex27_dshape, _HEX27_NODES,
@@ -279,10 +276,9 @@ HEX27 = ElementType(
 
 HEX8_BBAR = replace(HEX8, oofem_name="lspacebb", bbar=True)
 
-_HEX8_FACES = HEX8.faces
 HEX20 = ElementType(
     "hexahedron20", "qspace", 20, *gauss_legendre_cube(3), _hex20_shape, _hex20_dshape, _HEX20_NODES,
-    _quadratic_faces(_HEX8_FACES), _make_quad8(), 4)
+    _quadratic_faces(_HEX_CORNER_LOOPS), _make_quad8(), 4)
 
 ELEMENT_TYPES: dict[str, ElementType] = {e.name: e for e in (TET4, TET10, HEX8, HEX20, HEX27)}
 
