@@ -10,14 +10,17 @@ initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, outpu
   and the same output_every write at the same steps and times. ``vtk_every`` is the old name of output_every.
 
 solveStep(tstep) advances every scene: a periodic scene with a pending ``macro_strain`` is brought to it
-(strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; any
-other scene integrates round((tstep.time - time) / dt) steps (at least one).
+(strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; a
+periodic scene that has been given a macro_strain before is strain-driven from then on and is left as it
+is (an RVE of a farm keeps the state it was restored to); any other scene integrates
+round((tstep.time - time) / dt) steps (at least one).
 
 Fields (``objectID`` selects the scene):
 - out: particle_position / particle_velocity / particle_force / particle_radius (particle rows = sphere
   ids), facet_force / facet_moment (cell rows = facet triangles; moment about the facet centroid),
   facet_node_force (node rows: facet forces spread with barycentric weights), facet_node_position,
-  rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17).
+  rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17;
+  the time a numerical tangent takes counts in compute_time like a solveStep).
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
@@ -27,6 +30,7 @@ coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
 """
 from __future__ import annotations
 
+import time as _time
 from typing import Any
 
 import numpy as np
@@ -71,6 +75,7 @@ class _Slot:
         self.backend = backend
         self.opts = opts
         self.pending_strain: np.ndarray | None = None
+        self.strain_driven = False            # once given a macro_strain, never time-stepped
         self.series = None
 
 
@@ -153,7 +158,7 @@ class DemApp(Application):
                 P.apply_macro_strain(b, slot.pending_strain, slot.opts["strain_steps"])
                 slot.pending_strain = None
                 P.relax_or_raise(b, slot.opts["relax_tol"], slot.opts["relax_max_steps"])
-            else:
+            elif not slot.strain_driven:
                 n = max(1, int(round((tstep.time - b.time) / b.dt)))
                 b.step(n)
 
@@ -202,7 +207,12 @@ class DemApp(Application):
         if fieldID == "rve_stress":
             return Field(fieldID, b.stress().reshape(1, 6), Location.GLOBAL, time=time)
         if fieldID == "rve_tangent":
-            return Field(fieldID, self._tangent(self.slot(objectID)).reshape(1, 6, 6), Location.GLOBAL, time=time)
+            start = _time.perf_counter()     # a numerical tangent steps the RVE: count it as compute
+            try:
+                d = self._tangent(self.slot(objectID))
+            finally:
+                self.compute_time += _time.perf_counter() - start
+            return Field(fieldID, d.reshape(1, 6, 6), Location.GLOBAL, time=time)
         raise InvalidInput(f"dem.getField: {fieldID!r} not handled")  # unreachable: checked by the API
 
     @staticmethod
@@ -249,6 +259,7 @@ class DemApp(Application):
             if b.scene.cell is None:
                 raise InvalidInput(f"dem.setField(macro_strain): scene {objectID!r} has no periodic cell")
             slot.pending_strain = vals.reshape(6)
+            slot.strain_driven = True
 
     # --- properties ----------------------------------------------------------------------------------
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:

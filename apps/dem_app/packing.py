@@ -100,6 +100,14 @@ def make_cloud(lo, hi, r_mean: float, r_rel_fuzz: float, num: int, seed: int = 1
     return Spheres(pos[order], radii[order])
 
 
+def mean_sphere_volume(r_mean: float, fuzz: float) -> float:
+    """Mean volume of spheres with radii uniform in r_mean*(1 -+ fuzz) (fuzz 0: one size)."""
+    if fuzz == 0:
+        return 4 * math.pi / 3 * r_mean ** 3
+    a, b = r_mean * (1 - fuzz), r_mean * (1 + fuzz)
+    return 4 * math.pi / 3 * (b ** 4 - a ** 4) / (4 * (b - a))
+
+
 def simple_cubic(n_per_side: int, radius: float, gap: float = 0.0) -> tuple[Spheres, np.ndarray]:
     """n^3 spheres on a simple cubic lattice of spacing d = 2 r + gap, and the periodic cell (3, 3)."""
     d = 2 * radius + gap
@@ -113,8 +121,7 @@ def deposition_scene(n: int, seed: int = 1, r_mean: float = 0.01, fuzz: float = 
                      solid_fraction: float = 0.30, material: Material | None = None,
                      damping: float = 0.4, dt_safety: float = 0.5) -> tuple[Scene, float]:
     """The YADE anchor's gravity deposition (bench_deposit.py): cloud in [0,L]^2 x [0,H], 5 walls."""
-    a, b = r_mean * (1 - fuzz), r_mean * (1 + fuzz)
-    vmean = 4 * math.pi / 3 * (b ** 4 - a ** 4) / (4 * (b - a))
+    vmean = mean_sphere_volume(r_mean, fuzz)
     side = math.sqrt(n * vmean / (solid_fraction * height))
     mat = material or Material(young=1e7, poisson=0.3, density=2600, friction_angle=math.radians(30))
     spheres = make_cloud((0, 0, 0), (side, side, height), r_mean, fuzz, n, seed=seed)
@@ -132,8 +139,7 @@ def periodic_packing(n: int, r_mean: float, fuzz: float, material: Material, pre
     from .periodic import compress_isotropic
     if (pressure is None) == (porosity is None):
         raise InvalidInput("periodic_packing: give exactly one of pressure, porosity")
-    a, b = r_mean * (1 - fuzz), r_mean * (1 + fuzz)
-    vmean = 4 * math.pi / 3 * (b ** 4 - a ** 4) / (4 * (b - a))
+    vmean = mean_sphere_volume(r_mean, fuzz)
     side = (n * vmean / start_fraction) ** (1 / 3)
     sp = make_cloud((0, 0, 0), (side, side, side), r_mean, fuzz, n, seed=seed, periodic=True)
     scene = Scene(materials=[material], spheres=sp, cell=np.eye(3) * side,
