@@ -22,7 +22,7 @@ Example (two hex8 elements of frictionless simple cubic lattice RVEs, oedometric
 >>> with AppSet("inprocess") as apps:
 ...     farm = RveFarm([apps.get("dem")], tangent="analytical")
 ...     fe2 = FE2({"fem": apps.get("fem")}, farm, progress=False)
-...     fe2.initialize(steps=2, problem=oedometer_problem(strain=-1e-3, nsteps=2),
+...     fe2.initialize(steps=2, problem=oedometer_problem(strain=-1e-3, nsteps=2, layout="layered"),
 ...                    points=lattice_points(), materials=["lattice"] * 16)
 ...     summary = fe2.run()
 >>> [r["newton"] for r in summary["rows"]], summary["metrics"]["rve_runs"]
@@ -96,10 +96,12 @@ class FE2(Workflow):
         # step 0: the RVEs at zero strain give the first tangent (stress zero: the prestress is subtracted)
         self.strain = np.zeros((n_gauss, 6))
         self.stress, self.tangent_gp = self.farm.evaluate(self.strain)
-        self.farm.commit()
+        # no commit: the committed state stays the one the farm relaxed at zero strain (a second relaxation
+        # there would move the RVE by round-off, and a random packing amplifies such differences)
         self.farm_baseline = (list(self.farm.compute_s), self.farm.critical_s)
         self._send(fem, self.stress, self.tangent_gp)
         self.newton_history: list[int] = []
+        self.strain_history: list[np.ndarray] = []      # converged Gauss-point strains of every step
 
     def _send(self, fem: Any, stress: np.ndarray, tangent: np.ndarray | None, extra: list[tuple] = ()) -> list:
         calls: list[tuple] = [("setField", Field("stress", stress, Location.GAUSS))]
@@ -128,6 +130,12 @@ class FE2(Workflow):
             self.residuals.append(residual)
             if residual <= self.rtol:
                 break
+            if len(self.residuals) >= 5 and residual > 0.5 * min(self.residuals[-5:-1]):
+                raise CouplingDiverged(
+                    f"fe2: Newton stagnates at step {n}: residual norms {', '.join(f'{r:.2e}' for r in self.residuals)} "
+                    f"stay above rtol {self.rtol:g}. The RVE stress is not a smooth function of the strain at this "
+                    f"level (a small RVE's relaxed state jumps between nearby equilibria); use a larger rtol, "
+                    f"larger RVEs or a tighter relax_tol")
         else:
             raise CouplingDiverged(f"fe2: Newton did not converge in {self.max_newton} iterations at step {n} "
                                    f"(residual norms {', '.join(f'{r:.2e}' for r in self.residuals)} > rtol {self.rtol:g}; tangent {self.tangent})")
@@ -135,6 +143,7 @@ class FE2(Workflow):
         self.farm.finish_step(ts)
         self.exchange("fem", [("finishStep", ts)])
         self.newton_history.append(it)
+        self.strain_history.append(self.strain.copy())
         return self._row(n, it, residual)
 
     def _row(self, n: int, it: int, residual: float) -> dict[str, Any]:

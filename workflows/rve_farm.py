@@ -4,13 +4,15 @@
   the RVEs are placed by cost (spheres x evaluations, longest first onto the least loaded worker) and
   every worker gets ONE batch per Newton iteration, all workers at once (``call_async``).
 - Deduplication (``dedup=True``): a Gauss point's RVE answer depends only on its RVE (material, packing
-  seed: :attr:`workflows.multiscale_rve.MaterialRve.key`) and its strain history. Gauss points whose
-  RVE key and committed history key agree and whose trial strains agree to ``strain_tol`` share one
-  computation; the history key is a SHA-256 chain over the exact float64 bytes of the strains the RVE
-  was driven to, so two histories are the same only when every one of those strains is. The default
-  ``strain_tol`` 1e-15 (absolute) is there because the FEM's Gauss strains of a homogeneous element
-  agree only to round-off (measured 3.5e-18 for the seed scene; the answer for a strain 1e-15 off
-  differs by about M * 1e-15, far below the Newton tolerance).
+  seed: :attr:`workflows.multiscale_rve.MaterialRve.key`) and its strain history. The strains an RVE
+  gets are first rounded to a grid of ``strain_quantum`` (1e-15 absolute: far below any strain that
+  matters, and above the FEM's round-off, 1e-19 in the seed scene); Gauss points with the same RVE key,
+  the same committed history key and bit-identical rounded trial strains share one computation. The
+  history key is a SHA-256 chain over the exact bytes of the strains the RVE was driven to, so the
+  grouping is exact (a hash of the inputs, no tolerance). Two strains within round-off that straddle a
+  grid line stay apart (a missed share, never a wrong one; probability ~ round-off / quantum).
+  Rounding matters because a random packing amplifies input differences: strains 1e-19 apart gave
+  stresses 6e-11 apart after one step (relaxation to 1e-9) and more later.
 - Commit / rollback through the API: before every trial strain the RVE is restored
   (``state_action`` 'restore') to its committed state; :meth:`RveFarm.commit` (a converged load step)
   snapshots every RVE. A group that splits at a commit (two different converged strains from one
@@ -118,15 +120,15 @@ class RveFarm:
     relax_tol, ...)."""
 
     def __init__(self, workers: list[Any], tangent: str = "analytical", dedup: bool = True,
-                 strain_tol: float = 1e-15, tangent_delta: float = 1e-5, **dem_options: Any):
+                 strain_quantum: float = 1e-15, tangent_delta: float = 1e-5, **dem_options: Any):
         if not workers:
             raise InvalidInput("RveFarm: give at least one DEM worker")
         if tangent not in TANGENTS:
             raise InvalidInput(f"RveFarm.tangent: {tangent!r} is not one of {TANGENTS}")
-        if not strain_tol >= 0:
-            raise InvalidInput(f"RveFarm.strain_tol: must be >= 0, got {strain_tol}")
+        if not strain_quantum > 0:
+            raise InvalidInput(f"RveFarm.strain_quantum: must be > 0, got {strain_quantum}")
         self.workers = list(workers)
-        self.tangent, self.dedup, self.strain_tol = tangent, bool(dedup), float(strain_tol)
+        self.tangent, self.dedup, self.quantum = tangent, bool(dedup), float(strain_quantum)
         self.dem_options = dict(dem_options, tangent="numerical" if tangent == "numerical" else "analytical",
                                 tangent_delta=tangent_delta)
         self.points: list[RvePoint] = []
@@ -200,13 +202,15 @@ class RveFarm:
             raise InvalidInput(f"RveFarm.evaluate: strains must be ({len(self.points)}, 6), got {strains.shape}")
         if not np.all(np.isfinite(strains)):
             raise InvalidInput("RveFarm.evaluate: strains must be finite")
+        rounded = self.rounded(strains)
         groups: list[tuple[_Run, np.ndarray, list[int]]] = []
-        for g, (run, eps) in enumerate(zip(self.gp_run, strains)):
-            for grun, geps, members in groups if self.dedup else ():
-                if grun is run and np.abs(geps - eps).max() <= self.strain_tol:
-                    members.append(g)
-                    break
+        index: dict[tuple, int] = {}
+        for g, (run, eps) in enumerate(zip(self.gp_run, rounded)):
+            key = (run.history_key, id(run), eps.tobytes()) if self.dedup else (g,)
+            if key in index:
+                groups[index[key]][2].append(g)
             else:
+                index[key] = len(groups)
                 groups.append((run, eps.copy(), [g]))
         stress, tangent = self._solve({k: (run, eps) for k, (run, eps, _) in enumerate(groups)},
                                       with_tangent=with_tangent)
@@ -221,6 +225,10 @@ class RveFarm:
         for k, (_, _, members) in enumerate(groups):
             self._trial_of_gp[members] = k
         return s_out, d_out
+
+    def rounded(self, strains: np.ndarray) -> np.ndarray:
+        """The strains as the RVEs get them: on the ``strain_quantum`` grid (+ 0.0: no -0.0 bytes)."""
+        return np.round(np.asarray(strains, float) / self.quantum) * self.quantum + 0.0
 
     def _solve(self, jobs: dict[Any, tuple[_Run, np.ndarray]], with_tangent: bool):
         """Restore + strain + solveStep + stress (+ tangent) for every job; one run may have several jobs

@@ -31,10 +31,25 @@ HEIGHT = 0.1            # each element is a 0.1 m cube (code 3's node coordinate
 MATERIALS = (("soft", 40e6), ("stiff", 80e6))
 
 
-def oedometer_problem(strain: float = -1e-2, nsteps: int = 50, rtol: float = 1e-6) -> dict[str, Any]:
-    """The FEM description: 2 stacked hex8 blocks (soft below, stiff above), oedometric BCs."""
-    points, conn = box_hex8((HEIGHT, HEIGHT, 2 * HEIGHT), (1, 1, 2))
-    top = 2 * HEIGHT
+LAYOUTS = ("seed", "layered")
+
+
+def oedometer_problem(strain: float = -1e-2, nsteps: int = 50, rtol: float = 1e-6, layout: str = "seed") -> dict[str, Any]:
+    """The FEM description: 2 hex8 elements (block 1 "soft", block 2 "stiff"), oedometric BCs.
+
+    ``seed``: side by side in x sharing a face, every DOF prescribed (x, y = 0, z = 0 at the base and
+    strain x height at the top: my reading of code 3's ``bc 3 ...`` records), so every Gauss point has
+    the same uniaxial strain and all the RVEs of a material correspond to each other; the Newton check
+    has no free DOF (one iteration per step).
+    ``layered``: stacked in z, x and y fixed everywhere, the interface's z free: the interface moves
+    until both layers carry the same sigma_zz (a real Newton problem; a random RVE's normal-shear
+    coupling also tilts it slightly, so the Gauss points differ and do not share RVEs)."""
+    if layout not in LAYOUTS:
+        from mupif_lite.errors import InvalidInput
+        raise InvalidInput(f"oedometer_problem: layout {layout!r} is not one of {LAYOUTS}")
+    size, div = ((2 * HEIGHT, HEIGHT, HEIGHT), (2, 1, 1)) if layout == "seed" else ((HEIGHT, HEIGHT, 2 * HEIGHT), (1, 1, 2))
+    points, conn = box_hex8(size, div)
+    top = size[2]
     eps = 1e-9
     return {
         "mesh": {"points": points, "cells": [("hexahedron", conn[:1]), ("hexahedron", conn[1:])]},
@@ -95,6 +110,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--strain", type=float, default=-1e-2, help="total eps_zz of the sample (default -1e-2)")
     p.add_argument("--steps", type=int, default=None, help="load steps (default 50, 10 with --quick)")
     p.add_argument("--tangent", choices=("analytic", "numerical", "secant"), default="numerical")
+    p.add_argument("--layout", choices=LAYOUTS, default="seed", help="seed: side by side, every DOF prescribed "
+                   "(16 Gauss points -> 2 RVE runs); layered: stacked, the interface free (Newton iterates)")
     p.add_argument("--cell", type=float, default=None, help="RVE cell size (default 0.02; 0.008 with --quick)")
     p.add_argument("--pressure", type=float, default=1e5, help="confining pressure of the packing [Pa]")
     p.add_argument("--workers", type=int, default=None, help="DEM processes (default: one per core)")
@@ -126,7 +143,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                        dedup=not args.no_dedup, out_dir=str(out.resolve() / "rve"),
                        relax_tol=args.relax_tol)
         fe2 = FE2({"fem": apps.get("fem")}, farm, out_dir=out)
-        fe2.initialize(steps=steps, problem=oedometer_problem(args.strain, steps, args.rtol), points=rve_points(rves),
+        fe2.initialize(steps=steps, problem=oedometer_problem(args.strain, steps, args.rtol, args.layout), points=rve_points(rves),
                        materials=material_of_gauss_points(), tangent=args.tangent, fem_output=True)
         summary = fe2.run(on_row=lambda r: print(_row_text(r), flush=True))
     m = summary["metrics"]
