@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,6 +95,17 @@ def _start_batch(proxy: Any, calls: list[tuple]) -> Future:
     except Exception as exc:                    # noqa: BLE001 - handed to the waiter like a remote error
         fut.set_exception(exc)
     return fut
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    """Threads that wait for calls with keyword arguments (initialize), which a batch cannot carry."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=16, thread_name_prefix="rve-farm")
+    return _POOL
 
 
 def default_workers() -> int:
@@ -164,7 +175,7 @@ class RveFarm:
         futures = {}
         for w in sorted({r.worker for r in runs}):
             scenes = {r.object_id: r.point.scene for r in runs if r.worker == w}
-            futures[w] = self.workers[w].call_async("initialize", scenes=scenes, **self.dem_options)
+            futures[w] = _pool().submit(self.workers[w].initialize, scenes=scenes, **self.dem_options)
         self._wait(futures)
         stress, _ = self._solve({id(r): (r, np.zeros(6)) for r in runs}, with_tangent=False)
         for r in runs:
