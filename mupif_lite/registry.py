@@ -14,10 +14,12 @@ TOOL_MODULES: dict[str, str] = {  # `mupif-lite <kind> ...` and `mupif-lite benc
     "fem": "apps.fem_app.cli",
     "dem": "apps.dem_app.cli",
     "scene": "workflows.scenes.cli",  # `mupif-lite bench scene NAME`: speed against error of a scene
+    "farm": "workflows.rve_farm_bench",  # `mupif-lite bench farm`: RVE farm throughput, 1 and 2 workers
 }
 SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
     "demo": "workflows.demo",
     "soil-tire": "workflows.scenes.soil_tire",
+    "uniaxial-strain": "workflows.scenes.uniaxial_strain",
 }
 
 

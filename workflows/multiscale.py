@@ -98,7 +98,7 @@ class FE2(Workflow):
         self.stress, self.tangent_gp = self.farm.evaluate(self.strain)
         # no commit: the committed state stays the one the farm relaxed at zero strain (a second relaxation
         # there would move the RVE by round-off, and a random packing amplifies such differences)
-        self.farm_baseline = (list(self.farm.compute_s), self.farm.critical_s)
+        self.farm_baseline = (list(self.farm.compute_s), self.farm.critical_s, self.farm.rve_evaluations)
         self._send(fem, self.stress, self.tangent_gp)
         self.newton_history: list[int] = []
         self.strain_history: list[np.ndarray] = []      # converged Gauss-point strains of every step
@@ -161,12 +161,13 @@ class FE2(Workflow):
 
     def metrics(self) -> dict[str, Any]:
         out = super().metrics()
-        base, base_critical = getattr(self, "farm_baseline", (self.farm.compute_s, self.farm.critical_s))
+        base, base_critical, base_evals = getattr(self, "farm_baseline", (self.farm.compute_s, self.farm.critical_s, 0))
         busy = [c - b for c, b in zip(self.farm.compute_s, base)]
         critical = self.farm.critical_s - base_critical
         wall = out["wall_s"]
         out.update(gauss_points=self.farm.gauss_points, rve_runs=self.farm.rve_runs,
-                   rve_evaluations=self.farm.rve_evaluations, workers=len(self.farm.workers),
+                   rve_evaluations=self.farm.rve_evaluations, rve_evaluations_run=self.farm.rve_evaluations - base_evals,
+                   workers=len(self.farm.workers), placement=self.farm.placement(),
                    dem_busy_s=busy, dem_critical_s=critical, tangent=self.tangent,
                    newton_iterations=list(getattr(self, "newton_history", [])),
                    newton_iterations_mean=float(np.mean(self.newton_history)) if getattr(self, "newton_history", None) else 0.0)

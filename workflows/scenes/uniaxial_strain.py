@@ -123,6 +123,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--inprocess", action="store_true", help="apps in this process (no Zenoh)")
     p.add_argument("--out", default="uniaxial_strain_out", help="run folder")
     p.add_argument("--json", default=None, help="write the metrics here")
+    p.add_argument("--no-output", action="store_true", help="no VTU/PVD and no PNG (timing runs)")
     return p.parse_args(argv)
 
 
@@ -140,11 +141,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with AppSet("inprocess" if args.inprocess else "process", run_dir=out / "logs") as apps:
         workers = start_workers(apps, args.workers, backend=args.backend)
         farm = RveFarm(workers, tangent="numerical" if args.tangent == "numerical" else "analytical",
-                       dedup=not args.no_dedup, out_dir=str(out.resolve() / "rve"),
-                       relax_tol=args.relax_tol)
+                       dedup=not args.no_dedup, relax_tol=args.relax_tol,
+                       **({} if args.no_output else {"out_dir": str(out.resolve() / "rve")}))
         fe2 = FE2({"fem": apps.get("fem")}, farm, out_dir=out)
         fe2.initialize(steps=steps, problem=oedometer_problem(args.strain, steps, args.rtol, args.layout), points=rve_points(rves),
-                       materials=material_of_gauss_points(), tangent=args.tangent, fem_output=True)
+                       materials=material_of_gauss_points(), tangent=args.tangent, fem_output=not args.no_output)
         summary = fe2.run(on_row=lambda r: print(_row_text(r), flush=True))
     m = summary["metrics"]
     moduli = {name: oedometric_modulus(summary["rows"], name) for name, _ in MATERIALS}
@@ -159,7 +160,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           f"{moduli['stiff'] / 1e6:.4g} MPa, ratio {m['modulus_ratio_materials']:.4f}; eq. 17 C33: "
           + ", ".join(f"{n} {v / 1e6:.4g} MPa" for n, v in m["eq17_oedometric"].items()))
     print(f"wall {m['wall_s']:.2f} s, overhead fraction {m['overhead_fraction']:.3f}; outputs in {out}")
-    write_figure(summary["rows"], rves, out / "uniaxial_strain.png")
+    if not args.no_output:
+        write_figure(summary["rows"], rves, out / "uniaxial_strain.png")
     if args.json:
         Path(args.json).write_text(json.dumps(_plain({"rows": summary["rows"], "metrics": m}), indent=1))
     return summary
