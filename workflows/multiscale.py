@@ -67,7 +67,7 @@ class FE2(Workflow):
         self.farm = farm
 
     def _setup(self, problem: dict | None = None, points: list[RvePoint] | None = None,
-               materials: list[str] | None = None, tangent: str = "analytic", rtol: float = 1e-6,
+               materials: list[str] | None = None, tangent: str = "analytic", rtol: float | None = None,
                max_newton: int = 30, fem_output: bool = False) -> None:
         if problem is None or points is None:
             raise InvalidInput("fe2.initialize: give problem (FEM nonlinear_static description) and points "
@@ -77,6 +77,7 @@ class FE2(Workflow):
         if (tangent == "numerical") != (self.farm.tangent == "numerical"):
             raise InvalidInput(f"fe2.initialize: tangent {tangent!r} needs an RveFarm with tangent "
                                f"{'numerical' if tangent == 'numerical' else 'analytical'}, it has {self.farm.tangent!r}")
+        rtol = float(problem.get("analysis", {}).get("rtol", 1e-6) if rtol is None else rtol)
         if not rtol > 0 or int(max_newton) < 1:
             raise InvalidInput(f"fe2.initialize: need rtol > 0 and max_newton >= 1, got {rtol}, {max_newton}")
         if problem.get("analysis", {}).get("type") != "nonlinear_static":

@@ -218,7 +218,7 @@ def write_figure(rows: list[dict], rves: dict[str, MaterialRve], path: Path) -> 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["bench"]:
-        from .uniaxial_strain_bench import main as bench
+        from .uniaxial_strain_bench import bench
         return bench(argv[1:])
     run(parse(argv))
     return 0
