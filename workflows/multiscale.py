@@ -11,22 +11,10 @@ Tangent per run (``tangent``):
 - ``numerical``: forward difference of the relaxed RVE (strain step ``tangent_delta``, each of the six
   columns from the same relaxed state, relaxation to the DEM's relax_tol), symmetrised for the FEM's
   Cholesky factorisation.
-- ``secant``: eq. 17 at zero strain, then a symmetric rank-one (SR1) secant update per Gauss point from
-  each Newton iteration's (strain, stress) change; no tangent is computed by the RVEs after the start.
+- ``secant``: eq. 17 at zero strain scaled per Gauss point by the secant ratio (eps . sigma) /
+  (eps . D17 . eps) of its current total strain and stress; no tangent is computed by the RVEs after
+  the start.
 Newton iterations per step are in every row (``newton``) and in the metrics.
-
-Example (two hex8 elements of frictionless simple cubic lattice RVEs, oedometric, in-process)::
-
->>> from mupif_lite.workflow import AppSet
->>> from workflows.scenes.uniaxial_strain import lattice_points, oedometer_problem
->>> with AppSet("inprocess") as apps:
-...     farm = RveFarm([apps.get("dem")], tangent="analytical")
-...     fe2 = FE2({"fem": apps.get("fem")}, farm, progress=False)
-...     fe2.initialize(steps=2, problem=oedometer_problem(strain=-1e-3, nsteps=2, layout="layered"),
-...                    points=lattice_points(), materials=["lattice"] * 16)
-...     summary = fe2.run()
->>> [r["newton"] for r in summary["rows"]], summary["metrics"]["rve_runs"]
-([1, 1], 1)
 """
 from __future__ import annotations
 
@@ -44,18 +32,31 @@ from .rve_farm import RveFarm, RvePoint
 TANGENT_MODES = ("analytic", "numerical", "secant")
 
 
-def sr1_update(d: np.ndarray, deps: np.ndarray, dsig: np.ndarray, skip: float = 1e-8) -> np.ndarray:
-    """Symmetric rank-one secant update of 6x6 ``d`` so that d @ deps = dsig (skipped when the update's
-    denominator is tiny against |r| |deps|, the usual SR1 safeguard)."""
-    r = dsig - d @ deps
-    den = float(r @ deps)
-    if abs(den) <= skip * np.linalg.norm(r) * np.linalg.norm(deps) or not np.isfinite(den):
-        return d
-    return d + np.outer(r, r) / den
+def secant_stiffness(d0: np.ndarray, eps: np.ndarray, sig: np.ndarray) -> np.ndarray:
+    """The initial stiffness ``d0`` scaled by the secant ratio (eps . sig) / (eps . d0 . eps) of the total
+    strain and stress (d0 itself at zero strain or for a non-positive ratio): symmetric positive definite
+    whenever d0 is, no RVE tangent needed."""
+    den = float(eps @ d0 @ eps)
+    ratio = float(eps @ sig) / den if den > 0 else 1.0
+    return d0 * ratio if ratio > 0 and np.isfinite(ratio) else d0
 
 
 class FE2(Workflow):
-    """FE² with an :class:`RveFarm`; ``apps`` = {"fem": proxy of a FEM app}. See the module docstring."""
+    """FE² with an :class:`RveFarm`; ``apps`` = {"fem": proxy of a FEM app}. See the module docstring.
+
+    Example (two hex8 elements of frictionless simple cubic lattice RVEs, oedometric, in-process)::
+
+    >>> from mupif_lite.workflow import AppSet
+    >>> from workflows.scenes.uniaxial_strain import lattice_points, oedometer_problem
+    >>> with AppSet("inprocess") as apps:
+    ...     farm = RveFarm([apps.get("dem")], tangent="analytical")
+    ...     fe2 = FE2({"fem": apps.get("fem")}, farm, progress=False)
+    ...     fe2.initialize(steps=2, problem=oedometer_problem(strain=-1e-3, nsteps=2, layout="layered"),
+    ...                    points=lattice_points(), materials=["lattice"] * 16)
+    ...     summary = fe2.run()
+    >>> [r["newton"] for r in summary["rows"]], summary["metrics"]["rve_runs"]
+    ([1, 1], 1)
+    """
 
     app_name = "fe2"
     description = "FE2: nonlinear static FEM with periodic DEM RVEs at its Gauss points"
@@ -97,6 +98,7 @@ class FE2(Workflow):
         # step 0: the RVEs at zero strain give the first tangent (stress zero: the prestress is subtracted)
         self.strain = np.zeros((n_gauss, 6))
         self.stress, self.tangent_gp = self.farm.evaluate(self.strain)
+        self.initial_tangent = self.tangent_gp.copy()
         # no commit: the committed state stays the one the farm relaxed at zero strain (a second relaxation
         # there would move the RVE by round-off, and a random packing amplifies such differences)
         self.farm_baseline = (list(self.farm.compute_s), self.farm.critical_s, self.farm.rve_evaluations)
@@ -123,8 +125,7 @@ class FE2(Workflow):
             strain = self.exchange("fem", [("solveStep", ts), ("getField", "strain", ts.time)])[1].values
             stress, tangent = self.farm.evaluate(strain, with_tangent=want_tangent)
             if self.tangent == "secant":
-                tangent = np.array([sr1_update(d, e - e0, s - s0) for d, e, e0, s, s0 in
-                                    zip(self.tangent_gp, strain, self.strain, stress, self.stress)])
+                tangent = np.array([secant_stiffness(d0, e, s) for d0, e, s in zip(self.initial_tangent, strain, stress)])
             self.strain, self.stress, self.tangent_gp = np.array(strain), stress, tangent
             residual = float(self._send(self.apps["fem"], stress, tangent,
                                         [("getProperty", "residual_norm", ts.time)])[-1].value)
@@ -134,9 +135,10 @@ class FE2(Workflow):
             if len(self.residuals) >= 5 and residual > 0.5 * min(self.residuals[-5:-1]):
                 raise CouplingDiverged(
                     f"fe2: Newton stagnates at step {n}: residual norms {', '.join(f'{r:.2e}' for r in self.residuals)} "
-                    f"stay above rtol {self.rtol:g}. The RVE stress is not a smooth function of the strain at this "
-                    f"level (a small RVE's relaxed state jumps between nearby equilibria); use a larger rtol, "
-                    f"larger RVEs or a tighter relax_tol")
+                    f"stay above rtol {self.rtol:g} (tangent {self.tangent}). Either the tangent is too far from the "
+                    f"RVE's response (try tangent='numerical'), or the RVE stress is not a smooth function of the "
+                    f"strain at this level (a small RVE's relaxed state jumps between nearby equilibria: use a larger "
+                    f"rtol, larger RVEs or a tighter relax_tol)")
         else:
             raise CouplingDiverged(f"fe2: Newton did not converge in {self.max_newton} iterations at step {n} "
                                    f"(residual norms {', '.join(f'{r:.2e}' for r in self.residuals)} > rtol {self.rtol:g}; tangent {self.tangent})")

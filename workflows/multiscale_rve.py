@@ -34,7 +34,11 @@ DEFAULT_CACHE = Path.home() / ".cache" / "mupif-lite" / "rve"
 
 @dataclass(frozen=True)
 class PackingSpec:
-    """The inputs that define a packing (and its cache key)."""
+    """The inputs that define a packing (and its cache key).
+
+    >>> PackingSpec().n_spheres, PackingSpec(cell=0.008).n_spheres    # code 7's cell, the --quick one
+    (1203, 77)
+    """
 
     radius: float = 0.001          # code 7: randomPeriPack(.001, .02)
     cell: float = 0.02
@@ -68,7 +72,12 @@ class PackingSpec:
 
 @dataclass(frozen=True)
 class RveMaterial:
-    """A macro material made of RVEs: its name, eq. 17 target modulus [Pa] and the packing it uses."""
+    """A macro material made of RVEs: its name, eq. 17 target modulus [Pa] and the packing it uses.
+
+    >>> soft = material_rve(RveMaterial("soft", 40e6, PackingSpec(cell=0.006)), cache_dir=None)
+    >>> round(soft.eq17_young / 1e6, 6), soft.n_spheres
+    (40.0, 32)
+    """
 
     name: str
     modulus: float
@@ -80,7 +89,12 @@ class RveMaterial:
 
 
 def isotropic_fit(d: np.ndarray) -> tuple[float, float]:
-    """(E, nu) of the isotropic projection of a 6x6 Voigt stiffness (bulk and shear moduli averaged)."""
+    """(E, nu) of the isotropic projection of a 6x6 Voigt stiffness (bulk and shear moduli averaged).
+
+    >>> from mupif_lite.voigt import isotropic_stiffness
+    >>> [round(v, 6) for v in isotropic_fit(isotropic_stiffness(40e6, 0.2))]
+    [40000000.0, 0.2]
+    """
     d = np.asarray(d, float)
     k = (np.trace(d[:3, :3]) + 2 * (d[0, 1] + d[0, 2] + d[1, 2])) / 9
     g = (np.trace(d[:3, :3]) - (d[0, 1] + d[0, 2] + d[1, 2]) + 3 * np.trace(d[3:, 3:])) / 15
@@ -140,7 +154,8 @@ def eq17_of_geometry(packing: dict[str, Any], spec: PackingSpec, young: float) -
 
 @dataclass
 class MaterialRve:
-    """What the FE² workflow needs of one material: the scene dict and its stated numbers."""
+    """What the FE² workflow needs of one material: the scene dict and its stated numbers (made by
+    :func:`material_rve`, see the example of :class:`RveMaterial`)."""
 
     material: RveMaterial
     scene: dict

@@ -19,22 +19,6 @@
   committed state) gets a new RVE that is replayed through the committed history (deterministic: it
   reaches the same state bit for bit).
 - The packing's prestress is subtracted: stress out = RVE stress - its stress at zero macro strain.
-
-Example (a frictionless simple cubic lattice RVE of 27 spheres, in-process; E = kN/d = 5e7 Pa)::
-
->>> import numpy as np
->>> from apps.dem_app.packing import simple_cubic
->>> from apps.dem_app.scene import Material, Scene
->>> from mupif_lite.workflow import AppSet
->>> sp, cell = simple_cubic(3, 0.001)
->>> scene = Scene(materials=[Material(young=1e8, poisson=0.0)], spheres=sp, cell=cell).to_dict()
->>> with AppSet("inprocess") as apps:
-...     farm = RveFarm([apps.get("dem")], tangent="analytical")
-...     farm.add_points([RvePoint("lattice", scene)] * 4)
-...     s, d = farm.evaluate(np.tile([0, 0, -1e-4, 0, 0, 0], (4, 1)))
-...     farm.commit()
-...     (farm.gauss_points, farm.rve_runs, round(float(s[0, 2]) / -1e-4 / 5e7, 9))
-(4, 1, 1.0)
 """
 from __future__ import annotations
 
@@ -128,7 +112,24 @@ class RveFarm:
 
     ``tangent``: 'analytical' (eq. 17), 'numerical' (forward difference of the relaxed RVE, strain step
     ``tangent_delta``) or 'none' (stress only). ``dem_options`` go to every DEM initialize (strain_steps,
-    relax_tol, ...)."""
+    relax_tol, ...).
+
+    Example (a frictionless simple cubic lattice RVE of 27 spheres, in-process; E = kN/d = 5e7 Pa)::
+
+    >>> import numpy as np
+    >>> from apps.dem_app.packing import simple_cubic
+    >>> from apps.dem_app.scene import Material, Scene
+    >>> from mupif_lite.workflow import AppSet
+    >>> sp, cell = simple_cubic(3, 0.001)
+    >>> scene = Scene(materials=[Material(young=1e8, poisson=0.0)], spheres=sp, cell=cell).to_dict()
+    >>> with AppSet("inprocess") as apps:
+    ...     farm = RveFarm([apps.get("dem")], tangent="analytical")
+    ...     farm.add_points([RvePoint("lattice", scene)] * 4)
+    ...     s, d = farm.evaluate(np.tile([0, 0, -1e-4, 0, 0, 0], (4, 1)))
+    ...     farm.commit()
+    ...     (farm.gauss_points, farm.rve_runs, round(float(s[0, 2]) / -1e-4 / 5e7, 9))
+    (4, 1, 1.0)
+    """
 
     def __init__(self, workers: list[Any], tangent: str = "analytical", dedup: bool = True,
                  strain_quantum: float = 1e-15, tangent_delta: float = 1e-5, **dem_options: Any):
