@@ -124,6 +124,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--out", default="uniaxial_strain_out", help="run folder")
     p.add_argument("--json", default=None, help="write the metrics here")
     p.add_argument("--no-output", action="store_true", help="no VTU/PVD and no PNG (timing runs)")
+    p.add_argument("--cache", default=str(DEFAULT_CACHE), help="folder of the packings (HDF5, by input hash)")
     return p.parse_args(argv)
 
 
@@ -135,7 +136,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cell = args.cell or (0.008 if args.quick else 0.02)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rves = material_rves(cell=cell, pressure=args.pressure)
+    rves = material_rves(cell=cell, pressure=args.pressure, cache_dir=args.cache)
     for r in rves.values():
         print(r.describe(), flush=True)
     with AppSet("inprocess" if args.inprocess else "process", run_dir=out / "logs") as apps:
