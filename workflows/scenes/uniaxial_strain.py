@@ -203,13 +203,20 @@ def write_figure(rows: list[dict], rves: dict[str, MaterialRve], path: Path) -> 
     for a, (name, _) in zip(ax[2:], MATERIALS):
         rv = rves[name]
         sp = rv.scene["spheres"]
-        for c, rad in zip(np.asarray(sp["center"]), np.asarray(sp["radius"])):
-            a.add_patch(plt.Circle((c[0], c[2]), rad, alpha=0.35, color="tab:blue" if name == "soft" else "tab:red"))
         cell = np.asarray(rv.scene["cell"])
+        y_mid = 0.5 * cell[1, 1]
+        for c, rad in zip(np.asarray(sp["center"]), np.asarray(sp["radius"])):
+            dy = (c[1] - y_mid + 0.5 * cell[1, 1]) % cell[1, 1] - 0.5 * cell[1, 1]   # nearest periodic image
+            if abs(dy) < rad:                        # the section of the sphere by the plane y = mid-cell
+                for sx in (-1, 0, 1):
+                    for sz in (-1, 0, 1):
+                        a.add_patch(plt.Circle((c[0] % cell[0, 0] + sx * cell[0, 0], c[2] % cell[2, 2] + sz * cell[2, 2]),
+                                               np.sqrt(rad ** 2 - dy ** 2), alpha=0.6,
+                                               color="tab:blue" if name == "soft" else "tab:red"))
         a.set_xlim(0, cell[0, 0])
         a.set_ylim(0, cell[2, 2])
         a.set_aspect("equal")
-        a.set_title(f"RVE {name}: {rv.n_spheres} spheres, E17 {rv.eq17_young / 1e6:.0f} MPa", fontsize=9)
+        a.set_title(f"RVE {name}: {rv.n_spheres} spheres, E17 {rv.eq17_young / 1e6:.0f} MPa (section y = mid)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
