@@ -149,6 +149,7 @@ class RveFarm:
         self.load = [0.0] * len(self.workers)
         self._trial: list[tuple[_Run, np.ndarray]] | None = None
         self.rve_evaluations = 0                 # RVE solves (one per distinct trial strain)
+        self._next_id = 0
         self.compute_s = [0.0] * len(self.workers)   # each worker's compute_time (cumulative, its own clock)
         self.critical_s = 0.0                    # sum over farm calls of the busiest worker's compute
 
@@ -191,7 +192,8 @@ class RveFarm:
         self._wait(futures)
 
     def _new_run(self, point: RvePoint, history: list[np.ndarray], key: str, place: bool = True) -> _Run:
-        run = _Run(point, -1, f"rve{len(self.runs)}", list(history), key)
+        run = _Run(point, -1, f"rve{self._next_id}", list(history), key)    # never reused: scenes stay
+        self._next_id += 1
         self.runs.append(run)
         if place:
             self._place([run])
