@@ -309,7 +309,7 @@ class RveFarm:
             target[k].history.append(eps.copy())
             target[k].history_key = chain(target[k].history_key, eps)
         self.gp_run = [target[int(k)] for k in self._trial_of_gp]
-        self.runs = [r for r in self.runs if any(r is g for g in self.gp_run)]
+        # every run keeps the Gauss points of its last round, so no run is ever left unused
         self._snapshot([r for r in self.runs if all(r is not x for x in replay)])
         if replay:
             self._replay(replay)
