@@ -1,7 +1,7 @@
 """Serving an Application over Zenoh, and the process entry every app kind uses (:func:`app_main`).
 
-Queries arrive on Zenoh's callback thread and are queued; the serving thread (the main thread of an
-app process) decodes, dispatches and replies one at a time, so an app never sees two calls at once.
+Queries wait in Zenoh's FIFO; one serving thread decodes, dispatches and replies one at a time, so an
+app never sees two calls at once.
 A malformed request gets an error reply and the server keeps serving; only ``terminate`` (or SIGTERM /
 SIGINT) stops it.
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import queue
 import signal
 import sys
 import threading
@@ -24,12 +23,15 @@ from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import InvalidInput
 from .mesh import Mesh
-from .transport import (API_METHODS, CONTROL_METHODS, DEFAULT_NAMESPACE, Node, TransportConfig, alive_key,
-                        config_from_env, error_payload, rpc_key)
+from .proxy_api import API_METHODS, CONTROL_METHODS
+from .shm import SHM_TOKEN
+from .transport import (DEFAULT_NAMESPACE, REPLY_PICKUP_S, Node, TransportConfig, alive_key, config_from_env,
+                        error_payload, rpc_key)
 
 log = logging.getLogger("mupif_lite.server")
 MESH_CACHE_SIZE = 32
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+_REQUEST_KEYS = ({"method", "args", "kwargs", "meshes"}, {"method", "args", "kwargs", "meshes", "shm"})
 
 
 class _MeshCache(OrderedDict):
@@ -43,36 +45,39 @@ class _MeshCache(OrderedDict):
 
 
 class Server:
-    def __init__(self, app: Application, name: str, node: Node, in_main_thread: bool = False):
-        """``in_main_thread``: run calls in the thread of :meth:`serve_forever` (for solvers that need the
-        main thread); otherwise they run on Zenoh's callback thread, which saves ~35 us per call."""
+    def __init__(self, app: Application, name: str, node: Node):
+        """Serve ``app`` at once: queries wait in Zenoh's own FIFO and one serving thread takes them in
+        order, so no Python runs on Zenoh's threads and a long solveStep holds none of them; the main
+        thread stays free for signals. Tiny-call latency is the same as answering from Zenoh's callback
+        thread within noise (three interleaved runs: 354/355, 408/385, 316/326 us)."""
         self.app = app
-        self.in_main_thread = in_main_thread
         self.name = name
         self.node = node
         self.key = rpc_key(node.namespace, name)
         self.mesh_cache: _MeshCache = _MeshCache()
-        self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.calls = 0
-        self._queryable = node.session.declare_queryable(self.key, self._queue.put if in_main_thread else self.handle)
+        self._queryable = node.session.declare_queryable(self.key)
         self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
+        self._thread = threading.Thread(target=self._serve_queries, name=f"serve-{name}", daemon=True)
+        self._thread.start()
         log.info("serving %s on %s", type(app).__name__, self.key)
 
-    def serve_forever(self) -> None:
-        while not self.in_main_thread and not self._stop.wait(0.2):
-            pass
+    def _serve_queries(self) -> None:
         while not self._stop.is_set():
             try:
-                query = self._queue.get(timeout=0.2)
-            except queue.Empty:
-                continue
+                query = self._queryable.recv()
+            except Exception:  # the queryable was undeclared or the session closed
+                break
             self.handle(query)
 
+    def serve_forever(self) -> None:
+        """Block until ``terminate`` or :meth:`stop` (the serving thread does the work)."""
+        while not self._stop.wait(0.2):
+            pass
+
     def serve_in_thread(self) -> threading.Thread:
-        t = threading.Thread(target=self.serve_forever, name=f"serve-{self.name}", daemon=True)
-        t.start()
-        return t
+        return self._thread
 
     def stop(self) -> None:
         self._stop.set()
@@ -90,47 +95,52 @@ class Server:
         method = "?"
         try:
             try:
-                method, args, kwargs, caller_meshes = self._parse(query)
+                method, args, kwargs, caller_meshes, reply_shm = self._parse(query)
                 result = self._dispatch(method, args, kwargs)
-                out = encode({"ok": result}, known_meshes=caller_meshes)
+                out = encode({"ok": result}, known_meshes=caller_meshes,
+                             shm=self.node.shm_alloc(REPLY_PICKUP_S) if reply_shm else None)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:
                 level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
                 log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
                 out = encode({"error": error_payload(exc)})
-            query.reply(self.key, self.node.payload(out))  # replies inherit the query's congestion control
+            query.reply(query.key_expr, out)  # replies inherit the query's congestion control
         finally:
             query.drop()
         if method == "terminate":
             self._stop.set()
 
-    def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str]]:
-        if query.payload is None:
+    def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str], bool]:
+        payload = query.payload
+        if payload is None:
             raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
-        req = decode(query.payload.to_bytes(), mesh_cache=self.mesh_cache)
-        if not isinstance(req, dict) or set(req) != {"method", "args", "kwargs", "meshes"}:
-            raise CodecError("request must be {method, args, kwargs, meshes}")
+        req = decode(payload.to_bytes(), mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
+        if type(req) is not dict or req.keys() not in _REQUEST_KEYS:
+            raise CodecError("request must be {method, args, kwargs, meshes[, shm]}")
         method, args, kwargs, meshes = req["method"], req["args"], req["kwargs"], req["meshes"]
-        if not isinstance(method, str) or not isinstance(args, list) or not isinstance(kwargs, dict) \
-                or not isinstance(meshes, list) or not all(isinstance(h, str) for h in meshes):
+        if type(method) is not str or type(args) is not list or type(kwargs) is not dict \
+                or type(meshes) is not list or not all(type(h) is str for h in meshes):
             raise CodecError("request: method must be a str, args a list, kwargs a dict, meshes a list of str")
         if method not in API_METHODS and method not in CONTROL_METHODS:
             raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
-        return method, args, kwargs, set(meshes)
+        # the caller can open our segments exactly when it has our token (same host, /dev/shm and user)
+        reply_shm = self.node.shm_enabled and req.get("shm") == SHM_TOKEN
+        return method, args, kwargs, set(meshes), reply_shm
 
     def _dispatch(self, method: str, args: list, kwargs: dict) -> Any:
         if method == "ping":
             return time.time()
         if method == "batch":
             if len(args) != 1 or not isinstance(args[0], list) or not all(
-                    isinstance(c, list) and len(c) == 2 and isinstance(c[0], str) and isinstance(c[1], list) for c in args[0]):
-                raise InvalidInput("batch: expected one list of [method, args] pairs")
+                    isinstance(c, list) and len(c) == 3 and isinstance(c[0], str) and isinstance(c[1], list)
+                    and isinstance(c[2], dict) for c in args[0]):
+                raise InvalidInput("batch: expected one list of [method, args, kwargs] triples")
             results = []
-            for sub_method, sub_args in args[0]:
+            for sub_method, sub_args, sub_kwargs in args[0]:
                 if sub_method not in API_METHODS:
                     raise InvalidInput(f"batch: {sub_method!r} is not an API method; the API has: {', '.join(API_METHODS)}")
-                results.append(self._dispatch(sub_method, sub_args, {}))
+                results.append(self._dispatch(sub_method, sub_args, sub_kwargs))
             return results
         result = getattr(self.app, method)(*args, **kwargs)
         if isinstance(result, Metadata):
@@ -178,7 +188,7 @@ def app_main(make_app: Callable[[argparse.Namespace], Application],
 
     app = make_app(args)
     node = Node(cfg, args.namespace)
-    server = Server(app, name, node, in_main_thread=bool(getattr(app, "needs_main_thread", False)))
+    server = Server(app, name, node)
     print(f"mupif-lite: {kind} app {name!r} serving on {server.key} via {', '.join(cfg.connect or cfg.listen)}",
           file=sys.stderr, flush=True)
     try:

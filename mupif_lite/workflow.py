@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import time
 from concurrent.futures import Future
 from typing import Any
 
@@ -28,7 +29,20 @@ MODES = ("process", "inprocess")
 
 
 class LocalProxy(ApplicationCalls):
-    """An in-process app behind the proxy interface; arguments and results cross the codec."""
+    """An in-process app behind the proxy interface; arguments and results cross the codec.
+
+    >>> import numpy as np
+    >>> from mupif_lite import Field
+    >>> from mupif_lite.echo_app import EchoApp
+    >>> echo = LocalProxy(EchoApp(), "echo-0")
+    >>> sent = np.ones((2, 3))
+    >>> echo.setField(Field("displacement", sent))
+    >>> back = echo.getField("displacement", 0.0)
+    >>> back.values is sent, np.array_equal(back.values, sent)    # a copy, as over the wire
+    (False, True)
+    >>> echo.call_async("getCriticalTimeStep").result()
+    0.5
+    """
 
     def __init__(self, app: Application, name: str):
         self._app = app
@@ -44,13 +58,17 @@ class LocalProxy(ApplicationCalls):
     def with_timeout(self, seconds: float) -> "LocalProxy":
         return self
 
-    def batch(self, calls: list[tuple]) -> list[Any]:
-        return [self._invoke(c[0], tuple(c[1:]), {}) for c in calls]
+    def _run_batch(self, entries: list[list]) -> list[Any]:
+        return [self._invoke(method, tuple(args), kwargs) for method, args, kwargs in entries]
+
+    def ping(self) -> float:
+        return time.time()
 
     def call_async(self, method: str, *args: Any, **kwargs: Any) -> Future:
+        """Runs the call at once (an in-process app has no other thread) and returns its Future."""
         future: Future = Future()
         try:
-            future.set_result(self._invoke(method, args, kwargs))
+            future.set_result(self._bound(method)(*args, **kwargs))
         except Exception as exc:
             future.set_exception(exc)
         return future
@@ -68,6 +86,18 @@ def create_local_app(kind: str, args: list[str] | tuple[str, ...] = ()) -> Appli
 
 
 class AppSet:
+    """The apps of one workflow, started by kind; ``close`` (or the end of the ``with``) stops them all.
+
+    ``mode="process"`` starts each app as a process behind a Zenoh proxy; ``"inprocess"`` builds it here
+    behind a :class:`LocalProxy` (same calls, same codec round trip):
+
+    >>> with AppSet(mode="inprocess") as apps:
+    ...     echo = apps.get("echo")
+    ...     echo.initialize(rows=1)
+    ...     echo.getField("displacement", 0.0).values
+    array([[0., 1., 2.]])
+    """
+
     def __init__(self, mode: str = "process", run_dir: str | os.PathLike | None = None):
         if mode not in MODES:
             raise ValueError(f"AppSet.mode: expected one of {MODES}, got {mode!r}")

@@ -41,6 +41,8 @@ def test_quick_run_writes_both_codes_and_balances_every_step(quick_cli):
     assert m["force_balance_rel"] < 1e-10 and m["moment_balance_rel"] < 1e-10
     assert all(r["force_balance_rel"] < 1e-10 for r in summary["rows"])
     assert m["hub_force_peak"] > 0 and m["coupling_steps"] == soil_tire.QUICK_STEPS
+    # work of the interface forces over the loading, DEM side against FEM side: measured 1.4e-5
+    assert m["interface_energy_rel"] < 1e-4
     # the FEM's hub reaction balances the interface loads (static FEM), where checked: measured 6.7e-11
     assert m["hub_reaction_vs_interface_rel"] < 1e-9
     assert (out / "fem.pvd").exists() and (out / "dem_0.pvd").exists() and (out / "summary.json").exists()
@@ -50,6 +52,13 @@ def test_quick_run_writes_both_codes_and_balances_every_step(quick_cli):
     assert "displacement" in meshio.read(sorted(out.glob("dem_0_*.vtu"))[-1]).point_data
     pytest.importorskip("matplotlib")
     assert (out / "figure.png").stat().st_size > 10_000
+
+
+def test_inprocess_gives_the_numbers_of_the_processes(quick_cli):
+    _, processes = quick_cli
+    inprocess = soil_tire.run(quick=True, mode="inprocess")
+    keys = ("force_x", "force_y", "force_z", "interface_residual", "unbalanced_force", "work_dem")
+    assert [[r[k] for k in keys] for r in inprocess["rows"]] == [[r[k] for k in keys] for r in processes["rows"]]
 
 
 def test_implicit_passes_the_interface_work_and_agrees_with_staggered(quick_cli):
@@ -71,21 +80,24 @@ def test_soft_tire_staggered_stops_and_implicit_converges():
     assert m["interface_energy_rel"] < 0.01    # measured 7e-4
 
 
-@pytest.mark.slow
 def test_global_equilibrium_after_settling_at_peak_load():
     with AppSet("inprocess") as apps:
         wf = soil_tire.build(apps, quick=True, progress=False)
         wf.probe_every = 1
         half = wf.steps // 2
         wf.run(half)
+        dem = apps.local[1]
         peak = wf.fem_time_step(half)
         wf.fem_time_step = lambda n: TimeStep(n, peak.time, peak.dt, peak.targetTime)   # hold the hub
-        for _ in range(1000):
-            wf.steps += 1
-            row = wf.step()
-            if row["unbalanced_force"] < SETTLED:
-                break
-        dem = apps.local[1]
+        wf.steps += 2
+        wf.step()   # the staggered DEM follows the FEM one step later: the facets reach the peak now
+        # settle the soil under the held tire with the DEM alone (its facets stay where they are), then one
+        # more coupled step at the same load, so that the FEM reaction is that of the settled forces
+        dt = float(dem.getProperty("time_step", 0.0).value)
+        t_settle = wf.dem_time_step(half + 1).time + SETTLE_STEPS * dt
+        dem.solveStep(TimeStep(half + 1, t_settle, SETTLE_STEPS * dt))
+        wf.dem_time_step = lambda n: TimeStep(n, t_settle + (n - half - 1) * wf.sub.dt, wf.sub.dt)
+        row = wf.step()
         contact = dem.getField("particle_force", 0.0).values
         radius = dem.getField("particle_radius", 0.0).values
     weight = setup.SOIL_MATERIAL["density"] * 4 / 3 * np.pi * radius ** 3
@@ -93,9 +105,11 @@ def test_global_equilibrium_after_settling_at_peak_load():
     on_blocked = contact[wf.blocked].sum(0) - (weight[free, None] * np.asarray(setup.GRAVITY)).sum(0)
     hub = np.array([row["hub_reaction_x"], row["hub_reaction_y"], row["hub_reaction_z"]])
     assert row["unbalanced_force"] < SETTLED
-    assert np.linalg.norm(on_blocked - hub) < 1e-3 * np.linalg.norm(hub)   # measured 1.1e-4 (460 steps to 1.5e-3)
+    # measured 1.6e-4 (unbalanced force 2e-4 after 10 000 DEM steps; 1.4e-4 after 20 000)
+    assert np.linalg.norm(on_blocked - hub) < 1e-3 * np.linalg.norm(hub)
 
 
+SETTLE_STEPS = 10_000
 SETTLED = 1.5e-3
 
 
