@@ -35,6 +35,7 @@ def _run(mode: str, workers: int, rves, tmp_path, steps: int = 2, dedup: bool = 
         return fe2.run(on_row=on_row), farm.placement()
 
 
+@pytest.mark.slow
 def test_processes_and_in_process_give_identical_numbers(rves, tmp_path):
     """Layered oedometer (2 steps), 16 RVEs (dedup off) on 2 worker processes + a FEM process against 1 in-process
     worker: every row (strains, stresses, Newton iterations, residuals) identical (measured: bit for bit);
