@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -70,26 +70,8 @@ def chain(key: str, strain: np.ndarray) -> str:
 
 
 def _start_batch(proxy: Any, calls: list[tuple]) -> Future:
-    """One batch in flight: a remote proxy's call_async("batch"); an in-process one runs it now."""
-    if hasattr(proxy, "key"):                   # AppProxy (Zenoh)
-        return proxy.call_async("batch", [[c[0], list(c[1:])] for c in calls])
-    fut: Future = Future()
-    try:
-        fut.set_result(proxy.batch(calls))
-    except Exception as exc:                    # noqa: BLE001 - handed to the waiter like a remote error
-        fut.set_exception(exc)
-    return fut
-
-
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _pool() -> ThreadPoolExecutor:
-    """Threads that wait for calls with keyword arguments (initialize), which a batch cannot carry."""
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=16, thread_name_prefix="rve-farm")
-    return _POOL
+    """One batch in flight (``call_async``: a remote proxy's runs in a thread, an in-process one at once)."""
+    return proxy.call_async("batch", calls)
 
 
 def default_workers() -> int:
@@ -177,7 +159,7 @@ class RveFarm:
         futures = {}
         for w in sorted({r.worker for r in runs}):
             scenes = {r.object_id: r.point.scene for r in runs if r.worker == w}
-            futures[w] = _pool().submit(self.workers[w].initialize, scenes=scenes, **self.dem_options)
+            futures[w] = self.workers[w].call_async("initialize", scenes=scenes, **self.dem_options)
         self._wait(futures)
         stress, _ = self._solve({id(r): (r, np.zeros(6)) for r in runs}, with_tangent=False)
         for r in runs:
