@@ -132,7 +132,7 @@ class FE2(Workflow):
             self.residuals.append(residual)
             if residual <= self.rtol:
                 break
-            if len(self.residuals) >= 5 and residual > 0.5 * min(self.residuals[-5:-1]):
+            if len(self.residuals) >= 5 and residual > 0.5 * self.residuals[-5]:   # not halved in 4 iterations
                 raise CouplingDiverged(
                     f"fe2: Newton stagnates at step {n}: residual norms {', '.join(f'{r:.2e}' for r in self.residuals)} "
                     f"stay above rtol {self.rtol:g} (tangent {self.tangent}). Either the tangent is too far from the "
