@@ -92,8 +92,8 @@ def start_workers(apps: Any, n: int | None = None, backend: str = "builtin", pre
 class RveFarm:
     """Gauss-point RVEs on ``workers`` (DEM app proxies); see the module docstring for the rules.
 
-    ``tangent``: 'analytical' (eq. 17), 'numerical' (forward difference of the relaxed RVE, strain step
-    ``tangent_delta``) or 'none' (stress only). ``dem_options`` go to every DEM initialize (strain_steps,
+    ``tangent``: 'analytical' (eq. 17), 'numerical' (difference of the relaxed RVE, strain step
+    ``tangent_delta``, ``tangent_scheme`` 'forward' or 'central') or 'none' (stress only). ``dem_options`` go to every DEM initialize (strain_steps,
     relax_tol, ...).
 
     Example (a frictionless simple cubic lattice RVE of 27 spheres, in-process; E = kN/d = 5e7 Pa)::
@@ -114,7 +114,8 @@ class RveFarm:
     """
 
     def __init__(self, workers: list[Any], tangent: str = "analytical", dedup: bool = True,
-                 strain_quantum: float = 1e-15, tangent_delta: float = 1e-5, **dem_options: Any):
+                 strain_quantum: float = 1e-15, tangent_delta: float = 1e-5, tangent_scheme: str = "forward",
+                 **dem_options: Any):
         if not workers:
             raise InvalidInput("RveFarm: give at least one DEM worker")
         if tangent not in TANGENTS:
@@ -124,7 +125,7 @@ class RveFarm:
         self.workers = list(workers)
         self.tangent, self.dedup, self.quantum = tangent, bool(dedup), float(strain_quantum)
         self.dem_options = dict(dem_options, tangent="numerical" if tangent == "numerical" else "analytical",
-                                tangent_delta=tangent_delta)
+                                tangent_delta=tangent_delta, tangent_scheme=tangent_scheme)
         self.points: list[RvePoint] = []
         self.gp_run: list[_Run] = []             # the committed run of each Gauss point
         self.runs: list[_Run] = []

@@ -2,7 +2,7 @@
 
 initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, output_every=0,
            strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
-           tangent_delta=1e-5)
+           tangent_delta=1e-5, tangent_scheme="forward"|"central")
   ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
   pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
   Output (``out_dir``): finishStep(tstep) writes one VTU per scene (PVD ``dem_<objectID>.pvd``) when
@@ -116,9 +116,11 @@ class DemApp(Application):
                     backend: str | None = None, out_dir: str | None = None, output_every: int = 0,
                     vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
-                    tangent: str = "numerical", tangent_delta: float = 1e-5) -> None:
+                    tangent: str = "numerical", tangent_delta: float = 1e-5, tangent_scheme: str = "forward") -> None:
         if (scene is None) == (scenes is None):
             raise InvalidInput("dem.initialize: give exactly one of scene (a Scene.to_dict()) or scenes {objectID: dict}")
+        if tangent_scheme not in ("forward", "central"):
+            raise InvalidInput(f"dem.initialize: tangent_scheme {tangent_scheme!r} is not 'forward' or 'central'")
         if tangent not in ("numerical", "analytical"):
             raise InvalidInput(f"dem.initialize: tangent {tangent!r} is not 'numerical' or 'analytical'")
         output_every = int(output_every if vtk_every is None else vtk_every)
@@ -126,7 +128,7 @@ class DemApp(Application):
             raise InvalidInput(f"dem.initialize: output_every must be >= 0 (0: at every finishStep), got {output_every}")
         opts = dict(out_dir=out_dir, output_every=output_every, strain_steps=int(strain_steps),
                     relax_tol=float(relax_tol), relax_max_steps=int(relax_max_steps), tangent=tangent,
-                    tangent_delta=float(tangent_delta))
+                    tangent_delta=float(tangent_delta), tangent_scheme=tangent_scheme)
         todo = {objectID: scene} if scene is not None else dict(scenes)
         for oid, sd in todo.items():
             if not isinstance(sd, dict):
@@ -226,7 +228,7 @@ class DemApp(Application):
         if slot.opts["tangent"] == "analytical":
             return P.analytical_stiffness(b.contacts(), abs(float(np.linalg.det(b.cell()))))
         return P.numerical_tangent(b, slot.opts["tangent_delta"], slot.opts["strain_steps"], slot.opts["relax_tol"],
-                                   slot.opts["relax_max_steps"])
+                                   slot.opts["relax_max_steps"], scheme=slot.opts["tangent_scheme"])
 
     def _set_field(self, field: Field, objectID: int | str) -> None:
         slot = self.slot(objectID)

@@ -105,23 +105,33 @@ def relax_or_raise(backend: Backend, tol: float, max_steps: int) -> dict:
 
 
 def numerical_tangent(backend: Backend, delta: float = 1e-5, nsteps: int = 10, tol: float = 1e-3,
-                      max_steps: int = 20_000, relax_each: bool = True) -> np.ndarray:
+                      max_steps: int = 20_000, relax_each: bool = True, scheme: str = "forward") -> np.ndarray:
     """6x6 tangent by perturbing each Voigt strain component by ``delta`` from the current (relaxed)
-    state, relaxing to ``tol`` and differencing the eq. 15 stress; the state is restored afterwards."""
+    state, relaxing to ``tol`` and differencing the eq. 15 stress: ``forward`` (sigma(+delta) - sigma) /
+    delta, six relaxations) or ``central`` (sigma(+delta) - sigma(-delta)) / 2 delta, twelve); the state is
+    restored afterwards."""
+    if scheme not in ("forward", "central"):
+        raise InvalidInput(f"numerical_tangent: scheme {scheme!r} is not 'forward' or 'central'")
     snap = backend.snapshot()
     sigma0 = backend.stress()
     d = np.zeros((6, 6))
+
+    def perturbed(j: int, sign: float) -> tuple[np.ndarray, float]:
+        backend.restore(snap)
+        e = np.zeros(6)
+        e[j] = sign * delta
+        applied = apply_strain_increment(backend, e, nsteps)
+        if relax_each:
+            relax(backend, tol, max_steps)
+        # the strain the cell actually took (engineering shear for j >= 3)
+        got = applied[(0, 1, 2, 1, 2, 0)[j], (0, 1, 2, 2, 0, 1)[j]] * (1.0 if j < 3 else 2.0)
+        return backend.stress(), got
+
     try:
         for j in range(6):
-            backend.restore(snap)
-            e = np.zeros(6)
-            e[j] = delta
-            applied = apply_strain_increment(backend, e, nsteps)
-            if relax_each:
-                relax(backend, tol, max_steps)
-            # divide by the strain the cell actually took (engineering shear for j >= 3)
-            got = applied[(0, 1, 2, 1, 2, 0)[j], (0, 1, 2, 2, 0, 1)[j]] * (1.0 if j < 3 else 2.0)
-            d[:, j] = (backend.stress() - sigma0) / got
+            s_plus, e_plus = perturbed(j, 1.0)
+            s_minus, e_minus = perturbed(j, -1.0) if scheme == "central" else (sigma0, 0.0)
+            d[:, j] = (s_plus - s_minus) / (e_plus - e_minus)
     finally:
         backend.restore(snap)
     return d

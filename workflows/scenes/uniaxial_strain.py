@@ -109,6 +109,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--strain", type=float, default=-1e-2, help="total eps_zz of the sample (default -1e-2)")
     p.add_argument("--steps", type=int, default=None, help="load steps (default 50, 10 with --quick)")
     p.add_argument("--tangent", choices=("analytic", "numerical", "secant"), default="numerical")
+    p.add_argument("--tangent-scheme", choices=("forward", "central"), default="forward",
+                   help="difference of the numerical tangent (central: twice the relaxations)")
     p.add_argument("--layout", choices=LAYOUTS, default="seed", help="seed: side by side, every DOF prescribed "
                    "(16 Gauss points -> 2 RVE runs); layered: stacked, the interface free (Newton iterates)")
     p.add_argument("--cell", type=float, default=None, help="RVE cell size (default 0.02; 0.008 with --quick)")
@@ -141,7 +143,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with AppSet("inprocess" if args.inprocess else "process", run_dir=out / "logs") as apps:
         workers = start_workers(apps, args.workers, backend=args.backend)
         farm = RveFarm(workers, tangent="numerical" if args.tangent == "numerical" else "analytical",
-                       dedup=not args.no_dedup, relax_tol=args.relax_tol,
+                       dedup=not args.no_dedup, relax_tol=args.relax_tol, tangent_scheme=args.tangent_scheme,
                        **({} if args.no_output else {"out_dir": str(out.resolve() / "rve")}))
         fe2 = FE2({"fem": apps.get("fem")}, farm, out_dir=out)
         fe2.initialize(steps=steps, problem=oedometer_problem(args.strain, steps, args.rtol, args.layout), points=rve_points(rves),
