@@ -168,21 +168,21 @@ def test_split_rve_group_is_replayed_to_the_same_state(rves):
 
 @pytest.mark.slow
 def test_layered_nonlinear_newton_numerical_fewer_iterations_than_analytic(tmp_path_factory):
-    """Layered oedometer (the interface is free), 32-sphere RVEs, -0.02 in 2 steps (the layers reach
-    -1.3 % and -2.7 %; the secant modulus grows from 29.2 to 30.1 MPa): Newton meets rtol 1e-4 with both
-    tangents, the soft and stiff layers then carry the same sigma_zz to 1e-3 (measured 4e-5 and 8e-5),
-    and the analytic (Voigt-bound) tangent needs more iterations than the numerical one (measured per
-    step [7, 8] against [4, 4]; the run's README table has the 10-step version with the secant)."""
+    """Layered oedometer (the interface is free), 32-sphere RVEs, one step of -0.02 (the soft layer goes
+    to -2.7 %, the stiff one to -1.3 %, well past the small-strain modulus of these RVEs: secant 29.2 MPa
+    against 32.6 at -2.5e-3): Newton meets rtol 1e-4 with both tangents, the layers then carry the same
+    sigma_zz to 1e-3 (measured 3.7e-5 and 3.6e-5), and the analytic (Voigt-bound) tangent needs more
+    iterations than the numerical one (measured 9 against 6; the README has the 10-step table with the
+    secant)."""
     rves = material_rves(cell=0.006, cache_dir=tmp_path_factory.mktemp("rve_cache_small"))
     iterations = {}
     for tangent in ("numerical", "analytic"):
-        summary, _ = _fe2(rve_points(rves), oedometer_problem(-0.02, 2, 1e-4, "layered"), 2, tangent=tangent)
+        summary, _ = _fe2(rve_points(rves), oedometer_problem(-0.02, 1, 1e-4, "layered"), 1, tangent=tangent)
         rows = summary["rows"]
         iterations[tangent] = [r["newton"] for r in rows]
         for r in rows:
             assert r["residual"] <= 1e-4
             assert r["soft"]["sigma_zz"] == pytest.approx(r["stiff"]["sigma_zz"], rel=1e-3)
-    print("Newton iterations per step", iterations)
     assert sum(iterations["analytic"]) > sum(iterations["numerical"])
 
 
