@@ -14,12 +14,14 @@ TOOL_MODULES: dict[str, str] = {  # `mupif-lite <kind> ...` and `mupif-lite benc
     "fem": "apps.fem_app.cli",
     "dem": "apps.dem_app.cli",
     "scene": "workflows.scenes.cli",  # `mupif-lite bench scene NAME`: speed against error of a scene
+    "farm": "workflows.rve_farm_bench",  # `mupif-lite bench farm`: RVE farm throughput, 1 and 2 workers
 }
 SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
     "demo": "workflows.demo",
     "soil-tire": "workflows.scenes.soil_tire",
     "three-point-bending": "workflows.scenes.three_point_bending",
     "cantilever-impact": "workflows.scenes.cantilever_impact",
+    "uniaxial-strain": "workflows.scenes.uniaxial_strain",
 }
 
 

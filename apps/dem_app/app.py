@@ -2,7 +2,7 @@
 
 initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, output_every=0,
            strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
-           tangent_delta=1e-5)
+           tangent_delta=1e-5, tangent_scheme="forward"|"central")
   ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
   pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
   Output (``out_dir``): finishStep(tstep) writes one VTU per scene (PVD ``dem_<objectID>.pvd``) when
@@ -10,15 +10,19 @@ initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, outpu
   and the same output_every write at the same steps and times. ``vtk_every`` is the old name of output_every.
 
 solveStep(tstep) advances every scene: a periodic scene with a pending ``macro_strain`` is brought to it
-(strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; any
-other scene integrates round((tstep.time - time) / dt) steps (at least one).
+(strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; a
+periodic scene that has been given a macro_strain before is strain-driven from then on and is left as it
+is (an RVE of a farm keeps the state it was restored to); any other scene integrates
+round((tstep.time - time) / dt) steps (at least one).
 
 Fields (``objectID`` selects the scene):
 - out: particle_position / particle_velocity / particle_force / particle_radius (particle rows = sphere
   ids), facet_force / facet_moment (cell rows = facet triangles; moment about the facet centroid),
   facet_node_force (node rows: facet forces spread with barycentric weights), facet_node_position,
   contact_force / contact_ids (point rows = real sphere-sphere contacts: the force on id2, and (id1, id2);
-  ask both in one batch, their rows match), rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17).
+  ask both in one batch, their rows match), rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6:
+  numerical by strain perturbation, or eq. 17; the time a numerical tangent takes counts in compute_time
+  like a solveStep).
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
@@ -31,6 +35,7 @@ coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
 """
 from __future__ import annotations
 
+import time as _time
 from typing import Any
 
 import numpy as np
@@ -78,6 +83,7 @@ class _Slot:
         self.backend = backend
         self.opts = opts
         self.pending_strain: np.ndarray | None = None
+        self.strain_driven = False            # once given a macro_strain, never time-stepped
         self.series = None
 
 
@@ -123,7 +129,8 @@ class DemApp(ElementSurfaceHost, Application):
                     backend: str | None = None, out_dir: str | None = None, output_every: int = 0,
                     vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
-                    tangent: str = "numerical", tangent_delta: float = 1e-5, element_surfaces: dict | None = None) -> None:
+                    tangent: str = "numerical", tangent_delta: float = 1e-5, tangent_scheme: str = "forward",
+                    element_surfaces: dict | None = None) -> None:
         if element_surfaces is not None:
             if scene is not None or scenes is not None:
                 raise InvalidInput("dem.initialize: give element_surfaces or scene(s), one per call (other objectIDs)")
@@ -131,6 +138,8 @@ class DemApp(ElementSurfaceHost, Application):
             return
         if (scene is None) == (scenes is None):
             raise InvalidInput("dem.initialize: give exactly one of scene (a Scene.to_dict()) or scenes {objectID: dict}")
+        if tangent_scheme not in ("forward", "central"):
+            raise InvalidInput(f"dem.initialize: tangent_scheme {tangent_scheme!r} is not 'forward' or 'central'")
         if tangent not in ("numerical", "analytical"):
             raise InvalidInput(f"dem.initialize: tangent {tangent!r} is not 'numerical' or 'analytical'")
         output_every = int(output_every if vtk_every is None else vtk_every)
@@ -138,7 +147,7 @@ class DemApp(ElementSurfaceHost, Application):
             raise InvalidInput(f"dem.initialize: output_every must be >= 0 (0: at every finishStep), got {output_every}")
         opts = dict(out_dir=out_dir, output_every=output_every, strain_steps=int(strain_steps),
                     relax_tol=float(relax_tol), relax_max_steps=int(relax_max_steps), tangent=tangent,
-                    tangent_delta=float(tangent_delta))
+                    tangent_delta=float(tangent_delta), tangent_scheme=tangent_scheme)
         todo = {objectID: scene} if scene is not None else dict(scenes)
         for oid, sd in todo.items():
             if not isinstance(sd, dict):
@@ -171,7 +180,7 @@ class DemApp(ElementSurfaceHost, Application):
                 P.apply_macro_strain(b, slot.pending_strain, slot.opts["strain_steps"])
                 slot.pending_strain = None
                 P.relax_or_raise(b, slot.opts["relax_tol"], slot.opts["relax_max_steps"])
-            else:
+            elif not slot.strain_driven:
                 n = max(1, int(round((tstep.time - b.time) / b.dt)))
                 b.step(n)
 
@@ -226,7 +235,12 @@ class DemApp(ElementSurfaceHost, Application):
         if fieldID == "rve_stress":
             return Field(fieldID, b.stress().reshape(1, 6), Location.GLOBAL, time=time)
         if fieldID == "rve_tangent":
-            return Field(fieldID, self._tangent(self.slot(objectID)).reshape(1, 6, 6), Location.GLOBAL, time=time)
+            start = _time.perf_counter()     # a numerical tangent steps the RVE: count it as compute
+            try:
+                d = self._tangent(self.slot(objectID))
+            finally:
+                self.compute_time += _time.perf_counter() - start
+            return Field(fieldID, d.reshape(1, 6, 6), Location.GLOBAL, time=time)
         raise InvalidInput(f"dem.getField: {fieldID!r} not handled")  # unreachable: checked by the API
 
     @staticmethod
@@ -240,7 +254,7 @@ class DemApp(ElementSurfaceHost, Application):
         if slot.opts["tangent"] == "analytical":
             return P.analytical_stiffness(b.contacts(), abs(float(np.linalg.det(b.cell()))))
         return P.numerical_tangent(b, slot.opts["tangent_delta"], slot.opts["strain_steps"], slot.opts["relax_tol"],
-                                   slot.opts["relax_max_steps"])
+                                   slot.opts["relax_max_steps"], scheme=slot.opts["tangent_scheme"])
 
     def _set_field(self, field: Field, objectID: int | str) -> None:
         if field.quantity in SURFACE_FIELDS_IN:
@@ -275,6 +289,7 @@ class DemApp(ElementSurfaceHost, Application):
             if b.scene.cell is None:
                 raise InvalidInput(f"dem.setField(macro_strain): scene {objectID!r} has no periodic cell")
             slot.pending_strain = vals.reshape(6)
+            slot.strain_driven = True
 
     # --- properties ----------------------------------------------------------------------------------
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:

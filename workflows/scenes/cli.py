@@ -1,6 +1,6 @@
 """`mupif-lite bench scene NAME`: speed against error of a seed scene. This module holds the soil-tire
 bench and dispatches the others (`three-point-bending`: :mod:`.three_point_bending_bench`,
-`cantilever-impact`: :mod:`.cantilever_bench`).
+`cantilever-impact`: :mod:`.cantilever_bench`, `uniaxial-strain`: :mod:`.uniaxial_strain_bench`).
 
     mupif-lite bench scene soil-tire [--steps 100] [--inprocess] [--no-yade] [--json FILE]
 
@@ -27,6 +27,7 @@ SCENES = ("soil-tire",)
 OTHER_BENCHES = {  # scene -> module whose bench(argv) takes the scene name and its options
     "three-point-bending": ".three_point_bending_bench",
     "cantilever-impact": ".cantilever_bench",
+    "uniaxial-strain": ".uniaxial_strain_bench",
 }
 
 
