@@ -105,7 +105,8 @@ class SurfaceCoupling(Workflow):
     def __init__(self, fem: Any, dem: Any, *, interface: None | str | Box = None, scheme: str = "staggered",
                  substeps: int | None = None, dt_coupling: float | None = None, rtol: float = 1e-2,
                  atol: float = 1e-12, max_iter: int = 60, accelerator: str = "aitken", detect_window: int = 8,
-                 detect_gain: float = 0.9, output_every: int = 0, unbalanced_every: int = 1, out_dir: Any = None,
+                 detect_gain: float = 0.9, output_every: int = 0, unbalanced_every: int = 1,
+                 relax_tol: float | None = None, relax_chunk: int = 10, relax_max: int = 1000, out_dir: Any = None,
                  progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if scheme not in SCHEMES:
@@ -119,6 +120,10 @@ class SurfaceCoupling(Workflow):
         self.rtol, self.atol, self.max_iter = float(rtol), float(atol), int(max_iter)
         self.detect_window, self.detect_gain = int(detect_window), float(detect_gain)
         self.output_every, self.unbalanced_every = int(output_every), max(1, int(unbalanced_every))
+        # quasi-static soil: after its k steps the DEM relaxes with the facets held until its unbalanced-force
+        # ratio is <= relax_tol (chunks of relax_chunk steps, at most relax_max extra steps per solveStep)
+        self.relax = None if relax_tol is None else {"step_relax_tol": float(relax_tol),
+                                                      "step_relax_chunk": int(relax_chunk), "step_relax_max": int(relax_max)}
 
     # --- setup ---------------------------------------------------------------------------------------
     def _setup(self, fem_problem: dict[str, Any], dem_scene: dict[str, Any], fem_steps: int | None = None) -> None:
@@ -142,7 +147,7 @@ class SurfaceCoupling(Workflow):
         pos = {int(i): r for i, r in zip(surface.indices, range(len(surface.indices)))}
         self.x0 = np.asarray(surface.values)[[pos[int(i)] for i in self.fem_ids]]
         scene = dict(dem_scene, facets={"nodes": self.x0, "triangles": self.tris})
-        dem.initialize(scene=scene, out_dir=out, vtk_every=1)
+        dem.initialize(scene=scene, out_dir=out, vtk_every=1, **(self.relax or {}))
         dt_dem = float(dem.getProperty("time_step", 0.0).value)
         fem_meta = fem.getMetadata().extra
         fem_crit = fem.getCriticalTimeStep() if fem_meta.get("analysis") == "explicit" else float("inf")
@@ -190,15 +195,18 @@ class SurfaceCoupling(Workflow):
         calls: list[tuple] = [("setProperty", Property("state_action", state))] if state else []
         calls += [("setField", Field("facet_node_position", self.x0 + u, time=t.time)), ("solveStep", t),
                   ("getField", "facet_force", t.time), ("getField", "facet_moment", t.time)]
-        sample = n % self.unbalanced_every == 0 or n == self.steps
-        if sample:   # a DEM diagnostic over every contact: 5 ms on 9870 particles, outside solveStep
-            calls.append(("getProperty", "unbalanced_force", t.time))
-        out = self.exchange("dem", calls + ([("finishStep", t)] if finish else []))[len(calls) - 2 - sample:]
+        sample = self.relax is not None or n % self.unbalanced_every == 0 or n == self.steps
+        extra = [("getProperty", "unbalanced_force", t.time)] if sample else []
+        extra += [("getProperty", "relaxation_steps", t.time)] if self.relax is not None else []
+        calls += extra
+        out = self.exchange("dem", calls + ([("finishStep", t)] if finish else []))[len(calls) - 2 - len(extra):]
         facet_f, facet_m = np.asarray(out[0].values), np.asarray(out[1].values)
+        relaxed = int(out[3].value) if self.relax is not None else 0
         # the last DEM step's forces act on the facets before its final move of 1/k of the step's increment
-        x_eval = self.x0 + u - (u - self.u_dem) / self.sub.k
+        # (after relaxation steps: at their final place)
+        x_eval = self.x0 + u - (0.0 if relaxed else (u - self.u_dem) / self.sub.k)
         return {"node_f": nodal_loads(x_eval, self.tris, facet_f, facet_m), "facet_f": facet_f, "facet_m": facet_m,
-                "x_eval": x_eval, "unbalanced": float(out[2].value) if sample else None}
+                "x_eval": x_eval, "unbalanced": float(out[2].value) if sample else None, "relax_steps": relaxed}
 
     def _fem(self, n: int, f: np.ndarray, probes: list[tuple], finish: bool = False) -> tuple[np.ndarray, list[Any]]:
         """One FEM round trip: the facet node forces as nodal loads, a solve, the interface displacement."""
@@ -295,18 +303,20 @@ class SurfaceCoupling(Workflow):
         row = {"step": n, "time": self.dem_time_step(n).time, "iterations": res["iterations"],
                "interface_residual": res["residual"], "force_x": float(total[0]), "force_y": float(total[1]),
                "force_z": float(total[2]), "force_balance_rel": fb, "moment_balance_rel": mb,
-               "unbalanced_force": res["dem"]["unbalanced"], "work_dem": self.work_dem, "work_fem": self.work_fem,
+               "unbalanced_force": res["dem"]["unbalanced"], "relax_steps": res["dem"]["relax_steps"],
+               "dem_steps": res["iterations"] * self.sub.k + res["dem"]["relax_steps"], "work_dem": self.work_dem, "work_fem": self.work_fem,
                "max_interface_displacement": float(np.abs(self.u_fem).max())}
         self.record_probes(row, res["probes"])
         return row
 
     def progress_text(self, row: dict[str, Any]) -> str:
         unbalanced = row["unbalanced_force"]
-        return f"it {row['iterations']}" + (f" unbal {unbalanced:.2g}" if unbalanced is not None else "")
+        return (f"it {row['iterations']}" + (f" unbal {unbalanced:.2g}" if unbalanced is not None else "")
+                + (f" relax {row['relax_steps']}" if self.relax is not None else ""))
 
     def metrics(self) -> dict[str, Any]:
         out = super().metrics()
-        out.update(scheme=self.scheme, dem_steps=self.n * self.sub.k, dem_substeps=self.sub.k,
+        out.update(scheme=self.scheme, dem_steps=sum(r["dem_steps"] for r in self.rows), dem_substeps=self.sub.k,
                    dem_dt=self.sub.dt_dem, dem_dt_critical=self.sub.dt_dem_critical, facets=len(self.tris),
                    interface_nodes=len(self.fem_ids))
         if self.rows:
@@ -317,6 +327,12 @@ class SurfaceCoupling(Workflow):
             its = [r["iterations"] for r in self.rows]
             out["iterations_mean"], out["iterations_max"] = float(np.mean(its)), int(max(its))
             out["unbalanced_force_max"] = max(r["unbalanced_force"] for r in self.rows if r["unbalanced_force"] is not None)
+            if self.relax is not None:
+                tol, cap = self.relax["step_relax_tol"], self.relax["step_relax_max"]
+                relaxed = [r["relax_steps"] for r in self.rows]
+                out.update(relax_tol=tol, relax_max=cap, relax_steps_total=int(sum(relaxed)),
+                           relax_steps_max=int(max(relaxed)),
+                           relax_capped_steps=sum(r["unbalanced_force"] > tol for r in self.rows))
         return out
 
 

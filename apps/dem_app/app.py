@@ -2,7 +2,7 @@
 
 initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, output_every=0,
            strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
-           tangent_delta=1e-5)
+           tangent_delta=1e-5, step_relax_tol=None, step_relax_chunk=10, step_relax_max=1000)
   ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
   pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
   Output (``out_dir``): finishStep(tstep) writes one VTU per scene (PVD ``dem_<objectID>.pvd``) when
@@ -11,7 +11,12 @@ initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, outpu
 
 solveStep(tstep) advances every scene: a periodic scene with a pending ``macro_strain`` is brought to it
 (strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; any
-other scene integrates round((tstep.time - time) / dt) steps (at least one).
+other scene integrates round((tstep.time - time) / dt) steps (at least one). With ``step_relax_tol``
+(quasi-static loading), each solveStep then goes on in chunks of ``step_relax_chunk`` steps, the facets and
+slaves held where the step left them, until the unbalanced-force ratio is <= step_relax_tol or
+``step_relax_max`` extra steps are done (the cap: reported, not an error); those steps relax the state
+and do not advance the scene's loading time (the next solveStep still integrates to its tstep.time).
+Properties ``relaxation_steps`` (extra steps of the last solveStep) and ``unbalanced_force`` report it.
 
 Fields (``objectID`` selects the scene):
 - out: particle_position / particle_velocity / particle_force / particle_radius (particle rows = sphere
@@ -23,7 +28,7 @@ Fields (``objectID`` selects the scene):
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
 mupif_lite.api.Application). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
-coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
+coordination_number, unbalanced_force, relaxation_steps, stiffness (eq. 17, 6x6).
 """
 from __future__ import annotations
 
@@ -44,6 +49,7 @@ from .backend import Backend
 from .scene import Scene
 
 register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
+register_quantity("relaxation_steps", "scalar", "1", "DEM steps the last solveStep added to relax to step_relax_tol")
 
 BACKENDS = ("builtin", "yade")
 
@@ -72,6 +78,8 @@ class _Slot:
         self.opts = opts
         self.pending_strain: np.ndarray | None = None
         self.series = None
+        self.relax_time = 0.0          # time of the relaxation steps, not loading time
+        self.relaxation_steps = 0      # of the last solveStep
 
 
 class DemApp(Application):
@@ -98,7 +106,7 @@ class DemApp(Application):
     ]
     properties_out = [QuantitySpec(q, "global") for q in (
         "kinetic_energy", "contact_energy", "dissipated_energy", "critical_time_step", "time_step", "porosity",
-        "coordination_number", "unbalanced_force", "stiffness")]
+        "coordination_number", "unbalanced_force", "relaxation_steps", "stiffness")]
     properties_in: list[QuantitySpec] = []
 
     def __init__(self, default_backend: str = "builtin") -> None:
@@ -111,7 +119,8 @@ class DemApp(Application):
                     backend: str | None = None, out_dir: str | None = None, output_every: int = 0,
                     vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
-                    tangent: str = "numerical", tangent_delta: float = 1e-5) -> None:
+                    tangent: str = "numerical", tangent_delta: float = 1e-5, step_relax_tol: float | None = None,
+                    step_relax_chunk: int = 10, step_relax_max: int = 1000) -> None:
         if (scene is None) == (scenes is None):
             raise InvalidInput("dem.initialize: give exactly one of scene (a Scene.to_dict()) or scenes {objectID: dict}")
         if tangent not in ("numerical", "analytical"):
@@ -119,7 +128,12 @@ class DemApp(Application):
         output_every = int(output_every if vtk_every is None else vtk_every)
         if output_every < 0:
             raise InvalidInput(f"dem.initialize: output_every must be >= 0 (0: at every finishStep), got {output_every}")
-        opts = dict(out_dir=out_dir, output_every=output_every, strain_steps=int(strain_steps),
+        if step_relax_tol is not None and not (float(step_relax_tol) > 0 and int(step_relax_chunk) >= 1
+                                               and int(step_relax_max) >= 0):
+            raise InvalidInput(f"dem.initialize: step_relax_tol must be > 0 (got {step_relax_tol}), step_relax_chunk "
+                               f">= 1 (got {step_relax_chunk}) and step_relax_max >= 0 (got {step_relax_max})")
+        opts = dict(step_relax_tol=None if step_relax_tol is None else float(step_relax_tol),
+                    step_relax_chunk=int(step_relax_chunk), step_relax_max=int(step_relax_max), out_dir=out_dir, output_every=output_every, strain_steps=int(strain_steps),
                     relax_tol=float(relax_tol), relax_max_steps=int(relax_max_steps), tangent=tangent,
                     tangent_delta=float(tangent_delta))
         todo = {objectID: scene} if scene is not None else dict(scenes)
@@ -154,8 +168,22 @@ class DemApp(Application):
                 slot.pending_strain = None
                 P.relax_or_raise(b, slot.opts["relax_tol"], slot.opts["relax_max_steps"])
             else:
-                n = max(1, int(round((tstep.time - b.time) / b.dt)))
+                n = max(1, int(round((tstep.time + slot.relax_time - b.time) / b.dt)))
                 b.step(n)
+                if slot.opts["step_relax_tol"] is not None:
+                    self._relax(slot)
+
+    @staticmethod
+    def _relax(slot: _Slot) -> None:
+        """Steps in chunks until the unbalanced-force ratio is <= step_relax_tol or the cap is reached."""
+        b, tol, chunk, cap = slot.backend, slot.opts["step_relax_tol"], slot.opts["step_relax_chunk"], slot.opts["step_relax_max"]
+        done = 0
+        while done < cap and b.unbalanced_force() > tol:
+            m = min(chunk, cap - done)
+            b.step(m)
+            done += m
+        slot.relaxation_steps = done
+        slot.relax_time += done * b.dt
 
     def _finish_step(self, tstep: TimeStep) -> None:
         for oid, slot in self.slots.items():
@@ -172,11 +200,11 @@ class DemApp(Application):
     def _snapshot_state(self, objectID: int | str) -> Any:
         """The backend's in-memory snapshot (both backends have one), for state_action snapshot/restore."""
         slot = self.slot(objectID)
-        return slot.backend.snapshot(), slot.pending_strain
+        return slot.backend.snapshot(), slot.pending_strain, slot.relax_time
 
     def _restore_state(self, objectID: int | str, snapshot: Any) -> None:
         slot = self.slot(objectID)
-        state, pending = snapshot
+        state, pending, slot.relax_time = snapshot
         slot.backend.restore(state)
         slot.pending_strain = pending
 
@@ -266,6 +294,8 @@ class DemApp(Application):
             value = b.coordination_number()
         elif propID == "unbalanced_force":
             value = b.unbalanced_force()
+        elif propID == "relaxation_steps":
+            value = self.slot(objectID).relaxation_steps
         else:  # stiffness
             value = P.analytical_stiffness(b.contacts(), abs(float(np.linalg.det(b.cell()))))
         return Property(propID, value, time=time)

@@ -9,6 +9,7 @@ from mupif_lite.errors import InstabilityError, InvalidInput
 from . import kernels as K
 from .backend import Backend
 from .bond_kernels import initial_bonds
+from .diagnostics import unbalanced_ratio
 from .scene import DOF_LETTERS, Scene, check_supported
 from .steploop import run_steps
 
@@ -372,22 +373,9 @@ class BuiltinBackend(Backend):
                 "ks": rows[:, 7].copy(), "force": f2, "shift": rows[:, 9:12].copy()}
 
     def unbalanced_force(self) -> float:
-        free = (self.blocked & 7) != 7
-        g = self.params[K.P_GX:K.P_GZ + 1]
-        res = self.force + self.ext_force + self.mass[:, None] * g
-        num = np.linalg.norm(res[free], axis=1).mean() if free.any() else 0.0
-        _, _, rows = self._sphere_rows()
-        mags = [np.hypot(rows[:, 12], np.linalg.norm(rows[:, 0:3], axis=1))]
-        w = self.won != 0
-        if w.any():
-            mags.append(np.hypot(self.wfs[w][:, 3], np.linalg.norm(self.wfs[w][:, :3], axis=1)))
-        f = self.fij[:, 2] != 0
-        if f.any():
-            mags.append(np.hypot(self.ff[f, 9], np.linalg.norm(self.ff[f, 0:3], axis=1)))
-        allm = np.concatenate(mags)
-        if len(allm) == 0 or allm.mean() == 0:
-            return float("inf") if num > 0 else 0.0
-        return float(num / allm.mean())
+        return float(unbalanced_ratio(self.force, self.ext_force, self.mass, self.params[K.P_GX:K.P_GZ + 1],
+                                      self.blocked, self.pij, self.pf, self.bij, self.bf, K.BOND_GONE, self.won,
+                                      self.wfs, self.fij, self.ff))
 
     # --- state in ------------------------------------------------------------------------------------
     def set_facet_nodes(self, positions: np.ndarray | None = None, velocities: np.ndarray | None = None) -> None:

@@ -102,3 +102,48 @@ def test_bench_deposition_row_is_what_it_says():
     b.step(steps)
     assert row["contacts_per_particle_avg"] == pytest.approx(0.5 * (before + contacts_per_particle(b, 200)), rel=1e-12)
     assert row["dt"] == pytest.approx(0.5 * 0.008 * math.sqrt(2600 / 1e7), rel=1e-2)
+
+
+def _squeezed_pile() -> Scene:
+    """27 spheres on a cubic lattice of pitch 1.9 R (overlapping), the bottom layer blocked, gravity on."""
+    g = np.arange(3) * 1.9 * R
+    centers = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    centers += np.random.default_rng(3).uniform(-0.05 * R, 0.05 * R, centers.shape)
+    blocked = ["xyzXYZ" if z < 0.5 * R else "" for z in centers[:, 2]]
+    return Scene(materials=[Material(young=1e7, density=RHO)], spheres=Spheres(centers, np.full(27, R), blocked=blocked),
+                 engines=Engines(gravity=(0, 0, -9.81), damping=0.8))
+
+
+def test_unbalanced_force_is_yades_ratio_and_step_relaxation_reaches_it():
+    """The compiled ratio against YADE's definition computed from the public fields (mean |resultant|
+    over the free spheres / mean |contact force|), then solveStep with step_relax_tol."""
+    app = DemApp()
+    app.initialize(scene=_squeezed_pile().to_dict())
+    dt = app.getProperty("time_step", 0.0).value
+    app.solveStep(TimeStep(1, 3 * dt, 3 * dt))
+    b = app.slot(0).backend
+    free = np.array([s == "" for s in b.scene.spheres.blocked])
+    weight = MASS * np.array([0.0, 0.0, -9.81])
+    numerator = np.linalg.norm(b.forces()[free] + weight, axis=1).mean()
+    expected = numerator / np.linalg.norm(b.contacts()["force"], axis=1).mean()
+    assert expected > 0.1     # squeezed: far from equilibrium
+    # |Fn n + Fs| here vs sqrt(Fn^2 + |Fs|^2) in the kernel (Fs normal to n up to rounding): measured 5e-12
+    assert app.getProperty("unbalanced_force", 0.0).value == pytest.approx(expected, rel=1e-10)
+
+    tol, chunk = 0.01, 10
+    app.initialize(scene=_squeezed_pile().to_dict(), objectID="relaxed", step_relax_tol=tol, step_relax_chunk=chunk,
+                   step_relax_max=5000)
+    app.initialize(scene=_squeezed_pile().to_dict(), objectID="capped", step_relax_tol=1e-12, step_relax_max=25)
+    relaxed, capped = app.slot("relaxed").backend, app.slot("capped").backend
+    for n in (1, 2):
+        before = relaxed.iteration, capped.iteration
+        app.solveStep(TimeStep(n, 3 * n * dt, 3 * dt))
+        extra = app.getProperty("relaxation_steps", 0.0, "relaxed").value
+        # the relaxation steps come on top of the step's own 3 and do not eat into the next step's
+        assert relaxed.iteration - before[0] == 3 + extra
+        assert app.getProperty("unbalanced_force", 0.0, "relaxed").value <= tol
+        assert extra % chunk == 0 and (n == 2 or extra > 0)
+        assert capped.iteration - before[1] == 3 + 25 == 3 + app.getProperty("relaxation_steps", 0.0, "capped").value
+    with pytest.raises(InvalidInput, match="step_relax_tol"):
+        app.initialize(scene=_squeezed_pile().to_dict(), objectID="bad", step_relax_tol=-1.0)
+    app.terminate()

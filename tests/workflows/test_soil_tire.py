@@ -118,7 +118,6 @@ SETTLED = 1.5e-3
 def test_yade_backend_peak_hub_force_within_5_percent(quick_cli):
     _, builtin = quick_cli
     from workflows.scenes.cli import run_scene
-    yade = run_scene(setup.QUICK_SPHERE_RADIUS, soil_tire.DEFAULT_SUBSTEPS, "staggered", "yade", soil_tire.QUICK_STEPS,
-                     inprocess=False)
+    yade = run_scene(backend="yade")
     # measured 0.6 % (29.81 vs 29.62 kN): same packing and contact laws, YADE's rigid facets per step
     assert abs(yade["hub_force_peak"] / builtin["metrics"]["hub_force_peak"] - 1) < 0.05

@@ -35,6 +35,8 @@ from . import soil_tire_setup as setup
 CONTACT_BOX = Box((setup.SOIL_LO[0], -1.0, -1.0), (setup.SOIL_HI[0], setup.SOIL_HI[1] + 0.03, 1.0))
 DEFAULT_SUBSTEPS = 20      # DEM steps per coupling step
 QUICK_STEPS = 60           # coupling steps of --quick (the full run: code 1's 1000)
+RELAX_TOL = 0.01           # unbalanced-force ratio the soil is relaxed to after every coupling step (0: off)
+RELAX_MAX = 1000           # at most this many extra DEM steps per coupling step (a capped step is reported)
 RTOL = 1e-3                # implicit tolerance on the interface residual, relative to the interface displacement
 
 
@@ -50,19 +52,32 @@ def fem_problem(mesh, hub: np.ndarray, young: float, steps: int) -> dict[str, An
             "analysis": {"type": "linear_static", "nsteps": steps}}
 
 
-def soil_scene(radius: float, seed: int) -> tuple[dict[str, Any], np.ndarray]:
+def soil_scene(radius: float, seed: int, damping: float | None = None,
+               free_rotations: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+    """The soil: the cached packing, the 3 r band blocked, the other spheres' rotations blocked unless
+    ``free_rotations`` (see ROTATIONS_BLOCKED)."""
+    free_dofs = "" if free_rotations else "XYZ"
     centers, radii = setup.soil_packing(setup.SOIL_LO, setup.SOIL_HI, radius, seed)
     inside = centers[:, 1] + radii <= setup.SOIL_HI[1]     # the tire's rim starts at the box top, y = -0.3
     centers, radii = centers[inside], radii[inside]
     blocked = setup.blocked_particles(centers, setup.SOIL_LO, setup.SOIL_HI, setup.BLOCKED_WIDTH_FACTOR * radius)
     scene = {"materials": [dict(setup.SOIL_MATERIAL)],
-             "spheres": {"center": centers, "radius": radii, "blocked": ["xyzXYZ" if b else "" for b in blocked]},
-             "engines": {"gravity": tuple(setup.GRAVITY), "damping": SOIL_DAMPING}}
+             "spheres": {"center": centers, "radius": radii, "blocked": ["xyzXYZ" if b else free_dofs for b in blocked]},
+             "engines": {"gravity": tuple(setup.GRAVITY), "damping": SOIL_DAMPING if damping is None else damping}}
     return scene, blocked
 
 
 _RUN_IDS = itertools.count()
-SOIL_DAMPING = 0.4         # Cundall damping of the soil (YADE's default NewtonIntegrator.damping is 0.2)
+# Cundall (local, non-viscous) damping of the soil: 0.8, the usual value for quasi-static DEM relaxation
+# (0.7-0.8; YADE's default NewtonIntegrator.damping is 0.2, its examples use 0.4 for dynamics)
+SOIL_DAMPING = 0.8
+# The free spheres' rotations are blocked: a stand-in for the rolling resistance of angular sand grains.
+# Smooth spheres free to roll have none, and under the tire the surface grains roll away for as long as
+# they are let relax: measured on --quick (damping 0.8), the peak hub force fell 23.7 -> 22.0 -> 19.3 ->
+# 15.8 kN as the relaxation tolerance went 0.05 -> 0.02 -> 0.01 -> 0.005, with half of the steps at the
+# relaxation cap, i.e. no quasi-static answer; with rotations blocked 40.46 / 40.27 / 40.28 kN at 0.05 /
+# 0.01 / 0.002 and no step capped (`mupif-lite bench scene soil-tire`).
+ROTATIONS_BLOCKED = True
 
 
 class SoilTire(SurfaceCoupling):
@@ -138,17 +153,20 @@ class SoilTire(SurfaceCoupling):
 def build(apps: AppSet, quick: bool = False, scheme: str = "staggered", young: float = setup.TIRE_YOUNG,
           steps: int | None = None, substeps: int = DEFAULT_SUBSTEPS, radius: float | None = None,
           element_size: float | None = None, seed: int = 1, dem_backend: str = "builtin", out_dir: Any = None,
-          progress: bool | None = None, rtol: float = RTOL, **coupling: Any) -> SoilTire:
+          progress: bool | None = None, rtol: float = RTOL, damping: float | None = None,
+          relax_tol: float | None = RELAX_TOL, relax_max: int = RELAX_MAX, free_rotations: bool = not ROTATIONS_BLOCKED,
+          **coupling: Any) -> SoilTire:
     """The two apps (from ``apps``) and the coupler, initialised and ready to run."""
     steps = steps or (QUICK_STEPS if quick else setup.HUB_STEPS)
     radius = radius or (setup.QUICK_SPHERE_RADIUS if quick else setup.SPHERE_RADIUS)
     mesh, hub = setup.tire_mesh(element_size or (setup.QUICK_ELEMENT_SIZE if quick else setup.ELEMENT_SIZE))
-    scene, blocked = soil_scene(radius, seed)
+    scene, blocked = soil_scene(radius, seed, damping, free_rotations)
     run_id = next(_RUN_IDS)   # unique app names: a second run in the same process must not meet the first's
     fem = apps.get("fem", name=f"soil-tire-fem-{os.getpid()}-{run_id}")
     dem = apps.get("dem", name=f"soil-tire-dem-{os.getpid()}-{run_id}", args=["--backend", dem_backend])
     wf = SoilTire(fem, dem, interface=CONTACT_BOX, scheme=scheme, substeps=substeps, out_dir=out_dir,
-                  progress=progress, output_every=max(1, steps // 10), rtol=rtol, **coupling)
+                  progress=progress, output_every=max(1, steps // 10), rtol=rtol,
+                  relax_tol=relax_tol or None, relax_max=relax_max, **coupling)
     wf.initialize(fem_problem=fem_problem(mesh, hub, young, steps), dem_scene=scene, steps=steps)
     wf.mesh_points, wf.blocked = mesh.points, blocked
     return wf
@@ -183,20 +201,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radius", type=float, help="particle radius, m")
     p.add_argument("--rtol", type=float, default=RTOL, help="implicit: |u_FEM - u_DEM| <= rtol * |u| (interface)")
     p.add_argument("--accelerator", choices=("aitken", "iqn-ils"), default="aitken", help="implicit iterations")
+    p.add_argument("--relax-tol", type=float, default=RELAX_TOL,
+                   help=f"relax the soil after each coupling step to this unbalanced-force ratio (default {RELAX_TOL}; 0: off)")
+    p.add_argument("--relax-max", type=int, default=RELAX_MAX, help="cap of the extra DEM steps per coupling step")
+    p.add_argument("--damping", type=float, help=f"Cundall damping of the soil (default {SOIL_DAMPING})")
+    p.add_argument("--free-rotations", action="store_true", help="let the soil's spheres roll (default: blocked)")
+    p.add_argument("--element-size", type=float, help="tire element size away from the contact, m")
     p.add_argument("--unbalanced-every", type=int, default=1,
                    help="read the soil's unbalanced-force ratio every N coupling steps (default every step)")
     a = p.parse_args(argv)
     out = a.out or str(Path("runs") / ("soil-tire-quick" if a.quick else "soil-tire"))
     summary = run(a.quick, "inprocess" if a.inprocess else "process", out, scheme=a.scheme, young=a.young,
                   steps=a.steps, substeps=a.substeps, radius=a.radius, dem_backend=a.dem_backend,
-                  rtol=a.rtol, accelerator=a.accelerator, unbalanced_every=a.unbalanced_every)
+                  rtol=a.rtol, accelerator=a.accelerator, unbalanced_every=a.unbalanced_every, relax_tol=a.relax_tol,
+                  relax_max=a.relax_max, damping=a.damping, element_size=a.element_size,
+                  free_rotations=a.free_rotations)
     m = summary["metrics"]
     print(f"soil-tire: hub force peak {m['hub_force_peak']:.4g} N; wall {m['wall_s']:.2f} s = fem {m['fem_s']:.2f} + "
           f"dem {m['dem_s']:.2f} + rest (overhead_fraction {m['overhead_fraction']:.3f}); force/moment balance "
           f"{m['force_balance_rel']:.1e}/{m['moment_balance_rel']:.1e}; interface work over the loading DEM "
           f"{m['work_loading_dem']:.4g} J vs FEM {m['work_loading_fem']:.4g} J (rel {m['interface_energy_rel']:.2e}, "
           f"whole cycle {m['interface_energy_rel_cycle']:.2e}); unbalanced force max "
-          f"{m['unbalanced_force_max']:.3g}; iterations/step mean {m['iterations_mean']:.2f} max {m['iterations_max']}; "
+          f"{m['unbalanced_force_max']:.3g}" + (f" (relaxed to {m['relax_tol']}: {m['relax_steps_total']} extra DEM "
+          f"steps, max {m['relax_steps_max']}/step, {m['relax_capped_steps']} steps capped at {m['relax_max']})"
+          if "relax_tol" in m else "") + f"; iterations/step mean {m['iterations_mean']:.2f} max {m['iterations_max']}; "
           f"run folder {out}")
     if a.json:
         from workflows.base import _plain
