@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .soil_tire import DEFAULT_SUBSTEPS, QUICK_STEPS, RELAX_TOL
-from .soil_tire_setup import QUICK_ELEMENT_SIZE, QUICK_SPHERE_RADIUS
+from .soil_tire_setup import ELEMENT_SIZE, QUICK_ELEMENT_SIZE, QUICK_SPHERE_RADIUS
 
 SCENES = ("soil-tire",)
 OPTIONS = {"radius": "--radius", "substeps": "--substeps", "steps": "--steps", "scheme": "--scheme",
@@ -49,7 +49,7 @@ def run_scene(inprocess: bool = False, **knobs: Any) -> dict[str, Any]:
 def soil_tire_rows(base: dict[str, Any], knobs: dict[str, list], inprocess: bool, yade: bool) -> list[dict]:
     """Rows of (knob, value): each knob's values with the others at ``base``; the error of each row's peak
     against the finest value of its knob (the base for scheme and backend)."""
-    plan = [(knob, v) for knob, values in knobs.items() for v in values]
+    plan = list(dict.fromkeys((knob, v) for knob, values in knobs.items() for v in values))
     plan.append(("scheme", "implicit"))
     if yade:
         plan.append(("backend", "yade"))
@@ -95,10 +95,12 @@ def bench(argv: list[str]) -> int:
     p.add_argument("scene", choices=SCENES)
     p.add_argument("--steps", type=int, default=QUICK_STEPS, help="coupling steps of the base run (0 -> 0.01 -> 0)")
     p.add_argument("--radius", type=float, default=QUICK_SPHERE_RADIUS, help="particle radius of every run")
-    p.add_argument("--relax-tols", type=float, nargs="*", default=[0.0, 0.1, 0.05, RELAX_TOL, 0.01])
+    p.add_argument("--relax-tols", type=float, nargs="*", default=sorted({0.0, 0.1, 0.05, RELAX_TOL, 0.002}, reverse=True),
+                   help="relaxation tolerances (0: none)")
     p.add_argument("--substeps", type=int, nargs="*", default=[10, DEFAULT_SUBSTEPS, 40])
     p.add_argument("--steps-list", type=int, nargs="*", default=[30, QUICK_STEPS, 120], help="coupling steps")
-    p.add_argument("--element-sizes", type=float, nargs="*", default=[0.04, 0.06, QUICK_ELEMENT_SIZE])
+    p.add_argument("--element-sizes", type=float, nargs="*", default=[0.03, ELEMENT_SIZE, 0.06, QUICK_ELEMENT_SIZE],
+                   help="tire element sizes")
     p.add_argument("--inprocess", action="store_true")
     p.add_argument("--no-yade", action="store_true", help="skip the YADE backend row")
     p.add_argument("--json", help="write {rows, metrics} here")

@@ -3,13 +3,17 @@ DEM soil and back.
 
     mupif-lite run soil-tire [--quick] [--scheme staggered|implicit] [--dem-backend builtin|yade]
                              [--inprocess] [--out DIR] [--json FILE] [--young E] [--substeps K]
+                             [--relax-tol T] [--relax-max N] [--damping D] [--free-rotations] [--element-size H]
 
 The tire (E = 100 GPa, nu = 0.4) has its hub moved along code 1's history, 0 -> 0.01 -> 0 in -y over the
 coupling steps (one quasi-static FEM solve each, the stiffness factorised once: the hub DOFs stay the
 fixed set, only their values change). Only the part of the tire surface that can reach the soil becomes
-facets (``CONTACT_BOX``: below y = -0.27 over the soil's x range). The soil is quasi-static because each
-coupling step runs ``substeps`` DEM steps: the hub then moves at a stated rate (printed) and the soil's
-unbalanced-force ratio is reported per step (row ``unbalanced_force``) with its maximum in the metrics.
+facets (``CONTACT_BOX``: below y = -0.27 over the soil's x range). The soil is quasi-static: each
+coupling step runs ``substeps`` DEM steps that move the facets to the FEM's displacement, then the DEM
+relaxes with the facets held until the soil's unbalanced-force ratio is <= ``RELAX_TOL`` (at most
+RELAX_MAX extra steps; a step that hits the cap is counted in ``relax_capped_steps``). Rows carry the
+ratio (``unbalanced_force``) and the extra steps (``relax_steps``) of every step. Local damping 0.8 and
+blocked sphere rotations (SOIL_DAMPING, ROTATIONS_BLOCKED: why, with the measurements, below).
 Outputs in the run folder: FEM and DEM VTU/PVD (tire stress incl. sigma_yy, particle displacements),
 figure.png (hub force against hub displacement over loading and unloading, sigma_yy in the tire's mid
 plane at peak load, the unbalanced force and iterations per step) and summary.json.
@@ -134,11 +138,12 @@ class SoilTire(SurfaceCoupling):
         stress = getattr(self, "peak_stress", None)
         if stress is not None:
             pts = self.mesh_points
-            mid = np.abs(pts[:, 2]) < 1e-9
+            z_mid = pts[np.argmin(np.abs(pts[:, 2])), 2]        # the node layer nearest the mid plane
+            mid = np.abs(pts[:, 2] - z_mid) < 1e-9
             sc = ax[1].tricontourf(pts[mid, 0], pts[mid, 1], stress[mid, 1], 30, cmap="coolwarm")
             fig.colorbar(sc, ax=ax[1], label="sigma_yy [Pa]")
             ax[1].set_aspect("equal")
-            ax[1].set(title="tire sigma_yy at peak load (z = 0)", xlabel="x [m]", ylabel="y [m]")
+            ax[1].set(title=f"tire sigma_yy at peak load (z = {z_mid:.3g})", xlabel="x [m]", ylabel="y [m]")
         steps = [r["step"] for r in rows]
         sampled = [r for r in rows if r["unbalanced_force"] is not None]
         ax[2].semilogy([r["step"] for r in sampled], [max(r["unbalanced_force"], 1e-12) for r in sampled],
