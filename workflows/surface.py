@@ -24,6 +24,10 @@ Schemes (``scheme=``):
   the DEM's response piecewise linear on a fine scale (measured on the demo block at rest: the force
   slope varies +-30 % between 1e-8 m perturbations), which leaves a residual floor near 0.4 % of |u|.
 
+Quasi-static DEM (``relax_tol=``): the DEM app relaxes after the k steps of each solveStep, facets held,
+until its unbalanced-force ratio is <= relax_tol (at most relax_max extra steps); rows carry
+``unbalanced_force`` and ``relax_steps``, the metrics ``relax_capped_steps`` (steps that hit the cap).
+
 Checks kept per step (summary metrics): force and moment balance between the DEM facet forces/moments
 and the FEM nodal loads, the interface work on both sides (trapezoidal rule over the steps).
 """
