@@ -37,11 +37,11 @@ def test_quick_run_writes_both_codes_and_balances_every_step(quick_cli):
     for key in ("wall_s", "fem_s", "dem_s", "overhead_fraction", "hub_force_peak", "force_balance_rel",
                 "moment_balance_rel", "interface_energy_rel", "coupling_steps", "dem_steps", "particles"):
         assert key in m, key
-    # max over every step, relative to the sum of facet force magnitudes: measured 1.6e-15 / 5e-16
+    # max over every step, relative to the sum of facet force magnitudes: measured 1.4e-15 / 3.9e-16
     assert m["force_balance_rel"] < 1e-10 and m["moment_balance_rel"] < 1e-10
     assert all(r["force_balance_rel"] < 1e-10 for r in summary["rows"])
     assert m["hub_force_peak"] > 0 and m["coupling_steps"] == soil_tire.QUICK_STEPS
-    # work of the interface forces over the loading, DEM side against FEM side: measured 1.4e-5
+    # work of the interface forces over the loading, DEM side against FEM side: measured 3.1e-5
     assert m["interface_energy_rel"] < 1e-4
     # the FEM's hub reaction balances the interface loads (static FEM), where checked: measured 6.7e-11
     assert m["hub_reaction_vs_interface_rel"] < 1e-9
@@ -64,10 +64,11 @@ def test_inprocess_gives_the_numbers_of_the_processes(quick_cli):
 def test_implicit_passes_the_interface_work_and_agrees_with_staggered(quick_cli):
     _, staggered = quick_cli
     implicit = soil_tire.run(quick=True, mode="inprocess", scheme="implicit")["metrics"]
-    # over the loading: measured 1.5e-3 (rtol 1e-3); the staggered scheme's one-step lag gives ~3 % here
+    # over the loading: measured 5.6e-4 (rtol 1e-3)
     assert implicit["interface_energy_rel"] < 0.01
-    # a stiff tire: both schemes work; peak hub force measured 0.3 % apart (staggered lags one step)
-    assert abs(implicit["hub_force_peak"] / staggered["metrics"]["hub_force_peak"] - 1) < 0.01
+    # a stiff tire: both schemes work; peak hub force measured 2e-5 apart (40 267 N, quasi-static soil; before
+    # the soil was relaxed each step, 0.3 % with the staggered scheme's one-step lag)
+    assert abs(implicit["hub_force_peak"] / staggered["metrics"]["hub_force_peak"] - 1) < 2e-4
 
 
 @pytest.mark.slow
@@ -105,7 +106,7 @@ def test_global_equilibrium_after_settling_at_peak_load():
     on_blocked = contact[wf.blocked].sum(0) - (weight[free, None] * np.asarray(setup.GRAVITY)).sum(0)
     hub = np.array([row["hub_reaction_x"], row["hub_reaction_y"], row["hub_reaction_z"]])
     assert row["unbalanced_force"] < SETTLED
-    # measured 1.6e-4 (unbalanced force 2e-4 after 10 000 DEM steps; 1.4e-4 after 20 000)
+    # measured 1.4e-4 (unbalanced force 1.2e-4 after 10 000 DEM steps, rotations blocked)
     assert np.linalg.norm(on_blocked - hub) < 1e-3 * np.linalg.norm(hub)
 
 
@@ -119,5 +120,5 @@ def test_yade_backend_peak_hub_force_within_5_percent(quick_cli):
     _, builtin = quick_cli
     from workflows.scenes.cli import run_scene
     yade = run_scene(backend="yade")
-    # measured 0.6 % (29.81 vs 29.62 kN): same packing and contact laws, YADE's rigid facets per step
+    # measured 0.44 % (40.45 vs 40.27 kN): same packing and contact laws, YADE's rigid facets per step
     assert abs(yade["hub_force_peak"] / builtin["metrics"]["hub_force_peak"] - 1) < 0.05
