@@ -2,7 +2,8 @@
 
 initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, output_every=0,
            strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
-           tangent_delta=1e-5, tangent_scheme="forward"|"central")
+           tangent_delta=1e-5, tangent_scheme="forward"|"central", step_relax_tol=None, step_relax_chunk=10,
+           step_relax_max=1000)
   ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
   pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
   Output (``out_dir``): finishStep(tstep) writes one VTU per scene (PVD ``dem_<objectID>.pvd``) when
@@ -13,7 +14,12 @@ solveStep(tstep) advances every scene: a periodic scene with a pending ``macro_s
 (strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; a
 periodic scene that has been given a macro_strain before is strain-driven from then on and is left as it
 is (an RVE of a farm keeps the state it was restored to); any other scene integrates
-round((tstep.time - time) / dt) steps (at least one).
+round((tstep.time - time) / dt) steps (at least one). With ``step_relax_tol``
+(quasi-static loading), each solveStep then goes on in chunks of ``step_relax_chunk`` steps, the facets and
+slaves held where the step left them, until the unbalanced-force ratio is <= step_relax_tol or
+``step_relax_max`` extra steps are done (the cap: reported, not an error); those steps relax the state
+and do not advance the scene's loading time (the next solveStep still integrates to its tstep.time).
+Properties ``relaxation_steps`` (extra steps of the last solveStep) and ``unbalanced_force`` report it.
 
 Fields (``objectID`` selects the scene):
 - out: particle_position / particle_velocity / particle_force / particle_radius (particle rows = sphere
@@ -31,7 +37,7 @@ Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surfac
 properties contact_energy, max_penetration, contact_count, critical_time_step.
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
 mupif_lite.api.Application). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
-coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
+coordination_number, unbalanced_force, relaxation_steps, stiffness (eq. 17, 6x6).
 """
 from __future__ import annotations
 
@@ -56,6 +62,7 @@ from .surface_contact import SURFACE_FIELDS_IN, SURFACE_FIELDS_OUT, SURFACE_PROP
 register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
 register_quantity("contact_force", "vector", "N", "force on the second sphere (id2) of each real sphere-sphere contact")
 register_quantity("contact_ids", "array", "1", "(id1, id2) scene sphere ids of each real sphere-sphere contact")
+register_quantity("relaxation_steps", "scalar", "1", "DEM steps the last solveStep added to relax to step_relax_tol")
 
 BACKENDS = ("builtin", "yade")
 
@@ -85,6 +92,8 @@ class _Slot:
         self.pending_strain: np.ndarray | None = None
         self.strain_driven = False            # once given a macro_strain, never time-stepped
         self.series = None
+        self.relax_time = 0.0          # time of the relaxation steps, not loading time
+        self.relaxation_steps = 0      # of the last solveStep
 
 
 class DemApp(ElementSurfaceHost, Application):
@@ -115,7 +124,7 @@ class DemApp(ElementSurfaceHost, Application):
     ]
     properties_out = [QuantitySpec(q, "global") for q in (
         "kinetic_energy", "contact_energy", "dissipated_energy", "critical_time_step", "time_step", "porosity",
-        "coordination_number", "unbalanced_force", "stiffness", *SURFACE_PROPERTIES)]
+        "coordination_number", "unbalanced_force", "relaxation_steps", "stiffness", *SURFACE_PROPERTIES)]
     properties_in: list[QuantitySpec] = []
 
     def __init__(self, default_backend: str = "builtin") -> None:
@@ -130,6 +139,7 @@ class DemApp(ElementSurfaceHost, Application):
                     vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
                     tangent: str = "numerical", tangent_delta: float = 1e-5, tangent_scheme: str = "forward",
+                    step_relax_tol: float | None = None, step_relax_chunk: int = 10, step_relax_max: int = 1000,
                     element_surfaces: dict | None = None) -> None:
         if element_surfaces is not None:
             if scene is not None or scenes is not None:
@@ -145,7 +155,12 @@ class DemApp(ElementSurfaceHost, Application):
         output_every = int(output_every if vtk_every is None else vtk_every)
         if output_every < 0:
             raise InvalidInput(f"dem.initialize: output_every must be >= 0 (0: at every finishStep), got {output_every}")
-        opts = dict(out_dir=out_dir, output_every=output_every, strain_steps=int(strain_steps),
+        if step_relax_tol is not None and not (float(step_relax_tol) > 0 and int(step_relax_chunk) >= 1
+                                               and int(step_relax_max) >= 0):
+            raise InvalidInput(f"dem.initialize: step_relax_tol must be > 0 (got {step_relax_tol}), step_relax_chunk "
+                               f">= 1 (got {step_relax_chunk}) and step_relax_max >= 0 (got {step_relax_max})")
+        opts = dict(step_relax_tol=None if step_relax_tol is None else float(step_relax_tol),
+                    step_relax_chunk=int(step_relax_chunk), step_relax_max=int(step_relax_max), out_dir=out_dir, output_every=output_every, strain_steps=int(strain_steps),
                     relax_tol=float(relax_tol), relax_max_steps=int(relax_max_steps), tangent=tangent,
                     tangent_delta=float(tangent_delta), tangent_scheme=tangent_scheme)
         todo = {objectID: scene} if scene is not None else dict(scenes)
@@ -181,8 +196,22 @@ class DemApp(ElementSurfaceHost, Application):
                 slot.pending_strain = None
                 P.relax_or_raise(b, slot.opts["relax_tol"], slot.opts["relax_max_steps"])
             elif not slot.strain_driven:
-                n = max(1, int(round((tstep.time - b.time) / b.dt)))
+                n = max(1, int(round((tstep.time + slot.relax_time - b.time) / b.dt)))
                 b.step(n)
+                if slot.opts["step_relax_tol"] is not None:
+                    self._relax(slot)
+
+    @staticmethod
+    def _relax(slot: _Slot) -> None:
+        """Steps in chunks until the unbalanced-force ratio is <= step_relax_tol or the cap is reached."""
+        b, tol, chunk, cap = slot.backend, slot.opts["step_relax_tol"], slot.opts["step_relax_chunk"], slot.opts["step_relax_max"]
+        done = 0
+        while done < cap and b.unbalanced_force() > tol:
+            m = min(chunk, cap - done)
+            b.step(m)
+            done += m
+        slot.relaxation_steps = done
+        slot.relax_time += done * b.dt
 
     def _finish_step(self, tstep: TimeStep) -> None:
         for oid, slot in self.slots.items():
@@ -199,11 +228,11 @@ class DemApp(ElementSurfaceHost, Application):
     def _snapshot_state(self, objectID: int | str) -> Any:
         """The backend's in-memory snapshot (both backends have one), for state_action snapshot/restore."""
         slot = self.slot(objectID)
-        return slot.backend.snapshot(), slot.pending_strain
+        return slot.backend.snapshot(), slot.pending_strain, slot.relax_time
 
     def _restore_state(self, objectID: int | str, snapshot: Any) -> None:
         slot = self.slot(objectID)
-        state, pending = snapshot
+        state, pending, slot.relax_time = snapshot
         slot.backend.restore(state)
         slot.pending_strain = pending
 
@@ -310,6 +339,8 @@ class DemApp(ElementSurfaceHost, Application):
             value = b.coordination_number()
         elif propID == "unbalanced_force":
             value = b.unbalanced_force()
+        elif propID == "relaxation_steps":
+            value = self.slot(objectID).relaxation_steps
         else:  # stiffness
             value = P.analytical_stiffness(b.contacts(), abs(float(np.linalg.det(b.cell()))))
         return Property(propID, value, time=time)
