@@ -41,7 +41,11 @@ FEM correction -> slave displacements -> DEM relaxed until its unbalanced force 
 unbalancedForce: mean resultant on free particles / mean contact force) is below ``relax_tol`` -> weighted
 slave forces -> FEM nodal loads, until the slave displacements change by less than ``rtol`` and the nodal
 loads by less than ``ftol`` (relative to their largest entry; the loads carry the relaxation's noise).
-The DEM is elastic and relaxed to equilibrium, so it needs no rollback between iterations. Per step the
+The DEM is elastic and relaxed to equilibrium, so it needs no rollback between iterations. One round trip per
+app per iteration: the FEM gets the loads, corrects and returns the coupling nodes' displacement (the reaction
+field only in the last one of a step, where it is reported); the DEM gets the slave displacements and relaxes
+inside one solveStep (its ``relax_tol`` property: the ratio is checked every ``relax_chunk`` steps in the app,
+so the check is DEM compute time), returning the contact forces of the relaxed state. Per step the
 summary row holds the iterations, the DEM steps, the unbalanced force,
 the force and moment balance of the transfer (``force_balance_rel``, ``moment_balance_rel``) and the
 FEM reaction at the prescribed nodes.
@@ -57,6 +61,7 @@ from mupif_lite import Field, TimeStep
 from mupif_lite.errors import InvalidInput
 from mupif_lite.field import Location
 from mupif_lite.mesh import Mesh
+from mupif_lite.property import Property
 
 from .base import CouplingDiverged, Workflow
 
@@ -244,6 +249,8 @@ class MasterSlaveCoupling(Workflow):
         self.gauss_position = np.asarray(gp.values)
         dem.initialize(scene=scene, out_dir=out)
         self.dt_dem = float(dem.getProperty("time_step", 0.0).value)
+        dem.batch([("setProperty", Property("relax_tol", self.relax_tol)),
+                   ("setProperty", Property("relax_check_steps", self.relax_chunk))])
         self.t_dem = 0.0
         self.f_nodes = np.zeros((len(self.nodes), 3))
         self.load_history: list[np.ndarray] = [self.f_nodes.copy()]
@@ -347,7 +354,7 @@ class MasterSlaveCoupling(Workflow):
             self.f_nodes = 2 * self.load_history[-1] - self.load_history[-2]
         omega, r_prev = self.omega0, None
         for it in range(1, self.max_iter + 1):
-            u_nodes = self._fem_correction(ts)
+            u_nodes = self._fem_correction(ts)[0]
             u_s = self.P @ u_nodes
             steps, unb = self._relax_dem(u_s)
             dem_steps += steps
@@ -371,40 +378,39 @@ class MasterSlaveCoupling(Workflow):
                                    f"(last change: displacement {du:.3g} (rtol {self.rtol:g}), force {df:.3g} "
                                    f"(ftol {self.ftol:g})); raise "
                                    f"max_iter, or check that the packing's modulus matches the FEM's")
-        # the loads of the last iteration's forces go in with one more correction (FEM equilibrium with them)
-        self._fem_correction(ts)
+        # the loads of the last iteration's forces go in with one more correction (FEM equilibrium with them);
+        # the reaction (reported once per step) rides in the same round trip
+        _, reaction = self._fem_correction(ts, reaction=True)
         self.load_history = [*self.load_history[-1:], self.f_nodes.copy()]
-        reaction = np.asarray(self.exchange("fem", [("getField", "reaction_force", ts.time)])[0].values)
         sums = {name: reaction[nodes].sum(axis=0).tolist() for name, nodes in self.prescribed.items()}
         return dict(step=n, iterations=it, dem_steps=dem_steps, unbalanced_force=unb, change_u=du, change_f=df,
                     reaction=sums, omega=omega, **self._balance(f_s, f_dem))
 
-    def _fem_correction(self, ts: TimeStep) -> np.ndarray:
+    def _fem_correction(self, ts: TimeStep, reaction: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """One FEM round trip: the loads in, one correction, the coupling nodes' displacement (and the reaction
+        field when asked) out."""
         load = Field("external_force", self.f_nodes, Location.NODE, indices=self.nodes, meta={"mode": "replace"})
-        out = self.exchange("fem", [("setField", load), ("solveStep", ts),
-                                    ("getField", "displacement", ts.time, COUPLING_SET)])
-        return np.asarray(out[-1].values, float)
+        calls = [("setField", load), ("solveStep", ts), ("getField", "displacement", ts.time, COUPLING_SET)]
+        out = self.exchange("fem", calls + ([("getField", "reaction_force", ts.time)] if reaction else []))
+        return np.asarray(out[2].values, float), (np.asarray(out[3].values) if reaction else None)
 
     def _relax_dem(self, u_s: np.ndarray) -> tuple[int, float]:
-        """Slaves to x0 + u_s, then DEM steps until the unbalanced force ratio is below relax_tol."""
-        calls: list[tuple] = [("setField", Field("prescribed_displacement", u_s, Location.PARTICLE, indices=self.slaves))]
-        steps = 0
-        while True:
-            self.t_dem += self.relax_chunk * self.dt_dem
-            ts = TimeStep(self.n, self.t_dem, self.relax_chunk * self.dt_dem)
-            # the contact forces come along in every batch (a few kB): the batch that ends the relaxation has them
-            out = self.exchange("dem", [*calls, ("solveStep", ts), ("getProperty", "unbalanced_force", self.t_dem),
-                                        ("getField", "contact_force", self.t_dem), ("getField", "contact_ids", self.t_dem)])
-            calls = []
-            steps += self.relax_chunk
-            unb = float(out[-3].value)
-            if unb <= self.relax_tol:
-                self._last_contacts = (out[-2], out[-1])
-                return steps, unb
-            if steps >= self.relax_max_steps:
-                raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
-                                       f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); raise relax_max_steps or "
-                                       f"the DEM damping")
+        """Slaves to x0 + u_s, then the DEM relaxes until its unbalanced force ratio is below relax_tol: ONE round
+        trip (the DEM app checks the ratio every relax_chunk steps inside solveStep, at most relax_max_steps);
+        the contact forces of the relaxed state come back in the same batch."""
+        ts = TimeStep(self.n, self.t_dem + self.relax_max_steps * self.dt_dem, self.relax_max_steps * self.dt_dem)
+        out = self.exchange("dem", [
+            ("setField", Field("prescribed_displacement", u_s, Location.PARTICLE, indices=self.slaves)),
+            ("solveStep", ts), ("getProperty", "relax_steps", 0.0), ("getProperty", "unbalanced_force", 0.0),
+            ("getField", "contact_force", 0.0), ("getField", "contact_ids", 0.0)])
+        steps, unb = int(out[2].value), float(out[3].value)
+        self.t_dem += steps * self.dt_dem
+        self._last_contacts = (out[4], out[5])
+        if unb > self.relax_tol:
+            raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
+                                   f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); raise relax_max_steps or "
+                                   f"the DEM damping")
+        return steps, unb
 
     def _slave_forces(self) -> np.ndarray:
         """F_s = sum_c w_c f_c on each slave: w_c = 1 for contacts with a free particle, else the branch's share

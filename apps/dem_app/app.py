@@ -11,7 +11,10 @@ initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, outpu
 
 solveStep(tstep) advances every scene: a periodic scene with a pending ``macro_strain`` is brought to it
 (strain_steps steps through the cell's velocity gradient) and relaxed to unbalanced force < relax_tol; any
-other scene integrates round((tstep.time - time) / dt) steps (at least one).
+other scene integrates round((tstep.time - time) / dt) steps (at least one); with the property
+``relax_tol`` > 0 set on it, those steps are a cap: it integrates in chunks of ``relax_check_steps`` (default
+50) and stops at the first chunk after which the unbalanced force ratio is <= relax_tol (the quasi-static
+relaxation of a coupling iteration in one round trip; ``relax_steps`` then says how many steps it took).
 
 Fields (``objectID`` selects the scene):
 - out: particle_position / particle_velocity / particle_force / particle_radius (particle rows = sphere
@@ -23,8 +26,9 @@ Fields (``objectID`` selects the scene):
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
-mupif_lite.api.Application). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
-coordination_number, unbalanced_force, stiffness (eq. 17, 6x6).
+mupif_lite.api.Application), relax_tol (0: off), relax_check_steps (per scene). Properties out: compute_time
+(every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
+coordination_number, unbalanced_force, stiffness (eq. 17, 6x6), relax_steps (steps of the last solveStep).
 """
 from __future__ import annotations
 
@@ -49,6 +53,7 @@ register_quantity("contact_force", "vector", "N", "force on the second sphere (i
 register_quantity("contact_ids", "array", "1", "(id1, id2) scene sphere ids of each real sphere-sphere contact")
 
 BACKENDS = ("builtin", "yade")
+DEFAULT_RELAX_CHECK_STEPS = 50
 
 
 def make_backend(scene: Scene, backend: str = "builtin") -> Backend:
@@ -75,6 +80,9 @@ class _Slot:
         self.opts = opts
         self.pending_strain: np.ndarray | None = None
         self.series = None
+        self.relax_tol = 0.0           # > 0: solveStep relaxes (stops once the unbalanced force is below it)
+        self.relax_check_steps = DEFAULT_RELAX_CHECK_STEPS
+        self.last_steps = 0
 
 
 class DemApp(Application):
@@ -103,8 +111,9 @@ class DemApp(Application):
     ]
     properties_out = [QuantitySpec(q, "global") for q in (
         "kinetic_energy", "contact_energy", "dissipated_energy", "critical_time_step", "time_step", "porosity",
-        "coordination_number", "unbalanced_force", "stiffness")]
-    properties_in: list[QuantitySpec] = []
+        "coordination_number", "unbalanced_force", "stiffness", "relax_steps")]
+    properties_in = [QuantitySpec("relax_tol", "global", "solveStep relaxes to this unbalanced force ratio (0: off)"),
+                     QuantitySpec("relax_check_steps", "global", "steps between the relaxation's checks")]
 
     def __init__(self, default_backend: str = "builtin") -> None:
         super().__init__()
@@ -160,7 +169,24 @@ class DemApp(Application):
                 P.relax_or_raise(b, slot.opts["relax_tol"], slot.opts["relax_max_steps"])
             else:
                 n = max(1, int(round((tstep.time - b.time) / b.dt)))
-                b.step(n)
+                if slot.relax_tol > 0:
+                    slot.last_steps = self._relax(slot, n)
+                else:
+                    b.step(n)
+                    slot.last_steps = n
+
+    @staticmethod
+    def _relax(slot: _Slot, max_steps: int) -> int:
+        """At most max_steps steps, in chunks, until the unbalanced force ratio is <= the slot's relax_tol (the
+        check runs inside solveStep, so its cost is DEM compute time); returns the steps taken."""
+        b, steps = slot.backend, 0
+        while steps < max_steps:
+            chunk = min(slot.relax_check_steps, max_steps - steps)
+            b.step(chunk)
+            steps += chunk
+            if b.unbalanced_force() <= slot.relax_tol:
+                break
+        return steps
 
     def _finish_step(self, tstep: TimeStep) -> None:
         for oid, slot in self.slots.items():
@@ -275,9 +301,23 @@ class DemApp(Application):
             value = b.coordination_number()
         elif propID == "unbalanced_force":
             value = b.unbalanced_force()
+        elif propID == "relax_steps":
+            value = self.slot(objectID).last_steps
         else:  # stiffness
             value = P.analytical_stiffness(b.contacts(), abs(float(np.linalg.det(b.cell()))))
         return Property(propID, value, time=time)
+
+    def _set_property(self, prop: Property, objectID: int | str) -> None:
+        slot = self.slot(objectID)
+        value = float(prop.value)
+        if prop.quantity == "relax_tol":
+            if not (value >= 0 and np.isfinite(value)):
+                raise InvalidInput(f"dem.setProperty(relax_tol): expected a finite ratio >= 0 (0: off), got {prop.value}")
+            slot.relax_tol = value
+        else:
+            if not (value >= 1 and value == int(value)):
+                raise InvalidInput(f"dem.setProperty(relax_check_steps): expected an integer >= 1, got {prop.value}")
+            slot.relax_check_steps = int(value)
 
     def _terminate(self) -> None:
         for slot in self.slots.values():

@@ -102,3 +102,31 @@ def test_bench_deposition_row_is_what_it_says():
     b.step(steps)
     assert row["contacts_per_particle_avg"] == pytest.approx(0.5 * (before + contacts_per_particle(b, 200)), rel=1e-12)
     assert row["dt"] == pytest.approx(0.5 * 0.008 * math.sqrt(2600 / 1e7), rel=1e-2)
+
+
+def test_relaxing_solve_step_stops_at_the_tolerance():
+    """relax_tol > 0: solveStep's step count is a cap, checked every relax_check_steps; a sphere dropped onto a
+    wall settles and its wall force is its weight (known answer: m g; measured |1 - F/(m g)| ~ unb ratio)."""
+    scene = Scene(materials=[Material(young=E, density=RHO)], spheres=Spheres([[0, 0, 0.99 * R]], [R]),
+                  walls=[Wall(2, 0.0)], engines=Engines(gravity=(0, 0, -9.81), damping=0.4, dt_safety=0.3))
+    app = DemApp()
+    app.initialize(scene=scene.to_dict())
+    from mupif_lite.property import Property
+    dt = float(app.getProperty("time_step", 0.0).value)
+    app.setProperty(Property("relax_tol", 1e-8))
+    app.setProperty(Property("relax_check_steps", 40))
+    cap = 1_000_000
+    app.solveStep(TimeStep(1, cap * dt, cap * dt))
+    steps = int(app.getProperty("relax_steps", 0.0).value)
+    assert 0 < steps < cap and steps % 40 == 0
+    assert float(app.getProperty("unbalanced_force", 0.0).value) <= 1e-8
+    f = np.asarray(app.getField("particle_force", 0.0).values)[0]
+    # the wall carries the weight: measured 2.4e-9 (for one sphere it is the unbalanced ratio itself)
+    assert abs(f[2] / (MASS * 9.81) - 1) < 1e-8
+    app.setProperty(Property("relax_tol", 0.0))        # off: round((t - DEM time) / dt) steps, as always
+    app.solveStep(TimeStep(2, (steps + 100) * dt, 100 * dt))
+    assert int(app.getProperty("relax_steps", 0.0).value) == 100
+    with pytest.raises(InvalidInput, match="relax_check_steps"):
+        app.setProperty(Property("relax_check_steps", 0.5))
+    with pytest.raises(InvalidInput, match="relax_tol"):
+        app.setProperty(Property("relax_tol", -1.0))
