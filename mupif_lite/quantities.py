@@ -110,6 +110,8 @@ for _name, _kind, _unit, _desc in [
     ("relax_tol", "scalar", "1", "a relaxing solveStep stops once the unbalanced force ratio is below it (0: off)"),
     ("relax_check_steps", "scalar", "1", "steps between two unbalanced-force checks of a relaxation"),
     ("relax_steps", "scalar", "1", "steps the last solveStep integrated"),
+    ("contact_weight", "array", "1", "(id1, id2, weight) rows: the weight of the contact between two particles"),
+    ("weighted_contact_force", "vector", "N", "sum of the weighted contact forces on each particle"),
     ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
     ("compute_time", "scalar", "s", "cumulative wall time an app spent inside solveStep"),
     ("state_action", "array", "1", "'snapshot' | 'restore' | 'drop' an object's state (in memory)"),

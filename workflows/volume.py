@@ -25,7 +25,8 @@ Energy partition (no ghost forces). The DEM's energy counts once: a contact with
 to the DEM wholly (its force acts on the free particle in the DEM, so it must reach the FEM wholly); a
 contact between two slaves counts with the fraction of its branch inside ``core`` (1/2 for a branch lying
 in a face of the core, 1/4 on an edge; 0 outside, where the FEM's own elements carry that material). The
-slave forces sent to the FEM are ``F_s = sum_c w_c f_c`` from the DEM's contact list; they reach the FEM
+slave forces sent to the FEM are ``F_s = sum_c w_c f_c``, summed in the DEM app (the weights of the slave
+pairs set once, its ``weighted_contact_force`` field: only slave rows cross the wire); they reach the FEM
 nodes through ``P^T`` (``spread``), which conserves force and moment exactly (partition of unity and exact
 interpolation of x). On a simple cubic lattice whose planes lie on the core's faces and on the element
 faces, this partition is exact: ``sum_c w_c (N_i(x2) - N_i(x1)) f_c = integral over the core of grad N_i . sigma``
@@ -69,6 +70,7 @@ DEFAULT_LAYER_RADII = 2.5
 COUPLING_SET = "volume_coupling_nodes"
 GEOM_TOL = 1e-9          # relative to the region size: "on a face"
 OMEGA_MIN, OMEGA_MAX = 0.01, 1.0
+CONTACT_MARGIN = 0.1     # slave pairs weighted in the DEM app: centres within (r_i + r_j)(1 + margin) at the start
 
 
 @dataclass(frozen=True)
@@ -260,7 +262,7 @@ class MasterSlaveCoupling(Workflow):
         self.slave_row = np.full(len(x0), -1)
         self.slave_row[self.slaves] = np.arange(len(self.slaves))
         self.prescribed = self._prescribed_nodes(fem_problem, pts)
-        self.contacts: tuple[np.ndarray, np.ndarray] | None = None
+        self._send_contact_weights()
 
     def _element_alpha(self, pts: np.ndarray, conn: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray,
                        region: tuple, tol: float) -> np.ndarray:
@@ -397,15 +399,15 @@ class MasterSlaveCoupling(Workflow):
     def _relax_dem(self, u_s: np.ndarray) -> tuple[int, float]:
         """Slaves to x0 + u_s, then the DEM relaxes until its unbalanced force ratio is below relax_tol: ONE round
         trip (the DEM app checks the ratio every relax_chunk steps inside solveStep, at most relax_max_steps);
-        the contact forces of the relaxed state come back in the same batch."""
+        the weighted slave forces of the relaxed state come back in the same batch (slave rows only)."""
         ts = TimeStep(self.n, self.t_dem + self.relax_max_steps * self.dt_dem, self.relax_max_steps * self.dt_dem)
         out = self.exchange("dem", [
             ("setField", Field("prescribed_displacement", u_s, Location.PARTICLE, indices=self.slaves)),
             ("solveStep", ts), ("getProperty", "relax_steps", 0.0), ("getProperty", "unbalanced_force", 0.0),
-            ("getField", "contact_force", 0.0), ("getField", "contact_ids", 0.0)])
+            ("getField", "weighted_contact_force", 0.0)])
         steps, unb = int(out[2].value), float(out[3].value)
         self.t_dem += steps * self.dt_dem
-        self._last_contacts = (out[4], out[5])
+        self._last_weighted = out[4]
         if unb > self.relax_tol:
             raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
                                    f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); raise relax_max_steps or "
@@ -413,25 +415,30 @@ class MasterSlaveCoupling(Workflow):
         return steps, unb
 
     def _slave_forces(self) -> np.ndarray:
-        """F_s = sum_c w_c f_c on each slave: w_c = 1 for contacts with a free particle, else the branch's share
-        inside the core (computed once per contact list: bonded contacts do not change)."""
-        force, ids = self._last_contacts
-        ids = np.asarray(ids.values, np.int64).reshape(-1, 2)
-        f = np.asarray(force.values, float)
-        if self.contacts is None or not np.array_equal(self.contacts[0], ids):
-            both = self.is_slave[ids[:, 0]] & self.is_slave[ids[:, 1]]
-            w = np.ones(len(ids))
-            w[both] = self._contact_weights(self.x0[ids[both, 0]], self.x0[ids[both, 1]])
-            self.contacts = (ids, w)
-        w = self.contacts[1]
-        wf = w[:, None] * f
+        """F_s = sum_c w_c f_c on each slave, summed by the DEM app with the weights of :meth:`_send_contact_weights`."""
+        field = self._last_weighted
         out = np.zeros((len(self.slaves), 3))
-        for col, sign in ((1, 1.0), (0, -1.0)):           # force on id2, minus it on id1
-            rows = self.slave_row[ids[:, col]]
-            ok = rows >= 0
-            np.add.at(out, rows[ok], sign * wf[ok])
-        self.contact_forces = (ids, f)
+        out[self.slave_row[np.asarray(field.indices, np.int64)]] = np.asarray(field.values, float)
         return out
+
+    def _send_contact_weights(self) -> None:
+        """The weight of every slave pair that can touch (centres closer than (r_i + r_j)(1 + CONTACT_MARGIN) at
+        the start: slaves follow the FEM field, whose strains are far below the margin), set once in the DEM app:
+        sum over weighted elements of alpha_DEM x the pair's branch share in it (the core one box of weight 1).
+        Any other contact weighs 1: it has a free particle, whose DEM forces must reach the FEM wholly."""
+        from scipy.spatial import cKDTree
+        xs, rs = self.x0[self.slaves], self.rad[self.slaves]
+        pairs = cKDTree(xs).query_pairs(2 * float(rs.max()) * (1 + CONTACT_MARGIN), output_type="ndarray")
+        near = np.linalg.norm(xs[pairs[:, 1]] - xs[pairs[:, 0]], axis=1) <= \
+            (rs[pairs[:, 0]] + rs[pairs[:, 1]]) * (1 + CONTACT_MARGIN)
+        a, b = self.slaves[pairs[near, 0]], self.slaves[pairs[near, 1]]
+        w = self._contact_weights(self.x0[a], self.x0[b])
+        self.apps["dem"].setField(Field("contact_weight", np.column_stack([a, b, w]).astype(float), Location.POINT))
+
+    def fetch_contacts(self, time: float) -> None:
+        """The DEM's contact list now (for :meth:`particle_stress`; not needed by the coupling iterations)."""
+        force, ids = self.exchange("dem", [("getField", "contact_force", time), ("getField", "contact_ids", time)])
+        self.contact_forces = (np.asarray(ids.values, np.int64).reshape(-1, 2), np.asarray(force.values, float))
 
     def _balance(self, f_s: np.ndarray, f_nodes: np.ndarray) -> dict[str, float]:
         """Force and moment (about the origin, reference positions) the DEM puts on the slaves against what the
@@ -446,9 +453,10 @@ class MasterSlaveCoupling(Workflow):
 
     # --- results -------------------------------------------------------------------------------------
     def particle_stress(self, volume_per_particle: float) -> np.ndarray:
-        """Love-Weber stress of each particle (Voigt, 6) from the last contact forces: each contact gives half of
-        -f (x) l to each of its particles, over ``volume_per_particle``."""
+        """Love-Weber stress of each particle (Voigt, 6) from the DEM's contact forces now: each contact gives half
+        of -f (x) l to each of its particles, over ``volume_per_particle``."""
         from mupif_lite.voigt import stress_to_voigt
+        self.fetch_contacts(self.t_dem)
         ids, f = self.contact_forces
         branch = self.x0[ids[:, 1]] - self.x0[ids[:, 0]]
         s = -0.5 * np.einsum("ci,cj->cij", f, branch) / volume_per_particle

@@ -21,10 +21,12 @@ Fields (``objectID`` selects the scene):
   ids), facet_force / facet_moment (cell rows = facet triangles; moment about the facet centroid),
   facet_node_force (node rows: facet forces spread with barycentric weights), facet_node_position,
   contact_force / contact_ids (point rows = real sphere-sphere contacts: the force on id2, and (id1, id2);
-  ask both in one batch, their rows match), rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17).
+  ask both in one batch, their rows match), weighted_contact_force (particle rows of the slaves, indices =
+  their ids: sum over their sphere-sphere contacts of w f, w from contact_weight, 1 for a pair not given), rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17).
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
-  permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell).
+  permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell),
+  contact_weight (rows (id1, id2, weight), either order of the pair; replaces the previous weights).
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
 mupif_lite.api.Application), relax_tol (0: off), relax_check_steps (per scene). Properties out: compute_time
 (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
@@ -83,6 +85,9 @@ class _Slot:
         self.relax_tol = 0.0           # > 0: solveStep relaxes (stops once the unbalanced force is below it)
         self.relax_check_steps = DEFAULT_RELAX_CHECK_STEPS
         self.last_steps = 0
+        self.slave_ids = np.zeros(0, np.int64)      # spheres given a prescribed displacement, in order
+        self.weight_keys = np.zeros(0, np.int64)    # sorted min(id) * n + max(id) of the weighted pairs
+        self.weight_values = np.zeros(0)
 
 
 class DemApp(Application):
@@ -99,6 +104,7 @@ class DemApp(Application):
         QuantitySpec("facet_node_position", "node"),
         QuantitySpec("contact_force", "point", "force on id2 of each real sphere-sphere contact (rows as contact_ids)"),
         QuantitySpec("contact_ids", "point", "(id1, id2) of each real sphere-sphere contact, same rows as contact_force"),
+        QuantitySpec("weighted_contact_force", "particle", "sum of w f over each slave's contacts (rows = slaves)"),
         QuantitySpec("rve_stress", "global", "Love-Weber stress of a periodic cell (eq. 15)"),
         QuantitySpec("rve_tangent", "global", "numerical (strain perturbation) or analytical (eq. 17) tangent"),
     ]
@@ -108,6 +114,7 @@ class DemApp(Application):
         QuantitySpec("prescribed_displacement", "particle", "indices = sphere ids (slaves)"),
         QuantitySpec("external_force", "particle", "indices = sphere ids; permanent until replaced"),
         QuantitySpec("macro_strain", "global", "total RVE strain (Voigt, engineering shear)"),
+        QuantitySpec("contact_weight", "point", "(id1, id2, weight) rows; pairs not given weigh 1"),
     ]
     properties_out = [QuantitySpec(q, "global") for q in (
         "kinetic_energy", "contact_energy", "dissipated_energy", "critical_time_step", "time_step", "porosity",
@@ -234,11 +241,31 @@ class DemApp(Application):
             c = b.contacts()
             values = c["force"] if fieldID == "contact_force" else np.stack([c["id1"], c["id2"]], axis=1).astype(np.int64)
             return Field(fieldID, values, Location.POINT, time=time)
+        if fieldID == "weighted_contact_force":
+            return self._weighted_contact_force(self.slot(objectID), time)
         if fieldID == "rve_stress":
             return Field(fieldID, b.stress().reshape(1, 6), Location.GLOBAL, time=time)
         if fieldID == "rve_tangent":
             return Field(fieldID, self._tangent(self.slot(objectID)).reshape(1, 6, 6), Location.GLOBAL, time=time)
         raise InvalidInput(f"dem.getField: {fieldID!r} not handled")  # unreachable: checked by the API
+
+    @staticmethod
+    def _weighted_contact_force(slot: _Slot, time: float) -> Field:
+        c = slot.backend.contacts()
+        n = len(slot.backend.scene.spheres)
+        i, j = np.asarray(c["id1"], np.int64), np.asarray(c["id2"], np.int64)
+        w = np.ones(len(i))
+        if len(slot.weight_keys):
+            key = np.minimum(i, j) * n + np.maximum(i, j)
+            pos = np.minimum(np.searchsorted(slot.weight_keys, key), len(slot.weight_keys) - 1)
+            hit = slot.weight_keys[pos] == key
+            w[hit] = slot.weight_values[pos[hit]]
+        wf = w[:, None] * np.asarray(c["force"], float)
+        total = np.zeros((n, 3))
+        np.add.at(total, j, wf)          # the force on id2, minus it on id1
+        np.add.at(total, i, -wf)
+        ids = slot.slave_ids
+        return Field("weighted_contact_force", total[ids], Location.PARTICLE, time=time, indices=ids)
 
     @staticmethod
     def _facet_nodes(b: Backend) -> np.ndarray:
@@ -280,10 +307,28 @@ class DemApp(Application):
                 b.set_external_forces(ids, vals)
             else:
                 b.prescribe_displacements(ids, vals)
+                slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))
+        elif q == "contact_weight":
+            self._set_contact_weights(slot, vals)
         elif q == "macro_strain":
             if b.scene.cell is None:
                 raise InvalidInput(f"dem.setField(macro_strain): scene {objectID!r} has no periodic cell")
             slot.pending_strain = vals.reshape(6)
+
+    @staticmethod
+    def _set_contact_weights(slot: _Slot, rows: np.ndarray) -> None:
+        n = len(slot.backend.scene.spheres)
+        if rows.ndim != 2 or rows.shape[1] != 3:
+            raise InvalidInput(f"dem.setField(contact_weight): expected rows (id1, id2, weight), got shape {rows.shape}")
+        pair = rows[:, :2]
+        if np.any(pair != np.round(pair)) or np.any(pair < 0) or np.any(pair >= n):
+            raise InvalidInput(f"dem.setField(contact_weight): the ids (columns 0, 1) must be sphere ids in 0..{n - 1}")
+        if not np.all(np.isfinite(rows[:, 2])):
+            raise InvalidInput("dem.setField(contact_weight): the weights (column 2) must be finite")
+        i, j = pair[:, 0].astype(np.int64), pair[:, 1].astype(np.int64)
+        key = np.minimum(i, j) * n + np.maximum(i, j)
+        order = np.argsort(key, kind="stable")
+        slot.weight_keys, slot.weight_values = key[order], rows[order, 2].copy()
 
     # --- properties ----------------------------------------------------------------------------------
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:

@@ -130,3 +130,38 @@ def test_relaxing_solve_step_stops_at_the_tolerance():
         app.setProperty(Property("relax_check_steps", 0.5))
     with pytest.raises(InvalidInput, match="relax_tol"):
         app.setProperty(Property("relax_tol", -1.0))
+
+
+def test_weighted_contact_force_of_the_slaves():
+    """A compressed bonded 3 x 3 x 3 lattice (workflows' lattice_scene), the x-end planes slaved: with no weights the
+    slaves' weighted_contact_force is their particle_force (the engine's own sum, no external force); with
+    weights it is sum w f over the contact list (pairs given in either order); only slave rows come back."""
+    from mupif_lite.property import Property
+    from workflows.volume import lattice_scene
+    scene = lattice_scene((0, 0, 0), (0.06, 0.06, 0.06), 0.01, 1e8)
+    x0 = np.asarray(scene["spheres"]["center"])
+    slaves = np.flatnonzero((x0[:, 0] < 0.015) | (x0[:, 0] > 0.045))
+    app = DemApp()
+    app.initialize(scene=scene)
+    dt = float(app.getProperty("time_step", 0.0).value)
+    u = np.zeros((len(slaves), 3))
+    u[:, 0] = -1e-4 * (x0[slaves, 0] - 0.03)
+    app.setField(Field("prescribed_displacement", u, Location.PARTICLE, indices=slaves))
+    app.setProperty(Property("relax_tol", 1e-6))
+    app.solveStep(TimeStep(1, 20000 * dt, 20000 * dt))
+    wf = app.getField("weighted_contact_force", 0.0)
+    assert np.array_equal(wf.indices, slaves)
+    pf = np.asarray(app.getField("particle_force", 0.0).values)[slaves]
+    scale = np.abs(pf).max()
+    assert scale > 0 and np.abs(np.asarray(wf.values) - pf).max() <= 1e-12 * scale     # measured 0 (same sums)
+    ids = np.asarray(app.getField("contact_ids", 0.0).values).reshape(-1, 2)
+    f = np.asarray(app.getField("contact_force", 0.0).values)
+    w = np.linspace(0.1, 0.9, len(ids))
+    app.setField(Field("contact_weight", np.column_stack([ids[:, ::-1], w]).astype(float), Location.POINT))
+    expected = np.zeros((len(x0), 3))
+    np.add.at(expected, ids[:, 1], w[:, None] * f)
+    np.add.at(expected, ids[:, 0], -w[:, None] * f)
+    got = np.asarray(app.getField("weighted_contact_force", 0.0).values)
+    assert np.abs(got - expected[slaves]).max() <= 1e-12 * scale
+    with pytest.raises(InvalidInput, match="contact_weight"):
+        app.setField(Field("contact_weight", np.array([[0.0, 99.0, 1.0]]), Location.POINT))
