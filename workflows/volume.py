@@ -45,8 +45,8 @@ loads by less than ``ftol`` (relative to their largest entry; the loads carry th
 The DEM is elastic and relaxed to equilibrium, so it needs no rollback between iterations. One round trip per
 app per iteration: the FEM gets the loads, corrects and returns the coupling nodes' displacement (the reaction
 field only in the last one of a step, where it is reported); the DEM gets the slave displacements and relaxes
-inside one solveStep (its ``relax_tol`` property: the ratio is checked every ``relax_chunk`` steps in the app,
-so the check is DEM compute time), returning the contact forces of the relaxed state. Per step the
+inside one solveStep (the DEM app's ``step_relax_tol``: the ratio is checked every ``relax_chunk`` steps in the
+app, so the check is DEM compute time), returning the weighted slave forces of the relaxed state. Per step the
 summary row holds the iterations, the DEM steps, the unbalanced force,
 the force and moment balance of the transfer (``force_balance_rel``, ``moment_balance_rel``) and the
 FEM reaction at the prescribed nodes.
@@ -62,7 +62,6 @@ from mupif_lite import Field, TimeStep
 from mupif_lite.errors import InvalidInput
 from mupif_lite.field import Location
 from mupif_lite.mesh import Mesh
-from mupif_lite.property import Property
 
 from .base import CouplingDiverged, Workflow
 
@@ -249,10 +248,11 @@ class MasterSlaveCoupling(Workflow):
         rows = (position[core_cells][:, None] * ng + np.arange(ng)).ravel()
         fem.setField(Field("stress", np.zeros((len(rows), 6)), Location.GAUSS, indices=rows))
         self.gauss_position = np.asarray(gp.values)
-        dem.initialize(scene=scene, out_dir=out)
+        # every solveStep relaxes: after its relax_chunk loading steps, chunks until the unbalanced force ratio is
+        # below relax_tol (checked in the DEM app, compiled: DEM compute time), at most relax_max_steps
+        dem.initialize(scene=scene, out_dir=out, step_relax_tol=self.relax_tol, step_relax_chunk=self.relax_chunk,
+                       step_relax_max=self.relax_max_steps)
         self.dt_dem = float(dem.getProperty("time_step", 0.0).value)
-        dem.batch([("setProperty", Property("relax_tol", self.relax_tol)),
-                   ("setProperty", Property("relax_check_steps", self.relax_chunk))])
         self.t_dem = 0.0
         self.f_nodes = np.zeros((len(self.nodes), 3))
         self.load_history: list[np.ndarray] = [self.f_nodes.copy()]
@@ -397,16 +397,17 @@ class MasterSlaveCoupling(Workflow):
         return np.asarray(out[2].values, float), (np.asarray(out[3].values) if reaction else None)
 
     def _relax_dem(self, u_s: np.ndarray) -> tuple[int, float]:
-        """Slaves to x0 + u_s, then the DEM relaxes until its unbalanced force ratio is below relax_tol: ONE round
-        trip (the DEM app checks the ratio every relax_chunk steps inside solveStep, at most relax_max_steps);
+        """Slaves to x0 + u_s over relax_chunk DEM steps, then the DEM relaxes until its unbalanced force ratio is
+        below relax_tol: ONE round trip (the DEM app's step relaxation: checks every relax_chunk steps inside
+        solveStep, at most relax_max_steps more);
         the weighted slave forces of the relaxed state come back in the same batch (slave rows only)."""
-        ts = TimeStep(self.n, self.t_dem + self.relax_max_steps * self.dt_dem, self.relax_max_steps * self.dt_dem)
+        self.t_dem += self.relax_chunk * self.dt_dem       # loading time: the relaxation steps do not advance it
+        ts = TimeStep(self.n, self.t_dem, self.relax_chunk * self.dt_dem)
         out = self.exchange("dem", [
             ("setField", Field("prescribed_displacement", u_s, Location.PARTICLE, indices=self.slaves)),
-            ("solveStep", ts), ("getProperty", "relax_steps", 0.0), ("getProperty", "unbalanced_force", 0.0),
-            ("getField", "weighted_contact_force", 0.0)])
-        steps, unb = int(out[2].value), float(out[3].value)
-        self.t_dem += steps * self.dt_dem
+            ("solveStep", ts), ("getProperty", "relaxation_steps", self.t_dem),
+            ("getProperty", "unbalanced_force", self.t_dem), ("getField", "weighted_contact_force", self.t_dem)])
+        steps, unb = self.relax_chunk + int(out[2].value), float(out[3].value)
         self._last_weighted = out[4]
         if unb > self.relax_tol:
             raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "

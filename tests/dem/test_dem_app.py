@@ -104,51 +104,66 @@ def test_bench_deposition_row_is_what_it_says():
     assert row["dt"] == pytest.approx(0.5 * 0.008 * math.sqrt(2600 / 1e7), rel=1e-2)
 
 
-def test_relaxing_solve_step_stops_at_the_tolerance():
-    """relax_tol > 0: solveStep's step count is a cap, checked every relax_check_steps; a sphere dropped onto a
-    wall settles and its wall force is its weight (known answer: m g; measured |1 - F/(m g)| ~ unb ratio)."""
-    scene = Scene(materials=[Material(young=E, density=RHO)], spheres=Spheres([[0, 0, 0.99 * R]], [R]),
-                  walls=[Wall(2, 0.0)], engines=Engines(gravity=(0, 0, -9.81), damping=0.4, dt_safety=0.3))
+def _squeezed_pile() -> Scene:
+    """27 spheres on a cubic lattice of pitch 1.9 R (overlapping), the bottom layer blocked, gravity on."""
+    g = np.arange(3) * 1.9 * R
+    centers = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    centers += np.random.default_rng(3).uniform(-0.05 * R, 0.05 * R, centers.shape)
+    blocked = ["xyzXYZ" if z < 0.5 * R else "" for z in centers[:, 2]]
+    return Scene(materials=[Material(young=1e7, density=RHO)], spheres=Spheres(centers, np.full(27, R), blocked=blocked),
+                 engines=Engines(gravity=(0, 0, -9.81), damping=0.8))
+
+
+def test_unbalanced_force_is_yades_ratio_and_step_relaxation_reaches_it():
+    """The compiled ratio against YADE's definition computed from the public fields (mean |resultant|
+    over the free spheres / mean |contact force|), then solveStep with step_relax_tol."""
     app = DemApp()
-    app.initialize(scene=scene.to_dict())
-    from mupif_lite.property import Property
-    dt = float(app.getProperty("time_step", 0.0).value)
-    app.setProperty(Property("relax_tol", 1e-8))
-    app.setProperty(Property("relax_check_steps", 40))
-    cap = 1_000_000
-    app.solveStep(TimeStep(1, cap * dt, cap * dt))
-    steps = int(app.getProperty("relax_steps", 0.0).value)
-    assert 0 < steps < cap and steps % 40 == 0
-    assert float(app.getProperty("unbalanced_force", 0.0).value) <= 1e-8
-    f = np.asarray(app.getField("particle_force", 0.0).values)[0]
-    # the wall carries the weight: measured 2.4e-9 (for one sphere it is the unbalanced ratio itself)
-    assert abs(f[2] / (MASS * 9.81) - 1) < 1e-8
-    app.setProperty(Property("relax_tol", 0.0))        # off: round((t - DEM time) / dt) steps, as always
-    app.solveStep(TimeStep(2, (steps + 100) * dt, 100 * dt))
-    assert int(app.getProperty("relax_steps", 0.0).value) == 100
-    with pytest.raises(InvalidInput, match="relax_check_steps"):
-        app.setProperty(Property("relax_check_steps", 0.5))
-    with pytest.raises(InvalidInput, match="relax_tol"):
-        app.setProperty(Property("relax_tol", -1.0))
+    app.initialize(scene=_squeezed_pile().to_dict())
+    dt = app.getProperty("time_step", 0.0).value
+    app.solveStep(TimeStep(1, 3 * dt, 3 * dt))
+    b = app.slot(0).backend
+    free = np.array([s == "" for s in b.scene.spheres.blocked])
+    weight = MASS * np.array([0.0, 0.0, -9.81])
+    numerator = np.linalg.norm(b.forces()[free] + weight, axis=1).mean()
+    expected = numerator / np.linalg.norm(b.contacts()["force"], axis=1).mean()
+    assert expected > 0.1     # squeezed: far from equilibrium
+    # |Fn n + Fs| here vs sqrt(Fn^2 + |Fs|^2) in the kernel (Fs normal to n up to rounding): measured 5e-12
+    assert app.getProperty("unbalanced_force", 0.0).value == pytest.approx(expected, rel=1e-10)
+
+    tol, chunk = 0.01, 10
+    app.initialize(scene=_squeezed_pile().to_dict(), objectID="relaxed", step_relax_tol=tol, step_relax_chunk=chunk,
+                   step_relax_max=5000)
+    app.initialize(scene=_squeezed_pile().to_dict(), objectID="capped", step_relax_tol=1e-12, step_relax_max=25)
+    relaxed, capped = app.slot("relaxed").backend, app.slot("capped").backend
+    for n in (1, 2):
+        before = relaxed.iteration, capped.iteration
+        app.solveStep(TimeStep(n, 3 * n * dt, 3 * dt))
+        extra = app.getProperty("relaxation_steps", 0.0, "relaxed").value
+        # the relaxation steps come on top of the step's own 3 and do not eat into the next step's
+        assert relaxed.iteration - before[0] == 3 + extra
+        assert app.getProperty("unbalanced_force", 0.0, "relaxed").value <= tol
+        assert extra % chunk == 0 and (n == 2 or extra > 0)
+        assert capped.iteration - before[1] == 3 + 25 == 3 + app.getProperty("relaxation_steps", 0.0, "capped").value
+    with pytest.raises(InvalidInput, match="step_relax_tol"):
+        app.initialize(scene=_squeezed_pile().to_dict(), objectID="bad", step_relax_tol=-1.0)
+    app.terminate()
 
 
 def test_weighted_contact_force_of_the_slaves():
     """A compressed bonded 3 x 3 x 3 lattice (workflows' lattice_scene), the x-end planes slaved: with no weights the
     slaves' weighted_contact_force is their particle_force (the engine's own sum, no external force); with
     weights it is sum w f over the contact list (pairs given in either order); only slave rows come back."""
-    from mupif_lite.property import Property
     from workflows.volume import lattice_scene
     scene = lattice_scene((0, 0, 0), (0.06, 0.06, 0.06), 0.01, 1e8)
     x0 = np.asarray(scene["spheres"]["center"])
     slaves = np.flatnonzero((x0[:, 0] < 0.015) | (x0[:, 0] > 0.045))
     app = DemApp()
-    app.initialize(scene=scene)
+    app.initialize(scene=scene, step_relax_tol=1e-6, step_relax_chunk=100, step_relax_max=20000)
     dt = float(app.getProperty("time_step", 0.0).value)
     u = np.zeros((len(slaves), 3))
     u[:, 0] = -1e-4 * (x0[slaves, 0] - 0.03)
     app.setField(Field("prescribed_displacement", u, Location.PARTICLE, indices=slaves))
-    app.setProperty(Property("relax_tol", 1e-6))
-    app.solveStep(TimeStep(1, 20000 * dt, 20000 * dt))
+    app.solveStep(TimeStep(1, 100 * dt, 100 * dt))
     wf = app.getField("weighted_contact_force", 0.0)
     assert np.array_equal(wf.indices, slaves)
     pf = np.asarray(app.getField("particle_force", 0.0).values)[slaves]
