@@ -107,6 +107,8 @@ for _name, _kind, _unit, _desc in [
     ("porosity", "scalar", "1", "porosity"),
     ("coordination_number", "scalar", "1", "mean contacts per particle"),
     ("unbalanced_force", "scalar", "1", "unbalanced force ratio"),
+    ("contact_weight", "array", "1", "(id1, id2, weight) rows: the weight of the contact between two particles"),
+    ("weighted_contact_force", "vector", "N", "sum of the weighted contact forces on each particle"),
     ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
     ("compute_time", "scalar", "s", "cumulative wall time an app spent inside solveStep"),
     ("state_action", "array", "1", "'snapshot' | 'restore' | 'drop' an object's state (in memory)"),
