@@ -7,7 +7,8 @@ through the contact loads, which are plain nodal loads, so one app steps them al
 one round trip, with one stable step for the lot; an app per body would add a round trip per body and
 step for nothing. The DEM app holds the bodies' boundary surfaces as element-shaped particles
 (:mod:`apps.dem_app.surface_contact`: cell grid + Verlet skin broad phase, node-to-face narrow phase
-in both directions, penalty per unit area, optional Coulomb friction). The total energy counts the
+in both directions plus edge-to-edge between sharp edges, penalty per unit area, optional Coulomb
+friction; ``edge_contact=False`` leaves the edge pass out). The total energy counts the
 friction's dissipated work, so it stays constant with friction too.
 
 Per step n (state u_n): the DEM gets the current positions of the contact surfaces' nodes (only those
@@ -27,8 +28,15 @@ import numpy as np
 
 from mupif_lite import Field, TimeStep
 from mupif_lite.errors import InstabilityError, InvalidInput
+from mupif_lite.quantities import register_quantity
 
 from .base import Workflow
+
+for _name, _unit, _desc in (("detect_time", "s", "cumulative time inside the contact detection"),
+                            ("broad_phase_time", "s", "cumulative time in the broad phase's list rebuilds"),
+                            ("broad_phase_rebuilds", "1", "broad phase (Verlet list) rebuilds so far"),
+                            ("edge_contact_count", "1", "edge-to-edge contacts of the last detection")):
+    register_quantity(_name, "scalar", _unit, _desc)     # the DEM app's detection timers (decoded here)
 
 CONTACT_SET = "contact_surface"
 SAFETY = 0.9
@@ -74,7 +82,7 @@ class ContactCoupling(Workflow):
 
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
                  contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,
-                 energy_every: int = 1,
+                 energy_every: int = 1, edge_contact: bool = True,
                  output_every: int = 0, out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not penalty > 0:
@@ -84,6 +92,7 @@ class ContactCoupling(Workflow):
         self.penalty, self.dt_given, self.safety = float(penalty), dt, float(safety)
         self.contact_box, self.capture, self.friction = contact_box, capture, float(friction)
         self.energy_every, self.output_every = max(1, int(energy_every)), int(output_every)
+        self.edge_contact = bool(edge_contact)
 
     # --- setup ---------------------------------------------------------------------------------------
     def _setup(self, fem_problem: dict[str, Any]) -> None:
@@ -115,7 +124,8 @@ class ContactCoupling(Workflow):
         edges = np.linalg.norm(self.x[self.tris] - self.x[np.roll(self.tris, 1, axis=1)], axis=2)
         self.capture_depth = float(self.capture) if self.capture is not None else 0.5 * float(edges.min())
         spec = {"ids": self.ids, "positions": self.x, "triangles": self.tris, "body": self.body,
-                "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth, "friction": self.friction}
+                "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth, "friction": self.friction,
+                "edge_contact": self.edge_contact}
         dem.initialize(element_surfaces=spec, objectID=SURFACE_OBJECT)
         self.dt_fem = float(fem.getCriticalTimeStep())
         self.dt_contact = float(dem.getProperty("critical_time_step", 0.0, SURFACE_OBJECT).value)

@@ -3,17 +3,18 @@
 The DEM app holds them as a body type of its own, beside its spheres and facets: each FEM body's
 boundary triangles (the FEM's outward surface triangles, in FEM node ids) with the body each node
 belongs to. Every step the workflow sends the current node positions; :meth:`ElementSurfaces.detect`
-finds the contacts between different bodies (cell grid + Verlet skin broad phase, node-to-face narrow
-phase, two passes since every body is both "slave" and "master": see :mod:`.surface_contact_kernels`)
-and returns penalty forces on the nodes (optional Coulomb friction: an elastic-slip tangential spring per
+finds the contacts between different bodies (cell grid + Verlet skin broad phase; narrow phase
+node-to-face, two passes since every body is both "slave" and "master" (:mod:`.surface_contact_kernels`),
+plus edge-to-edge between the bodies' sharp edges (:mod:`.surface_edge_kernels`)) and returns penalty forces on the nodes (optional Coulomb friction: an elastic-slip tangential spring per
 node; its force acts at the node and, with the barycentric weights, at the face's point, a distance
 ``depth`` apart along the normal, so the moments of friction balance only to ``depth x friction force``).
 
-Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * A_i / 2``,
-A_i its tributary area facing the face (see the kernels), halved because both bodies' nodes are checked
+Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * |A_i| / 2``,
+A_i its area vector (see the kernels), halved because both bodies' nodes are checked
 against the other's faces, so matching meshes pressed together by w carry ``penalty * area * w`` in total.
 Stable step: with the surface nodes' lumped masses, the contact operator's largest eigenvalue is estimated as
-``omega_c^2 = 4 max_i k_i / m_i``, k_i from the node's whole tributary area (two coincident nodes of equal
+``omega_c^2 = 4 max_i k_i / m_i``, k_i from the node's whole tributary area plus, on a sharp edge, the
+largest edge-to-edge k it can share (two coincident nodes of equal
 mass joined by both passes: 2 k / (m/2) with k = 2 k_i, i.e. a factor 2 margin for non-matching meshes);
 combined with the FEM's by ``dt = 2 / sqrt(omega_fem^2 + omega_c^2)`` (lambda_max(A + B) <= lambda_max(A) +
 lambda_max(B)).
@@ -24,11 +25,21 @@ Only the builtin numba engine has this body type; the YADE backend refuses it (:
 """
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
 
 from mupif_lite.errors import InstabilityError, InvalidInput
+from mupif_lite.quantities import register_quantity
+
+
+def register_detection_quantities() -> None:
+    """The detection's timers and counts (also registered by the contact workflow, which decodes them)."""
+    register_quantity("detect_time", "scalar", "s", "cumulative time inside the contact detection")
+    register_quantity("broad_phase_time", "scalar", "s", "cumulative time in the broad phase's list rebuilds")
+    register_quantity("broad_phase_rebuilds", "scalar", "1", "broad phase (Verlet list) rebuilds so far")
+    register_quantity("edge_contact_count", "scalar", "1", "edge-to-edge contacts of the last detection")
 
 
 def refuse_backend(backend: str) -> None:
@@ -56,7 +67,8 @@ class ElementSurfaces:
 
     def __init__(self, ids: np.ndarray, positions: np.ndarray, triangles: np.ndarray, body: np.ndarray,
                  penalty: float, capture: float | None = None, skin: float | None = None,
-                 node_mass: np.ndarray | None = None, friction: float = 0.0, shear_ratio: float = 0.5):
+                 node_mass: np.ndarray | None = None, friction: float = 0.0, shear_ratio: float = 0.5,
+                 edge_contact: bool = True):
         self.ids = np.asarray(ids, np.int64).ravel()
         x = np.ascontiguousarray(positions, float).reshape(-1, 3)
         tris = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
@@ -90,7 +102,17 @@ class ElementSurfaces:
         self.friction, self.shear_ratio = float(friction), float(shear_ratio)
         self.shear = np.zeros((n, 3))
         self.dissipated = 0.0
+        from .surface_edge_kernels import sharp_edges
+        self.edges, self.edge_faces = sharp_edges(x, tris) if edge_contact else (np.zeros((0, 2), np.int64),) * 2
+        self.edge_body = np.ascontiguousarray(body[self.edges[:, 0]]) if len(self.edges) else np.zeros(0, np.int64)
         self.node_k = 0.5 * self.penalty * self.node_area        # the most a node can carry (stable step)
+        if len(self.edges):
+            # an edge-to-edge pair's k (penalty / 2 x the smallest tributary area of its four nodes, see the
+            # edge kernels) is shared by its end nodes with weights <= 1: at most the node's own node-to-face k
+            k_edge = 0.5 * self.penalty * self.node_area[self.edges].min(axis=1)
+            edge_k = np.zeros(n)
+            np.maximum.at(edge_k, self.edges.ravel(), np.repeat(k_edge, 2))
+            self.node_k = self.node_k + edge_k
         owner = np.argsort(tris.ravel(), kind="stable")
         self.node_tri = np.ascontiguousarray(owner // 3)
         self.node_tri_ptr = np.concatenate([[0], np.cumsum(np.bincount(tris.ravel(), minlength=n))]).astype(np.int64)
@@ -103,9 +125,12 @@ class ElementSurfaces:
         self.force = np.zeros((n, 3))
         self.contacts = np.zeros((16, 6))
         self.n_contacts = 0
+        self.n_edge_contacts = 0
         self.energy = 0.0
         self.max_depth = 0.0
         self.rebuilds = 0
+        self.detect_time = 0.0        # s inside detect (broad phase rebuilds included) and in the rebuilds alone
+        self.broad_phase_time = 0.0
         self.pending = x.copy()     # positions set for the next detection (the DEM app's setField)
         self.pairs = self._build()
 
@@ -119,14 +144,30 @@ class ElementSurfaces:
         return rows
 
     def _build(self) -> np.ndarray:
+        started = time.perf_counter()
+        try:
+            return self._build_pairs()
+        finally:
+            self.broad_phase_time += time.perf_counter() - started
+
+    def _build_pairs(self) -> np.ndarray:
         from .surface_contact_kernels import build_node_face_pairs
         self.x_built[:] = self.x
+        from .surface_edge_kernels import build_edge_pairs
         self.rebuilds += 1
+        self.edge_pairs = build_edge_pairs(self.x, self.edges, self.edge_body, self.capture + self.skin)
         return build_node_face_pairs(self.x, self.body, self.tris, self.tri_body, self.capture + self.skin)
 
     # --- one detection -------------------------------------------------------------------------------
     def detect(self, positions: np.ndarray, dt: float | None = None) -> np.ndarray:
         """Contact forces (n, 3) at ``positions`` (all surface nodes); raises InstabilityError on tunnelling."""
+        started = time.perf_counter()
+        try:
+            return self._detect(positions, dt)
+        finally:
+            self.detect_time += time.perf_counter() - started
+
+    def _detect(self, positions: np.ndarray, dt: float | None) -> np.ndarray:
         from .surface_contact_kernels import CONTACT_TUNNEL, node_face_forces
         self.x_prev[:] = self.x
         self.x[:] = positions
@@ -151,7 +192,12 @@ class ElementSurfaces:
             raise InstabilityError(f"element_surfaces: node {int(self.ids[node])} (body {int(self.body[node])}) passed "
                                    f"through face {int(face)} of body {int(self.tri_body[face])} in one step (deeper "
                                    f"than the capture depth {self.capture:.4g} m); use a smaller time step")
-        self.n_contacts, self.energy, self.max_depth = int(nc), float(energy), float(depth)
+        from .surface_edge_kernels import edge_edge_forces
+        ne, e_edges, depth_edges = edge_edge_forces(self.x, self.tris, self.edges, self.edge_faces, self.node_area,
+                                                    self.edge_pairs, 0.5 * self.penalty, self.capture, self.force)
+        self.n_edge_contacts = int(ne)
+        self.n_contacts = int(nc) + int(ne)
+        self.energy, self.max_depth = float(energy + e_edges), float(max(depth, depth_edges))
         return self.force
 
     # --- answers -------------------------------------------------------------------------------------
@@ -171,12 +217,15 @@ class ElementSurfaces:
 
     def state(self) -> dict[str, Any]:
         return {"contacts": self.n_contacts, "energy": self.energy, "max_penetration": self.max_depth,
-                "rebuilds": self.rebuilds, "candidates": len(self.pairs)}
+                "rebuilds": self.rebuilds, "candidates": len(self.pairs),
+                "edge_contacts": self.n_edge_contacts, "edge_candidates": len(self.edge_pairs)}
 
 
+register_detection_quantities()
 SURFACE_FIELDS_IN = ("surface_node_position",)
 SURFACE_FIELDS_OUT = ("contact_node_force",)
-SURFACE_PROPERTIES = ("max_penetration", "contact_count")
+SURFACE_PROPERTIES = ("max_penetration", "contact_count", "edge_contact_count", "detect_time", "broad_phase_time",
+                      "broad_phase_rebuilds")
 
 
 class ElementSurfaceHost:
@@ -187,8 +236,11 @@ class ElementSurfaceHost:
     row each; all surface nodes once before the first step); solveStep detects at those positions;
     getField("contact_node_force") -> node rows with indices = the FEM node ids that carry a force;
     properties contact_energy (normal + tangential springs), dissipated_energy (friction, cumulative),
-    max_penetration, contact_count, critical_time_step (with node_mass). Optional "friction" (Coulomb
-    coefficient, default 0) and "shear_ratio" (tangential / normal penalty, default 0.5).
+    max_penetration, contact_count (node-to-face + edge-to-edge), edge_contact_count, critical_time_step
+    (with node_mass), detect_time / broad_phase_time (cumulative s inside the detection / its broad-phase
+    rebuilds) and broad_phase_rebuilds.
+    Optional "friction" (Coulomb coefficient, default 0), "shear_ratio" (tangential / normal penalty,
+    default 0.5) and "edge_contact" (the edge-to-edge pass, default True).
 
     >>> import numpy as np
     >>> from apps.dem_app.app import DemApp
@@ -213,10 +265,10 @@ class ElementSurfaceHost:
         if not isinstance(spec, dict):
             raise InvalidInput("dem.initialize: element_surfaces must be a dict (ids, positions, triangles, body, penalty)")
         known = {"ids", "positions", "triangles", "body", "penalty", "capture", "skin", "node_mass", "friction",
-                 "shear_ratio"}
+                 "shear_ratio", "edge_contact"}
         missing = {"ids", "positions", "triangles", "body", "penalty"} - set(spec)
         if missing or set(spec) - known:
-            optional = {"capture", "skin", "node_mass", "friction", "shear_ratio"}
+            optional = {"capture", "skin", "node_mass", "friction", "shear_ratio", "edge_contact"}
             raise InvalidInput(f"dem.initialize: element_surfaces needs {sorted(known - optional)} "
                                f"(optional {', '.join(sorted(optional))}); missing {sorted(missing)}, unknown {sorted(set(spec) - known)}")
         self.surfaces[objectID] = ElementSurfaces(**spec)
@@ -251,4 +303,6 @@ class ElementSurfaceHost:
         if propID == "critical_time_step":
             return s.critical_time_step()
         return {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": float(s.n_contacts),
-                "dissipated_energy": s.dissipated}[propID]
+                "dissipated_energy": s.dissipated, "detect_time": s.detect_time,
+                "broad_phase_time": s.broad_phase_time, "broad_phase_rebuilds": float(s.rebuilds),
+                "edge_contact_count": float(s.n_edge_contacts)}[propID]

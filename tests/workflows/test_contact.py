@@ -139,8 +139,11 @@ def test_contact_loads_balance_force_and_moment_on_tilted_bodies():
 def reference_tip_history(steps: int) -> np.ndarray:
     """The same scene with the contact inside one FEM app: every step, every surface node of each beam
     against every boundary triangle of the other (within the scene's contact box), in numpy: no broad phase,
-    no DEM app, no wire. The same contact model (penalty on the facing area, 2 % outline margin, least
-    penetrated face, none of a body the node is in front of), written again independently of the kernels."""
+    no DEM app, no wire. The same node-to-face model (penalty on the node's area vector, faces opposing the
+    node's mean normal, 2 % outline margin, least penetrated face, none of a body the node is in front of),
+    written again independently of the kernels; and the edge-to-edge pass on every pair of sharp edges
+    of the two beams, its forces by central differences of the pair's energy (not the kernel's analytic
+    gradient)."""
     from apps.fem_app.app import FemApp
     from mupif_lite import Field, TimeStep
     from workflows.scenes import cantilever_impact as ci
@@ -164,6 +167,8 @@ def reference_tip_history(steps: int) -> np.ndarray:
     slot = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
     node_tris[owner[order], slot] = order // 3
     other = body_of[sel][:, None] != tri_body[None, :]
+    edge_a, edge_b, tri_area = sharp_edge_pairs(x0, tris, body_of)
+    node_area0 = np.bincount(tris.ravel(), np.repeat(tri_area / 3.0, 3), minlength=len(x0))
     out = []
     for n in range(1, steps + 1):
         x = x0 + fem.u.reshape(-1, 3)
@@ -181,24 +186,99 @@ def reference_tip_history(steps: int) -> np.ndarray:
         wb, wc = (d11 * e0 - d01 * e1) / den, (d00 * e1 - d01 * e0) / den
         w = np.stack([1.0 - wb - wc, wb, wc], axis=2)
         inside = w.min(axis=2) >= -tol
-        pad = np.vstack([np.maximum(0.0, -np.einsum("sj,tj->st", an, nrm)) / 6.0, np.zeros((1, len(tris)))])
-        facing = pad[node_tris].sum(axis=1)                          # (i, t): node i's area facing face t
-        own_area = np.append(np.linalg.norm(an, axis=1) / 6.0, 0.0)[node_tris].sum(axis=1)
-        behind = other & inside & (d < 0) & (d >= -capture) & (facing > 1e-3 * own_area[:, None])
-        front = inside & (d > 1e-9 * capture)                       # in front of face t (inside its outline)
+        area_vec = np.vstack([an, np.zeros((1, 3))])[node_tris].sum(axis=1) / 6.0   # node i's area vector
+        area = np.linalg.norm(area_vec, axis=1)
+        opposing = np.einsum("ij,tj->it", area_vec / area[:, None], nrm) < -0.3      # face t opposes node i
+        behind = other & inside & (d < 0) & (d >= -capture) & opposing
+        front = inside & (d > 1e-9 * capture) & (opposing | (d > 0.01 * capture))   # in front of face t
         force = np.zeros_like(x)
         for i in np.flatnonzero(behind.any(axis=1)):
             cand = np.flatnonzero(behind[i])
             t = cand[np.argmax(d[i, cand])]
             if np.any(front[i] & (tri_body == tri_body[t])):
                 continue                                   # in front of one of that body's faces: outside it
-            f = -half_k * facing[i, t] * d[i, t] * nrm[t]
+            f = -half_k * area[i] * d[i, t] * nrm[t]
             force[sel[i]] += f
             force[tris[t]] -= w[i, t][:, None] * f
+        add_edge_forces(x, tris, edge_a, edge_b, node_area0, half_k, capture, force)
         loaded = np.flatnonzero(np.any(force != 0, axis=1))
         fem.setField(Field("external_force", force[loaded], indices=loaded, meta={"mode": "replace"}))
         fem.solveStep(TimeStep(n, n * ci.DT, ci.DT, steps * ci.DT))
     return np.array(out)
+
+
+def sharp_edge_pairs(x, tris, body_of):
+    """Every (edge of beam 0, edge of beam 1) of sharp convex edges (normals' dot < 0.8): rows of
+    (node, node, triangle, triangle); and the triangles' areas."""
+    an = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
+    nrm = an / np.linalg.norm(an, axis=1)[:, None]
+    found: dict = {}
+    for t, tri in enumerate(tris):
+        for j in range(3):
+            found.setdefault(tuple(sorted((tri[j], tri[(j + 1) % 3]))), []).append(t)
+    sharp = []
+    for (p, q), ts in found.items():
+        if len(ts) == 2 and nrm[ts[0]] @ nrm[ts[1]] < 0.8:
+            apex = [n for n in tris[ts[1]] if n not in (p, q)][0]
+            if (x[apex] - x[p]) @ nrm[ts[0]] < 0:
+                sharp.append((p, q, ts[0], ts[1]))
+    sharp = np.array(sharp)
+    on_a = body_of[sharp[:, 0]] == 0
+    ia, ib = np.meshgrid(np.flatnonzero(on_a), np.flatnonzero(~on_a), indexing="ij")
+    return sharp[ia.ravel()], sharp[ib.ravel()], np.linalg.norm(an, axis=1) / 2
+
+
+def edge_pair_energy(p0, p1, q0, q1, sign, k, capture):
+    """0.5 k W g^2 of edge pairs (rows), the normal's orientation ``sign`` given; 0 outside contact."""
+    with np.errstate(invalid="ignore", divide="ignore"):     # parallel pairs: den 0, masked below
+        return _edge_pair_energy(p0, p1, q0, q1, sign, k, capture)
+
+
+def _edge_pair_energy(p0, p1, q0, q1, sign, k, capture):
+    u, v, w = p1 - p0, q1 - q0, p0 - q0
+    uu, uv, vv = (u * u).sum(-1), (u * v).sum(-1), (v * v).sum(-1)
+    uw, vw = (u * w).sum(-1), (v * w).sum(-1)
+    den = uu * vv - uv ** 2
+    s, t = (uv * vw - vv * uw) / den, (uu * vw - uv * uw) / den
+    n = sign[:, None] * np.cross(u, v) / np.sqrt(den)[:, None]
+    g = ((w + s[:, None] * u - t[:, None] * v) * n).sum(-1)
+
+    def window(z):
+        e = np.clip(np.minimum(z, 1.0 - z) / 0.1, 0.0, 1.0)
+        return e * e * (3.0 - 2.0 * e)
+    on = (den > 0.04 * uu * vv) & (s > 0) & (s < 1) & (t > 0) & (t < 1) & (g < 0) & (g > -capture)
+    return np.where(on, 0.5 * k * window(s) * window(t) * g ** 2, 0.0)
+
+
+def add_edge_forces(x, tris, edge_a, edge_b, node_area0, half_k, capture, force):
+    """The edge-to-edge forces: -dE/dx of every pair by central differences (h = 1e-8 m)."""
+    an = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
+    nrm = an / np.linalg.norm(an, axis=1)[:, None]
+    nodes = np.hstack([edge_a[:, :2], edge_b[:, :2]])                  # p0, p1, q0, q1
+    xs = x[nodes]
+    cross = np.cross(xs[:, 1] - xs[:, 0], xs[:, 3] - xs[:, 2])
+    cross[np.linalg.norm(cross, axis=1) == 0] = 1.0              # parallel: any normal (no contact)
+    sign = np.where((cross * (nrm[edge_b[:, 2]] + nrm[edge_b[:, 3]])).sum(-1) < 0, -1.0, 1.0)
+    n = sign[:, None] * cross / np.linalg.norm(cross, axis=1)[:, None]
+    cb = (nrm[edge_b[:, 2]] * nrm[edge_b[:, 3]]).sum(-1)
+    ca = (nrm[edge_a[:, 2]] * nrm[edge_a[:, 3]]).sum(-1)
+    cone = np.ones(len(n), bool)                                         # n inside both normal cones (0.1 slack)
+    for col in (2, 3):
+        cone &= ((n * nrm[edge_b[:, col]]).sum(-1) >= cb - 0.1) & (-(n * nrm[edge_a[:, col]]).sum(-1) >= ca - 0.1)
+    k = half_k * node_area0[nodes].min(axis=1)
+    live = cone & (edge_pair_energy(*xs.transpose(1, 0, 2), sign, k, capture) > 0)
+    if not live.any():
+        return
+    xs, sign, k, nodes = xs[live], sign[live], k[live], nodes[live]
+    h = 1e-8
+    for j in range(4):
+        for a in range(3):
+            plus, minus = xs.copy(), xs.copy()
+            plus[:, j, a] += h
+            minus[:, j, a] -= h
+            de = edge_pair_energy(*plus.transpose(1, 0, 2), sign, k, capture) - \
+                edge_pair_energy(*minus.transpose(1, 0, 2), sign, k, capture)
+            np.add.at(force[:, a], nodes[:, j], -de / (2 * h))
 
 
 STEPS_IMPACT = 2000     # 0.2 s: the fall, the impact (t = 0.1 s) and the first swing
@@ -237,7 +317,8 @@ def test_cantilever_tip_history_matches_an_in_process_node_to_surface_reference(
     ref = reference_tip_history(STEPS_IMPACT)
     err = np.abs(ours - ref).max() / np.abs(ref).max()
     print(f"tip deflection history: max difference {err:.2e} of the largest deflection")
-    assert err < 0.02      # the issue's 2 %; measured 2e-14 to 7e-14 (the same model, round-off apart)
+    # the issue's 2 %; measured 9.3e-11 (the same model; the reference's edge forces by finite differences)
+    assert err < 0.02
 
 
 def test_ten_times_the_impact_speed_is_stable_and_the_halved_step_conserves_energy():
@@ -304,3 +385,57 @@ def test_block_sliding_with_coulomb_friction_stops_after_v2_over_2_mu_g():
     assert s["rows"][-1]["dissipated"] == pytest.approx(0.5, rel=0.01)   # the 0.5 J launched: measured 9e-5
     assert s["metrics"]["energy_drift_rel"] < 0.01                  # measured 8.0e-4
     assert s["metrics"]["force_balance_max"] < 1e-12                # forces balance with friction too
+
+
+# --- edge-to-edge: crossing edges with no node inside the other's faces ------------------------------------
+def crossing_bars(speed: float = 1.0, gap: float = 0.01, angle: float = 0.5) -> dict:
+    """Two free 1 x 0.2 x 0.2 bars of ONE hex8 element each, B across A at ``angle`` (rad) about z, falling
+    onto it: their nodes lie far outside the crossing, only their sharp edges meet (4 crossings)."""
+    pa, ca = box_hex8((1.0, 0.2, 0.2), (1, 1, 1), origin=(-0.5, -0.1, -0.2))
+    pb, cb = box_hex8((0.2, 1.0, 0.2), (1, 1, 1), origin=(-0.1, -0.5, gap))
+    c, s = np.cos(angle), np.sin(angle)
+    pb = pb @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    points = np.vstack([pa, pb])
+    v0 = np.zeros_like(points)
+    v0[len(pa):, 2] = -speed
+    return {"mesh": {"points": points, "cells": [["hexahedron", np.vstack([ca, cb + len(pa)])]]},
+            "materials": {"m": {"young": E, "poisson": 0.2, "density": RHO}},
+            "sets": {"a": {"nodes": np.arange(len(pa))}, "b": {"nodes": np.arange(len(pa), len(points))}},
+            "analysis": {"type": "explicit", "nsteps": 1, "dt": 1.0}, "initial": {"velocity": v0}}
+
+
+def run_crossing(edge_contact: bool):
+    """safety 0.1: the four crossings (k = 5.5e7 N/m each on 40 kg bars) make a 1 ms impact, 10 steps at the
+    stable step x 0.9, where central differences lose 5.7 % of the energy in it; the error falls as dt^2
+    (1.5 % at 0.3, 0.16 % at 0.1), the sign of a conservative contact force."""
+    with AppSet("inprocess") as apps:
+        fem = apps.get("fem")
+        wf = ContactCoupling(fem, apps.get("dem"), penalty=1e9, progress=False, edge_contact=edge_contact, safety=0.1)
+        wf.initialize(fem_problem=crossing_bars(), steps=1)
+        wf.steps = int(0.04 / wf.dt)           # contact at 0.01 s, over by ~0.016 s
+        s = wf.run()
+        za = fem.getField("position", 0.0, "a").values[:, 2].mean()
+        zb = fem.getField("position", 0.0, "b").values[:, 2].mean()
+        va = fem.getField("velocity", 0.0, "a").values[:, 2].mean()
+        vb = fem.getField("velocity", 0.0, "b").values[:, 2].mean()
+    return s, za, zb, va, vb
+
+
+def test_crossing_edges_of_coarse_bars_bounce_by_the_edge_to_edge_pass():
+    s, za, zb, va, vb = run_crossing(edge_contact=True)
+    m = s["metrics"]
+    assert m["contact_force_peak"] > 1e3                      # measured 4.7e4 N
+    assert zb - za > 0.2 - 0.002        # centres 0.2 apart at the touch: bounced (measured 0.224 m after)
+    assert va + vb == pytest.approx(-1.0, abs=1e-9)          # momentum of free bodies: measured 1.7e-13 off
+    # equal masses: the velocities exchange, but for the part left in the bars' vibration (measured
+    # -0.919 / -0.081 m/s)
+    assert va < -0.8 and vb > -0.2
+    assert m["energy_drift_rel"] < 0.01                       # measured 1.6e-3
+    assert m["force_balance_max"] < 1e-12 and m["moment_balance_max"] < 1e-12   # measured 1.3e-16 / 1.9e-16
+    assert m["max_penetration"] < 2e-3                        # measured 2.2e-4 m (capture depth 0.1 m)
+
+
+def test_crossing_edges_sink_through_without_the_edge_pass():
+    s, za, zb, va, vb = run_crossing(edge_contact=False)
+    assert s["metrics"]["contact_force_peak"] == 0.0
+    assert zb - za < 0.2 - 0.025 and vb == pytest.approx(-1.0)   # measured 0.03 m into A, still at 1 m/s

@@ -9,7 +9,13 @@ time, the apps' compute, overhead_fraction, energy drift, max penetration, and t
 history's largest difference from the finest run (finest mesh, middle penalty), relative to its
 largest deflection. A second table times the contact detection alone per step (the DEM app's
 compute_time over ``--detect-steps`` steps from just before the impact) against the number of contact
-surface nodes, three mesh sizes.
+surface nodes, five mesh sizes: the DEM app's own detect_time / broad_phase_time (inside the detection,
+the Verlet-list rebuilds counted apart), the median of ``--repeats`` repeats, in microseconds per step
+and per surface node per step, and the exponent of a least-squares fit time ~ nodes^p.
+A third table runs ``--overhead-steps`` steps of the scene (the fall, from t = 0: the detection runs,
+no contact yet) with the apps as processes and in-process, against the mesh size:
+overhead_fraction = 1 - (FEM solveStep + DEM solveStep time) / wall time, i.e. where the compute starts
+to dominate the round trips (their transfer time is never counted as compute).
 """
 from __future__ import annotations
 
@@ -43,6 +49,82 @@ def one_run(refine: int, penalty: float, t_end: float, mode: str) -> dict[str, A
             "t": np.array([r["time"] for r in rows]), "tip": np.array([r["tip_deflection"] for r in rows])}
 
 
+def detection_table(sizes: list[int], penalty: float, steps: int, repeats: int) -> dict[str, Any]:
+    """The contact detection's cost per step against the surface size (in-process, DEM-side timers)."""
+    rows = []
+    for r in [sizes[0], *sizes]:    # the first run warms the numba cache up (not kept)
+        with AppSet("inprocess") as apps:
+            wf = ci.build(apps, steps=1, refine=r, penalty=penalty, dt=None, progress=False, stages=False,
+                          energy_every=10 ** 9)
+            start = int(CONTACT_FROM / wf.dt)
+            wf.steps = start + repeats * steps
+            wf.run(start)                                          # to the impact, not timed
+            dem = wf.apps["dem"]
+            times, broad, rebuilds, contacts = [], [], [], []
+            for k in range(repeats):
+                t0, b0, n0 = (float(dem.getProperty(q, 0.0, SURFACE_OBJECT).value)
+                              for q in ("detect_time", "broad_phase_time", "broad_phase_rebuilds"))
+                wf.run(start + (k + 1) * steps, on_row=lambda row: contacts.append(row["contacts"]))
+                t1, b1, n1 = (float(dem.getProperty(q, 0.0, SURFACE_OBJECT).value)
+                              for q in ("detect_time", "broad_phase_time", "broad_phase_rebuilds"))
+                times.append(t1 - t0)
+                broad.append(b1 - b0)
+                rebuilds.append(n1 - n0)
+            s = dem._app.surfaces[SURFACE_OBJECT]
+            detect = float(np.median(times)) / steps
+            rows.append({"refine": r, "surface_nodes": len(wf.ids), "node_face_pairs": len(s.pairs),
+                         "edge_pairs": len(s.edge_pairs), "contacts_mean": float(np.mean(contacts)),
+                         "detect_us_per_step": 1e6 * detect,
+                         "detect_spread": float((max(times) - min(times)) / max(np.median(times), 1e-300)),
+                         "broad_us_per_rebuild": 1e6 * sum(broad) / max(sum(rebuilds), 1),
+                         "rebuilds_per_100_steps": 100.0 * sum(rebuilds) / (repeats * steps),
+                         "narrow_us_per_step": 1e6 * (float(np.median(times)) - float(np.median(broad))) / steps})
+    rows = rows[1:]
+    nodes = np.array([d["surface_nodes"] for d in rows], float)
+    fit = {"exponent_detect": float(np.polyfit(np.log(nodes), np.log([d["detect_us_per_step"] for d in rows]), 1)[0]),
+           "exponent_narrow": float(np.polyfit(np.log(nodes), np.log([max(d["narrow_us_per_step"], 1e-9)
+                                                                          for d in rows]), 1)[0])}
+    print(f"\n{'refine':>6} {'nodes':>6} {'n-f pairs':>9} {'e-e pairs':>9} {'contacts':>8} {'detect us/step':>14} "
+          f"{'spread':>6} {'us/node/step':>12} {'narrow us':>9} {'rebuild us':>10} {'rebuilds/100':>12}"
+          f"   (in-process; DEM detect_time, median of {repeats} x {steps} steps from t = {CONTACT_FROM} s)")
+    for d in rows:
+        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['node_face_pairs']:9d} {d['edge_pairs']:9d} "
+              f"{d['contacts_mean']:8.1f} {d['detect_us_per_step']:14.1f} {d['detect_spread']:6.2f} "
+              f"{d['detect_us_per_step'] / d['surface_nodes']:12.3f} {d['narrow_us_per_step']:9.1f} "
+              f"{d['broad_us_per_rebuild']:10.1f} {d['rebuilds_per_100_steps']:12.2f}")
+    print(f"fit detect us/step ~ nodes^p: p = {fit['exponent_detect']:.2f} (narrow phase alone: "
+          f"{fit['exponent_narrow']:.2f}); linear is 1")
+    return {"rows": rows, **fit}
+
+
+def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[str, Any]]:
+    """overhead_fraction against the mesh size, apps as processes and in-process (same sizes, same run)."""
+    out = []
+    for r in sizes:
+        layout, refine = ("seed", 1) if r == 0 else ("fine", r)
+        row: dict[str, Any] = {"mesh": "seed 32 el." if r == 0 else f"refine {r}", "refine": r}
+        for mode in ("process", "inprocess"):
+            with AppSet(mode) as apps:
+                wf = ci.build(apps, steps=steps, refine=refine, penalty=penalty, dt=None, progress=False,
+                              stages=False, layout=layout)
+                m = wf.run()["metrics"]
+            row.update({"surface_nodes": len(wf.ids), f"{mode}_wall_ms_per_step": 1e3 * m["wall_s"] / steps,
+                        f"{mode}_fem_ms_per_step": 1e3 * m["fem_s"] / steps,
+                        f"{mode}_dem_ms_per_step": 1e3 * m["dem_s"] / steps,
+                        f"{mode}_overhead_fraction": m["overhead_fraction"]})
+        out.append(row)
+        print(f"  done: overhead, {row['mesh']}", flush=True)
+    print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'overhead':>8} | "
+          f"{'in-process: wall':>16} {'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps from t = 0)")
+    for row in out:
+        print(f"{row['mesh']:>12} {row['surface_nodes']:6d} | {row['process_wall_ms_per_step']:21.3f} "
+              f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} "
+              f"{row['process_overhead_fraction']:8.3f} | {row['inprocess_wall_ms_per_step']:16.3f} "
+              f"{row['inprocess_fem_ms_per_step']:6.3f} {row['inprocess_dem_ms_per_step']:6.3f} "
+              f"{row['inprocess_overhead_fraction']:8.3f}")
+    return out
+
+
 def bench(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="mupif-lite bench scene cantilever-impact", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -50,10 +132,15 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--time", type=float, default=0.2, help="simulated time of every run, s")
     p.add_argument("--refine", type=int, nargs="+", default=[1, 2], help="mesh refinement factors")
     p.add_argument("--penalties", type=float, nargs="+", default=[3e8, 1e9, 3e9], help="N/m^3, at the coarsest mesh")
-    p.add_argument("--detect-sizes", type=int, nargs="+", default=[1, 2, 3], help="refinements for the detection table")
-    p.add_argument("--detect-steps", type=int, default=300)
+    p.add_argument("--detect-sizes", type=int, nargs="+", default=[1, 2, 3, 4, 5],
+                   help="refinements for the detection table")
+    p.add_argument("--detect-steps", type=int, default=200, help="timed steps per repeat (from the impact on)")
+    p.add_argument("--repeats", type=int, default=3, help="repeats of each detection timing (the median is kept)")
+    p.add_argument("--overhead-sizes", type=int, nargs="+", default=[1, 2, 3, 4],
+                   help="refinements for the overhead table (0: the seed's 32-element layout)")
+    p.add_argument("--overhead-steps", type=int, default=200, help="steps of each overhead run (from the start)")
     p.add_argument("--inprocess", action="store_true")
-    p.add_argument("--json", help="write {rows, detection} here")
+    p.add_argument("--json", help="write {rows, detection, detection_fit, overhead} here")
     a = p.parse_args(argv)
     mode = "inprocess" if a.inprocess else "process"
     refine = sorted(a.refine)
@@ -75,28 +162,11 @@ def bench(argv: list[str]) -> int:
         print(f"{x['refine']:6d} {x['penalty']:8.2g} {x['surface_nodes']:6d} {x['dt']:9.3g} {x['steps']:6d} {x['wall_s']:7.2f} "
               f"{x['fem_s']:6.2f} {x['dem_s']:6.2f} {x['overhead_fraction']:8.3f} {x['energy_drift_rel']:8.2e} "
               f"{1e3 * x['max_penetration']:7.3f} {x['contact_force_peak']:8.4g} {err:>8}")
-    detection = []
-    for r in [a.detect_sizes[0], *a.detect_sizes]:    # the first run warms the numba cache up (not kept)
-        with AppSet("inprocess") as apps:
-            wf = ci.build(apps, steps=1, refine=r, penalty=mid, dt=None, progress=False, stages=False,
-                          energy_every=10 ** 9)
-            wf.steps = int(CONTACT_FROM / wf.dt) + a.detect_steps
-            wf.run(int(CONTACT_FROM / wf.dt))                 # to the impact, not timed
-            before, contacts = wf.timers.compute("dem"), []
-            wf.run(on_row=lambda row: contacts.append(row["contacts"]))
-            s = wf.apps["dem"]._app.surfaces[SURFACE_OBJECT]
-            detection.append({"refine": r, "surface_nodes": len(wf.ids), "candidates": len(s.pairs),
-                              "contacts_mean": float(np.mean(contacts)),
-                              "dem_us_per_step": 1e6 * (wf.timers.compute("dem") - before) / a.detect_steps})
-    detection = detection[1:]
-    base = detection[0]["dem_us_per_step"] / detection[0]["surface_nodes"]
-    print(f"\n{'refine':>6} {'nodes':>6} {'pairs':>6} {'contacts':>8} {'detect us/step':>14} {'us/node':>8} {'vs linear':>9}"
-          f"   (in-process, DEM compute only, {a.detect_steps} steps from t = {CONTACT_FROM} s)")
-    for d in detection:
-        per = d["dem_us_per_step"] / d["surface_nodes"]
-        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['candidates']:6d} {d['contacts_mean']:8.1f} "
-              f"{d['dem_us_per_step']:14.1f} {per:8.3f} {per / base:9.2f}")
+    detection = detection_table(a.detect_sizes, mid, a.detect_steps, a.repeats)
+    overhead = overhead_table(a.overhead_sizes, mid, a.overhead_steps)
     if a.json:
         plain = [{k: v for k, v in x.items() if k not in ("t", "tip")} for x in runs]
-        Path(a.json).write_text(json.dumps({"rows": plain, "detection": detection}, indent=1, default=float))
+        fit = {k: v for k, v in detection.items() if k != "rows"}
+        Path(a.json).write_text(json.dumps({"rows": plain, "detection": detection["rows"], "detection_fit": fit,
+                                            "overhead": overhead}, indent=1, default=float))
     return 0

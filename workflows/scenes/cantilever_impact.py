@@ -47,17 +47,24 @@ LENGTH, SECTION, IMPACTOR_LENGTH = 1.6, 0.2, 0.6
 OUTPUT_EVERY = 30
 
 
-def meshes(refine: int = 1) -> tuple[np.ndarray, np.ndarray, int]:
+# element counts (cantilever, impactor) and the impactor's shift of each layout
+LAYOUTS = {"fine": ((16, 2, 2), (2, 6, 2), OFFSET),     # 0.1 m cubes, shifted by half an element
+           "seed": ((5, 2, 2), (2, 3, 2), 0.0)}        # code 4: 32 elements, 90 nodes, not shifted
+
+
+def meshes(refine: int = 1, layout: str = "fine") -> tuple[np.ndarray, np.ndarray, int]:
     """Points and hex8 cells of both beams (cantilever first) and the cantilever's node count."""
-    r = int(refine)
-    pc, cc = box_hex8((LENGTH, SECTION, SECTION), (16 * r, 2 * r, 2 * r))
-    pi, ci = box_hex8((SECTION, IMPACTOR_LENGTH, SECTION), (2 * r, 6 * r, 2 * r),
-                      origin=(LENGTH - SECTION - OFFSET, 0.5 * SECTION - 0.5 * IMPACTOR_LENGTH + OFFSET, SECTION + GAP))
+    if layout not in LAYOUTS:
+        raise ValueError(f"cantilever-impact: layout must be one of {sorted(LAYOUTS)}, got {layout!r}")
+    (nc, ni, offset), r = LAYOUTS[layout], int(refine)
+    pc, cc = box_hex8((LENGTH, SECTION, SECTION), tuple(r * k for k in nc))
+    pi, ci = box_hex8((SECTION, IMPACTOR_LENGTH, SECTION), tuple(r * k for k in ni),
+                      origin=(LENGTH - SECTION - offset, 0.5 * SECTION - 0.5 * IMPACTOR_LENGTH + offset, SECTION + GAP))
     return np.vstack([pc, pi]), np.vstack([cc, ci + len(pc)]), len(pc)
 
 
-def fem_problem(refine: int = 1, speed: float = 0.0, damping: float = 0.0) -> dict[str, Any]:
-    points, cells, n_cant = meshes(refine)
+def fem_problem(refine: int = 1, speed: float = 0.0, damping: float = 0.0, layout: str = "fine") -> dict[str, Any]:
+    points, cells, n_cant = meshes(refine, layout)
     eps = 1e-9
     v0 = np.zeros_like(points)
     v0[n_cant:, 2] = -speed
@@ -159,14 +166,16 @@ class CantileverImpact(ContactCoupling):
 
 def build(apps: AppSet, quick: bool = False, steps: int | None = None, penalty: float = PENALTY, speed: float = 0.0,
           refine: int = 1, dt: float | None = DT, damping: float = 0.0, friction: float = 0.0, out_dir: Any = None,
-          progress: bool | None = None, energy_every: int = 1, stages: bool = True) -> CantileverImpact:
+          progress: bool | None = None, energy_every: int = 1, stages: bool = True,
+          layout: str = "fine", edge_contact: bool = True) -> CantileverImpact:
     steps = steps or (QUICK_STEPS if quick else STEPS)
     wf = CantileverImpact(apps.get("fem", name="cantilever-fem"), apps.get("dem", name="cantilever-dem"),
                           penalty=penalty, dt=dt, contact_box=CONTACT_BOX, friction=friction, energy_every=energy_every,
+                          edge_contact=edge_contact,
                           output_every=OUTPUT_EVERY if out_dir is not None else 0, out_dir=out_dir, progress=progress)
     wf.stages = []
     wf.stage_every = max(1, steps // 200) if stages else 0
-    wf.initialize(fem_problem=fem_problem(refine, speed, damping), steps=steps)
+    wf.initialize(fem_problem=fem_problem(refine, speed, damping, layout), steps=steps)
     return wf
 
 
