@@ -9,8 +9,8 @@ plus edge-to-edge between the bodies' sharp edges (:mod:`.surface_edge_kernels`)
 node; its force acts at the node and, with the barycentric weights, at the face's point, a distance
 ``depth`` apart along the normal, so the moments of friction balance only to ``depth x friction force``).
 
-Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * |A_i| / 2``,
-A_i its area vector (see the kernels), halved because both bodies' nodes are checked
+Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * A_i / 2``,
+A_i its tributary area facing the face (see the kernels), halved because both bodies' nodes are checked
 against the other's faces, so matching meshes pressed together by w carry ``penalty * area * w`` in total.
 Stable step: with the surface nodes' lumped masses, the contact operator's largest eigenvalue is estimated as
 ``omega_c^2 = 4 max_i k_i / m_i``, k_i from the node's whole tributary area plus, on a sharp edge, the

@@ -8,12 +8,11 @@ Narrow phase, node-to-face: a node behind a face's outward plane by less than th
 projection falls inside the triangle (weights >= -INSIDE_TOL), is in contact; of several such faces the least
 penetrated wins. Penalty ``F = k * depth`` along the face normal on the node and ``-w_j F`` on the face's
 nodes (w = barycentric weights of the projection): the forces sum to zero, and because the node and its
-projection lie on one line along F, so do their moments. Only faces opposing the node's mean outward
-normal m count (FACING_COS), and none of a body the node is in front of (one of that body's opposing faces
-has the node's projection inside and the node in front). ``k = half_penalty * |A_i|``, A_i the node's
-area vector (a third of its triangles' area vectors summed): independent of the face, so the least-
-penetrated choice switching between two faces of a corner keeps the energy continuous (the depths are
-equal at the switch), and unchanged by rotation. Edge-to-edge contact is :mod:`.surface_edge_kernels`.
+projection lie on one line along F, so do their moments. Only faces the node's own surface faces count
+(FACING_MIN), and none of a body the node is in front of (one of that body's faces has the node's projection
+inside and the node in front). ``k = half_penalty * A_i(n)``, A_i(n) the node's tributary area facing the
+face: a third of each incident triangle's area times max(0, -n_t . n) (n_t its outward normal, n the face's),
+so a box corner pressed onto a face counts its bottom only, not its sides.
 """
 from __future__ import annotations
 
@@ -30,15 +29,10 @@ CONTACT_OK, CONTACT_TUNNEL = 0, 1
 # faces reach 2 % (in barycentric weight) past their edges: the weights of such a contact are >= -0.02 and
 # still sum to 1, so force and moment stay balanced.
 INSIDE_TOL = 0.02
-# a face counts for a node only if it opposes the node's mean outward normal m: n_face . m < -FACING_COS.
-# A box corner lying in the plane of a side face of the other box (behind it by round-off) would otherwise
-# be the "least penetrated" choice and let the corner sink through the end face; and a node on the line of
-# the other body's top edge (the seed's coarse beams) would switch between the top face and the side face
-# it grazes. A threshold on the angle (here about 107 degrees between m and n) rather than on a facing area
-# puts the switch where the bodies would have to turn by ~17 degrees, not at every wobble (a facing-area
-# threshold switched every few steps there, each switch a jump of 0.5 k (d_top^2 - d_side^2), ~4 J).
-FACING_COS = 0.3
-SIDE_MARGIN = 0.01    # in front of any face by more than this fraction of the capture depth: outside too
+# a face counts for a node only if the node's own surface faces it (facing area > this fraction of the
+# node's area): a box corner lying in the plane of a side face of the other box (behind it by round-off)
+# would otherwise be the "least penetrated" choice and let the corner sink through the end face
+FACING_MIN = 1e-3
 FRONT_MARGIN = 1e-9   # in front of a face by more than this fraction of the capture depth: outside that body
 CONTACT_W = 6        # contact rows: node, face, depth (<0), w0, w1, w2  (float64; ids as floats)
 
@@ -119,33 +113,25 @@ def _node_face(x, tris, f, xi0, xi1, xi2):
 
 
 @njit(cache=True, error_model="numpy")
-def _area_vector(x, tris, node_tri_ptr, node_tri, i):
-    """Node i's unit mean outward normal m (the sum of a third of its triangles' area vectors, normalised)
-    and that sum's length: the node's area as seen along m (a flat node: its area; a box corner: sqrt(3) x
-    a face's share). Neither depends on the face the node is found against."""
-    sx, sy, sz = 0.0, 0.0, 0.0
+def _facing_area(x, tris, node_tri_ptr, node_tri, i, nx, ny, nz):
+    """A third of the area of node i's triangles, each times max(0, -n_t . n)."""
+    s = 0.0
     for q in range(node_tri_ptr[i], node_tri_ptr[i + 1]):
         t = node_tri[q]
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
         ux, uy, uz = x[b, 0] - x[a, 0], x[b, 1] - x[a, 1], x[b, 2] - x[a, 2]
         vx, vy, vz = x[c, 0] - x[a, 0], x[c, 1] - x[a, 1], x[c, 2] - x[a, 2]
-        sx += uy * vz - uz * vy
-        sy += uz * vx - ux * vz
-        sz += ux * vy - uy * vx
-    norm = np.sqrt(sx * sx + sy * sy + sz * sz)
-    return sx / norm, sy / norm, sz / norm, norm / 6.0
+        dot = (uy * vz - uz * vy) * nx + (uz * vx - ux * vz) * ny + (ux * vy - uy * vx) * nz   # 2 A_t n_t . n
+        s += max(0.0, -dot) / 6.0
+    return s
 
 
 @njit(cache=True, error_model="numpy")
-def _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, body, margin, capture, mx, my, mz):
+def _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, body, margin):
     """Whether node i is in front of one of ``body``'s candidate faces by more than ``margin``, its projection
-    inside that face, and the face opposing the node's normal m (see FACING_COS) or the node in front by more
-    than SIDE_MARGIN x capture: then it is outside the body
-    (above a box's top face, though behind the plane of its end face near the edge). The margin keeps a node
-    lying in a side face's plane (a bar's corner pressed on the end of an equal bar: in front by round-off)
-    in contact; the facing condition keeps a node pressed into a top face on the line of its side edge (the
-    seed's coarse beams: the impactor's nodes on the cantilever's top edges) in contact though the side
-    face, which it does not face, bulges past it by Poisson (measured 3e-8 to 5e-7 m)."""
+    inside that face: then it is outside the body (above a box's top face, though behind the plane of its
+    end face near the edge). The margin keeps a node lying in a side face's plane (a bar's corner pressed
+    on the end of an equal bar: in front by round-off) in contact."""
     for r in range(q, q_end):
         f = pairs[r, 1]
         if tri_body[f] != body:
@@ -153,7 +139,7 @@ def _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, body, margin, captu
         d, w0, w1, w2, nx, ny, nz = _node_face(x, tris, f, x[i, 0], x[i, 1], x[i, 2])
         if d <= margin:
             continue
-        if min(w0, w1, w2) >= -INSIDE_TOL and (nx * mx + ny * my + nz * mz < -FACING_COS or d > SIDE_MARGIN * capture):
+        if min(w0, w1, w2) >= -INSIDE_TOL:
             return True
     return False
 
@@ -186,9 +172,8 @@ def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, n
         q_end = q
         while q_end < m and pairs[q_end, 0] == i:
             q_end += 1
-        best, best_d, bw0, bw1, bw2 = -1, -1e300, 0.0, 0.0, 0.0
+        best, best_d, bw0, bw1, bw2, best_a = -1, -1e300, 0.0, 0.0, 0.0, 0.0
         bn = np.zeros(3)
-        mx, my, mz, area_i = _area_vector(x, tris, node_tri_ptr, node_tri, i)
         for r in range(q, q_end):
             f = pairs[r, 1]
             d, w0, w1, w2, nx, ny, nz = _node_face(x, tris, f, x[i, 0], x[i, 1], x[i, 2])
@@ -200,17 +185,17 @@ def node_face_forces(x, x_prev, tris, tri_body, pairs, node_tri_ptr, node_tri, n
                 if _node_face(x_prev, tris, f, x_prev[i, 0], x_prev[i, 1], x_prev[i, 2])[0] >= 0.0:
                     return contacts, nc, energy, max_depth, dissipated, CONTACT_TUNNEL, i, f
                 continue
-            if nx * mx + ny * my + nz * mz >= -FACING_COS:
+            facing = _facing_area(x, tris, node_tri_ptr, node_tri, i, nx, ny, nz)
+            if facing <= FACING_MIN * node_area[i]:
                 continue
             if d > best_d:
-                best, best_d, bw0, bw1, bw2 = f, d, w0, w1, w2
+                best, best_d, bw0, bw1, bw2, best_a = f, d, w0, w1, w2, facing
                 bn[0], bn[1], bn[2] = nx, ny, nz
         margin = FRONT_MARGIN * capture
-        if best >= 0 and _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, tri_body[best], margin,
-                                         capture, mx, my, mz):
+        if best >= 0 and _in_front_of_body(x, tris, tri_body, pairs, q, q_end, i, tri_body[best], margin):
             best = -1
         if best >= 0:
-            k_i = half_penalty * area_i
+            k_i = half_penalty * best_a
             fn = -k_i * best_d
             for a in range(3):
                 fa = fn * bn[a]

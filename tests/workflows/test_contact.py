@@ -139,9 +139,8 @@ def test_contact_loads_balance_force_and_moment_on_tilted_bodies():
 def reference_tip_history(steps: int) -> np.ndarray:
     """The same scene with the contact inside one FEM app: every step, every surface node of each beam
     against every boundary triangle of the other (within the scene's contact box), in numpy: no broad phase,
-    no DEM app, no wire. The same node-to-face model (penalty on the node's area vector, faces opposing the
-    node's mean normal, 2 % outline margin, least penetrated face, none of a body the node is in front of),
-    written again independently of the kernels; and the edge-to-edge pass on every pair of sharp edges
+    no DEM app, no wire. The same node-to-face model (penalty on the facing area, 2 % outline margin, least
+    penetrated face, none of a body the node is in front of), written again independently of the kernels; and the edge-to-edge pass on every pair of sharp edges
     of the two beams, its forces by central differences of the pair's energy (not the kernel's analytic
     gradient)."""
     from apps.fem_app.app import FemApp
@@ -186,18 +185,18 @@ def reference_tip_history(steps: int) -> np.ndarray:
         wb, wc = (d11 * e0 - d01 * e1) / den, (d00 * e1 - d01 * e0) / den
         w = np.stack([1.0 - wb - wc, wb, wc], axis=2)
         inside = w.min(axis=2) >= -tol
-        area_vec = np.vstack([an, np.zeros((1, 3))])[node_tris].sum(axis=1) / 6.0   # node i's area vector
-        area = np.linalg.norm(area_vec, axis=1)
-        opposing = np.einsum("ij,tj->it", area_vec / area[:, None], nrm) < -0.3      # face t opposes node i
-        behind = other & inside & (d < 0) & (d >= -capture) & opposing
-        front = inside & (d > 1e-9 * capture) & (opposing | (d > 0.01 * capture))   # in front of face t
+        pad = np.vstack([np.maximum(0.0, -np.einsum("sj,tj->st", an, nrm)) / 6.0, np.zeros((1, len(tris)))])
+        facing = pad[node_tris].sum(axis=1)                          # (i, t): node i's area facing face t
+        own_area = np.append(np.linalg.norm(an, axis=1) / 6.0, 0.0)[node_tris].sum(axis=1)
+        behind = other & inside & (d < 0) & (d >= -capture) & (facing > 1e-3 * own_area[:, None])
+        front = inside & (d > 1e-9 * capture)                       # in front of face t (inside its outline)
         force = np.zeros_like(x)
         for i in np.flatnonzero(behind.any(axis=1)):
             cand = np.flatnonzero(behind[i])
             t = cand[np.argmax(d[i, cand])]
             if np.any(front[i] & (tri_body == tri_body[t])):
                 continue                                   # in front of one of that body's faces: outside it
-            f = -half_k * area[i] * d[i, t] * nrm[t]
+            f = -half_k * facing[i, t] * d[i, t] * nrm[t]
             force[sel[i]] += f
             force[tris[t]] -= w[i, t][:, None] * f
         add_edge_forces(x, tris, edge_a, edge_b, node_area0, half_k, capture, force)
@@ -317,7 +316,7 @@ def test_cantilever_tip_history_matches_an_in_process_node_to_surface_reference(
     ref = reference_tip_history(STEPS_IMPACT)
     err = np.abs(ours - ref).max() / np.abs(ref).max()
     print(f"tip deflection history: max difference {err:.2e} of the largest deflection")
-    # the issue's 2 %; measured 9.3e-11 (the same model; the reference's edge forces by finite differences)
+    # the issue's 2 %; measured 8.1e-11 (the same model; the reference's edge forces by finite differences)
     assert err < 0.02
 
 
@@ -439,3 +438,4 @@ def test_crossing_edges_sink_through_without_the_edge_pass():
     s, za, zb, va, vb = run_crossing(edge_contact=False)
     assert s["metrics"]["contact_force_peak"] == 0.0
     assert zb - za < 0.2 - 0.025 and vb == pytest.approx(-1.0)   # measured 0.03 m into A, still at 1 m/s
+

@@ -13,7 +13,8 @@ surface nodes, five mesh sizes: the DEM app's own detect_time / broad_phase_time
 the Verlet-list rebuilds counted apart), the median of ``--repeats`` repeats, in microseconds per step
 and per surface node per step, and the exponent of a least-squares fit time ~ nodes^p.
 A third table runs ``--overhead-steps`` steps of the scene (the fall, from t = 0: the detection runs,
-no contact yet) with the apps as processes and in-process, against the mesh size:
+no contact yet; the energy monitor off: its kinetic / strain energies are FEM matrix products outside
+solveStep, two per step, which would count as overhead) with the apps as processes and in-process:
 overhead_fraction = 1 - (FEM solveStep + DEM solveStep time) / wall time, i.e. where the compute starts
 to dominate the round trips (their transfer time is never counted as compute).
 """
@@ -106,7 +107,7 @@ def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[st
         for mode in ("process", "inprocess"):
             with AppSet(mode) as apps:
                 wf = ci.build(apps, steps=steps, refine=refine, penalty=penalty, dt=None, progress=False,
-                              stages=False, layout=layout)
+                              stages=False, layout=layout, energy_every=10 ** 9)
                 m = wf.run()["metrics"]
             row.update({"surface_nodes": len(wf.ids), f"{mode}_wall_ms_per_step": 1e3 * m["wall_s"] / steps,
                         f"{mode}_fem_ms_per_step": 1e3 * m["fem_s"] / steps,
@@ -115,7 +116,7 @@ def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[st
         out.append(row)
         print(f"  done: overhead, {row['mesh']}", flush=True)
     print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'overhead':>8} | "
-          f"{'in-process: wall':>16} {'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps from t = 0)")
+          f"{'in-process: wall':>16} {'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps from t = 0, ms per step)")
     for row in out:
         print(f"{row['mesh']:>12} {row['surface_nodes']:6d} | {row['process_wall_ms_per_step']:21.3f} "
               f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} "

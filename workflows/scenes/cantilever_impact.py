@@ -2,6 +2,7 @@
 
     mupif-lite run cantilever-impact [--quick] [--inprocess] [--out DIR] [--json FILE] [--steps N]
                                      [--penalty K] [--speed V] [--refine R] [--dt DT] [--damping C] [--friction MU]
+                                     [--layout fine|seed] [--no-edge-contact]
 
 Geometry, from code 4 (testcontact.oofem.in) as far as it can be read: 90 nodes, 32 lspace (hex8)
 elements whose node numbering (1 + i + 3 j + 9 k) gives 3 x 3-node (2 x 2-element) cross-sections
@@ -12,14 +13,16 @@ cantilever 1.6 x 0.2 x 0.2 m along x (clamped at x = 0), impactor 0.2 x 0.6 x 0.
 free end along y, over x in [1.35, 1.55], y in [-0.15, 0.45], its bottom ``GAP`` = 0.05 m above the
 cantilever's top (the cantilever sags under its weight meanwhile: the first contact is at t = 0.130 s,
 at about 1.3 m/s; ``--speed`` adds an initial downward speed); gravity 10 m/s^2 in -z (the deck's +z
-with z pointing down). The mesh is finer than the deck's
-(0.1 m cubes: 16 x 2 x 2 and 2 x 6 x 2 elements, 216 nodes, not 5 x 2 x 2 + 3 x 2 x 2): with 0.32 m and
-0.2 m elements no node of either beam lies inside the other's contact face, and node-to-face detection
-(this project has no edge-to-edge pass) lets the crossing edges sink through. The impactor is shifted by
-half an element (``OFFSET``) so that no node of one beam lies on an edge of the other, where it slides
-on and off the face and each switch costs stored energy (measured: energy drift 1.7 % aligned, 0.1 %
-shifted, over the --quick run). ``--refine R`` multiplies every element count by R. Penalty 1e9 N/m^3
-(about E / h), no damping (the seed's DEIDynamic has none).
+with z pointing down). Two layouts (``--layout``): ``seed``, the deck's 32 elements (5 x 2 x 2 and
+2 x 3 x 2, 90 nodes), the impactor at x in [1.4, 1.6], y in [-0.2, 0.4], not shifted: every node of the
+impactor that touches lies on an edge line of the cantilever's top face and the crossing edges meet
+at nodes; and ``fine`` (default), 0.1 m cubes (16 x 2 x 2 and 2 x 6 x 2, 216 nodes) with the impactor
+shifted by half an element (``OFFSET``) so that no node of one beam lies on an edge of the other. The
+seed layout does NOT work yet: its crossings are at nodes (where the edge-to-edge pass hands over to
+node-to-face), and node-to-face, whose nodes lie on the other beam's edge lines, lets the impactor sink
+33 mm and the energy grow by the order of the energy scale (measured 0.99 over 3000 steps; the README
+has the rules that fixed it and why they broke the fine layout's late run). ``--refine R`` multiplies
+every element count by R. Penalty 1e9 N/m^3 (about E / h), no damping (the seed's DEIDynamic has none).
 Outputs in the run folder: FEM VTU/PVD (every 30 steps, the deck's tstep_step), figure.png (tip
 deflection, contact force, energies against time), stages.png (Fig. 11: side views of the beams at four
 stages: falling, first contact, peak force, last contact), summary.json.
@@ -179,15 +182,16 @@ def build(apps: AppSet, quick: bool = False, steps: int | None = None, penalty: 
     return wf
 
 
-def run(quick: bool = False, mode: str = "process", out_dir: Any = None, refine: int = 1, **options: Any) -> dict[str, Any]:
+def run(quick: bool = False, mode: str = "process", out_dir: Any = None, refine: int = 1, layout: str = "fine",
+        **options: Any) -> dict[str, Any]:
     with AppSet(mode, run_dir=out_dir) as apps:
-        wf = build(apps, quick=quick, out_dir=out_dir, refine=refine, **options)
+        wf = build(apps, quick=quick, out_dir=out_dir, refine=refine, layout=layout, **options)
         print(f"cantilever-impact: {wf.steps} steps of {wf.dt:.3g} s (stable {wf.dt_stable:.3g} s: FEM critical "
               f"{wf.dt_fem:.3g} s, contact critical {wf.dt_contact:.3g} s), {len(wf.ids)} contact surface nodes, "
               f"penalty {wf.penalty:.3g} N/m^3; {'processes' if mode == 'process' else 'in-process'}", flush=True)
         summary = wf.run()
         if out_dir is not None:
-            points, cells, _ = meshes(refine)
+            points, cells, _ = meshes(refine, layout)
             wf.write_stages(Path(out_dir) / "stages.png", points, cells)
     return summary
 
@@ -206,10 +210,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dt", type=float, default=DT, help="time step (0: the stable step x safety)")
     p.add_argument("--damping", type=float, default=0.0, help="mass damping C = c M, 1/s")
     p.add_argument("--friction", type=float, default=0.0, help="Coulomb friction coefficient of the contact")
+    p.add_argument("--layout", choices=sorted(LAYOUTS), default="fine",
+                   help="fine: 0.1 m cubes, impactor shifted half an element (default); seed: code 4's 32 elements")
+    p.add_argument("--no-edge-contact", action="store_true", help="leave the edge-to-edge pass out (node-to-face only)")
     a = p.parse_args(argv)
     out = a.out or str(Path("runs") / ("cantilever-impact-quick" if a.quick else "cantilever-impact"))
     summary = run(a.quick, "inprocess" if a.inprocess else "process", out, refine=a.refine, steps=a.steps,
-                  penalty=a.penalty, speed=a.speed, dt=a.dt or None, damping=a.damping, friction=a.friction)
+                  penalty=a.penalty, speed=a.speed, dt=a.dt or None, damping=a.damping, friction=a.friction,
+                  layout=a.layout, edge_contact=not a.no_edge_contact)
     m = summary["metrics"]
     print(f"cantilever-impact: tip deflection min {1e3 * m['tip_deflection_min']:.3f} mm; contact force peak "
           f"{m['contact_force_peak']:.4g} N; max penetration {m['max_penetration']:.3g} m; energy drift "
