@@ -29,7 +29,7 @@ from numba import njit
 
 from .kernels import _bin, _grid_setup, _grow_i
 
-SHARP_COS = 0.8
+SHARP_COS = 0.8           # normals more than ~37 degrees apart: a sharp edge
 PARALLEL_SIN2 = 0.04      # sin^2 of the angle between the edges below this (11.5 deg): near-parallel, skipped
 CONE_TOL = 0.1            # the normal may leave an edge's normal cone by this much (cos): box edges lie on it
 END = 0.1                 # the window's ramp at each segment end (fraction of the segment)
