@@ -40,8 +40,8 @@ OPTIONS = {"radius": "--radius", "substeps": "--substeps", "steps": "--steps", "
 
 def run_scene(inprocess: bool = False, **knobs: Any) -> dict[str, Any]:
     """One `mupif-lite run soil-tire --quick ...` in a fresh process (fair timings, no state shared
-    between runs; a second process-mode AppSet in one process can hang in its first large call, see the
-    README), its metrics from --json. ``knobs``: keys of OPTIONS."""
+    between runs: no warm caches or compiled kernels carried from one row to the next), its metrics from
+    --json. ``knobs``: keys of OPTIONS."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "summary.json"
         cmd = [sys.executable, "-m", "workflows.scenes.soil_tire", "--quick", "--out", tmp, "--json", str(out)]

@@ -23,8 +23,8 @@ from . import three_point_bending as tpb
 
 
 def run_row(knobs: dict[str, Any], steps: int, inprocess: bool) -> dict[str, Any]:
-    """One `mupif-lite run three-point-bending` in a fresh process (fair timings; a second process-mode AppSet in
-    one process can hang, see workflows/scenes/cli.py), its metrics from --json."""
+    """One `mupif-lite run three-point-bending` in a fresh process (fair timings: nothing warm is carried
+    from one row to the next), its metrics from --json."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "summary.json"
         cmd = [sys.executable, "-m", "workflows.scenes.three_point_bending", "--steps", str(steps), "--json", str(out),
