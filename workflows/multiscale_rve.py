@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ import numpy as np
 
 from mupif_lite.errors import InvalidInput
 
-DEFAULT_CACHE = Path.home() / ".cache" / "mupif-lite" / "rve"
+DEFAULT_CACHE = Path(os.environ.get("MUPIF_LITE_CACHE", Path.home() / ".cache" / "mupif-lite")) / "rve"
 
 
 @dataclass(frozen=True)
