@@ -9,8 +9,8 @@ import numpy as np
 from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
-from .kernels import (E_FRICTION, F_ENERGY, F_ROT, FF_W, OK, _apply_on_sphere, _bin, _count_elastic_energy,
-                      _grid_setup, _grow_i, _keep_contact_state, _shear_update, _sphere_point_vel, pair_stiffness)
+from .kernels import (E_FRICTION, F_ENERGY, F_ROT, FF_W, OK, _apply_on_sphere, _bin, _capped_grid,
+                      _count_elastic_energy, _grow_i, _keep_contact_state, _shear_update, _sphere_point_vel, pair_stiffness)
 
 
 @njit(cache=True, error_model="numpy")
@@ -61,15 +61,7 @@ def build_facet_pairs(pos, rad, young, pois, tanphi, mat, nodes, tris, fmat, ski
         rmax = max(rmax, rad[i])
     cut = rmax + skin
     # grid of spheres; each facet scans the cells its enlarged box covers
-    cw = np.full(3, max(cut, 1e-300))
-    nc_max = max(1, int(round((4.0 * n) ** (1.0 / 3.0))) + 1)
-    lo, nc = _grid_setup(pos, cw, n, nc_max)
-    for a in range(3):
-        mx = -1e300
-        for i in range(n):
-            mx = max(mx, pos[i, a])
-        if n:
-            cw[a] = max(cut, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
+    lo, nc, cw = _capped_grid(pos, n, cut)
     cell_of, count, order = _bin(pos, lo, cw, nc, False)
     cap = max(16, 4 * k)
     fij = np.zeros((cap, 3), np.int64)

@@ -81,6 +81,23 @@ def _grid_setup(frac, cell_w, n, nc_max):
     return lo, nc
 
 
+@njit(cache=True)
+def _capped_grid(pts, n, width):
+    """Grid over the points ``pts`` (n, 3): at most ~(4n)^(1/3) + 1 cells per axis, each at least ``width``
+    wide (wider where the cap binds, so a neighbour within ``width`` is always in an adjacent cell).
+    Returns (lo, cells per axis, cell widths)."""
+    cw = np.full(3, max(width, 1e-300))
+    nc_max = max(1, int(round((4.0 * n) ** (1.0 / 3.0))) + 1)
+    lo, nc = _grid_setup(pts, cw, n, nc_max)
+    for a in range(3):
+        mx = -1e300
+        for i in range(n):
+            mx = max(mx, pts[i, a])
+        if n:
+            cw[a] = max(width, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
+    return lo, nc, cw
+
+
 @njit(cache=True, error_model="numpy")
 def _cell_index(p, lo, cw, nc, periodic):
     c = np.empty(3, np.int64)
@@ -166,15 +183,7 @@ def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, ol
             cw[a] = 1.0 / nc[a]
     else:
         frac = pos
-        cw = np.full(3, cut)
-        nc_max = max(1, int(round((4.0 * n) ** (1.0 / 3.0))) + 1)
-        lo, nc = _grid_setup(pos, cw, n, nc_max)
-        for a in range(3):           # cells at least `cut` wide even when capped
-            mx = -1e300
-            for i in range(n):
-                mx = max(mx, pos[i, a])
-            if n:
-                cw[a] = max(cut, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
+        lo, nc, cw = _capped_grid(pos, n, cut)
     cell_of, count, order = _bin(frac, lo, cw, nc, periodic)
     # the list changes little between rebuilds: size it from the old one (it grows if needed)
     cap = int(1.25 * old_pij.shape[0]) + 64 if old_start.shape[0] == n + 1 else max(16, 8 * n)

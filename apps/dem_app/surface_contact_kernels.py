@@ -1,6 +1,6 @@
 """numba kernels for element-shaped bodies (FEM boundary surfaces): node-to-face contact between bodies.
 
-Broad phase: the surface nodes are binned in a cell grid (the DEM engine's ``_grid_setup`` / ``_bin``);
+Broad phase: the surface nodes are binned in a cell grid (the DEM engine's ``_capped_grid`` / ``_bin``);
 each triangle scans the cells its box, enlarged by ``reach`` (capture depth + Verlet skin), covers and
 keeps the nodes of OTHER bodies inside that box. The list is kept until a node has moved more than half
 the skin since it was built (the caller's rule), so its rows stay complete between rebuilds.
@@ -20,7 +20,7 @@ import numpy as np
 from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
-from .kernels import _bin, _grid_setup, _grow_i
+from .kernels import _bin, _capped_grid, _grow_i
 
 CONTACT_OK, CONTACT_TUNNEL = 0, 1
 # a node on a face's edge (a box corner on a face of the same size, the edges of two crossing beams) leaves
@@ -42,15 +42,7 @@ def build_node_face_pairs(x, node_body, tris, tri_body, reach):
     """Candidate (node, face) pairs of different bodies, node within ``reach`` of the face's box; sorted by node."""
     n = x.shape[0]
     k = tris.shape[0]
-    cw = np.full(3, max(reach, 1e-300))
-    nc_max = max(1, int(round((4.0 * n) ** (1.0 / 3.0))) + 1)
-    lo, nc = _grid_setup(x, cw, n, nc_max)
-    for a in range(3):
-        mx = -1e300
-        for i in range(n):
-            mx = max(mx, x[i, a])
-        if n:
-            cw[a] = max(reach, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
+    lo, nc, cw = _capped_grid(x, n, reach)
     cell_of, count, order = _bin(x, lo, cw, nc, False)
     pairs = np.zeros((max(16, 4 * k), 2), np.int64)
     m = 0

@@ -27,7 +27,7 @@ import numpy as np
 from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
-from .kernels import _bin, _grid_setup, _grow_i
+from .kernels import _bin, _capped_grid, _grow_i
 
 SHARP_COS = 0.8           # normals more than ~37 degrees apart: a sharp edge
 PARALLEL_SIN2 = 0.04      # sin^2 of the angle between the edges below this (11.5 deg): near-parallel, skipped
@@ -72,15 +72,7 @@ def build_edge_pairs(x, edges, edge_body, reach):
             h += (x[edges[e, 1], a] - x[edges[e, 0], a]) ** 2
         half = max(half, 0.5 * np.sqrt(h))
     r = reach + 2.0 * half
-    cw = np.full(3, max(r, 1e-300))
-    nc_max = max(1, int(round((4.0 * max(m, 1)) ** (1.0 / 3.0))) + 1)
-    lo, nc = _grid_setup(mid, cw, m, nc_max)
-    for a in range(3):
-        mx = -1e300
-        for e in range(m):
-            mx = max(mx, mid[e, a])
-        if m:
-            cw[a] = max(r, (mx - lo[a]) / nc[a] * (1.0 + 1e-12))
+    lo, nc, cw = _capped_grid(mid, m, r)
     cell_of, count, order = _bin(mid, lo, cw, nc, False)
     pairs = np.zeros((max(16, m), 2), np.int64)
     k = 0
