@@ -16,7 +16,7 @@ if [[ $FULL -eq 1 ]]; then
     fi
 fi
 EXTRAS="test,plot"
-[[ $FULL -eq 1 ]] && EXTRAS="test,plot,bench"
+[[ $FULL -eq 1 ]] && EXTRAS="test,plot,bench,cluster"   # cluster: dask[distributed] (AppSet("dask"), dask-worker)
 $PY -m pip install -q --disable-pip-version-check -e ".[$EXTRAS]"
 # pyenv only puts new console scripts (mupif-lite) on PATH after a rehash
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash; fi

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import runpy
+import secrets
 import signal
 import sys
 import time
@@ -22,6 +24,7 @@ import traceback
 from pathlib import Path
 
 from .registry import APP_KINDS, SCENES, TOOL_MODULES, is_available, module_for
+from .security import add_options as add_credential_options
 
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -39,10 +42,22 @@ def _forward(module: str, argv: list[str]) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from .transport import Node, TransportConfig
-    node = Node(TransportConfig(mode="router", listen=args.listen or [DEFAULT_ROUTER_LISTEN],
-                                connect=args.connect or []), args.namespace)
-    print(f"mupif-lite router listening on {', '.join(node.config.listen)} (namespace {args.namespace!r}); Ctrl-C stops",
+    from .errors import InvalidInput
+    from .security import Credentials, require_auth_off_loopback
+    from .transport import Node, TransportConfig, config_from_env, namespace_from_env
+    env = config_from_env(default_mode="router")
+    listen = args.listen or env.listen or [DEFAULT_ROUTER_LISTEN]
+    try:
+        creds = Credentials.from_args(args)
+        creds.check("router")
+        require_auth_off_loopback(listen, creds, insecure=args.insecure)
+    except InvalidInput as exc:
+        print(f"mupif-lite router: {exc}", file=sys.stderr)
+        return 2
+    node = Node(TransportConfig(mode="router", listen=listen, connect=args.connect or env.connect,
+                                lease_ms=env.lease_ms, credentials=creds), args.namespace or namespace_from_env())
+    auth = ", ".join(a for a, on in (("users", creds.users_file), ("mutual TLS", creds.mtls)) if on) or "none"
+    print(f"mupif-lite router listening on {', '.join(node.config.listen)} (authentication: {auth}); Ctrl-C stops",
           flush=True)
     stop = {"flag": False}
     signal.signal(signal.SIGTERM, lambda *a: stop.update(flag=True))
@@ -58,21 +73,31 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace, rest: list[str]) -> int:
     module = module_for(args.kind)
-    argv = ["--namespace", args.namespace, *rest]
+    argv = ["--namespace", args.namespace, *rest] if args.namespace else list(rest)
     if args.name:
         argv = ["--name", args.name, *argv]
     return _forward(module, argv)
 
 
 def cmd_ps(args: argparse.Namespace) -> int:
-    from .transport import Node, TransportConfig
-    node = Node(TransportConfig(mode="client", connect=args.connect or [DEFAULT_ROUTER_LISTEN]), args.namespace)
+    """Live apps of the namespace (``--all``: of every namespace, as ``namespace/name``); the router is
+    ``--connect`` or $MUPIF_LITE_CONNECT, credentials from the options or the environment."""
+    from .errors import MupifError
+    from .security import Credentials
+    from .transport import Node, TransportConfig, config_from_env, namespace_from_env
+    namespace = args.namespace or namespace_from_env()
+    connect = args.connect or config_from_env().connect or [DEFAULT_ROUTER_LISTEN]
     try:
-        names = node.alive_apps(timeout=args.timeout)
+        node = Node(TransportConfig(mode="client", connect=connect, credentials=Credentials.from_args(args)), namespace)
+    except MupifError as exc:
+        print(f"mupif-lite ps: {exc}", file=sys.stderr)
+        return 1
+    try:
+        names = node.all_apps(timeout=args.timeout) if args.all else node.alive_apps(timeout=args.timeout)
     finally:
         node.close()
     if not names:
-        print(f"no live apps in namespace {args.namespace!r}")
+        print("no live apps" + ("" if args.all else f" in namespace {namespace!r}"))
     for n in names:
         print(n)
     return 0
@@ -83,6 +108,13 @@ def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
     for an app that died) and exit status 1; ``--debug`` prints the traceback first."""
     target = args.workflow
     sys.argv = [target, *rest]
+    if args.namespace:
+        os.environ["MUPIF_LITE_NAMESPACE"] = args.namespace
+    elif not os.environ.get("MUPIF_LITE_NAMESPACE"):  # a namespace of its own: runs sharing a router never meet
+        os.environ["MUPIF_LITE_NAMESPACE"] = run_namespace(target)
+    if os.environ.get("MUPIF_LITE_CONNECT"):
+        print(f"mupif-lite run {target}: namespace {os.environ['MUPIF_LITE_NAMESPACE']} on "
+              f"{os.environ['MUPIF_LITE_CONNECT']}", file=sys.stderr, flush=True)
     if target not in SCENES and not Path(target).is_file():
         print(f"mupif-lite run: {target!r} is neither a workflow file nor a built-in scene ({', '.join(SCENES)})",
               file=sys.stderr)
@@ -101,6 +133,16 @@ def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
         print(run_error_line(target, exc, hint=not args.debug), file=sys.stderr)
         return 1
     return 0
+
+
+def run_namespace(target: str) -> str:
+    """``mupif/<scene or script stem>-<6 hex>``: the default namespace of one run.
+
+    >>> import re; bool(re.fullmatch(r"mupif/my_flow-[0-9a-f]{6}", run_namespace("dir/my flow.py")))
+    True
+    """
+    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(target).stem if target.endswith(".py") else target)
+    return f"mupif/{stem}-{secrets.token_hex(3)}"
 
 
 def run_error_line(target: str, exc: BaseException, hint: bool = True) -> str:
@@ -153,12 +195,14 @@ def _split_run(argv: list[str]) -> tuple[list[str], list[str]] | None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(prog="mupif-lite", description="mupif_lite: solvers behind one API over Zenoh")
-    p.add_argument("--namespace", default=os.environ.get("MUPIF_LITE_NAMESPACE", "mupif"))
+    p.add_argument("--namespace", help="Zenoh key prefix (default $MUPIF_LITE_NAMESPACE, else 'mupif'; "
+                   "`run`: a new one per run, mupif/<scene>-<id>)")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("router", help="run a Zenoh router", description="Run a Zenoh router (Ctrl-C stops it).")
     r.add_argument("--listen", action="append", help=f"endpoint (repeatable, default {DEFAULT_ROUTER_LISTEN})")
-    r.add_argument("--connect", action="append", help="other routers to join (multi-host)")
+    r.add_argument("--connect", action="append", help="other routers to join (multi-host; default $MUPIF_LITE_CONNECT)")
+    add_credential_options(r, router=True)
 
     s = sub.add_parser("serve", help="serve an app", description="Serve an app of KIND; other options go to the app "
                        "(see `mupif-lite serve KIND --help`).", add_help=False)
@@ -166,8 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--name")
 
     ps = sub.add_parser("ps", help="list live apps", description="List the live apps of the namespace.")
-    ps.add_argument("--connect", action="append", help=f"router endpoint (default {DEFAULT_ROUTER_LISTEN})")
+    ps.add_argument("--connect", action="append",
+                    help=f"router endpoint (default $MUPIF_LITE_CONNECT, else {DEFAULT_ROUTER_LISTEN})")
     ps.add_argument("--timeout", type=float, default=1.0)
+    ps.add_argument("--all", action="store_true", help="apps of every namespace on the router (namespace/name)")
+    add_credential_options(ps)
 
     ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
                         f"({', '.join(SCENES)}); the arguments after WORKFLOW go to it (`mupif-lite run demo --help`). A failed run "

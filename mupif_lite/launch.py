@@ -23,6 +23,7 @@ from typing import Any, Iterator
 
 from .errors import AppDied
 from .registry import module_for
+from .security import ENV_VARS
 from .shm import remove_orphan_segments
 from .transport import AppProxy, Node, default_node
 
@@ -94,6 +95,9 @@ class Launcher:
         child_env = dict(os.environ)
         child_env["PYTHONPATH"] = os.pathsep.join([str(_REPO_ROOT)] + [p for p in child_env.get("PYTHONPATH", "").split(os.pathsep) if p])
         child_env.pop("MUPIF_LITE_LISTEN", None)
+        for var, _ in ENV_VARS.values():  # the workflow's own credentials, not the environment's: a workflow
+            child_env.pop(var, None)      # that is its own local router admits its apps without any
+        child_env.update(node.config.credentials.client_env())
         child_env.update(env or {})
         with open(log_path, "ab") as logf:
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

@@ -21,9 +21,11 @@ import zenoh
 
 from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
-from .errors import InvalidInput
+from .errors import InvalidInput, MupifError
 from .mesh import Mesh
 from .proxy_api import API_METHODS, CONTROL_METHODS
+from .security import Credentials
+from .security import add_options as add_credential_options
 from .shm import SHM_TOKEN
 from .transport import (DEFAULT_NAMESPACE, REPLY_PICKUP_S, Node, TransportConfig, alive_key, config_from_env,
                         error_payload, rpc_key)
@@ -164,6 +166,7 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("client", "peer", "router"), default="client")
     p.add_argument("--lease-ms", type=int, default=None, help="Zenoh lease: how fast a frozen peer is noticed")
     p.add_argument("--log-level", default=os.environ.get("MUPIF_LITE_LOG_LEVEL", "INFO"))
+    add_credential_options(p)
     return p
 
 
@@ -180,14 +183,18 @@ def app_main(make_app: Callable[[argparse.Namespace], Application],
     env = config_from_env()
     connect = args.connect or env.connect or ([] if args.mode != "client" else [DEFAULT_ROUTER])
     cfg = TransportConfig(mode=args.mode, connect=connect, listen=args.listen or env.listen,
-                          lease_ms=args.lease_ms or env.lease_ms)
+                          lease_ms=args.lease_ms or env.lease_ms, credentials=Credentials.from_args(args))
 
     def on_signal(signum: int, frame: Any) -> None:
         raise SystemExit(128 + signum)
     signal.signal(signal.SIGTERM, on_signal)
 
     app = make_app(args)
-    node = Node(cfg, args.namespace)
+    try:
+        node = Node(cfg, args.namespace)
+    except MupifError as exc:
+        print(f"mupif-lite: {kind} app {name!r}: {exc}", file=sys.stderr, flush=True)
+        return 1
     server = Server(app, name, node)
     print(f"mupif-lite: {kind} app {name!r} serving on {server.key} via {', '.join(cfg.connect or cfg.listen)}",
           file=sys.stderr, flush=True)

@@ -34,6 +34,7 @@ from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .mesh import Mesh
 from .proxy_api import ApplicationCalls
+from .security import Credentials
 from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmUnavailable, remove_own_segments
 
 DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
@@ -68,6 +69,7 @@ class TransportConfig:
     listen: list[str] = field(default_factory=list)
     shm_pool_bytes: int = SHM_POOL_BYTES
     lease_ms: int | None = None
+    credentials: Credentials = field(default_factory=Credentials)  # user/password, TLS (mupif_lite.security)
 
     def to_zenoh(self) -> zenoh.Config:
         c = zenoh.Config()
@@ -83,6 +85,8 @@ class TransportConfig:
         c.insert_json5("transport/link/rx/buffer_size", str(16 << 20))
         if self.lease_ms:
             c.insert_json5("transport/link/tx/lease", str(int(self.lease_ms)))
+        if self.credentials.any:
+            self.credentials.apply(c, self.mode)
         return c
 
 
@@ -91,20 +95,28 @@ def config_from_env(default_mode: str = "client") -> TransportConfig:
     listen = [e for e in os.environ.get("MUPIF_LITE_LISTEN", "").split(",") if e]
     lease = os.environ.get("MUPIF_LITE_LEASE_MS")
     return TransportConfig(mode=os.environ.get("MUPIF_LITE_MODE", default_mode), connect=connect, listen=listen,
-                           lease_ms=int(lease) if lease else None)
+                           lease_ms=int(lease) if lease else None, credentials=Credentials.from_env())
+
+
+def namespace_from_env() -> str:
+    """The namespace of this process's runs: $MUPIF_LITE_NAMESPACE (``mupif-lite run`` sets a per-run one)."""
+    return os.environ.get("MUPIF_LITE_NAMESPACE") or "mupif"
 
 
 class Node:
     """This process's Zenoh session (open once, shared by every server and proxy in the process)."""
 
-    def __init__(self, config: TransportConfig, namespace: str = DEFAULT_NAMESPACE):
+    def __init__(self, config: TransportConfig, namespace: str | None = None):
         self.config = config
-        self.namespace = namespace
+        self.namespace = namespace or namespace_from_env()
         try:
             self.session = zenoh.open(config.to_zenoh())
         except zenoh.ZError as exc:
             where = ", ".join(config.connect or config.listen) or "(no endpoint)"
-            raise AppNotFound(f"cannot open a Zenoh {config.mode} session on {where}: {exc}") from None
+            hint = ("; if the router requires authentication, give MUPIF_LITE_USER + MUPIF_LITE_PASSWORD_FILE "
+                    "and/or MUPIF_LITE_TLS_CA (+ _CERT/_KEY for mutual TLS), or the matching options"
+                    if config.connect and config.mode == "client" else "")
+            raise AppNotFound(f"cannot open a Zenoh {config.mode} session on {where}: {exc}{hint}") from None
         self._closed = False
         self._arena: ShmArena | None = None
         self._arena_lock = threading.Lock()
@@ -163,6 +175,15 @@ class Node:
             if reply.ok is not None:
                 names.append(str(reply.ok.key_expr).split("/")[-2])
         return sorted(set(names))
+
+    def all_apps(self, timeout: float = 1.0) -> list[str]:
+        """``namespace/name`` of every live app the router knows, in any namespace."""
+        found = []
+        for reply in self.session.liveliness().get("**/app/*/alive", timeout=timeout):
+            if reply.ok is not None:
+                parts = str(reply.ok.key_expr).split("/")
+                found.append(f"{'/'.join(parts[:-3])}/{parts[-2]}")
+        return sorted(set(found))
 
     def wait_for_app(self, name: str, timeout: float, is_alive: Callable[[], bool] | None = None) -> None:
         """Block until ``name``'s liveliness token appears; ``is_alive`` lets a launcher stop early."""
