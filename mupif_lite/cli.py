@@ -214,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"router endpoint (default $MUPIF_LITE_CONNECT, else {DEFAULT_ROUTER_LISTEN})")
     ps.add_argument("--timeout", type=float, default=1.0)
     ps.add_argument("--all", action="store_true", help="apps of every namespace on the router (namespace/name)")
+    ps.add_argument("--namespace", default=argparse.SUPPRESS, help="as `mupif-lite --namespace NS ps`")
     add_credential_options(ps)
 
     ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
