@@ -4,6 +4,8 @@
     mupif-lite serve KIND [--name N] [app options]       serve an app (fem, dem, echo) in this process
     mupif-lite ps                                        live apps in the namespace
     mupif-lite run [--debug] WORKFLOW [args]             a workflow script or a built-in scene
+        [--cluster tcp://SCHED:8786] [--connect tcp/ROUTER:7447]   ... with its apps placed by Dask
+    mupif-lite dask-worker --scheduler ADDR --offer fem,dem [--resources dem=4] [--connect ...]
     mupif-lite bench transport|fem|dem|scene [--json FILE]  benchmarks, each printing a table
     mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
 
@@ -150,6 +152,28 @@ def _split_run(argv: list[str]) -> tuple[list[str], list[str]] | None:
     return None if j is None else (argv[:j + 1], argv[j + 1:])
 
 
+RUN_ENV_OPTIONS = {"--cluster": "MUPIF_LITE_CLUSTER", "--connect": "MUPIF_LITE_CONNECT"}
+
+
+def _take_cluster_options(argv: list[str]) -> list[str]:
+    """``run``'s own ``--cluster ADDR`` / ``--connect ENDPOINT`` (anywhere after WORKFLOW) become the
+    environment of the run (the AppSet places apps by Dask, the workflow joins that router)."""
+    rest, i = [], 0
+    while i < len(argv):
+        opt, eq, value = argv[i].partition("=")
+        if opt in RUN_ENV_OPTIONS:
+            if not eq:
+                if i + 1 >= len(argv):
+                    raise SystemExit(f"mupif-lite run: {opt} needs a value")
+                value, i = argv[i + 1], i + 1
+            os.environ[RUN_ENV_OPTIONS[opt]] = value
+            os.environ.setdefault("MUPIF_LITE_LEASE_MS", "2000")   # multi-host: a lost peer seen after 2 s
+        else:
+            rest.append(argv[i])
+        i += 1
+    return rest
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(prog="mupif-lite", description="mupif_lite: solvers behind one API over Zenoh")
@@ -180,9 +204,14 @@ def main(argv: list[str] | None = None) -> int:
                        "{rows, metrics} JSON with --json FILE. Options after WHAT go to the benchmark.")
     b.add_argument("what", choices=("transport", *TOOL_MODULES))
 
+    sub.add_parser("dask-worker", help="a Dask worker that starts apps (see `mupif-lite dask-worker --help`)",
+                   add_help=False)
     for kind in TOOL_MODULES:
         sub.add_parser(kind, help=f"{kind} app tools (forwarded to python -m {TOOL_MODULES[kind]})", add_help=False)
 
+    if argv[:1] == ["dask-worker"]:
+        from .dask_worker import main as dask_worker
+        return dask_worker(argv[1:])
     if argv and argv[0] in TOOL_MODULES:
         return _forward(TOOL_MODULES[argv[0]], argv[1:])
     if len(argv) >= 2 and argv[0] == "bench" and argv[1] in ("transport", *TOOL_MODULES):
@@ -195,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         head, workflow_args = run_split
         args = p.parse_args(head)
         args.debug = args.debug or "--debug" in workflow_args
-        return cmd_run(args, [a for a in workflow_args if a != "--debug"])
+        return cmd_run(args, _take_cluster_options([a for a in workflow_args if a != "--debug"]))
     args, rest = p.parse_known_args(argv)
     if args.cmd == "router":
         return cmd_router(args)

@@ -20,12 +20,18 @@ from typing import Any
 
 from .api import Application, Metadata
 from .codec import decode, encode
+from .errors import InvalidInput
 from .launch import Launcher
 from .proxy_api import ApplicationCalls
 from .registry import module_for
 from .server import base_parser
 
-MODES = ("process", "inprocess")
+MODES = ("process", "inprocess", "dask")
+
+
+def default_mode() -> str:
+    """``"dask"`` when ``MUPIF_LITE_CLUSTER`` names a scheduler (``mupif-lite run --cluster``), else ``"process"``."""
+    return "dask" if os.environ.get("MUPIF_LITE_CLUSTER") else "process"
 
 
 class LocalProxy(ApplicationCalls):
@@ -89,7 +95,9 @@ class AppSet:
     """The apps of one workflow, started by kind; ``close`` (or the end of the ``with``) stops them all.
 
     ``mode="process"`` starts each app as a process behind a Zenoh proxy; ``"inprocess"`` builds it here
-    behind a :class:`LocalProxy` (same calls, same codec round trip):
+    behind a :class:`LocalProxy` (same calls, same codec round trip); ``"dask"`` asks a Dask cluster
+    (``scheduler=ADDR``) for them (:mod:`mupif_lite.placement`; ``get`` then takes ``worker=``, ``host=``,
+    ``resources=``):
 
     >>> with AppSet(mode="inprocess") as apps:
     ...     echo = apps.get("echo")
@@ -98,11 +106,16 @@ class AppSet:
     array([[0., 1., 2.]])
     """
 
-    def __init__(self, mode: str = "process", run_dir: str | os.PathLike | None = None):
+    def __init__(self, mode: str = "process", run_dir: str | os.PathLike | None = None, scheduler: Any = None,
+                 **placement_options: Any):
         if mode not in MODES:
             raise ValueError(f"AppSet.mode: expected one of {MODES}, got {mode!r}")
         self.mode = mode
         self.launcher = Launcher(run_dir) if mode == "process" else None
+        self.placement = None
+        if mode == "dask":
+            from .placement import DaskPlacement
+            self.placement = DaskPlacement(scheduler, **placement_options)
         self.local: list[LocalProxy] = []
 
     @property
@@ -112,13 +125,30 @@ class AppSet:
     def get(self, kind: str, name: str | None = None, args: list[str] | tuple[str, ...] = (), **options: Any):
         if self.launcher is not None:
             return self.launcher.start(kind, name=name, args=args, **options)
+        if self.placement is not None:
+            return self.placement.start(kind, name=name, args=args, **options)
         proxy = LocalProxy(create_local_app(kind, args), name or f"{kind}-{len(self.local)}")
         self.local.append(proxy)
         return proxy
 
+    def capacity(self, kind: str, resource: str | None = None) -> int | None:
+        """Dask mode: how many ``kind`` apps asking for one ``resource`` slot fit the cluster (None otherwise)."""
+        return self.placement.capacity(kind, resource) if self.placement is not None else None
+
+    def log(self, name: str, tail: int = 40) -> str:
+        """The last ``tail`` lines of app ``name``'s log (a placed app's through Dask)."""
+        if self.placement is not None:
+            return self.placement.log(name, tail)
+        if self.launcher is not None:
+            from .launch import _tail
+            return _tail(self.launcher.process(name).log_path, tail)
+        raise InvalidInput("AppSet.log: in-process apps have no log of their own")
+
     def close(self) -> None:
         if self.launcher is not None:
             self.launcher.stop_all()
+        if self.placement is not None:
+            self.placement.close()
         for proxy in self.local:
             try:
                 proxy._app.terminate()
