@@ -19,11 +19,20 @@
   committed state) gets a new RVE that is replayed through the committed history (deterministic: it
   reaches the same state bit for bit).
 - The packing's prestress is subtracted: stress out = RVE stress - its stress at zero macro strain.
+- A lost worker (its app died: AppDied; or, for placed apps, the proxy's ``lost`` report from the
+  placement monitor: liveliness or heartbeat) is dropped and its live RVEs are re-placed on the
+  remaining workers and replayed there from their committed macro-strain history, which the farm keeps
+  on the workflow side (initialize, relax at zero, then restore / strain / relax / snapshot per committed
+  step: deterministic, so the same state bit for bit); the interrupted call is then redone for those
+  RVEs only. Each loss is in :attr:`RveFarm.losses`. A second loss during a recovery, or the loss of the
+  last worker, ends the run with an AppDied naming every loss.
 """
 from __future__ import annotations
 
 import hashlib
 import os
+import sys
+import time
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,6 +45,15 @@ from mupif_lite.property import Property
 from mupif_lite.timestep import TimeStep
 
 TANGENTS = ("analytical", "numerical", "none")
+LOST_POLL_S = 0.05       # how often a pending batch checks its worker's loss report
+
+
+class WorkersLost(Exception):
+    """Internal: some workers were lost during a farm call; ``done`` holds the other workers' replies."""
+
+    def __init__(self, lost: dict[int, str], done: dict[int, Any]):
+        super().__init__(f"lost workers {sorted(lost)}")
+        self.lost, self.done = lost, done
 
 
 @dataclass(frozen=True)
@@ -80,13 +98,23 @@ def default_workers() -> int:
 
 
 def start_workers(apps: Any, n: int | None = None, backend: str = "builtin", prefix: str = "rve-worker") -> list:
-    """``n`` DEM apps (default one per core) from an AppSet, one numba thread each."""
+    """``n`` DEM apps from an AppSet, one numba thread each. Default ``n``: one per core; on a Dask cluster
+    (``apps.mode == "dask"``) one per ``dem`` slot (workers started with ``--resources dem=K``), each app
+    taking one slot, or else one per worker offering dem, spread round-robin over those workers."""
+    env = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    placements: list[dict[str, Any]] = []
+    if apps.mode == "dask":
+        slots = apps.capacity("dem")
+        hosts = apps.placement.candidates("dem")
+        n = (slots or len(hosts)) if n is None else int(n)
+        placements = [{"resources": {"dem": 1}} if slots else {"worker": hosts[i % len(hosts)]} for i in range(max(n, 0))]
     n = default_workers() if n is None else int(n)
     if n < 1:
         raise InvalidInput(f"start_workers: the number of workers must be >= 1, got {n}")
-    env = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-    return [apps.get("dem", name=f"{prefix}-{os.getpid()}-{i}", args=["--threads", "1", "--backend", backend],
-                     **({"env": env} if apps.mode == "process" else {})) for i in range(n)]
+    options = [dict(placements[i] if placements else {}, **({"env": env} if apps.mode != "inprocess" else {}))
+               for i in range(n)]
+    return [apps.get("dem", name=f"{prefix}-{os.getpid()}-{i}", args=["--threads", "1", "--backend", backend], **options[i])
+            for i in range(n)]
 
 
 class RveFarm:
@@ -135,6 +163,9 @@ class RveFarm:
         self._next_id = 0
         self.compute_s = [0.0] * len(self.workers)   # each worker's compute_time (cumulative, its own clock)
         self.critical_s = 0.0                    # sum over farm calls of the busiest worker's compute
+        self.alive = [True] * len(self.workers)
+        self.losses: list[dict[str, Any]] = []  # one per lost worker: its name, the report, the RVEs moved
+        self._recovering = False
 
     # --- setup ---------------------------------------------------------------------------------------
     def add_points(self, points: list[RvePoint]) -> None:
@@ -161,7 +192,13 @@ class RveFarm:
         for w in sorted({r.worker for r in runs}):
             scenes = {r.object_id: r.point.scene for r in runs if r.worker == w}
             futures[w] = self.workers[w].call_async("initialize", scenes=scenes, **self.dem_options)
-        self._wait(futures)
+        try:
+            self._wait(futures)
+        except WorkersLost as exc:
+            redo = [r for r in runs if r.worker in exc.lost]
+            self._recover(exc.lost, fresh=runs)       # re-placed; started here with the others
+            self._start(redo)
+            runs = [r for r in runs if all(r is not x for x in redo)]
         stress, _ = self._solve({id(r): (r, np.zeros(6)) for r in runs}, with_tangent=False)
         for r in runs:
             r.prestress = stress[id(r)]
@@ -172,7 +209,10 @@ class RveFarm:
         for w in sorted({r.worker for r in runs}):
             calls = [("setProperty", Property("state_action", "snapshot"), r.object_id) for r in runs if r.worker == w]
             futures[w] = _start_batch(self.workers[w], calls)
-        self._wait(futures)
+        try:
+            self._wait(futures)
+        except WorkersLost as exc:
+            self._recover(exc.lost)          # the moved RVEs are replayed up to (and snapshotted at) their history
 
     def _new_run(self, point: RvePoint, history: list[np.ndarray], key: str, place: bool = True) -> _Run:
         run = _Run(point, -1, f"rve{self._next_id}", list(history), key)    # never reused: scenes stay
@@ -184,7 +224,7 @@ class RveFarm:
 
     def _place(self, runs: list[_Run]) -> None:
         for run in sorted(runs, key=lambda r: -r.cost):       # longest first onto the least loaded worker
-            w = int(np.argmin(self.load))
+            w = int(np.argmin([load if ok else np.inf for load, ok in zip(self.load, self.alive)]))
             run.worker = w
             self.load[w] += run.cost
 
@@ -259,17 +299,31 @@ class RveFarm:
             calls.append(("getProperty", "compute_time", 0.0))
             futures[w] = _start_batch(self.workers[w], calls)
             order[w] = [i for i, c in enumerate(calls) if c[0] == "getField"], keys
-        results = self._wait(futures)
+        lost_jobs: dict[Any, tuple[_Run, np.ndarray]] = {}
+        stress_done: dict[Any, np.ndarray] = {}
+        try:
+            results = self._wait(futures)
+        except WorkersLost as exc:
+            results = exc.done
+            lost_jobs = {k: (run, eps) for w in exc.lost for per in rounds[w] for k, run, eps in per}
+            unstarted = {k for k, (run, _) in lost_jobs.items() if run.prestress is None}
+            self._recover(exc.lost)          # their RVEs now sit, at their committed state, on other workers
+            for k in unstarted:              # a prestress solve: the replay has just done it, the same way
+                stress_done[k] = lost_jobs.pop(k)[0].prestress
         increments = [float(out[-1].value) - self.compute_s[w] for w, out in results.items()]
         self.critical_s += max(increments, default=0.0)
-        stress, tangent = {}, {}
+        stress, tangent = dict(stress_done), {}
         for w, out in results.items():
             idx, keys = order[w]
             for i, (k, what) in zip(idx, keys):
                 (stress if what == "stress" else tangent)[k] = np.asarray(out[i].values, float).reshape(
                     (6,) if what == "stress" else (6, 6))
             self.compute_s[w] = float(out[-1].value)
-        self.rve_evaluations += len(jobs)
+        self.rve_evaluations += len(jobs) - len(lost_jobs) - len(stress_done)
+        if lost_jobs:                        # the interrupted solves, redone where their RVEs went
+            s2, t2 = self._solve(lost_jobs, with_tangent)
+            stress.update(s2)
+            tangent.update(t2)
         return stress, tangent
 
     def commit(self) -> None:
@@ -310,23 +364,72 @@ class RveFarm:
     def finish_step(self, tstep: TimeStep) -> None:
         """finishStep on every worker (the DEM app writes its VTU/PVD series when given an out_dir)."""
         if self.dem_options.get("out_dir"):
-            self._wait({w: _start_batch(p, [("finishStep", tstep)]) for w, p in enumerate(self.workers)})
+            try:
+                self._wait({w: _start_batch(p, [("finishStep", tstep)]) for w, p in enumerate(self.workers) if self.alive[w]})
+            except WorkersLost as exc:
+                self._recover(exc.lost)
 
     # --- plumbing ------------------------------------------------------------------------------------
     def _wait(self, futures: dict[int, Future]) -> dict[int, Any]:
-        out, first_error = {}, None
+        """Every worker's reply; a worker found lost meanwhile (AppDied, or its proxy's ``lost`` report:
+        a frozen or cut-off app never replies) raises :class:`WorkersLost` once the others replied."""
+        out, lost, first_error = {}, {}, None
         for w, fut in futures.items():
-            try:
-                out[w] = fut.result()
-            except AppDied as exc:
-                first_error = first_error or AppDied(
-                    f"RVE farm worker {self.worker_name(w)} (holding {sum(r.worker == w for r in self.runs)} RVEs) "
-                    f"died: {exc}")
-            except Exception as exc:                # noqa: BLE001 - the first failure is raised after all replied
-                first_error = first_error or exc
+            while True:
+                report = getattr(self.workers[w], "lost", None)
+                if report:
+                    lost[w] = report
+                    break
+                try:
+                    out[w] = fut.result(timeout=LOST_POLL_S)
+                    break
+                except TimeoutError:
+                    continue
+                except AppDied as exc:
+                    lost[w] = getattr(self.workers[w], "lost", None) or str(exc)
+                    break
+                except Exception as exc:                # noqa: BLE001 - the first failure is raised after all replied
+                    first_error = first_error or exc
+                    break
         if first_error is not None:
             raise first_error
+        if lost:
+            raise WorkersLost(lost, out)
         return out
+
+    def _live_runs(self) -> list[_Run]:
+        """The runs the Gauss points use (committed states to keep); older ones are never used again."""
+        return list({id(r): r for r in self.gp_run}.values())
+
+    def _recover(self, lost: dict[int, str], fresh: list[_Run] = ()) -> None:
+        """Drop the lost workers, re-place their live RVEs on the others and replay them there from their
+        committed history (``fresh``: runs the caller is starting, re-placed only)."""
+        moved = [r for r in self._live_runs() if r.worker in lost]
+        if self._trial is not None:          # an evaluated, not yet committed step: its trial runs too
+            moved += [r for r, _ in self._trial if r.worker in lost and all(r is not m for m in moved)]
+        moved += [r for r in fresh if r.worker in lost and all(r is not m for m in moved)]
+        for w, report in lost.items():
+            self.alive[w] = False
+            self.losses.append({"worker": self.worker_name(w), "report": report, "at": time.time(),
+                                "moved": sum(r.worker == w for r in moved)})
+        if self._recovering or not any(self.alive):
+            raise AppDied("RVE farm: " + ("a second worker was lost during a recovery" if self._recovering else
+                                          "no worker left") + "; losses:\n" + "\n".join(
+                f"- {x['worker']}: {x['report']}" for x in self.losses))
+        for r in self.runs:
+            if r.worker in lost:
+                r.worker, r.prestress = -1, None       # their scenes went with the worker
+        self._place(moved)
+        print(f"RVE farm: lost {', '.join(self.worker_name(w) for w in lost)}; {len(moved)} RVEs moved to "
+              f"{', '.join(self.worker_name(w) for w in range(len(self.workers)) if self.alive[w])}",
+              file=sys.stderr, flush=True)
+        replay = [r for r in moved if all(r is not f for f in fresh)]
+        if replay:
+            self._recovering = True
+            try:
+                self._replay(replay)
+            finally:
+                self._recovering = False
 
     def worker_name(self, w: int) -> str:
         return str(getattr(self.workers[w], "name", w))

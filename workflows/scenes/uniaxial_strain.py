@@ -115,7 +115,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
                    "(16 Gauss points -> 2 RVE runs); layered: stacked, the interface free (Newton iterates)")
     p.add_argument("--cell", type=float, default=None, help="RVE cell size (default 0.02; 0.008 with --quick)")
     p.add_argument("--pressure", type=float, default=1e5, help="confining pressure of the packing [Pa]")
-    p.add_argument("--workers", type=int, default=None, help="DEM processes (default: one per core)")
+    p.add_argument("--workers", type=int, default=None, help="DEM processes (default: one per core; with "
+                   "`mupif-lite run --cluster`: one per dem slot of the Dask cluster)")
     p.add_argument("--no-dedup", action="store_true", help="one RVE per Gauss point (16 runs)")
     p.add_argument("--rtol", type=float, default=1e-6, help="FEM Newton tolerance (relative residual)")
     p.add_argument("--relax-tol", type=float, default=1e-9, help="RVE relaxation: unbalanced force below this "
@@ -130,7 +131,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from mupif_lite.workflow import AppSet
+    from mupif_lite.workflow import AppSet, default_mode
     from ..multiscale import FE2
     from ..rve_farm import RveFarm, start_workers
     steps = args.steps or (10 if args.quick else 50)
@@ -140,7 +141,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     rves = material_rves(cell=cell, pressure=args.pressure, cache_dir=args.cache)
     for r in rves.values():
         print(r.describe(), flush=True)
-    with AppSet("inprocess" if args.inprocess else "process", run_dir=out / "logs") as apps:
+    with AppSet("inprocess" if args.inprocess else default_mode(), run_dir=out / "logs") as apps:
         workers = start_workers(apps, args.workers, backend=args.backend)
         farm = RveFarm(workers, tangent="numerical" if args.tangent == "numerical" else "analytical",
                        dedup=not args.no_dedup, relax_tol=args.relax_tol, tangent_scheme=args.tangent_scheme,
