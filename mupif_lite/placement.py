@@ -55,6 +55,7 @@ class Placed:
     lost_at: float | None = None
     stopping: bool = False
     signals: dict[str, float] = field(default_factory=dict)
+    reported: threading.Event = field(default_factory=threading.Event)
 
 
 class PlacedAppProxy(AppProxy):
@@ -69,6 +70,11 @@ class PlacedAppProxy(AppProxy):
     @property
     def worker(self) -> str:
         return self.placed.worker
+
+    def wait_lost(self, timeout: float) -> str | None:
+        """The loss report, waiting up to ``timeout`` for the monitor to write it (after an AppDied)."""
+        self.placed.reported.wait(timeout)
+        return self.placed.lost
 
 
 def _client(scheduler: str | Any, security: Any = None) -> Any:
@@ -90,6 +96,7 @@ class DaskPlacement:
         self.node = node or default_node()
         self.apps: dict[str, Placed] = {}
         self.on_lost = on_lost
+        self._lost_lock = threading.Lock()
         self.monitor = PlacementMonitor(self)
         self._run_id = uuid.uuid4().hex[:8]
 
@@ -221,9 +228,10 @@ class DaskPlacement:
 
     # --- faults --------------------------------------------------------------------------------------------
     def mark_lost(self, placed: Placed, cause: str) -> None:
-        if placed.lost is not None or placed.stopping:
-            return
-        placed.lost_at = time.time()
+        with self._lost_lock:
+            if placed.lost_at is not None or placed.stopping:
+                return
+            placed.lost_at = time.time()
         info = self.workers().get(placed.worker)
         beat = (f"Dask heartbeat: worker last seen {time.time() - info['last_seen']:.1f} s ago" if info
                 else "Dask heartbeat: worker no longer in the cluster")
@@ -234,8 +242,8 @@ class DaskPlacement:
         ended = self._ended_detail(placed).split("; log tail")[0] if placed.future.done() else ""
         report = (f"app {placed.name} ({placed.kind}) on Dask worker {placed.worker} (host {placed.host}, "
                   f"worker name {placed.worker_name}) lost: {cause}{ended}; {beat}; log tail:\n")
-        placed.lost = report + "(fetching)"
         placed.lost = report + self.log(placed.name, tail=20)
+        placed.reported.set()
         log.warning("%s", placed.lost)
         try:
             self.client.cancel([placed.future], force=True)   # a copy rescheduled elsewhere never serves
@@ -269,7 +277,7 @@ class PlacementMonitor:
         name = str(sample.key_expr).split("/")[-2]
         with self._lock:
             placed = self._watched.get(name)
-        if placed is not None and placed.lost is None and not placed.stopping:
+        if placed is not None and placed.lost_at is None and not placed.stopping:
             placed.signals.setdefault("liveliness", time.time())
             # the report asks the scheduler and the worker: not on Zenoh's callback thread
             threading.Thread(target=self.placement.mark_lost, daemon=True,
@@ -279,7 +287,7 @@ class PlacementMonitor:
     def _poll(self) -> None:
         while not self._stop.wait(MONITOR_PERIOD_S):
             with self._lock:
-                watched = [p for p in self._watched.values() if p.lost is None and not p.stopping]
+                watched = [p for p in self._watched.values() if p.lost_at is None and not p.stopping]
             if not watched:
                 continue
             try:

@@ -171,6 +171,7 @@ class FE2(Workflow):
         out.update(gauss_points=self.farm.gauss_points, rve_runs=self.farm.rve_runs,
                    rve_evaluations=self.farm.rve_evaluations, rve_evaluations_run=self.farm.rve_evaluations - base_evals,
                    workers=len(self.farm.workers), placement=self.farm.placement(),
+                   worker_locations=self.farm.locations(), worker_losses=self.farm.losses,
                    dem_busy_s=busy, dem_critical_s=critical, tangent=self.tangent,
                    newton_iterations=list(getattr(self, "newton_history", [])),
                    newton_iterations_mean=float(np.mean(self.newton_history)) if getattr(self, "newton_history", None) else 0.0)

@@ -46,6 +46,7 @@ from mupif_lite.timestep import TimeStep
 
 TANGENTS = ("analytical", "numerical", "none")
 LOST_POLL_S = 0.05       # how often a pending batch checks its worker's loss report
+LOSS_REPORT_WAIT_S = 5.0  # after an AppDied, how long the loss report of a placed app may take (lease 2 s + log)
 
 
 class WorkersLost(Exception):
@@ -385,8 +386,9 @@ class RveFarm:
                     break
                 except TimeoutError:
                     continue
-                except AppDied as exc:
-                    lost[w] = getattr(self.workers[w], "lost", None) or str(exc)
+                except AppDied as exc:           # a placed app's monitor writes who, where and the log tail
+                    wait_lost = getattr(self.workers[w], "wait_lost", None)
+                    lost[w] = (wait_lost(LOSS_REPORT_WAIT_S) if wait_lost else None) or str(exc)
                     break
                 except Exception as exc:                # noqa: BLE001 - the first failure is raised after all replied
                     first_error = first_error or exc
@@ -410,7 +412,9 @@ class RveFarm:
         moved += [r for r in fresh if r.worker in lost and all(r is not m for m in moved)]
         for w, report in lost.items():
             self.alive[w] = False
-            self.losses.append({"worker": self.worker_name(w), "report": report, "at": time.time(),
+            signals = getattr(getattr(self.workers[w], "placed", None), "signals", None) or {}
+            self.losses.append({"worker": self.worker_name(w), "report": report, "recovered_at": time.time(),
+                                "detected_at": min(signals.values(), default=time.time()), "signals": dict(signals),
                                 "moved": sum(r.worker == w for r in moved)})
         if self._recovering or not any(self.alive):
             raise AppDied("RVE farm: " + ("a second worker was lost during a recovery" if self._recovering else
@@ -420,7 +424,7 @@ class RveFarm:
             if r.worker in lost:
                 r.worker, r.prestress = -1, None       # their scenes went with the worker
         self._place(moved)
-        print(f"RVE farm: lost {', '.join(self.worker_name(w) for w in lost)}; {len(moved)} RVEs moved to "
+        print(f"RVE farm: lost {', '.join(f'{self.worker_name(w)} ({lost[w]})' for w in lost)}; {len(moved)} RVEs moved to "
               f"{', '.join(self.worker_name(w) for w in range(len(self.workers)) if self.alive[w])}",
               file=sys.stderr, flush=True)
         replay = [r for r in moved if all(r is not f for f in fresh)]
@@ -443,6 +447,10 @@ class RveFarm:
     def rve_runs(self) -> int:
         """Distinct RVE computations now (a shared one counts once)."""
         return len({id(r) for r in self.gp_run})
+
+    def locations(self) -> dict[str, str]:
+        """Where each worker runs: its Dask worker address when placed on a cluster, else "local"."""
+        return {self.worker_name(w): str(getattr(p, "worker", "") or "local") for w, p in enumerate(self.workers)}
 
     def placement(self) -> dict[str, int]:
         return {self.worker_name(w): sum(1 for r in self.runs if r.worker == w) for w in range(len(self.workers))}
