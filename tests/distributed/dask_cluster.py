@@ -31,12 +31,14 @@ def cli(*args: str) -> list[str]:
 
 class DaskCluster:
     def __init__(self, spawn: Callable[..., subprocess.Popen], head: str, head_addr: str, tmp: Path,
-                 run_on_head: Callable[..., subprocess.CompletedProcess] | None = None):
+                 run_on_head: Callable[..., subprocess.CompletedProcess] | None = None,
+                 ports: tuple[int, int] = (ROUTER_PORT, SCHED_PORT)):
         self.spawn, self.head, self.head_addr, self.tmp = spawn, head, head_addr, Path(tmp)
         self.run_on_head = run_on_head or (lambda argv, timeout: subprocess.run(argv, capture_output=True, text=True,
                                                                                  timeout=timeout))
-        self.router = f"tcp/{head_addr}:{ROUTER_PORT}"
-        self.scheduler = f"tcp://{head_addr}:{SCHED_PORT}"
+        self.router = f"tcp/{head_addr}:{ports[0]}"
+        self.scheduler = f"tcp://{head_addr}:{ports[1]}"
+        self.sched_port = ports[1]
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, workers: dict[str, tuple[str, str]], dem_slots: int = 1) -> None:
@@ -44,7 +46,7 @@ class DaskCluster:
         scheduler sees them all."""
         self.procs["router"] = self.spawn(self.head, cli("router", "--listen", self.router), self.tmp / "router.log")
         self.procs["scheduler"] = self.spawn(
-            self.head, [sys.executable, "-m", "dask", "scheduler", "--host", self.head_addr, "--port", str(SCHED_PORT),
+            self.head, [sys.executable, "-m", "dask", "scheduler", "--host", self.head_addr, "--port", str(self.sched_port),
                         "--no-dashboard"], self.tmp / "scheduler.log")
         for host, (offer, addr) in workers.items():
             self.procs[host] = self.spawn(host, cli("dask-worker", "--scheduler", self.scheduler, "--offer", offer,
@@ -56,6 +58,14 @@ class DaskCluster:
         done = self.run_on_head([sys.executable, "-c", probe, self.scheduler, str(len(workers))], timeout=READY_TIMEOUT_S + 10)
         if done.returncode != 0:
             raise RuntimeError(f"the Dask cluster did not come up: {done.stderr[-2000:]}\n{self.logs()}")
+
+    @staticmethod
+    def local_spawn(host: str, argv: list[str], log: Path | None, **kw: Any) -> subprocess.Popen:
+        """Local processes on loopback (``host`` only names the log); they die with the test process."""
+        if log is not None:
+            kw.setdefault("stdout", open(log, "ab"))
+            kw.setdefault("stderr", subprocess.STDOUT)
+        return subprocess.Popen(argv, stdin=subprocess.DEVNULL, **kw)
 
     def logs(self) -> str:
         return "\n".join(f"--- {p.name}:\n{p.read_text(errors='replace')[-1500:]}" for p in sorted(self.tmp.glob("*.log")))

@@ -1,0 +1,106 @@
+"""AppSet("dask") on a local cluster (router, dask scheduler, two mupif-lite dask-workers on loopback):
+kinds only where offered, refusals that name the kind and the offer, pinning, slots, logs through Dask,
+apps stopped when the AppSet closes or when the workflow (its Dask client) dies."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("distributed", reason="the cluster extra (dask[distributed]) is not installed")
+
+from dask_cluster import DaskCluster  # noqa: E402
+from mupif_lite.errors import AppNotFound, InvalidInput  # noqa: E402
+from mupif_lite.transport import Node, TransportConfig, free_tcp_port  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cluster")
+    c = DaskCluster(DaskCluster.local_spawn, "local", "127.0.0.1", tmp, ports=(free_tcp_port(), free_tcp_port()))
+    try:
+        c.start({"wa": ("echo", "127.0.0.1"), "wb": ("echo,dem", "127.0.0.1")}, dem_slots=1)
+        yield c
+    finally:
+        c.close()
+
+
+@pytest.fixture
+def node(cluster):
+    n = Node(TransportConfig(mode="client", connect=[cluster.router]))
+    yield n
+    n.close()
+
+
+def _app_set(cluster, node):
+    from mupif_lite.workflow import AppSet
+    return AppSet("dask", scheduler=cluster.scheduler, node=node)
+
+
+def test_kinds_go_where_offered_refused_elsewhere_pinned_and_logged(cluster, node):
+    with _app_set(cluster, node) as apps:
+        offers = apps.placement.offers()
+        by_name = {w["name"]: a for a, w in apps.placement.workers().items()}
+        assert offers[by_name["wa"]] == ("echo",) and offers[by_name["wb"]] == ("echo", "dem")
+        with pytest.raises(AppNotFound, match=r"no Dask worker offers app kind 'fem'; the workers offer: .*echo,dem"):
+            apps.get("fem")
+        with pytest.raises(AppNotFound, match=r"does not offer app kind 'dem'; it offers: echo"):
+            apps.get("dem", worker=by_name["wa"])
+        echo = apps.get("echo", worker=by_name["wa"])
+        assert echo.worker == by_name["wa"]
+        echo.initialize(rows=2)
+        assert echo.getField("displacement", 0.0).values.shape == (2, 3)
+        assert "serving" in apps.log(echo.name, tail=5)
+        # the worker refuses on its own too: a request sent straight to it, past the AppSet's check
+        from mupif_lite.dask_worker import serve_app
+        client = apps.placement.client
+        for kind, args, env, msg in (("dem", [], {}, "does not offer app kind 'dem'; it offers: echo"),
+                                     ("echo", ["--x", 3], {}, "serve_app.args: expected a list of str"),
+                                     ("echo", [], {"LD_PRELOAD": "/x.so"}, "serve_app.env: only NUMBA_NUM_THREADS")):
+            fut = client.submit(serve_app, kind, "refused-1", node.namespace, args, [cluster.router], env,
+                                workers=[by_name["wa"]], pure=False)
+            with pytest.raises(InvalidInput, match=msg):
+                fut.result(timeout=30)
+        echo_b = apps.get("echo", worker=by_name["wb"])
+        assert echo_b.ping() > 0                         # wa's refusals left it and wb serving
+        names = {echo.name, echo_b.name}
+    assert not names & set(node.alive_apps(timeout=0.5))     # closing the AppSet stopped both
+
+
+def test_slots_spread_apps_one_per_dem_slot(cluster, node):
+    with _app_set(cluster, node) as apps:
+        assert apps.capacity("dem") == 1 and apps.capacity("echo", "dem") == 2
+        a = apps.get("echo", resources={"dem": 1})
+        b = apps.get("echo", resources={"dem": 1})
+        assert a.worker != b.worker                       # each took its worker's only dem slot
+
+
+WORKFLOW_THAT_DIES = """
+import os, signal, sys
+from mupif_lite.workflow import AppSet
+apps = AppSet("dask", scheduler=sys.argv[1])
+echo = apps.get("echo", name=sys.argv[2])
+print("started", flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_a_workflow_that_dies_takes_its_apps_with_it(cluster, node):
+    name = f"orphan-{os.getpid()}"
+    env = dict(os.environ, MUPIF_LITE_CONNECT=cluster.router)
+    done = subprocess.run([sys.executable, "-c", WORKFLOW_THAT_DIES, cluster.scheduler, name], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.stdout.strip() == "started" and done.returncode == -9, done.stderr[-2000:]
+    t0 = time.monotonic()
+    while name in node.alive_apps(timeout=0.5) and time.monotonic() - t0 < 20:
+        time.sleep(0.2)
+    gone_after = time.monotonic() - t0
+    assert name not in node.alive_apps(timeout=0.5), "the app outlived its workflow"
+    assert gone_after < 20
+    ps = subprocess.run(["pgrep", "-f", "--", f"name {name}"], capture_output=True, text=True).stdout.split()
+    assert not ps, f"app process left: {ps}"
