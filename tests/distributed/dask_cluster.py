@@ -41,16 +41,16 @@ class DaskCluster:
         self.sched_port = ports[1]
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, workers: dict[str, tuple[str, str]], dem_slots: int = 1) -> None:
-        """Router + scheduler on the head, then ``workers`` {host: (offer, its address)}; returns once the
-        scheduler sees them all."""
+    def start(self, workers: dict[str, tuple], dem_slots: int = 1) -> None:
+        """Router + scheduler on the head, then ``workers`` {host: (offer, its address[, dem slots])};
+        returns once the scheduler sees them all."""
         self.procs["router"] = self.spawn(self.head, cli("router", "--listen", self.router), self.tmp / "router.log")
         self.procs["scheduler"] = self.spawn(
             self.head, [sys.executable, "-m", "dask", "scheduler", "--host", self.head_addr, "--port", str(self.sched_port),
                         "--no-dashboard"], self.tmp / "scheduler.log")
-        for host, (offer, addr) in workers.items():
+        for host, (offer, addr, *slots) in workers.items():
             self.procs[host] = self.spawn(host, cli("dask-worker", "--scheduler", self.scheduler, "--offer", offer,
-                                                    "--resources", f"dem={dem_slots}", "--connect", self.router,
+                                                    "--resources", f"dem={slots[0] if slots else dem_slots}", "--connect", self.router,
                                                     "--host", addr, "--name", host, "--log-dir", str(self.tmp / f"apps-{host}")),
                                           self.tmp / f"worker-{host}.log")
         probe = ("import sys; from distributed import Client\n"
