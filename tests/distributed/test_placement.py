@@ -104,3 +104,34 @@ def test_a_workflow_that_dies_takes_its_apps_with_it(cluster, node):
     assert gone_after < 20
     ps = subprocess.run(["pgrep", "-f", "--", f"name {name}"], capture_output=True, text=True).stdout.split()
     assert not ps, f"app process left: {ps}"
+
+
+def test_a_frozen_app_is_reported_after_the_lease_with_where_and_its_log(cluster, node):
+    """SIGSTOP: no FIN, no exit; only the 2 s Zenoh lease (dask-worker's default) can tell."""
+    import signal
+    with _app_set(cluster, node) as apps:
+        echo = apps.get("echo")
+        pid = int(subprocess.run(["pgrep", "-f", "--", f"name {echo.name}"], capture_output=True, text=True).stdout.split()[0])
+        frozen_at = time.time()
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            report = echo.wait_lost(10.0)
+            detected = min(echo.placed.signals.values()) - frozen_at
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        assert report is not None, "a frozen app was not reported"
+        print(f"frozen app detected after {detected:.2f} s; report:\n{report}")
+        assert 1.5 < detected <= 2.5, detected            # measured 2.0 s: the lease, not an exit
+        assert echo.name in report and echo.worker in report and "liveliness" in report, report
+        assert "Dask heartbeat: worker last seen" in report and "serving" in report, report   # 2nd signal, log tail
+
+
+def test_worker_options_are_checked():
+    from mupif_lite.dask_worker import parse_offer, parse_resources
+    assert parse_offer("fem, dem") == ("fem", "dem") and parse_resources("dem=4,gpu=1") == {"dem": 4.0, "gpu": 1.0}
+    with pytest.raises(InvalidInput, match="unknown app kind 'fe'"):
+        parse_offer("fe,dem")
+    with pytest.raises(InvalidInput, match=r"--resources: expected NAME=NUMBER items \(dem=4\), got 'dem'"):
+        parse_resources("dem")
+    with pytest.raises(InvalidInput, match="got 'dem=four'"):
+        parse_resources("dem=four")
