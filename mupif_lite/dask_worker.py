@@ -197,7 +197,7 @@ def serve_app(kind: str, name: str, namespace: str, args: list[str], connect: li
             now = time.monotonic()
             if now >= next_post:
                 tail = tail_of(log_path)
-                if tail != posted:              # the scheduler keeps the last tail: readable when this host is cut off
+                if tail and tail != posted:     # the scheduler keeps the last tail: readable when this host is cut off
                     worker.log_event(topic, {"tail": tail, "worker": worker.address})
                     posted = tail
                 next_post = now + LOG_POST_S

@@ -71,6 +71,10 @@ class PlacedAppProxy(AppProxy):
     def worker(self) -> str:
         return self.placed.worker
 
+    def terminate(self) -> None:
+        self.placed.stopping = True          # an app ended on purpose is not reported as lost
+        super().terminate()
+
     def wait_lost(self, timeout: float) -> str | None:
         """The loss report, waiting up to ``timeout`` for the monitor to write it (after an AppDied)."""
         self.placed.reported.wait(timeout)
@@ -144,7 +148,7 @@ class DaskPlacement:
             raise InvalidInput(f"AppSet.get: an app named {name!r} was already placed")
         targets = self.candidates(kind, worker, host)
         future = self.client.submit(serve_app, kind, name, self.node.namespace, [str(a) for a in args],
-                                    list(self.node.endpoints), dict(env or {}), key=f"mupif-app-{name}",
+                                    list(self.node.endpoints), dict(env or {}), key=f"mupif-app-{name}-{self._run_id}",
                                     workers=targets, allow_other_workers=False, resources=resources, pure=False)
         placed = Placed(kind, name, future)
         self.apps[name] = placed
@@ -201,7 +205,7 @@ class DaskPlacement:
             return f"(no log of {name}: worker unreachable ({reason}) and none posted)"
         at, msg = events[-1]
         lines = msg["tail"].splitlines(keepends=True)[-tail:]
-        return f"(worker unreachable ({reason}): tail posted {time.time() - at:.1f} s ago)\n" + "".join(lines)
+        return f"(worker unreachable ({reason}): the tail it posted when the log last changed, {time.time() - at:.1f} s ago)\n" + "".join(lines)
 
     def stop(self, placed: Placed, graceful: bool = True) -> None:
         placed.stopping = True

@@ -135,3 +135,24 @@ def test_worker_options_are_checked():
         parse_resources("dem")
     with pytest.raises(InvalidInput, match="got 'dem=four'"):
         parse_resources("dem=four")
+
+
+def test_a_frozen_dask_worker_is_the_second_signal(cluster, node):
+    """The worker process stopped, its app still serving: the heartbeat signal alone reports the app
+    (its supervisor can neither stop it nor read its log any more)."""
+    import signal
+    with _app_set(cluster, node) as apps:
+        by_name = {w["name"]: a for a, w in apps.placement.workers().items()}
+        echo = apps.get("echo", worker=by_name["wa"])
+        time.sleep(1.5)                                   # the worker posts the app's log tail (every 1 s)
+        frozen_at = time.time()
+        os.kill(cluster.procs["wa"].pid, signal.SIGSTOP)
+        try:
+            report = echo.wait_lost(15.0)
+            detected = echo.placed.signals.get("heartbeat", float("inf")) - frozen_at
+        finally:
+            os.kill(cluster.procs["wa"].pid, signal.SIGCONT)
+        assert report is not None and "missed heartbeats" in report, report
+        assert detected <= 2.5 + 1.0, detected            # last beat up to 0.5 s before + the 2.5 s limit + a poll
+        assert "worker unreachable" in report and "serving" in report, report   # the tail: the scheduler's copy
+        print(f"frozen worker reported after {detected:.2f} s:\n{report}")
