@@ -45,6 +45,7 @@ STOP_GRACE_S = 3.0
 DEFAULT_LEASE_MS = 2000                     # multi-host runs: a frozen or cut-off app is seen after 2 s
 ALLOWED_ENV = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,128}")
+_NAMESPACE = re.compile(r"[A-Za-z0-9_.\-]{1,64}(/[A-Za-z0-9_.\-]{1,64}){0,7}")     # mupif/<run>: no wildcards
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -100,9 +101,10 @@ class AppHost:
     def check_request(self, kind: str, name: str, namespace: str, args: list, env: dict) -> None:
         if kind not in self.offer:
             raise InvalidInput(f"this worker does not offer app kind {kind!r}; it offers: {', '.join(self.offer)}")
-        for what, value in (("name", name), ("namespace", namespace)):
-            if not isinstance(value, str) or not _NAME.fullmatch(value):
-                raise InvalidInput(f"serve_app.{what}: expected letters, digits, '_', '.', '-', got {value!r}")
+        for what, value, rule in (("name", name, _NAME), ("namespace", namespace, _NAMESPACE)):
+            if not isinstance(value, str) or not rule.fullmatch(value):
+                raise InvalidInput(f"serve_app.{what}: expected letters, digits, '_', '.', '-'"
+                                   f"{' and / between parts' if rule is _NAMESPACE else ''}, got {value!r}")
         if not isinstance(args, (list, tuple)) or not all(isinstance(a, str) for a in args):
             raise InvalidInput(f"serve_app.args: expected a list of str, got {args!r}")
         for key, value in env.items():
@@ -245,7 +247,9 @@ def worker_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None, help="address to listen on (default: Dask's choice)")
     p.add_argument("--log-dir", default=None, help="folder of the app logs (default: a new temporary one)")
     p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="Zenoh lease of the apps (default %(default)s)")
-    p.add_argument("--tls-ca", default=None, help="Dask TLS: CA file (with --tls-cert/--tls-key: mutual TLS)")
+    p.add_argument("--tls-ca", default=None, help="Dask TLS (mutual): CA file; with --tls-cert, --tls-key "
+                   "(default $MUPIF_LITE_TLS_CA/_CERT/_KEY; the apps take their Zenoh credentials from this "
+                   "process's environment: MUPIF_LITE_USER, MUPIF_LITE_PASSWORD_FILE, ...)")
     p.add_argument("--tls-cert", default=None)
     p.add_argument("--tls-key", default=None)
     return p
@@ -254,11 +258,9 @@ def worker_parser() -> argparse.ArgumentParser:
 async def _run_worker(a: argparse.Namespace, host: AppHost, resources: dict[str, float]) -> None:
     from distributed import Worker
     from distributed.worker import DEFAULT_METRICS
-    security = None
-    if a.tls_ca:
-        from distributed.security import Security
-        security = Security(tls_ca_file=a.tls_ca, tls_worker_cert=a.tls_cert, tls_worker_key=a.tls_key,
-                            require_encryption=True)
+    from .security import dask_security, dask_security_from_env
+    security = (dask_security(a.tls_ca, a.tls_cert, a.tls_key) if a.tls_ca or a.tls_cert or a.tls_key
+                else dask_security_from_env())
     nthreads = a.nthreads or max(4, int(sum(resources.values())) + 2)
     offer = ",".join(host.offer)
     worker = Worker(a.scheduler, nthreads=nthreads, resources=resources or None, name=a.name, host=a.host,

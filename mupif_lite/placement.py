@@ -82,9 +82,13 @@ class PlacedAppProxy(AppProxy):
 
 
 def _client(scheduler: str | Any, security: Any = None) -> Any:
+    """A Dask client (TLS from MUPIF_LITE_TLS_CA/_CERT/_KEY when ``security`` is not given)."""
     from distributed import Client
     if not isinstance(scheduler, str):
         return scheduler
+    if security is None:
+        from .security import dask_security_from_env
+        security = dask_security_from_env()
     return Client(scheduler, security=security, timeout="10s", set_as_default=False)
 
 
