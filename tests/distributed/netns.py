@@ -14,6 +14,8 @@ API (stable: other test modules build on it)::
         hosts.restore_link("b")
         hosts.kill_host("b")                      # SIGKILL every process inside b (a host that dies)
         hosts.netns("b")                          # the namespace's name, for ``ip netns exec NAME ...``
+        hosts.write_etc_hosts({"router": "a"})    # host names (and aliases) resolve inside every host, as on
+                                                  # a compose network (processes started after this call)
     # on exit (also when the test failed): every process started in any host is killed, then the
     # namespaces (and with them the veth pairs and the bridge) are deleted; /dev/shm segments of the
     # killed processes are removed.
@@ -50,6 +52,7 @@ import ctypes
 import os
 import re
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
@@ -60,6 +63,7 @@ from typing import Callable, Iterator, Sequence
 import pytest
 
 PREFIX = "mlnet"
+ETC_NETNS = Path("/etc/netns")
 _NS_NAME = re.compile(rf"{PREFIX}-(\d+)-[0-9a-f]+-\S+")
 STOP_GRACE_S = 3.0
 _open_hosts: list["Hosts"] = []
@@ -107,6 +111,10 @@ def remove_stale_namespaces() -> list[str]:
             _kill_netns_processes(ns)
             if _ip("netns", "del", ns, check=False).returncode == 0:
                 removed.append(ns)
+    for d in ETC_NETNS.glob(f"{PREFIX}-*") if ETC_NETNS.is_dir() else ():
+        m = _NS_NAME.fullmatch(d.name)
+        if m and not _pid_alive(int(m.group(1))):
+            shutil.rmtree(d, ignore_errors=True)
     return removed
 
 
@@ -181,6 +189,7 @@ class Hosts:
         self.subnet_id = subnet_id if subnet_id is not None else 1 + (os.getpid() + secrets.randbelow(64)) % 254
         self.procs: list[subprocess.Popen] = []
         self._made: list[str] = []
+        self._etc_dirs: list[Path] = []
         remove_stale_namespaces()
         _open_hosts.append(self)
         try:
@@ -224,6 +233,19 @@ class Hosts:
     def addr(self, host: str | int) -> str:
         """The IPv4 address of ``host`` on the bridge (no prefix length)."""
         return f"10.77.{self.subnet_id}.{self._index(host) + 1}"
+
+    def write_etc_hosts(self, aliases: dict[str, str] | None = None) -> None:
+        """Make every host's name, and each alias (name -> host), resolve to its address inside every host:
+        ``/etc/netns/<ns>/hosts``, which ``ip netns exec`` mounts over /etc/hosts (so it applies to processes
+        started after this call). Removed by :meth:`close`."""
+        lines = ["127.0.0.1 localhost", "::1 localhost"]
+        lines += [f"{self.addr(h)} {h}" for h in self.names]
+        lines += [f"{self.addr(host)} {alias}" for alias, host in (aliases or {}).items()]
+        for h in self.names:
+            d = ETC_NETNS / self.netns(h)
+            d.mkdir(parents=True, exist_ok=True)
+            self._etc_dirs.append(d)
+            (d / "hosts").write_text("\n".join(lines) + "\n")
 
     # --- processes ---------------------------------------------------------------------------------
     def popen(self, host: str | int, argv: Sequence[str], env: dict[str, str] | None = None,
@@ -315,6 +337,9 @@ class Hosts:
                 time.sleep(0.05)
             _ip("netns", "del", ns, check=False)
         self._made.clear()
+        for d in self._etc_dirs:
+            shutil.rmtree(d, ignore_errors=True)
+        self._etc_dirs.clear()
         if self in _open_hosts:
             _open_hosts.remove(self)
         try:

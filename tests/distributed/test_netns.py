@@ -81,6 +81,18 @@ def test_cleanup_kills_processes_and_deletes_namespaces_even_after_a_failure(tmp
             pass
 
 
+def test_host_names_resolve_inside_the_hosts_and_the_files_go_at_close(netns_hosts):
+    hosts = netns_hosts(["router", "w1"])
+    hosts.write_etc_hosts({"scheduler": "router"})
+    resolve = "import socket, sys; print(*[socket.gethostbyname(n) for n in sys.argv[1:]])"
+    out = hosts.run("w1", [sys.executable, "-c", resolve, "router", "scheduler", "w1", "localhost"])
+    assert out.stdout.split() == [hosts.addr("router"), hosts.addr("router"), hosts.addr("w1"), "127.0.0.1"], out.stderr
+    etc = [d for d in hosts._etc_dirs]
+    assert all((d / "hosts").exists() for d in etc)
+    hosts.close()
+    assert not any(d.exists() for d in etc)
+
+
 def test_kill_host_stops_every_process_inside(netns_hosts):
     hosts = netns_hosts(1)
     procs = [hosts.popen("h0", ["sleep", "300"]) for _ in range(3)]
