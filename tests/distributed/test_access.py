@@ -96,6 +96,9 @@ def test_user_password_router_admits_only_clients_with_the_password(netns_hosts,
     wrong = _env(hosts, MUPIF_LITE_USER="alice", MUPIF_LITE_PASSWORD_FILE=str(bad))
     assert _ps(hosts, wrong).returncode == 1 and _call(hosts, wrong).returncode == 3
 
+    intruder = hosts.popen("app", CLI + ["serve", "echo", "--name", "intruder"], env=wrong, log=tmp_path / "intruder.log")
+    assert intruder.wait(60) == 1                            # an app cannot serve without the password either
+    assert "echo app 'intruder': cannot open a Zenoh client session" in (tmp_path / "intruder.log").read_text()
     ok = _ps(hosts, _env(hosts, **alice), "echo1")
     assert ok.returncode == 0 and ok.stdout.split() == ["echo1"], ok.stderr
     by_option = hosts.run("client", CLI + ["ps", "--user", "alice", "--password-file", str(good)], env=nobody)

@@ -47,6 +47,9 @@ def test_router_serve_and_ps_list_the_live_app():
                                     timeout=30).stdout
             time.sleep(0.2)
         assert "cli-echo" in listed
+        by_env = subprocess.run(CLI + ["ps"], env=dict(env, MUPIF_LITE_CONNECT=endpoint), capture_output=True,
+                                text=True, timeout=30)   # the router from MUPIF_LITE_CONNECT, as README says
+        assert by_env.stdout.split() == ["cli-echo"], by_env.stderr
         app.send_signal(signal.SIGTERM)  # `serve` execs the app: the signal reaches it, nothing is left behind
         rc = app.wait(10)                # raises TimeoutExpired if it did not stop
         err = app.stderr.read()
