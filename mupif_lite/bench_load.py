@@ -5,7 +5,9 @@
 This process is the router (127.0.0.1) and launches one echo app; ``--processes`` client processes of
 ``clients / processes`` threads each call it for ``--seconds``: each thread has its own proxy (the
 process's one Zenoh session is shared, as in every mupif_lite process) and alternates a tiny call
-(``getCriticalTimeStep``) with a ``getField`` of ``--rows`` x 3 floats, checking every reply. Threads in a
+(``getCriticalTimeStep``) with a ``getField`` of ``--rows`` x 3 floats; every ``--large-every``-th call is a
+``getField`` of ``--large-rows`` x 3 floats (288 KB by default), above the shared-memory threshold, so the
+app's arena is used and freed under load too. Every reply is checked. Threads in a
 few processes rather than 50 processes: 50 Zenoh sessions (each with its own runtime threads) on a
 2-core box would measure the scheduler, not the transport; sessions per process stay the project's one.
 The app serves one call at a time, so the calls queue at it: calls/s is the app's throughput under
@@ -39,8 +41,10 @@ MAX_CONSECUTIVE_ERRORS = 50
 
 
 # --- the client side (a child process) ------------------------------------------------------------
-def _client_thread(proxy: Any, rows: int, start_at: float, stop_at: float, out: dict[str, Any]) -> None:
+def _client_thread(proxy: Any, rows: int, large_rows: int, large_every: int, start_at: float, stop_at: float,
+                   out: dict[str, Any]) -> None:
     expected_last = float(rows * 3 - 1)
+    large_last = float(large_rows * 3 - 1)
     lat: list[int] = []
     errors: Counter = Counter()
     consecutive = 0
@@ -50,7 +54,12 @@ def _client_thread(proxy: Any, rows: int, start_at: float, stop_at: float, out: 
     while time.time() < stop_at and consecutive < MAX_CONSECUTIVE_ERRORS:
         t0 = time.perf_counter()
         try:
-            if k % 2 == 0:
+            if large_every and k % large_every == large_every - 1:   # through the app's shared-memory arena
+                values = proxy.getField("external_force", 0.0).values
+                if values.shape != (large_rows, 3) or float(values[-1, -1]) != large_last:
+                    raise ValueError(f"getField(external_force) returned shape {values.shape}, last {values[-1, -1]!r}")
+                del values  # frees the chunk for the app
+            elif k % 2 == 0:
                 dt = proxy.getCriticalTimeStep()
                 if dt != 0.5:
                     raise ValueError(f"getCriticalTimeStep returned {dt!r}, expected 0.5")
@@ -78,8 +87,8 @@ def run_client(args: argparse.Namespace) -> int:
         node.wait_for_app(args.app, timeout=60)
         results: list[dict[str, Any]] = [{} for _ in range(args.threads)]
         threads = [threading.Thread(target=_client_thread, daemon=True,
-                                    args=(AppProxy(args.app, node, timeout=CALL_TIMEOUT_S), args.rows,
-                                          args.start_at, args.stop_at, results[i]))
+                                    args=(AppProxy(args.app, node, timeout=CALL_TIMEOUT_S), args.rows, args.large_rows,
+                                          args.large_every, args.start_at, args.stop_at, results[i]))
                    for i in range(args.threads)]
         for t in threads:
             t.start()
@@ -88,7 +97,8 @@ def run_client(args: argparse.Namespace) -> int:
         for r in results:
             if "latencies_us" not in r:  # the thread did not return within its last call's timeout
                 r.update(latencies_us=[], errors={"ThreadStuck: no return within the call timeout": 1})
-        json.dump({"process": args.index, "pid": os.getpid(), "threads": results}, sys.stdout)
+        json.dump({"process": args.index, "pid": os.getpid(), "threads": results, "shm_received": node.shm_received},
+                  sys.stdout)
         sys.stdout.flush()
     finally:
         node.close()
@@ -104,7 +114,7 @@ def _percentiles(lat_us: np.ndarray) -> dict[str, float]:
 
 
 def _phase(endpoint: str, namespace: str, app: str, clients: int, processes: int, seconds: float,
-           rows: int) -> dict[str, Any]:
+           rows: int, large_rows: int, large_every: int) -> dict[str, Any]:
     """Run ``clients`` threads over ``processes`` child processes for ``seconds``; merged results."""
     per = [clients // processes + (1 if i < clients % processes else 0) for i in range(processes)]
     per = [n for n in per if n]
@@ -113,7 +123,8 @@ def _phase(endpoint: str, namespace: str, app: str, clients: int, processes: int
     procs = []
     for i, n in enumerate(per):
         cmd = [sys.executable, "-m", "mupif_lite.bench_load", "client", "--connect", endpoint, "--namespace",
-               namespace, "--app", app, "--threads", str(n), "--rows", str(rows), "--start-at", repr(start_at),
+               namespace, "--app", app, "--threads", str(n), "--rows", str(rows), "--large-rows", str(large_rows),
+               "--large-every", str(large_every), "--start-at", repr(start_at),
                "--stop-at", repr(stop_at), "--index", str(i)]
         procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     outputs, crashed = [], []
@@ -139,6 +150,7 @@ def _phase(endpoint: str, namespace: str, app: str, clients: int, processes: int
             "calls": int(lat.size), "calls_per_s": lat.size / seconds, **_percentiles(lat),
             "errors": int(sum(errors.values())), "error_kinds": dict(errors),
             "clients_reporting": len(threads), "min_calls_per_client": min(calls) if calls else 0,
+            "shm_replies": sum(o["shm_received"] for o in outputs),
             "pids": [p.pid for p in procs]}
 
 
@@ -161,7 +173,8 @@ def _made_by(segment: str, pids: set[int]) -> bool:
     return owner is None or int(owner.group(1)) in pids
 
 
-def run_bench(clients: int, seconds: float, processes: int, rows: int, reference_seconds: float) -> dict[str, Any]:
+def run_bench(clients: int, seconds: float, processes: int, rows: int, reference_seconds: float,
+              large_rows: int = 0, large_every: int = 0) -> dict[str, Any]:
     from .launch import Launcher
     from .shm import all_segments
     from .transport import close_default_node, default_node
@@ -172,12 +185,17 @@ def run_bench(clients: int, seconds: float, processes: int, rows: int, reference
     with Launcher() as launcher:
         echo = launcher.start("echo", name=app)
         echo.initialize(rows=rows)
+        if large_every:
+            from .field import Field
+            echo.setField(Field("external_force", np.arange(large_rows * 3, dtype=float).reshape(large_rows, 3)))
         started.append(launcher.process(app).proc.pid)
         endpoint = node.endpoints[0]
         rows_out = []
         if reference_seconds > 0:
-            rows_out.append(dict(_phase(endpoint, node.namespace, app, 1, 1, reference_seconds, rows), label="reference"))
-        rows_out.append(dict(_phase(endpoint, node.namespace, app, clients, processes, seconds, rows), label="load"))
+            rows_out.append(dict(_phase(endpoint, node.namespace, app, 1, 1, reference_seconds, rows, large_rows,
+                                        large_every), label="reference"))
+        rows_out.append(dict(_phase(endpoint, node.namespace, app, clients, processes, seconds, rows, large_rows,
+                                    large_every), label="load"))
         for r in rows_out:
             started += r.pop("pids")
     close_default_node()
@@ -189,7 +207,7 @@ def run_bench(clients: int, seconds: float, processes: int, rows: int, reference
                "calls": load["calls"], "calls_per_s": load["calls_per_s"], "p50_us": load["p50_us"],
                "p99_us": load["p99_us"], "max_us": load["max_us"], "errors": load["errors"],
                "clients_reporting": load["clients_reporting"], "min_calls_per_client": load["min_calls_per_client"],
-               "leaked_processes": len(leaked), "shm_left": len(shm_left)}
+               "shm_replies": load["shm_replies"], "leaked_processes": len(leaked), "shm_left": len(shm_left)}
     if len(rows_out) > 1:
         ref = rows_out[0]
         metrics.update(reference_calls_per_s=ref["calls_per_s"], reference_p50_us=ref["p50_us"],
@@ -210,7 +228,8 @@ def print_table(result: dict[str, Any]) -> None:
                           str(r["min_calls_per_client"])]))
     m = result["metrics"]
     print(f"\nleaked processes: {m['leaked_processes']}   /dev/shm segments left: {m['shm_left']}   "
-          f"clients reporting: {m['clients_reporting']} of {m['clients']}")
+          f"clients reporting: {m['clients_reporting']} of {m['clients']}   "
+          f"replies through shared memory: {m['shm_replies']}")
     for r in result["rows"]:
         for kind, n in r["error_kinds"].items():
             print(f"  {r['label']} error x{n}: {kind}")
@@ -224,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--seconds", type=float, default=30.0, help="duration of the load (default %(default)s)")
     b.add_argument("--processes", type=int, default=5, help="client processes the clients are spread over")
     b.add_argument("--rows", type=int, default=100, help="rows (x 3 floats) of the getField calls")
+    b.add_argument("--large-rows", type=int, default=12000,
+                   help="rows (x 3 floats) of the large getField, >= 256 KB so it goes through shared memory")
+    b.add_argument("--large-every", type=int, default=10, help="every N-th call of a client is the large one (0: none)")
     b.add_argument("--reference-seconds", type=float, default=5.0, help="the one-client reference row (0: none)")
     b.add_argument("--json", help="write {rows, metrics, app, pids (of every process started), leaked_pids, shm_left_paths}")
     c = sub.add_parser("client", help="one client process (started by `bench`)")
@@ -231,13 +253,17 @@ def main(argv: list[str] | None = None) -> int:
         c.add_argument(opt, required=True)
     c.add_argument("--threads", type=int, required=True)
     c.add_argument("--rows", type=int, required=True)
+    c.add_argument("--large-rows", type=int, required=True)
+    c.add_argument("--large-every", type=int, required=True)
     c.add_argument("--start-at", type=float, required=True)
     c.add_argument("--stop-at", type=float, required=True)
     c.add_argument("--index", type=int, default=0)
     args = p.parse_args(argv)
     if args.role == "client":
         return run_client(args)
-    for name in ("clients", "processes", "rows"):
+    if args.large_every < 0:
+        p.error(f"--large-every: expected 0 (none) or a positive integer, got {args.large_every}")
+    for name in ("clients", "processes", "rows", "large_rows"):
         if getattr(args, name) < 1:
             p.error(f"--{name}: expected a positive integer, got {getattr(args, name)}")
     if args.seconds <= 0:
@@ -245,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     from .transport import close_default_node
     try:
         result = run_bench(args.clients, args.seconds, min(args.processes, args.clients), args.rows,
-                           args.reference_seconds)
+                           args.reference_seconds, args.large_rows, args.large_every)
     finally:
         close_default_node()  # (already closed on success: the leak check runs after it)
     print_table(result)

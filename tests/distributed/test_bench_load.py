@@ -1,5 +1,6 @@
 """The load test with the issue's numbers: 50 concurrent clients (5 processes x 10 threads, each thread its own
-proxy) calling one served echo app for 30 s through `mupif-lite bench load`: no error, every client made calls,
+proxy) calling one served echo app for 30 s through `mupif-lite bench load` (tiny calls, small fields and, every
+10th call, a 288 KB field through shared memory): no error, every client made calls,
 no process and no /dev/shm segment left behind (checked here as well as by the bench itself)."""
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ def test_fifty_clients_for_thirty_seconds_no_errors_no_leftovers(tmp_path):
     assert m["clients"] == 50 and m["clients_reporting"] == 50 and m["processes"] == 5
     assert m["min_calls_per_client"] > 0          # every one of the 50 clients got answers (fairness floor)
     assert m["calls"] > 0 and m["calls_per_s"] > 0 and m["p99_us"] >= m["p50_us"] > 0
+    assert m["shm_replies"] > 0                   # every 10th call's 288 KB field came through the app's arena
     assert m["leaked_processes"] == 0 and m["shm_left"] == 0
     pids = set(result["pids"])
     assert len(pids) == 1 + 1 + 5                 # the echo app, the reference client, the 5 load clients
