@@ -296,8 +296,18 @@ class Hosts:
             time.sleep(0.2)
 
     def kill_host(self, host: str | int, sig: int = signal.SIGKILL) -> list[int]:
-        """Send ``sig`` to every process inside ``host`` (a host that dies); returns their pids."""
-        return _kill_netns_processes(self.netns(host), sig)
+        """Send ``sig`` to every process inside ``host`` (a host that dies), including those :meth:`popen`
+        started there that are still entering it; returns their pids."""
+        name = self.names[self._index(host)]
+        pids = set(_kill_netns_processes(self.netns(host), sig))
+        for proc in self.procs:
+            if getattr(proc, "host", None) == name and proc.poll() is None and proc.pid not in pids:
+                try:
+                    os.kill(proc.pid, sig)
+                    pids.add(proc.pid)
+                except ProcessLookupError:
+                    pass
+        return sorted(pids)
 
     # --- links -------------------------------------------------------------------------------------
     def cut_link(self, host: str | int) -> None:
