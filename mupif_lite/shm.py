@@ -20,6 +20,7 @@ process maps after one of its children died (a SIGKILL leaves them behind).
 """
 from __future__ import annotations
 
+import ctypes
 import glob
 import hashlib
 import itertools
@@ -27,7 +28,6 @@ import mmap
 import os
 import re
 import secrets
-import struct
 import threading
 import time
 import weakref
@@ -43,7 +43,17 @@ SHM_GLOB = SHM_GLOBS[0]
 _SEGMENT_NAME = re.compile(r"mupif-lite-(\d+)-[0-9a-f]{16}\.shm")
 CHUNK_HEADER = 64
 CHUNK_ALIGN = 4096
-_STATE = struct.Struct("<q")
+def _load_state(mm: mmap.mmap, off: int) -> int:
+    """A chunk's state word in one aligned 8-byte load (another process may be writing it)."""
+    return ctypes.c_int64.from_buffer(mm, off).value
+
+
+def _store_state(mm: mmap.mmap, off: int, value: int) -> None:
+    """One aligned 8-byte store. Not ``struct.pack_into``: it zero-fills the word before writing the value
+    byte by byte, and a reader in another process that sees that 0 takes the chunk for returned (measured:
+    35 201 zeros in 1.1 M reads against a writer alternating two non-zero values; none with this store;
+    found by ``mupif-lite bench load``: a reply chunk reused while its caller was still reading it)."""
+    ctypes.c_int64.from_buffer(mm, off).value = value
 
 
 class ShmUnavailable(CodecError):
@@ -114,7 +124,7 @@ class ShmArena:
             if off is None:
                 return None
             gen = next(self._gen)
-            _STATE.pack_into(self._mm, off, gen)
+            _store_state(self._mm, off, gen)
             self._out[off] = (need, gen, time.monotonic() + expires_s if expires_s is not None else float("inf"))
             self.sent += 1
         start = off + CHUNK_HEADER
@@ -124,7 +134,7 @@ class ShmArena:
         """Take back a chunk whose receiver will never pick it up (it died, or refused the message)."""
         with self._lock:
             entry = self._out.get(ref["off"])
-            if entry is not None and entry[1] == ref["gen"] and _STATE.unpack_from(self._mm, ref["off"])[0] == ref["gen"]:
+            if entry is not None and entry[1] == ref["gen"] and _load_state(self._mm, ref["off"]) == ref["gen"]:
                 self._release(ref["off"])
 
     def in_use(self) -> int:
@@ -147,13 +157,13 @@ class ShmArena:
     def _reclaim(self) -> None:
         now = time.monotonic()
         for off, (_, gen, deadline) in list(self._out.items()):
-            state = _STATE.unpack_from(self._mm, off)[0]
+            state = _load_state(self._mm, off)
             if state == 0 or (state < 0 and not _pid_alive(-state)) or (state == gen and now > deadline):
                 self._release(off)
 
     def _release(self, off: int) -> None:
         size, _, _ = self._out.pop(off)
-        _STATE.pack_into(self._mm, off, 0)
+        _store_state(self._mm, off, 0)
         self._free.append([off, size])
         self._free.sort()
         merged = [self._free[0]]
@@ -206,13 +216,13 @@ class ShmMaps:
         off, n = ref["off"], ref["len"]
         if off % CHUNK_ALIGN or off + CHUNK_HEADER + n > len(mm):
             raise CodecError(f"shm: chunk {off}+{n} does not fit segment {ref['seg']} ({len(mm)} bytes)")
-        state = _STATE.unpack_from(mm, off)[0]
+        state = _load_state(mm, off)
         if state != ref["gen"] or state <= 0:
             raise CodecError(f"shm: chunk {off} of {ref['seg']} is not the one sent (state {state}, expected {ref['gen']})")
-        _STATE.pack_into(mm, off, -os.getpid())
+        _store_state(mm, off, -os.getpid())
         region = np.frombuffer(mm, dtype=np.uint8, count=n, offset=off + CHUNK_HEADER)
         region.flags.writeable = False
-        weakref.finalize(region, _STATE.pack_into, mm, off, 0)
+        weakref.finalize(region, _store_state, mm, off, 0)
         self.received += 1
         return region
 
