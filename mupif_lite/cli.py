@@ -1,12 +1,13 @@
 """The ``mupif-lite`` command.
 
-    mupif-lite router [--listen tcp/127.0.0.1:7447]      a Zenoh router for apps and workflows
+    mupif-lite router [--listen tcp/127.0.0.1:7447] [--users F | --mtls ...]   a Zenoh router for apps and
+                                                         workflows (off loopback: with authentication)
     mupif-lite serve KIND [--name N] [app options]       serve an app (fem, dem, echo) in this process
-    mupif-lite ps                                        live apps in the namespace
+    mupif-lite ps [--connect EP] [--all]                 live apps in the namespace (or every namespace)
     mupif-lite run [--debug] WORKFLOW [args]             a workflow script or a built-in scene
         [--cluster tcp://SCHED:8786] [--connect tcp/ROUTER:7447]   ... with its apps placed by Dask
     mupif-lite dask-worker --scheduler ADDR --offer fem,dem [--resources dem=4] [--connect ...]
-    mupif-lite bench transport|fem|dem|scene [--json FILE]  benchmarks, each printing a table
+    mupif-lite bench transport|fem|dem|scene|farm|load [--json FILE]  benchmarks, each printing a table
     mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
 
 App kinds and tools are reached through :mod:`mupif_lite.registry` by module name, in a child process,
