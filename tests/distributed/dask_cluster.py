@@ -44,7 +44,10 @@ class DaskCluster:
     def start(self, workers: dict[str, tuple], dem_slots: int = 1) -> None:
         """Router + scheduler on the head, then ``workers`` {host: (offer, its address[, dem slots])};
         returns once the scheduler sees them all."""
-        self.procs["router"] = self.spawn(self.head, cli("router", "--listen", self.router), self.tmp / "router.log")
+        # the test hosts are a private bridge: no credentials (tests/distributed/test_access.py covers them)
+        insecure = [] if self.head_addr.startswith("127.") else ["--insecure"]
+        self.procs["router"] = self.spawn(self.head, cli("router", "--listen", self.router, *insecure),
+                                          self.tmp / "router.log")
         self.procs["scheduler"] = self.spawn(
             self.head, [sys.executable, "-m", "dask", "scheduler", "--host", self.head_addr, "--port", str(self.sched_port),
                         "--no-dashboard"], self.tmp / "scheduler.log")
@@ -53,9 +56,15 @@ class DaskCluster:
                                                     "--resources", f"dem={slots[0] if slots else dem_slots}", "--connect", self.router,
                                                     "--host", addr, "--name", host, "--log-dir", str(self.tmp / f"apps-{host}")),
                                           self.tmp / f"worker-{host}.log")
-        probe = ("import sys; from distributed import Client\n"
-                 "with Client(sys.argv[1], timeout='30s') as c: c.wait_for_workers(int(sys.argv[2]), timeout=50)")
-        done = self.run_on_head([sys.executable, "-c", probe, self.scheduler, str(len(workers))], timeout=READY_TIMEOUT_S + 10)
+        probe = ("import socket, sys, time; from distributed import Client\n"
+                 "with Client(sys.argv[1], timeout='30s') as c: c.wait_for_workers(int(sys.argv[2]), timeout=50)\n"
+                 "for _ in range(50):\n"
+                 "    try:\n        socket.create_connection((sys.argv[3], int(sys.argv[4])), 1).close(); break\n"
+                 "    except OSError:\n        time.sleep(0.2)\n"
+                 "else:\n    sys.exit('the router does not listen')")
+        host, port = self.router.split("/", 1)[1].rsplit(":", 1)
+        done = self.run_on_head([sys.executable, "-c", probe, self.scheduler, str(len(workers)), host, port],
+                                timeout=READY_TIMEOUT_S + 10)
         if done.returncode != 0:
             raise RuntimeError(f"the Dask cluster did not come up: {done.stderr[-2000:]}\n{self.logs()}")
 
