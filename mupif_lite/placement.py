@@ -93,7 +93,16 @@ def _client(scheduler: str | Any, security: Any = None) -> Any:
 
 
 class DaskPlacement:
-    """Starts apps as Dask tasks and supervises them (what ``AppSet("dask")`` delegates to)."""
+    """Starts apps as Dask tasks and supervises them (what ``AppSet("dask")`` delegates to); the example of
+    the module docstring needs a cluster (tests/distributed/test_placement.py starts one). Without a
+    scheduler address it says what it needs:
+
+    >>> os.environ.pop("MUPIF_LITE_CLUSTER", None) and None
+    >>> DaskPlacement()
+    Traceback (most recent call last):
+    ...
+    mupif_lite.errors.InvalidInput: AppSet('dask'): give scheduler='tcp://HOST:8786' (or set MUPIF_LITE_CLUSTER)
+    """
 
     def __init__(self, scheduler: str | Any | None = None, node: Node | None = None, security: Any = None,
                  on_lost: Callable[[Placed], None] | None = None):
@@ -159,7 +168,9 @@ class DaskPlacement:
         try:
             self.node.wait_for_app(name, timeout=start_timeout, is_alive=lambda: not future.done())
         except (AppDied, AppNotFound) as exc:
-            detail = self._ended_detail(placed)
+            detail = self._ended_detail(placed) or (
+                f" (its Dask task never started it on {', '.join(targets)}: every {resources} slot may be taken)"
+                if resources and not future.done() else "")
             self.stop(placed)
             raise AppDied(f"{exc}{detail}") from None
         except BaseException:

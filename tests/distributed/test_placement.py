@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("distributed", reason="the cluster extra (dask[distributed]) is not installed")
 
 from dask_cluster import DaskCluster  # noqa: E402
-from mupif_lite.errors import AppNotFound, InvalidInput  # noqa: E402
+from mupif_lite.errors import AppDied, AppNotFound, InvalidInput  # noqa: E402
 from mupif_lite.transport import Node, TransportConfig, free_tcp_port  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -78,6 +78,8 @@ def test_slots_spread_apps_one_per_dem_slot(cluster, node):
         a = apps.get("echo", resources={"dem": 1})
         b = apps.get("echo", resources={"dem": 1})
         assert a.worker != b.worker                       # each took its worker's only dem slot
+        with pytest.raises(AppDied, match=r"never started it on .*every \{'dem': 1\} slot may be taken"):
+            apps.get("echo", resources={"dem": 1}, start_timeout=3.0)   # both slots are held by a and b
 
 
 WORKFLOW_THAT_DIES = """
