@@ -188,22 +188,27 @@ class RveFarm:
 
     def _start(self, runs: list[_Run]) -> None:
         """Create the scenes, relax them at zero macro strain (their stress there is the prestress) and
-        take the first committed state."""
-        futures = {}
-        for w in sorted({r.worker for r in runs}):
-            scenes = {r.object_id: r.point.scene for r in runs if r.worker == w}
-            futures[w] = self.workers[w].call_async("initialize", scenes=scenes, **self.dem_options)
-        try:
-            self._wait(futures)
-        except WorkersLost as exc:
-            redo = [r for r in runs if r.worker in exc.lost]
-            self._recover(exc.lost, fresh=runs)       # re-placed; started here with the others
-            self._start(redo)
-            runs = [r for r in runs if all(r is not x for x in redo)]
+        take the first committed state. A worker lost meanwhile: its share is created on the others
+        first, and all are relaxed in one call (a scene created but not yet strained would be stepped by
+        another scene's solveStep on its worker), then the other RVEs it held are replayed."""
+        pending, replay = list(runs), []
+        while pending:
+            futures = {}
+            for w in sorted({r.worker for r in pending}):
+                scenes = {r.object_id: r.point.scene for r in pending if r.worker == w}
+                futures[w] = self.workers[w].call_async("initialize", scenes=scenes, **self.dem_options)
+            try:
+                self._wait(futures)
+                pending = []
+            except WorkersLost as exc:
+                pending = [r for r in runs if r.worker in exc.lost]
+                replay += self._recover(exc.lost, fresh=runs, replay=False)
         stress, _ = self._solve({id(r): (r, np.zeros(6)) for r in runs}, with_tangent=False)
         for r in runs:
             r.prestress = stress[id(r)]
         self._snapshot(runs)
+        if replay:
+            self._replay_recovered(replay)
 
     def _snapshot(self, runs: list[_Run]) -> None:
         futures = {}
@@ -403,9 +408,10 @@ class RveFarm:
         """The runs the Gauss points use (committed states to keep); older ones are never used again."""
         return list({id(r): r for r in self.gp_run}.values())
 
-    def _recover(self, lost: dict[int, str], fresh: list[_Run] = ()) -> None:
+    def _recover(self, lost: dict[int, str], fresh: list[_Run] = (), replay: bool = True) -> list[_Run]:
         """Drop the lost workers, re-place their live RVEs on the others and replay them there from their
-        committed history (``fresh``: runs the caller is starting, re-placed only)."""
+        committed history (``fresh``: runs the caller is starting, re-placed only; ``replay=False``: the
+        caller replays the returned runs later)."""
         moved = [r for r in self._live_runs() if r.worker in lost]
         if self._trial is not None:          # an evaluated, not yet committed step: its trial runs too
             moved += [r for r, _ in self._trial if r.worker in lost and all(r is not m for m in moved)]
@@ -427,13 +433,17 @@ class RveFarm:
         print(f"RVE farm: lost {', '.join(f'{self.worker_name(w)} ({lost[w]})' for w in lost)}; {len(moved)} RVEs moved to "
               f"{', '.join(self.worker_name(w) for w in range(len(self.workers)) if self.alive[w])}",
               file=sys.stderr, flush=True)
-        replay = [r for r in moved if all(r is not f for f in fresh)]
-        if replay:
-            self._recovering = True
-            try:
-                self._replay(replay)
-            finally:
-                self._recovering = False
+        todo = [r for r in moved if all(r is not f for f in fresh)]
+        if replay and todo:
+            self._replay_recovered(todo)
+        return todo
+
+    def _replay_recovered(self, runs: list[_Run]) -> None:
+        self._recovering = True
+        try:
+            self._replay(runs)
+        finally:
+            self._recovering = False
 
     def worker_name(self, w: int) -> str:
         return str(getattr(self.workers[w], "name", w))
