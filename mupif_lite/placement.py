@@ -39,6 +39,7 @@ log = logging.getLogger("mupif_lite.placement")
 HEARTBEAT_LOST_S = 2.5          # Dask workers beat every 0.5 s: five missed beats
 MONITOR_PERIOD_S = 0.25
 LOG_FETCH_TIMEOUT_S = 1.0
+WAIT_WORKERS_S = 60.0
 
 
 @dataclass
@@ -105,11 +106,20 @@ class DaskPlacement:
     """
 
     def __init__(self, scheduler: str | Any | None = None, node: Node | None = None, security: Any = None,
-                 on_lost: Callable[[Placed], None] | None = None):
+                 on_lost: Callable[[Placed], None] | None = None, min_workers: int | None = None,
+                 wait_workers_s: float = WAIT_WORKERS_S):
         scheduler = scheduler or os.environ.get("MUPIF_LITE_CLUSTER")
         if not scheduler:
             raise InvalidInput("AppSet('dask'): give scheduler='tcp://HOST:8786' (or set MUPIF_LITE_CLUSTER)")
         self.client = _client(scheduler, security)
+        # workers that come up with the workflow (a compose file) must have joined before slots are counted
+        want = int(min_workers if min_workers is not None else os.environ.get("MUPIF_LITE_CLUSTER_WORKERS", 1))
+        try:
+            self.client.wait_for_workers(want, timeout=wait_workers_s)
+        except TimeoutError:
+            self.client.close()
+            raise AppNotFound(f"AppSet('dask'): fewer than {want} Dask workers joined {scheduler} within "
+                              f"{wait_workers_s:g} s (MUPIF_LITE_CLUSTER_WORKERS / min_workers)") from None
         self.node = node or default_node()
         self.apps: dict[str, Placed] = {}
         self.on_lost = on_lost
