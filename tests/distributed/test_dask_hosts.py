@@ -102,3 +102,10 @@ def test_cut_link_detected_reported_and_the_run_goes_on(cluster, one_host, tmp_p
     assert _locations(run, cluster.hosts)[loss["worker"]] == "w2"
     _rows_equal(run, one_host)
     print(f"cut link detected after {detected:.2f} s; report:\n{report}")
+    # the host comes back: its worker hears that the app's task was released and stops the orphan
+    cluster.hosts.restore_link("w2")
+    t0 = time.monotonic()
+    while pids_of(_netns_pids(cluster.hosts.netns("w2")), "apps.dem_app") and time.monotonic() - t0 < 60:
+        time.sleep(0.5)
+    assert not pids_of(_netns_pids(cluster.hosts.netns("w2")), "apps.dem_app"), "the cut-off app outlived its run"
+    print(f"orphan stopped {time.monotonic() - t0:.1f} s after the link came back")
