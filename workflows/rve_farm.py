@@ -49,11 +49,12 @@ LOST_POLL_S = 0.05       # how often a pending batch checks its worker's loss re
 LOSS_REPORT_WAIT_S = 5.0  # after an AppDied, how long the loss report of a placed app may take (lease 2 s + log)
 
 
-class WorkersLost(Exception):
-    """Internal: some workers were lost during a farm call; ``done`` holds the other workers' replies."""
+class WorkersLost(AppDied):
+    """Some workers were lost during a farm call (``lost``: index -> report; ``done``: the other workers'
+    replies). The farm recovers from it; code outside the farm that waits through ``_wait`` sees an AppDied."""
 
     def __init__(self, lost: dict[int, str], done: dict[int, Any]):
-        super().__init__(f"lost workers {sorted(lost)}")
+        super().__init__("RVE farm workers lost: " + "; ".join(f"{w}: {r}" for w, r in sorted(lost.items())))
         self.lost, self.done = lost, done
 
 
