@@ -25,6 +25,7 @@ import ctypes
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -263,7 +264,8 @@ async def _run_worker(a: argparse.Namespace, host: AppHost, resources: dict[str,
                 else dask_security_from_env())
     nthreads = a.nthreads or max(4, int(sum(resources.values())) + 2)
     offer = ",".join(host.offer)
-    worker = Worker(a.scheduler, nthreads=nthreads, resources=resources or None, name=a.name, host=a.host,
+    name = a.name or f"{socket.gethostname()}-{os.getpid()}"        # the host's name in every loss report
+    worker = Worker(a.scheduler, nthreads=nthreads, resources=resources or None, name=name, host=a.host,
                     plugins=(_as_plugin(host),), heartbeat_interval="0.5s", security=security,
                     metrics={**DEFAULT_METRICS, OFFER_METRIC: lambda w: offer})
     await worker
