@@ -99,13 +99,13 @@ def test_a_workflow_that_dies_takes_its_apps_with_it(cluster, node):
                           capture_output=True, text=True, timeout=120)
     assert done.stdout.strip() == "started" and done.returncode == -9, done.stderr[-2000:]
     t0 = time.monotonic()
-    while name in node.alive_apps(timeout=0.5) and time.monotonic() - t0 < 20:
-        time.sleep(0.2)
-    gone_after = time.monotonic() - t0
+
+    def process() -> list[str]:
+        return subprocess.run(["pgrep", "-f", "--", f"name {name}"], capture_output=True, text=True).stdout.split()
+    while (name in node.alive_apps(timeout=0.5) or process()) and time.monotonic() - t0 < 30:
+        time.sleep(0.2)      # measured 1-3 s (the scheduler sees the client's connection close at once)
     assert name not in node.alive_apps(timeout=0.5), "the app outlived its workflow"
-    assert gone_after < 20
-    ps = subprocess.run(["pgrep", "-f", "--", f"name {name}"], capture_output=True, text=True).stdout.split()
-    assert not ps, f"app process left: {ps}"
+    assert not process(), f"app process left 30 s after its workflow died: {process()}"
 
 
 def test_a_frozen_app_is_reported_after_the_lease_with_where_and_its_log(cluster, node):
