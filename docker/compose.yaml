@@ -63,6 +63,9 @@ services:
     <<: *mupif
     command: ["mupif-lite", "run", "uniaxial-strain", "--cluster", "tcp://scheduler:8786",
               "--connect", "tcp/router:7447", "--quick", "--json", "/runs/uniaxial-strain.json"]
+    environment:
+      <<: *mupif-env
+      MUPIF_LITE_CLUSTER_WORKERS: "2"   # the farm counts dem slots once both workers have registered
     volumes: ["cache:/home/mupif/.cache/mupif-lite", "runs:/runs"]
     depends_on: [worker1, worker2]
     restart: "no"

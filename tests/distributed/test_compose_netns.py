@@ -2,14 +2,15 @@
 here): the services' own command lines and environment, with only the secret paths pointed at files made
 by the test, service names resolving through each host's /etc/hosts as on a compose network, and the
 workflow shortened (``--steps 2 --no-output``). The run must finish with its FE² rows, its DEM apps
-placed by Dask on the two worker hosts, every process authenticated at the router."""
+placed by Dask on the two worker hosts, every process authenticated at the router. Nothing waits for the
+workers to register before the workflow starts (as under compose, where depends_on only orders the starts):
+the workflow's MUPIF_LITE_CLUSTER_WORKERS makes it wait for both."""
 from __future__ import annotations
 
 import json
 import os
 import shutil
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -37,14 +38,6 @@ def _substitute(value: str, paths: dict[str, str]) -> str:
     return value
 
 
-def _wait_for_log(path: Path, needle: str, timeout: float, proc) -> None:
-    deadline = time.monotonic() + timeout
-    while needle not in (path.read_text(errors="replace") if path.exists() else ""):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            raise AssertionError(f"{path.name}: no {needle!r} (exit {proc.poll()}):\n{path.read_text(errors='replace')[-3000:]}")
-        time.sleep(0.2)
-
-
 def test_the_compose_services_run_as_processes_on_namespace_hosts(netns_hosts, tmp_path):
     spec = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
     hosts: Hosts = netns_hosts(list(SERVICES))
@@ -70,8 +63,6 @@ def test_the_compose_services_run_as_processes_on_namespace_hosts(netns_hosts, t
             hosts.wait_tcp("workflow", "router", 7447, alive=lambda: procs["router"].poll() is None)
         if name == "scheduler":
             hosts.wait_tcp("workflow", "scheduler", 8786, timeout=60, alive=lambda: procs["scheduler"].poll() is None)
-        if name.startswith("worker"):
-            _wait_for_log(tmp_path / f"{name}.log", "Registered to", 90, procs[name])
 
     wf = procs["workflow"]
     try:
