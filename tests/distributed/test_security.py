@@ -99,3 +99,21 @@ def test_dask_security_from_the_same_files_makes_a_tls_cluster_that_refuses_othe
         with pytest.raises((OSError, TimeoutError)):   # trusts the scheduler, but its certificate is of another CA
             distributed.Client(cluster.scheduler_address, security=dask_security(pem.ca, rogue.cert, rogue.key),
                                timeout="3s")
+
+
+def test_a_local_run_admits_its_apps_although_credentials_are_in_the_environment(tmp_path):
+    """A workflow that is its own router on 127.0.0.1 has no users dictionary; its apps must not present the
+    environment's user/password to it (Zenoh refuses a client with credentials a router does not expect)."""
+    import os
+    import subprocess
+    import sys
+    pw = tmp_path / "pw"
+    pw.write_text("s3cret\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUPIF_LITE_CONNECT", "MUPIF_LITE_LISTEN")}
+    env.update(MUPIF_LITE_USER="alice", MUPIF_LITE_PASSWORD_FILE=str(pw))
+    script = ("from mupif_lite.workflow import AppSet\n"
+              "with AppSet('process', run_dir=__import__('sys').argv[1]) as apps:\n"
+              "    print(apps.get('echo', start_timeout=60).getCriticalTimeStep())\n")
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "run")], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "0.5", out.stderr[-2000:]
