@@ -34,6 +34,10 @@ Fields (``objectID`` selects the scene):
   (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell),
   contact_weight (rows (id1, id2, weight), either order of the pair; replaces the previous weights).
+  Arlequin penalty tie (builtin engine only, :mod:`.ties`; YADE refuses): tie_stiffness (particle rows, N/m, indices
+  = sphere ids; replaces every tie; enters critical_time_step; a dt_safety step is rescaled with it),
+  tie_target_position (particle rows), bond_weight (rows (id1, id2, w): the bond's stiffness and strength x w);
+  out: tie_force (rows = tied spheres, indices = their ids: k (target - x)).
 Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surface_contact`):
 ``initialize(element_surfaces=DICT, objectID=...)``, in: surface_node_position, out: contact_node_force,
 properties contact_energy, max_penetration, contact_count, critical_time_step.
@@ -64,6 +68,10 @@ from .surface_contact import SURFACE_FIELDS_IN, SURFACE_FIELDS_OUT, SURFACE_PROP
 register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
 register_quantity("contact_force", "vector", "N", "force on the second sphere (id2) of each real sphere-sphere contact")
 register_quantity("contact_ids", "array", "1", "(id1, id2) scene sphere ids of each real sphere-sphere contact")
+register_quantity("tie_stiffness", "scalar", "N/m", "per-particle penalty spring toward tie_target_position (Arlequin tie)")
+register_quantity("tie_target_position", "vector", "m", "target positions of the tied particles' springs")
+register_quantity("tie_force", "vector", "N", "force of each tied particle's spring on it, k (target - x)")
+register_quantity("bond_weight", "array", "1", "(id1, id2, weight): a cohesive bond's stiffness and strength scaled by weight")
 register_quantity("relaxation_steps", "scalar", "1", "DEM steps the last solveStep added to relax to step_relax_tol")
 
 BACKENDS = ("builtin", "yade")
@@ -116,6 +124,7 @@ class DemApp(ElementSurfaceHost, Application):
         QuantitySpec("contact_force", "point", "force on id2 of each real sphere-sphere contact (rows as contact_ids)"),
         QuantitySpec("contact_ids", "point", "(id1, id2) of each real sphere-sphere contact, same rows as contact_force"),
         QuantitySpec("weighted_contact_force", "particle", "sum of w f over each slave's contacts (rows = slaves)"),
+        QuantitySpec("tie_force", "particle", "spring force on each tied particle (rows = tied, indices = ids)"),
         QuantitySpec("rve_stress", "global", "Love-Weber stress of a periodic cell (eq. 15)"),
         QuantitySpec("rve_tangent", "global", "numerical (strain perturbation) or analytical (eq. 17) tangent"),
         QuantitySpec("contact_node_force", "node", "element surfaces: indices = FEM node ids with a force"),
@@ -127,6 +136,9 @@ class DemApp(ElementSurfaceHost, Application):
         QuantitySpec("external_force", "particle", "indices = sphere ids; permanent until replaced"),
         QuantitySpec("macro_strain", "global", "total RVE strain (Voigt, engineering shear)"),
         QuantitySpec("contact_weight", "point", "(id1, id2, weight) rows; pairs not given weigh 1"),
+        QuantitySpec("tie_stiffness", "particle", "N/m per sphere (indices = ids); replaces every tie, builtin only"),
+        QuantitySpec("tie_target_position", "particle", "targets of tied spheres (indices = ids), builtin only"),
+        QuantitySpec("bond_weight", "point", "(id1, id2, w): bond stiffness and strength x w (energy weight), builtin only"),
         QuantitySpec("surface_node_position", "node", "element surfaces: indices = FEM node ids"),
     ]
     properties_out = [QuantitySpec(q, "global") for q in (
@@ -270,6 +282,9 @@ class DemApp(ElementSurfaceHost, Application):
             return Field(fieldID, values, Location.POINT, time=time)
         if fieldID == "weighted_contact_force":
             return self._weighted_contact_force(self.slot(objectID), time)
+        if fieldID == "tie_force":
+            ids = b.tied_ids()
+            return Field(fieldID, b.tie_forces()[ids], Location.PARTICLE, time=time, indices=ids)
         if fieldID == "rve_stress":
             return Field(fieldID, b.stress().reshape(1, 6), Location.GLOBAL, time=time)
         if fieldID == "rve_tangent":
@@ -344,6 +359,16 @@ class DemApp(ElementSurfaceHost, Application):
                 slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))
         elif q == "contact_weight":
             self._set_contact_weights(slot, vals)
+        elif q in ("tie_stiffness", "tie_target_position"):
+            ids = np.arange(len(b.scene.spheres)) if field.indices is None else np.asarray(field.indices, np.int64)
+            if len(ids) != len(vals):
+                raise InvalidInput(f"dem.setField({q}): {len(vals)} rows for {len(ids)} sphere ids")
+            (b.set_ties if q == "tie_stiffness" else b.set_tie_targets)(ids, vals)
+        elif q == "bond_weight":
+            if vals.ndim != 2 or vals.shape[1] != 3 or np.any(vals[:, :2] != np.round(vals[:, :2])):
+                raise InvalidInput(f"dem.setField(bond_weight): expected rows (id1, id2, weight) with integer ids, "
+                                   f"got shape {vals.shape}")
+            b.set_bond_weights(vals[:, 0].astype(np.int64), vals[:, 1].astype(np.int64), vals[:, 2])
         elif q == "macro_strain":
             if b.scene.cell is None:
                 raise InvalidInput(f"dem.setField(macro_strain): scene {objectID!r} has no periodic cell")

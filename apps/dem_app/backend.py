@@ -11,6 +11,8 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from mupif_lite.errors import InvalidInput
+
 from .scene import Scene
 
 
@@ -114,6 +116,27 @@ class Backend(ABC):
         (k the integer image ``shift``, zero without a cell), ``normal`` (unit, from 1 to 2), ``kn``, ``ks``,
         ``force`` (c, 3) = the force on sphere id2 (normal + shear), ``shift`` (c, 3)."""
         raise NotImplementedError(f"{self.name}: contacts")
+
+    # Arlequin (apps.dem_app.ties): only the builtin engine has them
+    def _no_arlequin(self, what: str) -> InvalidInput:
+        return InvalidInput(f"{what}: the {self.name} DEM backend has no per-particle penalty ties or bond energy "
+                            f"weights (the Arlequin penalty tie); use backend 'builtin', or the strong tie "
+                            f"(tie='strong': slaves through prescribed_displacement)")
+
+    def set_ties(self, ids: np.ndarray, stiffness: np.ndarray) -> None:
+        raise self._no_arlequin("tie_stiffness")
+
+    def set_tie_targets(self, ids: np.ndarray, positions: np.ndarray) -> None:
+        raise self._no_arlequin("tie_target_position")
+
+    def tie_forces(self) -> np.ndarray:
+        raise self._no_arlequin("tie_force")
+
+    def tied_ids(self) -> np.ndarray:
+        raise self._no_arlequin("tie_force")
+
+    def set_bond_weights(self, id1: np.ndarray, id2: np.ndarray, weight: np.ndarray) -> None:
+        raise self._no_arlequin("bond_weight")
 
     def snapshot(self) -> object:
         """Opaque copy of the dynamic state (positions, velocities, contacts with history, cell)."""

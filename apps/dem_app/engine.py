@@ -12,6 +12,7 @@ from .bond_kernels import initial_bonds
 from .diagnostics import unbalanced_ratio
 from .scene import DOF_LETTERS, Scene, check_supported
 from .steploop import run_steps
+from .ties import TieHost
 
 
 def blocked_mask(letters: str) -> int:
@@ -39,7 +40,7 @@ def pwave_time_step(radius: np.ndarray, density: np.ndarray, young: np.ndarray) 
     return float(np.min(radius * np.sqrt(density / young)))
 
 
-class BuiltinBackend(Backend):
+class BuiltinBackend(TieHost, Backend):
     name = "builtin"
     threads = 1        # threads of the contact pass (set by the CLI / app entry; needs numba.set_num_threads)
 
@@ -90,7 +91,7 @@ class BuiltinBackend(Backend):
         self.params[K.P_GX:K.P_GZ + 1] = eng.gravity
         rmin = self.rad.min() if n else 1.0
         self.params[K.P_SKIN] = eng.verlet_skin * rmin
-        self.flags = np.zeros(7, np.int64)
+        self.flags = np.zeros(K.N_FLAGS, np.int64)
         self.flags[K.F_WALLS] = len(scene.walls) > 0
         self.flags[K.F_FACETS] = self.tris.shape[0] > 0
         self.flags[K.F_ROT] = bool(np.any((self.blocked & 56) != 56))
@@ -101,6 +102,7 @@ class BuiltinBackend(Backend):
         self.status = np.zeros(4)
         self.counters = np.zeros(3, np.int64)      # steps, neighbour-list rebuilds, bonds broken since
         self._setup_bonds(scene)
+        self._setup_ties(auto_dt=eng.dt is None)
         self._time = 0.0
         self._slaves: tuple[np.ndarray, np.ndarray] | None = None
         self._node_target: np.ndarray | None = None
@@ -242,6 +244,7 @@ class BuiltinBackend(Backend):
             kk = self.wkn[ii, ww, None] * e + self.wks[ii, ww, None] * (1 - e)
             np.add.at(kt, ii, kk)
             np.add.at(kr, ii, self.wks[ii, ww, None] * (1 - e) * self.rad[ii, None] ** 2)
+        kt += self.tie_stiffness_per_axis()
         with np.errstate(divide="ignore"):
             dt_t = np.sqrt(self.mass[:, None] / kt)
             dt_r = np.sqrt((1.0 / self.inv_inertia)[:, None] / kr)
@@ -278,7 +281,7 @@ class BuiltinBackend(Backend):
             self.flags, self.h, self.velgrad, self.energy, self.pos_ref, self.h_ref, self.pij, self.pf, self.start,
             self.wcand, self.waxis, self.wpos, self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes,
             self.node_vel, self.nodes_ref, self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m,
-            self.node_f, self.bij, self.bf, self.bstart, self.status, self.counters)
+            self.node_f, self.bij, self.bf, self.bstart, self.status, self.counters, self.tie_k, self.tie_target)
         self._time += (int(self.counters[0]) - steps0) * dt
         if self.status[0] != K.OK:
             self._raise_instability()
@@ -339,7 +342,8 @@ class BuiltinBackend(Backend):
     def energies(self) -> dict[str, float]:
         _, _, rows = self._sphere_rows()
         fn, fs, ks = rows[:, 12], rows[:, 0:3], rows[:, 7]
-        ec = 0.5 * np.sum(fn ** 2 / rows[:, 6]) + 0.5 * np.sum(np.where(ks > 0, (fs ** 2).sum(1) / np.where(ks > 0, ks, 1), 0))
+        kn = rows[:, 6]     # a bond weighted 0 has kN = 0 and no force
+        ec = 0.5 * np.sum(np.where(kn > 0, fn ** 2 / np.where(kn > 0, kn, 1), 0)) + 0.5 * np.sum(np.where(ks > 0, (fs ** 2).sum(1) / np.where(ks > 0, ks, 1), 0))
         w = self.won != 0
         if w.any():
             fnw, fsw, ksw = self.wfs[w][:, 3], self.wfs[w][:, :3], self.wks[w]
@@ -354,7 +358,7 @@ class BuiltinBackend(Backend):
         else:
             ek = 0.5 * float(np.sum(self.mass[:, None] * self.vel ** 2)
                              + np.sum(self.angvel ** 2 / self.inv_inertia[:, None]))
-        return {"kinetic": ek, "contact": float(ec),
+        return {"kinetic": ek, "contact": float(ec), "tie": self.tie_energy(),
                 "dissipated": float(self.energy[K.E_FRICTION] + self.energy[K.E_DAMPING]),
                 "friction": float(self.energy[K.E_FRICTION]), "damping": float(self.energy[K.E_DAMPING])}
 

@@ -13,7 +13,7 @@ from . import _numba_cache  # noqa: F401  (sets the cache folder before any @nji
 from numba import njit
 
 from .kernels import (BLOWUP, E_CONTACT, E_DAMPING, E_KIN, F_DAMP, F_ENERGY, F_FACETS, F_PERIODIC, F_ROT,
-                      F_THREADS, F_WALLS, NONFINITE, OK, P_DAMP, P_DT, P_GX, P_GY, P_GZ, P_SKIN, build_sphere_pairs,
+                      F_THREADS, F_TIES, F_WALLS, NONFINITE, OK, P_DAMP, P_DT, P_GX, P_GY, P_GZ, P_SKIN, build_sphere_pairs,
                       sphere_pair_forces, sphere_pair_forces_parallel, wall_candidates, wall_forces)
 from .facet_kernels import build_facet_pairs, facet_forces
 from .bond_kernels import bond_forces, compact_bonds
@@ -106,6 +106,17 @@ def integrate(pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_in
 
 
 @njit(cache=True, error_model="numpy")
+def tie_forces(pos, force, tie_k, tie_target):
+    """Per-particle penalty springs toward a target position (the Arlequin tie): f = k (target - x) for
+    every sphere with k > 0 (k = 0 leaves the sphere untied)."""
+    for i in range(pos.shape[0]):
+        k = tie_k[i]
+        if k != 0.0:
+            for a in range(3):
+                force[i, a] += k * (tie_target[i, a] - pos[i, a])
+
+
+@njit(cache=True, error_model="numpy")
 def wrap_into_cell(pos, h):
     hinv = np.linalg.inv(h)
     for i in range(pos.shape[0]):
@@ -128,9 +139,10 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
               mat, young, pois, tanphi, params, flags, h, velgrad, energy, pos_ref, h_ref,
               pij, pf, start, wcand, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
               nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, bij, bf, bstart, status,
-              counters):
+              counters, tie_k, tie_target):
     """Advance ``nsteps``. ``status`` (4,) gets (code, step, body, value); ``counters`` (3,) counts
-    steps, neighbour-list rebuilds and bonds broken since the last rebuild (each forces one). Returns the
+    steps, neighbour-list rebuilds and bonds broken since the last rebuild (each forces one); ``tie_k`` (n,)
+    and ``tie_target`` (n, 3) are the penalty springs of :func:`tie_forces` (used when flags[F_TIES]). Returns the
     (possibly reallocated) pair, candidate and bond arrays."""
     dt = params[P_DT]
     skin = params[P_SKIN]
@@ -198,6 +210,8 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         if facets:
             facet_forces(pos, vel, angvel, rad, force, torque, nodes, node_vel, tris, fij, ff, facet_f, facet_m,
                          node_f, dt, flags, energy)
+        if flags[F_TIES] != 0:
+            tie_forces(pos, force, tie_k, tie_target)
         code, body, value, dmax = integrate(pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia,
                                          rad, blocked, params, flags, velgrad, energy, pos_ref)
         if code != OK:

@@ -1,0 +1,108 @@
+"""Arlequin support of the builtin engine: per-particle penalty ties and energy weights of the bonds.
+
+- **Ties**: sphere i gets a spring of stiffness k_i (N/m) toward a target position (``tie_stiffness``,
+  ``tie_target_position``); its force k_i (target - x) acts inside the DEM's own step loop
+  (:func:`apps.dem_app.steploop.tie_forces`), so the spring is part of the DEM's equilibrium and of its
+  stable step: k_i adds to the sphere's summed contact stiffness on each axis in the stiffness time step
+  sqrt(m / (sum k_contact + k_tie)). When the scene's step came from ``dt_safety`` (no explicit
+  ``Engines.dt``), setting ties rescales it by critical(after) / critical(before), so the margin to the critical
+  step stays the scene's; an explicit step above the new critical step is refused.
+- **Bond weights** (``bond_weight``, rows (id1, id2, w)): the bond's normal and shear stiffness and its two
+  strengths are scaled by w: for a linear bond that is its energy weighted by w (force w k u, energy w k u^2 / 2,
+  the same breaking strain). Only cohesive bonds can be weighted: a frictional contact's stiffness is rebuilt
+  from the materials at each neighbour-list rebuild. Set the weights before the bonds carry force (the shear
+  force is incremental and is not rescaled).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from mupif_lite.errors import InstabilityError, InvalidInput
+
+from . import kernels as K
+
+BOND_COLUMNS = [6, 7, K.BF_W - 2, K.BF_W - 1]       # kN, kT, normal strength, shear strength
+
+
+class TieHost:
+    """Mixin of :class:`apps.dem_app.engine.BuiltinBackend` (uses its pos, perm, inv, bij, bf, flags, params)."""
+
+    def _setup_ties(self, auto_dt: bool) -> None:
+        n = len(self.rad)
+        self.tie_k = np.zeros(n)
+        self.tie_target = np.zeros((n, 3))
+        self._auto_dt = auto_dt
+        self._bond_keys0 = self._bond_keys()
+        self._bond_base = self.bf[:, BOND_COLUMNS].copy()
+
+    def _bond_keys(self) -> np.ndarray:
+        i, j = self.bij[:, 0], self.bij[:, 1]
+        return np.minimum(i, j) * len(self.rad) + np.maximum(i, j)
+
+    def set_ties(self, ids: np.ndarray, stiffness: np.ndarray) -> None:
+        """Spring stiffness (N/m) of spheres ``ids`` (scene order); every other sphere untied. The targets start
+        at the spheres' current positions."""
+        ids = self._check_ids(ids, "tie_stiffness")
+        k = np.asarray(stiffness, float).reshape(-1)
+        if len(k) != len(ids) or not np.all(np.isfinite(k)) or np.any(k < 0):
+            raise InvalidInput(f"tie_stiffness: expected {len(ids)} finite values >= 0 (N/m), one per sphere id")
+        before = self.critical_time_step()
+        internal = self.inv[ids]
+        self.tie_k[:] = 0.0
+        self.tie_k[internal] = k
+        self.tie_target[internal] = self.pos[internal]
+        self.flags[K.F_TIES] = bool(np.any(self.tie_k > 0))
+        after = self.critical_time_step()
+        if self._auto_dt:
+            self.params[K.P_DT] = self.dt * after / before if np.isfinite(before) and np.isfinite(after) else self.dt
+        elif self.dt > after:
+            raise InstabilityError(f"tie_stiffness: the ties lower the critical step to {after:.6g} s, below the scene's "
+                                   f"explicit dt {self.dt:.6g} s; use Engines.dt <= {after:.6g} s or softer ties")
+
+    def set_tie_targets(self, ids: np.ndarray, positions: np.ndarray) -> None:
+        ids = self._check_ids(ids, "tie_target_position")
+        x = np.asarray(positions, float).reshape(len(ids), 3)
+        internal = self.inv[ids]
+        if np.any(self.tie_k[internal] == 0):
+            raise InvalidInput("tie_target_position: some ids have no tie; set tie_stiffness for them first")
+        self.tie_target[internal] = x
+
+    def tied_ids(self) -> np.ndarray:
+        """Scene ids of the tied spheres, sorted."""
+        return np.sort(self.perm[np.flatnonzero(self.tie_k > 0)])
+
+    def tie_forces(self) -> np.ndarray:
+        """(n, 3) spring force on every sphere now, k (target - x) (zero when untied), scene order."""
+        f = self.tie_k[:, None] * (self.tie_target - self.pos)
+        return f[self.inv]
+
+    def tie_energy(self) -> float:
+        return float(0.5 * np.sum(self.tie_k[:, None] * (self.tie_target - self.pos) ** 2))
+
+    def tie_stiffness_per_axis(self) -> np.ndarray:
+        """(n, 3) the ties' stiffness on each axis (internal order), for the stiffness time step."""
+        return np.repeat(self.tie_k[:, None], 3, axis=1)
+
+    def set_bond_weights(self, id1: np.ndarray, id2: np.ndarray, weight: np.ndarray) -> None:
+        """Bond (id1, id2) stiffness and strength = its initial value x weight; bonds not given: weight 1."""
+        n = len(self.rad)
+        a, b = self.inv[self._check_ids(id1, "bond_weight")], self.inv[self._check_ids(id2, "bond_weight")]
+        w = np.asarray(weight, float).reshape(-1)
+        if np.any(w < 0) or not np.all(np.isfinite(w)):
+            raise InvalidInput("bond_weight: the weights (column 2) must be finite and >= 0")
+        key = np.minimum(a, b) * n + np.maximum(a, b)
+        cur = self._bond_keys()
+        srt = np.argsort(cur)
+        loc = np.minimum(np.searchsorted(cur[srt], key), max(len(cur) - 1, 0))
+        hit = cur[srt][loc] == key if len(cur) else np.zeros(len(key), bool)
+        if not hit.all():
+            bad = np.flatnonzero(~hit)[:3]
+            pairs = [(int(self.perm[a[q]]), int(self.perm[b[q]])) for q in bad]
+            raise InvalidInput(f"bond_weight: {int((~hit).sum())} pairs are not bonded, e.g. {pairs}: weights apply to "
+                               f"cohesive bonds (CohFrictMat, bond at start) only; a frictional contact's stiffness is "
+                               f"rebuilt from its materials")
+        rows = srt[loc]
+        o0 = np.argsort(self._bond_keys0)        # bonds only disappear (compacted), never appear
+        base = self._bond_base[o0[np.searchsorted(self._bond_keys0[o0], cur)]]
+        self.bf[:, BOND_COLUMNS] = base
+        self.bf[np.ix_(rows, BOND_COLUMNS)] = base[rows] * w[:, None]
