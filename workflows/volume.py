@@ -16,7 +16,11 @@ DEM's tangent (their E is the packing's). Its fixed point is the coupled equilib
 core plus the DEM. The DEM forces enter as loads relaxed by ``omega0`` (default 0.3; ``aitken=True`` adapts it):
 the matrix lacks the DEM's stiffness where slaves sit in kept elements, so the unrelaxed iteration (omega 1)
 diverges on the beam (it converges on the patch block, 13 iterations); with 0.3 the beam takes ~20 iterations
-per load step, Arlequin's zone (E scaled down in the matrix) needs 0.05. Why removed rather than scaled down:
+per load step, Arlequin's zone (E scaled down in the matrix) needs 0.05. The surface coupling's accelerators
+(workflows/surface.py: Aitken, IQN-ILS) on these loads diverge on the beam (tried: both still at a load change of
+1.2-2.0 after 100 iterations of step 1): the map load -> DEM response is not stationary, since the FEM's
+displacement is a second state each modified-Newton step carries on, and both accelerators assume a fixed map.
+Why removed rather than scaled down:
 any stiffness left in the core is carried twice, by the DEM and by the FEM, so the core would be stiffer than
 the material and a uniform strain would not stay uniform (this follows from the energy count; it is not a
 separate test).
@@ -388,6 +392,10 @@ class MasterSlaveCoupling(Workflow):
         return dict(step=n, iterations=it, dem_steps=dem_steps, unbalanced_force=unb, change_u=du, change_f=df,
                     reaction=sums, omega=omega, **self._balance(f_s, f_dem))
 
+    def exchange(self, role: str, calls: list[tuple]) -> list[Any]:
+        self.round_trips = getattr(self, "round_trips", 0) + 1
+        return super().exchange(role, calls)
+
     def _fem_correction(self, ts: TimeStep, reaction: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """One FEM round trip: the loads in, one correction, the coupling nodes' displacement (and the reaction
         field when asked) out."""
@@ -473,6 +481,7 @@ class MasterSlaveCoupling(Workflow):
             out["moment_balance_rel_max"] = max(r["moment_balance_rel"] for r in self.rows)
             out["iterations_mean"] = float(np.mean([r["iterations"] for r in self.rows]))
             out["dem_steps"] = int(sum(r["dem_steps"] for r in self.rows))
+            out["round_trips"] = getattr(self, "round_trips", 0)
         out.update(slaves=len(getattr(self, "slaves", [])), free=len(getattr(self, "free", [])),
                    removed_elements=len(getattr(self, "core_cells", [])))
         return out

@@ -33,6 +33,7 @@ OTHER_BENCHES = {  # scene -> module whose bench(argv) takes the scene name and 
     "three-point-bending": ".three_point_bending_bench",
     "cantilever-impact": ".cantilever_bench",
     "uniaxial-strain": ".uniaxial_strain_bench",
+    "arlequin-penalty": ".arlequin_penalty_bench",
 }
 OPTIONS = {"radius": "--radius", "substeps": "--substeps", "steps": "--steps", "scheme": "--scheme",
            "backend": "--dem-backend", "relax_tol": "--relax-tol", "element_size": "--element-size"}

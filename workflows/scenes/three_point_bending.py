@@ -39,6 +39,7 @@ from mupif_lite.workflow import AppSet
 
 from ..base import _plain
 from ..arlequin import ArlequinCoupling
+from ..arlequin_penalty import DEFAULT_PENALTY, ArlequinPenaltyCoupling
 from ..volume import Box, MasterSlaveCoupling, lattice_scene
 
 LENGTH, WIDTH, DEPTH = 6.0, 0.3, 0.4
@@ -49,6 +50,7 @@ RADIUS = 0.02
 DEM_BOX = Box((2.8, 0.0, 0.0), (3.2, 0.3, 0.28))
 KAPPA = 5.0 / 6.0
 METHODS = ("master-slave", "arlequin")
+TIES = ("strong", "penalty")
 ZONE = 0.1     # Arlequin bridging zone, m (alpha at element centroids: the top element layer of the box, alpha_DEM 0.47)
 ARLEQUIN_OMEGA = 0.05   # the zone elements enter the FEM matrix with alpha_FEM E only: 0.15 and Aitken oscillate and grow
 # coupling iterations until the slave displacements change by < 1e-5 of the largest and the slave loads by
@@ -139,6 +141,10 @@ class ArlequinBeam(BeamRows, ArlequinCoupling):
     """The beam with Arlequin coupling (example: :class:`BeamRows`)."""
 
 
+class ArlequinPenaltyBeam(BeamRows, ArlequinPenaltyCoupling):
+    """The beam with Arlequin coupling tied by a penalty (example: :class:`BeamRows`)."""
+
+
 def measure_packing(dem: Any, radius: float, young: float, shear_ratio: float, n: int = 5,
                     strain: float = 1e-6) -> dict[str, float]:
     """E, nu, G of the lattice, measured through the DEM app on a separate n^3 block of it (objectID
@@ -187,7 +193,7 @@ def measure_packing(dem: Any, radius: float, young: float, shear_ratio: float, n
 
 def build(apps: AppSet, quick: bool = False, method: str = "master-slave", radius: float = RADIUS,
           layer: float | None = None, zone: float = ZONE, steps: int | None = None, dem_backend: str = "builtin",
-          out_dir: Any = None,
+          out_dir: Any = None, tie: str = "strong", penalty: float | None = None,
           progress: bool | None = None) -> BeamRows:
     if method not in METHODS:
         raise InvalidInput(f"three-point-bending: method {method!r} is not one of {', '.join(METHODS)}")
@@ -198,11 +204,17 @@ def build(apps: AppSet, quick: bool = False, method: str = "master-slave", radiu
                           offset=(radius, (WIDTH - 2 * radius * int(WIDTH / (2 * radius))) / 2 + radius, radius))
     fem = apps.get("fem", name="tpb-fem")
     dem = apps.get("dem", name="tpb-dem", args=["--backend", dem_backend])
-    if method == "arlequin":
-        wf = ArlequinBeam(fem, dem, region=DEM_BOX, zone=zone, out_dir=out_dir, progress=progress, **TOLERANCES,
-                          omega0=ARLEQUIN_OMEGA)
+    if tie not in TIES or (tie == "penalty" and method != "arlequin"):
+        raise InvalidInput(f"three-point-bending: tie {tie!r} must be one of {', '.join(TIES)}; 'penalty' needs "
+                           f"--method arlequin (master/slave is the strong tie by definition)")
+    common = dict(out_dir=out_dir, progress=progress, **TOLERANCES)
+    if method == "arlequin" and tie == "penalty":
+        wf = ArlequinPenaltyBeam(fem, dem, region=DEM_BOX, zone=zone, omega0=ARLEQUIN_OMEGA,
+                                 penalty=DEFAULT_PENALTY if penalty is None else penalty, **common)
+    elif method == "arlequin":
+        wf = ArlequinBeam(fem, dem, region=DEM_BOX, zone=zone, omega0=ARLEQUIN_OMEGA, **common)
     else:
-        wf = MasterSlaveBeam(fem, dem, region=DEM_BOX, layer=layer, out_dir=out_dir, progress=progress, **TOLERANCES)
+        wf = MasterSlaveBeam(fem, dem, region=DEM_BOX, layer=layer, **common)
     wf.method = method
     wf.initialize(fem_problem=problem, dem_scene=scene, steps=steps)
     wf.packing = measure_packing(apps.get("dem", name="tpb-calibration", args=["--backend", dem_backend]), radius,
@@ -281,11 +293,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radius", type=float, default=RADIUS, help="sphere radius, m")
     p.add_argument("--layer", type=float, help="master-slave: slave layer thickness, m (default 2.5 radii)")
     p.add_argument("--zone", type=float, default=ZONE, help=f"arlequin: bridging zone width, m (default {ZONE})")
+    p.add_argument("--tie", choices=TIES, default="strong", help="arlequin: strong (zone particles slaves) or penalty")
+    p.add_argument("--penalty", type=float, help=f"arlequin --tie penalty: kappa / kN (default {DEFAULT_PENALTY:g})")
     p.add_argument("--out", help="run folder (summary.json, figure.png, app logs)")
     p.add_argument("--json", help="write the summary {rows, metrics} here too")
     a = p.parse_args(argv)
     summary = run(quick=a.quick, mode="inprocess" if a.inprocess else "process", out_dir=a.out, method=a.method,
-                  radius=a.radius, layer=a.layer, zone=a.zone, steps=a.steps, dem_backend=a.dem_backend)
+                  radius=a.radius, layer=a.layer, zone=a.zone, steps=a.steps, dem_backend=a.dem_backend,
+                  tie=a.tie, penalty=a.penalty)
     m = summary["metrics"]
     print(f"{'step':>5} {'deflection mm':>13} {'force kN':>10} {'iterations':>10} {'unbalanced':>10} {'balance':>9}")
     for r in summary["rows"]:
@@ -296,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{m['force_error_vs_theory']:.3%}; FEM alone {m['fem_alone_error_vs_theory']:.3%}); packing E "
           f"{m['packing_E']:.4g} Pa, nu {m['packing_nu']:.3g}, G {m['packing_G']:.4g} Pa; balance "
           f"{m['force_balance_rel']:.2g}; wall {m['wall_s']:.2f} s (fem {m['fem_s']:.2f}, dem {m['dem_s']:.2f}, "
-          f"overhead {m['overhead_fraction']:.3f})")
+          f"overhead {m['overhead_fraction']:.3f}); {m['iterations_mean']:.2f} iterations/step, "
+          f"{m['round_trips']} round trips")
     if a.json:
         Path(a.json).write_text(json.dumps(_plain(summary), indent=1))
     return 0
