@@ -47,8 +47,14 @@ def test_tension_patch_uniform_to_1e8():
 
 
 def test_shear_patch_uniform_to_1e8():
-    """g = 2e-7: measured 4.7e-9 (FEM nodes) and 7.7e-9 (free particles); the floor here is the DEM's geometric
-    nonlinearity (1.6e-2 g) plus position rounding, not the coupling: the tolerances are 2x and 2.6x above."""
+    """g = 2e-7: measured 4.7e-9 (FEM nodes) and 7.7e-9 (free particles); tolerances 1e-8 / 2e-8 (the issue's
+    1e-8), 2x and 2.6x above. Why the margin is small: the error is not the coupling's (nor the solver's: the DEM
+    relaxes to 1e-12 and rtol is 3e-9; test_residual_is_geometric_nonlinearity shows it scales with the strain)
+    but two floors of the DEM in double precision pulling opposite ways: its large-displacement kinematics,
+    a g with a ~ 1.6e-2, and the rounding of absolute positions (~2.8e-17 m at x ~ 0.29 m), b / g relative to
+    displacements of g L / 2. Their sum is smallest at g* = sqrt(b / a) ~ 1.4e-7, about 4e-9: the issue's 1e-8
+    is only ~2.5x above the best this scene can show, whatever the strain; a larger margin needs coordinates
+    centred on the block (4x less rounding) or a small-displacement DEM law, neither done."""
     r = run_patch("shear", 2e-7, rtol=3e-9)
     assert r["fem_error"] < 1e-8
     assert r["dem_error"] < 2e-8
