@@ -31,7 +31,8 @@ Fields (``objectID`` selects the scene):
   rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17;
   the time a numerical tangent takes counts in compute_time like a solveStep).
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
-  (particle rows, indices = sphere ids: slaves), external_force (particle rows, indices = sphere ids,
+  (particle rows, indices = sphere ids: slaves, reached at the end of the next step; meta at='now': placed
+  at once, builtin only), external_force (particle rows, indices = sphere ids,
   permanent until replaced), macro_strain (global Voigt, total strain relative to the initial cell),
   contact_weight (rows (id1, id2, weight), either order of the pair; replaces the previous weights).
   Arlequin penalty tie (builtin engine only, :mod:`.ties`; YADE refuses): tie_stiffness (particle rows, N/m, indices
@@ -354,6 +355,9 @@ class DemApp(ElementSurfaceHost, Application):
                 if field.meta.get("mode", "replace") == "replace":
                     b.set_external_forces(np.arange(n), np.zeros((n, 3)))
                 b.set_external_forces(ids, vals)
+            elif field.meta.get("at") == "now":          # explicit coupling: there before the next step's forces
+                b.place_slaves(ids, vals)
+                slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))
             else:
                 b.prescribe_displacements(ids, vals)
                 slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))

@@ -123,6 +123,11 @@ class Backend(ABC):
                             f"weights (the Arlequin penalty tie); use backend 'builtin', or the strong tie "
                             f"(tie='strong': slaves through prescribed_displacement)")
 
+    def place_slaves(self, ids: np.ndarray, displacements: np.ndarray) -> None:
+        """Slaves at ref + displacement at once (explicit dynamic coupling: the next step's forces see them there)."""
+        raise InvalidInput(f"prescribed_displacement with meta at='now': the {self.name} DEM backend only moves slaves "
+                           f"over the next step; use backend 'builtin'")
+
     def set_ties(self, ids: np.ndarray, stiffness: np.ndarray) -> None:
         raise self._no_arlequin("tie_stiffness")
 

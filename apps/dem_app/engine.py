@@ -404,6 +404,13 @@ class BuiltinBackend(TieHost, Backend):
             ids, target = np.concatenate([old_ids[keep], ids]), np.concatenate([old_t[keep], target])
         self._slaves = (ids, target)
 
+    def place_slaves(self, ids: np.ndarray, displacements: np.ndarray) -> None:
+        """Slaves put at ref + displacement NOW (the next step's forces see them there) and held there."""
+        self.prescribe_displacements(ids, displacements)
+        slave_ids, target = self._slaves
+        self.pos[slave_ids] = target
+        self.vel[slave_ids] = 0.0
+
     def _check_ids(self, ids: np.ndarray, where: str) -> np.ndarray:
         ids = np.asarray(ids, np.int64).reshape(-1)
         if ids.size and (ids.min() < 0 or ids.max() >= len(self.rad)):

@@ -3,7 +3,8 @@
     mupif-lite bench scene three-point-bending [--steps 5] [--radii 0.02 0.01] [--layers ...] [--zones ...]
                                                [--methods master-slave arlequin] [--inprocess] [--json FILE]
 
-Knobs: particle radius, slave layer (master/slave) or bridging zone width (Arlequin), method. Every row is one
+Knobs: particle radius, slave layer (master/slave) or bridging zone width (Arlequin), method, and with
+``--penalties K ...`` Arlequin tied by a penalty kappa = K kN. Every row is one
 run (apps as processes unless --inprocess) over ``--steps`` load steps to the full deflection: wall time,
 FEM and DEM compute, overhead_fraction, coupling iterations, the midspan force and its error against the same
 mesh without DEM (same run) and against Timoshenko beam theory.
@@ -29,7 +30,7 @@ def run_row(knobs: dict[str, Any], steps: int, inprocess: bool) -> dict[str, Any
         out = Path(tmp) / "summary.json"
         cmd = [sys.executable, "-m", "workflows.scenes.three_point_bending", "--steps", str(steps), "--json", str(out),
                "--method", knobs["method"], "--radius", str(knobs["radius"])]
-        for key in ("layer", "zone", "dem_backend"):
+        for key in ("layer", "zone", "dem_backend", "tie", "penalty"):
             if knobs.get(key) is not None:
                 cmd += [f"--{key.replace('_', '-')}", str(knobs[key])]
         done = subprocess.run(cmd + (["--inprocess"] if inprocess else []), capture_output=True, text=True)
@@ -56,11 +57,12 @@ def rows_for(plan: list[dict[str, Any]], steps: int, inprocess: bool) -> list[di
 
 
 def print_table(rows: list[dict[str, Any]]) -> None:
-    print(f"\n{'method':>12} {'radius':>7} {'layer/zone':>10} {'spheres':>7} {'wall s':>7} {'fem s':>6} {'dem s':>6} "
+    print(f"\n{'method':>22} {'radius':>7} {'layer/zone':>10} {'spheres':>7} {'wall s':>7} {'fem s':>6} {'dem s':>6} "
           f"{'overhead':>8} {'it/step':>7} {'force N':>10} {'vs FEM':>8} {'vs theory':>9}")
     for r in rows:
         width = r.get("zone") if r["method"] == "arlequin" else r.get("layer")
-        print(f"{r['method']:>12} {r['radius']:7.3f} {('default' if width is None else f'{width:.3f}'):>10} "
+        name = r["method"] + (f" penalty {r['penalty']:g}" if r.get("tie") == "penalty" else "")
+        print(f"{name:>22} {r['radius']:7.3f} {('default' if width is None else f'{width:.3f}'):>10} "
               f"{r['spheres']:7d} {r['wall_s']:7.1f} {r['fem_s']:6.1f} {r['dem_s']:6.1f} {r['overhead_fraction']:8.3f} "
               f"{r['iterations_mean']:7.1f} {r['midspan_force']:10.6g} {r['force_error_vs_fem']:8.3%} "
               f"{r['force_error_vs_theory']:9.3%}")
@@ -75,6 +77,8 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--layers", type=float, nargs="+", default=[0.05, 0.08], help="master/slave slave layers, m")
     p.add_argument("--zones", type=float, nargs="+", default=[tpb.ZONE], help="Arlequin zone widths, m")
     p.add_argument("--methods", nargs="+", choices=tpb.METHODS, default=list(tpb.METHODS))
+    p.add_argument("--penalties", type=float, nargs="*", default=[],
+                   help="also Arlequin rows tied by a penalty kappa / kN (each radius, each zone)")
     p.add_argument("--inprocess", action="store_true")
     p.add_argument("--json", help="write {rows, metrics} here")
     a = p.parse_args(argv)
@@ -84,6 +88,9 @@ def bench(argv: list[str]) -> int:
             widths = a.layers if method == "master-slave" else a.zones
             key = "layer" if method == "master-slave" else "zone"
             plan += [{"method": method, "radius": radius, key: w} for w in widths]
+            if method == "arlequin":
+                plan += [{"method": method, "radius": radius, "zone": w, "tie": "penalty", "penalty": k}
+                         for w in widths for k in a.penalties]
     rows = rows_for(plan, a.steps, a.inprocess)
     print_table(rows)
     metrics = {"overhead_fraction_max": max(r["overhead_fraction"] for r in rows),
