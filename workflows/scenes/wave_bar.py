@@ -1,7 +1,7 @@
 """`mupif-lite bench scene wave-bar`: a 1D bar FEM - DEM - FEM under explicit dynamics, a velocity pulse through
 both interfaces; measured reflection coefficients against (Z2 - Z1) / (Z2 + Z1).
 
-    mupif-lite bench scene wave-bar [--pulse 80] [--ratios 1 4 0.25] [--process] [--json FILE]
+    mupif-lite bench scene wave-bar [--pulse 80] [--ratios 1 4] [--process] [--json FILE]
 
 The bar: square section d x d (d = 2 r = 0.02 m), FEM hex8 pieces [0, a] and [b, b + a] (one element across,
 h = d, nu = 0, lateral DOFs fixed, lumped mass), between them a bonded chain of spheres (r = 0.01, kN = E d) with
@@ -15,14 +15,16 @@ face-centre interpolation), then the FEM steps once: one round trip per app per 
 Impedances: FEM Z_F = d^2 sqrt(E rho); chain Z_D = sqrt(kN m) (its long-wave continuum: E = kN / d,
 rho = m / d^3). Matched: the FEM gets E = kN / d and rho = m / d^3 (same wave speed). ``--ratios`` scales the
 chain's particle density by q: Z_D = sqrt(q) Z_F, so the force reflection going FEM -> DEM is
-(sqrt(q) - 1) / (sqrt(q) + 1) (1/3 at q = 4) and DEM -> FEM its negative.
+(sqrt(q) - 1) / (sqrt(q) + 1) (1/3 at q = 4) and DEM -> FEM its negative. Lengths: FEM pieces of 400 elements,
+a chain of 200 bonds (arrival windows of the incident and reflected pulses at both probes kept apart).
 
 Measured: the velocity at a probe node halfway along the first FEM piece (incident, then the reflection from
 interface 1) and at the chain's middle particle (the pulse transmitted, then its reflection from interface 2);
 R = -(signed extreme of the reflected velocity) / (peak incident velocity) (a force reflection R sends back a
 velocity -R). Errors: the master/slave interface drops the slave particle's mass (the half cell of chain beyond
-the FEM's last node, m / 2), a spurious reflection of about omega m / (4 Z) ~ pi d / (2 c T) for a pulse of
-duration T (0.02 at c T = 80 d), plus the dispersion of the lattice and the mesh (~(omega d / c)^2 / 24): the
+the FEM's last node, m / 2): a point mass M at a junction reflects about M |dv/dt| / (2 Z), i.e. a spurious
+reflection of pi m V / (T 4 Z) / V = pi d / (4 c T) for this pulse (0.039 / 0.020 / 0.010 at c T = 20 / 40 / 80 d;
+bipolar, the derivative of the pulse), plus the dispersion of the lattice and the mesh (~(omega d / c)^2 / 24): the
 pulse is long compared with the spacing (``--pulse``: c T in spacings, default 80).
 
 Not done here: the spurious reflection of master/slave and Arlequin with a zone WIDER than the pulse (the
@@ -49,7 +51,9 @@ from ..volume import lattice_scene
 
 RADIUS, YOUNG, DENSITY = 0.01, 1e9, 2500.0       # the chain (lattice_scene: kN = YOUNG d)
 SPACING = 2 * RADIUS
-PIECE, CHAIN = 200, 200                           # FEM elements per piece, chain bonds
+# FEM elements per piece, chain bonds: the first piece is twice the chain, so that the echo of interface 1's
+# reflection off the loaded end reaches the chain's probe after interface 2's reflection has passed it
+PIECE, CHAIN = 400, 200
 PULSE = 80.0                                      # c T in spacings
 VELOCITY = 1e-3                                   # m/s, pulse amplitude (strain ~1e-6)
 INTERFACE_SET, PROBE_SET = "wave_interfaces", "wave_probe"
@@ -200,7 +204,9 @@ def bench(argv: list[str]) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scene")
     p.add_argument("--pulse", type=float, nargs="+", default=[PULSE], help="pulse length c T in spacings")
-    p.add_argument("--ratios", type=float, nargs="+", default=[1.0, 4.0, 0.25], help="chain density / matched density")
+    p.add_argument("--ratios", type=float, nargs="+", default=[1.0, 4.0],
+                   help="chain density / matched density (>= 1: a lighter chain's pulse is longer than its probe's "
+                        "distance to interface 2, and the incident and reflected pulses overlap there)")
     p.add_argument("--process", action="store_true", help="apps as processes (default in-process)")
     p.add_argument("--json", help="write the rows here too")
     a = p.parse_args(argv)
