@@ -17,12 +17,12 @@ MASS_ESTIMATE = np.pi / (4 * PULSE)
 
 @pytest.mark.slow
 def test_matched_impedance_reflects_only_the_missing_slave_mass():
-    """Z_D = Z_F: analytic reflection 0; measured |R| 0.00996 (FEM -> DEM) and 0.00987 (DEM -> FEM), the missing
-    mass's 0.0098 within 1.5 % and 0.6 %: tolerance 10 % of it (7x above), i.e. |R| < 0.011."""
+    """Z_D = Z_F: analytic reflection 0; measured |R| 0.00976 (FEM -> DEM) and 0.00994 (DEM -> FEM), the missing
+    mass's 0.00982 within 0.6 % and 1.3 %: tolerance 10 % of it (7.7x above), i.e. |R| < 0.011."""
     r = run_case(1.0, PULSE)
     for key in ("reflection_fem_dem", "reflection_dem_fem"):
         assert abs(abs(r[key]) / MASS_ESTIMATE - 1) < 0.10
-    assert abs(r["transmitted_peak_ratio"] - 1) < 2e-3          # measured 2.8e-4
+    assert abs(r["transmitted_peak_ratio"] - 1) < 2e-3          # measured 6.1e-4
 
 
 @pytest.mark.slow
