@@ -11,8 +11,9 @@ lattice whose planes lie on the element faces a uniform strain stays an equilibr
 ramp is piecewise constant by element layer, so a zone narrower than one element gives no bridging element
 and the method falls back to master/slave (refused below: use that method).
 
-Tie between the two displacement fields in the zone: strong (every particle in the zone is a slave of the
-FEM interpolation, as in master/slave), not Lagrange multipliers on a coarse space nor a penalty. Why: in a
+Tie between the two displacement fields in the zone: strong here (every particle in the zone is a slave of the
+FEM interpolation, as in master/slave); :class:`workflows.arlequin_penalty.ArlequinPenaltyCoupling` ties them by a
+penalty per particle instead, with the DEM's energy weighted inside its own equilibrium. Why strong: in a
 quasi-static run with the DEM relaxed each iteration, a strong tie needs no multiplier (Uzawa) iterations and
 adds no stiffness, so the DEM time step stays its own critical step (a penalty kappa would add kappa V_p to
 each zone particle's stiffness and shrink the step by sqrt(k / (k + kappa V_p))); the price is that the DEM
