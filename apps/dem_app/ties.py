@@ -25,7 +25,17 @@ BOND_COLUMNS = [6, 7, K.BF_W - 2, K.BF_W - 1]       # kN, kT, normal strength, s
 
 
 class TieHost:
-    """Mixin of :class:`apps.dem_app.engine.BuiltinBackend` (uses its pos, perm, inv, bij, bf, flags, params)."""
+    """Mixin of :class:`apps.dem_app.engine.BuiltinBackend` (uses its pos, perm, inv, bij, bf, flags, params).
+
+    >>> import numpy as np
+    >>> from apps.dem_app.engine import BuiltinBackend
+    >>> from apps.dem_app.scene import Engines, Material, Scene, Spheres
+    >>> b = BuiltinBackend(Scene(materials=[Material(young=1e8)], spheres=Spheres([[0, 0, 0]], [0.01]), engines=Engines()))
+    >>> b.set_ties(np.array([0]), np.array([1e4]))
+    >>> b.set_tie_targets(np.array([0]), np.array([[1e-6, 0.0, 0.0]]))
+    >>> b.tie_forces().round(9).tolist(), bool(np.isclose(b.stiffness_time_step(), np.sqrt(b.mass[0] / 1e4)))
+    ([[0.01, 0.0, 0.0]], True)
+    """
 
     def _setup_ties(self, auto_dt: bool) -> None:
         n = len(self.rad)
