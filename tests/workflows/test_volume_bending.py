@@ -53,8 +53,8 @@ def test_arlequin_midspan_force_against_fem_alone():
 
 @pytest.mark.slow
 def test_arlequin_penalty_midspan_force_against_fem_alone():
-    """--method arlequin --tie penalty --quick (kappa = 100 kN): measured 1.45 % below the FEM alone (the strong
-    tie: 0.41 % above): the ties' compliance in series with the weighted zone softens it; issue: 5 %."""
+    """--method arlequin --tie penalty --quick (kappa = 100 kN): measured 1.45 % below the FEM alone (1.43 % at
+    1000 kN; the strong tie: 0.41 % above); issue: 5 % (3.4x above)."""
     m = tpb.run(quick=True, mode="inprocess", method="arlequin", tie="penalty", progress=False)["metrics"]
     assert m["force_error_vs_fem"] < 0.05
     assert m["force_balance_rel"] < 1e-10 and m["moment_balance_rel_max"] < 1e-10
