@@ -6,9 +6,9 @@ boundary surface): under explicit central differences with a lumped mass the bod
 through the contact loads, which are plain nodal loads, so one app steps them all in one solveStep and
 one round trip, with one stable step for the lot; an app per body would add a round trip per body and
 step for nothing. The DEM app holds the bodies' boundary surfaces as element-shaped particles
-(:mod:`apps.dem_app.surface_contact`: cell grid + Verlet skin broad phase, node-to-face narrow phase
-in both directions plus edge-to-edge between sharp edges, penalty per unit area, optional Coulomb
-friction; ``edge_contact=False`` leaves the edge pass out). The total energy counts the
+(:mod:`apps.dem_app.surface_contact`: cell grid + Verlet skin broad phase, point-to-surface narrow
+phase in both directions: sample points inside every triangle against the other bodies' closest face,
+edge or vertex; penalty per unit area, optional Coulomb friction). The total energy counts the
 friction's dissipated work, so it stays constant with friction too.
 
 Per step n (state u_n): the DEM gets the current positions of the contact surfaces' nodes (only those
@@ -34,8 +34,7 @@ from .base import Workflow
 
 for _name, _unit, _desc in (("detect_time", "s", "cumulative time inside the contact detection"),
                             ("broad_phase_time", "s", "cumulative time in the broad phase's list rebuilds"),
-                            ("broad_phase_rebuilds", "1", "broad phase (Verlet list) rebuilds so far"),
-                            ("edge_contact_count", "1", "edge-to-edge contacts of the last detection")):
+                            ("broad_phase_rebuilds", "1", "broad phase (Verlet list) rebuilds so far")):
     register_quantity(_name, "scalar", _unit, _desc)     # the DEM app's detection timers (decoded here)
 
 CONTACT_SET = "contact_surface"
@@ -82,7 +81,7 @@ class ContactCoupling(Workflow):
 
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
                  contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,
-                 energy_every: int = 1, edge_contact: bool = True,
+                 energy_every: int = 1, spacing: float | None = None,
                  output_every: int = 0, out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not penalty > 0:
@@ -92,7 +91,7 @@ class ContactCoupling(Workflow):
         self.penalty, self.dt_given, self.safety = float(penalty), dt, float(safety)
         self.contact_box, self.capture, self.friction = contact_box, capture, float(friction)
         self.energy_every, self.output_every = max(1, int(energy_every)), int(output_every)
-        self.edge_contact = bool(edge_contact)
+        self.spacing = spacing
 
     # --- setup ---------------------------------------------------------------------------------------
     def _setup(self, fem_problem: dict[str, Any]) -> None:
@@ -125,7 +124,7 @@ class ContactCoupling(Workflow):
         self.capture_depth = float(self.capture) if self.capture is not None else 0.5 * float(edges.min())
         spec = {"ids": self.ids, "positions": self.x, "triangles": self.tris, "body": self.body,
                 "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth, "friction": self.friction,
-                "edge_contact": self.edge_contact}
+                **({} if self.spacing is None else {"spacing": float(self.spacing)})}
         dem.initialize(element_surfaces=spec, objectID=SURFACE_OBJECT)
         self.dt_fem = float(fem.getCriticalTimeStep())
         self.dt_contact = float(dem.getProperty("critical_time_step", 0.0, SURFACE_OBJECT).value)

@@ -4,23 +4,24 @@ The DEM app holds them as a body type of its own, beside its spheres and facets:
 boundary triangles (the FEM's outward surface triangles, in FEM node ids) with the body each node
 belongs to. Every step the workflow sends the current node positions; :meth:`ElementSurfaces.detect`
 finds the contacts between different bodies (cell grid + Verlet skin broad phase; narrow phase
-node-to-face, two passes since every body is both "slave" and "master" (:mod:`.surface_contact_kernels`),
-plus edge-to-edge between the bodies' sharp edges (:mod:`.surface_edge_kernels`)) and returns penalty forces on the nodes (optional Coulomb friction: an elastic-slip tangential spring per
-node; its force acts at the node and, with the barycentric weights, at the face's point, a distance
-``depth`` apart along the normal, so the moments of friction balance only to ``depth x friction force``).
+point-to-surface: sample points inside every triangle against the other bodies' surfaces by their closest
+point on a face, edge or vertex, two passes since every body is both "slave" and "master"; see
+:mod:`.surface_contact_kernels`) and returns penalty forces on the nodes (optional Coulomb friction: an
+elastic-slip tangential spring per sample point; its force acts at the point and at its closest point, a
+distance ``depth`` apart, so the moments of friction balance only to ``depth x friction force``).
 
-Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a node in contact gets ``k = penalty * A_i / 2``,
-A_i its tributary area facing the face (see the kernels), halved because both bodies' nodes are checked
-against the other's faces, so matching meshes pressed together by w carry ``penalty * area * w`` in total.
-Stable step: with the surface nodes' lumped masses, the contact operator's largest eigenvalue is estimated as
-``omega_c^2 = 4 max_i k_i / m_i``, k_i from the node's whole tributary area plus, on a sharp edge, the
-largest edge-to-edge k it can share (two coincident nodes of equal
-mass joined by both passes: 2 k / (m/2) with k = 2 k_i, i.e. a factor 2 margin for non-matching meshes);
-combined with the FEM's by ``dt = 2 / sqrt(omega_fem^2 + omega_c^2)`` (lambda_max(A + B) <= lambda_max(A) +
-lambda_max(B)).
+Penalty: ``penalty`` is a stiffness per unit area [N/m^3]; a sample point in contact gets
+``k = penalty * a_p / 2``, a_p its reference area, halved because both bodies' points are checked against
+the other's surface, so two surfaces pressed together by w carry ``penalty * area * w`` in total.
+Stable step: with the surface nodes' lumped masses, the contact operator's largest eigenvalue is bounded
+(Gershgorin) by ``omega_c^2 = 4 max_i k_i / m_i``, k_i = penalty / 2 x the node's tributary area: a node's
+row carries its own points (weights summing to its area) and the other body's points whose closest
+points fall on its faces (at most the same area again), each with a factor 2 from the row sums of the rank-1
+pair stiffness; combined with the FEM's by ``dt = 2 / sqrt(omega_fem^2 + omega_c^2)`` (lambda_max(A + B)
+<= lambda_max(A) + lambda_max(B)).
 Tunnelling is never silent: a node that moves more than half the capture depth in one step (two bodies
 closing at twice that) stops the step with the largest step that would be safe, and the narrow phase stops
-when a node went from in front of a face to deeper than the capture depth behind it.
+when a sample point is inside another body deeper than the capture depth.
 Only the builtin numba engine has this body type; the YADE backend refuses it (:func:`refuse_backend`).
 """
 from __future__ import annotations
@@ -39,7 +40,6 @@ def register_detection_quantities() -> None:
     register_quantity("detect_time", "scalar", "s", "cumulative time inside the contact detection")
     register_quantity("broad_phase_time", "scalar", "s", "cumulative time in the broad phase's list rebuilds")
     register_quantity("broad_phase_rebuilds", "scalar", "1", "broad phase (Verlet list) rebuilds so far")
-    register_quantity("edge_contact_count", "scalar", "1", "edge-to-edge contacts of the last detection")
 
 
 def refuse_backend(backend: str) -> None:
@@ -68,7 +68,7 @@ class ElementSurfaces:
     def __init__(self, ids: np.ndarray, positions: np.ndarray, triangles: np.ndarray, body: np.ndarray,
                  penalty: float, capture: float | None = None, skin: float | None = None,
                  node_mass: np.ndarray | None = None, friction: float = 0.0, shear_ratio: float = 0.5,
-                 edge_contact: bool = True):
+                 spacing: float | None = None):
         self.ids = np.asarray(ids, np.int64).ravel()
         x = np.ascontiguousarray(positions, float).reshape(-1, 3)
         tris = np.ascontiguousarray(triangles, np.int64).reshape(-1, 3)
@@ -100,21 +100,21 @@ class ElementSurfaces:
             raise InvalidInput(f"element_surfaces: friction (Coulomb coefficient) must be >= 0 and shear_ratio "
                                f"(tangential / normal penalty) > 0, got {friction}, {shear_ratio}")
         self.friction, self.shear_ratio = float(friction), float(shear_ratio)
-        self.shear = np.zeros((n, 3))
+        from .surface_contact_kernels import sample_points, triangle_neighbours
+        self.spacing = float(spacing) if spacing is not None else 0.5 * edge_min
+        if not self.spacing > 0:
+            raise InvalidInput(f"element_surfaces: spacing (of the sample points, m) must be > 0, got {spacing}")
+        self.pt_tri, self.pt_bary, pt_area = sample_points(x, tris, self.spacing)
+        self.pt_body = np.ascontiguousarray(self.tri_body[self.pt_tri])
+        self.pt_k = 0.5 * self.penalty * pt_area
+        self.tri_adj = triangle_neighbours(tris)
+        self.pts = np.zeros((len(self.pt_tri), 3))
+        self.pts_prev = np.zeros_like(self.pts)
+        self.shear = np.zeros((len(self.pt_tri), 3))
         self.dissipated = 0.0
-        from .surface_edge_kernels import sharp_edges
-        self.edges, self.edge_faces = sharp_edges(x, tris) if edge_contact else (np.zeros((0, 2), np.int64),) * 2
-        self.edge_body = np.ascontiguousarray(body[self.edges[:, 0]]) if len(self.edges) else np.zeros(0, np.int64)
-        self.node_k = 0.5 * self.penalty * self.node_area        # the most a node can carry (stable step)
-        if len(self.edges):
-            # an edge-to-edge pair's k (penalty / 2 x the smallest tributary area of its four nodes, see the
-            # edge kernels) is shared by its end nodes with weights <= 1: at most the node's own node-to-face k
-            k_edge = 0.5 * self.penalty * self.node_area[self.edges].min(axis=1)
-            edge_k = np.zeros(n)
-            np.maximum.at(edge_k, self.edges.ravel(), np.repeat(k_edge, 2))
-            self.node_k = self.node_k + edge_k
+        self.node_k = 0.5 * self.penalty * self.node_area        # see the module docstring (stable step)
         owner = np.argsort(tris.ravel(), kind="stable")
-        self.node_tri = np.ascontiguousarray(owner // 3)
+        self.node_tri = np.ascontiguousarray(owner // 3)         # each node's triangles (vertex pseudo-normals)
         self.node_tri_ptr = np.concatenate([[0], np.cumsum(np.bincount(tris.ravel(), minlength=n))]).astype(np.int64)
         self.node_mass = None if node_mass is None else np.asarray(node_mass, float).ravel()
         if self.node_mass is not None and (len(self.node_mass) != n or np.any(self.node_mass <= 0)):
@@ -123,9 +123,8 @@ class ElementSurfaces:
         self.x_prev = x.copy()
         self.x_built = x.copy()
         self.force = np.zeros((n, 3))
-        self.contacts = np.zeros((16, 6))
         self.n_contacts = 0
-        self.n_edge_contacts = 0
+        self.contact_stiffness = 0.0   # N/m: the sum of k_p over the points in contact
         self.energy = 0.0
         self.max_depth = 0.0
         self.rebuilds = 0
@@ -151,12 +150,12 @@ class ElementSurfaces:
             self.broad_phase_time += time.perf_counter() - started
 
     def _build_pairs(self) -> np.ndarray:
-        from .surface_contact_kernels import build_node_face_pairs
+        from .surface_contact_kernels import build_point_face_pairs, sample_positions
         self.x_built[:] = self.x
-        from .surface_edge_kernels import build_edge_pairs
         self.rebuilds += 1
-        self.edge_pairs = build_edge_pairs(self.x, self.edges, self.edge_body, self.capture + self.skin)
-        return build_node_face_pairs(self.x, self.body, self.tris, self.tri_body, self.capture + self.skin)
+        sample_positions(self.x, self.tris, self.pt_tri, self.pt_bary, self.pts)
+        return build_point_face_pairs(self.pts, self.pt_body, self.x, self.tris, self.tri_body,
+                                      self.capture + self.skin)
 
     # --- one detection -------------------------------------------------------------------------------
     def detect(self, positions: np.ndarray, dt: float | None = None) -> np.ndarray:
@@ -168,7 +167,7 @@ class ElementSurfaces:
             self.detect_time += time.perf_counter() - started
 
     def _detect(self, positions: np.ndarray, dt: float | None) -> np.ndarray:
-        from .surface_contact_kernels import CONTACT_TUNNEL, node_face_forces
+        from .surface_contact_kernels import CONTACT_TUNNEL, point_face_forces
         self.x_prev[:] = self.x
         self.x[:] = positions
         if not np.all(np.isfinite(self.x)):
@@ -184,20 +183,19 @@ class ElementSurfaces:
         moved = np.sqrt(((self.x - self.x_built) ** 2).sum(axis=1)).max()
         if moved > 0.5 * self.skin:
             self.pairs = self._build()
-        self.contacts, nc, energy, depth, dissipated, status, node, face = node_face_forces(
-            self.x, self.x_prev, self.tris, self.tri_body, self.pairs, self.node_tri_ptr, self.node_tri, self.node_area,
-            0.5 * self.penalty, self.capture, self.friction, self.shear_ratio, self.shear, self.force, self.contacts)
+        nc, energy, depth, self.contact_stiffness, dissipated, status, point, face = point_face_forces(
+            self.x, self.x_prev, self.tris, self.tri_adj, self.node_tri_ptr, self.node_tri, self.pt_tri,
+            self.pt_bary, self.pt_k, self.pairs, self.capture, self.capture + self.skin, self.friction,
+            self.shear_ratio, self.shear, self.force, self.pts, self.pts_prev)
         self.dissipated += float(dissipated)
         if status == CONTACT_TUNNEL:
-            raise InstabilityError(f"element_surfaces: node {int(self.ids[node])} (body {int(self.body[node])}) passed "
-                                   f"through face {int(face)} of body {int(self.tri_body[face])} in one step (deeper "
-                                   f"than the capture depth {self.capture:.4g} m); use a smaller time step")
-        from .surface_edge_kernels import edge_edge_forces
-        ne, e_edges, depth_edges = edge_edge_forces(self.x, self.tris, self.edges, self.edge_faces, self.node_area,
-                                                    self.edge_pairs, 0.5 * self.penalty, self.capture, self.force)
-        self.n_edge_contacts = int(ne)
-        self.n_contacts = int(nc) + int(ne)
-        self.energy, self.max_depth = float(energy + e_edges), float(max(depth, depth_edges))
+            t = int(self.pt_tri[point])
+            raise InstabilityError(f"element_surfaces: a point of face {t} (body {int(self.tri_body[t])}, nodes "
+                                   f"{self.ids[self.tris[t]].tolist()}) is inside body {int(self.tri_body[face])} "
+                                   f"deeper than the capture depth {self.capture:.4g} m (it passed through in one "
+                                   f"step, or the bodies overlap); use a smaller time step or a larger capture")
+        self.n_contacts = int(nc)
+        self.energy, self.max_depth = float(energy), float(depth)
         return self.force
 
     # --- answers -------------------------------------------------------------------------------------
@@ -217,14 +215,14 @@ class ElementSurfaces:
 
     def state(self) -> dict[str, Any]:
         return {"contacts": self.n_contacts, "energy": self.energy, "max_penetration": self.max_depth,
-                "rebuilds": self.rebuilds, "candidates": len(self.pairs),
-                "edge_contacts": self.n_edge_contacts, "edge_candidates": len(self.edge_pairs)}
+                "rebuilds": self.rebuilds, "candidates": len(self.pairs), "sample_points": len(self.pt_tri),
+                "contact_stiffness": self.contact_stiffness}
 
 
 register_detection_quantities()
 SURFACE_FIELDS_IN = ("surface_node_position",)
 SURFACE_FIELDS_OUT = ("contact_node_force",)
-SURFACE_PROPERTIES = ("max_penetration", "contact_count", "edge_contact_count", "detect_time", "broad_phase_time",
+SURFACE_PROPERTIES = ("max_penetration", "contact_count", "detect_time", "broad_phase_time",
                       "broad_phase_rebuilds")
 
 
@@ -236,11 +234,11 @@ class ElementSurfaceHost:
     row each; all surface nodes once before the first step); solveStep detects at those positions;
     getField("contact_node_force") -> node rows with indices = the FEM node ids that carry a force;
     properties contact_energy (normal + tangential springs), dissipated_energy (friction, cumulative),
-    max_penetration, contact_count (node-to-face + edge-to-edge), edge_contact_count, critical_time_step
+    max_penetration, contact_count (sample points in contact), critical_time_step
     (with node_mass), detect_time / broad_phase_time (cumulative s inside the detection / its broad-phase
     rebuilds) and broad_phase_rebuilds.
     Optional "friction" (Coulomb coefficient, default 0), "shear_ratio" (tangential / normal penalty,
-    default 0.5) and "edge_contact" (the edge-to-edge pass, default True).
+    default 0.5) and "spacing" (of the sample points, default half the shortest surface edge).
 
     >>> import numpy as np
     >>> from apps.dem_app.app import DemApp
@@ -265,10 +263,10 @@ class ElementSurfaceHost:
         if not isinstance(spec, dict):
             raise InvalidInput("dem.initialize: element_surfaces must be a dict (ids, positions, triangles, body, penalty)")
         known = {"ids", "positions", "triangles", "body", "penalty", "capture", "skin", "node_mass", "friction",
-                 "shear_ratio", "edge_contact"}
+                 "shear_ratio", "spacing"}
         missing = {"ids", "positions", "triangles", "body", "penalty"} - set(spec)
         if missing or set(spec) - known:
-            optional = {"capture", "skin", "node_mass", "friction", "shear_ratio", "edge_contact"}
+            optional = {"capture", "skin", "node_mass", "friction", "shear_ratio", "spacing"}
             raise InvalidInput(f"dem.initialize: element_surfaces needs {sorted(known - optional)} "
                                f"(optional {', '.join(sorted(optional))}); missing {sorted(missing)}, unknown {sorted(set(spec) - known)}")
         self.surfaces[objectID] = ElementSurfaces(**spec)
@@ -304,5 +302,4 @@ class ElementSurfaceHost:
             return s.critical_time_step()
         return {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": float(s.n_contacts),
                 "dissipated_energy": s.dissipated, "detect_time": s.detect_time,
-                "broad_phase_time": s.broad_phase_time, "broad_phase_rebuilds": float(s.rebuilds),
-                "edge_contact_count": float(s.n_edge_contacts)}[propID]
+                "broad_phase_time": s.broad_phase_time, "broad_phase_rebuilds": float(s.rebuilds)}[propID]

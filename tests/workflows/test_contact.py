@@ -12,13 +12,13 @@ import pytest
 from mupif_lite.errors import InstabilityError, InvalidInput
 from mupif_lite.meshgen import box_hex8
 from mupif_lite.workflow import AppSet
-from workflows.contact import ContactCoupling, two_bars
+from workflows.contact import SURFACE_OBJECT, ContactCoupling, two_bars
 
 E, RHO = 1e8, 1000.0
 C_BAR = np.sqrt(E / RHO)
 
 
-def run_bars(wall: bool, length: float = 0.5, cells: int = 20, penalty: float = 4e9, t_end: float = 0.009):
+def run_bars(wall: bool, length: float = 0.5, cells: int = 20, penalty: float = 1.6e10, t_end: float = 0.009):
     with AppSet("inprocess") as apps:
         fem = apps.get("fem")
         wf = ContactCoupling(fem, apps.get("dem"), penalty=penalty, progress=False)
@@ -71,18 +71,24 @@ def stacked_blocks(damping: float) -> dict:
 
 
 def test_block_resting_on_block_carries_its_weight():
+    """Sample spacing 0.01 m: the cube's footprint (x, y in [0.07, 0.23]) falls on the lattice lines of both
+    meshes' sample sub-triangles, so the sampled contact area is the footprint; at the default spacing
+    (0.04 m) it is 6.1 % short (the outline resolved to the spacing; the force = weight all the same)."""
     penalty = 1e8
     with AppSet("inprocess") as apps:
-        wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=penalty, progress=False, energy_every=100)
+        wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=penalty, progress=False, energy_every=100,
+                             spacing=0.01)
         wf.initialize(fem_problem=stacked_blocks(damping=1500.0), steps=1500)
         s = wf.run()
+        area = wf.apps["dem"]._app.surfaces[SURFACE_OBJECT].contact_stiffness / penalty   # both passes, half each
     weight = RHO * 0.16 ** 3 * 10.0
     last = s["rows"][-1]
-    # measured |1 - F/W| = 5.9e-11 after 1500 steps (0.28 s, mass damping 1500 1/s)
+    # measured |1 - F/W| = 2.9e-14 after 1500 steps (0.28 s, mass damping 1500 1/s)
     assert last["contact_force"] == pytest.approx(weight, rel=1e-6)
-    w_penalty = weight / (penalty * 0.16 ** 2)
-    # measured 0.843 F / (k A): the slab's nodes under the cube add their own pass (non-matching meshes)
-    assert 0.5 * w_penalty < last["max_penetration"] <= w_penalty
+    assert area == pytest.approx(0.16 ** 2, rel=1e-9)                      # measured 5e-14
+    w_penalty = weight / (penalty * 0.16 ** 2)   # the mean penetration of the weight spread evenly
+    # measured max 1.072 w: the pressure under an elastic block on an elastic slab peaks at its edges
+    assert w_penalty < last["max_penetration"] < 1.2 * w_penalty
     assert last["force_balance"] < 1e-12
 
 
@@ -137,186 +143,184 @@ def test_contact_loads_balance_force_and_moment_on_tilted_bodies():
 
 # --- cantilever impact: undamped energy, no pass-through, an independent reference -------------------------
 def reference_tip_history(steps: int) -> np.ndarray:
-    """The same scene with the contact inside one FEM app: every step, every surface node of each beam
-    against every boundary triangle of the other (within the scene's contact box), in numpy: no broad phase,
-    no DEM app, no wire. The same node-to-face model (penalty on the facing area, 2 % outline margin, least
-    penetrated face, none of a body the node is in front of), written again independently of the kernels; and the edge-to-edge pass on every pair of sharp edges
-    of the two beams, its forces by central differences of the pair's energy (not the kernel's analytic
-    gradient)."""
+    """The same scene with the contact inside one FEM app, by a direct search in plain numpy: no broad phase,
+    no numba, no DEM app, no wire. The same contact model (sample points inside every contact triangle,
+    penalty/2 x their area, energy k |p - c|^2 / 2 against the closest point c on the other beam), written
+    again on another algorithm path: every sample point near the other beam against ALL its contact
+    triangles; the closest point by the plane projection, else the nearest of the three clamped edge
+    projections (not Voronoi regions); inside / outside by the winding number of the other beam's whole
+    closed boundary (not pseudo-normals of the contact patch)."""
     from apps.fem_app.app import FemApp
     from mupif_lite import Field, TimeStep
     from workflows.scenes import cantilever_impact as ci
     fem = FemApp()
     fem.initialize(problem=ci.fem_problem())
     nodes, tris_local = fem.surface
-    tris = nodes[tris_local]
-    tris = tris[(fem.problem.points[tris, 0] >= ci.CONTACT_BOX[0][0]).all(axis=1)]   # the scene's contact region
-    n_cant = len(ci.meshes()[0]) - len(box_hex8((0.2, 0.6, 0.2), (2, 6, 2))[0])
-    body_of = (np.arange(fem.model.n_nodes) >= n_cant).astype(int)
-    tri_body = body_of[tris[:, 0]]
+    all_tris = nodes[tris_local]
     x0 = fem.problem.points
-    edge = np.linalg.norm(x0[tris] - x0[np.roll(tris, 1, axis=1)], axis=2).min()
-    capture, tol, half_k = 0.5 * edge, 0.02, 0.5 * ci.PENALTY
+    tris = all_tris[(x0[all_tris, 0] >= ci.CONTACT_BOX[0][0]).all(axis=1)]   # the scene's contact region
+    n_cant = len(ci.meshes()[0]) - len(box_hex8((0.2, 0.6, 0.2), (2, 6, 2))[0])
+    body_of = (np.arange(len(x0)) >= n_cant).astype(int)
+    tri_body, closed_body = body_of[tris[:, 0]], body_of[all_tris[:, 0]]
+    edge = np.linalg.norm(x0[tris] - x0[np.roll(tris, 1, axis=1)], axis=2)
+    capture = spacing = 0.5 * edge.min()
+    # sample points: each triangle cut into m x m similar ones (m = ceil(longest edge / spacing)), one point
+    # at each one's centroid: the mean of its three lattice corners
+    pt_tri, pt_w, pt_area = [], [], []
+    for t, tri in enumerate(tris):
+        m = int(np.ceil(edge[t].max() / spacing - 1e-9))
+        area = 0.5 * np.linalg.norm(np.cross(x0[tri[1]] - x0[tri[0]], x0[tri[2]] - x0[tri[0]]))
+        for i in range(m):
+            for j in range(m - i):
+                corners = [[(i, j), (i + 1, j), (i, j + 1)]] + ([[(i + 1, j), (i, j + 1), (i + 1, j + 1)]] if i + j < m - 1 else [])
+                for c in corners:
+                    s_, t_ = np.mean(c, axis=0) / m
+                    pt_tri.append(t)
+                    pt_w.append((1 - s_ - t_, s_, t_))
+                    pt_area.append(area / m ** 2)
+    pt_tri, pt_w, pt_k = np.array(pt_tri), np.array(pt_w), 0.5 * ci.PENALTY * np.array(pt_area)
+    pt_body = tri_body[pt_tri]
     tip = fem.problem.node_sets["tip"]
-    sel = np.unique(tris)                                           # the nodes of those triangles
-    owner = np.searchsorted(sel, tris.ravel())
-    count = np.bincount(owner, minlength=len(sel))
-    node_tris = np.full((len(sel), count.max()), len(tris))         # each node's triangles, padded
-    order = np.argsort(owner, kind="stable")
-    slot = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
-    node_tris[owner[order], slot] = order // 3
-    other = body_of[sel][:, None] != tri_body[None, :]
-    edge_a, edge_b, tri_area = sharp_edge_pairs(x0, tris, body_of)
-    node_area0 = np.bincount(tris.ravel(), np.repeat(tri_area / 3.0, 3), minlength=len(x0))
     out = []
     for n in range(1, steps + 1):
         x = x0 + fem.u.reshape(-1, 3)
         out.append(fem.u.reshape(-1, 3)[tip, 2].mean())
-        a, v0, v1 = x[tris[:, 0]], x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]]
-        an = np.cross(v0, v1)                                       # 2 A n per triangle
-        nrm = an / np.linalg.norm(an, axis=1)[:, None]
-        xs = x[sel]
-        # einsum, not @: BLAS threads spinning on a loaded 2-core machine made this 7x slower
-        d = np.einsum("ij,tj->it", xs, nrm) - (a * nrm).sum(axis=1)  # node i behind face t if < 0
-        e0 = np.einsum("ij,tj->it", xs, v0) - (a * v0).sum(axis=1)   # (p - a) . v0 = (x - a) . v0 (v0 in the plane)
-        e1 = np.einsum("ij,tj->it", xs, v1) - (a * v1).sum(axis=1)
-        d00, d01, d11 = (v0 * v0).sum(axis=1), (v0 * v1).sum(axis=1), (v1 * v1).sum(axis=1)
-        den = d00 * d11 - d01 ** 2
-        wb, wc = (d11 * e0 - d01 * e1) / den, (d00 * e1 - d01 * e0) / den
-        w = np.stack([1.0 - wb - wc, wb, wc], axis=2)
-        inside = w.min(axis=2) >= -tol
-        pad = np.vstack([np.maximum(0.0, -np.einsum("sj,tj->st", an, nrm)) / 6.0, np.zeros((1, len(tris)))])
-        facing = pad[node_tris].sum(axis=1)                          # (i, t): node i's area facing face t
-        own_area = np.append(np.linalg.norm(an, axis=1) / 6.0, 0.0)[node_tris].sum(axis=1)
-        behind = other & inside & (d < 0) & (d >= -capture) & (facing > 1e-3 * own_area[:, None])
-        front = inside & (d > 1e-9 * capture)                       # in front of face t (inside its outline)
+        pts = np.einsum("pj,pja->pa", pt_w, x[tris[pt_tri]])
         force = np.zeros_like(x)
-        for i in np.flatnonzero(behind.any(axis=1)):
-            cand = np.flatnonzero(behind[i])
-            t = cand[np.argmax(d[i, cand])]
-            if np.any(front[i] & (tri_body == tri_body[t])):
-                continue                                   # in front of one of that body's faces: outside it
-            f = -half_k * facing[i, t] * d[i, t] * nrm[t]
-            force[sel[i]] += f
-            force[tris[t]] -= w[i, t][:, None] * f
-        add_edge_forces(x, tris, edge_a, edge_b, node_area0, half_k, capture, force)
+        for b in (0, 1):
+            faces = np.flatnonzero(tri_body != b)
+            lo, hi = x[tris[faces]].reshape(-1, 3).min(axis=0) - capture, x[tris[faces]].reshape(-1, 3).max(axis=0) + capture
+            near = np.flatnonzero((pt_body == b) & np.all((pts >= lo) & (pts <= hi), axis=1))
+            if not len(near):
+                continue
+            plo, phi = pts[near].min(axis=0) - capture, pts[near].max(axis=0) + capture
+            faces = faces[np.all((x[tris[faces]].max(axis=1) >= plo) & (x[tris[faces]].min(axis=1) <= phi), axis=1)]
+            if not len(faces):
+                continue
+            c, w = closest_points(pts[near], x[tris[faces]])            # (points, faces, 3), (points, faces, 3)
+            d2 = ((pts[near][:, None, :] - c) ** 2).sum(axis=2)
+            best = np.argmin(d2, axis=1)
+            rows = np.arange(len(near))
+            depth = np.sqrt(d2[rows, best])
+            close = np.flatnonzero((depth < capture) & (depth > 0))
+            close = close[winding_number(pts[near[close]], x[all_tris[closed_body != b]]) > 0.5]   # inside
+            p, f_best = near[close], faces[best[close]]
+            f = pt_k[p][:, None] * (c[close, best[close]] - pts[p])
+            np.add.at(force, tris[pt_tri[p]], pt_w[p][:, :, None] * f[:, None, :])
+            np.add.at(force, tris[f_best], -w[close, best[close]][:, :, None] * f[:, None, :])
         loaded = np.flatnonzero(np.any(force != 0, axis=1))
         fem.setField(Field("external_force", force[loaded], indices=loaded, meta={"mode": "replace"}))
         fem.solveStep(TimeStep(n, n * ci.DT, ci.DT, steps * ci.DT))
     return np.array(out)
 
 
-def sharp_edge_pairs(x, tris, body_of):
-    """Every (edge of beam 0, edge of beam 1) of sharp convex edges (normals' dot < 0.8): rows of
-    (node, node, triangle, triangle); and the triangles' areas."""
-    an = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
-    nrm = an / np.linalg.norm(an, axis=1)[:, None]
-    found: dict = {}
-    for t, tri in enumerate(tris):
-        for j in range(3):
-            found.setdefault(tuple(sorted((tri[j], tri[(j + 1) % 3]))), []).append(t)
-    sharp = []
-    for (p, q), ts in found.items():
-        if len(ts) == 2 and nrm[ts[0]] @ nrm[ts[1]] < 0.8:
-            apex = [n for n in tris[ts[1]] if n not in (p, q)][0]
-            if (x[apex] - x[p]) @ nrm[ts[0]] < 0:
-                sharp.append((p, q, ts[0], ts[1]))
-    sharp = np.array(sharp)
-    on_a = body_of[sharp[:, 0]] == 0
-    ia, ib = np.meshgrid(np.flatnonzero(on_a), np.flatnonzero(~on_a), indexing="ij")
-    return sharp[ia.ravel()], sharp[ib.ravel()], np.linalg.norm(an, axis=1) / 2
-
-
-def edge_pair_energy(p0, p1, q0, q1, sign, k, capture):
-    """0.5 k W g^2 of edge pairs (rows), the normal's orientation ``sign`` given; 0 outside contact."""
-    with np.errstate(invalid="ignore", divide="ignore"):     # parallel pairs: den 0, masked below
-        return _edge_pair_energy(p0, p1, q0, q1, sign, k, capture)
-
-
-def _edge_pair_energy(p0, p1, q0, q1, sign, k, capture):
-    u, v, w = p1 - p0, q1 - q0, p0 - q0
+def closest_points(p, tri):
+    """Closest points of triangles ``tri`` (f, 3, 3) to points ``p`` (n, 3) and their barycentric weights:
+    the projection on the plane where it falls inside, else the nearest clamped projection on an edge."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    u, v = b - a, c - a
+    d = p[:, None, :] - a[None]
     uu, uv, vv = (u * u).sum(-1), (u * v).sum(-1), (v * v).sum(-1)
-    uw, vw = (u * w).sum(-1), (v * w).sum(-1)
+    du, dv = (d * u).sum(-1), (d * v).sum(-1)
     den = uu * vv - uv ** 2
-    s, t = (uv * vw - vv * uw) / den, (uu * vw - uv * uw) / den
-    n = sign[:, None] * np.cross(u, v) / np.sqrt(den)[:, None]
-    g = ((w + s[:, None] * u - t[:, None] * v) * n).sum(-1)
-
-    def window(z):
-        e = np.clip(np.minimum(z, 1.0 - z) / 0.1, 0.0, 1.0)
-        return e * e * (3.0 - 2.0 * e)
-    on = (den > 0.04 * uu * vv) & (s > 0) & (s < 1) & (t > 0) & (t < 1) & (g < 0) & (g > -capture)
-    return np.where(on, 0.5 * k * window(s) * window(t) * g ** 2, 0.0)
-
-
-def add_edge_forces(x, tris, edge_a, edge_b, node_area0, half_k, capture, force):
-    """The edge-to-edge forces: -dE/dx of every pair by central differences (h = 1e-8 m)."""
-    an = np.cross(x[tris[:, 1]] - x[tris[:, 0]], x[tris[:, 2]] - x[tris[:, 0]])
-    nrm = an / np.linalg.norm(an, axis=1)[:, None]
-    nodes = np.hstack([edge_a[:, :2], edge_b[:, :2]])                  # p0, p1, q0, q1
-    xs = x[nodes]
-    cross = np.cross(xs[:, 1] - xs[:, 0], xs[:, 3] - xs[:, 2])
-    cross[np.linalg.norm(cross, axis=1) == 0] = 1.0              # parallel: any normal (no contact)
-    sign = np.where((cross * (nrm[edge_b[:, 2]] + nrm[edge_b[:, 3]])).sum(-1) < 0, -1.0, 1.0)
-    n = sign[:, None] * cross / np.linalg.norm(cross, axis=1)[:, None]
-    cb = (nrm[edge_b[:, 2]] * nrm[edge_b[:, 3]]).sum(-1)
-    ca = (nrm[edge_a[:, 2]] * nrm[edge_a[:, 3]]).sum(-1)
-    cone = np.ones(len(n), bool)                                         # n inside both normal cones (0.1 slack)
-    for col in (2, 3):
-        cone &= ((n * nrm[edge_b[:, col]]).sum(-1) >= cb - 0.1) & (-(n * nrm[edge_a[:, col]]).sum(-1) >= ca - 0.1)
-    k = half_k * node_area0[nodes].min(axis=1)
-    live = cone & (edge_pair_energy(*xs.transpose(1, 0, 2), sign, k, capture) > 0)
-    if not live.any():
-        return
-    xs, sign, k, nodes = xs[live], sign[live], k[live], nodes[live]
-    h = 1e-8
-    for j in range(4):
-        for a in range(3):
-            plus, minus = xs.copy(), xs.copy()
-            plus[:, j, a] += h
-            minus[:, j, a] -= h
-            de = edge_pair_energy(*plus.transpose(1, 0, 2), sign, k, capture) - \
-                edge_pair_energy(*minus.transpose(1, 0, 2), sign, k, capture)
-            np.add.at(force[:, a], nodes[:, j], -de / (2 * h))
+    s, t = (vv * du - uv * dv) / den, (uu * dv - uv * du) / den
+    w = np.stack([1 - s - t, s, t], axis=-1)
+    best_w = w.copy()
+    best_d2 = np.where(w.min(axis=-1) >= 0, 0.0, np.inf)          # inside: the projection (its d2 is the plane's)
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        e = tri[:, j] - tri[:, i]
+        lam = np.clip(((p[:, None, :] - tri[None, :, i]) * e).sum(-1) / (e * e).sum(-1), 0.0, 1.0)
+        q = tri[None, :, i] + lam[..., None] * e
+        d2 = ((p[:, None, :] - q) ** 2).sum(-1)
+        better = (best_d2 > 0) & (d2 < best_d2)
+        we = np.zeros_like(w)
+        we[..., i], we[..., j] = 1 - lam, lam
+        best_w[better], best_d2[better] = we[better], d2[better]
+    return np.einsum("nfk,fka->nfa", best_w, tri), best_w
 
 
-STEPS_IMPACT = 2000     # 0.2 s: the fall, the impact (t = 0.1 s) and the first swing
+def winding_number(p, tri):
+    """Generalised winding number of the closed, outward-oriented triangle surface ``tri`` at points ``p``:
+    1 inside, 0 outside (van Oosterom and Strackee's solid angles)."""
+    a, b, c = (tri[None, :, k] - p[:, None, :] for k in range(3))
+    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+    num = (a * np.cross(b, c)).sum(-1)
+    den = la * lb * lc + (a * b).sum(-1) * lc + (a * c).sum(-1) * lb + (b * c).sum(-1) * la
+    return (2 * np.arctan2(num, den)).sum(axis=1) / (4 * np.pi)
+
+
+STEPS_REFERENCE = 2000     # 0.2 s: the fall, the impact (t = 0.13 s) and the first swing (the reference is slow)
+
+
+def run_cantilever(layout: str, steps: int = 12000):
+    """The scene as `mupif-lite run cantilever-impact` runs it (12000 undamped steps of 1e-4 s), in-process,
+    with the full displacement every 60 steps (the stages) to check for passing through."""
+    from workflows.scenes import cantilever_impact as ci
+    with AppSet("inprocess") as apps:
+        wf = ci.build(apps, steps=steps, progress=False, layout=layout)
+        summary = wf.run()
+    return wf, summary, ci.meshes(layout=layout)
+
+
+def lowest_impactor_gap(wf, meshes) -> float:
+    """The smallest height of an impactor node over the cantilever's top (its deformed centre line, y = 0.1),
+    over the nodes above the cantilever's footprint, over every stage of the run: below -0.2 m it passed
+    through, near minus the penetration it lies on it."""
+    points, _, n_cant = meshes
+    top = np.flatnonzero((np.abs(points[:n_cant, 1] - 0.1) < 1e-9) & (np.abs(points[:n_cant, 2] - 0.2) < 1e-9))
+    top = top[np.argsort(points[top, 0])]
+    lowest = np.inf
+    for _, u in wf.stages:
+        x = points + u
+        line, imp = x[top], x[n_cant:]
+        over = imp[(imp[:, 1] > x[top, 1].mean() - 0.1) & (imp[:, 1] < x[top, 1].mean() + 0.1) & (imp[:, 0] < line[-1, 0])]
+        if len(over):
+            lowest = min(lowest, float((over[:, 2] - np.interp(over[:, 0], line[:, 0], line[:, 2])).min()))
+    return lowest
 
 
 @pytest.fixture(scope="module")
-def cantilever_quick():
-    from workflows.scenes import cantilever_impact as ci
-    with AppSet("inprocess") as apps:
-        wf = ci.build(apps, steps=STEPS_IMPACT, progress=False, stages=False)
-        summary = wf.run()
-        x = wf.apps["fem"].getField("position", 0.0).values
-    return wf, summary, x
+def cantilever_fine():
+    return run_cantilever("fine")
 
 
-def test_cantilever_impact_undamped_conserves_energy_and_never_passes_through(cantilever_quick):
-    wf, s, x = cantilever_quick
+def test_cantilever_impact_undamped_conserves_energy_and_never_passes_through(cantilever_fine):
+    wf, s, meshes = cantilever_fine
     m = s["metrics"]
-    assert m["contact_force_peak"] > 1e3                   # it hit: measured 6.2 kN
-    assert m["energy_drift_rel"] < 0.01                    # measured 1.07e-3 (2000 steps; the issue's 1 %)
-    assert m["max_penetration"] < 0.1 * wf.capture_depth   # measured 1.1 mm against a 50 mm capture depth
-    n_cant = 17 * 9
-    cant, imp = x[:n_cant], x[n_cant:]
-    top_line = cant[(np.abs(cant[:, 1] - 0.1) < 0.02) & (cant[:, 2] > 0.1)]     # the cantilever's top, y = 0.1
-    top_line = top_line[np.argsort(top_line[:, 0])]
-    over = imp[(imp[:, 1] > 0.0) & (imp[:, 1] < 0.2) & (imp[:, 0] < top_line[-1, 0])]
-    assert len(over)                                        # the impactor still lies on the cantilever's end
-    gap = over[:, 2] - np.interp(over[:, 0], top_line[:, 0], top_line[:, 2])
-    assert gap.min() > -0.002      # measured -0.23 mm: on it, within the penetration (max 1.1 mm in the run)
+    assert m["contact_force_peak"] > 1e3                   # it hit: measured 7.5 kN
+    assert m["energy_drift_rel"] < 0.01                    # the issue's 1 % over 12000 steps: measured 2.2e-3
+    assert m["max_penetration"] < 0.2 * wf.capture_depth   # measured 3.8 mm against a 50 mm capture depth
+    gap = lowest_impactor_gap(wf, meshes)
+    print(f"fine layout: lowest impactor node {gap:.3e} m over the cantilever's top centre line")
+    # measured -4.8 mm (max penetration 3.8 mm): on it, within the penetration and the top's own tilt
+    # across the section; through it would be below -0.2 m
+    assert gap > -0.01
+    assert m["force_balance_max"] < 1e-12 and m["moment_balance_max"] < 1e-12   # measured 2e-16 / 6e-16
+
+
+def test_seed_coarse_layout_with_every_crossing_at_a_node_holds_the_impactor():
+    """Code 4's 32 elements, the impactor NOT shifted: its touching nodes lie on the cantilever's top edge
+    lines and corners, the cantilever's tip nodes on the impactor's bottom edge (node-on-edge, vertex-on-
+    vertex). Node-to-face let it sink through here; the sample points do not lie on those lines."""
+    wf, s, meshes = run_cantilever("seed")
+    m = s["metrics"]
+    assert m["contact_force_peak"] > 1e3                   # measured 11.2 kN
+    assert m["energy_drift_rel"] < 0.01                    # over the 12000 steps: measured 1.2e-3
+    assert m["max_penetration"] < 0.2 * wf.capture_depth   # measured 1.7 mm (capture 50 mm)
+    gap = lowest_impactor_gap(wf, meshes)
+    print(f"seed layout: lowest impactor node {gap:.3e} m over the cantilever's top centre line")
+    assert gap > -0.01                                     # measured -2.9 mm (see the fine layout's test)
     assert m["force_balance_max"] < 1e-12 and m["moment_balance_max"] < 1e-12
 
 
-def test_cantilever_tip_history_matches_an_in_process_node_to_surface_reference(cantilever_quick):
-    wf, s, _ = cantilever_quick
-    ours = np.array([r["tip_deflection"] for r in s["rows"]])
-    ref = reference_tip_history(STEPS_IMPACT)
+def test_cantilever_tip_history_matches_an_in_process_node_to_surface_reference(cantilever_fine):
+    wf, s, _ = cantilever_fine
+    ours = np.array([r["tip_deflection"] for r in s["rows"]])[:STEPS_REFERENCE]
+    ref = reference_tip_history(STEPS_REFERENCE)
     err = np.abs(ours - ref).max() / np.abs(ref).max()
     print(f"tip deflection history: max difference {err:.2e} of the largest deflection")
-    # the issue's 2 %; measured 8.1e-11 (the same model; the reference's edge forces by finite differences)
+    # the issue's 2 %; measured 1.3e-14 over the 2000 steps (1.3e-14 over all 12000 too, README), so a
+    # disagreement of detection, closest point or inside test anywhere would show
     assert err < 0.02
 
 
@@ -403,13 +407,13 @@ def crossing_bars(speed: float = 1.0, gap: float = 0.01, angle: float = 0.5) -> 
             "analysis": {"type": "explicit", "nsteps": 1, "dt": 1.0}, "initial": {"velocity": v0}}
 
 
-def run_crossing(edge_contact: bool):
-    """safety 0.1: the four crossings (k = 5.5e7 N/m each on 40 kg bars) make a 1 ms impact, 10 steps at the
-    stable step x 0.9, where central differences lose 5.7 % of the energy in it; the error falls as dt^2
-    (1.5 % at 0.3, 0.16 % at 0.1), the sign of a conservative contact force."""
+def run_crossing():
+    """safety 0.1: the faces' overlap (a 0.083 m^2 rhombus, k = 8.3e7 N/m on 40 kg bars) makes a 1 ms impact,
+    a few steps at the stable step x 0.9, where central differences lose several % of the energy in it; the
+    error falls as dt^2, the sign of a conservative contact force."""
     with AppSet("inprocess") as apps:
         fem = apps.get("fem")
-        wf = ContactCoupling(fem, apps.get("dem"), penalty=1e9, progress=False, edge_contact=edge_contact, safety=0.1)
+        wf = ContactCoupling(fem, apps.get("dem"), penalty=1e9, progress=False, safety=0.1)
         wf.initialize(fem_problem=crossing_bars(), steps=1)
         wf.steps = int(0.04 / wf.dt)           # contact at 0.01 s, over by ~0.016 s
         s = wf.run()
@@ -420,8 +424,8 @@ def run_crossing(edge_contact: bool):
     return s, za, zb, va, vb
 
 
-def test_crossing_edges_of_coarse_bars_bounce_by_the_edge_to_edge_pass():
-    s, za, zb, va, vb = run_crossing(edge_contact=True)
+def test_crossing_bars_of_one_element_each_bounce_with_no_node_in_the_overlap():
+    s, za, zb, va, vb = run_crossing()
     m = s["metrics"]
     assert m["contact_force_peak"] > 1e3                      # measured 4.7e4 N
     assert zb - za > 0.2 - 0.002        # centres 0.2 apart at the touch: bounced (measured 0.224 m after)
@@ -432,10 +436,3 @@ def test_crossing_edges_of_coarse_bars_bounce_by_the_edge_to_edge_pass():
     assert m["energy_drift_rel"] < 0.01                       # measured 1.6e-3
     assert m["force_balance_max"] < 1e-12 and m["moment_balance_max"] < 1e-12   # measured 1.3e-16 / 1.9e-16
     assert m["max_penetration"] < 2e-3                        # measured 2.2e-4 m (capture depth 0.1 m)
-
-
-def test_crossing_edges_sink_through_without_the_edge_pass():
-    s, za, zb, va, vb = run_crossing(edge_contact=False)
-    assert s["metrics"]["contact_force_peak"] == 0.0
-    assert zb - za < 0.2 - 0.025 and vb == pytest.approx(-1.0)   # measured 0.03 m into A, still at 1 m/s
-

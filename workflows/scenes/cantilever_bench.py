@@ -73,8 +73,8 @@ def detection_table(sizes: list[int], penalty: float, steps: int, repeats: int) 
                 rebuilds.append(n1 - n0)
             s = dem._app.surfaces[SURFACE_OBJECT]
             detect = float(np.median(times)) / steps
-            rows.append({"refine": r, "surface_nodes": len(wf.ids), "node_face_pairs": len(s.pairs),
-                         "edge_pairs": len(s.edge_pairs), "contacts_mean": float(np.mean(contacts)),
+            rows.append({"refine": r, "surface_nodes": len(wf.ids), "sample_points": len(s.pt_tri),
+                         "point_face_pairs": len(s.pairs), "contacts_mean": float(np.mean(contacts)),
                          "detect_us_per_step": 1e6 * detect,
                          "detect_spread": float((max(times) - min(times)) / max(np.median(times), 1e-300)),
                          "broad_us_per_rebuild": 1e6 * sum(broad) / max(sum(rebuilds), 1),
@@ -85,11 +85,11 @@ def detection_table(sizes: list[int], penalty: float, steps: int, repeats: int) 
     fit = {"exponent_detect": float(np.polyfit(np.log(nodes), np.log([d["detect_us_per_step"] for d in rows]), 1)[0]),
            "exponent_narrow": float(np.polyfit(np.log(nodes), np.log([max(d["narrow_us_per_step"], 1e-9)
                                                                           for d in rows]), 1)[0])}
-    print(f"\n{'refine':>6} {'nodes':>6} {'n-f pairs':>9} {'e-e pairs':>9} {'contacts':>8} {'detect us/step':>14} "
+    print(f"\n{'refine':>6} {'nodes':>6} {'points':>7} {'pairs':>7} {'contacts':>8} {'detect us/step':>14} "
           f"{'spread':>6} {'us/node/step':>12} {'narrow us':>9} {'rebuild us':>10} {'rebuilds/100':>12}"
           f"   (in-process; DEM detect_time, median of {repeats} x {steps} steps from t = {CONTACT_FROM} s)")
     for d in rows:
-        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['node_face_pairs']:9d} {d['edge_pairs']:9d} "
+        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['sample_points']:7d} {d['point_face_pairs']:7d} "
               f"{d['contacts_mean']:8.1f} {d['detect_us_per_step']:14.1f} {d['detect_spread']:6.2f} "
               f"{d['detect_us_per_step'] / d['surface_nodes']:12.3f} {d['narrow_us_per_step']:9.1f} "
               f"{d['broad_us_per_rebuild']:10.1f} {d['rebuilds_per_100_steps']:12.2f}")

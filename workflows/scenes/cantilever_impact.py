@@ -2,7 +2,7 @@
 
     mupif-lite run cantilever-impact [--quick] [--inprocess] [--out DIR] [--json FILE] [--steps N]
                                      [--penalty K] [--speed V] [--refine R] [--dt DT] [--damping C] [--friction MU]
-                                     [--layout fine|seed] [--no-edge-contact]
+                                     [--layout fine|seed]
 
 Geometry, from code 4 (testcontact.oofem.in) as far as it can be read: 90 nodes, 32 lspace (hex8)
 elements whose node numbering (1 + i + 3 j + 9 k) gives 3 x 3-node (2 x 2-element) cross-sections
@@ -15,13 +15,11 @@ cantilever's top (the cantilever sags under its weight meanwhile: the first cont
 at about 1.3 m/s; ``--speed`` adds an initial downward speed); gravity 10 m/s^2 in -z (the deck's +z
 with z pointing down). Two layouts (``--layout``): ``seed``, the deck's 32 elements (5 x 2 x 2 and
 2 x 3 x 2, 90 nodes), the impactor at x in [1.4, 1.6], y in [-0.2, 0.4], not shifted: every node of the
-impactor that touches lies on an edge line of the cantilever's top face and the crossing edges meet
-at nodes; and ``fine`` (default), 0.1 m cubes (16 x 2 x 2 and 2 x 6 x 2, 216 nodes) with the impactor
-shifted by half an element (``OFFSET``) so that no node of one beam lies on an edge of the other. The
-seed layout does NOT work yet: its crossings are at nodes (where the edge-to-edge pass hands over to
-node-to-face), and node-to-face, whose nodes lie on the other beam's edge lines, lets the impactor sink
-33 mm and the energy grow by the order of the energy scale (measured 0.99 over 3000 steps; the README
-has the rules that fixed it and why they broke the fine layout's late run). ``--refine R`` multiplies
+impactor that touches lies on an edge line or a corner of the cantilever's top face and the cantilever's
+tip nodes on the impactor's bottom edge (node-on-edge, vertex-on-vertex: node-to-face let the impactor
+sink through here; the point-to-surface narrow phase holds it, see apps/dem_app/surface_contact_kernels.py);
+and ``fine`` (default), 0.1 m cubes (16 x 2 x 2 and 2 x 6 x 2, 216 nodes) with the impactor shifted by
+half an element (``OFFSET``), the layout the earlier runs used. ``--refine R`` multiplies
 every element count by R. Penalty 1e9 N/m^3 (about E / h), no damping (the seed's DEIDynamic has none).
 Outputs in the run folder: FEM VTU/PVD (every 30 steps, the deck's tstep_step), figure.png (tip
 deflection, contact force, energies against time), stages.png (Fig. 11: side views of the beams at four
@@ -45,7 +43,7 @@ YOUNG, POISSON, DENSITY, GRAVITY = 1e8, 0.2, 1000.0, 10.0
 DT, STEPS, QUICK_STEPS = 1e-4, 12000, 2500
 PENALTY = 1e9
 GAP = 0.05
-OFFSET = 0.05    # half an element: no node of one beam lies on an edge of the other (see the module docstring)
+OFFSET = 0.05    # half an element (the fine layout): no node of one beam on an edge of the other
 LENGTH, SECTION, IMPACTOR_LENGTH = 1.6, 0.2, 0.6
 OUTPUT_EVERY = 30
 
@@ -170,11 +168,10 @@ class CantileverImpact(ContactCoupling):
 def build(apps: AppSet, quick: bool = False, steps: int | None = None, penalty: float = PENALTY, speed: float = 0.0,
           refine: int = 1, dt: float | None = DT, damping: float = 0.0, friction: float = 0.0, out_dir: Any = None,
           progress: bool | None = None, energy_every: int = 1, stages: bool = True,
-          layout: str = "fine", edge_contact: bool = True) -> CantileverImpact:
+          layout: str = "fine") -> CantileverImpact:
     steps = steps or (QUICK_STEPS if quick else STEPS)
     wf = CantileverImpact(apps.get("fem", name="cantilever-fem"), apps.get("dem", name="cantilever-dem"),
                           penalty=penalty, dt=dt, contact_box=CONTACT_BOX, friction=friction, energy_every=energy_every,
-                          edge_contact=edge_contact,
                           output_every=OUTPUT_EVERY if out_dir is not None else 0, out_dir=out_dir, progress=progress)
     wf.stages = []
     wf.stage_every = max(1, steps // 200) if stages else 0
@@ -212,12 +209,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--friction", type=float, default=0.0, help="Coulomb friction coefficient of the contact")
     p.add_argument("--layout", choices=sorted(LAYOUTS), default="fine",
                    help="fine: 0.1 m cubes, impactor shifted half an element (default); seed: code 4's 32 elements")
-    p.add_argument("--no-edge-contact", action="store_true", help="leave the edge-to-edge pass out (node-to-face only)")
     a = p.parse_args(argv)
     out = a.out or str(Path("runs") / ("cantilever-impact-quick" if a.quick else "cantilever-impact"))
     summary = run(a.quick, "inprocess" if a.inprocess else "process", out, refine=a.refine, steps=a.steps,
                   penalty=a.penalty, speed=a.speed, dt=a.dt or None, damping=a.damping, friction=a.friction,
-                  layout=a.layout, edge_contact=not a.no_edge_contact)
+                  layout=a.layout)
     m = summary["metrics"]
     print(f"cantilever-impact: tip deflection min {1e3 * m['tip_deflection_min']:.3f} mm; contact force peak "
           f"{m['contact_force_peak']:.4g} N; max penetration {m['max_penetration']:.3g} m; energy drift "
