@@ -139,7 +139,6 @@ class ContactCoupling(Workflow):
                     f"contact critical {self.dt_contact:.6g} s at penalty {self.penalty:.3g} N/m^3); use dt <= "
                     f"{self.dt_stable:.6g} s")
         self.dt = float(self.dt_given) if self.dt_given is not None else self.dt_stable
-        self.force = np.zeros_like(self.x)
         self.extent = float(np.ptp(self.x, axis=0).max())
 
     def time_step(self, n: int) -> TimeStep:
@@ -159,15 +158,9 @@ class ContactCoupling(Workflow):
         t_state = (n - 1) * self.dt
         dem_out = self.exchange("dem", [
             ("setField", Field("surface_node_position", self.x, indices=self.ids, time=t_state), SURFACE_OBJECT),
-            ("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT),
-            ("getProperty", "contact_energy", t_state, SURFACE_OBJECT),
-            ("getProperty", "max_penetration", t_state, SURFACE_OBJECT),
-            ("getProperty", "contact_count", t_state, SURFACE_OBJECT),
-            ("getProperty", "dissipated_energy", t_state, SURFACE_OBJECT)])[2:]
-        loaded = np.asarray(dem_out[0].indices, np.int64)
-        f_loaded = np.asarray(dem_out[0].values, float).reshape(-1, 3)
-        self.force[:] = 0.0
-        self.force[np.searchsorted(self.ids, loaded)] = f_loaded
+            ("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT)])[2]
+        loaded = np.asarray(dem_out.indices, np.int64)
+        f_loaded = np.asarray(dem_out.values, float).reshape(-1, 3)
         energy_due = (n - 1) % self.energy_every == 0 or n == self.steps
         calls: list[tuple] = [("setField", Field("external_force", f_loaded, indices=loaded, meta={"mode": "replace"},
                                                  time=t_state))]
@@ -181,10 +174,11 @@ class ContactCoupling(Workflow):
         fem_out = self.exchange("fem", calls)
         x_eval = self.x                      # the positions the step's contact forces were found at
         self.x = np.asarray(fem_out[len(calls) - 1 - (calls[-1][0] == "finishStep")].values, float)[self.wire_rows]
-        row: dict[str, Any] = {"step": n, "time": t_state, "contact_energy": float(dem_out[1].value),
-                               "max_penetration": float(dem_out[2].value), "contacts": int(dem_out[3].value),
-                               "dissipated": float(dem_out[4].value)}
-        row.update(self._balance(x_eval))
+        state = dem_out.meta
+        row: dict[str, Any] = {"step": n, "time": t_state, "contact_energy": float(state["contact_energy"]),
+                               "max_penetration": float(state["max_penetration"]),
+                               "contacts": int(state["contact_count"]), "dissipated": float(state["dissipated_energy"])}
+        row.update(self._balance(x_eval, np.searchsorted(self.ids, loaded), f_loaded))
         if energy_due:
             kin, strain, pot = (float(o.value) for o in fem_out[1:4])
             row.update(kinetic=kin, strain=strain, potential=pot,
@@ -193,14 +187,16 @@ class ContactCoupling(Workflow):
         self.record_probes(row, fem_out[first:first + len(probes)])
         return row
 
-    def _balance(self, x_eval: np.ndarray) -> dict[str, float]:
-        """Contact force per body, and the force / moment the contact loads sum to (zero if conservative)."""
-        per_body = np.array([self.force[self.body == b].sum(axis=0) for b in range(int(self.body.max()) + 1)])
-        scale = max(np.abs(self.force).sum(), 1e-300)
-        total = self.force.sum(axis=0)
-        moment = np.cross(x_eval, self.force).sum(axis=0)
+    def _balance(self, x_eval: np.ndarray, rows: np.ndarray, force: np.ndarray) -> dict[str, float]:
+        """Contact force per body, and the force / moment the contact loads sum to (zero if conservative),
+        from the loaded ``rows`` and their ``force`` only (the other rows carry none)."""
+        body = self.body[rows]
+        per_body = np.zeros((int(self.body.max()) + 1, 3))
+        np.add.at(per_body, body, force)
+        scale = max(np.abs(force).sum(), 1e-300)
+        moment = np.cross(x_eval[rows], force).sum(axis=0)
         return {"contact_force": float(np.linalg.norm(per_body, axis=1).max()),
-                "force_balance": float(np.linalg.norm(total) / scale),
+                "force_balance": float(np.linalg.norm(force.sum(axis=0)) / scale),
                 "moment_balance": float(np.linalg.norm(moment) / (scale * max(self.extent, 1e-300)))}
 
     # --- summary -------------------------------------------------------------------------------------

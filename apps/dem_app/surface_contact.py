@@ -232,7 +232,8 @@ class ElementSurfaceHost:
     initialize(element_surfaces={"ids", "positions", "triangles", "body", "penalty", optional "capture",
     "skin", "node_mass"}, objectID=...); setField("surface_node_position", indices = FEM node ids, one
     row each; all surface nodes once before the first step); solveStep detects at those positions;
-    getField("contact_node_force") -> node rows with indices = the FEM node ids that carry a force;
+    getField("contact_node_force") -> node rows with indices = the FEM node ids that carry a force, and in its
+    ``meta`` the detection's contact_energy, max_penetration, contact_count and dissipated_energy;
     properties contact_energy (normal + tangential springs), dissipated_energy (friction, cumulative),
     max_penetration, contact_count (sample points in contact), critical_time_step
     (with node_mass), detect_time / broad_phase_time (cumulative s inside the detection / its broad-phase
@@ -280,7 +281,8 @@ class ElementSurfaceHost:
     def _surfaces_set_field(self, field: Any, objectID: Any) -> None:
         s = self._surface(objectID)
         vals = np.asarray(field.values, float).reshape(-1, 3)
-        rows = np.arange(len(s.ids)) if field.indices is None else s.rows_of(field.indices)
+        whole = field.indices is None or (len(field.indices) == len(s.ids) and np.array_equal(field.indices, s.ids))
+        rows = np.arange(len(s.ids)) if whole else s.rows_of(field.indices)     # all rows: every step's case
         if len(rows) != len(vals):
             raise InvalidInput(f"dem.setField(surface_node_position): {len(vals)} rows for {len(rows)} nodes "
                                f"(give indices = FEM node ids, or all {len(s.ids)} surface nodes)")
@@ -294,7 +296,9 @@ class ElementSurfaceHost:
         from mupif_lite.field import Field, Location
         s = self._surface(objectID)
         rows = s.loaded_rows()
-        return Field(fieldID, s.force[rows].copy(), Location.NODE, time=time, indices=s.ids[rows])
+        state = {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": s.n_contacts,
+                 "dissipated_energy": s.dissipated}     # the step's state with its forces: no call per number
+        return Field(fieldID, s.force[rows].copy(), Location.NODE, time=time, indices=s.ids[rows], meta=state)
 
     def _surfaces_property(self, propID: str, objectID: Any) -> float:
         s = self._surface(objectID)

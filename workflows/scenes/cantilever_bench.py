@@ -1,6 +1,7 @@
 """`mupif-lite bench scene cantilever-impact`: speed against error of the cantilever-impact scene.
 
     mupif-lite bench scene cantilever-impact [--time 0.2] [--refine 1 2] [--penalties 3e8 1e9 3e9]
+                                             [--overhead-sizes 0 1 2 4 8] [--tables error detection overhead]
                                              [--inprocess] [--json FILE]
 
 Every row is one run over the same simulated time (the fall, the impact at 0.115 s and what follows),
@@ -16,7 +17,9 @@ A third table runs ``--overhead-steps`` steps of the scene (the fall, from t = 0
 no contact yet; the energy monitor off: its kinetic / strain energies are FEM matrix products outside
 solveStep, two per step, which would count as overhead) with the apps as processes and in-process:
 overhead_fraction = 1 - (FEM solveStep + DEM solveStep time) / wall time, i.e. where the compute starts
-to dominate the round trips (their transfer time is never counted as compute).
+to dominate the round trips (their transfer time is never counted as compute). Beside the process rows,
+the floor of a step's two exchanges measured in the same AppSet right after the run: two bare Zenoh
+get/replies (no codec, no API) and two tiny API calls (p50, interleaved).
 """
 from __future__ import annotations
 
@@ -109,21 +112,64 @@ def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[st
                 wf = ci.build(apps, steps=steps, refine=refine, penalty=penalty, dt=None, progress=False,
                               stages=False, layout=layout, energy_every=10 ** 9)
                 m = wf.run()["metrics"]
+                if mode == "process":
+                    row.update(round_trip_floor(apps, wf))
             row.update({"surface_nodes": len(wf.ids), f"{mode}_wall_ms_per_step": 1e3 * m["wall_s"] / steps,
                         f"{mode}_fem_ms_per_step": 1e3 * m["fem_s"] / steps,
                         f"{mode}_dem_ms_per_step": 1e3 * m["dem_s"] / steps,
                         f"{mode}_overhead_fraction": m["overhead_fraction"]})
         out.append(row)
         print(f"  done: overhead, {row['mesh']}", flush=True)
-    print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'overhead':>8} | "
-          f"{'in-process: wall':>16} {'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps from t = 0, ms per step)")
+    print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'rest':>6} "
+          f"{'2 x bare':>8} {'2 x call':>8} {'overhead':>8} | {'in-process: wall':>16} {'fem':>6} {'dem':>6} "
+          f"{'overhead':>8}   ({steps} steps from t = 0, ms per step)")
     for row in out:
+        rest = row["process_wall_ms_per_step"] - row["process_fem_ms_per_step"] - row["process_dem_ms_per_step"]
         print(f"{row['mesh']:>12} {row['surface_nodes']:6d} | {row['process_wall_ms_per_step']:21.3f} "
-              f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} "
+              f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} {rest:6.3f} "
+              f"{2e-3 * row['bare_zenoh_us']:8.3f} {2e-3 * row['tiny_call_us']:8.3f} "
               f"{row['process_overhead_fraction']:8.3f} | {row['inprocess_wall_ms_per_step']:16.3f} "
               f"{row['inprocess_fem_ms_per_step']:6.3f} {row['inprocess_dem_ms_per_step']:6.3f} "
               f"{row['inprocess_overhead_fraction']:8.3f}")
+    print("rest = wall - FEM and DEM solveStep; 2 x bare: two bare Zenoh get/reply round trips (no codec, no API), "
+          "2 x call: two tiny API calls (getProperty), both p50 in the same AppSet right after the run: the floor "
+          "of a step's two exchanges")
     return out
+
+
+def round_trip_floor(apps: AppSet, wf: Any, calls: int = 300) -> dict[str, float]:
+    """p50 of a bare Zenoh get/reply and of a tiny API call to the scene's DEM app, interleaved (us)."""
+    from mupif_lite.bench_transport import BareZenoh, interleaved_latencies
+    bare = BareZenoh(apps.launcher.node)
+    try:
+        dem = wf.apps["dem"]
+        lat = interleaved_latencies({"bare": bare.get, "call": lambda: dem.getProperty("compute_time", 0.0)}, calls)
+    finally:
+        bare.close()
+    return {"bare_zenoh_us": float(np.median(lat["bare"]) * 1e6), "tiny_call_us": float(np.median(lat["call"]) * 1e6)}
+
+
+def error_table(refine: list[int], penalties: list[float], t_end: float, mode: str) -> list[dict[str, Any]]:
+    """Speed against error over mesh size and penalty (the tip history against the finest run)."""
+    mid = sorted(penalties)[len(penalties) // 2]
+    plan = [(refine[0], k) for k in sorted(penalties)] + [(r, mid) for r in refine[1:]]
+    runs = []
+    for r, k in plan:
+        runs.append(one_run(r, k, t_end, mode))
+        print(f"  done: refine {r}, penalty {k:.3g}: {runs[-1]['wall_s']:.2f} s", flush=True)
+    finest = next(x for x in runs if x["refine"] == refine[-1] and x["penalty"] == mid)
+    for x in runs:
+        ref = np.interp(x["t"], finest["t"], finest["tip"])
+        x["tip_error"] = float(np.abs(x["tip"] - ref).max() / np.abs(finest["tip"]).max())
+        x["reference"] = x is finest
+    print(f"\n{'refine':>6} {'penalty':>8} {'nodes':>6} {'dt s':>9} {'steps':>6} {'wall s':>7} {'fem s':>6} {'dem s':>6} "
+          f"{'overhead':>8} {'drift':>8} {'pen mm':>7} {'peak N':>8} {'tip err':>8}")
+    for x in runs:
+        err = "(ref)" if x["reference"] else f"{x['tip_error']:.2%}"
+        print(f"{x['refine']:6d} {x['penalty']:8.2g} {x['surface_nodes']:6d} {x['dt']:9.3g} {x['steps']:6d} {x['wall_s']:7.2f} "
+              f"{x['fem_s']:6.2f} {x['dem_s']:6.2f} {x['overhead_fraction']:8.3f} {x['energy_drift_rel']:8.2e} "
+              f"{1e3 * x['max_penetration']:7.3f} {x['contact_force_peak']:8.4g} {err:>8}")
+    return runs
 
 
 def bench(argv: list[str]) -> int:
@@ -141,30 +187,16 @@ def bench(argv: list[str]) -> int:
                    help="refinements for the overhead table (0: the seed's 32-element layout)")
     p.add_argument("--overhead-steps", type=int, default=200, help="steps of each overhead run (from the start)")
     p.add_argument("--inprocess", action="store_true")
+    p.add_argument("--tables", nargs="+", choices=("error", "detection", "overhead"),
+                   default=["error", "detection", "overhead"], help="which of the three tables to run")
     p.add_argument("--json", help="write {rows, detection, detection_fit, overhead} here")
     a = p.parse_args(argv)
     mode = "inprocess" if a.inprocess else "process"
-    refine = sorted(a.refine)
+    runs = error_table(sorted(a.refine), a.penalties, a.time, mode) if "error" in a.tables else []
     mid = sorted(a.penalties)[len(a.penalties) // 2]
-    plan = [(refine[0], k) for k in sorted(a.penalties)] + [(r, mid) for r in refine[1:]]
-    runs = []
-    for r, k in plan:
-        runs.append(one_run(r, k, a.time, mode))
-        print(f"  done: refine {r}, penalty {k:.3g}: {runs[-1]['wall_s']:.2f} s", flush=True)
-    finest = next(x for x in runs if x["refine"] == refine[-1] and x["penalty"] == mid)
-    for x in runs:
-        ref = np.interp(x["t"], finest["t"], finest["tip"])
-        x["tip_error"] = float(np.abs(x["tip"] - ref).max() / np.abs(finest["tip"]).max())
-        x["reference"] = x is finest
-    print(f"\n{'refine':>6} {'penalty':>8} {'nodes':>6} {'dt s':>9} {'steps':>6} {'wall s':>7} {'fem s':>6} {'dem s':>6} "
-          f"{'overhead':>8} {'drift':>8} {'pen mm':>7} {'peak N':>8} {'tip err':>8}")
-    for x in runs:
-        err = "(ref)" if x["reference"] else f"{x['tip_error']:.2%}"
-        print(f"{x['refine']:6d} {x['penalty']:8.2g} {x['surface_nodes']:6d} {x['dt']:9.3g} {x['steps']:6d} {x['wall_s']:7.2f} "
-              f"{x['fem_s']:6.2f} {x['dem_s']:6.2f} {x['overhead_fraction']:8.3f} {x['energy_drift_rel']:8.2e} "
-              f"{1e3 * x['max_penetration']:7.3f} {x['contact_force_peak']:8.4g} {err:>8}")
-    detection = detection_table(a.detect_sizes, mid, a.detect_steps, a.repeats)
-    overhead = overhead_table(a.overhead_sizes, mid, a.overhead_steps)
+    detection = (detection_table(a.detect_sizes, mid, a.detect_steps, a.repeats) if "detection" in a.tables
+                 else {"rows": []})
+    overhead = overhead_table(a.overhead_sizes, mid, a.overhead_steps) if "overhead" in a.tables else []
     if a.json:
         plain = [{k: v for k, v in x.items() if k not in ("t", "tip")} for x in runs]
         fit = {k: v for k, v in detection.items() if k != "rows"}
