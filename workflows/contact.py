@@ -39,6 +39,7 @@ for _name, _unit, _desc in (("detect_time", "s", "cumulative time inside the con
 
 CONTACT_SET = "contact_surface"
 SAFETY = 0.9
+CRITICAL_STEP_TIMEOUT_S = 900.0
 SURFACE_OBJECT = "element-surfaces"
 
 
@@ -126,7 +127,9 @@ class ContactCoupling(Workflow):
                 "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth, "friction": self.friction,
                 **({} if self.spacing is None else {"spacing": float(self.spacing)})}
         dem.initialize(element_surfaces=spec, objectID=SURFACE_OBJECT)
-        self.dt_fem = float(fem.getCriticalTimeStep())
+        # a Lanczos estimate: minutes on a 1e5-element mesh on a loaded machine, beyond a call's default timeout
+        lanczos = fem.with_timeout(CRITICAL_STEP_TIMEOUT_S) if hasattr(fem, "with_timeout") else fem
+        self.dt_fem = float(lanczos.getCriticalTimeStep())
         self.dt_contact = float(dem.getProperty("critical_time_step", 0.0, SURFACE_OBJECT).value)
         self.dt_stable = self.safety * combined_critical_step(self.dt_fem, self.dt_contact)
         if self.dt_given is not None:

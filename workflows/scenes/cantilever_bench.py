@@ -119,7 +119,7 @@ def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[st
                         f"{mode}_dem_ms_per_step": 1e3 * m["dem_s"] / steps,
                         f"{mode}_overhead_fraction": m["overhead_fraction"]})
         out.append(row)
-        print(f"  done: overhead, {row['mesh']}", flush=True)
+        print(f"  done: overhead, {row['mesh']}: {json.dumps(row, default=float)}", flush=True)
     print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'rest':>6} "
           f"{'2 x bare':>8} {'2 x call':>8} {'overhead':>8} | {'in-process: wall':>16} {'fem':>6} {'dem':>6} "
           f"{'overhead':>8}   ({steps} steps from t = 0, ms per step)")
