@@ -4,7 +4,7 @@
                                              [--overhead-sizes 0 1 2 4 8] [--tables error detection overhead]
                                              [--inprocess] [--json FILE]
 
-Every row is one run over the same simulated time (the fall, the impact at 0.115 s and what follows),
+Every row is one run over the same simulated time (the fall, the first contact at 0.130 s and what follows),
 at the stable step x 0.9 of its mesh and penalty (the given 1e-4 s is refused above 1e9 N/m^3): wall
 time, the apps' compute, overhead_fraction, energy drift, max penetration, and the tip deflection
 history's largest difference from the finest run (finest mesh, middle penalty), relative to its
@@ -36,7 +36,7 @@ from workflows.contact import SURFACE_OBJECT
 
 from . import cantilever_impact as ci
 
-CONTACT_FROM = 0.11     # s: the detection table times the steps from here (the impact is at 0.115 s)
+CONTACT_FROM = 0.13     # s: the detection table times the steps from here (the first contact is at 0.130 s)
 
 
 def one_run(refine: int, penalty: float, t_end: float, mode: str) -> dict[str, Any]:
