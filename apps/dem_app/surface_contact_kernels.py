@@ -87,6 +87,7 @@ def triangle_neighbours(tris: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, error_model="numpy")
 def sample_positions(x, tris, pt_tri, pt_bary, out):
+    """The sample points' positions at node positions ``x`` into ``out`` (P, 3)."""
     for p in range(pt_tri.shape[0]):
         t = pt_tri[p]
         for a in range(3):
