@@ -6,9 +6,9 @@ boundary surface): under explicit central differences with a lumped mass the bod
 through the contact loads, which are plain nodal loads, so one app steps them all in one solveStep and
 one round trip, with one stable step for the lot; an app per body would add a round trip per body and
 step for nothing. The DEM app holds the bodies' boundary surfaces as element-shaped particles
-(:mod:`apps.dem_app.surface_contact`: cell grid + Verlet skin broad phase, node-to-face narrow phase
-in both directions plus edge-to-edge between sharp edges, penalty per unit area, optional Coulomb
-friction; ``edge_contact=False`` leaves the edge pass out). The total energy counts the
+(:mod:`apps.dem_app.surface_contact`: cell grid + Verlet skin broad phase, point-to-surface narrow
+phase in both directions: sample points inside every triangle against the other bodies' closest face,
+edge or vertex; penalty per unit area, optional Coulomb friction). The total energy counts the
 friction's dissipated work, so it stays constant with friction too.
 
 Per step n (state u_n): the DEM gets the current positions of the contact surfaces' nodes (only those
@@ -34,12 +34,12 @@ from .base import Workflow
 
 for _name, _unit, _desc in (("detect_time", "s", "cumulative time inside the contact detection"),
                             ("broad_phase_time", "s", "cumulative time in the broad phase's list rebuilds"),
-                            ("broad_phase_rebuilds", "1", "broad phase (Verlet list) rebuilds so far"),
-                            ("edge_contact_count", "1", "edge-to-edge contacts of the last detection")):
+                            ("broad_phase_rebuilds", "1", "broad phase (Verlet list) rebuilds so far")):
     register_quantity(_name, "scalar", _unit, _desc)     # the DEM app's detection timers (decoded here)
 
 CONTACT_SET = "contact_surface"
 SAFETY = 0.9
+CRITICAL_STEP_TIMEOUT_S = 900.0
 SURFACE_OBJECT = "element-surfaces"
 
 
@@ -82,7 +82,7 @@ class ContactCoupling(Workflow):
 
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
                  contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,
-                 energy_every: int = 1, edge_contact: bool = True,
+                 energy_every: int = 1, spacing: float | None = None,
                  output_every: int = 0, out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not penalty > 0:
@@ -92,7 +92,7 @@ class ContactCoupling(Workflow):
         self.penalty, self.dt_given, self.safety = float(penalty), dt, float(safety)
         self.contact_box, self.capture, self.friction = contact_box, capture, float(friction)
         self.energy_every, self.output_every = max(1, int(energy_every)), int(output_every)
-        self.edge_contact = bool(edge_contact)
+        self.spacing = spacing
 
     # --- setup ---------------------------------------------------------------------------------------
     def _setup(self, fem_problem: dict[str, Any]) -> None:
@@ -125,9 +125,11 @@ class ContactCoupling(Workflow):
         self.capture_depth = float(self.capture) if self.capture is not None else 0.5 * float(edges.min())
         spec = {"ids": self.ids, "positions": self.x, "triangles": self.tris, "body": self.body,
                 "penalty": self.penalty, "node_mass": mass, "capture": self.capture_depth, "friction": self.friction,
-                "edge_contact": self.edge_contact}
+                **({} if self.spacing is None else {"spacing": float(self.spacing)})}
         dem.initialize(element_surfaces=spec, objectID=SURFACE_OBJECT)
-        self.dt_fem = float(fem.getCriticalTimeStep())
+        # a Lanczos estimate: minutes on a 1e5-element mesh on a loaded machine, beyond a call's default timeout
+        lanczos = fem.with_timeout(CRITICAL_STEP_TIMEOUT_S) if hasattr(fem, "with_timeout") else fem
+        self.dt_fem = float(lanczos.getCriticalTimeStep())
         self.dt_contact = float(dem.getProperty("critical_time_step", 0.0, SURFACE_OBJECT).value)
         self.dt_stable = self.safety * combined_critical_step(self.dt_fem, self.dt_contact)
         if self.dt_given is not None:
@@ -140,7 +142,6 @@ class ContactCoupling(Workflow):
                     f"contact critical {self.dt_contact:.6g} s at penalty {self.penalty:.3g} N/m^3); use dt <= "
                     f"{self.dt_stable:.6g} s")
         self.dt = float(self.dt_given) if self.dt_given is not None else self.dt_stable
-        self.force = np.zeros_like(self.x)
         self.extent = float(np.ptp(self.x, axis=0).max())
 
     def time_step(self, n: int) -> TimeStep:
@@ -160,15 +161,9 @@ class ContactCoupling(Workflow):
         t_state = (n - 1) * self.dt
         dem_out = self.exchange("dem", [
             ("setField", Field("surface_node_position", self.x, indices=self.ids, time=t_state), SURFACE_OBJECT),
-            ("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT),
-            ("getProperty", "contact_energy", t_state, SURFACE_OBJECT),
-            ("getProperty", "max_penetration", t_state, SURFACE_OBJECT),
-            ("getProperty", "contact_count", t_state, SURFACE_OBJECT),
-            ("getProperty", "dissipated_energy", t_state, SURFACE_OBJECT)])[2:]
-        loaded = np.asarray(dem_out[0].indices, np.int64)
-        f_loaded = np.asarray(dem_out[0].values, float).reshape(-1, 3)
-        self.force[:] = 0.0
-        self.force[np.searchsorted(self.ids, loaded)] = f_loaded
+            ("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT)])[2]
+        loaded = np.asarray(dem_out.indices, np.int64)
+        f_loaded = np.asarray(dem_out.values, float).reshape(-1, 3)
         energy_due = (n - 1) % self.energy_every == 0 or n == self.steps
         calls: list[tuple] = [("setField", Field("external_force", f_loaded, indices=loaded, meta={"mode": "replace"},
                                                  time=t_state))]
@@ -182,10 +177,11 @@ class ContactCoupling(Workflow):
         fem_out = self.exchange("fem", calls)
         x_eval = self.x                      # the positions the step's contact forces were found at
         self.x = np.asarray(fem_out[len(calls) - 1 - (calls[-1][0] == "finishStep")].values, float)[self.wire_rows]
-        row: dict[str, Any] = {"step": n, "time": t_state, "contact_energy": float(dem_out[1].value),
-                               "max_penetration": float(dem_out[2].value), "contacts": int(dem_out[3].value),
-                               "dissipated": float(dem_out[4].value)}
-        row.update(self._balance(x_eval))
+        state = dem_out.meta
+        row: dict[str, Any] = {"step": n, "time": t_state, "contact_energy": float(state["contact_energy"]),
+                               "max_penetration": float(state["max_penetration"]),
+                               "contacts": int(state["contact_count"]), "dissipated": float(state["dissipated_energy"])}
+        row.update(self._balance(x_eval, np.searchsorted(self.ids, loaded), f_loaded))
         if energy_due:
             kin, strain, pot = (float(o.value) for o in fem_out[1:4])
             row.update(kinetic=kin, strain=strain, potential=pot,
@@ -194,14 +190,16 @@ class ContactCoupling(Workflow):
         self.record_probes(row, fem_out[first:first + len(probes)])
         return row
 
-    def _balance(self, x_eval: np.ndarray) -> dict[str, float]:
-        """Contact force per body, and the force / moment the contact loads sum to (zero if conservative)."""
-        per_body = np.array([self.force[self.body == b].sum(axis=0) for b in range(int(self.body.max()) + 1)])
-        scale = max(np.abs(self.force).sum(), 1e-300)
-        total = self.force.sum(axis=0)
-        moment = np.cross(x_eval, self.force).sum(axis=0)
+    def _balance(self, x_eval: np.ndarray, rows: np.ndarray, force: np.ndarray) -> dict[str, float]:
+        """Contact force per body, and the force / moment the contact loads sum to (zero if conservative),
+        from the loaded ``rows`` and their ``force`` only (the other rows carry none)."""
+        body = self.body[rows]
+        per_body = np.zeros((int(self.body.max()) + 1, 3))
+        np.add.at(per_body, body, force)
+        scale = max(np.abs(force).sum(), 1e-300)
+        moment = np.cross(x_eval[rows], force).sum(axis=0)
         return {"contact_force": float(np.linalg.norm(per_body, axis=1).max()),
-                "force_balance": float(np.linalg.norm(total) / scale),
+                "force_balance": float(np.linalg.norm(force.sum(axis=0)) / scale),
                 "moment_balance": float(np.linalg.norm(moment) / (scale * max(self.extent, 1e-300)))}
 
     # --- summary -------------------------------------------------------------------------------------

@@ -1,9 +1,10 @@
 """`mupif-lite bench scene cantilever-impact`: speed against error of the cantilever-impact scene.
 
     mupif-lite bench scene cantilever-impact [--time 0.2] [--refine 1 2] [--penalties 3e8 1e9 3e9]
+                                             [--overhead-sizes 0 1 2 4 8] [--tables error detection overhead]
                                              [--inprocess] [--json FILE]
 
-Every row is one run over the same simulated time (the fall, the impact at 0.115 s and what follows),
+Every row is one run over the same simulated time (the fall, the first contact at 0.130 s and what follows),
 at the stable step x 0.9 of its mesh and penalty (the given 1e-4 s is refused above 1e9 N/m^3): wall
 time, the apps' compute, overhead_fraction, energy drift, max penetration, and the tip deflection
 history's largest difference from the finest run (finest mesh, middle penalty), relative to its
@@ -16,7 +17,9 @@ A third table runs ``--overhead-steps`` steps of the scene (the fall, from t = 0
 no contact yet; the energy monitor off: its kinetic / strain energies are FEM matrix products outside
 solveStep, two per step, which would count as overhead) with the apps as processes and in-process:
 overhead_fraction = 1 - (FEM solveStep + DEM solveStep time) / wall time, i.e. where the compute starts
-to dominate the round trips (their transfer time is never counted as compute).
+to dominate the round trips (their transfer time is never counted as compute). Beside the process rows,
+the floor of a step's two exchanges measured in the same AppSet right after the run: two bare Zenoh
+get/replies (no codec, no API) and two tiny API calls (p50, interleaved).
 """
 from __future__ import annotations
 
@@ -33,7 +36,7 @@ from workflows.contact import SURFACE_OBJECT
 
 from . import cantilever_impact as ci
 
-CONTACT_FROM = 0.11     # s: the detection table times the steps from here (the impact is at 0.115 s)
+CONTACT_FROM = 0.13     # s: the detection table times the steps from here (the first contact is at 0.130 s)
 
 
 def one_run(refine: int, penalty: float, t_end: float, mode: str) -> dict[str, Any]:
@@ -73,8 +76,8 @@ def detection_table(sizes: list[int], penalty: float, steps: int, repeats: int) 
                 rebuilds.append(n1 - n0)
             s = dem._app.surfaces[SURFACE_OBJECT]
             detect = float(np.median(times)) / steps
-            rows.append({"refine": r, "surface_nodes": len(wf.ids), "node_face_pairs": len(s.pairs),
-                         "edge_pairs": len(s.edge_pairs), "contacts_mean": float(np.mean(contacts)),
+            rows.append({"refine": r, "surface_nodes": len(wf.ids), "sample_points": len(s.pt_tri),
+                         "point_face_pairs": len(s.pairs), "contacts_mean": float(np.mean(contacts)),
                          "detect_us_per_step": 1e6 * detect,
                          "detect_spread": float((max(times) - min(times)) / max(np.median(times), 1e-300)),
                          "broad_us_per_rebuild": 1e6 * sum(broad) / max(sum(rebuilds), 1),
@@ -85,11 +88,11 @@ def detection_table(sizes: list[int], penalty: float, steps: int, repeats: int) 
     fit = {"exponent_detect": float(np.polyfit(np.log(nodes), np.log([d["detect_us_per_step"] for d in rows]), 1)[0]),
            "exponent_narrow": float(np.polyfit(np.log(nodes), np.log([max(d["narrow_us_per_step"], 1e-9)
                                                                           for d in rows]), 1)[0])}
-    print(f"\n{'refine':>6} {'nodes':>6} {'n-f pairs':>9} {'e-e pairs':>9} {'contacts':>8} {'detect us/step':>14} "
+    print(f"\n{'refine':>6} {'nodes':>6} {'points':>7} {'pairs':>7} {'contacts':>8} {'detect us/step':>14} "
           f"{'spread':>6} {'us/node/step':>12} {'narrow us':>9} {'rebuild us':>10} {'rebuilds/100':>12}"
           f"   (in-process; DEM detect_time, median of {repeats} x {steps} steps from t = {CONTACT_FROM} s)")
     for d in rows:
-        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['node_face_pairs']:9d} {d['edge_pairs']:9d} "
+        print(f"{d['refine']:6d} {d['surface_nodes']:6d} {d['sample_points']:7d} {d['point_face_pairs']:7d} "
               f"{d['contacts_mean']:8.1f} {d['detect_us_per_step']:14.1f} {d['detect_spread']:6.2f} "
               f"{d['detect_us_per_step'] / d['surface_nodes']:12.3f} {d['narrow_us_per_step']:9.1f} "
               f"{d['broad_us_per_rebuild']:10.1f} {d['rebuilds_per_100_steps']:12.2f}")
@@ -109,21 +112,64 @@ def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[st
                 wf = ci.build(apps, steps=steps, refine=refine, penalty=penalty, dt=None, progress=False,
                               stages=False, layout=layout, energy_every=10 ** 9)
                 m = wf.run()["metrics"]
+                if mode == "process":
+                    row.update(round_trip_floor(apps, wf))
             row.update({"surface_nodes": len(wf.ids), f"{mode}_wall_ms_per_step": 1e3 * m["wall_s"] / steps,
                         f"{mode}_fem_ms_per_step": 1e3 * m["fem_s"] / steps,
                         f"{mode}_dem_ms_per_step": 1e3 * m["dem_s"] / steps,
                         f"{mode}_overhead_fraction": m["overhead_fraction"]})
         out.append(row)
-        print(f"  done: overhead, {row['mesh']}", flush=True)
-    print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'overhead':>8} | "
-          f"{'in-process: wall':>16} {'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps from t = 0, ms per step)")
+        print(f"  done: overhead, {row['mesh']}: {json.dumps(row, default=float)}", flush=True)
+    print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'rest':>6} "
+          f"{'2 x bare':>8} {'2 x call':>8} {'overhead':>8} | {'in-process: wall':>16} {'fem':>6} {'dem':>6} "
+          f"{'overhead':>8}   ({steps} steps from t = 0, ms per step)")
     for row in out:
+        rest = row["process_wall_ms_per_step"] - row["process_fem_ms_per_step"] - row["process_dem_ms_per_step"]
         print(f"{row['mesh']:>12} {row['surface_nodes']:6d} | {row['process_wall_ms_per_step']:21.3f} "
-              f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} "
+              f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} {rest:6.3f} "
+              f"{2e-3 * row['bare_zenoh_us']:8.3f} {2e-3 * row['tiny_call_us']:8.3f} "
               f"{row['process_overhead_fraction']:8.3f} | {row['inprocess_wall_ms_per_step']:16.3f} "
               f"{row['inprocess_fem_ms_per_step']:6.3f} {row['inprocess_dem_ms_per_step']:6.3f} "
               f"{row['inprocess_overhead_fraction']:8.3f}")
+    print("rest = wall - FEM and DEM solveStep; 2 x bare: two bare Zenoh get/reply round trips (no codec, no API), "
+          "2 x call: two tiny API calls (getProperty), both p50 in the same AppSet right after the run: the floor "
+          "of a step's two exchanges")
     return out
+
+
+def round_trip_floor(apps: AppSet, wf: Any, calls: int = 300) -> dict[str, float]:
+    """p50 of a bare Zenoh get/reply and of a tiny API call to the scene's DEM app, interleaved (us)."""
+    from mupif_lite.bench_transport import BareZenoh, interleaved_latencies
+    bare = BareZenoh(apps.launcher.node)
+    try:
+        dem = wf.apps["dem"]
+        lat = interleaved_latencies({"bare": bare.get, "call": lambda: dem.getProperty("compute_time", 0.0)}, calls)
+    finally:
+        bare.close()
+    return {"bare_zenoh_us": float(np.median(lat["bare"]) * 1e6), "tiny_call_us": float(np.median(lat["call"]) * 1e6)}
+
+
+def error_table(refine: list[int], penalties: list[float], t_end: float, mode: str) -> list[dict[str, Any]]:
+    """Speed against error over mesh size and penalty (the tip history against the finest run)."""
+    mid = sorted(penalties)[len(penalties) // 2]
+    plan = [(refine[0], k) for k in sorted(penalties)] + [(r, mid) for r in refine[1:]]
+    runs = []
+    for r, k in plan:
+        runs.append(one_run(r, k, t_end, mode))
+        print(f"  done: refine {r}, penalty {k:.3g}: {runs[-1]['wall_s']:.2f} s", flush=True)
+    finest = next(x for x in runs if x["refine"] == refine[-1] and x["penalty"] == mid)
+    for x in runs:
+        ref = np.interp(x["t"], finest["t"], finest["tip"])
+        x["tip_error"] = float(np.abs(x["tip"] - ref).max() / np.abs(finest["tip"]).max())
+        x["reference"] = x is finest
+    print(f"\n{'refine':>6} {'penalty':>8} {'nodes':>6} {'dt s':>9} {'steps':>6} {'wall s':>7} {'fem s':>6} {'dem s':>6} "
+          f"{'overhead':>8} {'drift':>8} {'pen mm':>7} {'peak N':>8} {'tip err':>8}")
+    for x in runs:
+        err = "(ref)" if x["reference"] else f"{x['tip_error']:.2%}"
+        print(f"{x['refine']:6d} {x['penalty']:8.2g} {x['surface_nodes']:6d} {x['dt']:9.3g} {x['steps']:6d} {x['wall_s']:7.2f} "
+              f"{x['fem_s']:6.2f} {x['dem_s']:6.2f} {x['overhead_fraction']:8.3f} {x['energy_drift_rel']:8.2e} "
+              f"{1e3 * x['max_penetration']:7.3f} {x['contact_force_peak']:8.4g} {err:>8}")
+    return runs
 
 
 def bench(argv: list[str]) -> int:
@@ -141,30 +187,16 @@ def bench(argv: list[str]) -> int:
                    help="refinements for the overhead table (0: the seed's 32-element layout)")
     p.add_argument("--overhead-steps", type=int, default=200, help="steps of each overhead run (from the start)")
     p.add_argument("--inprocess", action="store_true")
+    p.add_argument("--tables", nargs="+", choices=("error", "detection", "overhead"),
+                   default=["error", "detection", "overhead"], help="which of the three tables to run")
     p.add_argument("--json", help="write {rows, detection, detection_fit, overhead} here")
     a = p.parse_args(argv)
     mode = "inprocess" if a.inprocess else "process"
-    refine = sorted(a.refine)
+    runs = error_table(sorted(a.refine), a.penalties, a.time, mode) if "error" in a.tables else []
     mid = sorted(a.penalties)[len(a.penalties) // 2]
-    plan = [(refine[0], k) for k in sorted(a.penalties)] + [(r, mid) for r in refine[1:]]
-    runs = []
-    for r, k in plan:
-        runs.append(one_run(r, k, a.time, mode))
-        print(f"  done: refine {r}, penalty {k:.3g}: {runs[-1]['wall_s']:.2f} s", flush=True)
-    finest = next(x for x in runs if x["refine"] == refine[-1] and x["penalty"] == mid)
-    for x in runs:
-        ref = np.interp(x["t"], finest["t"], finest["tip"])
-        x["tip_error"] = float(np.abs(x["tip"] - ref).max() / np.abs(finest["tip"]).max())
-        x["reference"] = x is finest
-    print(f"\n{'refine':>6} {'penalty':>8} {'nodes':>6} {'dt s':>9} {'steps':>6} {'wall s':>7} {'fem s':>6} {'dem s':>6} "
-          f"{'overhead':>8} {'drift':>8} {'pen mm':>7} {'peak N':>8} {'tip err':>8}")
-    for x in runs:
-        err = "(ref)" if x["reference"] else f"{x['tip_error']:.2%}"
-        print(f"{x['refine']:6d} {x['penalty']:8.2g} {x['surface_nodes']:6d} {x['dt']:9.3g} {x['steps']:6d} {x['wall_s']:7.2f} "
-              f"{x['fem_s']:6.2f} {x['dem_s']:6.2f} {x['overhead_fraction']:8.3f} {x['energy_drift_rel']:8.2e} "
-              f"{1e3 * x['max_penetration']:7.3f} {x['contact_force_peak']:8.4g} {err:>8}")
-    detection = detection_table(a.detect_sizes, mid, a.detect_steps, a.repeats)
-    overhead = overhead_table(a.overhead_sizes, mid, a.overhead_steps)
+    detection = (detection_table(a.detect_sizes, mid, a.detect_steps, a.repeats) if "detection" in a.tables
+                 else {"rows": []})
+    overhead = overhead_table(a.overhead_sizes, mid, a.overhead_steps) if "overhead" in a.tables else []
     if a.json:
         plain = [{k: v for k, v in x.items() if k not in ("t", "tip")} for x in runs]
         fit = {k: v for k, v in detection.items() if k != "rows"}
