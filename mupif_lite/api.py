@@ -103,6 +103,8 @@ COMPUTE_TIME = QuantitySpec("compute_time", "global", "cumulative wall time spen
 STATE_ACTION = QuantitySpec("state_action", "global", "'snapshot' | 'restore' | 'drop' the state of objectID "
                             "(in memory; restore keeps the snapshot, so it can be restored again)")
 STATE_ACTIONS = ("snapshot", "restore", "drop")
+STATE = QuantitySpec("state", "global", "objectID's whole state as a plain tree (dicts, lists, arrays, scalars): "
+                     "getProperty to checkpoint it, setProperty to restore it (the in-memory snapshot is the same tree)")
 
 
 class Application:
@@ -139,7 +141,11 @@ class Application:
     measured here, so a workflow can split its own wall time into app compute and everything else.
     An app that implements ``_snapshot_state`` / ``_restore_state`` accepts
     ``setProperty(Property("state_action", "snapshot" | "restore" | "drop"), objectID)``: an in-memory
-    copy of that object's state to roll back to (an implicit coupling iterates a step from the same start).
+    copy of that object's state to roll back to (an implicit coupling iterates a step from the same start),
+    and has the quantity ``state``: ``getProperty("state", t, objectID)`` returns the same snapshot (a plain
+    tree of dicts, lists, arrays and scalars: the codec's types, so it crosses the wire and goes into an HDF5
+    checkpoint as it is) and ``setProperty(Property("state", tree), objectID)`` restores it, also in a fresh
+    app initialised as the first one was (a checkpoint resumed in new processes).
     """
 
     app_name: str = "application"
@@ -191,6 +197,8 @@ class Application:
         self._check(propID, self._properties_out(), "getProperty", "returns")
         if propID == COMPUTE_TIME.name:
             return Property(propID, float(self.compute_time), time=float(time))
+        if propID == STATE.name:
+            return Property(propID, self._snapshot_state(objectID), time=float(time))
         return self._get_property(propID, float(time), objectID)
 
     def setProperty(self, prop: Property, objectID: int | str = 0) -> None:
@@ -199,6 +207,12 @@ class Application:
         self._check(prop.quantity, self._properties_in(), "setProperty", "accepts")
         if prop.quantity == STATE_ACTION.name:
             self._state_action(str(prop.value), objectID)
+            return
+        if prop.quantity == STATE.name:
+            if not isinstance(prop.value, dict):
+                raise InvalidInput(f"{self.app_name}.setProperty(state): expected the tree getProperty('state') "
+                                   f"returns (a dict), got {type(prop.value).__name__}")
+            self._restore_state(objectID, prop.value)
             return
         self._set_property(prop, objectID)
 
@@ -210,10 +224,10 @@ class Application:
                 and cls._restore_state is not Application._restore_state)
 
     def _properties_out(self) -> list[QuantitySpec]:
-        return [*self.properties_out, COMPUTE_TIME]
+        return [*self.properties_out, COMPUTE_TIME, *([STATE] if self.supports_state else [])]
 
     def _properties_in(self) -> list[QuantitySpec]:
-        return [*self.properties_in, STATE_ACTION] if self.supports_state else list(self.properties_in)
+        return [*self.properties_in, STATE_ACTION, STATE] if self.supports_state else list(self.properties_in)
 
     def _state_action(self, action: str, objectID: int | str) -> None:
         key = str(objectID)
@@ -274,8 +288,10 @@ class Application:
     def _critical_time_step(self) -> float:
         return float("inf")
 
-    def _snapshot_state(self, objectID: int | str) -> Any:
-        """An in-memory copy of objectID's state (override together with _restore_state)."""
+    def _snapshot_state(self, objectID: int | str) -> dict[str, Any]:
+        """A copy of objectID's state as a plain tree (dicts with str keys, lists, numpy arrays, scalars,
+        None): kept in memory by state_action 'snapshot', returned by getProperty('state'). Override
+        together with _restore_state, which gets the same tree back (arrays possibly read-only: copy)."""
         raise NotImplementedError
 
     def _restore_state(self, objectID: int | str, snapshot: Any) -> None:

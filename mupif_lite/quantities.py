@@ -112,6 +112,7 @@ for _name, _kind, _unit, _desc in [
     ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
     ("compute_time", "scalar", "s", "cumulative wall time an app spent inside solveStep"),
     ("state_action", "array", "1", "'snapshot' | 'restore' | 'drop' an object's state (in memory)"),
+    ("state", "array", "1", "an object's whole state as a tree of arrays and scalars (checkpoint / restore)"),
     # contact analysis: FEM surfaces as element-shaped DEM bodies, FEM energies a workflow sums
     ("surface_node_position", "vector", "m", "current positions of FEM surface nodes (element bodies)"),
     ("contact_node_force", "vector", "N", "contact forces on FEM surface nodes (element bodies)"),

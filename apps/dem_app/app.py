@@ -38,7 +38,8 @@ Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surfac
 ``initialize(element_surfaces=DICT, objectID=...)``, in: surface_node_position, out: contact_node_force,
 properties contact_energy, max_penetration, contact_count, critical_time_step.
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
-mupif_lite.api.Application). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
+mupif_lite.api.Application) and state (in and out: one scene's or element-surface set's whole state as a
+tree of arrays, the same tree the in-memory snapshot keeps; one per objectID). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
 coordination_number, unbalanced_force, relaxation_steps, stiffness (eq. 17, 6x6).
 """
 from __future__ import annotations
@@ -232,16 +233,46 @@ class DemApp(ElementSurfaceHost, Application):
     def _critical_time_step(self) -> float:
         return min((s.backend.critical_time_step() for s in self.slots.values()), default=float("inf"))
 
-    def _snapshot_state(self, objectID: int | str) -> Any:
-        """The backend's in-memory snapshot (both backends have one), for state_action snapshot/restore."""
+    def _snapshot_state(self, objectID: int | str) -> dict[str, Any]:
+        """ONE scene's (or element-surface set's) state as a plain tree: the backend's snapshot plus what
+        this app keeps per scene. state_action 'snapshot' keeps it in memory; getProperty('state') returns it
+        (a checkpoint gathers one per objectID of getMetadata().objects)."""
+        key = _key(objectID)
+        if key in self.surfaces:
+            return {"kind": "element_surfaces", "surfaces": self.surfaces[key].snapshot()}
         slot = self.slot(objectID)
-        return slot.backend.snapshot(), slot.pending_strain, slot.relax_time
+        return {"kind": "scene", "backend": slot.backend.name, "engine": slot.backend.snapshot(),
+                "pending_strain": None if slot.pending_strain is None else slot.pending_strain.copy(),
+                "strain_driven": slot.strain_driven, "relax_time": slot.relax_time,
+                "relaxation_steps": slot.relaxation_steps, "slave_ids": slot.slave_ids.copy(),
+                "weight_keys": slot.weight_keys.copy(), "weight_values": slot.weight_values.copy(),
+                "series": None if slot.series is None else [[t, f] for t, f in slot.series.entries]}
 
-    def _restore_state(self, objectID: int | str, snapshot: Any) -> None:
+    def _restore_state(self, objectID: int | str, snapshot: dict[str, Any]) -> None:
+        key = _key(objectID)
+        kind = snapshot.get("kind")
+        if key in self.surfaces:
+            if kind != "element_surfaces":
+                raise InvalidInput(f"dem.setProperty(state): objectID {objectID!r} holds element surfaces, the state "
+                                   f"is of a {kind!r}")
+            self.surfaces[key].restore(snapshot["surfaces"])
+            return
         slot = self.slot(objectID)
-        state, pending, slot.relax_time = snapshot
-        slot.backend.restore(state)
-        slot.pending_strain = pending
+        if kind != "scene" or snapshot.get("backend") != slot.backend.name:
+            raise InvalidInput(f"dem.setProperty(state): objectID {objectID!r} is a {slot.backend.name} scene, the state "
+                               f"is of a {snapshot.get('backend', kind)!r} one")
+        slot.backend.restore(snapshot["engine"])
+        pending = snapshot["pending_strain"]
+        slot.pending_strain = None if pending is None else np.array(pending, float)
+        slot.strain_driven, slot.relax_time = bool(snapshot["strain_driven"]), float(snapshot["relax_time"])
+        slot.relaxation_steps = int(snapshot["relaxation_steps"])
+        slot.slave_ids = np.array(snapshot["slave_ids"], np.int64)
+        slot.weight_keys = np.array(snapshot["weight_keys"], np.int64)
+        slot.weight_values = np.array(snapshot["weight_values"], float)
+        if snapshot["series"] is not None and slot.opts["out_dir"]:
+            if slot.series is None:
+                slot.series = PvdSeries(slot.opts["out_dir"], f"dem_{slot.opts['name']}")
+            slot.series.entries = [(float(t), str(f)) for t, f in snapshot["series"]]
 
     # --- fields --------------------------------------------------------------------------------------
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:

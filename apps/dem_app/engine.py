@@ -424,18 +424,34 @@ class BuiltinBackend(Backend):
         from .periodic import love_weber_stress
         return love_weber_stress(self.contacts(), float(np.linalg.det(self.h)))
 
+    # the dynamic state: arrays whose shape the scene fixes, then those that grow (pair lists, contact
+    # history), then the rest; snapshot() is the in-memory rollback copy and the checkpointed state alike
+    _FIXED = ("pos", "vel", "angvel", "force", "torque", "ext_force", "blocked", "pos_ref", "wfs", "won", "nodes",
+              "node_vel", "nodes_ref", "facet_f", "facet_m", "node_f", "h", "h_ref", "velgrad", "energy", "counters", "params",
+              "flags")
+    _GROWING = ("pij", "pf", "start", "wcand", "fij", "ff", "bij", "bf", "bstart")
+
     def snapshot(self) -> dict:
-        names = ["pos", "vel", "angvel", "force", "torque", "pos_ref", "pij", "pf", "start", "wfs", "won", "wcand", "nodes",
-                 "node_vel", "nodes_ref", "fij", "ff", "bij", "bf", "bstart", "h", "h_ref", "velgrad", "energy", "counters"]
-        snap = {k: getattr(self, k).copy() for k in names}
+        """A copy of the dynamic state as a plain tree of arrays and scalars (internal sphere order)."""
+        snap: dict = {k: getattr(self, k).copy() for k in (*self._FIXED, *self._GROWING)}
         snap["_time"] = self._time
+        snap["slaves"] = None if self._slaves is None else [a.copy() for a in self._slaves]
+        snap["node_target"] = None if self._node_target is None else self._node_target.copy()
         return snap
 
     def restore(self, snap: dict) -> None:
-        for k, v in snap.items():
-            if k == "_time":
-                self._time = v
-            elif getattr(self, k).shape == v.shape:
-                getattr(self, k)[...] = v
-            else:
-                setattr(self, k, v.copy())
+        """Back to ``snap`` (from :meth:`snapshot` of this scene, in this process or another): bit for bit."""
+        missing = [k for k in (*self._FIXED, *self._GROWING, "_time", "slaves", "node_target") if k not in snap]
+        if missing:
+            raise InvalidInput(f"builtin DEM restore: the state lacks {missing}")
+        wrong = [f"{k} {np.shape(snap[k])} (this scene: {getattr(self, k).shape})" for k in self._FIXED
+                 if np.shape(snap[k]) != getattr(self, k).shape]
+        if wrong:
+            raise InvalidInput(f"builtin DEM restore: the state is not of this scene: {', '.join(wrong)}")
+        for k in self._FIXED:
+            getattr(self, k)[...] = snap[k]
+        for k in self._GROWING:
+            setattr(self, k, np.array(snap[k], dtype=getattr(self, k).dtype))
+        self._time = float(snap["_time"])
+        self._slaves = None if snap["slaves"] is None else tuple(np.array(a) for a in snap["slaves"])
+        self._node_target = None if snap["node_target"] is None else np.array(snap["node_target"], float)

@@ -215,6 +215,24 @@ class ElementSurfaces:
         """Rows carrying a contact force (only those cross the wire)."""
         return np.flatnonzero(np.any(self.force != 0.0, axis=1))
 
+    _STATE = ("x", "x_prev", "x_built", "force", "contacts", "pending", "pairs", "edge_pairs", "shear")
+    _SCALARS = ("n_contacts", "n_edge_contacts", "energy", "max_depth", "rebuilds", "dissipated", "detect_time",
+                "broad_phase_time")
+
+    def snapshot(self) -> dict[str, Any]:
+        """The detection's state (positions, candidate lists, friction springs, counters) as a plain tree."""
+        return {**{k: getattr(self, k).copy() for k in self._STATE}, **{k: getattr(self, k) for k in self._SCALARS}}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        for k in ("x", "x_prev", "x_built", "force", "pending", "shear"):
+            if np.shape(snap[k]) != getattr(self, k).shape:
+                raise InvalidInput(f"element_surfaces restore: {k} has shape {np.shape(snap[k])}, these surfaces "
+                                   f"{getattr(self, k).shape}")
+        for k in self._STATE:
+            setattr(self, k, np.array(snap[k], dtype=getattr(self, k).dtype))
+        for k in self._SCALARS:
+            setattr(self, k, type(getattr(self, k))(snap[k]))
+
     def state(self) -> dict[str, Any]:
         return {"contacts": self.n_contacts, "energy": self.energy, "max_penetration": self.max_depth,
                 "rebuilds": self.rebuilds, "candidates": len(self.pairs),

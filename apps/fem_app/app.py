@@ -241,18 +241,12 @@ class FemApp(Application):
         dt = float(tstep.dt)
         cd = self._explicit
         if cd is None or self._explicit_key != self._override_version:
-            fixed, _ = self._constraints(tstep.time)
-            self._explicit_crit = self._stable_step(fixed)
-            self._check_dt(dt)
             if cd is None:
                 v0 = self.problem.initial_velocity
                 v0 = np.zeros(self.model.n_dofs) if v0 is None else v0.ravel()
             else:
                 v0 = self._velocity()
-            cd = CentralDifference(self.model.stiffness, self.model.lumped_mass, fixed, dt, an.damping, self.u, v0)
-            self._explicit, self._explicit_key, self._force_key = cd, self._override_version, None
-            self._moving = self.model.has_time_varying_prescribed or bool(np.any(~np.isnan(self.override)))
-            self._constant_loads = all(self._is_constant(k) for k in self.model.load_vectors)
+            cd = self._build_explicit(tstep.time, dt, v0)
         elif dt != cd.dt:
             self._check_dt(dt)
             cd.set_dt(dt)
@@ -266,6 +260,60 @@ class FemApp(Application):
         cd.step(self._constraints(tstep.time)[1] if self._moving else None)
         self.u = cd.u
         self._velocity_cache = None
+
+    def _build_explicit(self, time: float, dt: float, v0: np.ndarray) -> CentralDifference:
+        fixed, _ = self._constraints(time)
+        self._explicit_crit = self._stable_step(fixed)
+        self._check_dt(dt)
+        cd = CentralDifference(self.model.stiffness, self.model.lumped_mass, fixed, dt, self.problem.analysis.damping,
+                               self.u, v0)
+        self._explicit, self._explicit_key, self._force_key = cd, self._override_version, None
+        self._moving = self.model.has_time_varying_prescribed or bool(np.any(~np.isnan(self.override)))
+        self._constant_loads = all(self._is_constant(k) for k in self.model.load_vectors)
+        return cd
+
+    # ---- state (state_action snapshot / restore, getProperty / setProperty "state") ------------------------
+    _STATE_ARRAYS = ("u", "f_applied", "override", "gp_external", "gp_stress", "_last_force")
+
+    def _snapshot_state(self, objectID: int | str) -> dict[str, Any]:
+        """The solution and everything given through setField, as a plain tree; the explicit integrator's
+        increment (its velocity) and time step when it runs. Operators and factorisations are not state:
+        they are rebuilt from the problem (the same arithmetic, so a restored run continues bit for bit)."""
+        self._require()
+        cd = self._explicit
+        return {**{k: getattr(self, k).copy() for k in self._STATE_ARRAYS},
+                "gp_tangent": None if self.gp_tangent is None else self.gp_tangent.copy(),
+                "time": self.time, "step": self.step, "newton_iterations": self.newton_iterations,
+                "increment_target": None if self._increment_target is None else list(self._increment_target),
+                "explicit": None if cd is None else {"w": cd.w.copy(), "dt": cd.dt},
+                "vtk": None if self._vtk is None else [[t, f] for t, f in self._vtk.entries]}
+
+    def _restore_state(self, objectID: int | str, snap: dict[str, Any]) -> None:
+        self._require()
+        wrong = [f"{k} {np.shape(snap.get(k))} (this problem: {getattr(self, k).shape})" for k in self._STATE_ARRAYS
+                 if np.shape(snap.get(k)) != getattr(self, k).shape]
+        if wrong:
+            raise InvalidInput(f"fem.setProperty(state): the state is not of this problem: {', '.join(wrong)}")
+        for k in self._STATE_ARRAYS:
+            setattr(self, k, np.array(snap[k], dtype=getattr(self, k).dtype))
+        tangent = None if snap["gp_tangent"] is None else np.array(snap["gp_tangent"], float)
+        if tangent is None or self.gp_tangent is None or not np.array_equal(tangent, self.gp_tangent):
+            self._tangent_version += 1       # refactorise only for a tangent that changed
+        self.gp_tangent = tangent
+        self.time, self.step = float(snap["time"]), int(snap["step"])
+        self.newton_iterations = int(snap["newton_iterations"])
+        target = snap["increment_target"]
+        self._increment_target = None if target is None else (int(target[0]), float(target[1]))
+        self._f_version += 1          # the caches keyed on the given loads / constraints are stale
+        self._override_version += 1
+        self._velocity_cache, self._explicit = None, None
+        ex = snap["explicit"]
+        if ex is not None:
+            cd = self._build_explicit(self.time, float(ex["dt"]), np.zeros(self.model.n_dofs))
+            cd.w[:] = ex["w"]
+            self.u = cd.u
+        if snap["vtk"] is not None and self._vtk is not None:
+            self._vtk.entries = [(float(t), str(f)) for t, f in snap["vtk"]]
 
     def _check_dt(self, dt: float) -> None:
         dt_crit, lam, method = self._explicit_crit
