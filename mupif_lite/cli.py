@@ -4,6 +4,7 @@
     mupif-lite serve KIND [--name N] [app options]       serve an app (fem, dem, echo) in this process
     mupif-lite ps                                        live apps in the namespace
     mupif-lite run [--debug] WORKFLOW [args]             a workflow script or a built-in scene
+                   [--checkpoint-every N] [--resume DIR]  (checkpoint / resume: mupif_lite.checkpoint)
     mupif-lite bench transport|fem|dem|scene [--json FILE]  benchmarks, each printing a table
     mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
 
@@ -82,11 +83,17 @@ def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
     """Run a workflow; an error ends it with one line on stderr (what failed, at which step, the app's log
     for an app that died) and exit status 1; ``--debug`` prints the traceback first."""
     target = args.workflow
-    sys.argv = [target, *rest]
     if target not in SCENES and not Path(target).is_file():
         print(f"mupif-lite run: {target!r} is neither a workflow file nor a built-in scene ({', '.join(SCENES)})",
               file=sys.stderr)
         return 2
+    from . import checkpoint
+    try:   # --checkpoint-every N, --resume DIR: options of the Workflow base's step loop, not of the scene
+        rest = checkpoint.take_run_options(target, rest)
+    except checkpoint.CheckpointError as exc:
+        print(f"mupif-lite run {target}: {exc}", file=sys.stderr)
+        return 2
+    sys.argv = [target, *rest]
     try:
         if target in SCENES:
             runpy.run_module(SCENES[target], run_name="__main__", alter_sys=True)

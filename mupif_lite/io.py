@@ -79,15 +79,25 @@ class PvdSeries:
 
 
 # --- checkpoints -------------------------------------------------------------------------------------
-def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
-    """Write ``state`` atomically (a temporary file renamed over ``path``)."""
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
+    """Write ``state`` atomically (a temporary file renamed over ``path``: a process killed while writing
+    leaves the previous file whole); ``meta`` (JSON-able) is readable alone by :func:`read_checkpoint_meta`."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
     with h5py.File(tmp, "w") as h5:
         h5.attrs["format"] = "mupif-lite-checkpoint-1"
+        h5.attrs["meta"] = json.dumps(meta or {})
         meshes = h5.create_group("meshes")
         _write_node(h5.create_group("state"), state, meshes)
     tmp.replace(path)
+
+
+def read_checkpoint_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``meta`` given to :func:`save_checkpoint`, without reading the state."""
+    with h5py.File(path, "r") as h5:
+        if h5.attrs.get("format") != "mupif-lite-checkpoint-1":
+            raise ValueError(f"{path}: not a mupif-lite checkpoint (format attribute {h5.attrs.get('format')!r})")
+        return json.loads(h5.attrs.get("meta", "{}"))
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

@@ -7,7 +7,8 @@ workflow Python) from the apps' OWN ``compute_time`` property (the cumulative ti
 solveStep, kept by :class:`mupif_lite.api.Application`), fetched inside the batches a coupling already
 sends (:meth:`Workflow.exchange`), so timing costs no extra round trip.
 
-Subclasses implement ``_setup(**params)`` (called by ``initialize``) and ``coupling_step(n) -> row``.
+Subclasses implement ``_setup(**params)`` (called by ``initialize``) and ``coupling_step(n) -> row``, and
+list in ``state_attrs`` the attributes their steps change (checkpoint and resume, :mod:`workflows.checkpointing`).
 """
 from __future__ import annotations
 
@@ -22,6 +23,8 @@ import numpy as np
 
 from mupif_lite import Application, InstabilityError, InvalidInput, MupifError, Property, QuantitySpec, TimeStep
 from mupif_lite.quantities import register_quantity
+
+from . import checkpointing
 
 PROGRESS_DELAY_S = 3.0  # the bar appears only when a run lasts longer than this
 
@@ -127,6 +130,9 @@ class Workflow(Application):
     app_name = "workflow"
     description = "a coupled run of several apps"
     properties_out = [QuantitySpec("coupling_step", "global")]
+    # attributes a coupling step changes, saved in a checkpoint beside n, rows and the timers (each class
+    # lists its own; the base collects them over the class hierarchy); everything else is rebuilt by _setup
+    state_attrs: tuple[str, ...] = ()
 
     def __init__(self, apps: dict[str, Any], out_dir: str | Path | None = None, progress: bool | None = None):
         super().__init__()
@@ -138,6 +144,7 @@ class Workflow(Application):
         self.n = 0
         self.steps = 0
         self.failure = ""
+        self.checkpoints: list[dict[str, float]] = []   # size and time of each checkpoint written
 
     # --- Application hooks ---------------------------------------------------------------------------
     def _initialize(self, steps: int = 1, **params: Any) -> None:
@@ -182,6 +189,9 @@ class Workflow(Application):
         """Steps up to ``steps`` (default: initialize's), then the summary (written to the run folder).
         On a failure the summary (with ``failure``) and the figure of the rows so far are written first."""
         last = self.steps if steps is None else int(steps)
+        opts = checkpointing.run_options(self)
+        if opts.resume is not None and self.n == 0:
+            checkpointing.resume(self, opts.resume)
         bar = self._progress_bar(last - self.n)
         try:
             while self.n < last:
@@ -191,6 +201,8 @@ class Workflow(Application):
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(self.progress_text(row), refresh=False)
+                if opts.due(self.n) or (opts.checkpoint_every and self.n == self.steps):
+                    checkpointing.write(self, opts)    # the last one marks the run finished
         except MupifError as exc:
             self.failure = str(exc)
             self.write_outputs()
@@ -233,6 +245,8 @@ class Workflow(Application):
         out["overhead_fraction"] = 1.0 - apps_s / wall if wall > 0 else 0.0
         if self.failure:
             out["failure"] = self.failure
+        if self.checkpoints:
+            out.update(checkpointing.metrics(self.checkpoints))
         return out
 
     def summary(self) -> dict[str, Any]:

@@ -104,6 +104,8 @@ class SurfaceCoupling(Workflow):
     """
 
     app_name = "surface-coupling"
+    state_attrs = ("u_dem", "u_dem_prev", "u_fem", "f_prev", "accelerator", "work_dem", "work_fem", "_last_increment",
+                   "_gains", "_residuals", "_growth")
     description = "FEM boundary facets in a DEM scene: staggered or implicit (Aitken) surface coupling"
 
     def __init__(self, fem: Any, dem: Any, *, interface: None | str | Box = None, scheme: str = "staggered",

@@ -141,6 +141,7 @@ class MasterSlaveCoupling(Workflow):
     """
 
     app_name = "volume-master-slave"
+    state_attrs = ("t_dem", "f_nodes", "load_history", "u_slaves", "f_slaves", "_last_weighted", "contact_forces")
     description = "FEM with a DEM region whose boundary layer is slaved to the FEM (master/slave, quasi-static)"
 
     def __init__(self, fem: Any, dem: Any, *, region: Box, layer: float | None = None, rtol: float = 1e-6,

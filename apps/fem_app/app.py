@@ -285,7 +285,7 @@ class FemApp(Application):
                 "gp_tangent": None if self.gp_tangent is None else self.gp_tangent.copy(),
                 "time": self.time, "step": self.step, "newton_iterations": self.newton_iterations,
                 "increment_target": None if self._increment_target is None else list(self._increment_target),
-                "explicit": None if cd is None else {"w": cd.w.copy(), "dt": cd.dt},
+                "explicit": None if cd is None else {"w": cd.w.copy(), "dt": cd.dt, "force": cd._force.copy()},
                 "vtk": None if self._vtk is None else [[t, f] for t, f in self._vtk.entries]}
 
     def _restore_state(self, objectID: int | str, snap: dict[str, Any]) -> None:
@@ -311,6 +311,7 @@ class FemApp(Application):
         if ex is not None:
             cd = self._build_explicit(self.time, float(ex["dt"]), np.zeros(self.model.n_dofs))
             cd.w[:] = ex["w"]
+            cd.set_force(ex["force"])      # the velocity (kinetic energy) before the next step uses it
             self.u = cd.u
         if snap["vtk"] is not None and self._vtk is not None:
             self._vtk.entries = [(float(t), str(f)) for t, f in snap["vtk"]]

@@ -27,6 +27,8 @@ def test_explicit_fem_state_round_trip_is_bitwise():
     b = FemApp()
     b.initialize(problem=problem)
     b.setProperty(Property("state", tree))
+    # the velocity between steps needs the force the integrator holds (found missing by the resume test)
+    assert a.getProperty("kinetic_energy", 0.0).value == b.getProperty("kinetic_energy", 0.0).value
     for k in range(21, 41):
         step(a, k, dt)
         step(b, k, dt)

@@ -97,6 +97,7 @@ class CantileverImpact(ContactCoupling):
     """
 
     app_name = "cantilever-impact"
+    state_attrs = ("stages",)
 
     def fem_probes(self, n: int) -> list[tuple]:
         t = (n - 1) * self.dt

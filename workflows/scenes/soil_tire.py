@@ -88,6 +88,7 @@ class SoilTire(SurfaceCoupling):
     """The soil–tire coupling: SurfaceCoupling plus the hub force and the peak-load stress probes."""
 
     app_name = "soil-tire"
+    state_attrs = ("peak_stress",)
 
     def fem_probes(self, n: int) -> list[tuple]:
         """The hub reaction (4374 rows on the default mesh) only where it is checked: at output steps, the

@@ -1,0 +1,191 @@
+"""Checkpoint and resume of coupled runs (issue 12, item 4).
+
+The known answer is the uninterrupted run of the same scene: ``mupif-lite run SCENE --checkpoint-every K
+--out DIR`` (apps as processes) is SIGKILLed once its first checkpoint exists, its apps must die with it
+(PR_SET_PDEATHSIG) and leave no /dev/shm file once the resumed run has ended, ``--resume DIR`` finishes
+it, and every number of its --json and summary.json (timings excepted) and the final VTU fields equal the
+uninterrupted run's BIT FOR BIT (builtin apps). Then the refusals: a corrupted, foreign or mismatched
+checkpoint, conflicting arguments, a finished run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mupif_lite import checkpoint as ckpt
+from mupif_lite.workflow import AppSet
+from workflows.contact import ContactCoupling, two_bars
+
+ROOT = Path(__file__).resolve().parents[2]
+TIMING = ("wall_s", "fem_s", "dem_s", "overhead_fraction")
+
+
+def cli(*args: str, **kw) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-m", "mupif_lite.cli", "run", *args], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def finish(p: subprocess.Popen, timeout: float = 600) -> str:
+    out, err = p.communicate(timeout=timeout)
+    assert p.returncode == 0, f"exit {p.returncode}: {err[-2000:]}"
+    return err
+
+
+def children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(d))
+            except OSError:
+                pass
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def kill_after_first_checkpoint(args: list[str], run_dir: Path) -> dict:
+    """Start the run, SIGKILL it when its first checkpoint is on disk; returns that checkpoint's meta."""
+    p = cli(*args)
+    path = run_dir / ckpt.CHECKPOINT_NAME
+    deadline = time.time() + 600
+    while not path.exists():
+        assert p.poll() is None, f"the run ended before its first checkpoint: {p.communicate()[1][-2000:]}"
+        assert time.time() < deadline
+        time.sleep(0.01)
+    apps = children(p.pid)
+    os.kill(p.pid, signal.SIGKILL)
+    p.communicate()
+    meta = ckpt.read_meta(path)
+    assert not meta["finished"], "killed too late: the run had finished; give it more steps"
+    t_end = time.time() + 15
+    while any(alive(a) for a in apps) and time.time() < t_end:
+        time.sleep(0.05)
+    assert apps and not [a for a in apps if alive(a)], "the apps outlived their killed workflow"
+    return {"meta": meta, "pids": [p.pid, *apps]}
+
+
+def comparable(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if k not in TIMING and not k.startswith("checkpoint_")}
+
+
+def final_vtu_fields(run_dir: Path, pattern: str) -> dict[str, np.ndarray]:
+    import meshio
+    last = sorted(run_dir.glob(pattern))[-1]
+    return {f"{last.name}:{k}": v for k, v in meshio.read(last).point_data.items()}
+
+
+def assert_same_run(resumed: Path, reference: Path, json_name: str, vtu_patterns: list[str]) -> None:
+    a, b = json.loads((resumed / json_name).read_text()), json.loads((reference / json_name).read_text())
+    a, b = a.get("metrics", a), b.get("metrics", b)
+    assert comparable(a) == comparable(b)                      # exact equality of every number
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (resumed, reference))
+    assert sa["rows"] == sb["rows"]
+    assert comparable(sa["metrics"]) == comparable(sb["metrics"])
+    for pattern in vtu_patterns:
+        fa, fb = final_vtu_fields(resumed, pattern), final_vtu_fields(reference, pattern)
+        assert fa.keys() == fb.keys()
+        for k in fa:
+            assert np.array_equal(fa[k], fb[k]), k
+        pvd = pattern.split("_")[0] + ".pvd"
+        assert (resumed / pvd).read_text() == (reference / pvd).read_text()   # every output step indexed once
+
+
+def no_shm_of(pids: list[int]) -> list[str]:
+    return [p for p in os.listdir("/dev/shm") if any(p.startswith(f"mupif-lite-{pid}-") for pid in pids)]
+
+
+SCENES = {
+    # contact: explicit FEM + the DEM app's element-surface contact; the impactor (2 m/s) hits at step ~160
+    "cantilever-impact": (["--quick", "--steps", "1500", "--speed", "2"], 150, ["fem_*.vtu"]),
+    # surface: FEM tire on a DEM soil, staggered, quasi-static relaxation inside every DEM solveStep
+    "soil-tire": (["--quick", "--steps", "24"], 4, ["fem_*.vtu", "dem_0_*.vtu"]),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", sorted(SCENES))
+def test_killed_run_resumes_to_the_uninterrupted_result_bit_for_bit(scene, tmp_path):
+    args, every, vtus = SCENES[scene]
+    killed, reference = tmp_path / "killed", tmp_path / "reference"
+    ref = cli(scene, *args, "--out", str(reference), "--json", str(reference / "out.json"))
+    finish(ref)
+    first = kill_after_first_checkpoint([scene, *args, "--checkpoint-every", str(every), "--out", str(killed),
+                                         "--json", str(killed / "out.json")], killed)
+    assert first["meta"]["step"] % every == 0 and first["meta"]["argv"][-1] == str(killed / "out.json")
+    err = finish(cli(scene, "--resume", str(killed)))
+    assert f"resumed from {killed / ckpt.CHECKPOINT_NAME} at coupling step" in err
+    assert_same_run(killed, reference, "out.json", vtus)
+    assert not no_shm_of(first["pids"]), "shared-memory files of the killed processes are left in /dev/shm"
+    assert ckpt.read_meta(killed)["finished"]
+    done = cli(scene, "--resume", str(killed))
+    _, err = done.communicate(timeout=60)
+    assert done.returncode == 2 and "the run is finished" in err
+
+
+# --- refusals (in-process: a small contact run) -------------------------------------------------------
+def bars_run(tmp_path: Path, monkeypatch, cells: int = 10, stop: int | None = None, **opts) -> ContactCoupling:
+    """Two bars meeting (contact from step ~8), 30 steps, in-process; ``stop``: end the loop early (as a kill)."""
+    monkeypatch.setattr(ckpt, "options", ckpt.RunOptions(workflow="bars", argv=["--cells", str(cells)], **opts))
+    with AppSet("inprocess") as apps:
+        wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=4e9, progress=False, out_dir=tmp_path)
+        wf.initialize(fem_problem=two_bars(length=0.5, cells=cells, speed=1.0, gap=1e-5), steps=30)
+        wf.run(stop)
+    return wf
+
+
+def test_in_process_resume_is_bitwise_and_a_mismatched_checkpoint_names_file_and_cause(tmp_path, monkeypatch):
+    whole = bars_run(tmp_path / "whole", monkeypatch)
+    assert max(r["contacts"] for r in whole.rows) > 0
+    bars_run(tmp_path / "cut", monkeypatch, stop=12, checkpoint_every=12)
+    path = tmp_path / "cut" / ckpt.CHECKPOINT_NAME
+    assert ckpt.read_meta(path)["step"] == 12 and not ckpt.read_meta(path)["finished"]
+    resumed = bars_run(tmp_path / "resumed", monkeypatch, resume=path)
+    assert resumed.rows == whole.rows                       # python floats from both: exact
+    assert np.array_equal(resumed.x, whole.x) and np.array_equal(resumed.force, whole.force)
+    with pytest.raises(ckpt.CheckpointError, match=r"checkpoint\.h5: app 'fem' refused its state: InvalidInput: "
+                                                     r"fem\.setProperty\(state\): the state is not of this problem: u"):
+        bars_run(tmp_path / "other", monkeypatch, cells=12, resume=path)
+    bars_run(tmp_path / "full", monkeypatch, checkpoint_every=12)
+    with pytest.raises(ckpt.CheckpointError, match=r"checkpoint\.h5: the run is finished \(step 30 of 30\)"):
+        bars_run(tmp_path / "again", monkeypatch, resume=tmp_path / "full" / ckpt.CHECKPOINT_NAME)
+
+
+def test_cli_refusals_name_the_file_and_what_is_wrong(tmp_path, capsys):
+    from mupif_lite.cli import main
+    run = tmp_path / "run"
+    run.mkdir()
+    ckpt.write(run, {"workflow": "cantilever-impact", "argv": ["--quick", "--out", str(run)], "step": 10, "steps": 20,
+                     "finished": False, "checkpoint_every": 10}, {"n": 10}, {})
+    assert main(["run", "cantilever-impact", "--resume", str(run), "--steps", "30"]) == 2
+    err = capsys.readouterr().err
+    assert "arguments that differ from the run's: --steps 30 (the run did not use it)" in err
+    assert main(["run", "cantilever-impact", "--resume", str(run), "--out", "elsewhere"]) == 2
+    assert f"--out elsewhere (the run used --out {run})" in capsys.readouterr().err
+    assert main(["run", "demo", "--resume", str(run)]) == 2
+    assert "a checkpoint of 'cantilever-impact', not of 'demo'" in capsys.readouterr().err
+    data = (run / ckpt.CHECKPOINT_NAME).read_bytes()
+    (run / ckpt.CHECKPOINT_NAME).write_bytes(data[: len(data) // 2])       # a torn file (not ours: we rename)
+    assert main(["run", "cantilever-impact", "--resume", str(run)]) == 2
+    assert f"{run / ckpt.CHECKPOINT_NAME}: not a readable mupif-lite checkpoint" in capsys.readouterr().err
+    assert main(["run", "cantilever-impact", "--resume", str(tmp_path / "none")]) == 2
+    assert "no checkpoint there" in capsys.readouterr().err
+    assert main(["run", "cantilever-impact", "--checkpoint-every", "x"]) == 2
+    assert "--checkpoint-every: expected a number of coupling steps, got 'x'" in capsys.readouterr().err

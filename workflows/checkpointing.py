@@ -1,0 +1,111 @@
+"""The Workflow side of checkpoint and resume (:mod:`mupif_lite.checkpoint` has the file and the apps' side).
+
+A checkpoint after coupling step n holds every app's ``state`` (one per objectID) and the workflow's own:
+n, the rows so far, the timers (so wall_s, fem_s, dem_s count both parts of a resumed run) and the
+attributes the workflow's classes list in ``state_attrs`` (arrays, scalars, lists, dicts; an object such
+as an accelerator is saved as its attributes and restored into the object ``_setup`` made afresh).
+Resuming: the scene builds and initialises its workflow and apps exactly as the first run did (its
+arguments come from the checkpoint), then :func:`resume` puts the states back and the loop goes on at n + 1.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from mupif_lite import checkpoint as ckpt
+
+VARS = "$vars"     # an object saved as its attributes
+
+
+def run_options(wf: Any) -> ckpt.RunOptions:
+    """The run's checkpoint options; --checkpoint-every needs the run folder it writes into."""
+    opts = ckpt.options
+    if (opts.checkpoint_every or opts.resume is not None) and wf.out_dir is None:
+        from mupif_lite import InvalidInput
+        raise InvalidInput(f"{wf.app_name}: --checkpoint-every / --resume need a run folder (--out DIR): the "
+                           f"checkpoint is DIR/{ckpt.CHECKPOINT_NAME}")
+    if opts.checkpoint_every is not None and int(opts.checkpoint_every) < 0:
+        from mupif_lite import InvalidInput
+        raise InvalidInput(f"--checkpoint-every must be >= 0 coupling steps (0: none), got {opts.checkpoint_every}")
+    return opts
+
+
+def state_attr_names(wf: Any) -> list[str]:
+    names: list[str] = []
+    for cls in reversed(type(wf).__mro__):
+        names += [a for a in cls.__dict__.get("state_attrs", ()) if a not in names]
+    return names
+
+
+def _saved(value: Any) -> Any:
+    if isinstance(value, (np.ndarray, np.generic, str, int, float, bool)) or value is None:
+        return value
+    if isinstance(value, dict):
+        return {str(k): _saved(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_saved(v) for v in value)
+    return {VARS: {k: _saved(v) for k, v in vars(value).items()}}
+
+
+def _restored(current: Any, saved: Any) -> Any:
+    if isinstance(saved, dict) and VARS in saved:
+        for k, v in saved[VARS].items():
+            setattr(current, k, _restored(getattr(current, k, None), v))
+        return current
+    if isinstance(saved, np.ndarray):
+        return np.array(saved)
+    return saved
+
+
+def workflow_state(wf: Any) -> dict[str, Any]:
+    from .base import _plain
+    return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(_plain(wf.rows)),
+            "wall_s": wf.timers.wall_now(), "compute_s": {role: wf.timers.compute(role) for role in wf.apps},
+            "attrs": {name: _saved(getattr(wf, name)) for name in state_attr_names(wf) if hasattr(wf, name)}}
+
+
+def restore_workflow_state(wf: Any, state: dict[str, Any], source: str) -> None:
+    if int(state["steps"]) != wf.steps:
+        raise ckpt.CheckpointError(f"{source}: a run of {state['steps']} steps, this one has {wf.steps}")
+    wf.n = int(state["n"])
+    wf.rows = ckpt.from_json_array(state["rows"])
+    wf.timers.wall = float(state["wall_s"])
+    for role, spent in state["compute_s"].items():     # compute(role) goes on from the saved total
+        now = wf.timers.latest.get(role, wf.timers.apps.get(role, 0.0))
+        wf.timers.apps[role] = now - float(spent)
+        wf.timers.latest[role] = now
+    for name, saved in state["attrs"].items():
+        setattr(wf, name, _restored(getattr(wf, name, None), saved))
+
+
+def write(wf: Any, opts: ckpt.RunOptions) -> dict[str, float]:
+    """One checkpoint after step wf.n: the apps' states (all at once) and the workflow's, atomically."""
+    started = time.perf_counter()
+    apps = ckpt.gather_app_states(wf.apps, wf.time_step(max(wf.n, 1)).time)
+    gathered = time.perf_counter() - started
+    meta = {"workflow": opts.workflow or wf.app_name, "argv": list(opts.argv if opts.workflow else sys.argv[1:]),
+            "step": wf.n, "steps": wf.steps, "finished": wf.n >= wf.steps, "checkpoint_every": opts.checkpoint_every}
+    stats = ckpt.write(wf.out_dir, meta, workflow_state(wf), apps)
+    stats.update(step=float(wf.n), gather_s=gathered)
+    wf.checkpoints.append(stats)
+    return stats
+
+
+def resume(wf: Any, path: Any) -> None:
+    """Continue from the checkpoint ``path``: the apps (initialised as in the first run) get their states."""
+    meta, state = ckpt.read(path)
+    if meta["finished"]:
+        raise ckpt.CheckpointError(f"{path}: the run is finished (step {meta['step']} of {meta['steps']})")
+    restore_workflow_state(wf, state["workflow"], str(path))
+    ckpt.restore_app_states(wf.apps, state["apps"], str(path))
+    print(f"{wf.app_name}: resumed from {path} at coupling step {wf.n} of {wf.steps}", file=sys.stderr, flush=True)
+
+
+def metrics(checkpoints: list[dict[str, float]]) -> dict[str, float]:
+    """Checkpoint cost for the summary: count, size of the last one, mean gather and write times."""
+    return {"checkpoint_writes": len(checkpoints), "checkpoint_bytes": checkpoints[-1]["bytes"],
+            "checkpoint_gather_s": float(np.mean([c["gather_s"] for c in checkpoints])),
+            "checkpoint_write_s": float(np.mean([c["write_s"] for c in checkpoints]))}
