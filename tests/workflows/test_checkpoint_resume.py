@@ -104,7 +104,7 @@ def assert_same_run(resumed: Path, reference: Path, json_name: str, vtu_patterns
         assert fa.keys() == fb.keys()
         for k in fa:
             assert np.array_equal(fa[k], fb[k]), k
-        pvd = pattern.split("_")[0] + ".pvd"
+        pvd = pattern.rsplit("_", 1)[0] + ".pvd"
         assert (resumed / pvd).read_text() == (reference / pvd).read_text()   # every output step indexed once
 
 
