@@ -13,10 +13,10 @@ from mupif_lite.errors import InvalidInput
 from workflows.demo import sphere_cloud
 
 
-def settling_scene() -> dict:
-    """Spheres falling onto a facet floor between walls: sphere-sphere, wall and facet contacts with
-    friction history, a moving facet (the node target), an external force."""
-    centres, radii = sphere_cloud(60, 0.004, 0.006)
+def settling_scene(n: int = 300) -> dict:
+    """Spheres falling in two layers onto a facet floor between walls: sphere-sphere, wall and facet
+    contacts with friction history, a moving facet (the node target), an external force."""
+    centres, radii = sphere_cloud(n, 0.004, 0.006)
     nodes = np.array([[0, 0, 0.04], [0.2, 0, 0.04], [0.2, 0.2, 0.04], [0, 0.2, 0.04]], float)
     return {"materials": [{"type": "FrictMat", "young": 1e6, "poisson": 0.3, "friction_angle": 0.5, "density": 2600.0}],
             "spheres": {"center": centres, "radius": radii},
@@ -43,16 +43,17 @@ def test_builtin_state_goes_through_the_wire_into_a_fresh_app_and_continues_bit_
     scene = settling_scene()
     a = DemApp()
     a.initialize(scene=scene)
-    for k in range(1, 31):
+    for k in range(1, 101):
         drive(a, k)
     tree = decode(encode(a.getProperty("state", 0.0)))       # what a checkpoint carries: the codec's types only
-    assert isinstance(tree.value, dict) and tree.value["engine"]["pf"].size > 0    # contacts with history
+    assert isinstance(tree.value, dict)
     b = DemApp()
     b.initialize(scene=scene)
     b.setProperty(Property("state", tree.value))
-    for k in range(31, 61):
+    for k in range(101, 131):
         drive(a, k)
         drive(b, k)
+    assert len(outputs(a)[-1]) > 100                           # real sphere-sphere contacts
     for x, y in zip(outputs(a), outputs(b)):
         assert np.array_equal(x, y)                            # bitwise, not approximately
     assert a.getProperty("kinetic_energy", 0.0).value == b.getProperty("kinetic_energy", 0.0).value
@@ -67,7 +68,7 @@ def test_state_is_declared_and_a_state_of_another_scene_is_refused():
     other["spheres"] = {"center": other["spheres"]["center"][:10], "radius": other["spheres"]["radius"][:10]}
     b = DemApp()
     b.initialize(scene=other)
-    with pytest.raises(InvalidInput, match=r"not of this scene: pos \(60, 3\) \(this scene: \(10, 3\)\)"):
+    with pytest.raises(InvalidInput, match=r"not of this scene: pos \(300, 3\) \(this scene: \(10, 3\)\)"):
         b.setProperty(Property("state", a.getProperty("state", 0.0).value))
     with pytest.raises(InvalidInput, match="expected the tree"):
         b.setProperty(Property("state", "snapshot"))

@@ -63,6 +63,7 @@ class YadeBackend(Backend):
 
     def __init__(self, scene: Scene):
         super().__init__(scene)
+        self._time_offset, self._iter_offset = 0.0, 0
         crit = self.critical_time_step()
         if scene.engines.dt is not None and not 0 < scene.engines.dt <= crit:
             raise InstabilityError(f"YadeBackend: engines.dt={scene.engines.dt:.4g} s is not in (0, critical step "
@@ -184,12 +185,12 @@ class YadeBackend(Backend):
     @property
     def time(self) -> float:
         self._activate()
-        return float(self._y.O.time)
+        return float(self._y.O.time) + self._time_offset     # O.time has no setter: a restore keeps an offset
 
     @property
     def iteration(self) -> int:
         self._activate()
-        return int(self._y.O.iter)
+        return int(self._y.O.iter) + self._iter_offset
 
     def critical_time_step(self) -> float:
         """min over spheres of r / sqrt(E / rho) (YADE's PWaveTimeStep)."""
@@ -456,26 +457,29 @@ class YadeBackend(Backend):
         return {"id1": id1, "id2": id2, "branch": x[id2] + shift @ h.T - x[id1], "normal": a[:, 5:8].copy(),
                 "kn": a[:, 8].copy(), "ks": a[:, 9].copy(), "force": a[:, 10:13].copy(), "shift": shift.copy()}
 
+    _WRAPPER_STATE = ("_nodes", "_node_vel", "_node_target", "_slave_ids", "_slave_target", "_facet_vel_applied",
+                      "_deforming", "_moved_since_sort", "_bond_factor")
+
     def snapshot(self) -> dict:
-        """The whole YADE scene as a string (O.sceneToString) plus this wrapper's facet/slave state."""
+        """The scene as arrays (bodies, interactions with their history, cell: :mod:`.state`) plus this
+        wrapper's facet/slave state: the in-memory rollback copy and a checkpoint's state alike."""
+        from . import state
         self._activate()
-        keep = ("_nodes", "_node_vel", "_node_target", "_slave_ids", "_slave_target", "_facet_vel_applied",
-                "_deforming", "_moved_since_sort")
-        state = {}
-        for k in keep:
+        keep = {}
+        for k in self._WRAPPER_STATE:
             v = getattr(self, k, None)
-            state[k] = v.copy() if isinstance(v, np.ndarray) else v
-        return {"yade": self._y.O.sceneToString(), "state": state}
+            keep[k] = v.copy() if isinstance(v, np.ndarray) else v
+        return {"yade": state.snapshot(self), "wrapper": keep}
 
     def restore(self, snap: dict) -> None:
+        from . import state
         self._activate()
-        O, W = self._y.O, self._y.W
-        O.stringToScene(snap["yade"])
-        for k, v in snap["state"].items():
-            setattr(self, k, v.copy() if isinstance(v, np.ndarray) else v)
-        # the engines are new objects after loading
-        self._collider = next(e for e in O.engines if isinstance(e, W.InsertionSortCollider))
-        self._newton = next(e for e in O.engines if isinstance(e, W.NewtonIntegrator))
+        state.restore(self, snap["yade"])
+        for k in self._WRAPPER_STATE:
+            v = snap["wrapper"][k]
+            setattr(self, k, np.array(v) if isinstance(v, np.ndarray) else v)
+        if self._bond_factor <= 1.0:     # the bonding first step is over: detection back to touching pairs
+            self._sphere_bound.aabbEnlargeFactor = self._ss_geom.interactionDetectionFactor = -1.0
 
     # --- state in ---------------------------------------------------------------------------------------
     def _check_ids(self, ids: np.ndarray, values: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
