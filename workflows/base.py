@@ -163,7 +163,9 @@ class Workflow(Application):
 
     def _solve_step(self, tstep: TimeStep) -> None:
         self.n = int(tstep.number)
-        self.rows.append(self.coupling_step(self.n))
+        row = self.coupling_step(self.n)
+        if row:                    # a workflow may report only every few steps (an empty row: none)
+            self.rows.append(row)
 
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:
         return Property(propID, self.n, time=time)
@@ -178,12 +180,13 @@ class Workflow(Application):
     # --- the loop ------------------------------------------------------------------------------------
     def step(self) -> dict[str, Any]:
         """One coupling step (the seed's ``coupler.step()``); returns its row."""
+        before = len(self.rows)
         self.timers.start()
         try:
             self.solveStep(self.time_step(self.n + 1))
         finally:
             self.timers.stop()
-        return self.rows[-1]
+        return self.rows[-1] if len(self.rows) > before else {}
 
     def run(self, steps: int | None = None, on_row: Callable[[dict], None] | None = None) -> dict[str, Any]:
         """Steps up to ``steps`` (default: initialize's), then the summary (written to the run folder).

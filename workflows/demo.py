@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +27,7 @@ from mupif_lite import Field, TimeStep
 from mupif_lite.errors import InvalidInput
 from mupif_lite.meshgen import box_mesh
 from mupif_lite.workflow import AppSet
+from workflows.base import Workflow
 
 BLOCK = (0.2, 0.2, 0.04)          # m
 YOUNG_BLOCK, POISSON_BLOCK = 2e7, 0.3
@@ -55,6 +56,88 @@ def top_surface(surface: Field, z_top: float) -> tuple[np.ndarray, np.ndarray, n
     return pts[used], local.reshape(-1, 3), surface.indices[used]
 
 
+class DemoCoupling(Workflow):
+    """The demo's staggered step on the Workflow base (its loop, timers, checkpoints): DEM with the facets
+    at the last FEM displacement, then the FEM with the DEM's facet node forces; one batch per app.
+
+    >>> from mupif_lite.workflow import AppSet
+    >>> with AppSet("inprocess") as apps:
+    ...     wf = DemoCoupling(apps.get("fem"), apps.get("dem"), n_spheres=20, substeps=10, report_every=5,
+    ...                       progress=False)
+    ...     wf.initialize(steps=10)
+    ...     rows = wf.run()["rows"]
+    >>> [r["step"] for r in rows], rows[-1]["reaction_ratio"] == rows[-1]["reaction_ratio"]
+    ([5, 10], True)
+    """
+
+    app_name = "demo"
+    state_attrs = ("u_top", "f_top")
+
+    def __init__(self, fem: Any, dem: Any, n_spheres: int, substeps: int, report_every: int,
+                 dem_backend: str = "builtin", out_dir: str | None = None, progress: bool | None = None):
+        super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
+        self.n_spheres, self.substeps, self.report_every, self.dem_backend = n_spheres, substeps, report_every, dem_backend
+
+    def _setup(self, duration: float | None = None) -> None:
+        fem, dem = self.apps["fem"], self.apps["dem"]
+        out_dir = None if self.out_dir is None else str(self.out_dir)
+        self.mesh = box_mesh("hex8", BLOCK, (8, 8, 2))
+        problem = {
+            "mesh": {"points": self.mesh.points, "cells": [[n, c] for n, c in self.mesh.cells]},
+            "materials": {"block": {"young": YOUNG_BLOCK, "poisson": POISSON_BLOCK, "density": 1000.0}},
+            "material": "block",
+            "sets": {"base": {"box": [[-1, -1, -1e-9], [1, 1, 1e-9]]},
+                     "top": {"box": [[-1, -1, BLOCK[2] - 1e-9], [1, 1, BLOCK[2] + 1e-9]]}},
+            "bcs": [{"set": "base", "dofs": ["x", "y", "z"], "values": [0, 0, 0]}],
+            "analysis": {"type": "linear_static", "nsteps": self.steps},
+        }
+        centres, radii = sphere_cloud(self.n_spheres, 0.004, 0.006)
+        self.weight = float(np.sum(SPHERE_DENSITY * 4 / 3 * np.pi * radii ** 3) * G)
+        fem.initialize(problem=problem, out_dir=out_dir, output_every=self.report_every)
+        nodes, self.tris, self.fem_ids = top_surface(fem.getField("position", 0.0, objectID="surface"), BLOCK[2])
+        scene = {
+            "materials": [{"type": "FrictMat", "young": SPHERE_YOUNG, "poisson": 0.3,
+                           "friction_angle": float(np.radians(30)), "density": SPHERE_DENSITY}],
+            "spheres": {"center": centres, "radius": radii},
+            "facets": {"nodes": nodes, "triangles": self.tris},
+            "walls": [{"axis": a, "position": p} for a in (0, 1) for p in (0.0, BLOCK[a])],
+            "engines": {"gravity": (0.0, 0.0, -G), "damping": 0.4},
+        }
+        dem.initialize(scene=scene, out_dir=out_dir, output_every=self.report_every)
+        self.dt_dem = float(dem.getProperty("time_step", 0.0).value)
+        self.engine = dem.getMetadata().extra["backends"]["0"]          # what the DEM app really runs
+        self.dt = self.substeps * self.dt_dem
+        if duration is not None:
+            self.steps = max(1, int(round(duration / self.dt)))
+            self.report_every = min(self.report_every, self.steps)
+        self.x0 = nodes.copy()
+        self.u_top = np.zeros_like(nodes)
+        self.f_top = np.zeros_like(nodes)
+
+    def time_step(self, n: int) -> TimeStep:
+        return TimeStep(n, n * self.dt, self.dt, self.steps * self.dt)
+
+    def coupling_step(self, k: int) -> dict[str, Any]:
+        ts = self.time_step(k)
+        fem, dem = self.apps["fem"], self.apps["dem"]
+        _, _, f_nodes = self.exchange("dem", [("setField", Field("facet_node_position", self.x0 + self.u_top, time=ts.time)),
+                                              ("solveStep", ts), ("getField", "facet_node_force", ts.time)])
+        self.f_top = np.asarray(f_nodes.values)
+        force = Field("external_force", self.f_top, indices=self.fem_ids, meta={"mode": "replace"}, time=ts.time)
+        _, _, u = self.exchange("fem", [("setField", force), ("solveStep", ts), ("getField", "displacement", ts.time, "top")])
+        self.u_top = _rows_for(u, self.fem_ids)
+        if not (k % self.report_every == 0 or k == self.steps):
+            return {}
+        fem.finishStep(ts)
+        dem.finishStep(ts)
+        ke = float(dem.getProperty("kinetic_energy", ts.time).value)
+        reaction = fem.getField("reaction_force", ts.time).values
+        return {"step": k, "time": ts.time, "kinetic_energy": ke,
+                "surface_force_ratio": float(-self.f_top[:, 2].sum() / self.weight),
+                "reaction_ratio": float(reaction[:, 2].sum() / self.weight),
+                "max_deflection": float(np.abs(self.u_top[:, 2]).max())}
+
+
 def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str = "process",
         out_dir: str | None = None, report_every: int = 50, duration: float | None = None,
         dem_backend: str = "builtin") -> dict[str, float]:
@@ -65,66 +148,21 @@ def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str =
     if dem_backend == "yade" and mode != "process":
         raise InvalidInput("demo: dem_backend 'yade' runs the DEM app as a process (YADE has its own python); "
                            "use mode 'process' (drop --inprocess)")
-    mesh = box_mesh("hex8", BLOCK, (8, 8, 2))
-    problem = {
-        "mesh": {"points": mesh.points, "cells": [[n, c] for n, c in mesh.cells]},
-        "materials": {"block": {"young": YOUNG_BLOCK, "poisson": POISSON_BLOCK, "density": 1000.0}},
-        "material": "block",
-        "sets": {"base": {"box": [[-1, -1, -1e-9], [1, 1, 1e-9]]},
-                 "top": {"box": [[-1, -1, BLOCK[2] - 1e-9], [1, 1, BLOCK[2] + 1e-9]]}},
-        "bcs": [{"set": "base", "dofs": ["x", "y", "z"], "values": [0, 0, 0]}],
-        "analysis": {"type": "linear_static", "nsteps": steps},
-    }
-    centres, radii = sphere_cloud(n_spheres, 0.004, 0.006)
-    weight = float(np.sum(SPHERE_DENSITY * 4 / 3 * np.pi * radii ** 3) * G)
-
     with AppSet(mode, run_dir=out_dir) as apps:
-        fem = apps.get("fem", name="demo-fem")
-        dem = apps.get("dem", name="demo-dem", args=["--backend", dem_backend])
-        fem.initialize(problem=problem, out_dir=out_dir, output_every=report_every)
-        nodes, tris, fem_ids = top_surface(fem.getField("position", 0.0, objectID="surface"), BLOCK[2])
-        scene = {
-            "materials": [{"type": "FrictMat", "young": SPHERE_YOUNG, "poisson": 0.3,
-                           "friction_angle": float(np.radians(30)), "density": SPHERE_DENSITY}],
-            "spheres": {"center": centres, "radius": radii},
-            "facets": {"nodes": nodes, "triangles": tris},
-            "walls": [{"axis": a, "position": p} for a in (0, 1) for p in (0.0, BLOCK[a])],
-            "engines": {"gravity": (0.0, 0.0, -G), "damping": 0.4},
-        }
-        dem.initialize(scene=scene, out_dir=out_dir, output_every=report_every)
-        dt_dem = float(dem.getProperty("time_step", 0.0).value)
-        engine = dem.getMetadata().extra["backends"]["0"]          # what the DEM app really runs
-        dt = substeps * dt_dem
-        if duration is not None:
-            steps = max(1, int(round(duration / dt)))
-            report_every = min(report_every, steps)
-        print(f"demo: {n_spheres} spheres (weight {weight:.4f} N) on an FEM block of {len(mesh.points)} nodes; "
-              f"{len(tris)} facets; DEM ({engine}) dt {dt_dem:.3g} s, coupling dt {dt:.3g} s, {steps} steps "
+        wf = DemoCoupling(apps.get("fem", name="demo-fem"), apps.get("dem", name="demo-dem", args=["--backend", dem_backend]),
+                          n_spheres, substeps, report_every, dem_backend, out_dir=out_dir, progress=False)
+        wf.initialize(steps=steps, duration=duration)
+        print(f"demo: {n_spheres} spheres (weight {wf.weight:.4f} N) on an FEM block of {len(wf.mesh.points)} nodes; "
+              f"{len(wf.tris)} facets; DEM ({wf.engine}) dt {wf.dt_dem:.3g} s, coupling dt {wf.dt:.3g} s, {wf.steps} steps "
               f"({'processes over Zenoh' if mode == 'process' else 'in-process'})")
         print(f"{'step':>5} {'time s':>8} {'DEM KE J':>10} {'F_surface/W':>11} {'R_base/W':>9} {'max |u_z| m':>12}")
-        x0 = nodes.copy()
-        u_top = np.zeros_like(nodes)
-        t0 = time.perf_counter()
-        row: dict[str, float] = {}
-        for k in range(1, steps + 1):
-            ts = TimeStep(k, k * dt, dt, steps * dt)
-            _, _, f_nodes = dem.batch([("setField", Field("facet_node_position", x0 + u_top, time=ts.time)),
-                                       ("solveStep", ts), ("getField", "facet_node_force", ts.time)])
-            force = Field("external_force", f_nodes.values, indices=fem_ids, meta={"mode": "replace"}, time=ts.time)
-            _, _, u = fem.batch([("setField", force), ("solveStep", ts), ("getField", "displacement", ts.time, "top")])
-            u_top = _rows_for(u, fem_ids)
-            if k % report_every == 0 or k == steps:
-                fem.finishStep(ts)
-                dem.finishStep(ts)
-                ke = float(dem.getProperty("kinetic_energy", ts.time).value)
-                reaction = fem.getField("reaction_force", ts.time).values
-                row = {"step": k, "time": ts.time, "kinetic_energy": ke,
-                       "surface_force_ratio": float(-f_nodes.values[:, 2].sum() / weight),
-                       "reaction_ratio": float(reaction[:, 2].sum() / weight),
-                       "max_deflection": float(np.abs(u_top[:, 2]).max())}
-                print(f"{k:5d} {ts.time:8.4f} {ke:10.3e} {row['surface_force_ratio']:11.5f} "
-                      f"{row['reaction_ratio']:9.5f} {row['max_deflection']:12.4e}")
-        row["wall_s"] = time.perf_counter() - t0
+
+        def show(row: dict[str, Any]) -> None:
+            if row:
+                print(f"{row['step']:5d} {row['time']:8.4f} {row['kinetic_energy']:10.3e} {row['surface_force_ratio']:11.5f} "
+                      f"{row['reaction_ratio']:9.5f} {row['max_deflection']:12.4e}", flush=True)
+        summary = wf.run(on_row=show)
+        row = dict(summary["rows"][-1], wall_s=summary["metrics"]["wall_s"])
     balance = abs(row["surface_force_ratio"] - 1.0)
     equilibrium = abs(row["reaction_ratio"] - row["surface_force_ratio"])
     print(f"demo: {row['wall_s']:.2f} s; at the end the surface carries {row['surface_force_ratio']:.4f} W "

@@ -113,6 +113,8 @@ def no_shm_of(pids: list[int]) -> list[str]:
 
 
 SCENES = {
+    # surface (the main job): DEM spheres settling on an FEM block, staggered; no --json: summary.json
+    "demo": (["--spheres", "200", "--steps", "400", "--report-every", "50"], 50, ["fem_*.vtu", "dem_0_*.vtu"]),
     # contact: explicit FEM + the DEM app's element-surface contact; the impactor (2 m/s) hits at step ~160
     "cantilever-impact": (["--quick", "--steps", "1500", "--speed", "2"], 150, ["fem_*.vtu"]),
     # surface: FEM tire on a DEM soil, staggered, quasi-static relaxation inside every DEM solveStep
@@ -125,14 +127,14 @@ SCENES = {
 def test_killed_run_resumes_to_the_uninterrupted_result_bit_for_bit(scene, tmp_path):
     args, every, vtus = SCENES[scene]
     killed, reference = tmp_path / "killed", tmp_path / "reference"
-    ref = cli(scene, *args, "--out", str(reference), "--json", str(reference / "out.json"))
-    finish(ref)
+    json_args = (lambda d: []) if scene == "demo" else (lambda d: ["--json", str(d / "out.json")])
+    finish(cli(scene, *args, "--out", str(reference), *json_args(reference)))
     first = kill_after_first_checkpoint([scene, *args, "--checkpoint-every", str(every), "--out", str(killed),
-                                         "--json", str(killed / "out.json")], killed)
-    assert first["meta"]["step"] % every == 0 and first["meta"]["argv"][-1] == str(killed / "out.json")
+                                         *json_args(killed)], killed)
+    assert first["meta"]["step"] % every == 0 and first["meta"]["argv"][:len(args)] == args
     err = finish(cli(scene, "--resume", str(killed)))
     assert f"resumed from {killed / ckpt.CHECKPOINT_NAME} at coupling step" in err
-    assert_same_run(killed, reference, "out.json", vtus)
+    assert_same_run(killed, reference, "summary.json" if scene == "demo" else "out.json", vtus)
     assert not no_shm_of(first["pids"]), "shared-memory files of the killed processes are left in /dev/shm"
     assert ckpt.read_meta(killed)["finished"]
     done = cli(scene, "--resume", str(killed))
