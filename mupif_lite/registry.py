@@ -15,6 +15,7 @@ TOOL_MODULES: dict[str, str] = {  # `mupif-lite <kind> ...` and `mupif-lite benc
     "dem": "apps.dem_app.cli",
     "scene": "workflows.scenes.cli",  # `mupif-lite bench scene NAME`: speed against error of a scene
     "farm": "workflows.rve_farm_bench",  # `mupif-lite bench farm`: RVE farm throughput, 1 and 2 workers
+    "checkpoint": "workflows.checkpoint_bench",  # `mupif-lite bench checkpoint`: checkpoint cost per scene
 }
 SCENES: dict[str, str] = {  # built-in workflows: `mupif-lite run NAME`
     "demo": "workflows.demo",

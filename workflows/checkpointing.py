@@ -3,7 +3,9 @@
 A checkpoint after coupling step n holds every app's ``state`` (one per objectID) and the workflow's own:
 n, the rows so far, the timers (so wall_s, fem_s, dem_s count both parts of a resumed run) and the
 attributes the workflow's classes list in ``state_attrs`` (arrays, scalars, lists, dicts; an object such
-as an accelerator is saved as its attributes and restored into the object ``_setup`` made afresh).
+as an accelerator is saved as its attributes and restored into the object ``_setup`` made afresh), and
+what ``checkpoint_extra()`` returns, given back to ``restore_extra(tree, source)`` after the apps' states
+(the FE² workflow's RVE farm, :mod:`workflows.rve_farm_checkpoint`).
 Resuming: the scene builds and initialises its workflow and apps exactly as the first run did (its
 arguments come from the checkpoint), then :func:`resume` puts the states back and the loop goes on at n + 1.
 """
@@ -15,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from mupif_lite import Field, Mesh, Property, TimeStep
 from mupif_lite import checkpoint as ckpt
 
 VARS = "$vars"     # an object saved as its attributes
@@ -41,8 +44,8 @@ def state_attr_names(wf: Any) -> list[str]:
 
 
 def _saved(value: Any) -> Any:
-    if isinstance(value, (np.ndarray, np.generic, str, int, float, bool)) or value is None:
-        return value
+    if isinstance(value, (np.ndarray, np.generic, str, int, float, bool, Field, Mesh, TimeStep, Property)) or value is None:
+        return value      # what the HDF5 checkpoint holds as it is
     if isinstance(value, dict):
         return {str(k): _saved(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -64,7 +67,8 @@ def workflow_state(wf: Any) -> dict[str, Any]:
     from .base import _plain
     return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(_plain(wf.rows)),
             "wall_s": wf.timers.wall_now(), "compute_s": {role: wf.timers.compute(role) for role in wf.apps},
-            "attrs": {name: _saved(getattr(wf, name)) for name in state_attr_names(wf) if hasattr(wf, name)}}
+            "attrs": {name: _saved(getattr(wf, name)) for name in state_attr_names(wf) if hasattr(wf, name)},
+            "extra": wf.checkpoint_extra() if hasattr(wf, "checkpoint_extra") else {}}
 
 
 def restore_workflow_state(wf: Any, state: dict[str, Any], source: str) -> None:
@@ -101,6 +105,8 @@ def resume(wf: Any, path: Any) -> None:
         raise ckpt.CheckpointError(f"{path}: the run is finished (step {meta['step']} of {meta['steps']})")
     restore_workflow_state(wf, state["workflow"], str(path))
     ckpt.restore_app_states(wf.apps, state["apps"], str(path))
+    if hasattr(wf, "restore_extra"):     # what a workflow keeps beyond its apps (the FE² RVE farm)
+        wf.restore_extra(state["workflow"]["extra"], str(path))
     print(f"{wf.app_name}: resumed from {path} at coupling step {wf.n} of {wf.steps}", file=sys.stderr, flush=True)
 
 

@@ -59,6 +59,7 @@ class FE2(Workflow):
     """
 
     app_name = "fe2"
+    state_attrs = ("strain", "stress", "tangent_gp", "newton_history", "strain_history", "residuals")
     description = "FE2: nonlinear static FEM with periodic DEM RVEs at its Gauss points"
     properties_out = [QuantitySpec("coupling_step", "global")]
 
@@ -105,6 +106,16 @@ class FE2(Workflow):
         self._send(fem, self.stress, self.tangent_gp)
         self.newton_history: list[int] = []
         self.strain_history: list[np.ndarray] = []      # converged Gauss-point strains of every step
+
+    def checkpoint_extra(self) -> dict[str, Any]:
+        from .rve_farm_checkpoint import farm_state
+        return {"farm": farm_state(self.farm), "base_evaluations": self.farm_baseline[2]}
+
+    def restore_extra(self, tree: dict[str, Any], source: str) -> None:
+        from .rve_farm_checkpoint import restore_farm
+        restore_farm(self.farm, tree["farm"], source)
+        # the workers' compute clocks restarted: farm times count from here, evaluations from the first run
+        self.farm_baseline = (list(self.farm.compute_s), self.farm.critical_s, int(tree["base_evaluations"]))
 
     def _send(self, fem: Any, stress: np.ndarray, tangent: np.ndarray | None, extra: list[tuple] = ()) -> list:
         calls: list[tuple] = [("setField", Field("stress", stress, Location.GAUSS))]

@@ -25,7 +25,7 @@ from mupif_lite.workflow import AppSet
 from workflows.contact import ContactCoupling, two_bars
 
 ROOT = Path(__file__).resolve().parents[2]
-TIMING = ("wall_s", "fem_s", "dem_s", "overhead_fraction")
+TIMING = ("overhead_fraction", "placement")      # and every *_s (a time) and checkpoint_* (its cost)
 
 
 def cli(*args: str, **kw) -> subprocess.Popen:
@@ -83,7 +83,8 @@ def kill_after_first_checkpoint(args: list[str], run_dir: Path) -> dict:
 
 
 def comparable(metrics: dict) -> dict:
-    return {k: v for k, v in metrics.items() if k not in TIMING and not k.startswith("checkpoint_")}
+    return {k: v for k, v in metrics.items()
+            if k not in TIMING and not k.endswith("_s") and not k.startswith("checkpoint_")}
 
 
 def final_vtu_fields(run_dir: Path, pattern: str) -> dict[str, np.ndarray]:
@@ -117,6 +118,10 @@ SCENES = {
     "demo": (["--spheres", "200", "--steps", "400", "--report-every", "50"], 50, ["fem_*.vtu", "dem_0_*.vtu"]),
     # contact: explicit FEM + the DEM app's element-surface contact; the impactor (2 m/s) hits at step ~160
     "cantilever-impact": (["--quick", "--steps", "1500", "--speed", "2"], 150, ["fem_*.vtu"]),
+    # volume: the beam with a DEM core, master-slave, iterated per load step (5 steps of ~2 s)
+    "three-point-bending": (["--quick"], 2, []),
+    # FE²: nonlinear FEM, a periodic RVE farm on two DEM processes (the committed RVE states are checkpointed)
+    "uniaxial-strain": (["--quick", "--workers", "2"], 3, ["fem/fem_*.vtu"]),
     # surface: FEM tire on a DEM soil, staggered, quasi-static relaxation inside every DEM solveStep
     "soil-tire": (["--quick", "--steps", "24"], 4, ["fem_*.vtu", "dem_0_*.vtu"]),
 }
