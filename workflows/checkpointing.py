@@ -21,6 +21,7 @@ from mupif_lite import Field, Mesh, Property, TimeStep
 from mupif_lite import checkpoint as ckpt
 
 VARS = "$vars"     # an object saved as its attributes
+STACKED = "$stacked"   # a list of same-shaped arrays / tuples saved as stacked columns
 
 
 def run_options(wf: Any) -> ckpt.RunOptions:
@@ -43,21 +44,53 @@ def state_attr_names(wf: Any) -> list[str]:
     return names
 
 
+def _stacked(items: list | tuple) -> dict[str, Any] | None:
+    """A long list of same-shaped arrays, or of tuples of scalars / same-shaped arrays (the cantilever's
+    stages: (time, displacement) every few steps), as a few stacked arrays: one HDF5 dataset per column
+    instead of groups per item (200 stages: 250 ms of writing against 5)."""
+    if len(items) < 2 or not isinstance(items, list):
+        return None
+    rows = [v if isinstance(v, tuple) else (v,) for v in items]
+    if not all(isinstance(v, (tuple, np.ndarray)) for v in items) or len({len(r) for r in rows}) != 1:
+        return None
+    if not all(isinstance(c, (np.ndarray, np.generic, int, float)) for r in rows for c in r):
+        return None
+    try:
+        cols = [np.stack([np.asarray(c) for c in col]) for col in zip(*rows)]
+    except ValueError:           # ragged
+        return None
+    if not all(c.dtype.kind in "biuf" and c.dtype != object for c in cols):
+        return None
+    return {STACKED: cols, "tuples": isinstance(items[0], tuple)}
+
+
+def _unstacked(saved: dict[str, Any]) -> list:
+    cols = [np.asarray(c) for c in saved[STACKED]]
+    rows = [tuple(c[k].item() if c[k].ndim == 0 else np.array(c[k]) for c in cols) for k in range(len(cols[0]))]
+    return rows if saved["tuples"] else [r[0] for r in rows]
+
+
 def _saved(value: Any) -> Any:
     if isinstance(value, (np.ndarray, np.generic, str, int, float, bool, Field, Mesh, TimeStep, Property)) or value is None:
         return value      # what the HDF5 checkpoint holds as it is
     if isinstance(value, dict):
         return {str(k): _saved(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return type(value)(_saved(v) for v in value)
+        return _stacked(value) or type(value)(_saved(v) for v in value)
     return {VARS: {k: _saved(v) for k, v in vars(value).items()}}
 
 
 def _restored(current: Any, saved: Any) -> Any:
+    if isinstance(saved, dict) and STACKED in saved:
+        return _unstacked(saved)
     if isinstance(saved, dict) and VARS in saved:
         for k, v in saved[VARS].items():
             setattr(current, k, _restored(getattr(current, k, None), v))
         return current
+    if isinstance(saved, dict):
+        return {k: _restored(None, v) for k, v in saved.items()}
+    if isinstance(saved, (list, tuple)):
+        return type(saved)(_restored(None, v) for v in saved)
     if isinstance(saved, np.ndarray):
         return np.array(saved)
     return saved

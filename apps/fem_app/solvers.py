@@ -181,7 +181,10 @@ def stable_time_step(k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray) -> t
     else:
         try:
             tol = 1e-8  # ARPACK's residual tolerance bounds |lambda - theta| <= tol * theta: use the upper end
-            theta = float(spla.eigsh(a, k=1, which="LA", tol=tol, ncv=min(len(free), 48),
+            # a fixed start vector: ARPACK's own is random, so the estimate moved by round-off from run to
+            # run (a resumed run must report the same critical step as the uninterrupted one)
+            v0 = np.random.default_rng(0).uniform(0.5, 1.5, a.shape[0])
+            theta = float(spla.eigsh(a, k=1, which="LA", tol=tol, ncv=min(len(free), 48), v0=v0,
                                      maxiter=20 * len(free), return_eigenvectors=False)[0])
             lam, method = theta * (1.0 + tol), "Lanczos (eigsh)"
         except spla.ArpackNoConvergence:

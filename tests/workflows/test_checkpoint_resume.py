@@ -196,3 +196,28 @@ def test_cli_refusals_name_the_file_and_what_is_wrong(tmp_path, capsys):
     assert "no checkpoint there" in capsys.readouterr().err
     assert main(["run", "cantilever-impact", "--checkpoint-every", "x"]) == 2
     assert "--checkpoint-every: expected a number of coupling steps, got 'x'" in capsys.readouterr().err
+
+
+def test_workflow_attributes_round_trip_through_the_hdf5_file(tmp_path):
+    """Lists of (time, array) stack into columns, nested lists of arrays and objects (an accelerator) come back."""
+    from mupif_lite.io import load_checkpoint, save_checkpoint
+    from workflows import checkpointing as cp
+    from workflows.surface import IQNILS
+
+    rng = np.random.default_rng(0)
+    acc = IQNILS()
+    acc.start()
+    acc.old = [([rng.random(6), rng.random(6)], [rng.random(6), rng.random(6)])]
+    stages = [(0.1 * k, rng.random((4, 3))) for k in range(5)]
+    saved = {"stages": cp._saved(stages), "acc": cp._saved(acc), "hist": cp._saved([rng.random(3)] * 3)}
+    assert set(saved["stages"]) == {cp.STACKED, "tuples"}
+    save_checkpoint(tmp_path / "c.h5", saved)
+    back = load_checkpoint(tmp_path / "c.h5")
+    got = cp._restored(None, back["stages"])
+    assert [t for t, _ in got] == [t for t, _ in stages] and all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, stages))
+    fresh = IQNILS()
+    fresh.start()
+    cp._restored(fresh, back["acc"])
+    assert all(np.array_equal(a, b) for a, b in zip(fresh.old[0][0], acc.old[0][0])) and fresh.prev is None
+    assert isinstance(fresh.old[0][0], list)
+    assert len(cp._restored(None, back["hist"])) == 3
