@@ -78,6 +78,22 @@ class PvdSeries:
         tmp.replace(self.pvd_path)
 
 
+def entries_state(entries: list[tuple[float, str]]) -> dict[str, Any]:
+    """A PVD series' (time, file) entries as two values of a state tree (not one group per entry).
+
+    >>> entries_from_state(entries_state([(0.5, "a_0000.vtu"), (1.0, "a_0001.vtu")]))
+    [(0.5, 'a_0000.vtu'), (1.0, 'a_0001.vtu')]
+    """
+    names = "\n".join(f for _, f in entries).encode()       # bytes as an array: HDF5 attributes stop at 64 KB
+    return {"times": np.array([t for t, _ in entries], float), "files": np.frombuffer(names, np.uint8).copy()}
+
+
+def entries_from_state(state: dict[str, Any]) -> list[tuple[float, str]]:
+    text = np.asarray(state["files"], np.uint8).tobytes().decode()
+    files = text.split("\n") if text else []
+    return [(float(t), f) for t, f in zip(np.asarray(state["times"]), files)]
+
+
 # --- checkpoints -------------------------------------------------------------------------------------
 def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
     """Write ``state`` atomically (a temporary file renamed over ``path``: a process killed while writing

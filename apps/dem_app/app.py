@@ -52,7 +52,7 @@ import numpy as np
 from mupif_lite.api import Application, QuantitySpec
 from mupif_lite.errors import InvalidInput
 from mupif_lite.field import Field, Location
-from mupif_lite.io import OUTPUT_RULE, PvdSeries, output_due
+from mupif_lite.io import OUTPUT_RULE, PvdSeries, entries_from_state, entries_state, output_due
 from mupif_lite.property import Property
 from mupif_lite.quantities import register_quantity
 from mupif_lite.timestep import TimeStep
@@ -246,7 +246,7 @@ class DemApp(ElementSurfaceHost, Application):
                 "strain_driven": slot.strain_driven, "relax_time": slot.relax_time,
                 "relaxation_steps": slot.relaxation_steps, "slave_ids": slot.slave_ids.copy(),
                 "weight_keys": slot.weight_keys.copy(), "weight_values": slot.weight_values.copy(),
-                "series": None if slot.series is None else [[t, f] for t, f in slot.series.entries]}
+                "series": None if slot.series is None else entries_state(slot.series.entries)}
 
     def _restore_state(self, objectID: int | str, snapshot: dict[str, Any]) -> None:
         key = _key(objectID)
@@ -272,7 +272,7 @@ class DemApp(ElementSurfaceHost, Application):
         if snapshot["series"] is not None and slot.opts["out_dir"]:
             if slot.series is None:
                 slot.series = PvdSeries(slot.opts["out_dir"], f"dem_{slot.opts['name']}")
-            slot.series.entries = [(float(t), str(f)) for t, f in snapshot["series"]]
+            slot.series.entries = entries_from_state(snapshot["series"])
 
     # --- fields --------------------------------------------------------------------------------------
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:

@@ -37,7 +37,7 @@ import numpy as np
 from mupif_lite.api import Application, QuantitySpec
 from mupif_lite.errors import InstabilityError, InvalidInput
 from mupif_lite.field import Field, Location
-from mupif_lite.io import OUTPUT_RULE, output_due
+from mupif_lite.io import OUTPUT_RULE, entries_from_state, entries_state, output_due
 from mupif_lite.mesh import Mesh
 from mupif_lite.property import Property
 from mupif_lite.quantities import register_quantity
@@ -286,7 +286,7 @@ class FemApp(Application):
                 "time": self.time, "step": self.step, "newton_iterations": self.newton_iterations,
                 "increment_target": None if self._increment_target is None else list(self._increment_target),
                 "explicit": None if cd is None else {"w": cd.w.copy(), "dt": cd.dt, "force": cd._force.copy()},
-                "vtk": None if self._vtk is None else [[t, f] for t, f in self._vtk.entries]}
+                "vtk": None if self._vtk is None else entries_state(self._vtk.entries)}
 
     def _restore_state(self, objectID: int | str, snap: dict[str, Any]) -> None:
         self._require()
@@ -314,7 +314,7 @@ class FemApp(Application):
             cd.set_force(ex["force"])      # the velocity (kinetic energy) before the next step uses it
             self.u = cd.u
         if snap["vtk"] is not None and self._vtk is not None:
-            self._vtk.entries = [(float(t), str(f)) for t, f in snap["vtk"]]
+            self._vtk.entries = entries_from_state(snap["vtk"])
 
     def _check_dt(self, dt: float) -> None:
         dt_crit, lam, method = self._explicit_crit
