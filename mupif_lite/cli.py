@@ -178,7 +178,10 @@ def main(argv: list[str] | None = None) -> int:
 
     ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
                         f"({', '.join(SCENES)}); the arguments after WORKFLOW go to it (`mupif-lite run demo --help`). A failed run "
-                        "ends with one line: the step, the error, the log of an app that died; exit status 1.")
+                        "ends with one line: the step, the error, the log of an app that died; exit status 1. Run options (taken "
+                        "here, anywhere after WORKFLOW): --checkpoint-every N (one HDF5 checkpoint in the run folder every N "
+                        "coupling steps; needs the scene's --out DIR) and --resume DIR (continue DIR's run from its last "
+                        "checkpoint with the arguments it was started with).")
     ru.add_argument("workflow")
     ru.add_argument("--debug", action="store_true", help="on an error, print the Python traceback before the "
                     "one-line summary (taken by `run` also after WORKFLOW, never passed to the workflow)")
