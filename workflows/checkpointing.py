@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from mupif_lite import Field, Mesh, Property, TimeStep
+from mupif_lite import Field, InvalidInput, Mesh, Property, TimeStep
 from mupif_lite import checkpoint as ckpt
 
 VARS = "$vars"     # an object saved as its attributes
@@ -28,11 +28,9 @@ def run_options(wf: Any) -> ckpt.RunOptions:
     """The run's checkpoint options; --checkpoint-every needs the run folder it writes into."""
     opts = ckpt.options
     if (opts.checkpoint_every or opts.resume is not None) and wf.out_dir is None:
-        from mupif_lite import InvalidInput
         raise InvalidInput(f"{wf.app_name}: --checkpoint-every / --resume need a run folder (--out DIR): the "
                            f"checkpoint is DIR/{ckpt.CHECKPOINT_NAME}")
     if opts.checkpoint_every is not None and int(opts.checkpoint_every) < 0:
-        from mupif_lite import InvalidInput
         raise InvalidInput(f"--checkpoint-every must be >= 0 coupling steps (0: none), got {opts.checkpoint_every}")
     return opts
 
