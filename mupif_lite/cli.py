@@ -6,8 +6,9 @@
     mupif-lite ps [--connect EP] [--all]                 live apps in the namespace (or every namespace)
     mupif-lite run [--debug] WORKFLOW [args]             a workflow script or a built-in scene
         [--cluster tcp://SCHED:8786] [--connect tcp/ROUTER:7447]   ... with its apps placed by Dask
+                   [--checkpoint-every N] [--resume DIR]  (checkpoint / resume: mupif_lite.checkpoint)
     mupif-lite dask-worker --scheduler ADDR --offer fem,dem [--resources dem=4] [--connect ...]
-    mupif-lite bench transport|fem|dem|scene|farm|load [--json FILE]  benchmarks, each printing a table
+    mupif-lite bench transport|fem|dem|scene|farm|load|checkpoint [--json FILE]  benchmarks, each printing a table
     mupif-lite fem check|run DECK ... / mupif-lite dem ...  app tools
 
 App kinds and tools are reached through :mod:`mupif_lite.registry` by module name, in a child process,
@@ -110,7 +111,6 @@ def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
     """Run a workflow; an error ends it with one line on stderr (what failed, at which step, the app's log
     for an app that died) and exit status 1; ``--debug`` prints the traceback first."""
     target = args.workflow
-    sys.argv = [target, *rest]
     if args.namespace:
         os.environ["MUPIF_LITE_NAMESPACE"] = args.namespace
     elif not os.environ.get("MUPIF_LITE_NAMESPACE"):  # a namespace of its own: runs sharing a router never meet
@@ -122,6 +122,13 @@ def cmd_run(args: argparse.Namespace, rest: list[str]) -> int:
         print(f"mupif-lite run: {target!r} is neither a workflow file nor a built-in scene ({', '.join(SCENES)})",
               file=sys.stderr)
         return 2
+    from . import checkpoint
+    try:   # --checkpoint-every N, --resume DIR: options of the Workflow base's step loop, not of the scene
+        rest = checkpoint.take_run_options(target, rest)
+    except checkpoint.CheckpointError as exc:
+        print(f"mupif-lite run {target}: {exc}", file=sys.stderr)
+        return 2
+    sys.argv = [target, *rest]
     try:
         if target in SCENES:
             runpy.run_module(SCENES[target], run_name="__main__", alter_sys=True)
@@ -244,7 +251,10 @@ def main(argv: list[str] | None = None) -> int:
 
     ru = sub.add_parser("run", help="run a workflow", description="Run a workflow script or a built-in scene "
                         f"({', '.join(SCENES)}); the arguments after WORKFLOW go to it (`mupif-lite run demo --help`). A failed run "
-                        "ends with one line: the step, the error, the log of an app that died; exit status 1.")
+                        "ends with one line: the step, the error, the log of an app that died; exit status 1. Run options (taken "
+                        "here, anywhere after WORKFLOW): --checkpoint-every N (one HDF5 checkpoint in the run folder every N "
+                        "coupling steps; needs the scene's --out DIR) and --resume DIR (continue DIR's run from its last "
+                        "checkpoint with the arguments it was started with).")
     ru.add_argument("workflow")
     ru.add_argument("--debug", action="store_true", help="on an error, print the Python traceback before the "
                     "one-line summary (taken by `run` also after WORKFLOW, never passed to the workflow)")

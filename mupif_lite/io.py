@@ -78,16 +78,42 @@ class PvdSeries:
         tmp.replace(self.pvd_path)
 
 
+def entries_state(entries: list[tuple[float, str]]) -> dict[str, Any]:
+    """A PVD series' (time, file) entries as two values of a state tree (not one group per entry).
+
+    >>> entries_from_state(entries_state([(0.5, "a_0000.vtu"), (1.0, "a_0001.vtu")]))
+    [(0.5, 'a_0000.vtu'), (1.0, 'a_0001.vtu')]
+    """
+    names = "\n".join(f for _, f in entries).encode()       # bytes as an array: HDF5 attributes stop at 64 KB
+    return {"times": np.array([t for t, _ in entries], float), "files": np.frombuffer(names, np.uint8).copy()}
+
+
+def entries_from_state(state: dict[str, Any]) -> list[tuple[float, str]]:
+    text = np.asarray(state["files"], np.uint8).tobytes().decode()
+    files = text.split("\n") if text else []
+    return [(float(t), f) for t, f in zip(np.asarray(state["times"]), files)]
+
+
 # --- checkpoints -------------------------------------------------------------------------------------
-def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
-    """Write ``state`` atomically (a temporary file renamed over ``path``)."""
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
+    """Write ``state`` atomically (a temporary file renamed over ``path``: a process killed while writing
+    leaves the previous file whole); ``meta`` (JSON-able) is readable alone by :func:`read_checkpoint_meta`."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
     with h5py.File(tmp, "w") as h5:
         h5.attrs["format"] = "mupif-lite-checkpoint-1"
+        h5.attrs["meta"] = json.dumps(meta or {})
         meshes = h5.create_group("meshes")
         _write_node(h5.create_group("state"), state, meshes)
     tmp.replace(path)
+
+
+def read_checkpoint_meta(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``meta`` given to :func:`save_checkpoint`, without reading the state."""
+    with h5py.File(path, "r") as h5:
+        if h5.attrs.get("format") != "mupif-lite-checkpoint-1":
+            raise ValueError(f"{path}: not a mupif-lite checkpoint (format attribute {h5.attrs.get('format')!r})")
+        return json.loads(h5.attrs.get("meta", "{}"))
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
