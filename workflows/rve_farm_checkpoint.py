@@ -23,7 +23,7 @@ def farm_state(farm: RveFarm) -> dict[str, Any]:
     point_index = {id(p): i for i, p in enumerate(farm.points)}
     run_index = {id(r): i for i, r in enumerate(farm.runs)}
     futures = {w: _start_batch(proxy, [("getProperty", "state", 0.0, r.object_id) for r in farm.runs if r.worker == w])
-               for w, proxy in enumerate(farm.workers)}
+               for w, proxy in enumerate(farm.workers) if farm.alive[w]}  # a lost worker holds no runs
     states = farm._wait(futures)
     return {
         "workers": len(farm.workers),
