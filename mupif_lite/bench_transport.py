@@ -14,14 +14,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .codec import decode, encode
 from .field import Field
+from .frames import decode_value, encode_value, parse_request, request_frame
 from .launch import Launcher
 from .tcp_reference import Client
 from .transport import free_tcp_port
 
 SIZES = {"8KB": 8 * 1024, "800KB": 800 * 1024, "8MB": 8 * 1024 * 1024, "64MB": 64 * 1024 * 1024}
-_TINY_REQUEST = {"method": "getCriticalTimeStep", "args": [], "kwargs": {}, "meshes": [], "shm": "0" * 16}
+_TINY_REQUEST = request_frame("getCriticalTimeStep", "0" * 16)  # what the API sends for this call
 PYRO5_MAX_BYTES = 8 * 1024 * 1024  # its tolist path moves ~2 MB/s: 64 MB would take a minute per call
 TARGETS = [("getfield_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0), ("getfield_64MB_ratio", ">=", 1.0),
            ("setfield_64MB_ratio", ">=", 1.0), ("rpc_p50_ratio", "<=", 1.3), ("getfield_8MB_vs_pyro5", ">=", 300.0)]
@@ -100,9 +100,10 @@ class BareZenoh:
         self.node.session.get(self.key, payload=b"12345678").recv()
 
     def get_with_codec(self) -> None:
-        """The same get/reply with our codec on both sides (a request like the API's, decoded and
-        answered by the replier): the floor plus the codec, without the API around it."""
-        decode(self.node.session.get(self.key + "/codec", payload=encode(_TINY_REQUEST)).recv().ok.payload.to_bytes())
+        """The same get/reply with the API's encoding of this call on both sides (its request frame, parsed
+        by the replier, and a reply frame, :mod:`mupif_lite.frames`): the floor plus the codec, without the
+        API around it."""
+        decode_value(self.node.session.get(self.key + "/codec", payload=_TINY_REQUEST).recv().ok.payload.to_bytes())
 
     def close(self) -> None:
         self.proc.kill()
@@ -118,8 +119,8 @@ def _serve_raw(key: str, endpoints: list[str]) -> None:
         q.drop()
 
     def reply_with_codec(q) -> None:
-        decode(q.payload.to_bytes())
-        q.reply(q.key_expr, encode({"ok": 0.5}))
+        parse_request(q.payload.to_bytes())
+        q.reply(q.key_expr, encode_value(0.5))
         q.drop()
     node.session.declare_queryable(key, reply)
     node.session.declare_queryable(key + "/codec", reply_with_codec)
@@ -220,7 +221,7 @@ def print_table(result: dict[str, Any]) -> None:
           f"{m['tcp_rpc_p99_us']:.0f}" + (f"; Pyro5 {m['pyro5_rpc_p50_us']:.0f} / {m['pyro5_rpc_p99_us']:.0f}"
                                             if "pyro5_rpc_p50_us" in m else " (Pyro5 not installed: pip install '.[bench]')"))
     print(f"  rpc_overhead_us = {m['rpc_overhead_us']:.0f} (API p50 - bare Zenoh p50; of it rpc_codec_us = "
-          f"{m['rpc_codec_us']:.0f}: the same get/reply with our codec on both sides, p50 {m['zenoh_codec_rpc_p50_us']:.0f})"
+          f"{m['rpc_codec_us']:.0f}: the same get/reply with the API's frames on both sides, p50 {m['zenoh_codec_rpc_p50_us']:.0f})"
           + (f"; rpc_p50_vs_pyro5 = {m['rpc_p50_vs_pyro5']:.2f} (ours / Pyro5's)" if "rpc_p50_vs_pyro5" in m else ""))
     for key, op, target in TARGETS:
         if key in m:

@@ -22,6 +22,7 @@ import zenoh
 from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import InvalidInput
+from .frames import REQUEST_MAGIC, encode_value, parse_request
 from .mesh import Mesh
 from .proxy_api import API_METHODS, CONTROL_METHODS
 from .shm import SHM_TOKEN
@@ -95,10 +96,22 @@ class Server:
         method = "?"
         try:
             try:
-                method, args, kwargs, caller_meshes, reply_shm = self._parse(query)
+                payload = query.payload
+                if payload is None:
+                    raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
+                data = payload.to_bytes()
+                if data[:4] == REQUEST_MAGIC:  # a call without arguments: no codec on the way in
+                    method, token = parse_request(data)
+                    args, kwargs, caller_meshes, reply_shm = [], {}, set(), token == SHM_TOKEN and self.node.shm_enabled
+                else:
+                    method, args, kwargs, caller_meshes, reply_shm = self._parse(data)
+                if method not in API_METHODS and method not in CONTROL_METHODS:
+                    raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
                 result = self._dispatch(method, args, kwargs)
-                out = encode({"ok": result}, known_meshes=caller_meshes,
-                             shm=self.node.shm_alloc(REPLY_PICKUP_S) if reply_shm else None)
+                out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
+                if out is None:
+                    out = encode({"ok": result}, known_meshes=caller_meshes,
+                                 shm=self.node.shm_alloc(REPLY_PICKUP_S) if reply_shm else None)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:
@@ -111,19 +124,14 @@ class Server:
         if method == "terminate":
             self._stop.set()
 
-    def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str], bool]:
-        payload = query.payload
-        if payload is None:
-            raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
-        req = decode(payload.to_bytes(), mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
+    def _parse(self, data: bytes) -> tuple[str, list, dict, set[str], bool]:
+        req = decode(data, mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
         if type(req) is not dict or req.keys() not in _REQUEST_KEYS:
             raise CodecError("request must be {method, args, kwargs, meshes[, shm]}")
         method, args, kwargs, meshes = req["method"], req["args"], req["kwargs"], req["meshes"]
         if type(method) is not str or type(args) is not list or type(kwargs) is not dict \
                 or type(meshes) is not list or not all(type(h) is str for h in meshes):
             raise CodecError("request: method must be a str, args a list, kwargs a dict, meshes a list of str")
-        if method not in API_METHODS and method not in CONTROL_METHODS:
-            raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
         # the caller can open our segments exactly when it has our token (same host, /dev/shm and user)
         reply_shm = self.node.shm_enabled and req.get("shm") == SHM_TOKEN
         return method, args, kwargs, set(meshes), reply_shm

@@ -31,7 +31,8 @@ import zenoh
 
 from . import errors as _errors
 from .codec import CodecError, decode, encode
-from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
+from .errors import AppDied, AppNotFound, CallTimeout, InvalidInput, RemoteError
+from .frames import CALL_METHODS, VALUE_MAGIC, decode_value, request_frame
 from .mesh import Mesh
 from .proxy_api import ApplicationCalls
 from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmUnavailable, remove_own_segments
@@ -42,6 +43,8 @@ QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when somet
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
 SHM_PAYLOAD_MIN = 256 << 10
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
+_BLOCK = zenoh.CongestionControl.BLOCK
+_NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
 
 
@@ -288,8 +291,11 @@ class AppProxy(ApplicationCalls):
         self._mesh_cache: dict[str, Mesh] = {}     # meshes received from the app
         self._app_has: set[str] = set()            # mesh hashes the app is known to hold
         self._shm_ok = True                        # False once the app said it cannot open our segments
+        self._frames: dict[str, bytes] = {}        # request frames of argument-free calls, by method
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
+        if not args and not kwargs:
+            return self._call_without_arguments(method, self.timeouts.get(method, self.timeout))
         return self.call(method, *args, kwargs=kwargs)
 
     def ping(self) -> float:
@@ -312,18 +318,24 @@ class AppProxy(ApplicationCalls):
 
     def call(self, method: str, *args: Any, kwargs: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         timeout = timeout if timeout is not None else self.timeouts.get(method, self.timeout)
+        if not args and not kwargs:
+            return self._call_without_arguments(method, timeout)
         request = {"method": method, "args": list(args), "kwargs": kwargs or {}, "meshes": list(self._mesh_cache)}
         if self.node.shm_enabled:
             request["shm"] = SHM_TOKEN  # the app may reply through shared memory when it has the same token
         for attempt in range(3):
             refs: list = []
-            shm = self.node.shm_alloc(refs=refs) if self._shm_ok and (args or kwargs) else None  # arrays travel only in arguments
+            shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None  # arrays travel only in arguments
             payload = encode(request, known_meshes=self._app_has, shm=shm)
             try:
-                reply = self._get(payload, method, timeout)
+                got = self._get(payload, method, timeout)
             except AppDied:
                 self.node.shm_abandon(refs)
                 raise
+            if got[:4] == VALUE_MAGIC:
+                self._app_has.update(_mesh_hashes(request))
+                return decode_value(got)
+            reply = self._decode_reply(got, method)
             error_type = reply["error"].get("type") if "error" in reply else None
             if error_type == ShmUnavailable.__name__ and self._shm_ok:
                 self.node.shm_abandon(refs)
@@ -333,16 +345,30 @@ class AppProxy(ApplicationCalls):
                 self._app_has.clear()  # the app lost its cache (restarted): resend meshes in full
                 continue
             break
-        if args or kwargs:  # meshes travel only in arguments
-            self._app_has.update(_mesh_hashes(request))
+        self._app_has.update(_mesh_hashes(request))  # meshes travel only in arguments
         if "error" in reply:
             raise rebuild_error(reply["error"])
         return reply.get("ok")
 
-    def _get(self, payload: bytes, method: str, timeout: float) -> dict[str, Any]:
+    def _call_without_arguments(self, method: str, timeout: float) -> Any:
+        """The tiny call: a precomputed request frame (:mod:`mupif_lite.frames`), no codec unless the reply
+        needs it."""
+        frame = self._frames.get(method)
+        if frame is None:
+            if method not in CALL_METHODS:
+                raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(CALL_METHODS)}")
+            frame = self._frames[method] = request_frame(method, SHM_TOKEN if self.node.shm_enabled else "")
+        got = self._get(frame, method, timeout)
+        if got[:4] == VALUE_MAGIC:
+            return decode_value(got)
+        reply = self._decode_reply(got, method)
+        if "error" in reply:
+            raise rebuild_error(reply["error"])
+        return reply["ok"]
+
+    def _get(self, payload: bytes, method: str, timeout: float) -> bytes:
         replies = self.node.session.get(self.key, payload=payload, timeout=timeout,
-                                        congestion_control=zenoh.CongestionControl.BLOCK,
-                                        consolidation=zenoh.ConsolidationMode.NONE)
+                                        congestion_control=_BLOCK, consolidation=_NO_CONSOLIDATION)
         try:
             first = replies.recv()  # one app answers: no need to wait for the query's final message
         except zenoh.ZError:  # the query ended with no reply
@@ -353,7 +379,9 @@ class AppProxy(ApplicationCalls):
             if "timeout" in text.lower():
                 raise CallTimeout(f"{self.name}.{method}: no reply within {timeout:g} s (the app may still be computing)")
             raise AppDied(f"{self.name}.{method}: transport error: {text}{self._log_hint()}")
-        got = ok.payload.to_bytes()
+        return ok.payload.to_bytes()
+
+    def _decode_reply(self, got: bytes, method: str) -> dict[str, Any]:
         try:
             reply = decode(got, mesh_cache=self._mesh_cache, shm=self.node.shm_maps.resolve)
         except CodecError as exc:

@@ -15,6 +15,7 @@ import pytest
 from mupif_lite import (AppDied, CallTimeout, Field, InstabilityError, InvalidInput, Mesh, Property, TimeStep,
                         UnknownQuantity)
 from mupif_lite.codec import decode, encode
+from mupif_lite.frames import REQUEST_MAGIC, decode_value, encode_value, request_frame
 from mupif_lite.launch import Launcher, launch
 from mupif_lite.transport import rpc_key
 
@@ -124,13 +125,19 @@ def test_malformed_messages_get_error_replies_and_the_app_keeps_serving(run, ech
     key = rpc_key(run.node.namespace, echo.name)
     garbage = [b"", b"hello", b"MPL1\xff\xff\xff\xff", encode({"method": "solveStep"}),
                encode({"method": "__class__", "args": [], "kwargs": {}, "meshes": []}),
-               encode({"method": "getField", "args": [1, 2, 3, 4, 5], "kwargs": {}, "meshes": []})]
+               encode({"method": "getField", "args": [1, 2, 3, 4, 5], "kwargs": {}, "meshes": []}),
+               # tiny frames (mupif_lite.frames): truncated, unknown method index, bad token, a reply frame as request
+               REQUEST_MAGIC, REQUEST_MAGIC + b"\xff", REQUEST_MAGIC + b"\x00abc", REQUEST_MAGIC + b"\x00" + b"\xff" * 16,
+               encode_value(0.5)]
     for payload in garbage:
         replies = [r for r in session.get(key, payload=payload or None, timeout=5.0)]
         assert len(replies) == 1 and replies[0].ok is not None
         reply = decode(replies[0].ok.payload.to_bytes())
         assert set(reply) == {"error"} and reply["error"]["type"] in ("CodecError", "InvalidInput", "TypeError")
     assert echo.getCriticalTimeStep() == 0.5
+    # a well-formed frame gets a reply frame with the value
+    replies = list(session.get(key, payload=request_frame("getCriticalTimeStep", ""), timeout=5.0))
+    assert len(replies) == 1 and decode_value(replies[0].ok.payload.to_bytes()) == 0.5
 
 
 def test_app_that_fails_to_start_reports_its_log(tmp_path):

@@ -1,0 +1,84 @@
+"""Tiny frames (mupif_lite.frames): exact round trips of what they carry, the codec for everything else, and
+CodecError (never another exception) for any malformed frame."""
+from __future__ import annotations
+
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mupif_lite import CodecError
+from mupif_lite.frames import (CALL_METHODS, REQUEST_MAGIC, VALUE_MAGIC, decode_value, encode_value, parse_request,
+                               request_frame)
+
+SETTINGS = settings(max_examples=200, deadline=None)
+TOKEN = "0123456789abcdef"
+
+
+@given(st.none() | st.booleans() | st.integers(-2 ** 63, 2 ** 63 - 1) | st.floats(allow_nan=True))
+@SETTINGS
+def test_scalars_round_trip_bit_for_bit(value):
+    got = decode_value(encode_value(value))
+    assert type(got) is type(value)
+    if type(value) is float:
+        assert struct.pack("<d", got) == struct.pack("<d", value)  # NaN payloads and the sign of zero survive
+    else:
+        assert got == value
+
+
+@pytest.mark.parametrize("value", [2 ** 63, -2 ** 63 - 1, "text", [1.0], {"a": 1}, (1,), 1.5j])
+def test_what_a_frame_cannot_carry_is_left_to_the_codec(value):
+    assert encode_value(value) is None
+
+
+@pytest.mark.parametrize("method", CALL_METHODS)
+@pytest.mark.parametrize("token", ["", TOKEN])
+def test_request_frames_name_the_method_and_the_token(method, token):
+    assert parse_request(request_frame(method, token)) == (method, token)
+
+
+def test_request_frames_refuse_unknown_methods_and_bad_tokens():
+    with pytest.raises(CodecError, match="unknown method '__class__'"):
+        request_frame("__class__", "")
+    with pytest.raises(CodecError, match="0 or 16 characters"):
+        request_frame("ping", "abc")
+
+
+@pytest.mark.parametrize("frame, message", [
+    (REQUEST_MAGIC, "expected 5 or 21 bytes"),
+    (REQUEST_MAGIC + bytes([len(CALL_METHODS)]), f"method index {len(CALL_METHODS)} out of range"),
+    (REQUEST_MAGIC + b"\xff", "out of range"),
+    (REQUEST_MAGIC + b"\x00" + b"abc", "expected 5 or 21 bytes"),
+    (REQUEST_MAGIC + b"\x00" + b"0123456789abcde\xff", "ASCII letters and digits"),
+    (REQUEST_MAGIC + b"\x00" + b"0123456789abcde/", "ASCII letters and digits"),
+])
+def test_malformed_request_frames_raise_codec_error(frame, message):
+    with pytest.raises(CodecError, match=message):
+        parse_request(frame)
+
+
+@pytest.mark.parametrize("frame", [
+    VALUE_MAGIC, VALUE_MAGIC + b"x", VALUE_MAGIC + b"d" + b"\0" * 7, VALUE_MAGIC + b"d" + b"\0" * 9,
+    VALUE_MAGIC + b"n\0", VALUE_MAGIC + b"q" + b"\0" * 8, VALUE_MAGIC + b"t" + b"\0" * 8])
+def test_malformed_reply_frames_raise_codec_error(frame):
+    with pytest.raises(CodecError, match="reply frame"):
+        decode_value(frame)
+
+
+@given(st.binary(max_size=24))
+@SETTINGS
+def test_any_bytes_after_a_magic_decode_or_raise_codec_error(tail):
+    """Every tail either is a well-formed frame (then its value is the one packed) or raises CodecError."""
+    try:
+        value = decode_value(VALUE_MAGIC + tail)
+    except CodecError:
+        assert not (len(tail) == 9 and tail[:1] in b"di") and not (len(tail) == 1 and tail in (b"n", b"t", b"f"))
+    else:
+        assert encode_value(value) == VALUE_MAGIC + tail  # bit for bit, NaN payloads included
+    try:
+        method, token = parse_request(REQUEST_MAGIC + tail)
+    except CodecError:
+        assert not (len(tail) in (1, 17) and tail[0] < len(CALL_METHODS) and (len(tail) == 1 or tail[1:].isalnum()))
+    else:
+        assert request_frame(method, token) == REQUEST_MAGIC + tail
