@@ -77,6 +77,7 @@ def _start_tcp_reference() -> tuple[subprocess.Popen, Client]:
 class BareZenoh:
     """The floor: a bare Zenoh get/reply (8-byte payloads, no codec, reply from the callback) to a
     replier process that is a client of this process's router — the topology of the API's echo app —
+    through a querier declared once (~3k fewer instructions per get than ``session.get``, callgrind),
     taking the first reply without waiting for the query's final message, as the API does.
 
     >>> from mupif_lite.transport import Node, TransportConfig, free_tcp_port
@@ -87,6 +88,8 @@ class BareZenoh:
     def __init__(self, node):
         self.node = node
         self.key = f"{node.namespace}/bench/raw-{os.getpid()}"
+        self._querier = node.session.declare_querier(self.key)
+        self._codec_querier = node.session.declare_querier(self.key + "/codec")
         self.proc = subprocess.Popen([sys.executable, "-m", "mupif_lite.bench_transport", "--raw-replier", self.key,
                                       *node.endpoints])
         deadline = time.monotonic() + 20
@@ -97,15 +100,17 @@ class BareZenoh:
             time.sleep(0.05)
 
     def get(self) -> None:
-        self.node.session.get(self.key, payload=b"12345678").recv()
+        self._querier.get(payload=b"12345678").recv()
 
     def get_with_codec(self) -> None:
         """The same get/reply with the API's encoding of this call on both sides (its request frame, parsed
         by the replier, and a reply frame, :mod:`mupif_lite.frames`): the floor plus the codec, without the
         API around it."""
-        decode_value(self.node.session.get(self.key + "/codec", payload=_TINY_REQUEST).recv().ok.payload.to_bytes())
+        decode_value(self._codec_querier.get(payload=_TINY_REQUEST).recv().ok.payload.to_bytes())
 
     def close(self) -> None:
+        self._querier.undeclare()
+        self._codec_querier.undeclare()
         self.proc.kill()
         self.proc.wait()
 

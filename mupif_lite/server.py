@@ -22,7 +22,7 @@ import zenoh
 from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import InvalidInput
-from .frames import REQUEST_MAGIC, encode_value, parse_request
+from .frames import CALL_METHODS, REQUEST_MAGIC, encode_value, parse_request, request_frame
 from .mesh import Mesh
 from .proxy_api import API_METHODS, CONTROL_METHODS
 from .shm import SHM_TOKEN
@@ -32,6 +32,8 @@ from .transport import (DEFAULT_NAMESPACE, REPLY_PICKUP_S, Node, TransportConfig
 log = logging.getLogger("mupif_lite.server")
 MESH_CACHE_SIZE = 32
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+_METHODS = frozenset(API_METHODS + CONTROL_METHODS)
+_NO_MESHES: frozenset[str] = frozenset()
 _REQUEST_KEYS = ({"method", "args", "kwargs", "meshes"}, {"method", "args", "kwargs", "meshes", "shm"})
 
 
@@ -58,6 +60,9 @@ class Server:
         self.mesh_cache: _MeshCache = _MeshCache()
         self._stop = threading.Event()
         self.calls = 0
+        # the request frames of every argument-free call, from callers with and without our shm token
+        self._known_frames = {request_frame(m, token): (m, bool(token) and node.shm_enabled)
+                              for m in CALL_METHODS for token in {"", SHM_TOKEN}}
         self._queryable = node.session.declare_queryable(self.key)
         self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
         self._thread = threading.Thread(target=self._serve_queries, name=f"serve-{name}", daemon=True)
@@ -65,12 +70,13 @@ class Server:
         log.info("serving %s on %s", type(app).__name__, self.key)
 
     def _serve_queries(self) -> None:
-        while not self._stop.is_set():
+        recv, stopped, handle = self._queryable.recv, self._stop.is_set, self.handle
+        while not stopped():
             try:
-                query = self._queryable.recv()
+                query = recv()
             except Exception:  # the queryable was undeclared or the session closed
                 break
-            self.handle(query)
+            handle(query)
 
     def serve_forever(self) -> None:
         """Block until ``terminate`` or :meth:`stop` (the serving thread does the work)."""
@@ -100,13 +106,15 @@ class Server:
                 if payload is None:
                     raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
                 data = payload.to_bytes()
-                if data[:4] == REQUEST_MAGIC:  # a call without arguments: no codec on the way in
-                    method, token = parse_request(data)
-                    args, kwargs, caller_meshes, reply_shm = [], {}, set(), token == SHM_TOKEN and self.node.shm_enabled
+                framed = self._known_frames.get(data)  # a call without arguments: no codec on the way in
+                if framed is not None:
+                    method, reply_shm = framed
+                    args, kwargs, caller_meshes = (), {}, _NO_MESHES
+                elif data[:4] == REQUEST_MAGIC:
+                    method, token = parse_request(data)  # CodecError for a malformed frame
+                    args, kwargs, caller_meshes, reply_shm = (), {}, _NO_MESHES, False  # a token not ours
                 else:
                     method, args, kwargs, caller_meshes, reply_shm = self._parse(data)
-                if method not in API_METHODS and method not in CONTROL_METHODS:
-                    raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
                 result = self._dispatch(method, args, kwargs)
                 out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
                 if out is None:
@@ -132,6 +140,8 @@ class Server:
         if type(method) is not str or type(args) is not list or type(kwargs) is not dict \
                 or type(meshes) is not list or not all(type(h) is str for h in meshes):
             raise CodecError("request: method must be a str, args a list, kwargs a dict, meshes a list of str")
+        if method not in _METHODS:
+            raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
         # the caller can open our segments exactly when it has our token (same host, /dev/shm and user)
         reply_shm = self.node.shm_enabled and req.get("shm") == SHM_TOKEN
         return method, args, kwargs, set(meshes), reply_shm

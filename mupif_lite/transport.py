@@ -45,6 +45,7 @@ SHM_PAYLOAD_MIN = 256 << 10
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
 _BLOCK = zenoh.CongestionControl.BLOCK
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
+MAX_QUERIERS = 8  # per proxy: one per distinct call timeout
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
 
 
@@ -292,6 +293,8 @@ class AppProxy(ApplicationCalls):
         self._app_has: set[str] = set()            # mesh hashes the app is known to hold
         self._shm_ok = True                        # False once the app said it cannot open our segments
         self._frames: dict[str, bytes] = {}        # request frames of argument-free calls, by method
+        self._queriers: dict[float, zenoh.Querier] = {}  # by timeout
+        self._querier_lock = threading.Lock()
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         if not args and not kwargs:
@@ -367,8 +370,17 @@ class AppProxy(ApplicationCalls):
         return reply["ok"]
 
     def _get(self, payload: bytes, method: str, timeout: float) -> bytes:
-        replies = self.node.session.get(self.key, payload=payload, timeout=timeout,
-                                        congestion_control=_BLOCK, consolidation=_NO_CONSOLIDATION)
+        querier = self._queriers.get(timeout)
+        if querier is None and len(self._queriers) < MAX_QUERIERS:
+            with self._querier_lock:  # call_async threads: one querier per timeout, none dropped mid-query
+                querier = self._queriers.get(timeout) or self.node.session.declare_querier(
+                    self.key, timeout=timeout, congestion_control=_BLOCK, consolidation=_NO_CONSOLIDATION)
+                self._queriers[timeout] = querier
+        if querier is not None:  # key and options resolved once (~3k fewer instructions per get, callgrind)
+            replies = querier.get(payload=payload)
+        else:  # a caller passing ever new timeouts
+            replies = self.node.session.get(self.key, payload=payload, timeout=timeout, congestion_control=_BLOCK,
+                                            consolidation=_NO_CONSOLIDATION)
         try:
             first = replies.recv()  # one app answers: no need to wait for the query's final message
         except zenoh.ZError:  # the query ended with no reply
