@@ -52,13 +52,15 @@ _C_SCANNER = json.scanner.c_make_scanner and json.scanner.c_make_scanner(json.JS
 _PADS = [b"\0" * i for i in range(8)]
 
 
-def _json_bytes(obj: Any) -> bytes:
+def json_bytes(obj: Any) -> bytes:
+    """Compact JSON of a plain tree (:func:`is_plain`), as UTF-8."""
     if _C_ENCODER is None:
         return _PY_ENCODER.encode(obj).encode()
     return "".join(_C_ENCODER(obj, 0)).encode()
 
 
-def _json_value(text: str) -> Any:
+def json_value(text: str) -> Any:
+    """The value of one JSON document (``json.loads`` without building a decoder per call)."""
     if _C_SCANNER is None:
         return json.loads(text)
     try:
@@ -163,7 +165,7 @@ class _Writer:
                           "cells": [[name, self.array(conn)] for name, conn in mesh.cells]}}
 
 
-def _is_plain(obj: Any) -> bool:
+def is_plain(obj: Any) -> bool:
     """True if ``obj`` is its own JSON tree: str, int, bool, None, finite floats, and lists and
     str-keyed dicts (no '$' keys) of them. Tuples, arrays and objects need the writer."""
     t = type(obj)
@@ -174,12 +176,12 @@ def _is_plain(obj: Any) -> bool:
     try:
         if t is list:
             for x in obj:
-                if not _is_plain(x):
+                if not is_plain(x):
                     return False
             return True
         if t is dict:
             for k, v in obj.items():
-                if type(k) is not str or k[:1] == "$" or not _is_plain(v):
+                if type(k) is not str or k[:1] == "$" or not is_plain(v):
                     return False
             return True
     except RecursionError:
@@ -193,8 +195,8 @@ def encode(obj: Any, known_meshes: set[str] | None = None,
 
     ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view)`` for the array buffers: they
     are written there (the only copy) and the message carries ``ref`` instead of the buffers."""
-    if _is_plain(obj):  # JSON as it is (most small calls): no walk that rebuilds it
-        header = _json_bytes({"v": 1, "body": obj, "buffers": []})
+    if is_plain(obj):  # JSON as it is (most small calls): no walk that rebuilds it
+        header = json_bytes({"v": 1, "body": obj, "buffers": []})
         return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]))
     w = _Writer(known_meshes)
     body = w.tree(obj)
@@ -209,9 +211,9 @@ def encode(obj: Any, known_meshes: set[str] | None = None,
         for a, d in zip(w.buffers, descs):
             if a.nbytes:
                 view[d["offset"]:d["offset"] + a.nbytes] = memoryview(a).cast("B")
-        header = _json_bytes({"v": 1, "body": body, "buffers": descs, "shm": ref})
+        header = json_bytes({"v": 1, "body": body, "buffers": descs, "shm": ref})
         return b"".join((MAGIC, struct.pack("<I", len(header)), header))
-    header = _json_bytes({"v": 1, "body": body, "buffers": descs})
+    header = json_bytes({"v": 1, "body": body, "buffers": descs})
     parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]]
     for a in w.buffers:
         parts.append(memoryview(a).cast("B") if a.nbytes else b"")
@@ -375,7 +377,7 @@ def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | N
         raise CodecError(f"header length {hlen} exceeds the message ({n} bytes)")
     raw = bytes(data[8:8 + hlen])
     try:
-        header = _json_value(raw.decode("utf-8"))
+        header = json_value(raw.decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, int longer than 4300 digits
         raise CodecError(f"header is not valid UTF-8 JSON: {exc}") from None
     if type(header) is not dict or header.keys() not in _HEADER_KEYS or header["v"] != 1:

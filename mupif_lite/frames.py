@@ -8,6 +8,13 @@ Request without arguments (``getCriticalTimeStep()``, ``getMetadata()``, ``termi
 
 It carries no mesh hashes: a reply to it sends any mesh in full (no argument-free method returns one).
 
+Request whose arguments are plain JSON (str, int, bool, None, finite floats, lists and str-keyed dicts of
+them: ``getField("displacement", 0.1, 0)``, ``getProperty(...)``, ``initialize(rows=3)``)::
+
+    b"MPLa" | uint8 method index | uint8 token length (0 or 16) | shm token | UTF-8 JSON [args, kwargs, meshes]
+
+``meshes``: the hashes the caller holds, as in the codec's request.
+
 Reply whose value is None, a bool, an int that fits int64 or a float (every ``set*``, ``solveStep``,
 ``finishStep``, ``initialize``, ``getCriticalTimeStep``, ``ping``): the transport's ``{"ok": value}``::
 
@@ -23,15 +30,19 @@ or with an unknown tag or method raises :class:`CodecError`, never another excep
 (0.5, None, -3)
 >>> parse_request(request_frame("getCriticalTimeStep", ""))
 ('getCriticalTimeStep', '')
+>>> parse_args_request(args_request_frame("getField", "", ["displacement", 0.1, 0], {}, []))
+('getField', '', ['displacement', 0.1, 0], {}, [])
 """
 from __future__ import annotations
 
 import struct
 
+from .codec import is_plain, json_bytes, json_value
 from .errors import CodecError
 from .proxy_api import API_METHODS, CONTROL_METHODS
 
 REQUEST_MAGIC = b"MPLr"
+ARGS_MAGIC = b"MPLa"
 VALUE_MAGIC = b"MPLv"
 CALL_METHODS = API_METHODS + CONTROL_METHODS
 _METHOD_INDEX = {m: i for i, m in enumerate(CALL_METHODS)}
@@ -64,6 +75,39 @@ def parse_request(data: bytes) -> tuple[str, str]:
     if not token.isalnum() and token:
         raise CodecError("request frame: shm token must be ASCII letters and digits")
     return CALL_METHODS[index], token.decode("ascii")
+
+
+def args_request_frame(method: str, shm_token: str, args: list, kwargs: dict, meshes: list[str]) -> bytes | None:
+    """The frame of ``method(*args, **kwargs)``, or None when an argument needs the codec (arrays, objects,
+    tuples, non-finite floats) or the method is unknown (the codec's request gets the server's error)."""
+    index = _METHOD_INDEX.get(method)
+    if index is None or not (is_plain(args) and is_plain(kwargs)):
+        return None
+    token = shm_token.encode("ascii")
+    return b"".join((ARGS_MAGIC, bytes((index, len(token))), token, json_bytes([args, kwargs, meshes])))
+
+
+def parse_args_request(data: bytes) -> tuple[str, str, list, dict, list[str]]:
+    """``(method, shm token, args, kwargs, meshes)`` of an arguments frame (``data`` starts with
+    :data:`ARGS_MAGIC`)."""
+    if len(data) < 6:
+        raise CodecError(f"arguments frame: shorter than its 6-byte prefix ({len(data)} bytes)")
+    index, token_len = data[4], data[5]
+    if index >= len(CALL_METHODS):
+        raise CodecError(f"arguments frame: method index {index} out of range (0..{len(CALL_METHODS) - 1})")
+    if token_len not in _TOKEN_LENGTHS or len(data) < 6 + token_len:
+        raise CodecError(f"arguments frame: shm token length {token_len} (expected 0 or 16) or frame too short")
+    token = data[6:6 + token_len]
+    if token and not token.isalnum():
+        raise CodecError("arguments frame: shm token must be ASCII letters and digits")
+    try:
+        body = json_value(data[6 + token_len:].decode("utf-8"))
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, ints over 4300 digits
+        raise CodecError(f"arguments frame: not valid UTF-8 JSON: {exc}") from None
+    if type(body) is not list or len(body) != 3 or type(body[0]) is not list or type(body[1]) is not dict \
+            or type(body[2]) is not list or not all(type(h) is str for h in body[2]):
+        raise CodecError("arguments frame: expected [args (list), kwargs (dict), meshes (list of str)]")
+    return CALL_METHODS[index], token.decode("ascii"), body[0], body[1], body[2]
 
 
 def encode_value(value: object) -> bytes | None:

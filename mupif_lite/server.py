@@ -22,7 +22,8 @@ import zenoh
 from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import InvalidInput
-from .frames import CALL_METHODS, REQUEST_MAGIC, encode_value, parse_request, request_frame
+from .frames import (ARGS_MAGIC, CALL_METHODS, REQUEST_MAGIC, encode_value, parse_args_request, parse_request,
+                     request_frame)
 from .mesh import Mesh
 from .proxy_api import API_METHODS, CONTROL_METHODS
 from .shm import SHM_TOKEN
@@ -110,6 +111,9 @@ class Server:
                 if framed is not None:
                     method, reply_shm = framed
                     args, kwargs, caller_meshes = (), {}, _NO_MESHES
+                elif data[:4] == ARGS_MAGIC:  # plain arguments: their JSON, no codec walk
+                    method, token, args, kwargs, meshes = parse_args_request(data)
+                    caller_meshes, reply_shm = set(meshes), token == SHM_TOKEN and self.node.shm_enabled
                 elif data[:4] == REQUEST_MAGIC:
                     method, token = parse_request(data)  # CodecError for a malformed frame
                     args, kwargs, caller_meshes, reply_shm = (), {}, _NO_MESHES, False  # a token not ours

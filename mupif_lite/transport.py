@@ -31,8 +31,8 @@ import zenoh
 
 from . import errors as _errors
 from .codec import CodecError, decode, encode
-from .errors import AppDied, AppNotFound, CallTimeout, InvalidInput, RemoteError
-from .frames import CALL_METHODS, VALUE_MAGIC, decode_value, request_frame
+from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
+from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value, request_frame
 from .mesh import Mesh
 from .proxy_api import ApplicationCalls
 from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmUnavailable, remove_own_segments
@@ -293,12 +293,11 @@ class AppProxy(ApplicationCalls):
         self._app_has: set[str] = set()            # mesh hashes the app is known to hold
         self._shm_ok = True                        # False once the app said it cannot open our segments
         self._frames: dict[str, bytes] = {}        # request frames of argument-free calls, by method
+        self._token = SHM_TOKEN if self.node.shm_enabled else ""
         self._queriers: dict[float, zenoh.Querier] = {}  # by timeout
         self._querier_lock = threading.Lock()
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
-        if not args and not kwargs:
-            return self._call_without_arguments(method, self.timeouts.get(method, self.timeout))
         return self.call(method, *args, kwargs=kwargs)
 
     def ping(self) -> float:
@@ -322,10 +321,21 @@ class AppProxy(ApplicationCalls):
     def call(self, method: str, *args: Any, kwargs: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         timeout = timeout if timeout is not None else self.timeouts.get(method, self.timeout)
         if not args and not kwargs:
-            return self._call_without_arguments(method, timeout)
-        request = {"method": method, "args": list(args), "kwargs": kwargs or {}, "meshes": list(self._mesh_cache)}
-        if self.node.shm_enabled:
-            request["shm"] = SHM_TOKEN  # the app may reply through shared memory when it has the same token
+            frame = self._frames.get(method)
+            if frame is None and method in CALL_METHODS:
+                frame = self._frames[method] = request_frame(method, self._token)
+        else:  # plain arguments (names, times, numbers): a frame with their JSON, no codec walk
+            frame = args_request_frame(method, self._token, list(args), kwargs or {}, list(self._mesh_cache))
+        if frame is not None:
+            return self._reply_value(self._get(frame, method, timeout), method)
+        return self._call_with_codec(method, args, kwargs or {}, timeout)
+
+    def _call_with_codec(self, method: str, args: tuple, kwargs: dict[str, Any], timeout: float) -> Any:
+        """A request with arrays or objects (fields, meshes, time steps): the codec, shared memory for large
+        arrays, and a resend when the app cannot open our segments or has lost a mesh."""
+        request = {"method": method, "args": list(args), "kwargs": kwargs, "meshes": list(self._mesh_cache)}
+        if self._token:
+            request["shm"] = self._token  # the app may reply through shared memory when it has the same token
         for attempt in range(3):
             refs: list = []
             shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None  # arrays travel only in arguments
@@ -336,8 +346,7 @@ class AppProxy(ApplicationCalls):
                 self.node.shm_abandon(refs)
                 raise
             if got[:4] == VALUE_MAGIC:
-                self._app_has.update(_mesh_hashes(request))
-                return decode_value(got)
+                break
             reply = self._decode_reply(got, method)
             error_type = reply["error"].get("type") if "error" in reply else None
             if error_type == ShmUnavailable.__name__ and self._shm_ok:
@@ -349,20 +358,10 @@ class AppProxy(ApplicationCalls):
                 continue
             break
         self._app_has.update(_mesh_hashes(request))  # meshes travel only in arguments
-        if "error" in reply:
-            raise rebuild_error(reply["error"])
-        return reply.get("ok")
+        return self._reply_value(got, method)
 
-    def _call_without_arguments(self, method: str, timeout: float) -> Any:
-        """The tiny call: a precomputed request frame (:mod:`mupif_lite.frames`), no codec unless the reply
-        needs it."""
-        frame = self._frames.get(method)
-        if frame is None:
-            if method not in CALL_METHODS:
-                raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(CALL_METHODS)}")
-            frame = self._frames[method] = request_frame(method, SHM_TOKEN if self.node.shm_enabled else "")
-        got = self._get(frame, method, timeout)
-        if got[:4] == VALUE_MAGIC:
+    def _reply_value(self, got: bytes, method: str) -> Any:
+        if got[:4] == VALUE_MAGIC:  # None, bool, int, float: no codec
             return decode_value(got)
         reply = self._decode_reply(got, method)
         if "error" in reply:

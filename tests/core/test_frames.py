@@ -1,16 +1,17 @@
-"""Tiny frames (mupif_lite.frames): exact round trips of what they carry, the codec for everything else, and
+"""Frames (mupif_lite.frames): exact round trips of what they carry, the codec for everything else, and
 CodecError (never another exception) for any malformed frame."""
 from __future__ import annotations
 
 import struct
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mupif_lite import CodecError
-from mupif_lite.frames import (CALL_METHODS, REQUEST_MAGIC, VALUE_MAGIC, decode_value, encode_value, parse_request,
-                               request_frame)
+from mupif_lite.frames import (ARGS_MAGIC, CALL_METHODS, REQUEST_MAGIC, VALUE_MAGIC, args_request_frame, decode_value,
+                               encode_value, parse_args_request, parse_request, request_frame)
 
 SETTINGS = settings(max_examples=200, deadline=None)
 TOKEN = "0123456789abcdef"
@@ -82,3 +83,46 @@ def test_any_bytes_after_a_magic_decode_or_raise_codec_error(tail):
         assert not (len(tail) in (1, 17) and tail[0] < len(CALL_METHODS) and (len(tail) == 1 or tail[1:].isalnum()))
     else:
         assert request_frame(method, token) == REQUEST_MAGIC + tail
+
+
+@pytest.mark.parametrize("args, kwargs", [(["displacement", 0.1, 0], {}), ([], {"rows": 3, "name": "a"}),
+                                          ([[1, 2.5], {"mode": "add"}, None, True], {"x": [None]})])
+def test_arguments_frames_round_trip(args, kwargs):
+    frame = args_request_frame("getField", TOKEN, args, kwargs, ["h1", "h2"])
+    assert parse_args_request(frame) == ("getField", TOKEN, args, kwargs, ["h1", "h2"])
+
+
+@pytest.mark.parametrize("args, kwargs", [([float("nan")], {}), ([(1, 2)], {}), ([np.zeros(2)], {}), ([], {"$nd": 0}),
+                                          ([{1: 2}], {}), ([2 ** 70 * 1.0, object()], {})])
+def test_arguments_that_need_the_codec_get_no_frame(args, kwargs):
+    assert args_request_frame("getField", "", args, kwargs, []) is None
+    assert args_request_frame("__class__", "", [1], {}, []) is None  # unknown: the codec's request, the server's error
+
+
+@pytest.mark.parametrize("frame, message", [
+    (ARGS_MAGIC + b"\x00", "shorter than its 6-byte prefix"),
+    (ARGS_MAGIC + bytes([len(CALL_METHODS), 0]) + b"[[],{},[]]", "out of range"),
+    (ARGS_MAGIC + b"\x00\x05abcde[[],{},[]]", "token length 5"),
+    (ARGS_MAGIC + b"\x00\x10" + b"0123456789abcde", "frame too short"),
+    (ARGS_MAGIC + b"\x00\x10" + b"0123456789abcde\xff" + b"[[],{},[]]", "ASCII letters and digits"),
+    (ARGS_MAGIC + b"\x00\x00" + b"[[],{},[]", "not valid UTF-8 JSON"),
+    (ARGS_MAGIC + b"\x00\x00" + b"\xff", "not valid UTF-8 JSON"),
+    (ARGS_MAGIC + b"\x00\x00" + b"[[],{},[]] x", "not valid UTF-8 JSON"),
+    (ARGS_MAGIC + b"\x00\x00" + b"[" * 100000, "not valid UTF-8 JSON"),
+    (ARGS_MAGIC + b"\x00\x00" + b"[[],[],[]]", "expected \\[args"),
+    (ARGS_MAGIC + b"\x00\x00" + b"[[],{},[1]]", "expected \\[args"),
+    (ARGS_MAGIC + b"\x00\x00" + b"{}", "expected \\[args"),
+])
+def test_malformed_arguments_frames_raise_codec_error(frame, message):
+    with pytest.raises(CodecError, match=message):
+        parse_args_request(frame)
+
+
+@given(st.binary(max_size=40))
+@SETTINGS
+def test_any_bytes_after_the_arguments_magic_parse_or_raise_codec_error(tail):
+    try:
+        method, token, args, kwargs, meshes = parse_args_request(ARGS_MAGIC + tail)
+    except CodecError:
+        return
+    assert method in CALL_METHODS and type(args) is list and type(kwargs) is dict and all(type(h) is str for h in meshes)

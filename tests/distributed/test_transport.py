@@ -15,7 +15,7 @@ import pytest
 from mupif_lite import (AppDied, CallTimeout, Field, InstabilityError, InvalidInput, Mesh, Property, TimeStep,
                         UnknownQuantity)
 from mupif_lite.codec import decode, encode
-from mupif_lite.frames import REQUEST_MAGIC, decode_value, encode_value, request_frame
+from mupif_lite.frames import ARGS_MAGIC, REQUEST_MAGIC, decode_value, encode_value, request_frame
 from mupif_lite.launch import Launcher, launch
 from mupif_lite.transport import rpc_key
 
@@ -128,12 +128,14 @@ def test_malformed_messages_get_error_replies_and_the_app_keeps_serving(run, ech
                encode({"method": "getField", "args": [1, 2, 3, 4, 5], "kwargs": {}, "meshes": []}),
                # tiny frames (mupif_lite.frames): truncated, unknown method index, bad token, a reply frame as request
                REQUEST_MAGIC, REQUEST_MAGIC + b"\xff", REQUEST_MAGIC + b"\x00abc", REQUEST_MAGIC + b"\x00" + b"\xff" * 16,
-               encode_value(0.5)]
+               encode_value(0.5), ARGS_MAGIC + b"\x00\x00[[],{}", ARGS_MAGIC + b"\x04\x00[[1, 2, 3, 4, 5], {}, []]",
+               ARGS_MAGIC + b"\x00\x00" + b"[" * 100000, ARGS_MAGIC + b"\x05\x00[[\"nope\", 0.0, 0], {}, []]"]
     for payload in garbage:
         replies = [r for r in session.get(key, payload=payload or None, timeout=5.0)]
         assert len(replies) == 1 and replies[0].ok is not None
         reply = decode(replies[0].ok.payload.to_bytes())
-        assert set(reply) == {"error"} and reply["error"]["type"] in ("CodecError", "InvalidInput", "TypeError")
+        assert set(reply) == {"error"} and reply["error"]["type"] in ("CodecError", "InvalidInput", "TypeError",
+                                                                             "UnknownQuantity")
     assert echo.getCriticalTimeStep() == 0.5
     # a well-formed frame gets a reply frame with the value
     replies = list(session.get(key, payload=request_frame("getCriticalTimeStep", ""), timeout=5.0))
