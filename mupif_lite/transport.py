@@ -12,7 +12,9 @@ process (or ``mupif-lite router``) opens a *router* session on 127.0.0.1 and app
 
 Requests are ``{"method", "args", "kwargs", "meshes"}`` (``meshes``: hashes the caller holds, so a
 reply refers to them instead of resending); replies are ``{"ok": value}`` or ``{"error": {"type",
-"message", "traceback"}}``. A get with zero replies means the app is gone: :class:`AppDied`.
+"message", "traceback"}}``. Calls without arguments or with plain JSON arguments, and replies whose
+value is None, a bool, an int or a float, travel as frames (:mod:`mupif_lite.frames`) instead of codec
+messages. A get with zero replies means the app is gone: :class:`AppDied`.
 """
 from __future__ import annotations
 
