@@ -300,7 +300,16 @@ class AppProxy(ApplicationCalls):
         self._querier_lock = threading.Lock()
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
-        return self.call(method, *args, kwargs=kwargs)
+        if args or kwargs:
+            return self.call(method, *args, kwargs=kwargs)
+        # the tiny call, inlined (two Python frames fewer): a precomputed request frame, a reply frame back
+        frame = self._frames.get(method)
+        if frame is None:
+            frame = self._frames[method] = request_frame(method, self._token)  # an API method: always known
+        got = self._get(frame, method, self.timeouts.get(method, self.timeout))
+        if got[:4] == VALUE_MAGIC:
+            return decode_value(got)
+        return self._reply_value(got, method)
 
     def ping(self) -> float:
         return self.call("ping")
