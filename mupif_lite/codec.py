@@ -28,7 +28,7 @@ from .errors import CodecError
 from .field import Field
 from .mesh import Mesh
 from .property import Property
-from .quantities import KIND_SHAPES, quantities, register_quantity
+from .quantities import KIND_SHAPES, is_registered, register_quantity
 from .timestep import TimeStep
 
 MAGIC = b"MPL1"
@@ -233,23 +233,23 @@ class _Reader:
         self.arrays: list[np.ndarray] = [self._buffer(i, d) for i, d in enumerate(descs)]
 
     def _buffer(self, i: int, d: Any) -> np.ndarray:
-        if not isinstance(d, dict) or set(d) != {"dtype", "shape", "offset", "nbytes"}:
+        if type(d) is not dict or d.keys() != _DESC_KEYS:
             raise CodecError(f"buffer {i}: descriptor must have dtype, shape, offset, nbytes")
         dt, shape, off, nb = d["dtype"], d["shape"], d["offset"], d["nbytes"]
         if dt not in _ALLOWED_DTYPES:
             raise CodecError(f"buffer {i}: dtype {dt!r} not allowed")
-        if not (isinstance(shape, list) and len(shape) <= _MAX_DIMS
-                and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+        if not (type(shape) is list and len(shape) <= _MAX_DIMS and all(type(s) is int and s >= 0 for s in shape)):
             raise CodecError(f"buffer {i}: shape must be a list of at most {_MAX_DIMS} non-negative ints, got {str(shape)[:80]}")
-        if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in (off, nb)):
+        if not (type(off) is int and type(nb) is int and off >= 0 and nb >= 0):
             raise CodecError(f"buffer {i}: offset and nbytes must be non-negative ints")
         dtype = np.dtype(dt)
-        if math.prod(shape) * dtype.itemsize != nb:
-            raise CodecError(f"buffer {i}: shape {shape} of {dt} needs {math.prod(shape) * dtype.itemsize} bytes, header says {nb}")
+        count = math.prod(shape)
+        if count * dtype.itemsize != nb:
+            raise CodecError(f"buffer {i}: shape {shape} of {dt} needs {count * dtype.itemsize} bytes, header says {nb}")
         start = self.base + off
         if start + nb > len(self.data):
             raise CodecError(f"buffer {i}: bytes {start}..{start + nb} lie beyond the message end {len(self.data)}")
-        a = np.frombuffer(self.data, dtype=dtype, count=math.prod(shape), offset=start).reshape(tuple(shape))
+        a = np.frombuffer(self.data, dtype=dtype, count=count, offset=start).reshape(shape)
         return a.copy() if self.copy else a
 
     def tree(self, node: Any) -> Any:
@@ -267,8 +267,7 @@ class _Reader:
         raise CodecError(f"unexpected JSON value of type {t.__name__}")
 
     def nd(self, node: Any) -> np.ndarray:
-        if not (isinstance(node, dict) and set(node) == {"$nd"} and isinstance(node["$nd"], int)
-                and not isinstance(node["$nd"], bool)):
+        if not (type(node) is dict and len(node) == 1 and type(node.get("$nd")) is int):
             raise CodecError(f"expected an array reference, got {str(node)[:80]}")
         i = node["$nd"]
         if not 0 <= i < len(self.arrays):
@@ -276,7 +275,7 @@ class _Reader:
         return self.arrays[i]
 
     def _obj(self, val: Any, keys: set[str], what: str) -> dict[str, Any]:
-        if not isinstance(val, dict) or set(val) != keys:
+        if type(val) is not dict or val.keys() != keys:
             got = sorted(val) if isinstance(val, dict) else type(val).__name__
             raise CodecError(f"{what}: expected keys {sorted(keys)}, got {got}")
         return val
@@ -350,7 +349,7 @@ class _Reader:
 def _learn_quantity(name: str, unit: Any, component_shape: tuple[int, ...] | None) -> None:
     """A quantity registered by the sender but not here (an app's own id): register it with the unit it
     came with and the kind its values have, so the registry extends itself across processes."""
-    if name in quantities():
+    if is_registered(name):
         return
     if not (0 < len(name) <= 64 and name.replace("_", "").isalnum()):
         raise CodecError(f"quantity id {name[:80]!r} is not a short identifier")
@@ -358,6 +357,7 @@ def _learn_quantity(name: str, unit: Any, component_shape: tuple[int, ...] | Non
     register_quantity(name, kind, unit if isinstance(unit, str) else "1", "learnt from a message")
 
 
+_DESC_KEYS = frozenset(("dtype", "shape", "offset", "nbytes"))
 _HEADER_KEYS = ({"v", "body", "buffers"}, {"v", "body", "buffers", "shm"})
 
 

@@ -71,6 +71,11 @@ def quantities() -> dict[str, Quantity]:
     return dict(_REGISTRY)
 
 
+def is_registered(name: str) -> bool:
+    """Whether ``name`` is a registered quantity id (without copying the registry, as ``quantities()`` does)."""
+    return name in _REGISTRY
+
+
 # The quantities both DEM backends and the FEM app agree on (DESIGN.md). Units are SI.
 for _name, _kind, _unit, _desc in [
     ("displacement", "vector", "m", "nodal or particle displacement"),
