@@ -302,14 +302,9 @@ class AppProxy(ApplicationCalls):
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         if args or kwargs:
             return self.call(method, *args, kwargs=kwargs)
-        # the tiny call, inlined (two Python frames fewer): a precomputed request frame, a reply frame back
-        frame = self._frames.get(method)
-        if frame is None:
-            frame = self._frames[method] = request_frame(method, self._token)  # an API method: always known
-        got = self._get(frame, method, self.timeouts.get(method, self.timeout))
-        if got[:4] == VALUE_MAGIC:
-            return decode_value(got)
-        return self._reply_value(got, method)
+        # the tiny call without call()'s argument handling (one Python frame fewer)
+        frame = self._frames.get(method) or self._argument_free_frame(method)
+        return self._reply_value(self._get(frame, method, self.timeouts.get(method, self.timeout)), method)
 
     def ping(self) -> float:
         return self.call("ping")
@@ -332,14 +327,20 @@ class AppProxy(ApplicationCalls):
     def call(self, method: str, *args: Any, kwargs: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         timeout = timeout if timeout is not None else self.timeouts.get(method, self.timeout)
         if not args and not kwargs:
-            frame = self._frames.get(method)
-            if frame is None and method in CALL_METHODS:
-                frame = self._frames[method] = request_frame(method, self._token)
+            frame = self._frames.get(method) or self._argument_free_frame(method)
         else:  # plain arguments (names, times, numbers): a frame with their JSON, no codec walk
             frame = args_request_frame(method, self._token, list(args), kwargs or {}, list(self._mesh_cache))
         if frame is not None:
             return self._reply_value(self._get(frame, method, timeout), method)
         return self._call_with_codec(method, args, kwargs or {}, timeout)
+
+    def _argument_free_frame(self, method: str) -> bytes | None:
+        """The request frame of ``method()``, built once; None for a name the API does not have (its codec
+        request gets the app's error)."""
+        if method not in CALL_METHODS:
+            return None
+        frame = self._frames[method] = request_frame(method, self._token)
+        return frame
 
     def _call_with_codec(self, method: str, args: tuple, kwargs: dict[str, Any], timeout: float) -> Any:
         """A request with arrays or objects (fields, meshes, time steps): the codec, shared memory for large
