@@ -85,14 +85,14 @@ class BareZenoh:
     >>> bare = BareZenoh(node); bare.get(); bare.close(); node.close()
     """
 
-    def __init__(self, node):
+    def __init__(self, node, start_timeout: float = 20.0):
         self.node = node
         self.key = f"{node.namespace}/bench/raw-{os.getpid()}"
         self._querier = node.session.declare_querier(self.key)
         self._codec_querier = node.session.declare_querier(self.key + "/codec")
         self.proc = subprocess.Popen([sys.executable, "-m", "mupif_lite.bench_transport", "--raw-replier", self.key,
                                       *node.endpoints])
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + start_timeout
         while not list(node.session.get(self.key, payload=b"ping")):
             if time.monotonic() > deadline:
                 self.close()
