@@ -22,6 +22,8 @@ import zenoh
 from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode
 from .errors import InvalidInput, MupifError
+from .frames import (ARGS_MAGIC, CALL_METHODS, REQUEST_MAGIC, encode_value, parse_args_request, parse_request,
+                     request_frame)
 from .mesh import Mesh
 from .proxy_api import API_METHODS, CONTROL_METHODS
 from .security import Credentials
@@ -33,6 +35,8 @@ from .transport import (DEFAULT_NAMESPACE, REPLY_PICKUP_S, Node, TransportConfig
 log = logging.getLogger("mupif_lite.server")
 MESH_CACHE_SIZE = 32
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+_METHODS = frozenset(API_METHODS + CONTROL_METHODS)
+_NO_MESHES: frozenset[str] = frozenset()
 _REQUEST_KEYS = ({"method", "args", "kwargs", "meshes"}, {"method", "args", "kwargs", "meshes", "shm"})
 
 
@@ -59,6 +63,9 @@ class Server:
         self.mesh_cache: _MeshCache = _MeshCache()
         self._stop = threading.Event()
         self.calls = 0
+        # the request frames of every argument-free call, from callers with and without our shm token
+        self._known_frames = {request_frame(m, token): (m, bool(token) and node.shm_enabled)
+                              for m in CALL_METHODS for token in {"", SHM_TOKEN}}
         self._queryable = node.session.declare_queryable(self.key)
         self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
         self._thread = threading.Thread(target=self._serve_queries, name=f"serve-{name}", daemon=True)
@@ -66,12 +73,13 @@ class Server:
         log.info("serving %s on %s", type(app).__name__, self.key)
 
     def _serve_queries(self) -> None:
-        while not self._stop.is_set():
+        recv, stopped, handle = self._queryable.recv, self._stop.is_set, self.handle
+        while not stopped():
             try:
-                query = self._queryable.recv()
+                query = recv()
             except Exception:  # the queryable was undeclared or the session closed
                 break
-            self.handle(query)
+            handle(query)
 
     def serve_forever(self) -> None:
         """Block until ``terminate`` or :meth:`stop` (the serving thread does the work)."""
@@ -97,10 +105,27 @@ class Server:
         method = "?"
         try:
             try:
-                method, args, kwargs, caller_meshes, reply_shm = self._parse(query)
+                payload = query.payload
+                if payload is None:
+                    raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
+                data = payload.to_bytes()
+                framed = self._known_frames.get(data)  # a call without arguments: no codec on the way in
+                if framed is not None:
+                    method, reply_shm = framed
+                    args, kwargs, caller_meshes = (), {}, _NO_MESHES
+                elif data[:4] == ARGS_MAGIC:  # plain arguments: their JSON, no codec walk
+                    method, token, args, kwargs, meshes = parse_args_request(data)
+                    caller_meshes, reply_shm = set(meshes), token == SHM_TOKEN and self.node.shm_enabled
+                elif data[:4] == REQUEST_MAGIC:
+                    method, token = parse_request(data)  # CodecError for a malformed frame
+                    args, kwargs, caller_meshes, reply_shm = (), {}, _NO_MESHES, False  # a token not ours
+                else:
+                    method, args, kwargs, caller_meshes, reply_shm = self._parse(data)
                 result = self._dispatch(method, args, kwargs)
-                out = encode({"ok": result}, known_meshes=caller_meshes,
-                             shm=self.node.shm_alloc(REPLY_PICKUP_S) if reply_shm else None)
+                out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
+                if out is None:
+                    out = encode({"ok": result}, known_meshes=caller_meshes,
+                                 shm=self.node.shm_alloc(REPLY_PICKUP_S) if reply_shm else None)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:
@@ -113,18 +138,15 @@ class Server:
         if method == "terminate":
             self._stop.set()
 
-    def _parse(self, query: zenoh.Query) -> tuple[str, list, dict, set[str], bool]:
-        payload = query.payload
-        if payload is None:
-            raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
-        req = decode(payload.to_bytes(), mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
+    def _parse(self, data: bytes) -> tuple[str, list, dict, set[str], bool]:
+        req = decode(data, mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)
         if type(req) is not dict or req.keys() not in _REQUEST_KEYS:
             raise CodecError("request must be {method, args, kwargs, meshes[, shm]}")
         method, args, kwargs, meshes = req["method"], req["args"], req["kwargs"], req["meshes"]
         if type(method) is not str or type(args) is not list or type(kwargs) is not dict \
                 or type(meshes) is not list or not all(type(h) is str for h in meshes):
             raise CodecError("request: method must be a str, args a list, kwargs a dict, meshes a list of str")
-        if method not in API_METHODS and method not in CONTROL_METHODS:
+        if method not in _METHODS:
             raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
         # the caller can open our segments exactly when it has our token (same host, /dev/shm and user)
         reply_shm = self.node.shm_enabled and req.get("shm") == SHM_TOKEN

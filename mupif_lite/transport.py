@@ -12,7 +12,9 @@ process (or ``mupif-lite router``) opens a *router* session on 127.0.0.1 and app
 
 Requests are ``{"method", "args", "kwargs", "meshes"}`` (``meshes``: hashes the caller holds, so a
 reply refers to them instead of resending); replies are ``{"ok": value}`` or ``{"error": {"type",
-"message", "traceback"}}``. A get with zero replies means the app is gone: :class:`AppDied`.
+"message", "traceback"}}``. Calls without arguments or with plain JSON arguments, and replies whose
+value is None, a bool, an int or a float, travel as frames (:mod:`mupif_lite.frames`) instead of codec
+messages. A get with zero replies means the app is gone: :class:`AppDied`.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ import zenoh
 from . import errors as _errors
 from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
+from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value, request_frame
 from .mesh import Mesh
 from .proxy_api import ApplicationCalls
 from .security import Credentials
@@ -43,6 +46,9 @@ QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when somet
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
 SHM_PAYLOAD_MIN = 256 << 10
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
+_BLOCK = zenoh.CongestionControl.BLOCK
+_NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
+MAX_QUERIERS = 8  # per proxy: one per distinct call timeout
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
 
 
@@ -309,9 +315,17 @@ class AppProxy(ApplicationCalls):
         self._mesh_cache: dict[str, Mesh] = {}     # meshes received from the app
         self._app_has: set[str] = set()            # mesh hashes the app is known to hold
         self._shm_ok = True                        # False once the app said it cannot open our segments
+        self._frames: dict[str, bytes] = {}        # request frames of argument-free calls, by method
+        self._token = SHM_TOKEN if self.node.shm_enabled else ""
+        self._queriers: dict[float, zenoh.Querier] = {}  # by timeout
+        self._querier_lock = threading.Lock()
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
-        return self.call(method, *args, kwargs=kwargs)
+        if args or kwargs:
+            return self.call(method, *args, kwargs=kwargs)
+        # the tiny call without call()'s argument handling (one Python frame fewer)
+        frame = self._frames.get(method) or self._argument_free_frame(method)
+        return self._reply_value(self._get(frame, method, self.timeouts.get(method, self.timeout)), method)
 
     def ping(self) -> float:
         return self.call("ping")
@@ -333,18 +347,40 @@ class AppProxy(ApplicationCalls):
 
     def call(self, method: str, *args: Any, kwargs: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         timeout = timeout if timeout is not None else self.timeouts.get(method, self.timeout)
-        request = {"method": method, "args": list(args), "kwargs": kwargs or {}, "meshes": list(self._mesh_cache)}
-        if self.node.shm_enabled:
-            request["shm"] = SHM_TOKEN  # the app may reply through shared memory when it has the same token
+        if not args and not kwargs:
+            frame = self._frames.get(method) or self._argument_free_frame(method)
+        else:  # plain arguments (names, times, numbers): a frame with their JSON, no codec walk
+            frame = args_request_frame(method, self._token, list(args), kwargs or {}, list(self._mesh_cache))
+        if frame is not None:
+            return self._reply_value(self._get(frame, method, timeout), method)
+        return self._call_with_codec(method, args, kwargs or {}, timeout)
+
+    def _argument_free_frame(self, method: str) -> bytes | None:
+        """The request frame of ``method()``, built once; None for a name the API does not have (its codec
+        request gets the app's error)."""
+        if method not in CALL_METHODS:
+            return None
+        frame = self._frames[method] = request_frame(method, self._token)
+        return frame
+
+    def _call_with_codec(self, method: str, args: tuple, kwargs: dict[str, Any], timeout: float) -> Any:
+        """A request with arrays or objects (fields, meshes, time steps): the codec, shared memory for large
+        arrays, and a resend when the app cannot open our segments or has lost a mesh."""
+        request = {"method": method, "args": list(args), "kwargs": kwargs, "meshes": list(self._mesh_cache)}
+        if self._token:
+            request["shm"] = self._token  # the app may reply through shared memory when it has the same token
         for attempt in range(3):
             refs: list = []
-            shm = self.node.shm_alloc(refs=refs) if self._shm_ok and (args or kwargs) else None  # arrays travel only in arguments
+            shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None  # arrays travel only in arguments
             payload = encode(request, known_meshes=self._app_has, shm=shm)
             try:
-                reply = self._get(payload, method, timeout)
+                got = self._get(payload, method, timeout)
             except AppDied:
                 self.node.shm_abandon(refs)
                 raise
+            if got[:4] == VALUE_MAGIC:
+                break
+            reply = self._decode_reply(got, method)
             error_type = reply["error"].get("type") if "error" in reply else None
             if error_type == ShmUnavailable.__name__ and self._shm_ok:
                 self.node.shm_abandon(refs)
@@ -354,16 +390,29 @@ class AppProxy(ApplicationCalls):
                 self._app_has.clear()  # the app lost its cache (restarted): resend meshes in full
                 continue
             break
-        if args or kwargs:  # meshes travel only in arguments
-            self._app_has.update(_mesh_hashes(request))
+        self._app_has.update(_mesh_hashes(request))  # meshes travel only in arguments
+        return self._reply_value(got, method)
+
+    def _reply_value(self, got: bytes, method: str) -> Any:
+        if got[:4] == VALUE_MAGIC:  # None, bool, int, float: no codec
+            return decode_value(got)
+        reply = self._decode_reply(got, method)
         if "error" in reply:
             raise rebuild_error(reply["error"])
-        return reply.get("ok")
+        return reply["ok"]
 
-    def _get(self, payload: bytes, method: str, timeout: float) -> dict[str, Any]:
-        replies = self.node.session.get(self.key, payload=payload, timeout=timeout,
-                                        congestion_control=zenoh.CongestionControl.BLOCK,
-                                        consolidation=zenoh.ConsolidationMode.NONE)
+    def _get(self, payload: bytes, method: str, timeout: float) -> bytes:
+        querier = self._queriers.get(timeout)
+        if querier is None and len(self._queriers) < MAX_QUERIERS:
+            with self._querier_lock:  # call_async threads: one querier per timeout, none dropped mid-query
+                querier = self._queriers.get(timeout) or self.node.session.declare_querier(
+                    self.key, timeout=timeout, congestion_control=_BLOCK, consolidation=_NO_CONSOLIDATION)
+                self._queriers[timeout] = querier
+        if querier is not None:  # key and options resolved once (~3k fewer instructions per get, callgrind)
+            replies = querier.get(payload=payload)
+        else:  # a caller passing ever new timeouts
+            replies = self.node.session.get(self.key, payload=payload, timeout=timeout, congestion_control=_BLOCK,
+                                            consolidation=_NO_CONSOLIDATION)
         try:
             first = replies.recv()  # one app answers: no need to wait for the query's final message
         except zenoh.ZError:  # the query ended with no reply
@@ -374,7 +423,9 @@ class AppProxy(ApplicationCalls):
             if "timeout" in text.lower():
                 raise CallTimeout(f"{self.name}.{method}: no reply within {timeout:g} s (the app may still be computing)")
             raise AppDied(f"{self.name}.{method}: transport error: {text}{self._log_hint()}")
-        got = ok.payload.to_bytes()
+        return ok.payload.to_bytes()
+
+    def _decode_reply(self, got: bytes, method: str) -> dict[str, Any]:
         try:
             reply = decode(got, mesh_cache=self._mesh_cache, shm=self.node.shm_maps.resolve)
         except CodecError as exc:
