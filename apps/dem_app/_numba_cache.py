@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numba
 
-_KERNEL_MODULES = ("kernels.py", "bond_kernels.py", "facet_kernels.py", "steploop.py", "packing.py")
+_KERNEL_MODULES = ("kernels.py", "bond_kernels.py", "facet_kernels.py", "steploop.py", "parallel_step.py", "packing.py")
 
 
 def _kernel_cache_dir() -> str:

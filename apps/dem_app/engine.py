@@ -1,6 +1,8 @@
 """BuiltinBackend: the numba DEM engine behind the backend-neutral interface."""
 from __future__ import annotations
 
+import time
+
 import numba
 import numpy as np
 
@@ -11,7 +13,9 @@ from .backend import Backend
 from .bond_kernels import initial_bonds
 from .diagnostics import unbalanced_ratio
 from .scene import DOF_LETTERS, Scene, check_supported
+from .parallel_step import PB_W, pair_layout
 from .steploop import run_steps
+from .thread_policy import ThreadGovernor, resolve_threads
 
 
 def blocked_mask(letters: str) -> int:
@@ -41,7 +45,8 @@ def pwave_time_step(radius: np.ndarray, density: np.ndarray, young: np.ndarray) 
 
 class BuiltinBackend(Backend):
     name = "builtin"
-    threads = 1        # threads of the contact pass (set by the CLI / app entry; needs numba.set_num_threads)
+    threads: int | None = None     # threads of the step (None: every available core); the CLI / app entry set it
+    adaptive_threads = True        # let a ThreadGovernor drop to 1 thread while that is faster
 
     def __init__(self, scene: Scene):
         super().__init__(scene)
@@ -74,6 +79,11 @@ class BuiltinBackend(Backend):
         self.pij = np.zeros((0, 3), np.int64)
         self.pf = np.zeros((0, K.PF_W))
         self.start = np.zeros(0, np.int64)
+        self.pbuf = np.zeros((0, PB_W))
+        self.idx = np.zeros(0, np.int64)
+        self.jstart = np.zeros(0, np.int64)
+        self.jlist = np.zeros(0, np.int64)
+        self.governor = ThreadGovernor(resolve_threads(self.threads), n, adaptive=self.adaptive_threads)
         self._setup_walls(scene)
         self._setup_facets(scene)
         periodic = scene.cell is not None
@@ -126,6 +136,7 @@ class BuiltinBackend(Backend):
             self.wmu[:, w] = np.minimum(tw, self.tanphi[self.mat])
         self.wfs = np.zeros((n, nw, 4))
         self.wcand = np.zeros((0, 2), np.int64)
+        self.wstart = np.zeros(n + 1, np.int64)
         self.won = np.zeros((n, nw), np.int64)
 
     def _setup_bonds(self, scene: Scene) -> None:
@@ -269,16 +280,13 @@ class BuiltinBackend(Backend):
             self.node_vel[:] = (self._node_target - self.nodes) / (n * dt)
         steps0 = int(self.counters[0])
         self.status[:] = 0
-        # the contact pass runs on `threads` numba threads (omp layer) when asked for more than one
-        self.flags[K.F_THREADS] = max(1, min(int(self.threads), numba.get_num_threads()))
-        (self.pij, self.pf, self.start, self.wcand, self.fij, self.ff, self.bij, self.bf,
-         self.bstart) = run_steps(
-            n, self.pos, self.vel, self.angvel, self.force, self.torque, self.ext_force, self.mass, self.inv_mass,
-            self.inv_inertia, self.rad, self.blocked, self.mat, self.young, self.pois, self.tanphi, self.params,
-            self.flags, self.h, self.velgrad, self.energy, self.pos_ref, self.h_ref, self.pij, self.pf, self.start,
-            self.wcand, self.waxis, self.wpos, self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes,
-            self.node_vel, self.nodes_ref, self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m,
-            self.node_f, self.bij, self.bf, self.bstart, self.status, self.counters)
+        left = n
+        while left > 0 and self.status[0] == K.OK:
+            threads, k = self.governor.next_piece(left)
+            t0 = time.perf_counter()
+            self._run(k, threads)
+            self.governor.record(threads, k, time.perf_counter() - t0)
+            left -= k
         self._time += (int(self.counters[0]) - steps0) * dt
         if self.status[0] != K.OK:
             self._raise_instability()
@@ -290,6 +298,19 @@ class BuiltinBackend(Backend):
             self.nodes[:] = self._node_target
             self.node_vel[:] = keep_vel
             self._node_target = None
+
+    def _run(self, nsteps: int, threads: int) -> None:
+        numba.set_num_threads(threads)
+        self.flags[K.F_THREADS] = threads
+        (self.pij, self.pf, self.start, self.pbuf, self.idx, self.jstart, self.jlist, self.wcand, self.wstart,
+         self.fij, self.ff, self.bij, self.bf, self.bstart) = run_steps(
+            nsteps, self.pos, self.vel, self.angvel, self.force, self.torque, self.ext_force, self.mass,
+            self.inv_mass, self.inv_inertia, self.rad, self.blocked, self.mat, self.young, self.pois, self.tanphi,
+            self.params, self.flags, self.h, self.velgrad, self.energy, self.pos_ref, self.h_ref, self.pij, self.pf,
+            self.start, self.pbuf, self.idx, self.jstart, self.jlist, self.wcand, self.wstart, self.waxis, self.wpos,
+            self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes, self.node_vel, self.nodes_ref,
+            self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m, self.node_f, self.bij, self.bf,
+            self.bstart, self.status, self.counters)
 
     def _raise_instability(self) -> None:
         code, stp, body, value = int(self.status[0]), int(self.status[1]), int(self.status[2]), self.status[3]
@@ -439,3 +460,7 @@ class BuiltinBackend(Backend):
                 getattr(self, k)[...] = v
             else:
                 setattr(self, k, v.copy())
+        # the layout derives from the pair / candidate lists; pbuf must be zero off contact (parallel_step.py)
+        n = len(self.rad)
+        self.jstart, self.jlist, self.pbuf, self.idx = pair_layout(self.pij, n)
+        self.wstart = np.searchsorted(self.wcand[:, 0], np.arange(n + 1)).astype(np.int64)

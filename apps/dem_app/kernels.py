@@ -1,4 +1,4 @@
-"""numba kernels of the builtin DEM engine: neighbour search, contact forces, integration, the step loop.
+"""numba kernels of the builtin DEM engine: neighbour search and the contact laws (the step: steploop.py, parallel_step.py).
 
 Physics follows YADE's FrictMat / FrictPhys / Law2_ScGeom_FrictPhys_CundallStrack / NewtonIntegrator so
 that both backends agree (see ``scene.py``):
@@ -150,16 +150,96 @@ def find_bond(bij, bstart, i, j):
 
 
 @njit(cache=True, error_model="numpy")
+def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young, pois, tanphi, mat,
+              old_pij, old_pf, old_start, bij, bf, bstart, pij, pf):
+    """Candidates j > i of sphere i (gap < skin): counted, or (``fill``) written from row m on with the shear
+    history of a touching old pair (same j and image). Returns the count."""
+    bonds = bij.shape[0] > 0
+    had_old = old_start.shape[0] == pos.shape[0] + 1
+    m0 = m
+    k = cell_of[i]
+    cz = k % nc[2]
+    cy = (k // nc[2]) % nc[1]
+    cx = k // (nc[1] * nc[2])
+    for ox in range(st[0, 0], st[0, 1] + 1):
+        x = cx + ox
+        if periodic:
+            x %= nc[0]
+        elif x < 0 or x >= nc[0]:
+            continue
+        for oy in range(st[1, 0], st[1, 1] + 1):
+            y = cy + oy
+            if periodic:
+                y %= nc[1]
+            elif y < 0 or y >= nc[1]:
+                continue
+            for oz in range(st[2, 0], st[2, 1] + 1):
+                z = cz + oz
+                if periodic:
+                    z %= nc[2]
+                elif z < 0 or z >= nc[2]:
+                    continue
+                kk = (x * nc[1] + y) * nc[2] + z
+                for t in range(count[kk], count[kk + 1]):
+                    j = order[t]
+                    if j <= i:
+                        continue
+                    s0 = s1 = s2 = 0.0
+                    if periodic:
+                        s0 = -np.floor(frac[j, 0] - frac[i, 0] + 0.5)
+                        s1 = -np.floor(frac[j, 1] - frac[i, 1] + 0.5)
+                        s2 = -np.floor(frac[j, 2] - frac[i, 2] + 0.5)
+                    d0 = pos[j, 0] + h[0, 0] * s0 + h[0, 1] * s1 + h[0, 2] * s2 - pos[i, 0]
+                    d1 = pos[j, 1] + h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2 - pos[i, 1]
+                    d2 = pos[j, 2] + h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2 - pos[i, 2]
+                    lim = rad[i] + rad[j] + skin
+                    if d0 * d0 + d1 * d1 + d2 * d2 >= lim * lim:
+                        continue
+                    qb = find_bond(bij, bstart, i, j) if bonds else -1
+                    if qb >= 0 and bij[qb, 2] == BOND_ON:
+                        continue
+                    if fill:
+                        pij[m, 0] = i
+                        pij[m, 1] = j
+                        pij[m, 2] = 0
+                        for a in range(PF_W):
+                            pf[m, a] = 0.0
+                        mi, mj = mat[i], mat[j]
+                        kn, ks = pair_stiffness(young[mi], rad[i], pois[mi], young[mj], rad[j], pois[mj])
+                        pf[m, 6] = kn
+                        pf[m, 7] = ks
+                        pf[m, 8] = min(tanphi[mi], tanphi[mj])
+                        pf[m, 9] = s0
+                        pf[m, 10] = s1
+                        pf[m, 11] = s2
+                        if had_old:
+                            for q in range(old_start[i], old_start[i + 1]):
+                                if (old_pij[q, 1] == j and old_pij[q, 2] != 0 and old_pf[q, 9] == s0
+                                        and old_pf[q, 10] == s1 and old_pf[q, 11] == s2):
+                                    pij[m, 2] = 1
+                                    for a in range(6):
+                                        pf[m, a] = old_pf[q, a]
+                                    break
+                        if qb >= 0 and bij[qb, 2] == BOND_HANDOFF:
+                            pij[m, 2] = 1
+                            for a in range(6):
+                                pf[m, a] = bf[qb, a]
+                            pf[m, 12] = bf[qb, 12]
+                    m += 1
+    return m - m0
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
 def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, old_pij, old_pf, old_start,
                        bij, bf, bstart):
-    """Candidate pairs i < j with gap < skin, keeping the shear history of old pairs.
+    """Candidate pairs i < j with gap < skin, keeping the shear history of old pairs; rows by i in stencil
+    order, the same for any thread count (each row is counted, then filled, by the thread of its sphere).
 
     Periodic: ``pos`` must be wrapped into the cell; the pair's image shift k (integer cell
     multiples) makes ``pos[j] + h k`` the image nearest to ``pos[i]``.
     Bonded pairs (``bij`` state BOND_ON) stay out: the bond pass handles them; a bond that broke in
     shear while in compression (BOND_HANDOFF) enters as a touching frictional contact with its history.
     """
-    bonds = bij.shape[0] > 0
     n = pos.shape[0]
     rmax = 0.0
     for i in range(n):
@@ -185,110 +265,42 @@ def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, ol
         frac = pos
         lo, nc, cw = _capped_grid(pos, n, cut)
     cell_of, count, order = _bin(frac, lo, cw, nc, periodic)
-    # the list changes little between rebuilds: size it from the old one (it grows if needed)
-    cap = int(1.25 * old_pij.shape[0]) + 64 if old_start.shape[0] == n + 1 else max(16, 8 * n)
-    pij = np.empty((cap, 3), np.int64)
-    pf = np.empty((cap, PF_W))
-    start = np.zeros(n + 1, np.int64)
-    m = 0
-    lo0, hi0 = _stencil(nc[0], periodic)
-    lo1, hi1 = _stencil(nc[1], periodic)
-    lo2, hi2 = _stencil(nc[2], periodic)
-    d = np.empty(3)
-    for i in range(n):
-        start[i] = m
-        k = cell_of[i]
-        cz = k % nc[2]
-        cy = (k // nc[2]) % nc[1]
-        cx = k // (nc[1] * nc[2])
-        for ox in range(lo0, hi0 + 1):
-            x = cx + ox
-            if periodic:
-                x %= nc[0]
-            elif x < 0 or x >= nc[0]:
-                continue
-            for oy in range(lo1, hi1 + 1):
-                y = cy + oy
-                if periodic:
-                    y %= nc[1]
-                elif y < 0 or y >= nc[1]:
-                    continue
-                for oz in range(lo2, hi2 + 1):
-                    z = cz + oz
-                    if periodic:
-                        z %= nc[2]
-                    elif z < 0 or z >= nc[2]:
-                        continue
-                    kk = (x * nc[1] + y) * nc[2] + z
-                    for t in range(count[kk], count[kk + 1]):
-                        j = order[t]
-                        if j <= i:
-                            continue
-                        s0 = s1 = s2 = 0.0
-                        if periodic:
-                            s0 = -np.floor(frac[j, 0] - frac[i, 0] + 0.5)
-                            s1 = -np.floor(frac[j, 1] - frac[i, 1] + 0.5)
-                            s2 = -np.floor(frac[j, 2] - frac[i, 2] + 0.5)
-                            for a in range(3):
-                                d[a] = pos[j, a] + h[a, 0] * s0 + h[a, 1] * s1 + h[a, 2] * s2 - pos[i, a]
-                        else:
-                            for a in range(3):
-                                d[a] = pos[j, a] - pos[i, a]
-                        lim = rad[i] + rad[j] + skin
-                        if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] >= lim * lim:
-                            continue
-                        qb = find_bond(bij, bstart, i, j) if bonds else -1
-                        if qb >= 0 and bij[qb, 2] == BOND_ON:
-                            continue
-                        if m >= pij.shape[0]:
-                            pij = _grow_i(pij, m + 1)
-                            pf = _grow_i(pf, m + 1)
-                        pij[m, 0] = i
-                        pij[m, 1] = j
-                        pij[m, 2] = 0
-                        for a in range(PF_W):
-                            pf[m, a] = 0.0
-                        mi, mj = mat[i], mat[j]
-                        kn, ks = pair_stiffness(young[mi], rad[i], pois[mi], young[mj], rad[j], pois[mj])
-                        pf[m, 6] = kn
-                        pf[m, 7] = ks
-                        pf[m, 8] = min(tanphi[mi], tanphi[mj])
-                        pf[m, 9] = s0
-                        pf[m, 10] = s1
-                        pf[m, 11] = s2
-                        # carry the history of a touching old pair (same i, j and image)
-                        if old_start.shape[0] == n + 1:
-                            for q in range(old_start[i], old_start[i + 1]):
-                                if (old_pij[q, 1] == j and old_pij[q, 2] != 0 and old_pf[q, 9] == s0
-                                        and old_pf[q, 10] == s1 and old_pf[q, 11] == s2):
-                                    pij[m, 2] = 1
-                                    for a in range(6):
-                                        pf[m, a] = old_pf[q, a]
-                                    break
-                        if qb >= 0 and bij[qb, 2] == BOND_HANDOFF:
-                            pij[m, 2] = 1
-                            for a in range(6):
-                                pf[m, a] = bf[qb, a]
-                            pf[m, 12] = bf[qb, 12]
-                        m += 1
-    start[n] = m
-    return pij[:m].copy(), pf[:m].copy(), start
+    st = np.empty((3, 2), np.int64)
+    for a in range(3):
+        st[a, 0], st[a, 1] = _stencil(nc[a], periodic)
+    rows = np.zeros(n + 1, np.int64)
+    pij = np.empty((0, 3), np.int64)
+    pf = np.empty((0, PF_W))
+    for i in prange(n):
+        rows[i + 1] = _pair_row(i, 0, False, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young,
+                                pois, tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart, pij, pf)
+    start = np.cumsum(rows)
+    pij = np.empty((start[n], 3), np.int64)
+    pf = np.empty((start[n], PF_W))
+    for i in prange(n):
+        _pair_row(i, start[i], True, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young, pois,
+                  tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart, pij, pf)
+    return pij, pf, start
 
 
 @njit(cache=True, error_model="numpy")
 def wall_candidates(pos, rad, waxis, wpos, skin, won):
-    """(sphere, wall) pairs within the skin of the wall plane (or touching): the wall pass loops over these."""
+    """(sphere, wall) pairs within the skin of the wall plane (or touching), sorted by sphere, and their CSR
+    ``wstart`` (n + 1): the wall contacts of sphere i are rows wstart[i]..wstart[i + 1]."""
     n = pos.shape[0]
     nw = waxis.shape[0]
     out = np.empty((n * nw, 2), np.int64)
+    wstart = np.zeros(n + 1, np.int64)
     m = 0
     for i in range(n):
+        wstart[i] = m
         for w in range(nw):
             if won[i, w] != 0 or abs(pos[i, waxis[w]] - wpos[w]) < rad[i] + skin:
                 out[m, 0] = i
                 out[m, 1] = w
                 m += 1
-    return out[:m].copy()
+    wstart[n] = m
+    return out[:m].copy(), wstart
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -334,202 +346,6 @@ def _shear_update(fs0, fs1, fs2, no0, no1, no2, n0, n1, n2, tw, vt0, vt1, vt2, k
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _touching(pos, rad, pij, pf, h, periodic):
-    """Indices of the touching candidate pairs, compacted without a data-dependent branch (about half
-    of the candidates touch, in no predictable order); contacts that opened lose their history."""
-    m = pij.shape[0]
-    idx = np.empty(m, np.int64)
-    cnt = 0
-    for k in range(m):
-        i = pij[k, 0]
-        j = pij[k, 1]
-        d0 = pos[j, 0] - pos[i, 0]
-        d1 = pos[j, 1] - pos[i, 1]
-        d2 = pos[j, 2] - pos[i, 2]
-        if periodic:
-            s0, s1, s2 = pf[k, 9], pf[k, 10], pf[k, 11]
-            d0 += h[0, 0] * s0 + h[0, 1] * s1 + h[0, 2] * s2
-            d1 += h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2
-            d2 += h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2
-        rr = rad[i] + rad[j]
-        touch = d0 * d0 + d1 * d1 + d2 * d2 < rr * rr
-        idx[cnt] = k
-        cnt += touch
-        if pij[k, 2] > touch:
-            pij[k, 2] = 0
-            pf[k, 0] = 0.0
-            pf[k, 1] = 0.0
-            pf[k, 2] = 0.0
-            pf[k, 12] = 0.0
-    return idx, cnt
-
-
-@njit(cache=True, error_model="numpy", fastmath=FAST)
-def _pair_chunk(q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy):
-    """Contact law for the touching pairs idx[q0:q1] (whole rows), adding into force / torque / energy."""
-    rot = flags[F_ROT] != 0
-    periodic = flags[F_PERIODIC] != 0
-    track = flags[F_ENERGY] != 0
-    # rows are sorted by i: sphere i's data and force/torque sums stay in registers along its row
-    cur = -1
-    xi0 = xi1 = xi2 = vi0 = vi1 = vi2 = wi0 = wi1 = wi2 = ri = 0.0
-    fi0 = fi1 = fi2 = ti0 = ti1 = ti2 = 0.0
-    for q in range(q0, q1):
-        k = idx[q]
-        i = pij[k, 0]
-        if i != cur:
-            if cur >= 0:
-                force[cur, 0] += fi0
-                force[cur, 1] += fi1
-                force[cur, 2] += fi2
-                torque[cur, 0] += ti0
-                torque[cur, 1] += ti1
-                torque[cur, 2] += ti2
-            fi0 = fi1 = fi2 = ti0 = ti1 = ti2 = 0.0
-            cur = i
-            xi0, xi1, xi2 = pos[i, 0], pos[i, 1], pos[i, 2]
-            vi0, vi1, vi2 = vel[i, 0], vel[i, 1], vel[i, 2]
-            wi0, wi1, wi2 = angvel[i, 0], angvel[i, 1], angvel[i, 2]
-            ri = rad[i]
-        j = pij[k, 1]
-        d0 = pos[j, 0] - xi0
-        d1 = pos[j, 1] - xi1
-        d2 = pos[j, 2] - xi2
-        if periodic:
-            s0, s1, s2 = pf[k, 9], pf[k, 10], pf[k, 11]
-            d0 += h[0, 0] * s0 + h[0, 1] * s1 + h[0, 2] * s2
-            d1 += h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2
-            d2 += h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2
-        rj = rad[j]
-        dist2 = d0 * d0 + d1 * d1 + d2 * d2
-        rr = ri + rj
-        if dist2 == 0.0:
-            return COINCIDENT, i, j
-        dist = np.sqrt(dist2)
-        inv = 1.0 / dist
-        n0, n1, n2 = d0 * inv, d1 * inv, d2 * inv
-        pen = rr - dist
-        # relative velocity of the contact point (2 relative to 1), lever arms r1 n and -r2 n
-        v0 = vel[j, 0] - vi0
-        v1 = vel[j, 1] - vi1
-        v2 = vel[j, 2] - vi2
-        if periodic:
-            v0 += velgrad[0, 0] * d0 + velgrad[0, 1] * d1 + velgrad[0, 2] * d2
-            v1 += velgrad[1, 0] * d0 + velgrad[1, 1] * d1 + velgrad[1, 2] * d2
-            v2 += velgrad[2, 0] * d0 + velgrad[2, 1] * d1 + velgrad[2, 2] * d2
-        tw = 0.0
-        if rot:
-            w0 = ri * wi0 + rj * angvel[j, 0]
-            w1 = ri * wi1 + rj * angvel[j, 1]
-            w2 = ri * wi2 + rj * angvel[j, 2]
-            # -(w x n): omega_j x (-rj n) - omega_i x (ri n) = -(ri wi + rj wj) x n
-            v0 -= w1 * n2 - w2 * n1
-            v1 -= w2 * n0 - w0 * n2
-            v2 -= w0 * n1 - w1 * n0
-        vn = v0 * n0 + v1 * n1 + v2 * n2
-        vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
-        kn = pf[k, 6]
-        ks = pf[k, 7]
-        # a new contact has zero shear force, which the rotation leaves at zero: no branch needed
-        pij[k, 2] = 1
-        no0, no1, no2 = pf[k, 3], pf[k, 4], pf[k, 5]
-        if rot:
-            tw = 0.5 * dt * (no0 * (wi0 + angvel[j, 0]) + no1 * (wi1 + angvel[j, 1]) + no2 * (wi2 + angvel[j, 2]))
-        fs0, fs1, fs2 = _shear_update(pf[k, 0], pf[k, 1], pf[k, 2], no0, no1, no2, n0, n1, n2, tw,
-                                      vt0, vt1, vt2, ks, dt)
-        fn = kn * pen
-        fsq = fs0 * fs0 + fs1 * fs1 + fs2 * fs2
-        fmax = fn * pf[k, 8]
-        # Coulomb cap without a branch (sliding contacts come in no predictable order)
-        ratio = min(1.0, fmax / np.sqrt(fsq + 1e-300))
-        if track and ks > 0.0:
-            # YADE's plastic dissipation: (trial - capped) . capped / kT
-            energy[E_FRICTION] += (1.0 - ratio) * ratio * fsq / ks
-        fs0 *= ratio
-        fs1 *= ratio
-        fs2 *= ratio
-        _keep_contact_state(pf, k, fs0, fs1, fs2, n0, n1, n2, fn, 12)
-        if track:
-            _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
-        # force on sphere 1 (i): -Fn n - Fs
-        f0 = -fn * n0 - fs0
-        f1 = -fn * n1 - fs1
-        f2 = -fn * n2 - fs2
-        fi0 += f0
-        fi1 += f1
-        fi2 += f2
-        force[j, 0] -= f0
-        force[j, 1] -= f1
-        force[j, 2] -= f2
-        if rot:
-            # torque on both = (r - pen/2) n x F1
-            c0 = n1 * f2 - n2 * f1
-            c1 = n2 * f0 - n0 * f2
-            c2 = n0 * f1 - n1 * f0
-            ai = ri - 0.5 * pen
-            aj = rj - 0.5 * pen
-            ti0 += ai * c0
-            ti1 += ai * c1
-            ti2 += ai * c2
-            torque[j, 0] += aj * c0
-            torque[j, 1] += aj * c1
-            torque[j, 2] += aj * c2
-    if cur >= 0:
-        force[cur, 0] += fi0
-        force[cur, 1] += fi1
-        force[cur, 2] += fi2
-        torque[cur, 0] += ti0
-        torque[cur, 1] += ti1
-        torque[cur, 2] += ti2
-    return OK, -1, -1
-
-
-@njit(cache=True, error_model="numpy", fastmath=FAST)
-def sphere_pair_forces(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy):
-    """Sphere-sphere contacts. Returns (status, body, other) — status COINCIDENT when centres coincide."""
-    idx, cnt = _touching(pos, rad, pij, pf, h, flags[F_PERIODIC] != 0)
-    return _pair_chunk(0, cnt, idx, pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy)
-
-
-@njit(cache=True, error_model="numpy", parallel=True)
-def sphere_pair_forces_parallel(pos, vel, angvel, rad, force, torque, pij, pf, h, velgrad, dt, flags, energy,
-                                nthreads):
-    """sphere_pair_forces on ``nthreads`` threads: whole rows per thread, each into its own force /
-    torque / energy buffer, summed afterwards (no atomics, same arithmetic per contact)."""
-    idx, cnt = _touching(pos, rad, pij, pf, h, flags[F_PERIODIC] != 0)
-    n = pos.shape[0]
-    bounds = np.zeros(nthreads + 1, np.int64)
-    for t in range(1, nthreads):
-        q = max(bounds[t - 1], (cnt * t) // nthreads)
-        while 0 < q < cnt and pij[idx[q], 0] == pij[idx[q - 1], 0]:
-            q += 1
-        bounds[t] = q
-    bounds[nthreads] = cnt
-    fb = np.zeros((nthreads, n, 3))
-    tb = np.zeros((nthreads, n, 3))
-    eb = np.zeros((nthreads, energy.shape[0]))
-    st = np.zeros((nthreads, 3), np.int64)
-    for t in prange(nthreads):
-        c, b1, b2 = _pair_chunk(bounds[t], bounds[t + 1], idx, pos, vel, angvel, rad, fb[t], tb[t], pij, pf, h,
-                                velgrad, dt, flags, eb[t])
-        st[t, 0] = c
-        st[t, 1] = b1
-        st[t, 2] = b2
-    for t in range(nthreads):
-        if st[t, 0] != OK:
-            return st[t, 0], st[t, 1], st[t, 2]
-    for i in prange(n):
-        for t in range(nthreads):
-            for a in range(3):
-                force[i, a] += fb[t, i, a]
-                torque[i, a] += tb[t, i, a]
-    for t in range(nthreads):
-        energy[E_CONTACT] += eb[t, E_CONTACT]
-        energy[E_FRICTION] += eb[t, E_FRICTION]
-    return OK, -1, -1
-
-
-@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot):
     """Force Fn n + Fs on sphere i (n from the wall/facet to the sphere); torque from contact point."""
     f0 = fn * n0 + fs0
@@ -558,68 +374,67 @@ def _sphere_point_vel(vel, angvel, i, n0, n1, n2, arm, rot):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def wall_forces(pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn, wks, wmu, wfs, won, dt,
+def wall_forces(q0, q1, pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn, wks, wmu, wfs, won, dt,
                 flags, energy):
-    """Sphere-wall contacts (YADE Ig2_Wall_Sphere_ScGeom: normal from the wall to the sphere)."""
+    """Sphere-wall candidates q0..q1 (YADE Ig2_Wall_Sphere_ScGeom: normal from the wall to the sphere); adds to
+    the spheres' force / torque and to ``energy``."""
     rot = flags[F_ROT] != 0
     track = flags[F_ENERGY] != 0
-    for q in range(wcand.shape[0]):
-        if True:
-            i = wcand[q, 0]
-            w = wcand[q, 1]
-            ax = waxis[w]
-            dist = pos[i, ax] - wpos[w]
-            sgn = wsense[w]
-            if sgn == 0:
-                sgn = 1 if dist > 0.0 else -1
-            pen = rad[i] - sgn * dist
-            # a new contact needs |dist| < r (YADE), so a one-sided wall does not grab spheres behind it
-            if pen <= 0.0 or (won[i, w] == 0 and abs(dist) >= rad[i]):
-                if won[i, w] != 0:
-                    won[i, w] = 0
-                    wfs[i, w, 0] = 0.0
-                    wfs[i, w, 1] = 0.0
-                    wfs[i, w, 2] = 0.0
-                    wfs[i, w, 3] = 0.0
-                continue
-            n0 = n1 = n2 = 0.0
-            if ax == 0:
-                n0 = float(sgn)
-            elif ax == 1:
-                n1 = float(sgn)
-            else:
-                n2 = float(sgn)
-            kn = wkn[i, w]
-            ks = wks[i, w]
-            v0, v1, v2 = _sphere_point_vel(vel, angvel, i, n0, n1, n2, rad[i] - 0.5 * pen, rot)
-            vn = v0 * n0 + v1 * n1 + v2 * n2
-            vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
+    for q in range(q0, q1):
+        i = wcand[q, 0]
+        w = wcand[q, 1]
+        ax = waxis[w]
+        dist = pos[i, ax] - wpos[w]
+        sgn = wsense[w]
+        if sgn == 0:
+            sgn = 1 if dist > 0.0 else -1
+        pen = rad[i] - sgn * dist
+        # a new contact needs |dist| < r (YADE), so a one-sided wall does not grab spheres behind it
+        if pen <= 0.0 or (won[i, w] == 0 and abs(dist) >= rad[i]):
             if won[i, w] != 0:
-                tw = 0.0
-                if rot:
-                    tw = 0.5 * dt * (n0 * angvel[i, 0] + n1 * angvel[i, 1] + n2 * angvel[i, 2])
-                fs0, fs1, fs2 = _shear_update(wfs[i, w, 0], wfs[i, w, 1], wfs[i, w, 2], n0, n1, n2, n0, n1, n2,
-                                              tw, vt0, vt1, vt2, ks, dt)
-            else:
-                won[i, w] = 1
-                fs0, fs1, fs2 = -ks * vt0 * dt, -ks * vt1 * dt, -ks * vt2 * dt
-            # the shear force stored acts on body 1 (the wall) as -Fs; on the sphere as +Fs
-            fn = kn * pen
-            fsq = fs0 * fs0 + fs1 * fs1 + fs2 * fs2
-            fmax = fn * wmu[i, w]
-            if fsq > fmax * fmax:
-                ratio = fmax / np.sqrt(fsq)
-                if track and ks > 0.0:
-                    energy[E_FRICTION] += (1.0 - ratio) * ratio * fsq / ks
-                fs0 *= ratio
-                fs1 *= ratio
-                fs2 *= ratio
-            wfs[i, w, 0] = fs0
-            wfs[i, w, 1] = fs1
-            wfs[i, w, 2] = fs2
-            wfs[i, w, 3] = fn
-            if track:
-                _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
-            # relative velocity was sphere - wall, i.e. body 2 - body 1, as in ScGeom; shear sign follows
-            _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot)
-    return OK
+                won[i, w] = 0
+                wfs[i, w, 0] = 0.0
+                wfs[i, w, 1] = 0.0
+                wfs[i, w, 2] = 0.0
+                wfs[i, w, 3] = 0.0
+            continue
+        n0 = n1 = n2 = 0.0
+        if ax == 0:
+            n0 = float(sgn)
+        elif ax == 1:
+            n1 = float(sgn)
+        else:
+            n2 = float(sgn)
+        kn = wkn[i, w]
+        ks = wks[i, w]
+        v0, v1, v2 = _sphere_point_vel(vel, angvel, i, n0, n1, n2, rad[i] - 0.5 * pen, rot)
+        vn = v0 * n0 + v1 * n1 + v2 * n2
+        vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
+        if won[i, w] != 0:
+            tw = 0.0
+            if rot:
+                tw = 0.5 * dt * (n0 * angvel[i, 0] + n1 * angvel[i, 1] + n2 * angvel[i, 2])
+            fs0, fs1, fs2 = _shear_update(wfs[i, w, 0], wfs[i, w, 1], wfs[i, w, 2], n0, n1, n2, n0, n1, n2,
+                                          tw, vt0, vt1, vt2, ks, dt)
+        else:
+            won[i, w] = 1
+            fs0, fs1, fs2 = -ks * vt0 * dt, -ks * vt1 * dt, -ks * vt2 * dt
+        # the shear force stored acts on body 1 (the wall) as -Fs; on the sphere as +Fs
+        fn = kn * pen
+        fsq = fs0 * fs0 + fs1 * fs1 + fs2 * fs2
+        fmax = fn * wmu[i, w]
+        if fsq > fmax * fmax:
+            ratio = fmax / np.sqrt(fsq)
+            if track and ks > 0.0:
+                energy[E_FRICTION] += (1.0 - ratio) * ratio * fsq / ks
+            fs0 *= ratio
+            fs1 *= ratio
+            fs2 *= ratio
+        wfs[i, w, 0] = fs0
+        wfs[i, w, 1] = fs1
+        wfs[i, w, 2] = fs2
+        wfs[i, w, 3] = fn
+        if track:
+            _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
+        # relative velocity was sphere - wall, i.e. body 2 - body 1, as in ScGeom; shear sign follows
+        _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot)

@@ -1,0 +1,182 @@
+"""`mupif-lite bench dem --threads 1,2`: the builtin engine's thread scaling on the gravity deposition.
+
+For each N: one warm-up (6000 steps from the cloud, on the most threads), a snapshot, then rounds in
+which every thread count runs the same ``steps`` from that snapshot, the order alternating per round
+(1,2 / 2,1 / ...), so both counts see the same load. Reported per count: median ms/step, contacts per
+particle and the final state against one thread's (``identical``: bit for bit).
+
+``--load``: the same again while one busy process (``python -c "while True: pass"``, bounded by a time
+limit of its own and killed by the bench) competes for the cores; there each round runs 1 thread, T
+threads with the governor (the app's default policy: probe, drop to 1 thread while that is faster) and T
+threads forced. ``thread_loaded_ratio_T`` = governed T / 1 thread, ``thread_loaded_ratio_T_forced`` the
+forced one.
+
+A model of the memory traffic (``bytes_per_particle_step``: each array element the step reads or writes,
+moved once) and the working set go with each N for the scaling projection.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from .bench import WARMUP, _loadavg, _tag, contacts_per_particle
+from .packing import deposition_scene
+
+STEPS = {1000: 2000, 10000: 300, 50000: 60}
+ROUNDS = 3
+BUSY_LIMIT_S = 1800.0      # the competing process ends itself after this, whatever happens to the bench
+
+
+def _forced(backend, threads: int, adaptive: bool = False) -> None:
+    from .thread_policy import ThreadGovernor
+    backend.governor = ThreadGovernor(threads, len(backend.rad), adaptive=adaptive)
+
+
+def _timed(backend, snap: dict, steps: int) -> float:
+    backend.restore(snap)
+    backend.step(1)          # untimed: a governed run's first piece (compile / cache load, thread start)
+    t0 = time.perf_counter()
+    backend.step(steps - 1)
+    return (time.perf_counter() - t0) / (steps - 1)
+
+
+def _state(backend) -> dict:
+    return {"pos": backend.pos.copy(), "vel": backend.vel.copy(), "angvel": backend.angvel.copy()}
+
+
+def _compare(a: dict, b: dict, rad: np.ndarray) -> dict:
+    same = all(np.array_equal(a[k], b[k]) for k in a)
+    return {"identical": same, "max_dpos_over_r": float(np.max(np.abs(a["pos"] - b["pos"]).max(1) / rad)),
+            "max_dvel": float(np.abs(a["vel"] - b["vel"]).max())}
+
+
+def traffic_model(backend) -> dict:
+    """Bytes one step moves, each element once, per particle: spheres (positions, velocities, forces, masses,
+    flags read and written by both regions) and pairs (candidate rows, contact history, per-pair buffer)."""
+    n = len(backend.rad)
+    m = len(backend.pij)
+    touching = int(np.count_nonzero(backend.pij[:, 2]))
+    per_sphere = (3 * 24 + 8) + 48 + 8 + (96 + 24 + 32 + 8 + 3 * 48 + 24 + 8)   # region A reads/writes, region B
+    per_candidate = 24 + 8 + 8 + 8 + 8                   # pij row, idx write/read, jlist, flag write
+    per_touching = 13 * 8 + 7 * 8 + 80 + 48 + 48         # pf read/write, j's data, pbuf write + gather read
+    total = n * per_sphere + m * per_candidate + touching * per_touching
+    working = sum(a.nbytes for a in (backend.pos, backend.vel, backend.angvel, backend.force, backend.torque,
+                                     backend.ext_force, backend.mass, backend.inv_mass, backend.inv_inertia,
+                                     backend.rad, backend.blocked, backend.pos_ref, backend.pij, backend.pf,
+                                     backend.start, backend.pbuf, backend.idx, backend.jstart, backend.jlist))
+    return {"bytes_per_particle_step": total / n, "working_set_mb": working / 1e6, "candidates_per_particle": m / n,
+            "touching_per_particle": touching / n}
+
+
+class BusyProcess:
+    """One process spinning on a core (``while True: pass``) until stopped, and at most ``limit_s``."""
+
+    def __init__(self, limit_s: float = BUSY_LIMIT_S):
+        code = f"import time\nend = time.monotonic() + {float(limit_s)}\nwhile time.monotonic() < end:\n    pass\n"
+        self.proc = subprocess.Popen([sys.executable, "-c", code])
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+
+    def __enter__(self) -> "BusyProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds: int = ROUNDS,
+                 steps: int | None = None, warmup: int = WARMUP, log: Callable[[str], None] = print) -> dict:
+    """Interleaved thread counts per N (see the module docstring). Returns {"rows", "metrics"}."""
+    import numba
+    from .engine import BuiltinBackend
+    from .thread_policy import wait_policy
+    counts = sorted(set(int(c) for c in counts) | {1})
+    top = max(counts)
+    if top > numba.config.NUMBA_NUM_THREADS:
+        raise RuntimeError(f"--threads {top}: numba's pool has {numba.config.NUMBA_NUM_THREADS} threads "
+                           f"(NUMBA_NUM_THREADS)")
+    rows, metrics = [], {}
+    log(f"thread scaling, gravity deposition, counts {counts}, {rounds} interleaved rounds, warm-up {warmup} steps; "
+        f"cores available {len(os.sched_getaffinity(0))}; load average at start {_loadavg()}")
+    for n in sizes:
+        tag = _tag(n)
+        k = steps or STEPS.get(n, max(20, int(3e6 / n)))
+        scene, _ = deposition_scene(n, seed=1)
+        backend = BuiltinBackend(scene)
+        _forced(backend, top)
+        t0 = time.perf_counter()
+        backend.step(warmup)
+        warm_s = time.perf_counter() - t0
+        snap = backend.snapshot()
+        phases = [("idle", [(c, False) for c in counts])]
+        if load:
+            phases.append(("loaded", [(1, False)] + [(c, mode) for c in counts if c > 1 for mode in (True, False)]))
+        for phase, runs in phases:
+            times: dict = {r: [] for r in runs}
+            finals: dict = {}
+            busy = BusyProcess() if phase == "loaded" else None
+            try:
+                for r in range(rounds):
+                    for c, governed in (runs if r % 2 == 0 else runs[::-1]):
+                        _forced(backend, c, adaptive=governed)
+                        times[(c, governed)].append(_timed(backend, snap, k))
+                        finals[(c, governed)] = (_state(backend), contacts_per_particle(backend, n),
+                                                 backend.governor.decisions)
+            finally:
+                if busy is not None:
+                    busy.stop()
+            ref = finals[(1, False)][0]
+            for (c, governed), ts in times.items():
+                state, cpp, decisions = finals[(c, governed)]
+                row = {"engine": "builtin", "N": n, "threads": c, "phase": phase,
+                       "policy": "governed" if governed else "forced", "steps": k, "rounds": rounds,
+                       "ms_per_step": 1e3 * statistics.median(ts), "ms_all": [1e3 * t for t in ts],
+                       "contacts_per_particle": cpp, "loadavg_after": _loadavg(), "warmup_s": warm_s,
+                       "governor_decisions": decisions, **_compare(state, ref, backend.rad)}
+                rows.append(row)
+            one = statistics.median(times[(1, False)])
+            for (c, governed), ts in times.items():
+                if c == 1:
+                    continue
+                ratio = one / statistics.median(ts)
+                if phase == "idle":
+                    metrics[f"thread_speedup_{c}_{tag}"] = ratio
+                    metrics[f"serial_fraction_{c}_{tag}"] = (c / ratio - 1.0) / (c - 1.0)   # Amdahl, from this run
+                else:
+                    metrics[f"thread_loaded_ratio_{c}{'' if governed else '_forced'}_{tag}"] = 1.0 / ratio
+        metrics.update({f"{key}_{tag}": v for key, v in traffic_model(backend).items()})
+        log(format_rows([r for r in rows if r["N"] == n], metrics, tag))
+    # the headline loaded ratio: the largest N's (the issue's metric name has no size)
+    for c in counts:
+        keys = [key for key in metrics if key.startswith(f"thread_loaded_ratio_{c}_") and "forced" not in key]
+        if keys:
+            metrics[f"thread_loaded_ratio_{c}"] = metrics[keys[-1]]
+    log(f"threading: {wait_policy()}")
+    return {"rows": rows, "metrics": metrics}
+
+
+def format_rows(rows: list[dict], metrics: dict, tag: str) -> str:
+    head = (f"{'phase':>6} {'policy':>8} {'N':>6} {'thr':>3} {'steps':>5} {'ms/step':>8} {'cont/p':>6} "
+            f"{'same as 1 thread':>16} {'load':>5}")
+    lines = ["", head, "-" * len(head)]
+    for r in rows:
+        same = "bit-identical" if r["identical"] else f"dpos/r {r['max_dpos_over_r']:.1e}"
+        lines.append(f"{r['phase']:>6} {r['policy']:>8} {r['N']:6d} {r['threads']:3d} {r['steps']:5d} "
+                     f"{r['ms_per_step']:8.3f} {r['contacts_per_particle']:6.3f} {same:>16} "
+                     f"{r['loadavg_after'][0]:5.2f}")
+        for d in r["governor_decisions"]:
+            lines.append(f"{'':>16}governor: {d['threads']} threads {d['ms_per_step_parallel']:.3f} ms/step, "
+                         f"1 thread {d['ms_per_step_one']:.3f} -> {d['chosen']} thread(s)")
+    for key in sorted(metrics):
+        if key.endswith(f"_{tag}") and key.startswith(("thread_", "serial_", "bytes_", "working_")):
+            lines.append(f"  {key:>36}: {metrics[key]:.3f}")
+    return "\n".join(lines)
