@@ -79,13 +79,24 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
-def start_workers(apps: Any, n: int | None = None, backend: str = "builtin", prefix: str = "rve-worker") -> list:
-    """``n`` DEM apps (default one per core) from an AppSet, one numba thread each."""
+def threads_per_worker(n: int) -> int:
+    """numba threads of each of ``n`` DEM workers so that n x threads does not exceed the cores: 1 with one
+    worker per core (the default), more when fewer workers share the machine."""
+    return max(1, default_workers() // max(1, int(n)))
+
+
+def start_workers(apps: Any, n: int | None = None, backend: str = "builtin", prefix: str = "rve-worker",
+                  threads: int | None = None) -> list:
+    """``n`` DEM apps (default one per core) from an AppSet, ``threads`` numba threads each (default
+    :func:`threads_per_worker`, so the farm never oversubscribes the cores)."""
     n = default_workers() if n is None else int(n)
     if n < 1:
         raise InvalidInput(f"start_workers: the number of workers must be >= 1, got {n}")
-    env = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-    return [apps.get("dem", name=f"{prefix}-{os.getpid()}-{i}", args=["--threads", "1", "--backend", backend],
+    t = threads_per_worker(n) if threads is None else int(threads)
+    if t < 1:
+        raise InvalidInput(f"start_workers: threads per worker must be >= 1, got {t}")
+    env = {"NUMBA_NUM_THREADS": str(t), "OMP_NUM_THREADS": str(t)}
+    return [apps.get("dem", name=f"{prefix}-{os.getpid()}-{i}", args=["--threads", str(t), "--backend", backend],
                      **({"env": env} if apps.mode == "process" else {})) for i in range(n)]
 
 

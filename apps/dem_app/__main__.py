@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import os
+import logging
 
 from mupif_lite.api import Application
 
@@ -10,18 +10,22 @@ from mupif_lite.api import Application
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("builtin", "yade"), default="builtin",
                         help="default backend of scenes whose initialize() does not name one")
-    parser.add_argument("--threads", type=int, default=1, help="numba threads (omp layer)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="numba threads of the builtin engine (default 0: every core of this process's affinity "
+                             "mask; a step slower on them than on one thread drops to one, with a warning in the log)")
 
 
 def make_app(args: argparse.Namespace) -> Application:
-    os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from .app import DemApp
     if args.backend == "builtin":
-        import numba
-        numba.set_num_threads(max(1, min(args.threads, numba.config.NUMBA_NUM_THREADS)))
         from .engine import BuiltinBackend
-        BuiltinBackend.threads = args.threads
+        from .thread_policy import resolve_threads, wait_policy
+        try:
+            BuiltinBackend.threads = resolve_threads(args.threads)
+        except ValueError as e:
+            raise SystemExit(f"dem: --threads: {e}")
+        logging.getLogger("apps.dem_app.threads").info("builtin engine: up to %d thread(s), %s",
+                                                        BuiltinBackend.threads, wait_policy())
     return DemApp(default_backend=args.backend)
 
 

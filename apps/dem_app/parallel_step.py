@@ -8,10 +8,10 @@ force copies:
 
 - region A (``pair_phase``), per chunk: the touching test of the chunk's candidate rows (pairs i < j, i in
   the chunk), the contact law, the forces added to both spheres when j is in the chunk too (both owned),
-  else to i, the force and torque on j stored per pair in ``pbuf`` (the pair is owned);
+  else to i, and the force and torque on j stored in the pair's ``pbuf`` row (the pair is owned);
 - serial between the regions: bonds and facets (rare in large scenes), adding into force / torque;
-- region B (``body_phase``), per chunk: the wall contacts, then sphere p gathers ``pbuf`` over the
-  cross-chunk pairs where it is j (``jlist``, ascending pair index) and is integrated; kinetic energy, damping work and the
+- region B (``body_phase``), per chunk: the wall contacts, then sphere p sums its rows of ``pbuf`` (the
+  cross-chunk pairs where it is j, in ascending pair index) and is integrated; kinetic energy, damping work and the
   largest drift are summed / maxed per chunk.
 
 Sums run in an order fixed by the chunking, never by the threads, so a run is bit-identical for every
@@ -28,7 +28,7 @@ from numba import njit, prange
 from .kernels import (BLOWUP, COINCIDENT, E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_DAMP, F_ENERGY, F_PERIODIC,
                       F_ROT, FAST, NONFINITE, OK, P_DAMP, P_DT, P_GX, P_GY, P_GZ, _keep_contact_state, _shear_update, wall_forces)
 
-CHUNK_MIN, CHUNK_MAX, CHUNKS = 256, 2048, 32   # spheres per chunk: ~n / 32, in [256, 2048]
+CHUNK_MIN, CHUNK_MAX, CHUNKS = 256, 2048, 16   # spheres per chunk: ~n / 16, in [256, 2048]
 PB_W = 6             # pbuf row: force (3) and torque (3) on sphere j of the pair
 BLOCK_ROT = 8 | 16 | 32
 
@@ -69,9 +69,10 @@ def thread_bounds(nt, n, start):
 
 @njit(cache=True)
 def pair_layout(pij, n):
-    """The pairs whose j lies in another chunk than i, by j: ``jlist[jstart[p]:jstart[p + 1]]`` are those rows
-    with j == p, ascending (a counting sort, so the order is fixed); plus the zeroed per-pair buffer and the
-    compaction scratch."""
+    """The pairs whose j lies in another chunk than i (cross pairs), by j: ``slot[k]`` is cross pair k's row of
+    ``pbuf``, rows jstart[p]..jstart[p + 1] are those with j == p in ascending k (a counting sort, so the order
+    is fixed), so region B reads pbuf in order; slot -1 for a pair inside a chunk. Returns (jstart, slot,
+    zeroed pbuf, compaction scratch)."""
     m = pij.shape[0]
     cs = chunk_size(n)
     jstart = np.zeros(n + 1, np.int64)
@@ -81,17 +82,17 @@ def pair_layout(pij, n):
     for p in range(n):
         jstart[p + 1] += jstart[p]
     fill = jstart[:-1].copy()
-    jlist = np.empty(jstart[n], np.int64)
+    slot = np.full(m, -1, np.int64)
     for k in range(m):
         j = pij[k, 1]
         if j // cs != pij[k, 0] // cs:
-            jlist[fill[j]] = k
+            slot[k] = fill[j]
             fill[j] += 1
-    return jstart, jlist, np.zeros((m, PB_W)), np.empty(m, np.int64)
+    return jstart, slot, np.zeros((jstart[n], PB_W)), np.empty(m, np.int64)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _touching(k0, k1, idx, pos, rad, pij, pf, pbuf, h, periodic):
+def _touching(k0, k1, idx, pos, rad, pij, pf, pbuf, slot, h, periodic):
     """Compacts the touching candidates of rows k0..k1 into idx[k0:], without a data-dependent branch (about
     half touch, in no predictable order); returns the end. A contact that opened loses its history and its
     pbuf row, so ``pbuf`` is zero on every pair that does not touch (region B sums it unconditionally)."""
@@ -117,13 +118,14 @@ def _touching(k0, k1, idx, pos, rad, pij, pf, pbuf, h, periodic):
             pf[k, 1] = 0.0
             pf[k, 2] = 0.0
             pf[k, 12] = 0.0
-            for a in range(PB_W):
-                pbuf[k, a] = 0.0
+            if slot[k] >= 0:
+                for a in range(PB_W):
+                    pbuf[slot[k], a] = 0.0
     return cnt
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, h, velgrad, dt, flags,
+def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, slot, h, velgrad, dt, flags,
                ech):
     """Contact law for the touching pairs idx[q0:q1] of spheres i0..i1 (the chunk): their force / torque from
     these pairs, the j side of a pair whose j is in a later chunk into pbuf, the chunk's energies into ech[c]."""
@@ -233,9 +235,10 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
             force[j, 1] -= f1
             force[j, 2] -= f2
         else:
-            pbuf[k, 0] = -f0
-            pbuf[k, 1] = -f1
-            pbuf[k, 2] = -f2
+            r = slot[k]
+            pbuf[r, 0] = -f0
+            pbuf[r, 1] = -f1
+            pbuf[r, 2] = -f2
         if rot:
             # torque on both = (r - pen/2) n x F1
             c0 = n1 * f2 - n2 * f1
@@ -251,9 +254,9 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
                 torque[j, 1] += aj * c1
                 torque[j, 2] += aj * c2
             else:
-                pbuf[k, 3] = aj * c0
-                pbuf[k, 4] = aj * c1
-                pbuf[k, 5] = aj * c2
+                pbuf[r, 3] = aj * c0
+                pbuf[r, 4] = aj * c1
+                pbuf[r, 5] = aj * c2
     if cur >= 0:
         force[cur, 0] += fi0
         force[cur, 1] += fi1
@@ -267,7 +270,7 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, idx, h, velgrad, dt, flags, ech,
+def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags, ech,
                 sti):
     """Region A for chunks c0..c1; chunk c's status (code, body, other) goes to sti[c]."""
     n = pos.shape[0]
@@ -277,8 +280,8 @@ def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pb
         i0 = c * cs
         i1 = min(n, i0 + cs)
         k0 = start[i0]
-        q1 = _touching(k0, start[i1], idx, pos, rad, pij, pf, pbuf, h, periodic)
-        code, b1, b2 = _pair_rows(c, i0, i1, k0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, h,
+        q1 = _touching(k0, start[i1], idx, pos, rad, pij, pf, pbuf, slot, h, periodic)
+        code, b1, b2 = _pair_rows(c, i0, i1, k0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, slot, h,
                                   velgrad, dt, flags, ech)
         sti[c, 0] = code
         sti[c, 1] = b1
@@ -286,11 +289,11 @@ def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pb
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def pair_phase(nt, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, idx, h, velgrad, dt, flags,
+def pair_phase(nt, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
                ech, sti):
     """Region A on ``nt`` threads, chunks tb[t]..tb[t + 1] on thread t."""
     for t in prange(nt):
-        pair_chunks(tb[t], tb[t + 1], pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, idx, h, velgrad,
+        pair_chunks(tb[t], tb[t + 1], pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad,
                     dt, flags, ech, sti)
 
 
@@ -313,7 +316,7 @@ def _dof(v, acc, free, damping, dt, m, track):
 
 @njit(cache=True, error_model="numpy")
 def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-               flags, velgrad, pos_ref, pbuf, jstart, jlist):
+               flags, velgrad, pos_ref, pbuf, jstart):
     """Spheres i0..i1: the pbuf gather completes force / torque, then leapfrog (eq. 10) with Cundall
     damping. Returns (status, body, value, kinetic energy,
     damping work, largest squared drift from pos_ref). Strict math: it holds the NaN checks (reassoc would
@@ -331,14 +334,13 @@ def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mas
     for i in range(i0, i1):
         g0, g1, g2 = force[i, 0], force[i, 1], force[i, 2]
         h0, h1, h2 = torque[i, 0], torque[i, 1], torque[i, 2]
-        for q in range(jstart[i], jstart[i + 1]):
-            k = jlist[q]
-            g0 += pbuf[k, 0]
-            g1 += pbuf[k, 1]
-            g2 += pbuf[k, 2]
-            h0 += pbuf[k, 3]
-            h1 += pbuf[k, 4]
-            h2 += pbuf[k, 5]
+        for r in range(jstart[i], jstart[i + 1]):
+            g0 += pbuf[r, 0]
+            g1 += pbuf[r, 1]
+            g2 += pbuf[r, 2]
+            h0 += pbuf[r, 3]
+            h1 += pbuf[r, 4]
+            h2 += pbuf[r, 5]
         force[i, 0] = g0
         force[i, 1] = g1
         force[i, 2] = g2
@@ -397,7 +399,7 @@ def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mas
 
 @njit(cache=True, error_model="numpy")
 def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-                flags, velgrad, pos_ref, pbuf, jstart, jlist, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+                flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
                 won, ech, sti, stv, dch):
     """Region B for chunks c0..c1: wall contacts, then the pbuf gather and the update. Chunk c's status goes
     to sti[c] / stv[c] (code, body; value), its largest squared drift to dch[c]."""
@@ -411,7 +413,7 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
                         wks, wmu, wfs, won, params[P_DT], flags, ech[c])
         code, body, value, ke, ed, dmax = _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass,
                                                      inv_mass, inv_inertia, rad, blocked, params, flags, velgrad,
-                                                     pos_ref, pbuf, jstart, jlist)
+                                                     pos_ref, pbuf, jstart)
         sti[c, 0] = code
         sti[c, 1] = body
         stv[c] = value
@@ -422,10 +424,10 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def body_phase(nt, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-               flags, velgrad, pos_ref, pbuf, jstart, jlist, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+               flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
                won, ech, sti, stv, dch):
     """Region B on ``nt`` threads, chunks tb[t]..tb[t + 1] on thread t."""
     for t in prange(nt):
         body_chunks(tb[t], tb[t + 1], pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad,
-                    blocked, params, flags, velgrad, pos_ref, pbuf, jstart, jlist, wcand, wstart, waxis, wpos, wsense,
+                    blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense,
                     wkn, wks, wmu, wfs, won, ech, sti, stv, dch)

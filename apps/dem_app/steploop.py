@@ -50,7 +50,7 @@ def _first_failure(sti, stv):
 @njit(cache=True, error_model="numpy")
 def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
               mat, young, pois, tanphi, params, flags, h, velgrad, energy, pos_ref, h_ref,
-              pij, pf, start, pbuf, idx, jstart, jlist, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
+              pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
               nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, bij, bf, bstart, status,
               counters):
     """Advance ``nsteps`` on flags[F_THREADS] threads (at most numba.get_num_threads(), set by the caller).
@@ -97,7 +97,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
                 wrap_into_cell(pos, h)
             pij, pf, start = build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, pij, pf, start,
                                                 bij, bf, bstart)
-            jstart, jlist, pbuf, idx = pair_layout(pij, n)
+            jstart, slot, pbuf, idx = pair_layout(pij, n)
             tb = thread_bounds(nt, n, start)
             if counters[2] != 0:
                 bij, bf, bstart = compact_bonds(bij, bf, n)
@@ -112,36 +112,36 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             counters[1] += 1
         energy[E_CONTACT] = 0.0
         if nt > 1:
-            pair_phase(nt, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, idx, h, velgrad, dt, flags,
+            pair_phase(nt, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
                        ech, sti)
         else:
-            pair_chunks(0, nch, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, idx, h, velgrad, dt, flags,
+            pair_chunks(0, nch, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
                         ech, sti)
         code, b1, b2 = _first_failure(sti, no_value)
         if code != OK:
             _report(status, code, counters[0], b1, b2)
-            return pij, pf, start, pbuf, idx, jstart, jlist, wcand, wstart, fij, ff, bij, bf, bstart
+            return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart
         if bij.shape[0] > 0:
             code, b1, b2, broke = bond_forces(pos, vel, angvel, rad, force, torque, bij, bf, dt, flags, energy)
             counters[2] += broke
             if code != OK:
                 _report(status, code, counters[0], b1, b2)
-                return pij, pf, start, pbuf, idx, jstart, jlist, wcand, wstart, fij, ff, bij, bf, bstart
+                return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart
         if facets:
             facet_forces(pos, vel, angvel, rad, force, torque, nodes, node_vel, tris, fij, ff, facet_f, facet_m,
                          node_f, dt, flags, energy)
         if nt > 1:
             body_phase(nt, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
-                       params, flags, velgrad, pos_ref, pbuf, jstart, jlist, wcand, wstart, waxis, wpos, wsense, wkn,
+                       params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
                        wks, wmu, wfs, won, ech, sti, stv, dch)
         else:
             body_chunks(0, nch, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
-                        params, flags, velgrad, pos_ref, pbuf, jstart, jlist, wcand, wstart, waxis, wpos, wsense, wkn,
+                        params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
                         wks, wmu, wfs, won, ech, sti, stv, dch)
         code, body, value = _first_failure(sti, stv)
         if code != OK:
             _report(status, code, counters[0], body, value)
-            return pij, pf, start, pbuf, idx, jstart, jlist, wcand, wstart, fij, ff, bij, bf, bstart
+            return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart
         dmax = 0.0
         for c in range(nch):
             dmax = max(dmax, dch[c])
@@ -161,4 +161,4 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             h[:] = h + dt * (velgrad @ h)
         counters[0] += 1
     status[0] = OK
-    return pij, pf, start, pbuf, idx, jstart, jlist, wcand, wstart, fij, ff, bij, bf, bstart
+    return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart

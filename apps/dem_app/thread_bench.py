@@ -63,13 +63,13 @@ def traffic_model(backend) -> dict:
     m = len(backend.pij)
     touching = int(np.count_nonzero(backend.pij[:, 2]))
     per_sphere = (3 * 24 + 8) + 48 + 8 + (96 + 24 + 32 + 8 + 3 * 48 + 24 + 8)   # region A reads/writes, region B
-    per_candidate = 24 + 8 + 8 + 8 + 8                   # pij row, idx write/read, jlist, flag write
+    per_candidate = 24 + 8 + 8 + 8 + 8                   # pij row, idx write/read, slot, flag write
     per_touching = 13 * 8 + 7 * 8 + 80 + 48 + 48         # pf read/write, j's data, pbuf write + gather read
     total = n * per_sphere + m * per_candidate + touching * per_touching
     working = sum(a.nbytes for a in (backend.pos, backend.vel, backend.angvel, backend.force, backend.torque,
                                      backend.ext_force, backend.mass, backend.inv_mass, backend.inv_inertia,
                                      backend.rad, backend.blocked, backend.pos_ref, backend.pij, backend.pf,
-                                     backend.start, backend.pbuf, backend.idx, backend.jstart, backend.jlist))
+                                     backend.start, backend.pbuf, backend.idx, backend.jstart, backend.slot))
     return {"bytes_per_particle_step": total / n, "working_set_mb": working / 1e6, "candidates_per_particle": m / n,
             "touching_per_particle": touching / n}
 

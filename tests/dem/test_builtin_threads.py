@@ -1,0 +1,106 @@
+"""The builtin engine on several threads: results bit-identical for a given thread count and across counts
+(the step's sums follow a chunking fixed by the sphere count, parallel_step.py), and the thread governor's
+fallback when the parallel step is slower."""
+from __future__ import annotations
+
+import logging
+
+import numba
+import numpy as np
+import pytest
+
+from apps.dem_app.engine import BuiltinBackend
+from apps.dem_app.packing import deposition_scene
+from apps.dem_app.parallel_step import chunk_count, chunk_size
+from apps.dem_app.thread_policy import ThreadGovernor
+
+N = 3000          # 12 chunks of 256: several per thread, pairs across chunk and thread boundaries
+WARM = 4000       # the cloud has landed in part: sphere, wall contacts and rebuilds (checked below)
+
+needs_two = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
+
+
+def _run(threads: int, steps: int = WARM) -> BuiltinBackend:
+    scene, _ = deposition_scene(N, seed=3)
+    b = BuiltinBackend(scene)
+    b.governor = ThreadGovernor(threads, N, adaptive=False)
+    b.track_energy(True)
+    b.step(steps)
+    return b
+
+
+def _state(b: BuiltinBackend) -> list[np.ndarray]:
+    return [b.pos, b.vel, b.angvel, b.force, b.torque, b.pf, b.wfs, b.energy]
+
+
+@needs_two
+def test_bit_identical_for_a_count_and_across_counts():
+    two, two_again, one = _run(2), _run(2), _run(1)
+    c = one.contact_counts()
+    cs = chunk_size(N)
+    touching = one.pij[one.pij[:, 2] != 0]
+    crossing = np.count_nonzero(touching[:, 0] // cs != touching[:, 1] // cs)
+    # a real workload: 2613 sphere and 381 wall contacts, 613 of them across chunks, 78 rebuilds
+    assert c["sphere_sphere"] > 1500 and c["sphere_wall"] > 200 and crossing > 300 and one.counters[1] > 40
+    assert chunk_count(N) >= 4
+    for a, b in ((two, two_again), (one, two)):
+        for x, y in zip(_state(a), _state(b)):
+            # measured difference 0 in every case (the design: no sum depends on the thread count), so the
+            # tolerance is 0 too: any round-off difference across counts is a bug, not noise
+            assert np.array_equal(x, y)
+
+
+@needs_two
+def test_switching_threads_mid_run_changes_nothing():
+    """What the governor does (probe on 1 and 2 threads, then settle) leaves the run bit-identical."""
+    ref = _run(1, 600)
+    scene, _ = deposition_scene(N, seed=3)
+    b = BuiltinBackend(scene)
+    b.track_energy(True)
+    for t in [2, 1, 2, 2, 1, 2]:
+        b.governor = ThreadGovernor(t, N, adaptive=False)
+        b.step(100)
+    for x, y in zip(_state(ref), _state(b)):
+        assert np.array_equal(x, y)
+
+
+def test_snapshot_restore_replays_bit_for_bit():
+    b = _run(1, 300)
+    snap = b.snapshot()
+    b.step(200)
+    first = [x.copy() for x in _state(b)]
+    b.restore(snap)
+    b.step(200)
+    for x, y in zip(first, _state(b)):
+        assert np.array_equal(x, y)
+
+
+def _simulate(g: ThreadGovernor, cost: dict, steps: int) -> list:
+    plan = []
+    while steps:
+        t, k = g.next_piece(steps)
+        g.record(t, k, k * cost[t])
+        plan.append(t)
+        steps -= k
+    return plan
+
+
+def test_governor_drops_to_one_thread_and_says_so(caplog):
+    g = ThreadGovernor(2, 10000)
+    with caplog.at_level(logging.WARNING, logger="apps.dem_app.threads"):
+        plan = _simulate(g, {1: 1e-3, 2: 30e-3}, 400)          # the issue's 30x: parallel much slower
+    assert g.chosen == 1 and plan[-1] == 1
+    assert "slower than on 1 thread" in caplog.text and "running on 1 thread" in caplog.text
+    assert g.decisions[0]["ms_per_step_parallel"] == pytest.approx(30.0)
+
+
+def test_governor_keeps_threads_that_pay_and_reprobes_on_slowdown():
+    g = ThreadGovernor(2, 10000)
+    _simulate(g, {1: 1e-3, 2: 0.55e-3}, 400)
+    assert g.chosen == 2 and len(g.decisions) == 1
+    _simulate(g, {1: 1e-3, 2: 5e-3}, 2000)                    # a competing process appears
+    assert len(g.decisions) == 2 and g.chosen == 1
+
+
+def test_small_scenes_stay_on_one_thread():
+    assert ThreadGovernor(8, 700).threads == 1 and ThreadGovernor(8, 1100).threads == 2
