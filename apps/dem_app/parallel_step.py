@@ -28,7 +28,7 @@ from numba import njit, prange
 from .kernels import (BLOWUP, COINCIDENT, E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_DAMP, F_ENERGY, F_PERIODIC,
                       F_ROT, FAST, NONFINITE, OK, P_DAMP, P_DT, P_GX, P_GY, P_GZ, _keep_contact_state, _shear_update, wall_forces)
 
-CHUNK_MIN, CHUNK_MAX, CHUNKS = 256, 2048, 16   # spheres per chunk: ~n / 16, in [256, 2048]
+CHUNK_MIN, CHUNK_MAX, CHUNKS = 256, 2048, 8    # spheres per chunk: ~n / 8, in [256, 2048]
 PB_W = 6             # pbuf row: force (3) and torque (3) on sphere j of the pair
 BLOCK_ROT = 8 | 16 | 32
 

@@ -75,7 +75,14 @@ def traffic_model(backend) -> dict:
 
 
 class BusyProcess:
-    """One process spinning on a core (``while True: pass``) until stopped, and at most ``limit_s``."""
+    """One process spinning on a core (``while True: pass``) until stopped, and at most ``limit_s``.
+
+    >>> with BusyProcess(limit_s=30) as busy:
+    ...     busy.proc.poll() is None
+    True
+    >>> busy.proc.returncode is not None
+    True
+    """
 
     def __init__(self, limit_s: float = BUSY_LIMIT_S):
         code = f"import time\nend = time.monotonic() + {float(limit_s)}\nwhile time.monotonic() < end:\n    pass\n"

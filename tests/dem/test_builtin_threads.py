@@ -14,7 +14,7 @@ from apps.dem_app.packing import deposition_scene
 from apps.dem_app.parallel_step import chunk_count, chunk_size
 from apps.dem_app.thread_policy import ThreadGovernor
 
-N = 3000          # 12 chunks of 256: several per thread, pairs across chunk and thread boundaries
+N = 3000          # 8 chunks of 375: several per thread, pairs across chunk and thread boundaries
 WARM = 4000       # the cloud has landed in part: sphere, wall contacts and rebuilds (checked below)
 
 needs_two = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
