@@ -40,7 +40,7 @@ def test_bit_identical_for_a_count_and_across_counts():
     cs = chunk_size(N)
     touching = one.pij[one.pij[:, 2] != 0]
     crossing = np.count_nonzero(touching[:, 0] // cs != touching[:, 1] // cs)
-    # a real workload: 2613 sphere and 381 wall contacts, 613 of them across chunks, 78 rebuilds
+    # a real workload: 2654 sphere and 375 wall contacts, 527 of them across chunks, 78 rebuilds
     assert c["sphere_sphere"] > 1500 and c["sphere_wall"] > 200 and crossing > 300 and one.counters[1] > 40
     assert chunk_count(N) >= 4
     for a, b in ((two, two_again), (one, two)):
