@@ -13,7 +13,7 @@ from .backend import Backend
 from .bond_kernels import initial_bonds
 from .diagnostics import unbalanced_ratio
 from .scene import DOF_LETTERS, Scene, check_supported
-from .parallel_step import PB_W, pair_layout
+from .parallel_step import PB_W, chunk_size, pair_layout
 from .steploop import run_steps
 from .thread_policy import ThreadGovernor, resolve_threads
 
@@ -100,7 +100,7 @@ class BuiltinBackend(Backend):
         self.params[K.P_GX:K.P_GZ + 1] = eng.gravity
         rmin = self.rad.min() if n else 1.0
         self.params[K.P_SKIN] = eng.verlet_skin * rmin
-        self.flags = np.zeros(7, np.int64)
+        self.flags = np.zeros(8, np.int64)
         self.flags[K.F_WALLS] = len(scene.walls) > 0
         self.flags[K.F_FACETS] = self.tris.shape[0] > 0
         self.flags[K.F_ROT] = bool(np.any((self.blocked & 56) != 56))
@@ -280,6 +280,7 @@ class BuiltinBackend(Backend):
             self.node_vel[:] = (self._node_target - self.nodes) / (n * dt)
         steps0 = int(self.counters[0])
         self.status[:] = 0
+        self._use_chunks()
         left = n
         while left > 0 and self.status[0] == K.OK:
             threads, k = self.governor.next_piece(left)
@@ -298,6 +299,23 @@ class BuiltinBackend(Backend):
             self.nodes[:] = self._node_target
             self.node_vel[:] = keep_vel
             self._node_target = None
+
+    def _use_chunks(self) -> None:
+        """One chunk when configured for one thread (today's single loop, the fastest there), else chunks of
+        ``chunk_size`` (parallel_step.py): results are bit-identical for any number of threads running a
+        chunked engine (so the governor may fall back to 1 thread), and agree with the one-chunk engine to
+        round-off."""
+        n = len(self.rad)
+        cs = chunk_size(n) if self.governor.threads > 1 else max(1, n)
+        if self.flags[K.F_CHUNK] != cs:
+            self.flags[K.F_CHUNK] = cs
+            self._layout()
+
+    def _layout(self) -> None:
+        # derives from the pair / candidate lists; pbuf must be zero off contact (parallel_step.py)
+        n = len(self.rad)
+        self.jstart, self.slot, self.pbuf, self.idx = pair_layout(self.pij, n, max(1, int(self.flags[K.F_CHUNK])))
+        self.wstart = np.searchsorted(self.wcand[:, 0], np.arange(n + 1)).astype(np.int64)
 
     def _run(self, nsteps: int, threads: int) -> None:
         numba.set_num_threads(threads)
@@ -460,7 +478,4 @@ class BuiltinBackend(Backend):
                 getattr(self, k)[...] = v
             else:
                 setattr(self, k, v.copy())
-        # the layout derives from the pair / candidate lists; pbuf must be zero off contact (parallel_step.py)
-        n = len(self.rad)
-        self.jstart, self.slot, self.pbuf, self.idx = pair_layout(self.pij, n)
-        self.wstart = np.searchsorted(self.wcand[:, 0], np.arange(n + 1)).astype(np.int64)
+        self._layout()

@@ -34,7 +34,7 @@ FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 # params indices
 P_DT, P_DAMP, P_GX, P_GY, P_GZ, P_SKIN = 0, 1, 2, 3, 4, 5
 # flags indices
-F_WALLS, F_FACETS, F_ROT, F_PERIODIC, F_ENERGY, F_DAMP, F_THREADS = 0, 1, 2, 3, 4, 5, 6
+F_WALLS, F_FACETS, F_ROT, F_PERIODIC, F_ENERGY, F_DAMP, F_THREADS, F_CHUNK = 0, 1, 2, 3, 4, 5, 6, 7
 # energy accumulator indices
 E_KIN, E_CONTACT, E_FRICTION, E_DAMPING = 0, 1, 2, 3
 # status

@@ -14,8 +14,10 @@ force copies:
   cross-chunk pairs where it is j, in ascending pair index) and is integrated; kinetic energy, damping work and the
   largest drift are summed / maxed per chunk.
 
-Sums run in an order fixed by the chunking, never by the threads, so a run is bit-identical for every
-thread count (``tests/dem/test_builtin_threads.py``). Two parallel regions per step is the minimum for
+Sums run in an order fixed by the chunking, never by the threads, so a chunked run is bit-identical for
+every thread count (``tests/dem/test_builtin_threads.py``). An engine configured for one thread uses a
+single chunk of all spheres: the loop of before the chunking, as fast, and equal to the chunked run to
+round-off (other summation order). Two parallel regions per step is the minimum for
 this scheme: B reads what every chunk of A wrote. On one thread the same chunk loops run without a
 parallel region (``pair_chunks`` / ``body_chunks``).
 """
@@ -25,7 +27,8 @@ import numpy as np
 from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit, prange
 
-from .kernels import (BLOWUP, COINCIDENT, E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_DAMP, F_ENERGY, F_PERIODIC,
+from .kernels import (BLOWUP, COINCIDENT, E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_DAMP, F_ENERGY,
+                      F_PERIODIC,
                       F_ROT, FAST, NONFINITE, OK, P_DAMP, P_DT, P_GX, P_GY, P_GZ, _keep_contact_state, _shear_update, wall_forces)
 
 CHUNK_MIN, CHUNK_MAX, CHUNKS = 256, 2048, 8    # spheres per chunk: ~n / 8, in [256, 2048]
@@ -35,22 +38,21 @@ BLOCK_ROT = 8 | 16 | 32
 
 @njit(cache=True)
 def chunk_size(n):
-    """Spheres per chunk: the unit of work and of every reduction. It depends on n only, never on the thread
-    count; larger chunks keep more pairs inside one chunk (scattered directly, not through pbuf)."""
+    """Spheres per chunk of a multi-threaded engine: the unit of work and of every reduction. It depends on n
+    only, never on the number of threads that run it; larger chunks keep more pairs inside one chunk
+    (scattered directly, not through pbuf). A single-threaded engine uses one chunk of n (today's loop)."""
     return max(CHUNK_MIN, min(CHUNK_MAX, n // CHUNKS))
 
 
 @njit(cache=True)
-def chunk_count(n):
-    cs = chunk_size(n)
+def chunk_count(n, cs):
     return (n + cs - 1) // cs
 
 
 @njit(cache=True)
-def thread_bounds(nt, n, start):
+def thread_bounds(nt, n, start, cs):
     """Chunks [tb[t], tb[t + 1]) of thread t: contiguous runs with about equal candidate pairs + 4 per sphere."""
-    nch = chunk_count(n)
-    cs = chunk_size(n)
+    nch = chunk_count(n, cs)
     w = np.zeros(nch + 1)
     for c in range(nch):
         i0 = c * cs
@@ -68,13 +70,12 @@ def thread_bounds(nt, n, start):
 
 
 @njit(cache=True)
-def pair_layout(pij, n):
+def pair_layout(pij, n, cs):
     """The pairs whose j lies in another chunk than i (cross pairs), by j: ``slot[k]`` is cross pair k's row of
     ``pbuf``, rows jstart[p]..jstart[p + 1] are those with j == p in ascending k (a counting sort, so the order
     is fixed), so region B reads pbuf in order; slot -1 for a pair inside a chunk. Returns (jstart, slot,
     zeroed pbuf, compaction scratch)."""
     m = pij.shape[0]
-    cs = chunk_size(n)
     jstart = np.zeros(n + 1, np.int64)
     for k in range(m):
         if pij[k, 1] // cs != pij[k, 0] // cs:
@@ -275,7 +276,7 @@ def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pb
     """Region A for chunks c0..c1; chunk c's status (code, body, other) goes to sti[c]."""
     n = pos.shape[0]
     periodic = flags[F_PERIODIC] != 0
-    cs = chunk_size(n)
+    cs = flags[F_CHUNK]
     for c in range(c0, c1):
         i0 = c * cs
         i1 = min(n, i0 + cs)
@@ -404,7 +405,7 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
     """Region B for chunks c0..c1: wall contacts, then the pbuf gather and the update. Chunk c's status goes
     to sti[c] / stv[c] (code, body; value), its largest squared drift to dch[c]."""
     n = pos.shape[0]
-    cs = chunk_size(n)
+    cs = flags[F_CHUNK]
     for c in range(c0, c1):
         i0 = c * cs
         i1 = min(n, i0 + cs)

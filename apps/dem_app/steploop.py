@@ -13,7 +13,8 @@ import numpy as np
 from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
 from numba import njit
 
-from .kernels import (E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_ENERGY, F_FACETS, F_PERIODIC, F_THREADS, F_WALLS,
+from .kernels import (E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_ENERGY, F_FACETS, F_PERIODIC, F_THREADS,
+                      F_WALLS,
                       OK, P_DT, P_SKIN, build_sphere_pairs, wall_candidates)
 from .parallel_step import (body_chunks, body_phase, chunk_count, pair_chunks, pair_layout, pair_phase,
                             thread_bounds)
@@ -53,7 +54,8 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
               pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
               nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, bij, bf, bstart, status,
               counters):
-    """Advance ``nsteps`` on flags[F_THREADS] threads (at most numba.get_num_threads(), set by the caller).
+    """Advance ``nsteps`` on flags[F_THREADS] threads (at most numba.get_num_threads(), set by the caller),
+    in chunks of flags[F_CHUNK] spheres.
     ``status`` (4,) gets (code, step, body, value); ``counters`` (3,) counts steps, neighbour-list rebuilds
     and bonds broken since the last rebuild (each forces one). Returns the (possibly reallocated) pair, layout, candidate and bond arrays."""
     dt = params[P_DT]
@@ -64,13 +66,14 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     track = flags[F_ENERGY] != 0
     n = pos.shape[0]
     nt = max(1, flags[F_THREADS])
-    nch = chunk_count(n)
+    cs = max(1, flags[F_CHUNK])
+    nch = chunk_count(n, cs)
     ech = np.zeros((nch, 4))
     sti = np.zeros((nch, 3), np.int64)
     stv = np.zeros(nch)
     no_value = np.zeros(0)
     dch = np.zeros(nch)
-    tb = thread_bounds(nt, n, start) if start.shape[0] == n + 1 else np.zeros(0, np.int64)
+    tb = thread_bounds(nt, n, start, cs) if start.shape[0] == n + 1 else np.zeros(0, np.int64)
     dmax = 0.0
     for i in range(n):
         d = (pos[i, 0] - pos_ref[i, 0]) ** 2 + (pos[i, 1] - pos_ref[i, 1]) ** 2 + (pos[i, 2] - pos_ref[i, 2]) ** 2
@@ -97,8 +100,8 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
                 wrap_into_cell(pos, h)
             pij, pf, start = build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, pij, pf, start,
                                                 bij, bf, bstart)
-            jstart, slot, pbuf, idx = pair_layout(pij, n)
-            tb = thread_bounds(nt, n, start)
+            jstart, slot, pbuf, idx = pair_layout(pij, n, cs)
+            tb = thread_bounds(nt, n, start, cs)
             if counters[2] != 0:
                 bij, bf, bstart = compact_bonds(bij, bf, n)
                 counters[2] = 0

@@ -9,8 +9,9 @@ descheduled peer needs, and each region then costs a scheduler quantum (ms) inst
 wins. They take effect if set before the first parallel call loads libgomp, which importing this module
 (the engine does) ensures.
 
-Because the step's sums follow a chunking that does not depend on the thread count (parallel_step.py), a
-run is bit-identical on any number of threads, so the governor may switch counts mid-run freely.
+Because a multi-threaded engine's sums follow a chunking that does not depend on how many threads run it
+(parallel_step.py), its run is bit-identical on any number of threads, so the governor may switch counts
+mid-run freely.
 """
 from __future__ import annotations
 

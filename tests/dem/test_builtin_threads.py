@@ -1,6 +1,7 @@
-"""The builtin engine on several threads: results bit-identical for a given thread count and across counts
-(the step's sums follow a chunking fixed by the sphere count, parallel_step.py), and the thread governor's
-fallback when the parallel step is slower."""
+"""The builtin engine on several threads: results bit-identical for a given thread count and for every
+count of a chunked (multi-threaded) engine (its sums follow a chunking fixed by the sphere count,
+parallel_step.py), equal to round-off between the one-chunk (single-thread) and the chunked engine, and
+the thread governor's fallback when the parallel step is slower."""
 from __future__ import annotations
 
 import logging
@@ -34,34 +35,53 @@ def _state(b: BuiltinBackend) -> list[np.ndarray]:
 
 
 @needs_two
-def test_bit_identical_for_a_count_and_across_counts():
-    two, two_again, one = _run(2), _run(2), _run(1)
+def test_bit_identical_for_a_count_and_across_counts_of_a_chunked_engine():
+    two, two_again, one, one_again = _run(2), _run(2), _run(1), _run(1)
     c = one.contact_counts()
     cs = chunk_size(N)
-    touching = one.pij[one.pij[:, 2] != 0]
+    touching = two.pij[two.pij[:, 2] != 0]
     crossing = np.count_nonzero(touching[:, 0] // cs != touching[:, 1] // cs)
-    # a real workload: 2654 sphere and 375 wall contacts, 527 of them across chunks, 78 rebuilds
-    assert c["sphere_sphere"] > 1500 and c["sphere_wall"] > 200 and crossing > 300 and one.counters[1] > 40
-    assert chunk_count(N) >= 4
-    for a, b in ((two, two_again), (one, two)):
+    # a real workload: 2727 sphere and 394 wall contacts, ~530 of them across chunks, 79 rebuilds
+    assert c["sphere_sphere"] > 1500 and c["sphere_wall"] > 200 and crossing > 300 and two.counters[1] > 40
+    assert chunk_count(N, cs) >= 4 and two.flags[7] == cs and one.flags[7] == N
+    for a, b in ((two, two_again), (one, one_again)):
         for x, y in zip(_state(a), _state(b)):
-            # measured difference 0 in every case (the design: no sum depends on the thread count), so the
-            # tolerance is 0 too: any round-off difference across counts is a bug, not noise
-            assert np.array_equal(x, y)
+            assert np.array_equal(x, y)      # measured difference 0: nothing in a step depends on timing
 
 
 @needs_two
-def test_switching_threads_mid_run_changes_nothing():
-    """What the governor does (probe on 1 and 2 threads, then settle) leaves the run bit-identical."""
-    ref = _run(1, 600)
+def test_chunked_on_one_thread_equals_chunked_on_two_bit_for_bit():
+    """What the governor does (pieces on 1 and 2 threads of an engine configured for 2) changes nothing."""
+    ref = _run(2, 600)
     scene, _ = deposition_scene(N, seed=3)
     b = BuiltinBackend(scene)
+    b.governor = ThreadGovernor(2, N, adaptive=False)
     b.track_energy(True)
-    for t in [2, 1, 2, 2, 1, 2]:
-        b.governor = ThreadGovernor(t, N, adaptive=False)
-        b.step(100)
+    b.step(1)
+    for t, k in [(1, 99), (2, 100), (1, 100), (1, 100), (2, 100), (1, 100)]:
+        b._run(k, t)
+    assert b.iteration == 600
     for x, y in zip(_state(ref), _state(b)):
         assert np.array_equal(x, y)
+
+
+@needs_two
+def test_one_chunk_and_chunked_engines_agree_to_round_off():
+    """Same state, 20 steps by the one-chunk (1 thread) and the chunked (2 threads) engine: only the order of
+    the force sums differs. Measured: forces 4.1e-17 of the largest, positions identical."""
+    b = _run(1)
+    snap = b.snapshot()
+    out = {}
+    for t in (1, 2):
+        b.governor = ThreadGovernor(t, N, adaptive=False)
+        b.restore(snap)
+        b.step(20)
+        out[t] = (b.pos.copy(), b.force.copy())
+    assert b.flags[7] == chunk_size(N)
+    dpos = np.abs(out[1][0] - out[2][0]).max()
+    dforce = np.abs(out[1][1] - out[2][1]).max() / np.abs(out[1][1]).max()
+    assert 0 < dforce < 4e-16                               # 10x the measured 4.1e-17
+    assert dpos <= 2 * np.spacing(np.abs(out[1][0]).max())  # measured 0; at most 2 ulps of a coordinate
 
 
 def test_snapshot_restore_replays_bit_for_bit():
