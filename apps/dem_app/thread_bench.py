@@ -1,6 +1,7 @@
 """`mupif-lite bench dem --threads 1,2`: the builtin engine's thread scaling on the gravity deposition.
 
-For each N: one warm-up (6000 steps from the cloud, on the most threads), a snapshot, then rounds in
+For each N: one warm-up (6000 steps from the cloud, on the most threads), a snapshot, then rounds (phase
+``plain``: whatever else runs on the box; ``busy``: with the bench's own busy process) in
 which every thread count runs the same ``steps`` from that snapshot, the order alternating per round
 (1,2 / 2,1 / ...), so both counts see the same load. Reported per count: median ms/step, contacts per
 particle and the final state against one thread's (``identical``: bit for bit).
@@ -124,13 +125,13 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
         backend.step(warmup)
         warm_s = time.perf_counter() - t0
         snap = backend.snapshot()
-        phases = [("idle", [(c, False) for c in counts])]
+        phases = [("plain", [(c, False) for c in counts])]
         if load:
-            phases.append(("loaded", [(1, False)] + [(c, mode) for c in counts if c > 1 for mode in (True, False)]))
+            phases.append(("busy", [(1, False)] + [(c, mode) for c in counts if c > 1 for mode in (True, False)]))
         for phase, runs in phases:
             times: dict = {r: [] for r in runs}
             finals: dict = {}
-            busy = BusyProcess() if phase == "loaded" else None
+            busy = BusyProcess() if phase == "busy" else None
             try:
                 for r in range(rounds):
                     for c, governed in (runs if r % 2 == 0 else runs[::-1]):
@@ -155,7 +156,7 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                 if c == 1:
                     continue
                 ratio = one / statistics.median(ts)
-                if phase == "idle":
+                if phase == "plain":
                     metrics[f"thread_speedup_{c}_{tag}"] = ratio
                     metrics[f"serial_fraction_{c}_{tag}"] = (c / ratio - 1.0) / (c - 1.0)   # Amdahl, from this run
                 else:
