@@ -1,0 +1,126 @@
+"""The builtin engine on several threads: results bit-identical for a given thread count and for every
+count of a chunked (multi-threaded) engine (its sums follow a chunking fixed by the sphere count,
+parallel_step.py), equal to round-off between the one-chunk (single-thread) and the chunked engine, and
+the thread governor's fallback when the parallel step is slower."""
+from __future__ import annotations
+
+import logging
+
+import numba
+import numpy as np
+import pytest
+
+from apps.dem_app.engine import BuiltinBackend
+from apps.dem_app.packing import deposition_scene
+from apps.dem_app.parallel_step import chunk_count, chunk_size
+from apps.dem_app.thread_policy import ThreadGovernor
+
+N = 3000          # 8 chunks of 375: several per thread, pairs across chunk and thread boundaries
+WARM = 4000       # the cloud has landed in part: sphere, wall contacts and rebuilds (checked below)
+
+needs_two = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
+
+
+def _run(threads: int, steps: int = WARM) -> BuiltinBackend:
+    scene, _ = deposition_scene(N, seed=3)
+    b = BuiltinBackend(scene)
+    b.governor = ThreadGovernor(threads, N, adaptive=False)
+    b.track_energy(True)
+    b.step(steps)
+    return b
+
+
+def _state(b: BuiltinBackend) -> list[np.ndarray]:
+    return [b.pos, b.vel, b.angvel, b.force, b.torque, b.pf, b.wfs, b.energy]
+
+
+@needs_two
+def test_bit_identical_for_a_count_and_across_counts_of_a_chunked_engine():
+    two, two_again, one, one_again = _run(2), _run(2), _run(1), _run(1)
+    c = one.contact_counts()
+    cs = chunk_size(N)
+    touching = two.pij[two.pij[:, 2] != 0]
+    crossing = np.count_nonzero(touching[:, 0] // cs != touching[:, 1] // cs)
+    # a real workload: 2727 sphere and 394 wall contacts, ~530 of them across chunks, 79 rebuilds
+    assert c["sphere_sphere"] > 1500 and c["sphere_wall"] > 200 and crossing > 300 and two.counters[1] > 40
+    assert chunk_count(N, cs) >= 4 and two.flags[7] == cs and one.flags[7] == N
+    for a, b in ((two, two_again), (one, one_again)):
+        for x, y in zip(_state(a), _state(b)):
+            assert np.array_equal(x, y)      # measured difference 0: nothing in a step depends on timing
+
+
+@needs_two
+def test_chunked_on_one_thread_equals_chunked_on_two_bit_for_bit():
+    """What the governor does (pieces on 1 and 2 threads of an engine configured for 2) changes nothing."""
+    ref = _run(2, 600)
+    scene, _ = deposition_scene(N, seed=3)
+    b = BuiltinBackend(scene)
+    b.governor = ThreadGovernor(2, N, adaptive=False)
+    b.track_energy(True)
+    b.step(1)
+    for t, k in [(1, 99), (2, 100), (1, 100), (1, 100), (2, 100), (1, 100)]:
+        b._run(k, t)
+    assert b.iteration == 600
+    for x, y in zip(_state(ref), _state(b)):
+        assert np.array_equal(x, y)
+
+
+@needs_two
+def test_one_chunk_and_chunked_engines_agree_to_round_off():
+    """Same state, 20 steps by the one-chunk (1 thread) and the chunked (2 threads) engine: only the order of
+    the force sums differs. Measured: forces 4.1e-17 of the largest, positions identical."""
+    b = _run(1)
+    snap = b.snapshot()
+    out = {}
+    for t in (1, 2):
+        b.governor = ThreadGovernor(t, N, adaptive=False)
+        b.restore(snap)
+        b.step(20)
+        out[t] = (b.pos.copy(), b.force.copy())
+    assert b.flags[7] == chunk_size(N)
+    dpos = np.abs(out[1][0] - out[2][0]).max()
+    dforce = np.abs(out[1][1] - out[2][1]).max() / np.abs(out[1][1]).max()
+    assert 0 < dforce < 4e-16                               # 10x the measured 4.1e-17
+    assert dpos <= 2 * np.spacing(np.abs(out[1][0]).max())  # measured 0; at most 2 ulps of a coordinate
+
+
+def test_snapshot_restore_replays_bit_for_bit():
+    b = _run(1, 300)
+    snap = b.snapshot()
+    b.step(200)
+    first = [x.copy() for x in _state(b)]
+    b.restore(snap)
+    b.step(200)
+    for x, y in zip(first, _state(b)):
+        assert np.array_equal(x, y)
+
+
+def _simulate(g: ThreadGovernor, cost: dict, steps: int) -> list:
+    plan = []
+    while steps:
+        t, k = g.next_piece(steps)
+        g.record(t, k, k * cost[t])
+        plan.append(t)
+        steps -= k
+    return plan
+
+
+def test_governor_drops_to_one_thread_and_says_so(caplog):
+    g = ThreadGovernor(2, 10000)
+    with caplog.at_level(logging.WARNING, logger="apps.dem_app.threads"):
+        plan = _simulate(g, {1: 1e-3, 2: 30e-3}, 400)          # the issue's 30x: parallel much slower
+    assert g.chosen == 1 and plan[-1] == 1
+    assert "slower than on 1 thread" in caplog.text and "running on 1 thread" in caplog.text
+    assert g.decisions[0]["ms_per_step_parallel"] == pytest.approx(30.0)
+
+
+def test_governor_keeps_threads_that_pay_and_reprobes_on_slowdown():
+    g = ThreadGovernor(2, 10000)
+    _simulate(g, {1: 1e-3, 2: 0.55e-3}, 400)
+    assert g.chosen == 2 and len(g.decisions) == 1
+    _simulate(g, {1: 1e-3, 2: 5e-3}, 2000)                    # a competing process appears
+    assert len(g.decisions) == 2 and g.chosen == 1
+
+
+def test_small_scenes_stay_on_one_thread():
+    assert ThreadGovernor(8, 700).threads == 1 and ThreadGovernor(8, 1100).threads == 2
