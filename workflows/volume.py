@@ -145,7 +145,9 @@ class MasterSlaveCoupling(Workflow):
     """
 
     app_name = "volume-master-slave"
-    state_attrs = ("t_dem", "f_nodes", "load_history", "u_slaves", "f_slaves", "_last_weighted", "contact_forces")
+    state_attrs = ("t_dem", "f_nodes", "load_history", "u_slaves", "f_slaves", "_last_weighted", "contact_forces",
+                   "round_trips")
+    round_trips = 0          # exchanges with the apps (one batch = one round trip), for the overhead account
     description = "FEM with a DEM region whose boundary layer is slaved to the FEM (master/slave, quasi-static)"
 
     def __init__(self, fem: Any, dem: Any, *, region: Box, layer: float | None = None, rtol: float = 1e-6,
@@ -394,7 +396,7 @@ class MasterSlaveCoupling(Workflow):
                     reaction=sums, omega=omega, **self._balance(f_s, f_dem))
 
     def exchange(self, role: str, calls: list[tuple]) -> list[Any]:
-        self.round_trips = getattr(self, "round_trips", 0) + 1
+        self.round_trips += 1
         return super().exchange(role, calls)
 
     def _fem_correction(self, ts: TimeStep, reaction: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
@@ -482,7 +484,7 @@ class MasterSlaveCoupling(Workflow):
             out["moment_balance_rel_max"] = max(r["moment_balance_rel"] for r in self.rows)
             out["iterations_mean"] = float(np.mean([r["iterations"] for r in self.rows]))
             out["dem_steps"] = int(sum(r["dem_steps"] for r in self.rows))
-            out["round_trips"] = getattr(self, "round_trips", 0)
+            out["round_trips"] = self.round_trips
         out.update(slaves=len(getattr(self, "slaves", [])), free=len(getattr(self, "free", [])),
                    removed_elements=len(getattr(self, "core_cells", [])))
         return out

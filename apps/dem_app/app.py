@@ -283,9 +283,13 @@ class DemApp(ElementSurfaceHost, Application):
         slot.weight_keys = np.array(snapshot["weight_keys"], np.int64)
         slot.weight_values = np.array(snapshot["weight_values"], float)
         if snapshot["series"] is not None and slot.opts["out_dir"]:
+            # files already written stay written: a rollback inside a run (an FE2 trial restoring the committed
+            # state after finishStep wrote a file) keeps the longer list; a resumed app starts with a shorter one
             if slot.series is None:
                 slot.series = PvdSeries(slot.opts["out_dir"], f"dem_{slot.opts['name']}")
-            slot.series.entries = entries_from_state(snapshot["series"])
+            entries = entries_from_state(snapshot["series"])
+            if len(entries) > len(slot.series.entries):
+                slot.series.entries = entries
 
     # --- fields --------------------------------------------------------------------------------------
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:

@@ -213,8 +213,8 @@ class ElementSurfaces:
         """Rows carrying a contact force (only those cross the wire)."""
         return np.flatnonzero(np.any(self.force != 0.0, axis=1))
 
-    _STATE = ("x", "x_prev", "x_built", "force", "contacts", "pending", "pairs", "edge_pairs", "shear")
-    _SCALARS = ("n_contacts", "n_edge_contacts", "energy", "max_depth", "rebuilds", "dissipated", "detect_time",
+    _STATE = ("x", "x_prev", "x_built", "force", "pending", "pairs", "shear", "pts", "pts_prev")
+    _SCALARS = ("n_contacts", "contact_stiffness", "energy", "max_depth", "rebuilds", "dissipated", "detect_time",
                 "broad_phase_time")
 
     def snapshot(self) -> dict[str, Any]:
@@ -222,7 +222,7 @@ class ElementSurfaces:
         return {**{k: getattr(self, k).copy() for k in self._STATE}, **{k: getattr(self, k) for k in self._SCALARS}}
 
     def restore(self, snap: dict[str, Any]) -> None:
-        for k in ("x", "x_prev", "x_built", "force", "pending", "shear"):
+        for k in ("x", "x_prev", "x_built", "force", "pending", "shear", "pts", "pts_prev"):
             if np.shape(snap[k]) != getattr(self, k).shape:
                 raise InvalidInput(f"element_surfaces restore: {k} has shape {np.shape(snap[k])}, these surfaces "
                                    f"{getattr(self, k).shape}")

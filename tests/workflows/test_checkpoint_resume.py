@@ -26,7 +26,8 @@ from workflows.contact import ContactCoupling, two_bars
 
 ROOT = Path(__file__).resolve().parents[2]
 YADE_REL = 1e-4   # YADE demo, resumed at 500 of 600 steps: measured 1.4e-5 relative (F/W, reaction, deflection)
-TIMING = ("overhead_fraction", "placement")      # and every *_s (a time) and checkpoint_* (its cost)
+TIMING = ("overhead_fraction", "placement", "worker_locations")  # and every *_s (a time) and checkpoint_* (its
+# cost); placement and worker_locations name the apps, whose names hold the process id
 
 
 def cli(*args: str, **kw) -> subprocess.Popen:

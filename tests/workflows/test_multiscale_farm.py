@@ -1,5 +1,5 @@
-"""The RVE farm as processes: the same numbers as in-process, a killed worker stops the run with AppDied
-naming it and its log, and the YADE backend on the same packing (modulus, rollback)."""
+"""The RVE farm as processes: the same numbers as in-process, a killed worker's RVEs finish on the other
+(the loss reported with its log), and the YADE backend on the same packing (modulus, rollback)."""
 from __future__ import annotations
 
 import os
@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from apps.dem_app.yade_backend.env import yade_missing_reason
-from mupif_lite.errors import AppDied
 from mupif_lite.workflow import AppSet
 from workflows.multiscale import FE2
 from workflows.rve_farm import RveFarm, start_workers
@@ -48,9 +47,10 @@ def test_processes_and_in_process_give_identical_numbers(rves, tmp_path):
     assert procs["metrics"]["workers"] == 2 and procs["metrics"]["rve_runs"] == 16
 
 
-def test_killed_worker_stops_the_run_with_app_died_naming_it_and_its_log(rves, tmp_path):
-    """SIGKILL to worker 2 of 2 after the first load step: the next farm call ends the run with AppDied
-    that names the worker (and how many RVEs it held) and the path of its log."""
+def test_killed_worker_process_its_rves_finish_on_the_other_with_the_same_rows(rves, tmp_path):
+    """SIGKILL to worker 2 of 2 after the first load step: the farm reports the loss (the worker and the path
+    of its log), moves the worker's RVEs to worker 1, replays them from their committed history, and ends with
+    every row identical to an uninterrupted one-worker run (measured: bit for bit)."""
     hold: dict = {}
 
     def kill_after_first_step(row):
@@ -58,12 +58,13 @@ def test_killed_worker_stops_the_run_with_app_died_naming_it_and_its_log(rves, t
             victim = hold["farm"].workers[1]
             os.kill(hold["apps"].launcher.process(victim).proc.pid, signal.SIGKILL)
 
-    with pytest.raises(AppDied) as info:
-        _run("process", 2, rves, tmp_path, steps=3, on_row=kill_after_first_step, hold=hold, layout="seed")
-    text = str(info.value)
+    killed, _ = _run("process", 2, rves, tmp_path, steps=3, on_row=kill_after_first_step, hold=hold, layout="seed")
+    reference, _ = _run("inprocess", 1, rves, tmp_path, steps=3, layout="seed")
+    losses = hold["farm"].losses
     name = hold["farm"].worker_name(1)
-    assert f"RVE farm worker {name}" in text
-    assert str(tmp_path / "process" / f"{name}.log") in text
+    assert [x["worker"] for x in losses] == [name]
+    assert str(tmp_path / "process" / f"{name}.log") in losses[0]["report"]
+    assert killed["rows"] == reference["rows"]
 
 
 YADE_MISSING = yade_missing_reason()
