@@ -76,7 +76,7 @@ def _token() -> str:
 SHM_TOKEN = _token()
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -158,7 +158,7 @@ class ShmArena:
         now = time.monotonic()
         for off, (_, gen, deadline) in list(self._out.items()):
             state = _load_state(self._mm, off)
-            if state == 0 or (state < 0 and not _pid_alive(-state)) or (state == gen and now > deadline):
+            if state == 0 or (state < 0 and not pid_alive(-state)) or (state == gen and now > deadline):
                 self._release(off)
 
     def _release(self, off: int) -> None:
@@ -291,7 +291,7 @@ def remove_orphan_segments(min_age_s: float = 1.0) -> int:
     orphans = set()
     for p in all_segments():
         owner = _SEGMENT_NAME.fullmatch(os.path.basename(p))
-        if owner and _pid_alive(int(owner.group(1))):
+        if owner and pid_alive(int(owner.group(1))):
             continue  # an arena of a live process (it may be between creating and mapping it)
         try:
             if p not in live and now - os.stat(p).st_mtime > min_age_s:

@@ -296,6 +296,13 @@ def rebuild_error(err: dict[str, Any]) -> BaseException:
 
 
 # --- proxy -------------------------------------------------------------------------------------------
+def _ok_value(reply: dict[str, Any]) -> Any:
+    """The value of a decoded reply, or its error raised as the caller-side exception."""
+    if "error" in reply:
+        raise rebuild_error(reply["error"])
+    return reply["ok"]
+
+
 class AppProxy(ApplicationCalls):
     """A remote Application with exactly the Application API.
 
@@ -391,15 +398,13 @@ class AppProxy(ApplicationCalls):
                 continue
             break
         self._app_has.update(_mesh_hashes(request))  # meshes travel only in arguments
-        return self._reply_value(got, method)
+        # the reply is decoded once: a second decode of a shared-memory reply would claim its chunk again
+        return decode_value(got) if got[:4] == VALUE_MAGIC else _ok_value(reply)
 
     def _reply_value(self, got: bytes, method: str) -> Any:
         if got[:4] == VALUE_MAGIC:  # None, bool, int, float: no codec
             return decode_value(got)
-        reply = self._decode_reply(got, method)
-        if "error" in reply:
-            raise rebuild_error(reply["error"])
-        return reply["ok"]
+        return _ok_value(self._decode_reply(got, method))
 
     def _get(self, payload: bytes, method: str, timeout: float) -> bytes:
         querier = self._queriers.get(timeout)

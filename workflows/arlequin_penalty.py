@@ -31,12 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from mupif_lite import Field, TimeStep
+from mupif_lite import Field
 from mupif_lite.errors import InvalidInput
 from mupif_lite.field import Location
 
 from .arlequin import ArlequinCoupling
-from .base import CouplingDiverged
 from .volume import CONTACT_MARGIN
 
 DEFAULT_PENALTY = 100.0      # kappa / kN: see the sweep table in the README (three-point bending section)
@@ -94,22 +93,16 @@ class ArlequinPenaltyCoupling(ArlequinCoupling):
         self.dem_scene = dem_scene
         super()._setup(fem_problem, dem_scene)
 
-    def _relax_dem(self, u_s: np.ndarray) -> tuple[int, float]:
-        """Tie targets to x0 + u_s, the DEM relaxed in one solveStep (weighted bonds + ties), the tie forces back:
-        ONE round trip."""
-        self.t_dem += self.relax_chunk * self.dt_dem
-        ts = TimeStep(self.n, self.t_dem, self.relax_chunk * self.dt_dem)
-        out = self.exchange("dem", [
-            ("setField", Field("tie_target_position", self.x0[self.slaves] + u_s, Location.PARTICLE, indices=self.slaves)),
-            ("solveStep", ts), ("getProperty", "relaxation_steps", self.t_dem),
-            ("getProperty", "unbalanced_force", self.t_dem), ("getField", "tie_force", self.t_dem)])
-        steps, unb = self.relax_chunk + int(out[2].value), float(out[3].value)
-        self._last_weighted = out[4]
-        if unb > self.relax_tol:
-            raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
-                                   f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); raise relax_max_steps, or "
-                                   f"lower the penalty (kappa / kN = {self.penalty:g} stiffens the tied particles)")
-        return steps, unb
+    # one round trip per relaxation, as master/slave: tie targets to x0 + u_s, the DEM relaxed in one solveStep
+    # (weighted bonds + ties), the tie forces back
+    slave_force_field = "tie_force"
+
+    @property
+    def relax_hint(self) -> str:
+        return f"raise relax_max_steps, or lower the penalty (kappa / kN = {self.penalty:g} stiffens the tied particles)"
+
+    def _slave_motion(self, u_s: np.ndarray) -> Field:
+        return Field("tie_target_position", self.x0[self.slaves] + u_s, Location.PARTICLE, indices=self.slaves)
 
     def _slave_forces(self) -> np.ndarray:
         """The ties' reaction on the FEM at each zone particle: -(force of the spring on the particle)."""

@@ -79,7 +79,7 @@ class ContactCoupling(Workflow):
     """
 
     app_name = "contact"
-    state_attrs = ("x", "force")          # the surface positions and contact forces of the last step
+    state_attrs = ("x",)                  # the surface positions of the last step (its forces live in the apps)
 
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
                  contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,

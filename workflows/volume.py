@@ -415,16 +415,22 @@ class MasterSlaveCoupling(Workflow):
         self.t_dem += self.relax_chunk * self.dt_dem       # loading time: the relaxation steps do not advance it
         ts = TimeStep(self.n, self.t_dem, self.relax_chunk * self.dt_dem)
         out = self.exchange("dem", [
-            ("setField", Field("prescribed_displacement", u_s, Location.PARTICLE, indices=self.slaves)),
+            ("setField", self._slave_motion(u_s)),
             ("solveStep", ts), ("getProperty", "relaxation_steps", self.t_dem),
-            ("getProperty", "unbalanced_force", self.t_dem), ("getField", "weighted_contact_force", self.t_dem)])
+            ("getProperty", "unbalanced_force", self.t_dem), ("getField", self.slave_force_field, self.t_dem)])
         steps, unb = self.relax_chunk + int(out[2].value), float(out[3].value)
         self._last_weighted = out[4]
         if unb > self.relax_tol:
             raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
-                                   f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); raise relax_max_steps or "
-                                   f"the DEM damping")
+                                   f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); {self.relax_hint}")
         return steps, unb
+
+    # what the slaves are given and what comes back (a tie by penalty overrides these three)
+    slave_force_field = "weighted_contact_force"
+    relax_hint = "raise relax_max_steps or the DEM damping"
+
+    def _slave_motion(self, u_s: np.ndarray) -> Field:
+        return Field("prescribed_displacement", u_s, Location.PARTICLE, indices=self.slaves)
 
     def _slave_forces(self) -> np.ndarray:
         """F_s = sum_c w_c f_c on each slave, summed by the DEM app with the weights of :meth:`_send_contact_weights`."""

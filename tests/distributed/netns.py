@@ -62,6 +62,8 @@ from typing import Callable, Iterator, Sequence
 
 import pytest
 
+from mupif_lite.shm import pid_alive
+
 PREFIX = "mlnet"
 ETC_NETNS = Path("/etc/netns")
 _NS_NAME = re.compile(rf"{PREFIX}-(\d+)-[0-9a-f]+-\S+")
@@ -87,16 +89,6 @@ def _die_with_parent() -> None:  # in the child between fork and exec; kept acro
         pass
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _list_netns() -> list[str]:
     out = _ip("netns", "list", check=False).stdout
     return [line.split()[0] for line in out.splitlines() if line.strip()]
@@ -107,13 +99,13 @@ def remove_stale_namespaces() -> list[str]:
     removed = []
     for ns in _list_netns():
         m = _NS_NAME.fullmatch(ns)
-        if m and not _pid_alive(int(m.group(1))):
+        if m and not pid_alive(int(m.group(1))):
             _kill_netns_processes(ns)
             if _ip("netns", "del", ns, check=False).returncode == 0:
                 removed.append(ns)
     for d in ETC_NETNS.glob(f"{PREFIX}-*") if ETC_NETNS.is_dir() else ():
         m = _NS_NAME.fullmatch(d.name)
-        if m and not _pid_alive(int(m.group(1))):
+        if m and not pid_alive(int(m.group(1))):
             shutil.rmtree(d, ignore_errors=True)
     return removed
 

@@ -76,6 +76,19 @@ def test_field_of_64_MB_round_trips_through_shared_memory(run, echo):
     del back
 
 
+def test_batch_with_array_arguments_gets_its_large_reply_through_shared_memory_once(run, echo):
+    """A call with array arguments (the codec path) whose reply travels through shared memory: the reply's
+    chunk is claimed once (a second decode of the same reply failed with 'chunk ... is not the one sent')."""
+    node = run.node
+    values = np.random.rand(512 * 1024 // 24 + 1, 3)             # > SHM_PAYLOAD_MIN (256 KB) both ways
+    for _ in range(3):
+        received, fallbacks = node.shm_received, node.shm_fallbacks
+        out = echo.batch([("setField", Field("displacement", values)), ("getField", "displacement", 0.0)])
+        np.testing.assert_array_equal(out[1].values, values)
+        assert (node.shm_received - received, node.shm_fallbacks - fallbacks) == (1, 0)
+        del out
+
+
 def test_mesh_is_sent_once_then_by_hash(echo):
     mesh = Mesh(np.random.rand(5, 3), [("tetra", [[0, 1, 2, 3], [1, 2, 3, 4]])])
     echo.setField(Field("external_force", np.ones((5, 3)), mesh=mesh))
