@@ -20,6 +20,7 @@ process maps after one of its children died (a SIGKILL leaves them behind).
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
 import glob
 import hashlib
@@ -113,6 +114,8 @@ class ShmArena:
         self._gen = itertools.count(1)
         self._lock = threading.Lock()
         self.sent = 0
+        # a process that exits without closing its node leaves no file (a forked child leaves its parent's alone)
+        atexit.register(_unlink_at_exit, self.path, os.getpid())
 
     def alloc(self, nbytes: int, expires_s: float | None = None) -> tuple[dict[str, Any], memoryview] | None:
         """A chunk for ``nbytes`` of payload and its writable view, or None when the arena is full.
@@ -175,10 +178,7 @@ class ShmArena:
         self._free = merged
 
     def close(self) -> None:
-        try:
-            os.unlink(self.path)
-        except FileNotFoundError:
-            pass
+        _unlink_quietly(self.path)
         try:
             self._mm.close()
         except BufferError:  # a view is still alive; the mapping goes with the process
@@ -257,6 +257,18 @@ def mapped_segments(pid: int | str = "self") -> set[str]:
     except (FileNotFoundError, ProcessLookupError, PermissionError, IndexError):
         return set()
     return {p for p in paths if _is_segment(p)}
+
+
+def _unlink_quietly(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _unlink_at_exit(path: str, creator: int) -> None:
+    if os.getpid() == creator:
+        _unlink_quietly(path)
 
 
 def remove_segments(paths: set[str]) -> int:

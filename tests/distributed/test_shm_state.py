@@ -1,12 +1,15 @@
-"""The chunk state word of mupif_lite.shm is read and written whole across processes: a reader never sees a
+"""The shared-memory arena across processes: the chunk state word is read and written whole (a reader never sees a
 value that no one wrote (struct.pack_into zero-fills before writing, and a reader taking that 0 for
 "returned" reused a reply chunk its caller was still reading: `mupif-lite bench load --large-every 1`
 gave 1-3 such errors per 40 000 shared-memory replies before, 0 in 109 000 after)."""
 from __future__ import annotations
 
 import mmap
+import subprocess
+import sys
 import os
 import time
+from pathlib import Path
 
 from mupif_lite.shm import _load_state, _store_state
 
@@ -38,3 +41,14 @@ def test_a_reader_in_another_process_sees_only_written_state_values(tmp_path):
     os.waitpid(writer, 0)
     assert set(seen) <= set(values), {v: n for v, n in seen.items() if v not in values}
     assert len(seen) == 2                       # both were seen: the writer really ran alongside
+
+
+def test_an_arena_of_a_process_that_exits_without_closing_it_leaves_no_file():
+    """A process that makes an arena and exits normally without closing its node: the file is unlinked at exit."""
+    code = ("import sys; from mupif_lite.shm import ShmArena; a = ShmArena(1 << 20); "
+            "a.alloc(1000); print(a.path); sys.stdout.flush()")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2])))
+    assert out.returncode == 0, out.stderr
+    path = out.stdout.strip()
+    assert path.startswith("/dev/shm/mupif-lite-") and not os.path.exists(path)
