@@ -16,16 +16,24 @@ def step(app: FemApp, k: int, dt: float) -> None:
     app.solveStep(TimeStep(k, k * dt, dt))
 
 
+PROBLEM = two_bars(length=0.5, cells=10, speed=1.0)
+
+
+def app_after(steps: int) -> tuple[FemApp, float]:
+    """A FEM app on the two-bar problem advanced ``steps`` loaded steps at half the critical step."""
+    app = FemApp()
+    app.initialize(problem=PROBLEM)
+    dt = 0.5 * app.getCriticalTimeStep()
+    for k in range(1, steps + 1):
+        step(app, k, dt)
+    return app, dt
+
+
 def test_explicit_fem_state_round_trip_is_bitwise():
-    problem = two_bars(length=0.5, cells=10, speed=1.0)
-    a = FemApp()
-    a.initialize(problem=problem)
-    dt = 0.5 * a.getCriticalTimeStep()
-    for k in range(1, 21):
-        step(a, k, dt)
+    a, dt = app_after(20)
     tree = decode(encode(a.getProperty("state", 0.0))).value
     b = FemApp()
-    b.initialize(problem=problem)
+    b.initialize(problem=PROBLEM)
     b.setProperty(Property("state", tree))
     # the velocity between steps needs the force the integrator holds (found missing by the resume test)
     assert a.getProperty("kinetic_energy", 0.0).value == b.getProperty("kinetic_energy", 0.0).value
@@ -38,12 +46,7 @@ def test_explicit_fem_state_round_trip_is_bitwise():
 
 
 def test_in_memory_snapshot_is_the_same_tree_and_rolls_back():
-    problem = two_bars(length=0.5, cells=10, speed=1.0)
-    a = FemApp()
-    a.initialize(problem=problem)
-    dt = 0.5 * a.getCriticalTimeStep()
-    for k in range(1, 6):
-        step(a, k, dt)
+    a, dt = app_after(5)
     a.setProperty(Property("state_action", "snapshot"))
     u5 = np.array(a.getField("displacement", 0.0).values)
     step(a, 6, dt)
