@@ -37,7 +37,8 @@ Fields (``objectID`` selects the scene):
   contact_weight (rows (id1, id2, weight), either order of the pair; replaces the previous weights).
   Arlequin penalty tie (builtin engine only, :mod:`.ties`; YADE refuses): tie_stiffness (particle rows, N/m, indices
   = sphere ids; replaces every tie; enters critical_time_step; a dt_safety step is rescaled with it),
-  tie_target_position (particle rows), bond_weight (rows (id1, id2, w): the bond's stiffness and strength x w);
+  tie_target_position (particle rows), bond_weight (rows (id1, id2, w): the bond's stiffness and strength x w),
+  mass_weight (particle rows, indices = ids: mass and rotational inertia x w, w > 0; replaces earlier ones);
   out: tie_force (rows = tied spheres, indices = their ids: k (target - x)).
 Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surface_contact`):
 ``initialize(element_surfaces=DICT, objectID=...)``, in: surface_node_position, out: contact_node_force,
@@ -74,6 +75,7 @@ register_quantity("tie_stiffness", "scalar", "N/m", "per-particle penalty spring
 register_quantity("tie_target_position", "vector", "m", "target positions of the tied particles' springs")
 register_quantity("tie_force", "vector", "N", "force of each tied particle's spring on it, k (target - x)")
 register_quantity("bond_weight", "array", "1", "(id1, id2, weight): a cohesive bond's stiffness and strength scaled by weight")
+register_quantity("mass_weight", "scalar", "1", "per-particle factor on mass and rotational inertia (Arlequin kinetic energy)")
 register_quantity("relaxation_steps", "scalar", "1", "DEM steps the last solveStep added to relax to step_relax_tol")
 
 BACKENDS = ("builtin", "yade")
@@ -140,6 +142,7 @@ class DemApp(ElementSurfaceHost, Application):
         QuantitySpec("contact_weight", "point", "(id1, id2, weight) rows; pairs not given weigh 1"),
         QuantitySpec("tie_stiffness", "particle", "N/m per sphere (indices = ids); replaces every tie, builtin only"),
         QuantitySpec("tie_target_position", "particle", "targets of tied spheres (indices = ids), builtin only"),
+        QuantitySpec("mass_weight", "particle", "mass and inertia x w per sphere (indices = ids), builtin only"),
         QuantitySpec("bond_weight", "point", "(id1, id2, w): bond stiffness and strength x w (energy weight), builtin only"),
         QuantitySpec("surface_node_position", "node", "element surfaces: indices = FEM node ids"),
     ]
@@ -398,11 +401,12 @@ class DemApp(ElementSurfaceHost, Application):
                 slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))
         elif q == "contact_weight":
             self._set_contact_weights(slot, vals)
-        elif q in ("tie_stiffness", "tie_target_position"):
+        elif q in ("tie_stiffness", "tie_target_position", "mass_weight"):
             ids = np.arange(len(b.scene.spheres)) if field.indices is None else np.asarray(field.indices, np.int64)
             if len(ids) != len(vals):
                 raise InvalidInput(f"dem.setField({q}): {len(vals)} rows for {len(ids)} sphere ids")
-            (b.set_ties if q == "tie_stiffness" else b.set_tie_targets)(ids, vals)
+            {"tie_stiffness": b.set_ties, "tie_target_position": b.set_tie_targets,
+             "mass_weight": b.set_mass_weights}[q](ids, vals)
         elif q == "bond_weight":
             if vals.ndim != 2 or vals.shape[1] != 3 or np.any(vals[:, :2] != np.round(vals[:, :2])):
                 raise InvalidInput(f"dem.setField(bond_weight): expected rows (id1, id2, weight) with integer ids, "

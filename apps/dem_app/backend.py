@@ -120,7 +120,7 @@ class Backend(ABC):
     # Arlequin (apps.dem_app.ties): only the builtin engine has them
     def _no_arlequin(self, what: str) -> InvalidInput:
         return InvalidInput(f"{what}: the {self.name} DEM backend has no per-particle penalty ties or bond energy "
-                            f"weights (the Arlequin penalty tie); use backend 'builtin', or the strong tie "
+                            f"weights or mass weights (the Arlequin penalty tie); use backend 'builtin', or the strong tie "
                             f"(tie='strong': slaves through prescribed_displacement)")
 
     def place_slaves(self, ids: np.ndarray, displacements: np.ndarray) -> None:
@@ -142,6 +142,9 @@ class Backend(ABC):
 
     def set_bond_weights(self, id1: np.ndarray, id2: np.ndarray, weight: np.ndarray) -> None:
         raise self._no_arlequin("bond_weight")
+
+    def set_mass_weights(self, ids: np.ndarray, weight: np.ndarray) -> None:
+        raise self._no_arlequin("mass_weight")
 
     def snapshot(self) -> object:
         """Opaque copy of the dynamic state (positions, velocities, contacts with history, cell)."""

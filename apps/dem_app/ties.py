@@ -12,6 +12,10 @@
   the same breaking strain). Only cohesive bonds can be weighted: a frictional contact's stiffness is rebuilt
   from the materials at each neighbour-list rebuild. Set the weights before the bonds carry force (the shear
   force is incremental and is not rescaled).
+- **Mass weights** (``mass_weight``, per sphere): the sphere's mass and rotational inertia = their scene values x w
+  (w > 0; the Arlequin kinetic energy weighted like the bonds' elastic energy, for explicit dynamics). Setting
+  them replaces every earlier mass weight, enters the stiffness time step and rescales a ``dt_safety`` step as the
+  ties do. Like the ties they are scene data set once, not part of :meth:`snapshot`.
 """
 from __future__ import annotations
 
@@ -44,6 +48,8 @@ class TieHost:
         self._auto_dt = auto_dt
         self._bond_keys0 = self._bond_keys()
         self._bond_base = self.bf[:, BOND_COLUMNS].copy()
+        self._mass_base = self.mass.copy()
+        self._inertia_base = 1.0 / self.inv_inertia
 
     def _bond_keys(self) -> np.ndarray:
         i, j = self.bij[:, 0], self.bij[:, 1]
@@ -62,12 +68,31 @@ class TieHost:
         self.tie_k[internal] = k
         self.tie_target[internal] = self.pos[internal]
         self.flags[K.F_TIES] = bool(np.any(self.tie_k > 0))
+        self._rescale_dt(before, "tie_stiffness", "softer ties")
+
+    def set_mass_weights(self, ids: np.ndarray, weight: np.ndarray) -> None:
+        """Mass and rotational inertia of spheres ``ids`` (scene order) = scene value x weight (> 0); every other
+        sphere back to its scene mass."""
+        ids = self._check_ids(ids, "mass_weight")
+        w = np.asarray(weight, float).reshape(-1)
+        if len(w) != len(ids) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+            raise InvalidInput(f"mass_weight: expected {len(ids)} finite weights > 0, one per sphere id (a sphere of "
+                               f"weight 0 has no inertia to integrate: leave it out of the DEM, or make it a slave)")
+        before = self.critical_time_step()
+        scale = np.ones(len(self.rad))
+        scale[self.inv[ids]] = w
+        self.mass[:] = self._mass_base * scale
+        self.inv_mass[:] = 1.0 / self.mass
+        self.inv_inertia[:] = 1.0 / (self._inertia_base * scale)
+        self._rescale_dt(before, "mass_weight", "heavier weights")
+
+    def _rescale_dt(self, before: float, what: str, remedy: str) -> None:
         after = self.critical_time_step()
         if self._auto_dt:
             self.params[K.P_DT] = self.dt * after / before if np.isfinite(before) and np.isfinite(after) else self.dt
         elif self.dt > after:
-            raise InstabilityError(f"tie_stiffness: the ties lower the critical step to {after:.6g} s, below the scene's "
-                                   f"explicit dt {self.dt:.6g} s; use Engines.dt <= {after:.6g} s or softer ties")
+            raise InstabilityError(f"{what}: the critical step drops to {after:.6g} s, below the scene's explicit dt "
+                                   f"{self.dt:.6g} s; use Engines.dt <= {after:.6g} s or {remedy}")
 
     def set_tie_targets(self, ids: np.ndarray, positions: np.ndarray) -> None:
         ids = self._check_ids(ids, "tie_target_position")

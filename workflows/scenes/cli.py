@@ -1,7 +1,7 @@
 """`mupif-lite bench scene NAME`: speed against error of a seed scene. This module holds the soil-tire
 bench and dispatches the others (`three-point-bending`: :mod:`.three_point_bending_bench`,
 `cantilever-impact`: :mod:`.cantilever_bench`, `uniaxial-strain`: :mod:`.uniaxial_strain_bench`,
-`arlequin-penalty`: :mod:`.arlequin_penalty_bench`, `wave-bar`: :mod:`.wave_bar`).
+`arlequin-penalty`: :mod:`.arlequin_penalty_bench`, `wave-bar`: :mod:`.wave_bar`, `wave-zone`: :mod:`.wave_zone`).
 
     mupif-lite bench scene soil-tire [--steps 60] [--radius R] [--relax-tols T ...] [--substeps K ...]
                                      [--steps-list S ...] [--element-sizes H ...] [--inprocess] [--no-yade]
@@ -36,6 +36,7 @@ OTHER_BENCHES = {  # scene -> module whose bench(argv) takes the scene name and 
     "uniaxial-strain": ".uniaxial_strain_bench",
     "arlequin-penalty": ".arlequin_penalty_bench",
     "wave-bar": ".wave_bar",
+    "wave-zone": ".wave_zone",
 }
 OPTIONS = {"radius": "--radius", "substeps": "--substeps", "steps": "--steps", "scheme": "--scheme",
            "backend": "--dem-backend", "relax_tol": "--relax-tol", "element_size": "--element-size"}
