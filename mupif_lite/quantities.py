@@ -125,5 +125,11 @@ for _name, _kind, _unit, _desc in [
     ("contact_count", "scalar", "1", "number of contacts of the last detection"),
     ("lumped_mass", "scalar", "kg", "diagonal (lumped) mass of each node"),
     ("load_potential_energy", "scalar", "J", "-f_loads(t) . u: potential of an FEM problem's own loads"),
+    # Arlequin (volume coupling): a workflow in another process than the DEM app builds these fields too
+    ("tie_stiffness", "scalar", "N/m", "per-particle penalty spring toward tie_target_position (Arlequin tie)"),
+    ("tie_target_position", "vector", "m", "target positions of the tied particles' springs"),
+    ("tie_force", "vector", "N", "force of each tied particle's spring on it, k (target - x)"),
+    ("bond_weight", "array", "1", "(id1, id2, weight): a cohesive bond's stiffness and strength scaled by weight"),
+    ("mass_weight", "scalar", "1", "per-particle factor on mass and rotational inertia (Arlequin kinetic energy)"),
 ]:
     register_quantity(_name, _kind, _unit, _desc)

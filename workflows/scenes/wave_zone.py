@@ -3,7 +3,8 @@ width W spacings at each interface, both models present in it, explicit dynamics
 master/slave and of Arlequin for a pulse shorter than the zone, over zone width (matched impedances: any
 reflection is spurious).
 
-    mupif-lite bench scene wave-zone [--widths 0 1 2 4 8 16 32] [--pulse 10] [--penalty 1] [--process] [--json F]
+    mupif-lite bench scene wave-zone [--widths 0 1 2 4 8 16 32] [--methods master-slave arlequin] [--pulse 10]
+                                     [--penalties 1 ...] [--process] [--json FILE]
 
 Bar (units: d = 2 r = 0.02 m, c = d sqrt(kN / m)): FEM piece 1 on [0, z1], the chain on [z0, b], FEM piece 2 on
 [b - W, b + 25 d]; zone 1 = [z0, z1 = z0 + W d], zone 2 = [b - W d, b]. h = d (the FEM stations sit on the
@@ -447,25 +448,27 @@ def bench(argv: list[str]) -> int:
     p.add_argument("--widths", type=float, nargs="+", default=list(WIDTHS), help="zone widths in spacings")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--pulse", type=float, default=PULSE, help="pulse length c T in spacings")
-    p.add_argument("--penalty", type=float, default=PENALTY, help="Arlequin tie kappa / kN at the zone's middle")
+    p.add_argument("--penalties", type=float, nargs="+", default=[PENALTY],
+                   help="Arlequin tie kappa / kN at the zone's middle (one row per width and penalty)")
     p.add_argument("--process", action="store_true", help="apps as processes (default in-process)")
     p.add_argument("--json", help="write the rows here too")
     a = p.parse_args(argv)
     rows = []
     print(f"pulse c T = {a.pulse:g} d; R = sqrt(reflected / incident energy) at the probes; expected: the discrete "
           f"bar's exact r(w) on the measured incident spectrum")
-    print(f"{'method':>12} {'W/d':>4} {'W/cT':>5} {'R FEM->DEM':>10} {'expected':>9} {'R DEM->FEM':>10} {'expected':>9} "
-          f"{'dt/dt_c':>7} {'E drift':>8} {'steps':>5} {'wall s':>6}")
-    for method in a.methods:
-        for width in a.widths:
-            if method == "arlequin" and width == 0:
-                continue
-            r = run_case(method, width, a.pulse, a.penalty, "process" if a.process else "inprocess")
-            rows.append(r)
-            print(f"{method:>12} {r['width']:4d} {r['width_over_pulse']:5.2f} {r['R_fem_dem']:10.4g} "
-                  f"{r['expected_R_fem_dem']:9.4g} {r['R_dem_fem']:10.4g} {r['expected_R_dem_fem']:9.4g} "
-                  f"{r['dt_over_chain_critical']:7.3f} {r.get('energy_drift_rel', float('nan')):8.1e} {r['steps']:5d} "
-                  f"{r['wall_s']:6.1f}", flush=True)
+    print("dt/dt_c: the step used / the chain's critical step d / c; tie: the ties' factor on the rigorous coupled "
+          "bound (the DEM app's own estimate binds while it is larger than 0.49)")
+    print(f"{'method':>12} {'P':>4} {'W/d':>4} {'W/cT':>5} {'R FEM->DEM':>10} {'expected':>9} {'R DEM->FEM':>10} "
+          f"{'expected':>9} {'dt/dt_c':>7} {'tie':>5} {'E drift':>8} {'steps':>5} {'wall s':>6}")
+    plan = [(m, w, p) for m in a.methods for w in a.widths for p in (a.penalties if m == "arlequin" else [None])
+            if not (m == "arlequin" and w == 0)]
+    for method, width, penalty in plan:
+        r = run_case(method, width, a.pulse, penalty or PENALTY, "process" if a.process else "inprocess")
+        rows.append(r)
+        print(f"{method:>12} {penalty or 0:4g} {r['width']:4d} {r['width_over_pulse']:5.2f} {r['R_fem_dem']:10.4g} "
+              f"{r['expected_R_fem_dem']:9.4g} {r['R_dem_fem']:10.4g} {r['expected_R_dem_fem']:9.4g} "
+              f"{r['dt_over_chain_critical']:7.3f} {r.get('tie_step_factor', 1.0):5.3f} "
+              f"{r.get('energy_drift_rel', float('nan')):8.1e} {r['steps']:5d} {r['wall_s']:6.1f}", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0
