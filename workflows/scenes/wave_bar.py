@@ -27,9 +27,7 @@ reflection of pi m V / (T 4 Z) / V = pi d / (4 c T) for this pulse (0.039 / 0.02
 bipolar, the derivative of the pulse), plus the dispersion of the lattice and the mesh (~(omega d / c)^2 / 24): the
 pulse is long compared with the spacing (``--pulse``: c T in spacings, default 80).
 
-Not done here: the spurious reflection of master/slave and Arlequin with a zone WIDER than the pulse (the
-overlap couplings of workflows/volume.py and arlequin.py are quasi-static; a dynamic zone needs weighted
-masses in the DEM app).
+Overlap zones (master/slave and Arlequin with a zone wider than the pulse, over zone width): :mod:`.wave_zone`.
 """
 from __future__ import annotations
 

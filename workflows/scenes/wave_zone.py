@@ -7,7 +7,7 @@ reflection is spurious).
                                      [--penalties 1 ...] [--process] [--json FILE]
 
 Bar (units: d = 2 r = 0.02 m, c = d sqrt(kN / m)): FEM piece 1 on [0, z1], the chain on [z0, b], FEM piece 2 on
-[b - W, b + 25 d]; zone 1 = [z0, z1 = z0 + W d], zone 2 = [b - W d, b]. h = d (the FEM stations sit on the
+[b - W, b + 35 d]; zone 1 = [z0 = W + 60 d, z1 = z0 + W d], zone 2 = [b - W d, b], b = z1 + 40 d + W d. h = d (the FEM stations sit on the
 particles), hex8 one element across, nu = 0, lateral DOFs fixed, lumped mass, central differences; chain of
 bonded spheres, no damping. A sin^2 velocity pulse c T = ``pulse`` d enters at x = 0. One round trip per app per
 step, the same dt for both.
@@ -29,15 +29,19 @@ step, the same dt for both.
   predicted velocities of both apps before the correction of either (a second round trip per app and step, or
   a predictor/corrector interface neither app has); the penalty fits one round trip. kappa_i = penalty kN x
   2 min(w_DEM,i, w_FEM,i): proportional to the lighter side's lumped mass, so the tied pair's frequency stays
-  bounded: the stable step is sqrt(m / kN) / sqrt(1 + penalty) at every zone width (a uniform kappa would give
-  sqrt(m d / (4 W kappa)) at the zone's ends, where one side's lumped weight is d / (4 W)). The step used is
-  0.9 x a rigorous bound (Gershgorin on the coupled M^-1 K: the apps' own bounds plus the ties') and at most
-  0.9 x the DEM app's own estimate (which refuses a larger explicit step).
+  bounded: the rigorous stable step (Weyl: the apps' own bounds plus the ties' Gershgorin bound on M^-1 K) is
+  sqrt(m / kN) / sqrt(1 + penalty) at every zone width (a uniform kappa would give sqrt(m d / (4 W kappa)) at the
+  zone's ends, where one side's lumped weight is d / (4 W)). The step used is 0.9 x the smallest of that bound and
+  the DEM app's own estimates (P-wave, and sqrt(m_i / (sum k + kappa_i)) ~ sqrt(m / kN) / sqrt(2 (1 + penalty)),
+  sqrt(2) below the rigorous one; the app refuses a larger explicit step), which bind in practice.
 
 Measured: reflected ENERGY. At a probe a travelling wave carries energy flux ~ Z v^2, so R_E = int v_ref^2 dt /
-int v_inc^2 dt (incident and reflected time windows from the wave speed; the window ends before the next
-arrival); R = sqrt(R_E) is the equivalent amplitude. Interface 1 (FEM -> zone -> DEM) at a FEM probe W + 25 d
-from x = 0, interface 2 (DEM -> zone -> FEM) at a chain probe 10 d past zone 1. The known answer
+int v_inc^2 dt (time windows from the wave speed: the reflected one opens just before the reflection's first
+arrival and shuts before the next arrival); R = sqrt(R_E) is the equivalent amplitude. Interface 1 (FEM -> zone ->
+DEM) at a FEM probe W + 25 d from x = 0, interface 2 (DEM -> zone -> FEM) at a chain probe 10 d past zone 1. In the
+reflected window the signal of the same bar WITHOUT that interface is subtracted (at the FEM probe: the uniform bar,
+the FEM app alone; at the chain's: the coupled bar whose chain runs on to the end): the lattice's dispersion leaves
+the pulse's short waves arriving late (group velocity < c), and at R_E ~ 1e-5 that tail would count as reflection. The known answer
 (:mod:`.wave_zone_theory`): the exact reflection r(w) of the same discrete equations in the frequency domain
 (mass defect for master/slave, a small linear solve for Arlequin), applied to the measured incident spectrum.
 """
@@ -172,7 +176,6 @@ class WaveZone(Workflow):
         row_of = {int(i): k for k, i in enumerate(self.dem_ids)}
         self.slave_pairs = np.array([[row_of[int(i)], row_of[int(j)]] for i, j in
                                      zip(self.weights["a"][slave_slave], self.weights["b"][slave_slave])], np.int64).reshape(-1, 2)
-        self.dt_dem_app = float(dem.getProperty("critical_time_step", 0.0).value)
         self.t_end = self.windows()["dem"][2] + d / self.c
         self.steps = int(np.ceil(self.t_end / self.dt))
         self.history: list[tuple[float, float, float]] = []
@@ -283,10 +286,10 @@ class WaveZone(Workflow):
         return {"a": a, "b": b, "bond": bond, "mass": mass, "kappa": kappa, "k_sum": k_sum, "dem_estimate": estimate}
 
     def _coupled_bound(self, dt_fem: float) -> float:
-        """2 / sqrt(lambda) with lambda >= the largest eigenvalue of the coupled M^-1 K: lambda_FEM + lambda_DEM
-        + lambda_ties is not needed, the blocks are disjoint, so max(lambda_FEM, lambda_DEM) + lambda_ties
-        (Weyl), lambda_DEM and lambda_ties by Gershgorin rows (2 sum|K_ij| / m_i)."""
-        wts = self._dem_weights(len(self.xs))
+        """2 / sqrt(lambda), lambda >= the largest eigenvalue of the coupled M^-1 K = M^-1 (K_apps + K_ties). The
+        apps' blocks are disjoint, so lambda_apps = max(lambda_FEM, lambda_DEM); Weyl adds lambda_ties; lambda_DEM
+        and lambda_ties are bounded by Gershgorin rows (sum_j |K_ij| / m_i), lambda_FEM is the FEM app's own."""
+        wts = self.weights
         m = wts["mass"] * self.mass
         free = np.ones(len(m), bool) if self.method == "arlequin" else ~self.in_zone(self.xs)
         lam_dem = float(np.max(2 * wts["k_sum"][free] / m[free]))
