@@ -97,3 +97,25 @@ def test_processes_and_in_process_give_identical_numbers():
     a, b = _run("arlequin", 4), _run("arlequin", 4, "process")
     for key in ("energy_fem_dem", "energy_dem_fem", "energy_drift_rel", "dt"):
         assert a[key] == b[key], key
+
+
+def test_arlequin_lumped_masses_add_up_to_the_bar_in_the_apps():
+    """The FEM app's lumped masses of the zone stations (its per-element weighted densities) plus the DEM's weighted
+    sphere masses are the bar's station mass m at every zone station, the zone's ends included (to round-off,
+    measured 1.8e-15 relative: tolerance 1e-13), and the FEM's follow the lumped rule of the theory module."""
+    from mupif_lite.workflow import AppSet
+    from workflows.scenes.wave_zone import SPACING, ZONE_SET
+    width = 4
+    with AppSet("inprocess") as apps:
+        wf = WaveZone(apps.get("fem"), apps.get("dem"), method="arlequin", width=width, progress=False)
+        wf.initialize()
+        lumped = wf.apps["fem"].getField("lumped_mass", 0.0, ZONE_SET)
+        x_nodes = wf.points[np.asarray(lumped.indices), 0] / SPACING
+        fem_station = {}
+        for x, m in zip(np.round(x_nodes, 9), np.asarray(lumped.values, float).reshape(len(x_nodes), -1)[:, 0]):
+            fem_station[x] = fem_station.get(x, 0.0) + m
+        zone1 = np.arange(wf.z0, wf.z1 + 1)
+        fem = np.array([fem_station[float(x)] for x in zone1]) / wf.mass
+        dem = np.array([wf.weights["mass"][np.argmin(np.abs(wf.xs - x))] for x in zone1])
+        assert np.abs(fem + dem - 1).max() < 1e-13
+        assert np.abs(fem - theory.zone_weights(width)["fem_mass"]).max() < 1e-13
