@@ -460,9 +460,10 @@ def bench(argv: list[str]) -> int:
     print(f"pulse c T = {a.pulse:g} d; R = sqrt(reflected / incident energy) at the probes; expected: the discrete "
           f"bar's exact r(w) on the measured incident spectrum")
     print("dt/dt_c: the step used / the chain's critical step d / c; tie: the ties' factor on the rigorous coupled "
-          "bound (the DEM app's own estimate binds while it is larger than 0.49)")
+          "bound (the DEM app's own estimate binds while it is larger than 0.49); wall s: the row's three runs (the "
+          "coupled bar, the bar with interface 1 only, the uniform FEM bar); overhead: the coupled run's")
     print(f"{'method':>12} {'P':>4} {'W/d':>4} {'W/cT':>5} {'R FEM->DEM':>10} {'expected':>9} {'R DEM->FEM':>10} "
-          f"{'expected':>9} {'dt/dt_c':>7} {'tie':>5} {'E drift':>8} {'steps':>5} {'wall s':>6}")
+          f"{'expected':>9} {'dt/dt_c':>7} {'tie':>5} {'E drift':>8} {'steps':>5} {'wall s':>6} {'overhead':>8}")
     plan = [(m, w, p) for m in a.methods for w in a.widths for p in (a.penalties if m == "arlequin" else [None])
             if not (m == "arlequin" and w == 0)]
     for method, width, penalty in plan:
@@ -471,7 +472,8 @@ def bench(argv: list[str]) -> int:
         print(f"{method:>12} {penalty or 0:4g} {r['width']:4d} {r['width_over_pulse']:5.2f} {r['R_fem_dem']:10.4g} "
               f"{r['expected_R_fem_dem']:9.4g} {r['R_dem_fem']:10.4g} {r['expected_R_dem_fem']:9.4g} "
               f"{r['dt_over_chain_critical']:7.3f} {r.get('tie_step_factor', 1.0):5.3f} "
-              f"{r.get('energy_drift_rel', float('nan')):8.1e} {r['steps']:5d} {r['wall_s']:6.1f}", flush=True)
+              f"{r.get('energy_drift_rel', float('nan')):8.1e} {r['steps']:5d} {r['wall_s']:6.1f} "
+              f"{r['overhead_fraction']:8.3f}", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
     return 0
