@@ -13,6 +13,9 @@ its equations of motion between a left lead (FEM, incident + reflected wave) and
 - Arlequin (penalty tie): FEM stations and DEM particles of the zone, each with its weighted mass and
   stiffness, tied by kappa_i: a (2 W + 4) linear system per frequency (:func:`arlequin_reflection`).
 
+Interface 2 (DEM -> zone -> FEM) is interface 1's mirror image with the two models' roles swapped; matched, the
+two chains are the same chain and the weights swap with the mirror, so its r(w) is the same function.
+
 The expected reflected energy of a measured incident pulse is sum |r|^2 |V|^2 / sum |V|^2 over its spectrum
 (Parseval; the measured reflected energy at the probe is compared with it).
 """
