@@ -258,7 +258,7 @@ class Workflow(Application):
     def write_outputs(self) -> dict[str, Any]:
         summary = self.summary()
         if self.out_dir is not None:
-            (self.out_dir / "summary.json").write_text(json.dumps(_plain(summary), indent=1))
+            write_json(self.out_dir / "summary.json", summary)
             self.write_figure(self.out_dir / "figure.png")
         return summary
 
@@ -282,14 +282,28 @@ class Workflow(Application):
         return None
 
 
-def _plain(obj: Any) -> Any:
-    """JSON-ready copy (numpy scalars and arrays to Python)."""
+def json_ready(obj: Any) -> Any:
+    """A JSON-ready copy of a tree of rows and metrics (numpy scalars and arrays to Python, keys to str).
+
+    >>> json_ready({"a": np.float64(1.5), 2: (np.arange(2), [np.int32(3)])})
+    {'a': 1.5, '2': [[0, 1], [3]]}
+    """
     if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): json_ready(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [json_ready(v) for v in obj]
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    """``obj`` (rows, metrics: see :func:`json_ready`) as indented JSON in ``path``; returns the path."""
+    path = Path(path)
+    path.write_text(json.dumps(json_ready(obj), indent=1))
+    return path
+
+
+_plain = json_ready   # the old private name, still imported by the scenes of other branches

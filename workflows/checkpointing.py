@@ -95,8 +95,8 @@ def _restored(current: Any, saved: Any) -> Any:
 
 
 def workflow_state(wf: Any) -> dict[str, Any]:
-    from .base import _plain
-    return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(_plain(wf.rows)),
+    from .base import json_ready
+    return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(json_ready(wf.rows)),
             "wall_s": wf.timers.wall_now(), "compute_s": {role: wf.timers.compute(role) for role in wf.apps},
             "attrs": {name: _saved(getattr(wf, name)) for name in state_attr_names(wf) if hasattr(wf, name)},
             "extra": wf.checkpoint_extra() if hasattr(wf, "checkpoint_extra") else {}}

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import sys
 from pathlib import Path
@@ -30,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from mupif_lite import TimeStep
 from mupif_lite.workflow import AppSet
+from workflows.base import write_json
 from workflows.surface import Box, SurfaceCoupling, interface_energy_rel
 
 from . import soil_tire_setup as setup
@@ -233,8 +232,7 @@ def main(argv: list[str] | None = None) -> int:
           if "relax_tol" in m else "") + f"; iterations/step mean {m['iterations_mean']:.2f} max {m['iterations_max']}; "
           f"run folder {out}")
     if a.json:
-        from workflows.base import _plain
-        Path(a.json).write_text(json.dumps(_plain(summary), indent=1))
+        write_json(a.json, summary)
     return 0
 
 

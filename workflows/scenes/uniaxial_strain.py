@@ -14,7 +14,6 @@ remark), which the farm's exact deduplication turns into 2 RVE runs for 16 Gauss
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import numpy as np
 
 from mupif_lite.meshgen import box_hex8
 
+from ..base import write_json
 from ..rve_farm import RvePoint
 from ..multiscale_rve import DEFAULT_CACHE, MaterialRve, PackingSpec, RveMaterial, material_rve
 
@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not args.no_output:
         write_figure(summary["rows"], rves, out / "uniaxial_strain.png")
     if args.json:
-        Path(args.json).write_text(json.dumps(_plain({"rows": summary["rows"], "metrics": m}), indent=1))
+        write_json(args.json, {"rows": summary["rows"], "metrics": m})
     return summary
 
 
@@ -175,11 +175,6 @@ def _row_text(r: dict) -> str:
     return (f"step {r['step']:3d}  newton {r['newton']}  eps_zz soft {s['eps_zz']:.4e} stiff {h['eps_zz']:.4e}  "
             f"sigma_zz {s['sigma_zz'] / 1e3:9.3f} / {h['sigma_zz'] / 1e3:9.3f} kPa  lateral {s['sigma_lateral'] / 1e3:8.3f}"
             f" / {h['sigma_lateral'] / 1e3:8.3f} kPa")
-
-
-def _plain(obj: Any) -> Any:
-    from ..base import _plain as plain
-    return plain(obj)
 
 
 def write_figure(rows: list[dict], rves: dict[str, MaterialRve], path: Path) -> Path | None:
