@@ -7,6 +7,8 @@ editing a central enum. Kinds: ``scalar``, ``vector`` (3), ``voigt`` (6, see :mo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Mapping
 
 from .errors import InvalidInput, UnknownQuantity
 
@@ -46,6 +48,7 @@ class Quantity:
 
 
 _REGISTRY: dict[str, Quantity] = {}
+_snapshot: Mapping[str, Quantity] = MappingProxyType({})   # what quantities() returns; rebuilt on a new id
 
 
 def register_quantity(name: str, kind: str, unit: str, description: str = "") -> Quantity:
@@ -56,7 +59,10 @@ def register_quantity(name: str, kind: str, unit: str, description: str = "") ->
     old = _REGISTRY.get(name)
     if old is not None and (old.kind, old.unit) != (kind, unit):
         raise InvalidInput(f"quantity {name!r} already registered as {old.kind} [{old.unit}]")
-    _REGISTRY.setdefault(name, q)
+    if old is None:
+        global _snapshot
+        _REGISTRY[name] = q
+        _snapshot = MappingProxyType(dict(_REGISTRY))
     return _REGISTRY[name]
 
 
@@ -67,12 +73,20 @@ def quantity(name: str) -> Quantity:
         raise UnknownQuantity(f"unknown quantity id {name!r}; registered: {', '.join(sorted(_REGISTRY))}") from None
 
 
-def quantities() -> dict[str, Quantity]:
-    return dict(_REGISTRY)
+def quantities() -> Mapping[str, Quantity]:
+    """Every registered id -> Quantity, as a read-only snapshot: the registry is copied once per NEW id
+    (:func:`register_quantity`), not per call, so asking costs nothing; a snapshot taken before a
+    registration does not change.
+
+    >>> q = quantities()
+    >>> q["stress"].unit, q is quantities()
+    ('Pa', True)
+    """
+    return _snapshot
 
 
 def is_registered(name: str) -> bool:
-    """Whether ``name`` is a registered quantity id (without copying the registry, as ``quantities()`` does)."""
+    """Whether ``name`` is a registered quantity id."""
     return name in _REGISTRY
 
 

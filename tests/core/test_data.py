@@ -92,3 +92,17 @@ def test_quantity_registry():
         register_quantity("test_core_pressure", "vector", "Pa")
     with pytest.raises(InvalidInput, match="kind 'matrix'"):
         register_quantity("test_core_other", "matrix", "1")
+
+
+def test_quantities_is_a_read_only_snapshot_copied_per_registration_not_per_call():
+    from mupif_lite import quantities
+    before = quantities()
+    assert before is quantities()                 # no copy per call (the old code copied the registry each time)
+    with pytest.raises(TypeError):
+        before["test_core_sneaky"] = before["stress"]   # read-only: a caller cannot change the registry
+    assert "test_core_sneaky" not in quantities()
+    q = register_quantity("test_core_snapshot", "scalar", "1")
+    after = quantities()
+    assert after["test_core_snapshot"] is q and "test_core_snapshot" not in before   # the old snapshot holds
+    assert register_quantity("test_core_snapshot", "scalar", "1") is q and quantities() is after  # no new copy
+    assert {k: v for k, v in after.items() if k != "test_core_snapshot"} == dict(before)
