@@ -133,6 +133,7 @@ class Workflow(Application):
     # attributes a coupling step changes, saved in a checkpoint beside n, rows and the timers (each class
     # lists its own; the base collects them over the class hierarchy); everything else is rebuilt by _setup
     state_attrs: tuple[str, ...] = ()
+    optional_state_attrs: tuple[str, ...] = ()   # those of state_attrs that only some steps set (may be absent)
 
     def __init__(self, apps: dict[str, Any], out_dir: str | Path | None = None, progress: bool | None = None):
         super().__init__()

@@ -2,7 +2,8 @@
 
 A checkpoint after coupling step n holds every app's ``state`` (one per objectID) and the workflow's own:
 n, the rows so far, the timers (so wall_s, fem_s, dem_s count both parts of a resumed run) and the
-attributes the workflow's classes list in ``state_attrs`` (arrays, scalars, lists, dicts; an object such
+attributes the workflow's classes list in ``state_attrs`` (each must exist at a checkpoint unless also listed
+in ``optional_state_attrs``; arrays, scalars, lists, dicts; an object such
 as an accelerator is saved as its attributes and restored into the object ``_setup`` made afresh), and
 what ``checkpoint_extra()`` returns, given back to ``restore_extra(tree, source)`` after the apps' states
 (the FE² workflow's RVE farm, :mod:`workflows.rve_farm_checkpoint`).
@@ -35,11 +36,35 @@ def run_options(wf: Any) -> ckpt.RunOptions:
     return opts
 
 
-def state_attr_names(wf: Any) -> list[str]:
+def state_attr_names(wf: Any, which: str = "state_attrs") -> list[str]:
+    """The names every class of ``wf`` lists in ``state_attrs`` (or ``optional_state_attrs``), base first."""
     names: list[str] = []
     for cls in reversed(type(wf).__mro__):
-        names += [a for a in cls.__dict__.get("state_attrs", ()) if a not in names]
+        names += [a for a in cls.__dict__.get(which, ()) if a not in names]
     return names
+
+
+def _listed_by(wf: Any, name: str) -> str:
+    return next(c.__name__ for c in type(wf).__mro__ if name in c.__dict__.get("state_attrs", ()))
+
+
+def check_state_attrs(wf: Any) -> None:
+    """A listed state attribute the workflow does not have is an error (a typo, or an attribute a step was
+    expected to set) unless the class hierarchy lists it in ``optional_state_attrs`` too (set only by some
+    steps: saved when it exists, left as ``_setup`` made it on a resume when it did not)."""
+    optional = set(state_attr_names(wf, "optional_state_attrs"))
+    missing = [n for n in state_attr_names(wf) if not hasattr(wf, n) and n not in optional]
+    if missing:
+        listed = ", ".join(f"{n!r} (state_attrs of {_listed_by(wf, n)})" for n in missing)
+        raise ckpt.CheckpointError(
+            f"{wf.app_name}: no checkpoint written at coupling step {wf.n}: the workflow has no attribute {listed}; "
+            f"expected every name in state_attrs to be set by _setup or the steps before a checkpoint (list one "
+            f"that only some steps set in optional_state_attrs too); the previous checkpoint, if any, is kept")
+
+
+def state_attrs(wf: Any) -> dict[str, Any]:
+    """The saved form of every listed state attribute the workflow has (:func:`check_state_attrs` first)."""
+    return {name: _saved(getattr(wf, name)) for name in state_attr_names(wf) if hasattr(wf, name)}
 
 
 def _stacked(items: list | tuple) -> dict[str, Any] | None:
@@ -98,7 +123,7 @@ def workflow_state(wf: Any) -> dict[str, Any]:
     from .base import json_ready
     return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(json_ready(wf.rows)),
             "wall_s": wf.timers.wall_now(), "compute_s": {role: wf.timers.compute(role) for role in wf.apps},
-            "attrs": {name: _saved(getattr(wf, name)) for name in state_attr_names(wf) if hasattr(wf, name)},
+            "attrs": state_attrs(wf),
             "extra": wf.checkpoint_extra() if hasattr(wf, "checkpoint_extra") else {}}
 
 
@@ -112,12 +137,18 @@ def restore_workflow_state(wf: Any, state: dict[str, Any], source: str) -> None:
         now = wf.timers.latest.get(role, wf.timers.apps.get(role, 0.0))
         wf.timers.apps[role] = now - float(spent)
         wf.timers.latest[role] = now
+    optional = set(state_attr_names(wf, "optional_state_attrs"))
+    missing = [n for n in state_attr_names(wf) if n not in state["attrs"] and n not in optional]
+    if missing:
+        raise ckpt.CheckpointError(f"{source}: the checkpoint holds no state attribute {missing} of {wf.app_name} "
+                                   f"(it has {sorted(state['attrs'])}): written by another version of the workflow?")
     for name, saved in state["attrs"].items():
         setattr(wf, name, _restored(getattr(wf, name, None), saved))
 
 
 def write(wf: Any, opts: ckpt.RunOptions) -> dict[str, float]:
     """One checkpoint after step wf.n: the apps' states (all at once) and the workflow's, atomically."""
+    check_state_attrs(wf)        # before anything is asked of the apps or written
     started = time.perf_counter()
     apps = ckpt.gather_app_states(wf.apps, wf.time_step(max(wf.n, 1)).time)
     gathered = time.perf_counter() - started

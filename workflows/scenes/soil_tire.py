@@ -88,6 +88,7 @@ class SoilTire(SurfaceCoupling):
 
     app_name = "soil-tire"
     state_attrs = ("peak_stress",)
+    optional_state_attrs = ("peak_stress",)     # set at the peak (mid-run): none in an earlier checkpoint
 
     def fem_probes(self, n: int) -> list[tuple]:
         """The hub reaction (4374 rows on the default mesh) only where it is checked: at output steps, the
