@@ -95,31 +95,40 @@ def entries_from_state(state: dict[str, Any]) -> list[tuple[float, str]]:
 
 
 # --- checkpoints -------------------------------------------------------------------------------------
+# format 2 keeps a group's scalars in one attribute (format 1: a group per scalar, about half the write time
+# went into them); both are read, so format-1 files (older checkpoints, cached packings) stay usable
+CHECKPOINT_FORMAT = "mupif-lite-checkpoint-2"
+READABLE_FORMATS = ("mupif-lite-checkpoint-1", CHECKPOINT_FORMAT)
+MAX_SCALARS_ATTR = 48_000     # bytes of JSON: HDF5 keeps an attribute in the object header (64 KB at most)
 def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
     """Write ``state`` atomically (a temporary file renamed over ``path``: a process killed while writing
     leaves the previous file whole); ``meta`` (JSON-able) is readable alone by :func:`read_checkpoint_meta`."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
     with h5py.File(tmp, "w") as h5:
-        h5.attrs["format"] = "mupif-lite-checkpoint-1"
+        h5.attrs["format"] = CHECKPOINT_FORMAT
         h5.attrs["meta"] = json.dumps(meta or {})
         meshes = h5.create_group("meshes")
         _write_node(h5.create_group("state"), state, meshes)
     tmp.replace(path)
 
 
+def _check_format(h5: h5py.File, path: str | os.PathLike) -> None:
+    if h5.attrs.get("format") not in READABLE_FORMATS:
+        raise ValueError(f"{path}: not a mupif-lite checkpoint (format attribute {h5.attrs.get('format')!r}, "
+                         f"expected one of {', '.join(READABLE_FORMATS)})")
+
+
 def read_checkpoint_meta(path: str | os.PathLike) -> dict[str, Any]:
     """The ``meta`` given to :func:`save_checkpoint`, without reading the state."""
     with h5py.File(path, "r") as h5:
-        if h5.attrs.get("format") != "mupif-lite-checkpoint-1":
-            raise ValueError(f"{path}: not a mupif-lite checkpoint (format attribute {h5.attrs.get('format')!r})")
+        _check_format(h5, path)
         return json.loads(h5.attrs.get("meta", "{}"))
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     with h5py.File(path, "r") as h5:
-        if h5.attrs.get("format") != "mupif-lite-checkpoint-1":
-            raise ValueError(f"{path}: not a mupif-lite checkpoint (format attribute {h5.attrs.get('format')!r})")
+        _check_format(h5, path)
         cache: dict[str, Mesh] = {}
         return _read_node(h5["state"], h5["meshes"], cache)
 
@@ -135,18 +144,35 @@ def _write_mesh(mesh: Mesh, meshes: h5py.Group) -> str:
     return h
 
 
+def _write_children(g: h5py.Group, items: list[tuple[str, Any]], meshes: h5py.Group) -> None:
+    """Arrays as datasets, trees as groups; the scalars and Nones together as ONE JSON attribute (``scalars``)
+    when it fits an HDF5 attribute, else each as a group of its own (format 1's way, still read)."""
+    scalars = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in items if _is_scalar(v)}
+    text = json.dumps(scalars) if scalars else ""
+    if len(text) > MAX_SCALARS_ATTR:
+        scalars = {}
+    elif scalars:
+        g.attrs["scalars"] = text
+    for k, v in items:
+        if k not in scalars:
+            _write_child(g, k, v, meshes)
+
+
+def _is_scalar(v: Any) -> bool:
+    return v is None or isinstance(v, (bool, np.bool_, int, np.integer, float, np.floating, str))
+
+
 def _write_node(g: h5py.Group, obj: Any, meshes: h5py.Group) -> None:
     if isinstance(obj, dict):
         g.attrs["type"] = "dict"
-        for k, v in obj.items():
+        for k in obj:
             if not isinstance(k, str) or "/" in k:
                 raise ValueError(f"checkpoint keys must be str without '/', got {k!r}")
-            _write_child(g, k, v, meshes)
+        _write_children(g, list(obj.items()), meshes)
     elif isinstance(obj, (list, tuple)):
         g.attrs["type"] = "list" if isinstance(obj, list) else "tuple"
         g.attrs["length"] = len(obj)
-        for i, v in enumerate(obj):
-            _write_child(g, str(i), v, meshes)
+        _write_children(g, [(str(i), v) for i, v in enumerate(obj)], meshes)
     elif isinstance(obj, Field):
         g.attrs.update(type="field", quantity=obj.quantity, location=obj.location.value, unit=obj.unit,
                        time=obj.time, meta=json.dumps(obj.meta))
@@ -161,7 +187,7 @@ def _write_node(g: h5py.Group, obj: Any, meshes: h5py.Group) -> None:
         g.attrs.update(type="timestep", number=obj.number, time=obj.time, dt=obj.dt, targetTime=obj.targetTime)
     elif isinstance(obj, Property):
         g.attrs.update(type="property", quantity=obj.quantity, unit=obj.unit, time=obj.time)
-        _write_child(g, "value", obj.value, meshes)
+        _write_children(g, [("value", obj.value)], meshes)
     else:
         raise TypeError(f"cannot checkpoint a {type(obj).__name__}")
 
@@ -187,14 +213,22 @@ def _read_mesh(h: str, meshes: h5py.Group, cache: dict[str, Mesh]) -> Mesh:
     return cache[h]
 
 
+def _read_children(node: h5py.Group, meshes: h5py.Group, cache: dict[str, Mesh]) -> dict[str, Any]:
+    out = json.loads(node.attrs["scalars"]) if "scalars" in node.attrs else {}
+    out.update((k, _read_node(node[k], meshes, cache)) for k in node)
+    return out
+
+
 def _read_node(node: h5py.Group | h5py.Dataset, meshes: h5py.Group, cache: dict[str, Mesh]) -> Any:
     if isinstance(node, h5py.Dataset):
         return node[()]
     kind = node.attrs["type"]
     if kind == "dict":
-        return {k: _read_node(node[k], meshes, cache) for k in node}
+        children = _read_children(node, meshes, cache)
+        return {k: children[k] for k in sorted(children)}     # h5py's name order, as format 1 gave it
     if kind in ("list", "tuple"):
-        items = [_read_node(node[str(i)], meshes, cache) for i in range(int(node.attrs["length"]))]
+        children = _read_children(node, meshes, cache)
+        items = [children[str(i)] for i in range(int(node.attrs["length"]))]
         return items if kind == "list" else tuple(items)
     if kind == "none":
         return None
@@ -211,6 +245,6 @@ def _read_node(node: h5py.Group | h5py.Dataset, meshes: h5py.Group, cache: dict[
         a = node.attrs
         return TimeStep(int(a["number"]), float(a["time"]), float(a["dt"]), float(a["targetTime"]))
     if kind == "property":
-        return Property(str(node.attrs["quantity"]), _read_node(node["value"], meshes, cache),
+        return Property(str(node.attrs["quantity"]), _read_children(node, meshes, cache)["value"],
                         str(node.attrs["unit"]), float(node.attrs["time"]))
     raise ValueError(f"checkpoint node {node.name}: unknown type {kind!r}")
