@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from procs import cmdline
+
 ROUTER_PORT, SCHED_PORT = 7447, 8786
 READY_TIMEOUT_S = 60.0
 SCENE_ARGS = ["uniaxial-strain", "--quick", "--no-output"]   # 16 Gauss points, 2 distinct RVEs (soft, stiff)
@@ -152,10 +154,6 @@ def pids_of(ns_pids: list[int], needle: str) -> list[int]:
     """The pids among ``ns_pids`` whose command line contains ``needle``."""
     found = []
     for pid in ns_pids:
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if needle in cmd:
+        if needle in cmdline(pid):
             found.append(pid)
     return found

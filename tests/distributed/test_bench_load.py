@@ -12,14 +12,7 @@ import sys
 import pytest
 
 from mupif_lite.shm import all_segments
-
-
-def _cmdline(pid: str) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
+from procs import cmdline
 
 
 @pytest.mark.slow
@@ -40,8 +33,8 @@ def test_fifty_clients_for_thirty_seconds_no_errors_no_leftovers(tmp_path):
     assert m["leaked_processes"] == 0 and m["shm_left"] == 0
     pids = set(result["pids"])
     assert len(pids) == 1 + 1 + 5                 # the echo app, the reference client, the 5 load clients
-    assert not [p for p in pids if os.path.exists(f"/proc/{p}") and "bench_load" in _cmdline(str(p))]
-    assert not [p for p in os.listdir("/proc") if p.isdigit() and f"load-echo-{bench_pid(result)}" in _cmdline(p)]
+    assert not [p for p in pids if os.path.exists(f"/proc/{p}") and "bench_load" in cmdline(str(p))]
+    assert not [p for p in os.listdir("/proc") if p.isdigit() and f"load-echo-{bench_pid(result)}" in cmdline(p)]
     left = [s for s in all_segments() - shm_before if any(f"mupif-lite-{p}-" in s for p in pids)]
     assert not left, left
     assert "calls/s" in bench.stdout and "p99 ms" in bench.stdout   # the printed table

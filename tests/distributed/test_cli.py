@@ -10,16 +10,9 @@ import time
 import pytest
 
 from mupif_lite.transport import free_tcp_port
+from procs import cmdline
 
 CLI = [sys.executable, "-m", "mupif_lite.cli"]
-
-
-def _cmdline(pid: str) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
 
 
 @pytest.mark.parametrize("args", [["--help"], ["router", "--help"], ["serve", "--help"], ["serve", "echo", "--help"],
@@ -57,7 +50,7 @@ def test_router_serve_and_ps_list_the_live_app():
         # by the signal would give -15 and leave the app running
         assert rc == 0, err
         assert "cli-echo stopped after" in err, err
-        assert not [pid for pid in os.listdir("/proc") if "--name cli-echo" in _cmdline(pid)]
+        assert not [pid for pid in os.listdir("/proc") if "--name cli-echo" in cmdline(pid)]
     finally:
         for p in (app, router):
             if p is not None:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from procs import cmdline
+
 REPO = Path(__file__).resolve().parents[2]
 ENV = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
 
@@ -22,13 +24,6 @@ def _children(pid: int) -> list[int]:
         return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except OSError:
         return []
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-    except OSError:
-        return ""
 
 
 def _alive(pid: int) -> bool:
@@ -55,8 +50,8 @@ def _run_demo_and_kill_dem(tmp_path: Path, *run_options: str) -> tuple[int, str,
         else:
             pytest.fail("the demo printed no step within 240 s")
         apps = _children(proc.pid)
-        dem = [p for p in apps if "apps.dem_app" in _cmdline(p)]
-        assert len(dem) == 1, [_cmdline(p) for p in apps]
+        dem = [p for p in apps if "apps.dem_app" in cmdline(p)]
+        assert len(dem) == 1, [cmdline(p) for p in apps]
         os.kill(dem[0], signal.SIGKILL)
         _, err = proc.communicate(timeout=60)
     finally:
