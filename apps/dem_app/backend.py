@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from mupif_lite.errors import InvalidInput
+from mupif_lite.errors import InstabilityError, InvalidInput
 
 from .scene import Scene
 
@@ -30,6 +30,17 @@ class Backend(ABC):
     @abstractmethod
     def set_dt(self, dt: float) -> None:
         """Set the time step; refuse (InstabilityError naming the stable value) above the critical one."""
+
+    def checked_dt(self, dt: float) -> float:
+        """``dt`` as a float when it is a positive finite step at most the critical one (for ``set_dt``)."""
+        dt = float(dt)
+        if not (dt > 0 and np.isfinite(dt)):
+            raise InvalidInput(f"{type(self).__name__}.set_dt: the time step must be a positive finite number, got {dt}")
+        crit = self.critical_time_step()
+        if dt > crit:
+            raise InstabilityError(f"{type(self).__name__}.set_dt: time step {dt:.6g} s is above the critical step "
+                                   f"{crit:.6g} s; use at most {crit:.6g} s (e.g. {0.5 * crit:.6g} s)")
+        return dt
 
     @property
     @abstractmethod

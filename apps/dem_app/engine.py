@@ -202,13 +202,7 @@ class BuiltinBackend(TieHost, Backend):
         return float(self.params[K.P_DT])
 
     def set_dt(self, dt: float) -> None:
-        crit = self.critical_time_step()
-        if not (dt > 0 and np.isfinite(dt)):
-            raise InvalidInput(f"time step: must be a positive finite number, got {dt}")
-        if dt > crit:
-            raise InstabilityError(f"time step {dt:.6g} s is above the critical step {crit:.6g} s; "
-                                   f"use dt <= {crit:.6g} s (e.g. {0.5 * crit:.6g} s)")
-        self.params[K.P_DT] = dt
+        self.params[K.P_DT] = self.checked_dt(dt)
 
     def set_damping(self, damping: float) -> None:
         """Cundall damping coefficient from now on (YADE NewtonIntegrator.damping)."""

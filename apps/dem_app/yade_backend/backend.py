@@ -173,14 +173,9 @@ class YadeBackend(Backend):
         return float(self._y.O.dt)
 
     def set_dt(self, dt: float) -> None:
-        crit = self.critical_time_step()
-        if not (dt > 0 and math.isfinite(dt)):
-            raise InvalidInput(f"YadeBackend.set_dt: dt must be a positive finite number, got {dt}")
-        if dt > crit:
-            raise InstabilityError(f"YadeBackend.set_dt: dt={dt:.4g} s exceeds the critical step {crit:.4g} s "
-                                   f"(P-wave); use at most {crit:.4g}")
+        dt = self.checked_dt(dt)
         self._activate()
-        self._y.O.dt = float(dt)
+        self._y.O.dt = dt
 
     @property
     def time(self) -> float:
