@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from apps.dem_app import periodic as P
+from apps.dem_app.affine_reference import affine_packing, prestress_tangent, stress_after_affine
 from apps.dem_app.engine import BuiltinBackend
 from apps.dem_app.packing import periodic_packing, simple_cubic
-from apps.dem_app.scene import Engines, Material, Scene, Spheres
-from mupif_lite.voigt import stress_to_voigt, tangent_to_voigt, voigt_to_strain, voigt_to_stress
+from apps.dem_app.scene import Engines, Material, Scene
+from mupif_lite.voigt import voigt_to_strain, voigt_to_stress
 
 R, E = 0.01, 1e8
 
@@ -142,39 +143,7 @@ def test_gravity_deposition_gives_a_dense_packing_at_rest():
 def affine_rve():
     """300 spheres, ks = 0 and no friction (linear normal springs only), compressed to 100 kPa and relaxed
     to unbalanced force < 1e-4, then copied into a scene whose spheres have every DOF blocked."""
-    mat = Material(young=E, poisson=0.0, friction_angle=0.0)
-    pk = periodic_packing(300, R, 0.2, mat, pressure=1e5, tol=1e-4, seed=2)
-    n = len(pk.radii())
-    b = BuiltinBackend(Scene(materials=[mat], spheres=Spheres(pk.positions(), pk.radii(), blocked=["xyzXYZ"] * n),
-                             cell=pk.cell(), engines=Engines(damping=0.0, dt=pk.dt)))
-    b.step(1)                      # contacts and forces of this (unmoving) geometry
-    return b
-
-
-def _stress_after_affine(contacts: dict, volume: float, f: np.ndarray) -> np.ndarray:
-    """Love-Weber stress once every branch l became F l: normal force kN (r1 + r2 - |F l|) along F l, over
-    det(F) V (r1 + r2 = |l| + fn / kN from the initial state)."""
-    l = contacts["branch"]
-    length = np.linalg.norm(l, axis=1)
-    fn = np.einsum("ci,ci->c", contacts["force"], contacts["normal"])
-    a = l @ np.asarray(f).T
-    la = np.linalg.norm(a, axis=1)
-    fn_new = np.maximum(contacts["kn"] * (length + fn / contacts["kn"] - la), 0.0)
-    return stress_to_voigt(-np.einsum("c,ci,cj->ij", fn_new / la, a, a) / (volume * np.linalg.det(f)))
-
-
-def _prestress_tangent(contacts: dict, volume: float, sigma0: np.ndarray) -> np.ndarray:
-    """What eq. 17 leaves out: the linearised change of the Love-Weber stress due to the forces already
-    there, -(1/V) sum fn |l| [(eps n) n + n (eps n) - (n.eps.n) n n] - tr(eps) sigma0, as 6x6."""
-    l = contacts["branch"]
-    length = np.linalg.norm(l, axis=1)
-    n = l / length[:, None]
-    w = np.einsum("ci,ci->c", contacts["force"], contacts["normal"]) * length / volume
-    d = np.eye(3)
-    c4 = -(np.einsum("c,ik,cl,cj->ijkl", w, d, n, n) + np.einsum("c,ci,jk,cl->ijkl", w, n, d, n)
-           - np.einsum("c,ci,cj,ck,cl->ijkl", w, n, n, n, n)) - np.einsum("ij,kl->ijkl", voigt_to_stress(sigma0), d)
-    c4 = 0.25 * (c4 + c4.transpose(0, 1, 3, 2) + c4.transpose(1, 0, 2, 3) + c4.transpose(1, 0, 3, 2))
-    return tangent_to_voigt(c4)
+    return affine_packing(300, seed=2)
 
 
 def test_affine_tangent_is_the_exact_stress_increment_and_eq17_plus_prestress(affine_rve):
@@ -189,16 +158,16 @@ def test_affine_tangent_is_the_exact_stress_increment_and_eq17_plus_prestress(af
     sigma0 = b.stress()
     d17 = P.analytical_stiffness(c, vol)
     scale = np.abs(d17).max()
-    assert np.abs(_stress_after_affine(c, vol, np.eye(3)) - sigma0).max() < 1e-15 * scale   # same state
+    assert np.abs(stress_after_affine(c, vol, np.eye(3)) - sigma0).max() < 1e-15 * scale   # same state
     delta = 1e-5
     d_num = P.numerical_tangent(b, delta=delta, nsteps=10, relax_each=False)
-    d_exact = np.stack([(_stress_after_affine(c, vol, np.eye(3) + voigt_to_strain(np.eye(6)[j] * delta)) - sigma0)
+    d_exact = np.stack([(stress_after_affine(c, vol, np.eye(3) + voigt_to_strain(np.eye(6)[j] * delta)) - sigma0)
                         / delta for j in range(6)], axis=1)
     assert np.abs(d_num - d_exact).max() < 5e-11 * scale          # measured 6.8e-12 (7x)
     h = 1e-6
     d_central = 0.5 * (P.numerical_tangent(b, delta=h, nsteps=10, relax_each=False)
                        + P.numerical_tangent(b, delta=-h, nsteps=10, relax_each=False))
-    d_geo = _prestress_tangent(c, vol, sigma0)
+    d_geo = prestress_tangent(c, vol, sigma0)
     assert np.abs(d_central - d17 - d_geo).max() < 3e-10 * scale  # measured 5.5e-11 (5.5x)
     assert 2e-3 < np.abs(d_geo).max() / scale < 5e-3              # measured 3.06e-3: why eq. 17 alone is off
     assert np.array_equal(b.stress(), sigma0)                      # the state is restored afterwards
