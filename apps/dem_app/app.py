@@ -111,6 +111,15 @@ class _Slot:
         self.relaxation_steps = 0      # of the last solveStep
 
 
+# fields that are one Backend method's array as it is: id -> (method, location)
+BACKEND_FIELDS = {
+    "particle_position": ("positions", Location.PARTICLE), "particle_velocity": ("velocities", Location.PARTICLE),
+    "particle_force": ("forces", Location.PARTICLE), "particle_radius": ("radii", Location.PARTICLE),
+    "facet_force": ("facet_forces", Location.CELL), "facet_moment": ("facet_moments", Location.CELL),
+    "facet_node_force": ("facet_node_forces", Location.NODE),
+}
+
+
 class DemApp(ElementSurfaceHost, Application):
     app_name = "dem"
     description = "DEM spheres, facets, walls and periodic RVEs (builtin numba engine or YADE)"
@@ -296,20 +305,9 @@ class DemApp(ElementSurfaceHost, Application):
         if fieldID in SURFACE_FIELDS_OUT:
             return self._surfaces_get_field(fieldID, time, _key(objectID))
         b = self.slot(objectID).backend
-        if fieldID == "particle_position":
-            return Field(fieldID, b.positions(), Location.PARTICLE, time=time)
-        if fieldID == "particle_velocity":
-            return Field(fieldID, b.velocities(), Location.PARTICLE, time=time)
-        if fieldID == "particle_force":
-            return Field(fieldID, b.forces(), Location.PARTICLE, time=time)
-        if fieldID == "particle_radius":
-            return Field(fieldID, b.radii(), Location.PARTICLE, time=time)
-        if fieldID == "facet_force":
-            return Field(fieldID, b.facet_forces(), Location.CELL, time=time)
-        if fieldID == "facet_moment":
-            return Field(fieldID, b.facet_moments(), Location.CELL, time=time)
-        if fieldID == "facet_node_force":
-            return Field(fieldID, b.facet_node_forces(), Location.NODE, time=time)
+        if fieldID in BACKEND_FIELDS:
+            method, location = BACKEND_FIELDS[fieldID]
+            return Field(fieldID, getattr(b, method)(), location, time=time)
         if fieldID == "facet_node_position":
             return Field(fieldID, self._facet_nodes(b), Location.NODE, time=time)
         if fieldID in ("contact_force", "contact_ids"):
