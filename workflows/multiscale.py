@@ -9,7 +9,7 @@ from the converged state of this one (a frictional RVE's answer does not depend 
 Tangent per run (``tangent``):
 - ``analytic``: eq. 17 (Voigt bound) of each RVE's current contact network.
 - ``numerical``: forward (default) or central difference of the relaxed RVE (the farm's
-  ``tangent_scheme``; strain step ``tangent_delta`` 1e-5, each of the six columns from the same relaxed
+  ``tangent_scheme``; strain step ``tangent_delta`` (the DEM app's default 1e-5), each of the six columns from the same relaxed
   state, relaxation to the DEM's relax_tol), symmetrised for the FEM's Cholesky factorisation.
 - ``secant``: eq. 17 at zero strain scaled per Gauss point by the secant ratio (eps . sigma) /
   (eps . D17 . eps) of its current total strain and stress; no tangent is computed by the RVEs after

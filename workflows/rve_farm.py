@@ -134,7 +134,7 @@ class RveFarm:
     """Gauss-point RVEs on ``workers`` (DEM app proxies); see the module docstring for the rules.
 
     ``tangent``: 'analytical' (eq. 17), 'numerical' (difference of the relaxed RVE, strain step
-    ``tangent_delta``, ``tangent_scheme`` 'forward' or 'central') or 'none' (stress only). ``dem_options`` go to every DEM initialize (strain_steps,
+    ``tangent_delta``, default the DEM app's, ``tangent_scheme`` 'forward' or 'central') or 'none' (stress only). ``dem_options`` go to every DEM initialize (strain_steps,
     relax_tol, ...).
 
     Example (a frictionless simple cubic lattice RVE of 27 spheres, in-process; E = kN/d = 5e7 Pa)::
@@ -155,7 +155,7 @@ class RveFarm:
     """
 
     def __init__(self, workers: list[Any], tangent: str = "analytical", dedup: bool = True,
-                 strain_quantum: float = 1e-15, tangent_delta: float = 1e-5, tangent_scheme: str = "forward",
+                 strain_quantum: float = 1e-15, tangent_delta: float | None = None, tangent_scheme: str = "forward",
                  **dem_options: Any):
         if not workers:
             raise InvalidInput("RveFarm: give at least one DEM worker")
@@ -166,7 +166,9 @@ class RveFarm:
         self.workers = list(workers)
         self.tangent, self.dedup, self.quantum = tangent, bool(dedup), float(strain_quantum)
         self.dem_options = dict(dem_options, tangent="numerical" if tangent == "numerical" else "analytical",
-                                tangent_delta=tangent_delta, tangent_scheme=tangent_scheme)
+                                tangent_scheme=tangent_scheme)
+        if tangent_delta is not None:
+            self.dem_options["tangent_delta"] = float(tangent_delta)
         self.points: list[RvePoint] = []
         self.gp_run: list[_Run] = []             # the committed run of each Gauss point
         self.runs: list[_Run] = []

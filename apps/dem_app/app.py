@@ -2,7 +2,7 @@
 
 initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, output_every=0,
            strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
-           tangent_delta=1e-5, tangent_scheme="forward"|"central", step_relax_tol=None, step_relax_chunk=10,
+           tangent_delta=1e-5 (periodic.TANGENT_DELTA), tangent_scheme="forward"|"central", step_relax_tol=None, step_relax_chunk=10,
            step_relax_max=1000)
   ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
   pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
@@ -168,7 +168,7 @@ class DemApp(ElementSurfaceHost, Application):
                     backend: str | None = None, out_dir: str | None = None, output_every: int = 0,
                     vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
-                    tangent: str = "numerical", tangent_delta: float = 1e-5, tangent_scheme: str = "forward",
+                    tangent: str = "numerical", tangent_delta: float = P.TANGENT_DELTA, tangent_scheme: str = "forward",
                     step_relax_tol: float | None = None, step_relax_chunk: int = 10, step_relax_max: int = 1000,
                     element_surfaces: dict | None = None) -> None:
         if element_surfaces is not None:

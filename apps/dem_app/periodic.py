@@ -19,6 +19,12 @@ from mupif_lite.voigt import stress_to_voigt, tangent_to_voigt, voigt_to_strain
 
 from .backend import Backend
 
+# Strain step of the numerical tangent, the measured optimum of the relaxed RVE tangent at the FE² scene's
+# relax_tol 1e-9 (`python3 -m apps.dem_app.tangent_delta_bench`, table in README's FE² section): smaller steps
+# lose the eq. 17 bound to the relaxed response's jumps (at 1e-6 the diagonal turns negative), larger ones
+# truncate. At the app's default relax_tol 1e-3 the optimum is 3e-5
+TANGENT_DELTA = 1e-5
+
 
 def love_weber_stress(contacts: dict[str, np.ndarray], volume: float) -> np.ndarray:
     """eq. 15 from a contacts() dict (``force`` acts on sphere id2): Voigt (6,)."""
@@ -104,7 +110,7 @@ def relax_or_raise(backend: Backend, tol: float, max_steps: int) -> dict:
     return info
 
 
-def numerical_tangent(backend: Backend, delta: float = 1e-5, nsteps: int = 10, tol: float = 1e-3,
+def numerical_tangent(backend: Backend, delta: float = TANGENT_DELTA, nsteps: int = 10, tol: float = 1e-3,
                       max_steps: int = 20_000, relax_each: bool = True, scheme: str = "forward") -> np.ndarray:
     """6x6 tangent by perturbing each Voigt strain component by ``delta`` from the current (relaxed)
     state, relaxing to ``tol`` and differencing the eq. 15 stress: ``forward`` (sigma(+delta) - sigma) /

@@ -50,8 +50,8 @@ def relaxed_rows(deltas: list[float], spheres: int, packing_tol: float = 1e-3, r
     scale = np.abs(d17).max()
     rows = []
     for d in deltas:
-        fwd = P.numerical_tangent(b, delta=d, nsteps=10, tol=relax_tol)
-        tight = P.numerical_tangent(b, delta=d, nsteps=10, tol=tight_tol, max_steps=200_000)
+        fwd = P.numerical_tangent(b, delta=d, nsteps=10, tol=relax_tol, max_steps=100_000)   # the app's max steps
+        tight = P.numerical_tangent(b, delta=d, nsteps=10, tol=tight_tol, max_steps=400_000)
         rows.append({"delta": d, "relax_noise": float(np.abs(fwd - tight).max() / scale),
                      "diag_over_eq17_min": float((np.diag(fwd) / np.diag(d17)).min()),
                      "diag_over_eq17_max": float((np.diag(fwd) / np.diag(d17)).max()),
@@ -67,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--relaxed", type=int, default=400, help="spheres of the relaxed frictional RVE (table 2; 0: skip)")
     p.add_argument("--packing-tol", type=float, default=1e-3,
                    help="unbalanced force the relaxed RVE is prepared to (the FE² packings: 1e-3)")
+    p.add_argument("--relax-tol", type=float, default=1e-3, help="the tangent's relaxation (the DEM app's default)")
+    p.add_argument("--tight-tol", type=float, default=1e-5, help="the reference relaxation (tighter)")
     p.add_argument("--json", help="write {affine, relaxed} here")
     a = p.parse_args(argv)
     affine = affine_rows(a.deltas, a.spheres)
@@ -74,10 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'delta':>8} {'forward':>10} {'central':>10}")
     for r in affine:
         print(f"{r['delta']:8.0e} {r['forward_err']:10.2e} {r['central_err']:10.2e}", flush=True)
-    relaxed = relaxed_rows(a.deltas, a.relaxed, a.packing_tol) if a.relaxed else []
+    relaxed = relaxed_rows(a.deltas, a.relaxed, a.packing_tol, a.relax_tol, a.tight_tol) if a.relaxed else []
     if relaxed:
-        print("frictional random RVE relaxed after each perturbation (forward), as the DEM app computes rve_tangent: "
-              "relaxation noise max |D(tol 1e-3) - D(tol 1e-5)| / max |D17|, diagonal D / D17 (tol 1e-3; the bound: <= 1), largest diagonal D / D17 at tol 1e-5")
+        print(f"frictional random RVE relaxed after each perturbation (forward), as the DEM app computes rve_tangent: "
+              f"relaxation error max |D(tol {a.relax_tol:g}) - D(tol {a.tight_tol:g})| / max |D17|, diagonal D / D17 "
+              f"(tol {a.relax_tol:g}; the bound: <= 1), largest diagonal D / D17 at tol {a.tight_tol:g}")
         print(f"{'delta':>8} {'noise':>10} {'diag min':>9} {'diag max':>9} {'tight max':>9} {'affine + noise':>15}")
         for r, f in zip(relaxed, affine):
             print(f"{r['delta']:8.0e} {r['relax_noise']:10.2e} {r['diag_over_eq17_min']:9.4f} "
