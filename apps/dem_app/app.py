@@ -2,7 +2,7 @@
 
 initialize(scene=DICT, objectID=0, backend="builtin"|"yade", out_dir=None, output_every=0,
            strain_steps=10, relax_tol=1e-3, relax_max_steps=100000, tangent="numerical"|"analytical",
-           tangent_delta=1e-5, tangent_scheme="forward"|"central", step_relax_tol=None, step_relax_chunk=10,
+           tangent_delta=1e-5 (periodic.TANGENT_DELTA), tangent_scheme="forward"|"central", step_relax_tol=None, step_relax_chunk=10,
            step_relax_max=1000)
   ``scene`` is :meth:`Scene.to_dict`. Call it again with another objectID to add scenes (an RVE farm), or
   pass ``scenes={objectID: DICT, ...}`` at once. The backend is chosen per scene.
@@ -108,6 +108,15 @@ class _Slot:
         self.relaxation_steps = 0      # of the last solveStep
 
 
+# fields that are one Backend method's array as it is: id -> (method, location)
+BACKEND_FIELDS = {
+    "particle_position": ("positions", Location.PARTICLE), "particle_velocity": ("velocities", Location.PARTICLE),
+    "particle_force": ("forces", Location.PARTICLE), "particle_radius": ("radii", Location.PARTICLE),
+    "facet_force": ("facet_forces", Location.CELL), "facet_moment": ("facet_moments", Location.CELL),
+    "facet_node_force": ("facet_node_forces", Location.NODE),
+}
+
+
 class DemApp(ElementSurfaceHost, Application):
     app_name = "dem"
     description = "DEM spheres, facets, walls and periodic RVEs (builtin numba engine or YADE)"
@@ -157,7 +166,7 @@ class DemApp(ElementSurfaceHost, Application):
                     backend: str | None = None, out_dir: str | None = None, output_every: int = 0,
                     vtk_every: int | None = None,
                     strain_steps: int = 10, relax_tol: float = 1e-3, relax_max_steps: int = 100_000,
-                    tangent: str = "numerical", tangent_delta: float = 1e-5, tangent_scheme: str = "forward",
+                    tangent: str = "numerical", tangent_delta: float = P.TANGENT_DELTA, tangent_scheme: str = "forward",
                     step_relax_tol: float | None = None, step_relax_chunk: int = 10, step_relax_max: int = 1000,
                     element_surfaces: dict | None = None) -> None:
         if element_surfaces is not None:
@@ -294,20 +303,9 @@ class DemApp(ElementSurfaceHost, Application):
         if fieldID in SURFACE_FIELDS_OUT:
             return self._surfaces_get_field(fieldID, time, _key(objectID))
         b = self.slot(objectID).backend
-        if fieldID == "particle_position":
-            return Field(fieldID, b.positions(), Location.PARTICLE, time=time)
-        if fieldID == "particle_velocity":
-            return Field(fieldID, b.velocities(), Location.PARTICLE, time=time)
-        if fieldID == "particle_force":
-            return Field(fieldID, b.forces(), Location.PARTICLE, time=time)
-        if fieldID == "particle_radius":
-            return Field(fieldID, b.radii(), Location.PARTICLE, time=time)
-        if fieldID == "facet_force":
-            return Field(fieldID, b.facet_forces(), Location.CELL, time=time)
-        if fieldID == "facet_moment":
-            return Field(fieldID, b.facet_moments(), Location.CELL, time=time)
-        if fieldID == "facet_node_force":
-            return Field(fieldID, b.facet_node_forces(), Location.NODE, time=time)
+        if fieldID in BACKEND_FIELDS:
+            method, location = BACKEND_FIELDS[fieldID]
+            return Field(fieldID, getattr(b, method)(), location, time=time)
         if fieldID == "facet_node_position":
             return Field(fieldID, self._facet_nodes(b), Location.NODE, time=time)
         if fieldID in ("contact_force", "contact_ids"):

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import sys
 from pathlib import Path
@@ -30,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from mupif_lite import TimeStep
 from mupif_lite.workflow import AppSet
+from workflows.base import write_json
 from workflows.surface import Box, SurfaceCoupling, interface_energy_rel
 
 from . import soil_tire_setup as setup
@@ -89,6 +88,7 @@ class SoilTire(SurfaceCoupling):
 
     app_name = "soil-tire"
     state_attrs = ("peak_stress",)
+    optional_state_attrs = ("peak_stress",)     # set at the peak (mid-run): none in an earlier checkpoint
 
     def fem_probes(self, n: int) -> list[tuple]:
         """The hub reaction (4374 rows on the default mesh) only where it is checked: at output steps, the
@@ -233,8 +233,7 @@ def main(argv: list[str] | None = None) -> int:
           if "relax_tol" in m else "") + f"; iterations/step mean {m['iterations_mean']:.2f} max {m['iterations_max']}; "
           f"run folder {out}")
     if a.json:
-        from workflows.base import _plain
-        Path(a.json).write_text(json.dumps(_plain(summary), indent=1))
+        write_json(a.json, summary)
     return 0
 
 
