@@ -189,15 +189,28 @@ def is_plain(obj: Any) -> bool:
     return False
 
 
-def encode(obj: Any, known_meshes: set[str] | None = None,
-           shm: Callable[[int], tuple[dict[str, Any], memoryview] | None] | None = None) -> bytes:
+def encode(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], tuple | None] | None = None) -> bytes:
     """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference.
 
-    ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view)`` for the array buffers: they
-    are written there (the only copy) and the message carries ``ref`` instead of the buffers."""
+    ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view[, done])`` for the array
+    buffers: they are written there (the only copy; then ``done(True)``) and the message carries ``ref``
+    instead of the buffers."""
+    message, fill = encode_deferred(obj, known_meshes, shm)
+    if fill is not None:
+        fill()
+    return message
+
+
+def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], tuple | None] | None = None
+                    ) -> tuple[bytes, Callable[[], None] | None]:
+    """:func:`encode` that leaves the copy into a shared-memory chunk to the caller: ``(message, fill)``
+    where ``fill`` (None when nothing went to shared memory) writes the buffers into the chunk and calls
+    its ``done(complete)``. A sender sends the message first and fills while it travels: the receiver's
+    :meth:`ShmMaps.resolve <mupif_lite.shm.ShmMaps.resolve>` waits for the payload when the chunk came
+    from an allocator with ``deferred`` (``(ref, view, done)``); ``fill`` must be called in any case."""
     if is_plain(obj):  # JSON as it is (most small calls): no walk that rebuilds it
         header = json_bytes({"v": 1, "body": obj, "buffers": []})
-        return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]))
+        return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7])), None
     w = _Writer(known_meshes)
     body = w.tree(obj)
     offset = 0
@@ -207,18 +220,32 @@ def encode(obj: Any, known_meshes: set[str] | None = None,
         offset += (a.nbytes + 7) & ~7
     chunk = shm(offset) if shm is not None and offset else None
     if chunk is not None:
-        ref, view = chunk
-        for a, d in zip(w.buffers, descs):
-            if a.nbytes:
-                view[d["offset"]:d["offset"] + a.nbytes] = memoryview(a).cast("B")
-        header = json_bytes({"v": 1, "body": body, "buffers": descs, "shm": ref})
-        return b"".join((MAGIC, struct.pack("<I", len(header)), header))
+        ref, view, *done = chunk
+        buffers = w.buffers
+
+        def fill() -> None:
+            complete = False
+            try:
+                for a, d in zip(buffers, descs):
+                    if a.nbytes:
+                        view[d["offset"]:d["offset"] + a.nbytes] = memoryview(a).cast("B")
+                complete = True
+            finally:
+                for mark_done in done:
+                    mark_done(complete)
+        try:
+            header = json_bytes({"v": 1, "body": body, "buffers": descs, "shm": ref})
+        except BaseException:
+            for mark_done in done:  # no message will name the chunk: let the arena take it back
+                mark_done(False)
+            raise
+        return b"".join((MAGIC, struct.pack("<I", len(header)), header)), fill
     header = json_bytes({"v": 1, "body": body, "buffers": descs})
     parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]]
     for a in w.buffers:
         parts.append(memoryview(a).cast("B") if a.nbytes else b"")
         parts.append(_PADS[(-a.nbytes) & 7])
-    return b"".join(parts)
+    return b"".join(parts), None
 
 
 class _Reader:

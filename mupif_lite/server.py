@@ -20,7 +20,7 @@ from typing import Any, Callable
 import zenoh
 
 from .api import Application, Metadata
-from .codec import CodecError, MeshMissing, decode, encode
+from .codec import CodecError, MeshMissing, decode, encode, encode_deferred
 from .errors import InvalidInput, MupifError
 from .frames import (ARGS_MAGIC, CALL_METHODS, REQUEST_MAGIC, encode_value, parse_args_request, parse_request,
                      request_frame)
@@ -103,6 +103,7 @@ class Server:
     def handle(self, query: zenoh.Query) -> None:
         self.calls += 1
         method = "?"
+        fill = None
         try:
             try:
                 payload = query.payload
@@ -123,17 +124,22 @@ class Server:
                     method, args, kwargs, caller_meshes, reply_shm = self._parse(data)
                 result = self._dispatch(method, args, kwargs)
                 out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
-                if out is None:
-                    out = encode({"ok": result}, known_meshes=caller_meshes,
-                                 shm=self.node.shm_alloc(REPLY_PICKUP_S) if reply_shm else None)
+                if out is None:  # a large payload is copied into shared memory after the reply is sent,
+                    # while it travels and the caller decodes its header (the caller waits for the copy)
+                    out, fill = encode_deferred({"ok": result}, known_meshes=caller_meshes,
+                                                shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True) if reply_shm else None)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:
                 level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
                 log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
                 out = encode({"error": error_payload(exc)})
-            query.reply(query.key_expr, out)  # replies inherit the query's congestion control
+            # replies inherit the query's congestion control; one whose payload is still to be copied goes out
+            # at once (express: not held for batching, which would hold it until the copy is done)
+            query.reply(query.key_expr, out, express=fill is not None)
         finally:
+            if fill is not None:
+                fill()
             query.drop()
         if method == "terminate":
             self._stop.set()

@@ -9,7 +9,11 @@ the last of those arrays is freed.
 
 Each chunk starts with a 64-byte header whose first int64 is the hand-off state, written by one side
 at a time (8-byte aligned writes are atomic): the sender writes ``gen`` (> 0, sent, not picked up),
-the receiver ``-pid`` at pick-up (held) and ``0`` when its arrays are gone (free). The sender also
+the receiver ``-pid`` at pick-up (held) and ``0`` when its arrays are gone (free). The int32 after it
+says whether the payload is complete: a sender may send the message first and copy the payload while
+it travels (:meth:`ShmArena.alloc` with ``deferred``); it stores ``gen & 0x7fffffff`` there when the
+copy is done and wakes the receiver, who waits for that word (a futex, :mod:`mupif_lite.futex`) before
+it hands out any array. A chunk being filled is never reused, whatever its state. The sender also
 reclaims chunks held by dead processes and chunks it abandons (a call whose app died), so a killed
 receiver cannot exhaust the arena; a full arena makes the sender fall back to inline bytes, it never
 blocks.
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import atexit
 import ctypes
+import functools
 import glob
 import hashlib
 import itertools
@@ -37,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from .errors import CodecError
+from .futex import load32, store32, wait_while, wake
 
 SHM_DIR = "/dev/shm"
 SHM_GLOBS = (f"{SHM_DIR}/*.zenoh", f"{SHM_DIR}/mupif-lite-*.shm")
@@ -44,6 +50,16 @@ SHM_GLOB = SHM_GLOBS[0]
 _SEGMENT_NAME = re.compile(r"mupif-lite-(\d+)-[0-9a-f]{16}\.shm")
 CHUNK_HEADER = 64
 CHUNK_ALIGN = 4096
+FILL_WORD = 8            # offset of the int32 "payload complete" word in a chunk's header
+FILL_FAILED = -1         # the fill word of a chunk whose sender failed to write it
+FILL_WAIT_S = 120.0      # a receiver gives up on a chunk whose live sender has not filled it by then
+_FILL_POLL_S = 0.1       # how often a waiting receiver checks that the sender is still alive
+
+
+def _fill_mark(gen: int) -> int:
+    return gen & 0x7FFFFFFF or 1
+
+
 def _load_state(mm: mmap.mmap, off: int) -> int:
     """A chunk's state word in one aligned 8-byte load (another process may be writing it)."""
     return ctypes.c_int64.from_buffer(mm, off).value
@@ -55,6 +71,10 @@ def _store_state(mm: mmap.mmap, off: int, value: int) -> None:
     35 201 zeros in 1.1 M reads against a writer alternating two non-zero values; none with this store;
     found by ``mupif-lite bench load``: a reply chunk reused while its caller was still reading it)."""
     ctypes.c_int64.from_buffer(mm, off).value = value
+
+
+class ShmSenderDied(CodecError):
+    """The process that sent a message died before it wrote the message's shared-memory payload."""
 
 
 class ShmUnavailable(CodecError):
@@ -87,6 +107,18 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+def process_running(pid: int) -> bool:
+    """:func:`pid_alive` that takes a zombie for dead: an app that died stays a zombie until its launcher
+    (often the very caller waiting on it) reaps it."""
+    if not pid_alive(pid):
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rpartition(")")[2].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True  # no /proc: trust the signal
+
+
 class ShmArena:
     """The sending side: chunks of one mapped segment, first fit, freed chunks merged.
 
@@ -111,15 +143,20 @@ class ShmArena:
             os.close(fd)
         self._free: list[list[int]] = [[0, self.size]]     # [offset, size], sorted by offset
         self._out: dict[int, tuple[int, int, float]] = {}  # offset -> (size, gen, unpicked-by deadline)
+        self._filling: set[int] = set()                    # offsets of deferred chunks not yet written
         self._gen = itertools.count(1)
         self._lock = threading.Lock()
         self.sent = 0
         # a process that exits without closing its node leaves no file (a forked child leaves its parent's alone)
         atexit.register(_unlink_at_exit, self.path, os.getpid())
 
-    def alloc(self, nbytes: int, expires_s: float | None = None) -> tuple[dict[str, Any], memoryview] | None:
-        """A chunk for ``nbytes`` of payload and its writable view, or None when the arena is full.
-        ``expires_s``: a chunk not picked up by then is taken back (a reply whose caller stopped waiting)."""
+    def alloc(self, nbytes: int, expires_s: float | None = None, deferred: bool = False) -> tuple | None:
+        """A chunk for ``nbytes`` of payload: ``(ref, writable view)``, or None when the arena is full.
+        ``expires_s``: a chunk not picked up by then is taken back (a reply whose caller stopped waiting).
+
+        ``deferred``: the message may be sent before the payload is written; the result is then ``(ref,
+        view, done)`` and ``done(complete)`` must be called once the view is written (a receiver waits for
+        it), ``done(False)`` when writing it failed (the receiver gets a CodecError)."""
         need = -(-(nbytes + CHUNK_HEADER) // CHUNK_ALIGN) * CHUNK_ALIGN
         with self._lock:
             self._reclaim()  # first: reusing returned chunks keeps to pages already touched (a fresh page faults)
@@ -127,11 +164,22 @@ class ShmArena:
             if off is None:
                 return None
             gen = next(self._gen)
+            store32(self._mm, off + FILL_WORD, 0 if deferred else _fill_mark(gen))
             _store_state(self._mm, off, gen)
             self._out[off] = (need, gen, time.monotonic() + expires_s if expires_s is not None else float("inf"))
+            if deferred:
+                self._filling.add(off)
             self.sent += 1
         start = off + CHUNK_HEADER
-        return {"seg": self.name, "off": off, "len": nbytes, "gen": gen}, memoryview(self._mm)[start:start + nbytes]
+        ref, view = {"seg": self.name, "off": off, "len": nbytes, "gen": gen}, memoryview(self._mm)[start:start + nbytes]
+        return (ref, view, functools.partial(self._filled, off, gen)) if deferred else (ref, view)
+
+    def _filled(self, off: int, gen: int, complete: bool = True) -> None:
+        """The payload of a deferred chunk is written (or failed): tell its receiver (who may be waiting)."""
+        store32(self._mm, off + FILL_WORD, _fill_mark(gen) if complete else FILL_FAILED)
+        wake(self._mm, off + FILL_WORD)
+        with self._lock:
+            self._filling.discard(off)
 
     def abandon(self, ref: dict[str, Any]) -> None:
         """Take back a chunk whose receiver will never pick it up (it died, or refused the message)."""
@@ -160,6 +208,8 @@ class ShmArena:
     def _reclaim(self) -> None:
         now = time.monotonic()
         for off, (_, gen, deadline) in list(self._out.items()):
+            if off in self._filling:  # its sender is still writing it, whatever the receiver did
+                continue
             state = _load_state(self._mm, off)
             if state == 0 or (state < 0 and not pid_alive(-state)) or (state == gen and now > deadline):
                 self._release(off)
@@ -220,11 +270,39 @@ class ShmMaps:
         if state != ref["gen"] or state <= 0:
             raise CodecError(f"shm: chunk {off} of {ref['seg']} is not the one sent (state {state}, expected {ref['gen']})")
         _store_state(mm, off, -os.getpid())
+        mark = _fill_mark(ref["gen"])
+        if load32(mm, off + FILL_WORD) != mark:
+            self._wait_filled(mm, ref, mark)
         region = np.frombuffer(mm, dtype=np.uint8, count=n, offset=off + CHUNK_HEADER)
         region.flags.writeable = False
         weakref.finalize(region, _store_state, mm, off, 0)
         self.received += 1
         return region
+
+    @staticmethod
+    def _wait_filled(mm: mmap.mmap, ref: dict[str, Any], mark: int) -> None:
+        """Block until the sender has written the chunk's payload (it sent the message first)."""
+        sender = int(_SEGMENT_NAME.fullmatch(ref["seg"]).group(1))
+        word = ref["off"] + FILL_WORD
+        deadline = time.monotonic() + FILL_WAIT_S
+        while True:
+            value = load32(mm, word)
+            if value == mark:
+                return
+            error: type[CodecError] = CodecError
+            if value == FILL_FAILED:
+                problem = "was not written: its sender failed while copying the payload"
+            elif value != 0:
+                problem = f"holds a payload mark {value} of another message (expected 0 or {mark})"
+            elif not process_running(sender):
+                error, problem = ShmSenderDied, f"was never filled: its sender (pid {sender}) died"
+            elif time.monotonic() > deadline:
+                problem = f"was not filled within {FILL_WAIT_S:g} s by its sender (pid {sender})"
+            else:
+                wait_while(mm, word, 0, _FILL_POLL_S)
+                continue
+            _store_state(mm, ref["off"], 0)  # not ours to hold: the sender never reuses a chunk it is filling
+            raise error(f"shm: chunk {ref['off']} of {ref['seg']} {problem}")
 
     def _map(self, name: str) -> mmap.mmap:
         with self._lock:

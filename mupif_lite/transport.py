@@ -38,7 +38,7 @@ from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value,
 from .mesh import Mesh
 from .proxy_api import ApplicationCalls
 from .security import Credentials
-from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmUnavailable, remove_own_segments
+from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmSenderDied, ShmUnavailable, remove_own_segments
 
 DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
@@ -144,10 +144,11 @@ class Node:
         """Bytes of this process's arena still held by receivers."""
         return self._arena.in_use() if self._arena is not None else 0
 
-    def shm_alloc(self, expires_s: float | None = None, refs: list | None = None):
+    def shm_alloc(self, expires_s: float | None = None, refs: list | None = None, deferred: bool = False):
         """The ``shm`` argument of :func:`codec.encode`: a chunk of this process's arena for payloads of
         at least ``SHM_PAYLOAD_MIN`` bytes (smaller ones are cheaper inline); ``refs`` collects the chunks
-        handed out, so a caller can take them back when the receiver never picks them up."""
+        handed out, so a caller can take them back when the receiver never picks them up; ``deferred``:
+        for :func:`codec.encode_deferred` (the message goes out before the payload is copied)."""
         if not self.shm_enabled:
             return None
 
@@ -157,7 +158,7 @@ class Node:
             with self._arena_lock:
                 if self._arena is None:
                     self._arena = ShmArena(self.config.shm_pool_bytes)
-            chunk = self._arena.alloc(nbytes, expires_s)
+            chunk = self._arena.alloc(nbytes, expires_s, deferred)
             if chunk is None:
                 self.shm_fallbacks += 1
             elif refs is not None:
@@ -433,6 +434,8 @@ class AppProxy(ApplicationCalls):
     def _decode_reply(self, got: bytes, method: str) -> dict[str, Any]:
         try:
             reply = decode(got, mesh_cache=self._mesh_cache, shm=self.node.shm_maps.resolve)
+        except ShmSenderDied as exc:  # it replied, then died while copying the reply's payload
+            raise AppDied(f"{self.name}.{method}: the app died while sending its reply ({exc}){self._log_hint()}") from None
         except CodecError as exc:
             raise CodecError(f"{self.name}.{method}: malformed reply: {exc}") from None
         if type(reply) is not dict or len(reply) != 1 or not ("ok" in reply or "error" in reply):
