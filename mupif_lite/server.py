@@ -134,9 +134,10 @@ class Server:
                 level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
                 log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
                 out = encode({"error": error_payload(exc)})
-            # replies inherit the query's congestion control; one whose payload is still to be copied goes out
-            # at once (express: not held for batching, which would hold it until the copy is done)
-            query.reply(query.key_expr, out, express=fill is not None)
+            if fill is None:  # replies inherit the query's congestion control
+                query.reply(query.key_expr, out)
+            else:  # its payload is still to be copied: out at once (express: batching held it until the copy was done)
+                query.reply(query.key_expr, out, express=True)
         finally:
             if fill is not None:
                 fill()
