@@ -200,13 +200,14 @@ def test_held_fields_keep_their_values_while_later_getfields_reuse_the_arena(tmp
 
 
 def test_an_app_killed_between_reply_and_copy_is_reported_as_died(tmp_path):
-    """The app replies, then dies before copying the payload: the caller gets AppDied naming the call."""
-    code = ("import os, mupif_lite.codec as c\n"
+    """The app replies, then dies before copying the payload: the caller, waiting for the copy, gets AppDied
+    naming the call (without the app's 0.5 s pause a reply can die with the process: "the app is gone")."""
+    code = ("import os, time, mupif_lite.codec as c\n"
             "real = c.encode_deferred\n"
             "def dying(*a, **k):\n"
             "    m, fill = real(*a, **k)\n"
             "    if fill is None: return m, None\n"
-            "    def die(): os._exit(3)\n"
+            "    def die(): time.sleep(0.5); os._exit(3)  # the reply is out, the caller waits for the copy\n"
             "    return m, die\n"
             "import mupif_lite.server as s; s.encode_deferred = dying\n"
             "from mupif_lite.echo_app import EchoApp\n"
@@ -224,7 +225,7 @@ def test_an_app_killed_between_reply_and_copy_is_reported_as_died(tmp_path):
         app = AppProxy(name, node)
         app.setField(Field("displacement", np.ones((2 ** 20 // 24 * 2, 3))))
         t0 = time.monotonic()
-        with pytest.raises(AppDied, match="died while sending its reply"):
+        with pytest.raises(AppDied, match=r"\.getField: the app died while sending its reply"):
             app.getField("displacement", 0.0)
         assert time.monotonic() - t0 < 5.0
         assert proc.wait(10) == 3
