@@ -144,6 +144,7 @@ class ShmArena:
         self._free: list[list[int]] = [[0, self.size]]     # [offset, size], sorted by offset
         self._out: dict[int, tuple[int, int, float]] = {}  # offset -> (size, gen, unpicked-by deadline)
         self._filling: set[int] = set()                    # offsets of deferred chunks not yet written
+        self._abandoned: set[int] = set()                  # of those, the ones to take back once written
         self._gen = itertools.count(1)
         self._lock = threading.Lock()
         self.sent = 0
@@ -180,13 +181,22 @@ class ShmArena:
         wake(self._mm, off + FILL_WORD)
         with self._lock:
             self._filling.discard(off)
+            if off in self._abandoned:  # given up while it was written: take it back now, if still unclaimed
+                self._abandoned.discard(off)
+                self._abandon_unclaimed(off, gen)
 
     def abandon(self, ref: dict[str, Any]) -> None:
         """Take back a chunk whose receiver will never pick it up (it died, or refused the message)."""
         with self._lock:
-            entry = self._out.get(ref["off"])
-            if entry is not None and entry[1] == ref["gen"] and _load_state(self._mm, ref["off"]) == ref["gen"]:
-                self._release(ref["off"])
+            if ref["off"] in self._filling:  # never release a chunk its sender is still writing
+                self._abandoned.add(ref["off"])
+            else:
+                self._abandon_unclaimed(ref["off"], ref["gen"])
+
+    def _abandon_unclaimed(self, off: int, gen: int) -> None:
+        entry = self._out.get(off)
+        if entry is not None and entry[1] == gen and _load_state(self._mm, off) == gen:
+            self._release(off)
 
     def in_use(self) -> int:
         """Bytes in chunks not yet returned (after collecting the returned ones)."""

@@ -149,6 +149,20 @@ def test_a_chunk_being_filled_is_not_handed_out_again_even_when_its_receiver_let
         arena.close()
 
 
+def test_a_chunk_abandoned_while_being_filled_comes_back_only_after_the_copy():
+    arena = ShmArena(1 << 20)
+    try:
+        ref, view, done = arena.alloc(100_000, None, deferred=True)
+        arena.abandon(ref)                              # e.g. the receiver died right after the reply
+        other, _ = arena.alloc(100_000)
+        assert other["off"] != ref["off"] and arena.in_use() == 2 * 102_400   # 100 000 + header, in 4 KB pages
+        done(True)
+        _store_state(arena._mm, other["off"], 0)
+        assert arena.in_use() == 0                      # both back: the abandoned one once it was written
+    finally:
+        arena.close()
+
+
 def test_a_header_that_fails_after_the_alloc_does_not_keep_the_chunk_forever():
     arena = ShmArena(1 << 20)
     try:
