@@ -5,6 +5,10 @@
 COMMIT's ``apps/dem_app`` is unpacked (git archive) as the package ``old_dem_app`` in a temporary folder; both
 engines deposit the same scene, then alternate ``--steps`` on one thread (``old 1``, ``new 1``) and this tree's
 on two (``new 2``), ``--rounds`` times. Prints the median ms/step of each and the ratios.
+
+``--clock cpu`` times by the process's CPU time instead of the wall clock: on a loaded box a one-thread
+figure then leaves out the time the process waited for a core (the ``new 2`` row then sums both threads'
+CPU time: the work the parallel step does, not its wall time).
 """
 from __future__ import annotations
 
@@ -32,7 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=6000)
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--rounds", type=int, default=15)
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     a = p.parse_args(argv)
+    clock = time.perf_counter if a.clock == "wall" else time.process_time
     import numba
     from .engine import BuiltinBackend as New
     from .packing import deposition_scene
@@ -55,9 +61,9 @@ def main(argv: list[str] | None = None) -> int:
                 new.step(1)
             else:
                 numba.set_num_threads(1)
-            t0 = time.perf_counter()
+            t0 = clock()
             backend.step(a.steps)
-            return (time.perf_counter() - t0) / a.steps
+            return (clock() - t0) / a.steps
 
         runs = {"old 1": (old, 1), "new 1": (new, 1), "new 2": (new, 2)}
         times: dict[str, list[float]] = {k: [] for k in runs}
@@ -65,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
             for k, (backend, threads) in runs.items():
                 times[k].append(timed(backend, threads))
     med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
-    print(f"N {a.n}, {a.rounds} rounds of {a.steps} steps, interleaved; median ms/step "
+    print(f"N {a.n}, {a.rounds} rounds of {a.steps} steps, interleaved, {a.clock} clock; median ms/step "
           + ", ".join(f"{k} {v:.3f}" for k, v in med.items()))
     print(f"new 1 / old 1 = {med['new 1'] / med['old 1']:.3f}; new 2 speedup over new 1 = "
           f"{med['new 1'] / med['new 2']:.3f}; sphere contacts old {old.contact_counts()['sphere_sphere']}, "

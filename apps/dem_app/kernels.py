@@ -100,27 +100,24 @@ def _capped_grid(pts, n, width):
 
 
 @njit(cache=True, error_model="numpy")
-def _cell_index(p, lo, cw, nc, periodic):
-    c = np.empty(3, np.int64)
-    for a in range(3):
-        if periodic:
-            k = int(np.floor(p[a] * nc[a]))
-            c[a] = k % nc[a]
-        else:
-            k = int((p[a] - lo[a]) / cw[a])
-            c[a] = min(max(k, 0), nc[a] - 1)
-    return c
+def _cell_axis(v, lo, cw, nc, periodic):
+    if periodic:
+        return int(np.floor(v * nc)) % nc
+    return min(max(int((v - lo) / cw), 0), nc - 1)
 
 
 @njit(cache=True, error_model="numpy")
 def _bin(frac, lo, cw, nc, periodic):
+    """Counting sort of the points into the grid: (cell of each point, CSR offsets per cell, points by cell)."""
     n = frac.shape[0]
     ncell = nc[0] * nc[1] * nc[2]
     cell_of = np.empty(n, np.int64)
     count = np.zeros(ncell + 1, np.int64)
     for i in range(n):
-        c = _cell_index(frac[i], lo, cw, nc, periodic)
-        k = (c[0] * nc[1] + c[1]) * nc[2] + c[2]
+        cx = _cell_axis(frac[i, 0], lo[0], cw[0], nc[0], periodic)
+        cy = _cell_axis(frac[i, 1], lo[1], cw[1], nc[1], periodic)
+        cz = _cell_axis(frac[i, 2], lo[2], cw[2], nc[2], periodic)
+        k = (cx * nc[1] + cy) * nc[2] + cz
         cell_of[i] = k
         count[k + 1] += 1
     for k in range(ncell):
@@ -150,13 +147,56 @@ def find_bond(bij, bstart, i, j):
     return -1
 
 
+CAND_CAP = 16      # candidates a sphere keeps from the search pass for the fill pass; a fuller row searches again
+
+
+@njit(cache=True, error_model="numpy")
+def _fill_pair(i, j, m, rad, frac, periodic, young, pois, tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart,
+               pij, pf):
+    """Row m = candidate (i, j): stiffness, friction, image shift, and the shear history of a touching old pair
+    (same j and image) or of a bond handed off (BOND_HANDOFF)."""
+    s0 = s1 = s2 = 0.0
+    if periodic:
+        s0 = -np.floor(frac[j, 0] - frac[i, 0] + 0.5)
+        s1 = -np.floor(frac[j, 1] - frac[i, 1] + 0.5)
+        s2 = -np.floor(frac[j, 2] - frac[i, 2] + 0.5)
+    pij[m, 0] = i
+    pij[m, 1] = j
+    pij[m, 2] = 0
+    for a in range(PF_W):
+        pf[m, a] = 0.0
+    mi, mj = mat[i], mat[j]
+    kn, ks = pair_stiffness(young[mi], rad[i], pois[mi], young[mj], rad[j], pois[mj])
+    pf[m, 6] = kn
+    pf[m, 7] = ks
+    pf[m, 8] = min(tanphi[mi], tanphi[mj])
+    pf[m, 9] = s0
+    pf[m, 10] = s1
+    pf[m, 11] = s2
+    if old_start.shape[0] == rad.shape[0] + 1:
+        for q in range(old_start[i], old_start[i + 1]):
+            if (old_pij[q, 1] == j and old_pij[q, 2] != 0 and old_pf[q, 9] == s0
+                    and old_pf[q, 10] == s1 and old_pf[q, 11] == s2):
+                pij[m, 2] = 1
+                for a in range(6):
+                    pf[m, a] = old_pf[q, a]
+                break
+    if bij.shape[0] > 0:
+        qb = find_bond(bij, bstart, i, j)
+        if qb >= 0 and bij[qb, 2] == BOND_HANDOFF:
+            pij[m, 2] = 1
+            for a in range(6):
+                pf[m, a] = bf[qb, a]
+            pf[m, 12] = bf[qb, 12]
+
+
 @njit(cache=True, error_model="numpy")
 def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young, pois, tanphi, mat,
-              old_pij, old_pf, old_start, bij, bf, bstart, pij, pf):
-    """Candidates j > i of sphere i (gap < skin): counted, or (``fill``) written from row m on with the shear
-    history of a touching old pair (same j and image). Returns the count."""
+              old_pij, old_pf, old_start, bij, bf, bstart, pij, pf, cand):
+    """Candidates j > i of sphere i (gap < skin, not an intact bond), in stencil order: the search pass
+    (``fill`` False) counts them and keeps the first CAND_CAP in ``cand[i]`` (CAND_CAP + 1 columns); the fill pass writes them from
+    row m on (:func:`_fill_pair`). Returns the count."""
     bonds = bij.shape[0] > 0
-    had_old = old_start.shape[0] == pos.shape[0] + 1
     m0 = m
     k = cell_of[i]
     cz = k % nc[2]
@@ -181,10 +221,11 @@ def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, ord
                 elif z < 0 or z >= nc[2]:
                     continue
                 kk = (x * nc[1] + y) * nc[2] + z
-                for t in range(count[kk], count[kk + 1]):
+                t1 = count[kk + 1]
+                if t1 == count[kk] or order[t1 - 1] <= i:
+                    continue                # a cell holds its spheres in ascending order: none has j > i
+                for t in range(count[kk], t1):
                     j = order[t]
-                    if j <= i:
-                        continue
                     s0 = s1 = s2 = 0.0
                     if periodic:
                         s0 = -np.floor(frac[j, 0] - frac[i, 0] + 0.5)
@@ -194,39 +235,20 @@ def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, ord
                     d1 = pos[j, 1] + h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2 - pos[i, 1]
                     d2 = pos[j, 2] + h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2 - pos[i, 2]
                     lim = rad[i] + rad[j] + skin
-                    if d0 * d0 + d1 * d1 + d2 * d2 >= lim * lim:
-                        continue
-                    qb = find_bond(bij, bstart, i, j) if bonds else -1
-                    if qb >= 0 and bij[qb, 2] == BOND_ON:
-                        continue
+                    near = j > i and d0 * d0 + d1 * d1 + d2 * d2 < lim * lim
+                    if bonds and near:
+                        qb = find_bond(bij, bstart, i, j)
+                        near = qb < 0 or bij[qb, 2] != BOND_ON
                     if fill:
-                        pij[m, 0] = i
-                        pij[m, 1] = j
-                        pij[m, 2] = 0
-                        for a in range(PF_W):
-                            pf[m, a] = 0.0
-                        mi, mj = mat[i], mat[j]
-                        kn, ks = pair_stiffness(young[mi], rad[i], pois[mi], young[mj], rad[j], pois[mj])
-                        pf[m, 6] = kn
-                        pf[m, 7] = ks
-                        pf[m, 8] = min(tanphi[mi], tanphi[mj])
-                        pf[m, 9] = s0
-                        pf[m, 10] = s1
-                        pf[m, 11] = s2
-                        if had_old:
-                            for q in range(old_start[i], old_start[i + 1]):
-                                if (old_pij[q, 1] == j and old_pij[q, 2] != 0 and old_pf[q, 9] == s0
-                                        and old_pf[q, 10] == s1 and old_pf[q, 11] == s2):
-                                    pij[m, 2] = 1
-                                    for a in range(6):
-                                        pf[m, a] = old_pf[q, a]
-                                    break
-                        if qb >= 0 and bij[qb, 2] == BOND_HANDOFF:
-                            pij[m, 2] = 1
-                            for a in range(6):
-                                pf[m, a] = bf[qb, a]
-                            pf[m, 12] = bf[qb, 12]
-                    m += 1
+                        if near:
+                            _fill_pair(i, j, m, rad, frac, periodic, young, pois, tanphi, mat, old_pij, old_pf,
+                                       old_start, bij, bf, bstart, pij, pf)
+                            m += 1
+                    else:
+                        # branch-free (about one in eight is near, in no predictable order): the slot past the
+                        # last near one takes every rejected j, and a row fuller than CAND_CAP searches again
+                        cand[i, min(m - m0, CAND_CAP)] = j
+                        m += near
     return m - m0
 
 
@@ -234,7 +256,8 @@ def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, ord
 def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, old_pij, old_pf, old_start,
                        bij, bf, bstart):
     """Candidate pairs i < j with gap < skin, keeping the shear history of old pairs; rows by i in stencil
-    order, the same for any thread count (each row is counted, then filled, by the thread of its sphere).
+    order, the same for any thread count (each row is searched, then filled, by the thread of its sphere; the
+    search keeps up to CAND_CAP candidates per sphere, so the fill pass searches again only for fuller rows).
 
     Periodic: ``pos`` must be wrapped into the cell; the pair's image shift k (integer cell
     multiples) makes ``pos[j] + h k`` the image nearest to ``pos[i]``.
@@ -270,17 +293,22 @@ def build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, ol
     for a in range(3):
         st[a, 0], st[a, 1] = _stencil(nc[a], periodic)
     rows = np.zeros(n + 1, np.int64)
-    pij = np.empty((0, 3), np.int64)
-    pf = np.empty((0, PF_W))
+    cand = np.empty((n, CAND_CAP + 1), np.int64)
     for i in prange(n):
         rows[i + 1] = _pair_row(i, 0, False, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young,
-                                pois, tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart, pij, pf)
+                                pois, tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart, old_pij, old_pf, cand)
     start = np.cumsum(rows)
     pij = np.empty((start[n], 3), np.int64)
     pf = np.empty((start[n], PF_W))
     for i in prange(n):
-        _pair_row(i, start[i], True, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young, pois,
-                  tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart, pij, pf)
+        c = rows[i + 1]
+        if c <= CAND_CAP:
+            for q in range(c):
+                _fill_pair(i, cand[i, q], start[i] + q, rad, frac, periodic, young, pois, tanphi, mat, old_pij, old_pf,
+                           old_start, bij, bf, bstart, pij, pf)
+        else:
+            _pair_row(i, start[i], True, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young, pois,
+                      tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart, pij, pf, cand)
     return pij, pf, start
 
 

@@ -51,7 +51,8 @@ def chunk_count(n, cs):
 
 @njit(cache=True)
 def thread_bounds(nt, n, start, cs):
-    """Chunks [tb[t], tb[t + 1]) of thread t: contiguous runs with about equal candidate pairs + 4 per sphere."""
+    """Chunks [tb[t], tb[t + 1]) of thread t: contiguous runs with about equal candidate pairs + 4 per sphere,
+    each cut at the chunk boundary nearest its share (a cut below it left one thread of two 3 chunks of 8)."""
     nch = chunk_count(n, cs)
     w = np.zeros(nch + 1)
     for c in range(nch):
@@ -63,6 +64,8 @@ def thread_bounds(nt, n, start, cs):
     for t in range(1, nt):
         target = w[nch] * t / nt
         while c < nch and w[c + 1] <= target:
+            c += 1
+        if c < nch and w[c + 1] - target < target - w[c]:
             c += 1
         tb[t] = c
     tb[nt] = nch
