@@ -124,3 +124,22 @@ def test_governor_keeps_threads_that_pay_and_reprobes_on_slowdown():
 
 def test_small_scenes_stay_on_one_thread():
     assert ThreadGovernor(8, 700).threads == 1 and ThreadGovernor(8, 1100).threads == 2
+
+
+def test_thread_bounds_cut_at_the_nearest_chunk_boundary():
+    """Uneven chunks (the dense bed and the falling cloud): every cut within half a chunk of its target share of
+    the weight. The earlier cut (the last boundary at or below the target) gave thread 0 of 2 three chunks of
+    eight here (weight 0.38 of the total against 0.51 for four)."""
+    from apps.dem_app.parallel_step import thread_bounds
+    cs, nch = 100, 8
+    pairs_per_chunk = np.array([420, 400, 400, 420, 380, 380, 380, 380])
+    start = np.concatenate(
+        [[0], np.cumsum(np.repeat(pairs_per_chunk / cs, cs)).round()]).astype(np.int64)
+    weight = pairs_per_chunk + 4.0 * cs
+    cum = np.concatenate([[0], np.cumsum(weight)])
+    for nt in (2, 3, 4, 8):
+        tb = thread_bounds(nt, nch * cs, start, cs)
+        assert tb[0] == 0 and tb[-1] == nch and np.all(np.diff(tb) >= 1)
+        targets = cum[-1] * np.arange(nt + 1) / nt
+        assert np.all(np.abs(cum[tb] - targets) <= 0.5 * weight.max())
+    assert list(thread_bounds(2, nch * cs, start, cs)) == [0, 4, 8]
