@@ -9,8 +9,12 @@ particle and the final state against one thread's (``identical``: bit for bit).
 ``--load``: the same again while one busy process (``python -c "while True: pass"``, bounded by a time
 limit of its own and killed by the bench) competes for the cores; there each round runs 1 thread, T
 threads with the governor (the app's default policy: probe, drop to 1 thread while that is faster) and T
-threads forced. ``thread_loaded_ratio_T`` = governed T / 1 thread, ``thread_loaded_ratio_T_forced`` the
-forced one.
+threads forced. The governed runs keep one governor over the rounds, as an app's engine keeps its own
+(the probe runs once, at the start; then only on a slowdown or, on one thread, after 10 s):
+``thread_loaded_ratio_T`` = governed T / 1 thread (median of the rounds), ``thread_loaded_ratio_T_probe`` the
+first round alone (fresh governor, its probe included), ``thread_loaded_ratio_T_forced`` the forced one. A
+governed engine that fell back to one thread still runs the multi-thread chunk layout (its results must not
+depend on the governor's timing), which costs the one-thread engine's step + the layout's overhead.
 
 A model of the memory traffic (``bytes_per_particle_step``: each array element the step reads or writes,
 moved once) and the working set go with each N for the scaling projection.
@@ -132,10 +136,16 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
             times: dict = {r: [] for r in runs}
             finals: dict = {}
             busy = BusyProcess() if phase == "busy" else None
+            governors: dict = {}
             try:
                 for r in range(rounds):
                     for c, governed in (runs if r % 2 == 0 else runs[::-1]):
-                        _forced(backend, c, adaptive=governed)
+                        if governed and c in governors:
+                            backend.governor = governors[c]
+                        else:
+                            _forced(backend, c, adaptive=governed)
+                            if governed:
+                                governors[c] = backend.governor
                         times[(c, governed)].append(_timed(backend, snap, k))
                         finals[(c, governed)] = (_state(backend), contacts_per_particle(backend, n),
                                                  backend.governor.decisions)
@@ -161,11 +171,14 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                     metrics[f"serial_fraction_{c}_{tag}"] = (c / ratio - 1.0) / (c - 1.0)   # Amdahl, from this run
                 else:
                     metrics[f"thread_loaded_ratio_{c}{'' if governed else '_forced'}_{tag}"] = 1.0 / ratio
+                    if governed:
+                        metrics[f"thread_loaded_ratio_{c}_probe_{tag}"] = ts[0] / times[(1, False)][0]
         metrics.update({f"{key}_{tag}": v for key, v in traffic_model(backend).items()})
         log(format_rows([r for r in rows if r["N"] == n], metrics, tag))
     # the headline loaded ratio: the largest N's (the metric name has no size)
     for c in counts:
-        keys = [key for key in metrics if key.startswith(f"thread_loaded_ratio_{c}_") and "forced" not in key]
+        keys = [key for key in metrics if key.startswith(f"thread_loaded_ratio_{c}_") and "forced" not in key
+                and "probe" not in key]
         if keys:
             metrics[f"thread_loaded_ratio_{c}"] = metrics[keys[-1]]
     log(f"threading: {wait_policy()}")
