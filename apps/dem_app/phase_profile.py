@@ -1,19 +1,22 @@
-"""Per-phase CPU times of the builtin step on the bench scene (gravity deposition), load-independent enough for
-a busy box, and the 2-thread speedup they predict:
+"""Per-phase CPU times of the builtin step on the bench scene (gravity deposition), robust enough for a
+busy box, and the 2-thread speedup they predict:
 
-    python3 -m apps.dem_app.phase_profile [--n 10000] [--commit REV] [--reps 15]
+    python3 -m apps.dem_app.phase_profile [--n 10000] [--commit REV] [--reps 20] [--wake US]
 
-Each phase kernel runs alone on one thread, timed by the process's CPU time (min of ``--reps``; a core shared
-with other processes stretches wall time, not CPU time): region A (contact forces) and region B (walls, force
-sum, update) per chunk of the multi-thread layout and as the single chunk of a one-thread engine, the
-neighbour-list rebuild (search, layout, wall candidates) weighted by how often the scene rebuilds, and whole
-steps of both layouts (what is left over is the per-step bookkeeping between the kernels).
+Each phase kernel runs alone on one thread, timed by the process's CPU time (a core shared with other
+processes stretches wall time, far less CPU time), all phases called in turn in every round and the min over
+rounds kept, so every figure saw the same box: region A (contact forces) and region B (walls, force sum,
+update) for the one-chunk engine (one thread) and the chunked one (whole, and each of the two threads'
+runs of chunks as ``thread_bounds`` splits them), the neighbour-list rebuild (search; layout and wall
+candidates) weighted by how often the scene rebuilds, and pieces of whole steps (what they take beyond A
+and B is the bookkeeping between the kernels).
 
-Predicted 2-thread step: region A and B each take their slower thread's chunks (the split ``thread_bounds``
-makes), the rebuild search halves, layout, wall candidates and bookkeeping stay serial, plus ``--wake`` µs per
-parallel region for waking the sleeping thread (OMP_WAIT_POLICY=PASSIVE; unknown on a busy box, measured on an
-idle one). The speedup is the one-chunk 1-thread step over that; ``serial_fraction`` is Amdahl's s that gives
-the same speedup. ``--commit REV`` profiles that commit's engine instead (git archive, as compare_commits).
+Predicted 2-thread step: each region takes its slower thread's run, the rebuild search halves, layout, wall
+candidates and bookkeeping stay serial, plus ``--wake`` µs per parallel region for waking the sleeping thread
+(OMP_WAIT_POLICY=PASSIVE: ~4 µs measured for an empty region when a core was free). The speedup is the
+one-chunk 1-thread step over that; ``serial_fraction`` is Amdahl's s that gives the same speedup. Not in the
+model: two threads sharing the memory bandwidth and the caches. ``--commit REV`` profiles that commit's engine
+too (git archive, as compare_commits), interleaved with this tree's.
 """
 from __future__ import annotations
 
@@ -29,24 +32,16 @@ import numpy as np
 REGIONS_PER_STEP, REGIONS_PER_REBUILD = 2, 2
 
 
-def _cpu(f, reps: int) -> float:
-    """Min CPU seconds of ``reps`` calls of f."""
-    best = float("inf")
-    for _ in range(reps):
-        t0 = time.process_time()
-        f()
-        best = min(best, time.process_time() - t0)
-    return best
-
-
-def profile(pkg: str, n: int, reps: int = 15, warmup: int = 6000, steps: int = 300, wake_us: float = 0.0) -> dict:
-    """Phase CPU times [µs] of package ``pkg``'s engine (``apps.dem_app`` or an unpacked old one)."""
+def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
+    """Package ``pkg``'s engine on the bench scene after ``warmup`` steps: the phase callables by name (each
+    leaves the state as it found it, or changes only what the next call overwrites) and the facts of the scene."""
     import numba
     eng = importlib.import_module(f"{pkg}.engine")
     K = importlib.import_module(f"{pkg}.kernels")
     ps = importlib.import_module(f"{pkg}.parallel_step")
     policy = importlib.import_module(f"{pkg}.thread_policy")
     scene, _ = importlib.import_module(f"{pkg}.packing").deposition_scene(n, seed=1)
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     b = eng.BuiltinBackend(scene)
     b.governor = policy.ThreadGovernor(2, n, adaptive=False)
     b.step(warmup)
@@ -54,70 +49,99 @@ def profile(pkg: str, n: int, reps: int = 15, warmup: int = 6000, steps: int = 3
     r0 = int(b.counters[1])
     b.step(steps)
     rate = (int(b.counters[1]) - r0) / steps
-    b.restore(snap)
     numba.set_num_threads(1)
     dt, skin = b.params[K.P_DT], b.params[K.P_SKIN]
-
-    def region_a(c0, c1, nch):
-        ech, sti = np.zeros((nch, 4)), np.zeros((nch, 3), np.int64)
-        return lambda: ps.pair_chunks(c0, c1, b.pos, b.vel, b.angvel, b.rad, b.force, b.torque, b.pij, b.pf, b.start,
-                                      b.pbuf, b.slot, b.idx, b.h, b.velgrad, dt, b.flags, ech, sti)
-
-    def region_b(c0, c1, nch):
-        ech, sti, stv, dch = np.zeros((nch, 4)), np.zeros((nch, 3), np.int64), np.zeros(nch), np.zeros(nch)
-        keep = [a.copy() for a in (b.pos, b.vel, b.angvel, b.force, b.torque, b.wfs, b.won)]
-
-        def run():
-            for a, k in zip((b.pos, b.vel, b.angvel, b.force, b.torque, b.wfs, b.won), keep):
-                a[...] = k              # same state every call: copies are O(n), far below the phase itself
-            ps.body_chunks(c0, c1, b.pos, b.vel, b.angvel, b.force, b.torque, b.ext_force, b.mass, b.inv_mass,
-                           b.inv_inertia, b.rad, b.blocked, b.params, b.flags, b.velgrad, b.pos_ref, b.pbuf,
-                           b.jstart, b.wcand, b.wstart, b.waxis, b.wpos, b.wsense, b.wkn, b.wks, b.wmu, b.wfs,
-                           b.won, ech, sti, stv, dch)
-        restore_cost = _cpu(lambda: [a.__setitem__(Ellipsis, k) for a, k in
-                                     zip((b.pos, b.vel, b.angvel, b.force, b.torque, b.wfs, b.won), keep)], reps)
-        return run, restore_cost
-
-    def whole_steps(threads: int) -> float:
-        b.governor = policy.ThreadGovernor(threads, n, adaptive=False)
-        b.restore(snap)
-        b._use_chunks()
-        b._run(1, 1)
-        t0 = time.process_time()
-        b._run(steps, 1)
-        return (time.process_time() - t0) / steps
-
-    out: dict = {"N": n, "rebuilds_per_step": rate}
-    step_one = min(whole_steps(1) for _ in range(3))
-    step_chunked = min(whole_steps(2) for _ in range(3))
-    b.restore(snap)
+    engines = {}
     for layout in ("one", "chunked"):
-        b.flags[K.F_CHUNK] = n if layout == "one" else ps.chunk_size(n)
-        b._layout()
-        cs = int(b.flags[K.F_CHUNK])
+        e = eng.BuiltinBackend(scene)
+        e.governor = policy.ThreadGovernor(1 if layout == "one" else 2, n, adaptive=False)
+        e.restore(snap)
+        e._use_chunks()
+        engines[layout] = e
+    facts = {"N": n, "rebuilds_per_step": rate}
+    calls = {}
+    for layout, e in engines.items():
+        cs = int(e.flags[K.F_CHUNK])
         nch = ps.chunk_count(n, cs)
-        a_c = [_cpu(region_a(c, c + 1, nch), reps) for c in range(nch)]
-        b_c = []
-        for c in range(nch):
-            run, restore_cost = region_b(c, c + 1, nch)
-            b_c.append(max(0.0, _cpu(run, reps) - restore_cost))
-        out[f"A_{layout}"], out[f"B_{layout}"] = 1e6 * sum(a_c), 1e6 * sum(b_c)
+        tb = ps.thread_bounds(2, n, e.start, cs) if layout == "chunked" else np.array([0, nch, nch])
         if layout == "chunked":
-            tb = ps.thread_bounds(2, n, b.start, cs)
-            out["A_2_slowest"] = 1e6 * max(sum(a_c[tb[t]:tb[t + 1]]) for t in range(2))
-            out["B_2_slowest"] = 1e6 * max(sum(b_c[tb[t]:tb[t + 1]]) for t in range(2))
-            out["chunks"], out["thread_bounds"] = nch, [int(x) for x in tb]
-            out["cross_pair_fraction"] = float(np.mean(b.pij[:, 0] // cs != b.pij[:, 1] // cs)) if len(b.pij) else 0.0
-    search = _cpu(lambda: K.build_sphere_pairs(b.pos, b.rad, b.young, b.pois, b.tanphi, b.mat, skin, b.h, False,
-                                               b.pij, b.pf, b.start, b.bij, b.bf, b.bstart), reps)
-    layout = _cpu(lambda: ps.pair_layout(b.pij, n, cs), reps)
-    walls = _cpu(lambda: K.wall_candidates(b.pos, b.rad, b.waxis, b.wpos, skin, b.won), reps)
-    out.update({"rebuild_search": 1e6 * search * rate, "rebuild_layout_walls": 1e6 * (layout + walls) * rate,
-                "step_one": 1e6 * step_one, "step_chunked": 1e6 * step_chunked})
-    out["bookkeeping"] = max(0.0, out["step_chunked"] - out["A_chunked"] - out["B_chunked"] - out["rebuild_search"]
-                             - out["rebuild_layout_walls"])
+            facts.update(chunks=nch, thread_bounds=[int(x) for x in tb],
+                         cross_pair_fraction=float(np.mean(e.pij[:, 0] // cs != e.pij[:, 1] // cs)))
+        ech, sti, stv, dch = np.zeros((nch, 4)), np.zeros((nch, 3), np.int64), np.zeros(nch), np.zeros(nch)
+        keep = [a.copy() for a in (e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won)]
+
+        def region_a(c0, c1, e=e, ech=ech, sti=sti):
+            return lambda: ps.pair_chunks(c0, c1, e.pos, e.vel, e.angvel, e.rad, e.force, e.torque, e.pij, e.pf,
+                                          e.start, e.pbuf, e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti)
+
+        def region_b(c0, c1, e=e, ech=ech, sti=sti, stv=stv, dch=dch, keep=keep):
+            def run():
+                ps.body_chunks(c0, c1, e.pos, e.vel, e.angvel, e.force, e.torque, e.ext_force, e.mass, e.inv_mass,
+                               e.inv_inertia, e.rad, e.blocked, e.params, e.flags, e.velgrad, e.pos_ref, e.pbuf,
+                               e.jstart, e.wcand, e.wstart, e.waxis, e.wpos, e.wsense, e.wkn, e.wks, e.wmu, e.wfs,
+                               e.won, ech, sti, stv, dch)
+                for a, k in zip((e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won), keep):
+                    a[...] = k          # back to the same state (the copy is timed as "restore" and taken off)
+            return run
+
+        def restore(e=e, keep=keep):
+            for a, k in zip((e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won), keep):
+                a[...] = k
+
+        def piece(e=e):
+            e._run(STEP_PIECE, 1)
+            restore()
+            e.counters[0] -= STEP_PIECE
+
+        calls[f"A_{layout}"] = region_a(0, nch)
+        calls[f"B_{layout}"] = region_b(0, nch)
+        calls[f"restore_{layout}"] = restore
+        calls[f"piece_{layout}"] = piece
+        if layout == "chunked":
+            for t in range(2):
+                calls[f"A_t{t}"] = region_a(tb[t], tb[t + 1])
+                calls[f"B_t{t}"] = region_b(tb[t], tb[t + 1])
+            calls["search"] = lambda e=e: K.build_sphere_pairs(e.pos, e.rad, e.young, e.pois, e.tanphi, e.mat, skin,
+                                                               e.h, False, e.pij, e.pf, e.start, e.bij, e.bf, e.bstart)
+            calls["layout_walls"] = lambda e=e, cs=cs: (ps.pair_layout(e.pij, n, cs),
+                                                         K.wall_candidates(e.pos, e.rad, e.waxis, e.wpos, skin, e.won))
+    return calls, facts
+
+
+STEP_PIECE = 10      # steps per timed piece of whole steps (pieces without a rebuild are the fastest: min)
+
+
+def time_round_robin(calls: dict, reps: int) -> dict:
+    """Min CPU seconds of each callable over ``reps`` rounds, every round calling each once in turn (all see
+    the same box)."""
+    best = {k: float("inf") for k in calls}
+    for _ in range(reps):
+        for k, f in calls.items():
+            t0 = time.process_time()
+            f()
+            best[k] = min(best[k], time.process_time() - t0)
+    return best
+
+
+def summarize(t: dict, facts: dict, wake_us: float = 0.0) -> dict:
+    """Per-step µs of each phase and the predicted 2-thread step (module docstring) from min CPU times ``t``."""
+    rate = facts["rebuilds_per_step"]
+    us = {k: 1e6 * v for k, v in t.items()}
+    out = dict(facts)
+    for lay in ("one", "chunked"):
+        out[f"A_{lay}"] = us[f"A_{lay}"]
+        out[f"B_{lay}"] = max(0.0, us[f"B_{lay}"] - us[f"restore_{lay}"])
+        piece = max(0.0, us[f"piece_{lay}"] - us[f"restore_{lay}"]) / STEP_PIECE
+        out[f"bookkeeping_{lay}"] = max(0.0, piece - out[f"A_{lay}"] - out[f"B_{lay}"])
+    out["A_2_slowest"] = max(us["A_t0"], us["A_t1"])
+    out["B_2_slowest"] = max(us["B_t0"], us["B_t1"]) - us["restore_chunked"]
+    out["rebuild_search"] = us["search"] * rate
+    out["rebuild_layout_walls"] = us["layout_walls"] * rate
+    rebuild = out["rebuild_search"] + out["rebuild_layout_walls"]
+    out["step_one"] = out["A_one"] + out["B_one"] + out["bookkeeping_one"] + rebuild
+    out["step_chunked"] = out["A_chunked"] + out["B_chunked"] + out["bookkeeping_chunked"] + rebuild
     t2 = (out["A_2_slowest"] + out["B_2_slowest"] + 0.5 * out["rebuild_search"] + out["rebuild_layout_walls"]
-          + out["bookkeeping"] + wake_us * (REGIONS_PER_STEP + REGIONS_PER_REBUILD * rate))
+          + out["bookkeeping_chunked"] + wake_us * (REGIONS_PER_STEP + REGIONS_PER_REBUILD * rate))
     out["step_2_predicted"] = t2
     out["speedup_2_predicted"] = out["step_one"] / t2
     out["serial_fraction"] = 2.0 / out["speedup_2_predicted"] - 1.0
@@ -130,7 +154,8 @@ def format_profile(p: dict) -> str:
             ("region B, chunked", "B_chunked"), ("region B, slower of 2 threads", "B_2_slowest"),
             ("rebuild search (per step)", "rebuild_search"), ("rebuild layout + walls (per step, serial)",
                                                              "rebuild_layout_walls"),
-            ("bookkeeping between kernels (chunked)", "bookkeeping"), ("whole step, one chunk (1 thread)", "step_one"),
+            ("bookkeeping between kernels, one chunk", "bookkeeping_one"),
+            ("bookkeeping between kernels, chunked", "bookkeeping_chunked"), ("whole step, one chunk (1 thread)", "step_one"),
             ("whole step, chunked on 1 thread", "step_chunked"), ("predicted step on 2 threads", "step_2_predicted")]
     lines = [f"N {p['N']}: {p['chunks']} chunks, thread bounds {p['thread_bounds']}, cross-chunk candidates "
              f"{p['cross_pair_fraction']:.3f}, rebuilds per step {p['rebuilds_per_step']:.4f}; CPU µs per step"]
@@ -142,21 +167,25 @@ def format_profile(p: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, nargs="+", default=[10000])
-    ap.add_argument("--commit", default=None)
-    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--n", type=int, default=10000)
+    ap.add_argument("--commit", default=None, help="also profile this commit's engine, interleaved with this tree's")
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--warmup", type=int, default=6000)
     ap.add_argument("--wake", type=float, default=0.0, help="µs to wake the sleeping thread per parallel region")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        pkg = "apps.dem_app"
+        pkgs = {"this tree": "apps.dem_app"}
         if a.commit:
             from .compare_commits import _unpack
             _unpack(a.commit, Path(tmp))
             sys.path.insert(0, tmp)
-            pkg = "old_dem_app"
-        print(f"engine {a.commit or 'this tree'}, wake {a.wake} µs per region")
-        for n in a.n:
-            print(format_profile(profile(pkg, n, a.reps, wake_us=a.wake)))
+            pkgs = {a.commit: "old_dem_app", **pkgs}
+        setups = {name: _setup(pkg, a.n, a.warmup, 300) for name, pkg in pkgs.items()}
+        calls = {(name, k): f for name, (c, _) in setups.items() for k, f in c.items()}
+        best = time_round_robin(calls, a.reps)
+        for name, (c, facts) in setups.items():
+            print(f"engine {name}, wake {a.wake} µs per region, {a.reps} interleaved rounds (min CPU time)")
+            print(format_profile(summarize({k: best[(name, k)] for k in c}, facts, a.wake)))
     return 0
 
 
