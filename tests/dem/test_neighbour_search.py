@@ -42,7 +42,7 @@ def test_rows_are_the_brute_force_pairs(skin_over_r):
     assert len(found) == len(pij) and found == _brute(b.pos, b.rad, skin)
     ri, rj = b.rad[pij[:, 0]], b.rad[pij[:, 1]]
     kn = 2 * b.young[0] * ri * b.young[0] * rj / (b.young[0] * ri + b.young[0] * rj)
-    assert np.allclose(pf[:, 6], kn, rtol=1e-15, atol=0)
+    assert np.allclose(pf[:, 6], kn, rtol=1e-15, atol=0)     # measured difference 0 (same harmonic mean)
 
 
 def test_shear_history_follows_its_pair_into_the_new_rows():
