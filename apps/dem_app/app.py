@@ -45,7 +45,7 @@ Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surfac
 properties contact_energy, max_penetration, contact_count, critical_time_step.
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
 mupif_lite.api.Application) and state (in and out: one scene's or element-surface set's whole state as a
-tree of arrays, the same tree the in-memory snapshot keeps; one per objectID). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
+tree of arrays, the same tree the in-memory snapshot keeps, ties and mass weights included; one per objectID). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
 coordination_number, unbalanced_force, relaxation_steps, stiffness (eq. 17, 6x6).
 """
 from __future__ import annotations

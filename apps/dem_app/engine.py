@@ -487,6 +487,7 @@ class BuiltinBackend(TieHost, Backend):
         snap["_time"] = self._time
         snap["slaves"] = None if self._slaves is None else [a.copy() for a in self._slaves]
         snap["node_target"] = None if self._node_target is None else self._node_target.copy()
+        snap.update(self._arlequin_state())
         return snap
 
     def restore(self, snap: dict) -> None:
@@ -498,8 +499,10 @@ class BuiltinBackend(TieHost, Backend):
                  if np.shape(snap[k]) != getattr(self, k).shape]
         if wrong:
             raise InvalidInput(f"builtin DEM restore: the state is not of this scene: {', '.join(wrong)}")
+        self._check_arlequin_state(snap)
         for k in self._FIXED:
             getattr(self, k)[...] = snap[k]
+        self._restore_arlequin(snap)
         for k in self._GROWING:
             setattr(self, k, np.array(snap[k], dtype=getattr(self, k).dtype))
         self._time = float(snap["_time"])

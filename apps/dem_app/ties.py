@@ -15,7 +15,12 @@
 - **Mass weights** (``mass_weight``, per sphere): the sphere's mass and rotational inertia = their scene values x w
   (w > 0; the Arlequin kinetic energy weighted like the bonds' elastic energy, for explicit dynamics). Setting
   them replaces every earlier mass weight, enters the stiffness time step and rescales a ``dt_safety`` step as the
-  ties do. Like the ties they are scene data set once, not part of :meth:`snapshot`.
+  ties do.
+- **State**: the ties (stiffness and targets) and the weighted masses are part of the backend's snapshot (the
+  in-memory rollback and the checkpointed ``state`` alike), as the bond weights are through the bond table and
+  the step they set through the parameters: a state restored into a fresh app initialised with the bare scene
+  goes on as the run it came from. A state written before they were in it loads only where there was nothing
+  to restore (no ties in it, none and the scene's masses in this app); otherwise it is refused, naming the arrays.
 """
 from __future__ import annotations
 
@@ -26,6 +31,8 @@ from mupif_lite.errors import InstabilityError, InvalidInput
 from . import kernels as K
 
 BOND_COLUMNS = [6, 7, K.BF_W - 2, K.BF_W - 1]       # kN, kT, normal strength, shear strength
+# what the ties and mass weights change, in the backend's state (the bond weights live in its bond table bf)
+ARLEQUIN_STATE = ("tie_k", "tie_target", "mass", "inv_mass", "inv_inertia")
 
 
 class TieHost:
@@ -50,6 +57,32 @@ class TieHost:
         self._bond_base = self.bf[:, BOND_COLUMNS].copy()
         self._mass_base = self.mass.copy()
         self._inertia_base = 1.0 / self.inv_inertia
+
+    def _arlequin_state(self) -> dict[str, np.ndarray]:
+        return {k: getattr(self, k).copy() for k in ARLEQUIN_STATE}
+
+    def _check_arlequin_state(self, snap: dict) -> None:
+        """Before anything is restored: the arrays' shapes, or the rule for a state without them."""
+        missing = [k for k in ARLEQUIN_STATE if k not in snap]
+        if len(missing) == len(ARLEQUIN_STATE):
+            tied_then = bool(np.asarray(snap["flags"])[K.F_TIES])
+            if tied_then or np.any(self.tie_k > 0) or not np.array_equal(self.mass, self._mass_base):
+                raise InvalidInput(f"builtin DEM restore: the state lacks {missing} (written before the ties and mass "
+                                   f"weights were part of the state) and "
+                                   f"{'it had ties' if tied_then else 'this scene has ties or mass weights'}: restoring "
+                                   f"it would run without them; start the run again (or from a newer checkpoint)")
+            return
+        if missing:
+            raise InvalidInput(f"builtin DEM restore: the state lacks {missing}")
+        wrong = [f"{k} {np.shape(snap[k])} (this scene: {getattr(self, k).shape})" for k in ARLEQUIN_STATE
+                 if np.shape(snap[k]) != getattr(self, k).shape]
+        if wrong:
+            raise InvalidInput(f"builtin DEM restore: the state is not of this scene: {', '.join(wrong)}")
+
+    def _restore_arlequin(self, snap: dict) -> None:
+        if ARLEQUIN_STATE[0] in snap:      # else a state from before them, with none (checked above)
+            for k in ARLEQUIN_STATE:
+                getattr(self, k)[...] = snap[k]
 
     def _bond_keys(self) -> np.ndarray:
         i, j = self.bij[:, 0], self.bij[:, 1]

@@ -122,6 +122,8 @@ SCENES = {
     "cantilever-impact": (["--quick", "--steps", "1500", "--speed", "2"], 150, ["fem_*.vtu"]),
     # volume: the beam with a DEM core, master-slave, iterated per load step (5 steps of ~2 s)
     "three-point-bending": (["--quick"], 2, []),
+    # the same beam, Arlequin with a penalty tie: the DEM's ties, bond weights and its tie-shortened step
+    "three-point-bending/arlequin-penalty": (["--quick", "--method", "arlequin", "--tie", "penalty"], 2, []),
     # FE²: nonlinear FEM, a periodic RVE farm on two DEM processes (the committed RVE states are checkpointed)
     "uniaxial-strain": (["--quick", "--workers", "2"], 3, ["fem/fem_*.vtu"]),
     # surface: FEM tire on a DEM soil, staggered, quasi-static relaxation inside every DEM solveStep
@@ -130,9 +132,10 @@ SCENES = {
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scene", sorted(SCENES))
-def test_killed_run_resumes_to_the_uninterrupted_result_bit_for_bit(scene, tmp_path):
-    args, every, vtus = SCENES[scene]
+@pytest.mark.parametrize("case", sorted(SCENES))
+def test_killed_run_resumes_to_the_uninterrupted_result_bit_for_bit(case, tmp_path):
+    args, every, vtus = SCENES[case]
+    scene = case.split("/")[0]       # a key "scene/variant" runs the scene with the variant's arguments
     killed, reference = tmp_path / "killed", tmp_path / "reference"
     json_args = (lambda d: []) if scene == "demo" else (lambda d: ["--json", str(d / "out.json")])
     finish(cli(scene, *args, "--out", str(reference), *json_args(reference)))
