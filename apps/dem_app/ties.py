@@ -19,8 +19,10 @@
 - **State**: the ties (stiffness and targets) and the weighted masses are part of the backend's snapshot (the
   in-memory rollback and the checkpointed ``state`` alike), as the bond weights are through the bond table and
   the step they set through the parameters: a state restored into a fresh app initialised with the bare scene
-  goes on as the run it came from. A state written before they were in it loads only where there was nothing
-  to restore (no ties in it, none and the scene's masses in this app); otherwise it is refused, naming the arrays.
+  goes on as the run it came from. A scene with neither ties nor mass weights stores none of these arrays (its
+  state says so, and restoring it removes ties and weights set since). A state written before they were in it
+  loads only where there was nothing to restore (no ties in it, none and the scene's masses in this app);
+  otherwise it is refused, naming what it lacks.
 """
 from __future__ import annotations
 
@@ -31,7 +33,9 @@ from mupif_lite.errors import InstabilityError, InvalidInput
 from . import kernels as K
 
 BOND_COLUMNS = [6, 7, K.BF_W - 2, K.BF_W - 1]       # kN, kT, normal strength, shear strength
-# what the ties and mass weights change, in the backend's state (the bond weights live in its bond table bf)
+# what the ties and mass weights change: the backend's state holds them under ARLEQUIN (None where the scene has
+# neither); the bond weights live in its bond table bf, the step they set in its parameters
+ARLEQUIN = "arlequin"
 ARLEQUIN_STATE = ("tie_k", "tie_target", "mass", "inv_mass", "inv_inertia")
 
 
@@ -57,32 +61,46 @@ class TieHost:
         self._bond_base = self.bf[:, BOND_COLUMNS].copy()
         self._mass_base = self.mass.copy()
         self._inertia_base = 1.0 / self.inv_inertia
+        self._inv_mass_base, self._inv_inertia_base = self.inv_mass.copy(), self.inv_inertia.copy()   # bit for bit
 
-    def _arlequin_state(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k).copy() for k in ARLEQUIN_STATE}
+    def _arlequin_state(self) -> dict[str, dict[str, np.ndarray] | None]:
+        """The ties and weighted masses as they are now, or None when there is none of either (nothing to carry
+        in the state of a scene without them)."""
+        if not np.any(self.tie_k > 0) and np.array_equal(self.mass, self._mass_base):
+            return {ARLEQUIN: None}
+        return {ARLEQUIN: {k: getattr(self, k).copy() for k in ARLEQUIN_STATE}}
 
     def _check_arlequin_state(self, snap: dict) -> None:
-        """Before anything is restored: the arrays' shapes, or the rule for a state without them."""
-        missing = [k for k in ARLEQUIN_STATE if k not in snap]
-        if len(missing) == len(ARLEQUIN_STATE):
+        """Before anything is restored: the arrays and their shapes, or the rule for a state without them."""
+        if ARLEQUIN not in snap:            # written before they were part of the state
             tied_then = bool(np.asarray(snap["flags"])[K.F_TIES])
-            if tied_then or np.any(self.tie_k > 0) or not np.array_equal(self.mass, self._mass_base):
-                raise InvalidInput(f"builtin DEM restore: the state lacks {missing} (written before the ties and mass "
-                                   f"weights were part of the state) and "
+            if tied_then or self._arlequin_state()[ARLEQUIN] is not None:
+                raise InvalidInput(f"builtin DEM restore: the state lacks {ARLEQUIN!r} (the ties and mass weights: "
+                                   f"{', '.join(ARLEQUIN_STATE)}; written before they were part of the state) and "
                                    f"{'it had ties' if tied_then else 'this scene has ties or mass weights'}: restoring "
                                    f"it would run without them; start the run again (or from a newer checkpoint)")
             return
+        saved = snap[ARLEQUIN]
+        if saved is None:
+            return
+        missing = [k for k in ARLEQUIN_STATE if k not in saved]
         if missing:
-            raise InvalidInput(f"builtin DEM restore: the state lacks {missing}")
-        wrong = [f"{k} {np.shape(snap[k])} (this scene: {getattr(self, k).shape})" for k in ARLEQUIN_STATE
-                 if np.shape(snap[k]) != getattr(self, k).shape]
+            raise InvalidInput(f"builtin DEM restore: the state's {ARLEQUIN!r} lacks {missing}")
+        wrong = [f"{k} {np.shape(saved[k])} (this scene: {getattr(self, k).shape})" for k in ARLEQUIN_STATE
+                 if np.shape(saved[k]) != getattr(self, k).shape]
         if wrong:
             raise InvalidInput(f"builtin DEM restore: the state is not of this scene: {', '.join(wrong)}")
 
     def _restore_arlequin(self, snap: dict) -> None:
-        if ARLEQUIN_STATE[0] in snap:      # else a state from before them, with none (checked above)
-            for k in ARLEQUIN_STATE:
-                getattr(self, k)[...] = snap[k]
+        """Ties and masses as saved; none and the scene's masses for a state without them (checked above)."""
+        saved = snap.get(ARLEQUIN)
+        if saved is None:
+            self.tie_k[:] = 0.0
+            self.tie_target[:] = 0.0
+            self.mass[:], self.inv_mass[:], self.inv_inertia[:] = self._mass_base, self._inv_mass_base, self._inv_inertia_base
+            return
+        for k in ARLEQUIN_STATE:
+            getattr(self, k)[...] = saved[k]
 
     def _bond_keys(self) -> np.ndarray:
         i, j = self.bij[:, 0], self.bij[:, 1]

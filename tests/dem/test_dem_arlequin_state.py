@@ -97,10 +97,26 @@ def test_in_memory_restore_takes_back_ties_and_mass_weights_set_after_the_snapsh
     assert_bitwise(outputs(a), outputs(ref))
 
 
-def _without_arlequin_arrays(state: dict) -> dict:
-    engine = {k: v for k, v in state["engine"].items()
-              if k not in ("tie_k", "tie_target", "mass", "inv_mass", "inv_inertia")}
-    return dict(state, engine=engine)
+def test_a_scene_without_ties_or_mass_weights_stores_none_and_its_restore_removes_later_ones():
+    plain = DemApp()
+    plain.initialize(scene=scene())
+    drive(plain, 1, move_targets=False)
+    assert plain.getProperty("state", 0.0).value["engine"]["arlequin"] is None      # nothing to carry
+    ref = DemApp()
+    ref.initialize(scene=scene())
+    drive(ref, 1, move_targets=False)
+    plain.setProperty(Property("state_action", "snapshot"))
+    plain.setField(Field("tie_stiffness", np.full(2, 50 * E * 2 * R), Location.PARTICLE, indices=np.array([1, 2])))
+    plain.setField(Field("mass_weight", np.full(16, 2.0), Location.PARTICLE, indices=np.arange(16)))
+    plain.setProperty(Property("state_action", "restore"))
+    for k in range(2, 8):
+        drive(plain, k, move_targets=False)
+        drive(ref, k, move_targets=False)
+    assert_bitwise(outputs(plain), outputs(ref))
+
+
+def _before_the_arlequin_arrays(state: dict) -> dict:
+    return dict(state, engine={k: v for k, v in state["engine"].items() if k != "arlequin"})
 
 
 def test_a_state_from_before_the_arlequin_arrays_loads_only_where_there_is_nothing_to_restore():
@@ -108,24 +124,24 @@ def test_a_state_from_before_the_arlequin_arrays_loads_only_where_there_is_nothi
     plain.initialize(scene=scene())
     for k in range(1, 6):
         drive(plain, k, move_targets=False)
-    old = _without_arlequin_arrays(plain.getProperty("state", 0.0).value)
+    old = _before_the_arlequin_arrays(plain.getProperty("state", 0.0).value)
     fresh = DemApp()
     fresh.initialize(scene=scene())
     fresh.setProperty(Property("state", old))                      # no ties then, none now, scene masses: loads
     for k in range(6, 11):
         drive(plain, k, move_targets=False)
         drive(fresh, k, move_targets=False)
-    assert_bitwise(outputs(plain)[:4], outputs(fresh)[:4])
+    assert_bitwise(outputs(plain), outputs(fresh))
     tied = arlequin_app()
     drive(tied, 1)
-    with pytest.raises(InvalidInput, match=r"the state lacks \['tie_k', 'tie_target', 'mass', 'inv_mass', "
-                                           r"'inv_inertia'\] \(written before .*\) and it had ties"):
-        bare = DemApp()
-        bare.initialize(scene=scene())
-        bare.setProperty(Property("state", _without_arlequin_arrays(tied.getProperty("state", 0.0).value)))
+    bare = DemApp()
+    bare.initialize(scene=scene())
+    with pytest.raises(InvalidInput, match=r"the state lacks 'arlequin' \(the ties and mass weights: tie_k, tie_target, "
+                                           r"mass, inv_mass, inv_inertia; written before .*\) and it had ties"):
+        bare.setProperty(Property("state", _before_the_arlequin_arrays(tied.getProperty("state", 0.0).value)))
     weighted = arlequin_app()                                      # the app has ties and masses, the state none
-    with pytest.raises(InvalidInput, match=r"lacks \['tie_k'.*and this scene has ties or mass weights"):
+    with pytest.raises(InvalidInput, match=r"lacks 'arlequin' .* and this scene has ties or mass weights"):
         weighted.setProperty(Property("state", old))
-    partial = dict(old, engine=dict(old["engine"], tie_k=np.zeros(16)))
-    with pytest.raises(InvalidInput, match=r"the state lacks \['tie_target', 'mass', 'inv_mass', 'inv_inertia'\]$"):
+    partial = dict(old, engine=dict(old["engine"], arlequin={"tie_k": np.zeros(16)}))
+    with pytest.raises(InvalidInput, match=r"the state's 'arlequin' lacks \['tie_target', 'mass', 'inv_mass', 'inv_inertia'\]$"):
         fresh.setProperty(Property("state", partial))
