@@ -241,6 +241,7 @@ class MasterSlaveCoupling(Workflow):
         p = loc.matrix().tocsc()
         self.nodes = np.flatnonzero(np.asarray(abs(p).sum(axis=0)).ravel() > 0)
         self.P = p[:, self.nodes].tocsr()                    # slave rows x coupling-node columns
+        self.PT = self.P.T.tocsr()                           # its transpose, built once (spread every iteration)
         self.x_nodes = pts[self.nodes]
         self.x0, self.rad, self.mesh, self.core_cells = x0, rad, mesh, core_cells
         self.layer_used = layer
@@ -368,7 +369,7 @@ class MasterSlaveCoupling(Workflow):
             steps, unb = self._relax_dem(u_s)
             dem_steps += steps
             f_s = self._slave_forces()
-            f_dem = self.P.T @ f_s
+            f_dem = self.PT @ f_s
             r = f_dem - self.f_nodes                   # DEM response minus the load the FEM last had
             if self.aitken and r_prev is not None:     # Aitken: the relaxation factor from the last two residuals
                 dr = r - r_prev

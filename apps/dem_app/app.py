@@ -95,6 +95,16 @@ def _key(object_id: int | str) -> int | str:
     return object_id
 
 
+def _contact_forces(b: Backend) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(id1, id2, force on id2) of the real sphere-sphere contacts: the backend's ``contact_forces`` when it has
+    one (the builtin engine: without the branch vectors and copies of ``contacts``), else from ``contacts``."""
+    fast = getattr(b, "contact_forces", None)
+    if fast is not None:
+        return fast()
+    c = b.contacts()
+    return np.asarray(c["id1"], np.int64), np.asarray(c["id2"], np.int64), np.asarray(c["force"], float)
+
+
 class _Slot:
     """One scene and its options."""
 
@@ -107,6 +117,7 @@ class _Slot:
         self.slave_ids = np.zeros(0, np.int64)      # spheres given a prescribed displacement, in order
         self.weight_keys = np.zeros(0, np.int64)    # sorted min(id) * n + max(id) of the weighted pairs
         self.weight_values = np.zeros(0)
+        self.weight_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # (id1, id2, w) of the last sum
         self.relax_time = 0.0          # time of the relaxation steps, not loading time
         self.relaxation_steps = 0      # of the last solveStep
 
@@ -282,6 +293,7 @@ class DemApp(ElementSurfaceHost, Application):
         slot.slave_ids = np.array(snapshot["slave_ids"], np.int64)
         slot.weight_keys = np.array(snapshot["weight_keys"], np.int64)
         slot.weight_values = np.array(snapshot["weight_values"], float)
+        slot.weight_cache = None
         if snapshot["series"] is not None and slot.opts["out_dir"]:
             # files already written stay written: a rollback inside a run (an FE2 trial restoring the committed
             # state after finishStep wrote a file) keeps the longer list; a resumed app starts with a shorter one
@@ -334,21 +346,31 @@ class DemApp(ElementSurfaceHost, Application):
 
     @staticmethod
     def _weighted_contact_force(slot: _Slot, time: float) -> Field:
-        c = slot.backend.contacts()
-        n = len(slot.backend.scene.spheres)
-        i, j = np.asarray(c["id1"], np.int64), np.asarray(c["id2"], np.int64)
-        w = np.ones(len(i))
-        if len(slot.weight_keys):
-            key = np.minimum(i, j) * n + np.maximum(i, j)
-            pos = np.minimum(np.searchsorted(slot.weight_keys, key), len(slot.weight_keys) - 1)
-            hit = slot.weight_keys[pos] == key
-            w[hit] = slot.weight_values[pos[hit]]
-        wf = w[:, None] * np.asarray(c["force"], float)
-        total = np.zeros((n, 3))
-        np.add.at(total, j, wf)          # the force on id2, minus it on id1
-        np.add.at(total, i, -wf)
+        """sum_c w_c f_c on each slave (the force on id2, minus it on id1), every coupling iteration: the pair
+        weights are looked up again only when the contact list changed, and the sums are one bincount (the same
+        additions in the same order as adding contact by contact, so the same bits)."""
+        b = slot.backend
+        i, j, force = _contact_forces(b)
+        n = len(b.scene.spheres)
+        cached = slot.weight_cache
+        if cached is not None and np.array_equal(cached[0], i) and np.array_equal(cached[1], j):
+            w = cached[2]
+        else:
+            w = np.ones(len(i))
+            if len(slot.weight_keys):
+                key = np.minimum(i, j) * n + np.maximum(i, j)
+                pos = np.minimum(np.searchsorted(slot.weight_keys, key), len(slot.weight_keys) - 1)
+                hit = slot.weight_keys[pos] == key
+                w[hit] = slot.weight_values[pos[hit]]
+            slot.weight_cache = (i, j, w)
+        wf = w[:, None] * force
+        rows = np.concatenate([j, i])
+        signed = np.concatenate([wf, -wf])
         ids = slot.slave_ids
-        return Field("weighted_contact_force", total[ids], Location.PARTICLE, time=time, indices=ids)
+        total = np.empty((len(ids), 3))
+        for k in range(3):
+            total[:, k] = np.bincount(rows, weights=signed[:, k], minlength=n)[ids]
+        return Field("weighted_contact_force", total, Location.PARTICLE, time=time, indices=ids)
 
     @staticmethod
     def _facet_nodes(b: Backend) -> np.ndarray:
@@ -395,7 +417,8 @@ class DemApp(ElementSurfaceHost, Application):
                 slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))
             else:
                 b.prescribe_displacements(ids, vals)
-                slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))
+                if not np.array_equal(slot.slave_ids, ids):   # a coupling iteration sends the same slaves again
+                    slot.slave_ids = np.union1d(slot.slave_ids, np.asarray(ids, np.int64))
         elif q == "contact_weight":
             self._set_contact_weights(slot, vals)
         elif q in ("tie_stiffness", "tie_target_position"):
@@ -428,6 +451,7 @@ class DemApp(ElementSurfaceHost, Application):
         key = np.minimum(i, j) * n + np.maximum(i, j)
         order = np.argsort(key, kind="stable")
         slot.weight_keys, slot.weight_values = key[order], rows[order, 2].copy()
+        slot.weight_cache = None
 
     # --- properties ----------------------------------------------------------------------------------
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:

@@ -415,6 +415,11 @@ class BuiltinBackend(TieHost, Backend):
         return {"id1": self.perm[i], "id2": self.perm[j], "branch": branch, "normal": nrm, "kn": rows[:, 6].copy(),
                 "ks": rows[:, 7].copy(), "force": f2, "shift": rows[:, 9:12].copy()}
 
+    def contact_forces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(id1, id2, force on id2) of :meth:`contacts`, computed as there, without the other columns."""
+        i, j, rows = self._sphere_rows()
+        return self.perm[i], self.perm[j], rows[:, 12:13] * rows[:, 3:6] + rows[:, 0:3]
+
     def unbalanced_force(self) -> float:
         return float(unbalanced_ratio(self.force, self.ext_force, self.mass, self.params[K.P_GX:K.P_GZ + 1],
                                       self.blocked, self.pij, self.pf, self.bij, self.bf, K.BOND_GONE, self.won,
@@ -437,6 +442,9 @@ class BuiltinBackend(TieHost, Backend):
         target = self.scene.spheres.center[ids] + np.asarray(displacements, float).reshape(len(ids), 3)
         ids = self.inv[ids]
         self.blocked[ids] |= 7
+        if self._slaves is not None and np.array_equal(self._slaves[0], ids):
+            self._slaves = (self._slaves[0], target)    # the same slaves again (a coupling iteration)
+            return
         if self._slaves is not None:
             old_ids, old_t = self._slaves
             keep = ~np.isin(old_ids, ids)

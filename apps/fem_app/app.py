@@ -356,8 +356,9 @@ class FemApp(Application):
 
     def _reactions(self) -> np.ndarray:
         fixed, _ = self._constraints(self.time)
-        if self.problem.analysis.kind == "nonlinear_static":
-            fint = self.model.internal_force(self._current_stress())
+        if self.problem.analysis.kind == "nonlinear_static":   # only the elements at the prescribed DOFs
+            rows = np.flatnonzero(self.gp_external)
+            fint = self.model.internal_force_at(np.unique(fixed // 3), self.u, rows, self.gp_stress[rows])
         else:
             fint = self.model.stiffness @ self.u
         r = np.zeros(self.model.n_dofs)

@@ -156,6 +156,32 @@ class FemModel:
             f += assembly.scatter_vector(g.conn, assembly.internal_force(g, s), self.n_nodes)
         return f
 
+    def internal_force_at(self, nodes: np.ndarray, u: np.ndarray, stress_rows: np.ndarray,
+                          stress_values: np.ndarray) -> np.ndarray:
+        """The internal force of :meth:`internal_force` (elastic stress of ``u``, the Gauss rows ``stress_rows``
+        replaced by ``stress_values``) exact at the DOFs of ``nodes`` only (elsewhere partial): only the
+        elements touching them are evaluated, each as in the full sum and scattered in the same order (a
+        reaction needs a few supports, not the whole mesh)."""
+        f = np.zeros(self.n_dofs)
+        replaced = np.zeros(self.n_gauss_total, bool)
+        replaced[stress_rows] = True
+        full = np.zeros((self.n_gauss_total, 6))
+        full[stress_rows] = stress_values
+        for i, g in enumerate(self.geoms):
+            elems = np.flatnonzero(np.isin(g.conn, nodes).any(axis=1))
+            if not len(elems):
+                continue
+            sub = g.subset(elems)
+            nq = g.wdet.shape[1]
+            eps = assembly.gauss_strain(sub, u)
+            s = np.einsum("eij,eqj->eqi", self._elastic_d[i][elems], eps)
+            rows = (self.gp_offsets[i] + elems[:, None] * nq + np.arange(nq)).ravel()
+            s = s.reshape(-1, 6)
+            s[replaced[rows]] = full[rows[replaced[rows]]]
+            f += assembly.scatter_vector(sub.conn, assembly.internal_force(sub, s.reshape(len(elems), nq, 6)),
+                                         self.n_nodes)
+        return f
+
     @cached_property
     def gauss_positions(self) -> np.ndarray:
         return np.concatenate([g.gauss_xyz.reshape(-1, 3) for g in self.geoms])
