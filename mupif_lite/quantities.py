@@ -114,6 +114,11 @@ for _name, _kind, _unit, _desc in [
     ("unbalanced_force", "scalar", "1", "unbalanced force ratio"),
     ("contact_weight", "array", "1", "(id1, id2, weight) rows: the weight of the contact between two particles"),
     ("weighted_contact_force", "vector", "N", "sum of the weighted contact forces on each particle"),
+    # Arlequin tied by a penalty: the workflow sends these, so they live here, not only in the DEM app
+    ("tie_stiffness", "scalar", "N/m", "per-particle penalty spring toward tie_target_position (Arlequin tie)"),
+    ("tie_target_position", "vector", "m", "target positions of the tied particles' springs"),
+    ("tie_force", "vector", "N", "force of each tied particle's spring on it, k (target - x)"),
+    ("bond_weight", "array", "1", "(id1, id2, weight): a cohesive bond's stiffness and strength scaled by weight"),
     ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
     ("compute_time", "scalar", "s", "cumulative wall time an app spent inside solveStep"),
     ("state_action", "array", "1", "'snapshot' | 'restore' | 'drop' an object's state (in memory)"),

@@ -70,10 +70,6 @@ from .surface_contact import SURFACE_FIELDS_IN, SURFACE_FIELDS_OUT, SURFACE_PROP
 register_quantity("facet_node_force", "vector", "N", "facet forces spread onto the facet nodes")
 register_quantity("contact_force", "vector", "N", "force on the second sphere (id2) of each real sphere-sphere contact")
 register_quantity("contact_ids", "array", "1", "(id1, id2) scene sphere ids of each real sphere-sphere contact")
-register_quantity("tie_stiffness", "scalar", "N/m", "per-particle penalty spring toward tie_target_position (Arlequin tie)")
-register_quantity("tie_target_position", "vector", "m", "target positions of the tied particles' springs")
-register_quantity("tie_force", "vector", "N", "force of each tied particle's spring on it, k (target - x)")
-register_quantity("bond_weight", "array", "1", "(id1, id2, weight): a cohesive bond's stiffness and strength scaled by weight")
 register_quantity("relaxation_steps", "scalar", "1", "DEM steps the last solveStep added to relax to step_relax_tol")
 
 BACKENDS = ("builtin", "yade")

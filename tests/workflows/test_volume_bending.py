@@ -61,6 +61,18 @@ def test_arlequin_penalty_midspan_force_against_fem_alone():
 
 
 @pytest.mark.slow
+def test_arlequin_penalty_processes_and_inprocess_give_identical_numbers():
+    """The penalty tie through apps as processes and in-process (codec round trip both ways), one load step of the
+    beam: bitwise equal rows. As processes it first failed at setup: the workflow sends bond_weight,
+    tie_stiffness and tie_target_position, quantities only the DEM app's process had registered."""
+    keys = ("iterations", "dem_steps", "unbalanced_force", "change_u", "change_f", "reaction", "force_balance_rel",
+            "moment_balance_rel", "tie_gap_max", "midspan_force")
+    rows = [tpb.run(steps=1, mode=mode, method="arlequin", tie="penalty", progress=False)["rows"]
+            for mode in ("inprocess", "process")]
+    assert [{k: r[k] for k in keys} for r in rows[0]] == [{k: r[k] for k in keys} for r in rows[1]]
+
+
+@pytest.mark.slow
 @pytest.mark.skipif(yade_missing_reason() is not None, reason=f"YADE not installed: {yade_missing_reason()}")
 def test_yade_backend_midspan_force_matches_builtin(quick):
     """Master/slave --quick with the DEM app under YADE (apps as processes, a fresh process as the bench does):
