@@ -190,8 +190,11 @@ def is_plain(obj: Any) -> bool:
 
 
 def encode(obj: Any, known_meshes: set[str] | None = None,
-           shm: Callable[[int], tuple[dict[str, Any], memoryview] | None] | None = None) -> bytes:
-    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference.
+           shm: Callable[[int], tuple[dict[str, Any], memoryview] | None] | None = None,
+           sent_meshes: set[str] | None = None) -> bytes:
+    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference, the hashes
+    of those written in full are added to ``sent_meshes`` (so a sender learns what the receiver now holds
+    without walking ``obj`` again).
 
     ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view)`` for the array buffers: they
     are written there (the only copy) and the message carries ``ref`` instead of the buffers."""
@@ -200,6 +203,8 @@ def encode(obj: Any, known_meshes: set[str] | None = None,
         return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]))
     w = _Writer(known_meshes)
     body = w.tree(obj)
+    if sent_meshes is not None:
+        sent_meshes.update(w.sent_meshes)
     offset = 0
     descs = []
     for a in w.buffers:

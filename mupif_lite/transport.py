@@ -376,10 +376,11 @@ class AppProxy(ApplicationCalls):
         request = {"method": method, "args": list(args), "kwargs": kwargs, "meshes": list(self._mesh_cache)}
         if self._token:
             request["shm"] = self._token  # the app may reply through shared memory when it has the same token
+        sent: set[str] = set()
         for attempt in range(3):
             refs: list = []
             shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None  # arrays travel only in arguments
-            payload = encode(request, known_meshes=self._app_has, shm=shm)
+            payload = encode(request, known_meshes=self._app_has, shm=shm, sent_meshes=sent)
             try:
                 got = self._get(payload, method, timeout)
             except AppDied:
@@ -397,7 +398,7 @@ class AppProxy(ApplicationCalls):
                 self._app_has.clear()  # the app lost its cache (restarted): resend meshes in full
                 continue
             break
-        self._app_has.update(_mesh_hashes(request))  # meshes travel only in arguments
+        self._app_has.update(sent)  # meshes travel only in arguments (those sent by reference it has already)
         # the reply is decoded once: a second decode of a shared-memory reply would claim its chunk again
         return decode_value(got) if got[:4] == VALUE_MAGIC else _ok_value(reply)
 
@@ -444,25 +445,6 @@ class AppProxy(ApplicationCalls):
 
     def __repr__(self) -> str:
         return f"AppProxy({self.name!r} at {self.key})"
-
-
-def _mesh_hashes(obj: Any) -> set[str]:
-    from .field import Field
-    found: set[str] = set()
-
-    def walk(x: Any) -> None:
-        if isinstance(x, Mesh):
-            found.add(x.content_hash)
-        elif isinstance(x, Field) and x.mesh is not None:
-            found.add(x.mesh.content_hash)
-        elif isinstance(x, (list, tuple)):
-            for y in x:
-                walk(y)
-        elif isinstance(x, dict):
-            for y in x.values():
-                walk(y)
-    walk(obj)
-    return found
 
 
 def connect(name: str, node: Node | None = None, wait: float = 10.0, **proxy_options: Any) -> AppProxy:
