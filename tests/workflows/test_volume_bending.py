@@ -54,7 +54,8 @@ def test_arlequin_midspan_force_against_fem_alone():
 @pytest.mark.slow
 def test_arlequin_penalty_midspan_force_against_fem_alone():
     """--method arlequin --tie penalty --quick (kappa = 100 kN): measured 1.45 % below the FEM alone (1.43 % at
-    1000 kN; the strong tie: 0.41 % above); issue: 5 % (3.4x above)."""
+    1000 kN; the strong tie: 0.41 % above, which the penalty tie reproduces, +0.411 %, when the 112 bonds from free
+    particles that cross the core's faces weigh 1 instead of their alpha share: README); issue: 5 % (3.4x above)."""
     m = tpb.run(quick=True, mode="inprocess", method="arlequin", tie="penalty", progress=False)["metrics"]
     assert m["force_error_vs_fem"] < 0.05
     assert m["force_balance_rel"] < 1e-10 and m["moment_balance_rel_max"] < 1e-10
