@@ -189,20 +189,23 @@ def is_plain(obj: Any) -> bool:
     return False
 
 
-def encode(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], tuple | None] | None = None) -> bytes:
-    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference.
+def encode(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], tuple | None] | None = None,
+           sent_meshes: set[str] | None = None) -> bytes:
+    """Encode ``obj`` into one message; meshes whose hash is in ``known_meshes`` are sent by reference, the hashes
+    of those written in full are added to ``sent_meshes`` (so a sender learns what the receiver now holds
+    without walking ``obj`` again).
 
     ``shm(nbytes)`` may return a shared-memory chunk ``(ref, writable view[, done])`` for the array
     buffers: they are written there (the only copy; then ``done(True)``) and the message carries ``ref``
     instead of the buffers."""
-    message, fill = encode_deferred(obj, known_meshes, shm)
+    message, fill = encode_deferred(obj, known_meshes, shm, sent_meshes)
     if fill is not None:
         fill()
     return message
 
 
-def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], tuple | None] | None = None
-                    ) -> tuple[bytes, Callable[[], None] | None]:
+def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], tuple | None] | None = None,
+                    sent_meshes: set[str] | None = None) -> tuple[bytes, Callable[[], None] | None]:
     """:func:`encode` that leaves the copy into a shared-memory chunk to the caller: ``(message, fill)``
     where ``fill`` (None when nothing went to shared memory) writes the buffers into the chunk and calls
     its ``done(complete)``. A sender sends the message first and fills while it travels: the receiver's
@@ -213,6 +216,8 @@ def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callabl
         return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7])), None
     w = _Writer(known_meshes)
     body = w.tree(obj)
+    if sent_meshes is not None:
+        sent_meshes.update(w.sent_meshes)
     offset = 0
     descs = []
     for a in w.buffers:

@@ -54,10 +54,23 @@ def test_arlequin_midspan_force_against_fem_alone():
 @pytest.mark.slow
 def test_arlequin_penalty_midspan_force_against_fem_alone():
     """--method arlequin --tie penalty --quick (kappa = 100 kN): measured 1.45 % below the FEM alone (1.43 % at
-    1000 kN; the strong tie: 0.41 % above); issue: 5 % (3.4x above)."""
+    1000 kN; the strong tie: 0.41 % above, which the penalty tie reproduces, +0.411 %, when the 112 bonds from free
+    particles that cross the core's faces weigh 1 instead of their alpha share: README); issue: 5 % (3.4x above)."""
     m = tpb.run(quick=True, mode="inprocess", method="arlequin", tie="penalty", progress=False)["metrics"]
     assert m["force_error_vs_fem"] < 0.05
     assert m["force_balance_rel"] < 1e-10 and m["moment_balance_rel_max"] < 1e-10
+
+
+@pytest.mark.slow
+def test_arlequin_penalty_processes_and_inprocess_give_identical_numbers():
+    """The penalty tie through apps as processes and in-process (codec round trip both ways), one load step of the
+    beam: bitwise equal rows. As processes it first failed at setup: the workflow sends bond_weight,
+    tie_stiffness and tie_target_position, quantities only the DEM app's process had registered."""
+    keys = ("iterations", "dem_steps", "unbalanced_force", "change_u", "change_f", "reaction", "force_balance_rel",
+            "moment_balance_rel", "tie_gap_max", "midspan_force")
+    rows = [tpb.run(steps=1, mode=mode, method="arlequin", tie="penalty", progress=False)["rows"]
+            for mode in ("inprocess", "process")]
+    assert [{k: r[k] for k in keys} for r in rows[0]] == [{k: r[k] for k in keys} for r in rows[1]]
 
 
 @pytest.mark.slow
