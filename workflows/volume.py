@@ -147,6 +147,7 @@ class MasterSlaveCoupling(Workflow):
     app_name = "volume-master-slave"
     state_attrs = ("t_dem", "f_nodes", "load_history", "u_slaves", "f_slaves", "_last_weighted", "contact_forces",
                    "round_trips")
+    optional_state_attrs = ("contact_forces",)  # fetched for the final stresses only (after the last step)
     round_trips = 0          # exchanges with the apps (one batch = one round trip), for the overhead account
     description = "FEM with a DEM region whose boundary layer is slaved to the FEM (master/slave, quasi-static)"
 

@@ -99,7 +99,6 @@ class BeamRows:
     """
 
     app_name = "three-point-bending"
-    optional_state_attrs = ("contact_forces",)  # fetched for the final stresses only (after the last step)
 
     def coupling_step(self, n: int) -> dict[str, Any]:
         row = super().coupling_step(n)
