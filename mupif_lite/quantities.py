@@ -121,6 +121,7 @@ for _name, _kind, _unit, _desc in [
     # contact analysis: FEM surfaces as element-shaped DEM bodies, FEM energies a workflow sums
     ("surface_node_position", "vector", "m", "current positions of FEM surface nodes (element bodies)"),
     ("contact_node_force", "vector", "N", "contact forces on FEM surface nodes (element bodies)"),
+    ("surface_node_previous_position", "vector", "m", "FEM surface node positions one step before the current ones"),
     ("max_penetration", "scalar", "m", "deepest contact penetration of the last detection"),
     ("contact_count", "scalar", "1", "number of contacts of the last detection"),
     ("lumped_mass", "scalar", "kg", "diagonal (lumped) mass of each node"),

@@ -143,6 +143,7 @@ class Workflow(Application):
         self.rows: list[dict[str, Any]] = []
         self.n = 0
         self.steps = 0
+        self.stop_at = 0
         self.failure = ""
         self.checkpoints: list[dict[str, float]] = []   # size and time of each checkpoint written
 
@@ -164,7 +165,10 @@ class Workflow(Application):
     def _solve_step(self, tstep: TimeStep) -> None:
         self.n = int(tstep.number)
         row = self.coupling_step(self.n)
-        if row:                    # a workflow may report only every few steps (an empty row: none)
+        if isinstance(row, list):  # a window of several steps (one row each): n is the last of them
+            self.rows.extend(row)
+            self.n += max(len(row), 1) - 1
+        elif row:                  # a workflow may report only every few steps (an empty row: none)
             self.rows.append(row)
 
     def _get_property(self, propID: str, time: float, objectID: int | str) -> Property:
@@ -192,17 +196,19 @@ class Workflow(Application):
         """Steps up to ``steps`` (default: initialize's), then the summary (written to the run folder).
         On a failure the summary (with ``failure``) and the figure of the rows so far are written first."""
         last = self.steps if steps is None else int(steps)
+        self.stop_at = last        # a coupling step that advances several steps stops here
         opts = checkpointing.run_options(self)
         if opts.resume is not None and self.n == 0:
             checkpointing.resume(self, opts.resume)
         bar = self._progress_bar(last - self.n)
         try:
             while self.n < last:
+                before = self.n
                 row = self.step()
                 if on_row is not None:
                     on_row(row)
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(self.n - before)
                     bar.set_postfix_str(self.progress_text(row), refresh=False)
                 if opts.due(self.n) or (opts.checkpoint_every and self.n == self.steps):
                     checkpointing.write(self, opts)    # the last one marks the run finished
@@ -229,12 +235,15 @@ class Workflow(Application):
         return ""
 
     # --- talking to apps -----------------------------------------------------------------------------
-    def exchange(self, role: str, calls: list[tuple]) -> list[Any]:
-        """ONE round trip to the app ``role``: ``calls`` plus its compute_time; a failure names the app and step."""
+    def exchange(self, role: str, calls: list[tuple], timed: bool = True) -> list[Any]:
+        """ONE round trip to the app ``role``: ``calls`` plus its compute_time; a failure names the app and step.
+        ``timed=False``: no compute_time call (a reply carries it; the caller records it, ``timers.record``)."""
         try:
-            out = self.apps[role].batch([*calls, ("getProperty", "compute_time", 0.0)])
+            out = self.apps[role].batch([*calls, ("getProperty", "compute_time", 0.0)] if timed else calls)
         except MupifError as exc:
             raise CouplingFailed(role, self.n, exc) from exc
+        if not timed:
+            return out
         self.timers.record(role, float(out[-1].value))
         return out[:-1]
 

@@ -12,9 +12,20 @@ edge or vertex; penalty per unit area, optional Coulomb friction). The total ene
 friction's dissipated work, so it stays constant with friction too.
 
 Per step n (state u_n): the DEM gets the current positions of the contact surfaces' nodes (only those
-rows), detects and returns the contact forces (only loaded rows); the FEM gets them as
-``external_force`` (replace), reports the energies of state n when due, steps to u_{n+1} and returns the
-new surface positions: one round trip per app per step.
+rows, in its own order: no indices), detects and returns the contact forces (only loaded rows) with the
+detection's energy, counts, its compute time and the gap between the bodies in the reply's meta; the FEM
+gets them as ``external_force`` (replace; not sent again while it stays empty), steps to u_{n+1} and
+returns, in one property, the new surface positions, the energies of state n when due, the scene's
+recorded node-set means and its compute time: one round trip per app per step.
+
+While the bodies are apart (no contact force, gap g > 0), no contact can start until the surface nodes
+have moved, relative to each other, by g: the FEM then advances up to ``window_limit`` steps in ONE
+solveStep and stops after the first state where the sum over the two bodies of their largest surface-node
+displacement since the detection reaches g minus a margin (:mod:`apps.fem_app.step_window`; exact, the
+Verlet-skin argument: points on triangles move by convex combinations of their nodes' displacements). The
+steps before that state had no contact force whether detected or not, so the run is the same, bit for bit,
+as one detection per step (``windows=False``); the DEM detects at the state the window stopped at, given the
+positions one step before it (its one-step motion check and the friction's slip).
 
 Time step: ``dt = safety * 2 / sqrt(omega_fem^2 + omega_contact^2)`` (<= min of the two critical steps),
 or a given ``dt`` above that is refused with the stable value. Tunnelling (a node crossing a face in
@@ -26,10 +37,11 @@ from typing import Any
 
 import numpy as np
 
-from mupif_lite import Field, TimeStep
+from mupif_lite import Field, Property, TimeStep
 from mupif_lite.errors import InstabilityError, InvalidInput
 from mupif_lite.quantities import register_quantity
 
+from . import checkpointing
 from .base import Workflow
 
 for _name, _unit, _desc in (("detect_time", "s", "cumulative time inside the contact detection"),
@@ -41,6 +53,7 @@ CONTACT_SET = "contact_surface"
 SAFETY = 0.9
 CRITICAL_STEP_TIMEOUT_S = 900.0
 SURFACE_OBJECT = "element-surfaces"
+MAX_WINDOW = 2000            # steps of one FEM call while no contact can start (bounds its records' size)
 
 
 def combined_critical_step(dt_fem: float, dt_contact: float) -> float:
@@ -79,12 +92,14 @@ class ContactCoupling(Workflow):
     """
 
     app_name = "contact"
-    state_attrs = ("x",)                  # the surface positions of the last step (its forces live in the apps)
+    # the surface positions of the last step and the one before it after a window (forces live in the apps)
+    state_attrs = ("x", "x_previous", "dem_calls_saved")
 
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
                  contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,
-                 energy_every: int = 1, spacing: float | None = None,
-                 output_every: int = 0, out_dir: Any = None, progress: bool | None = None):
+                 energy_every: int = 1, spacing: float | None = None, windows: bool = True,
+                 max_window: int = MAX_WINDOW, output_every: int = 0, out_dir: Any = None,
+                 progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not penalty > 0:
             raise InvalidInput(f"ContactCoupling: penalty (N/m^3) must be > 0, got {penalty}")
@@ -94,6 +109,10 @@ class ContactCoupling(Workflow):
         self.contact_box, self.capture, self.friction = contact_box, capture, float(friction)
         self.energy_every, self.output_every = max(1, int(energy_every)), int(output_every)
         self.spacing = spacing
+        self.windows, self.max_window = bool(windows), max(1, int(max_window))
+        self.x_previous: np.ndarray | None = None
+        self.dem_calls_saved = 0          # steps advanced without a detection (inside windows)
+        self.pending_finish: TimeStep | None = None
 
     # --- setup ---------------------------------------------------------------------------------------
     def _setup(self, fem_problem: dict[str, Any]) -> None:
@@ -144,11 +163,21 @@ class ContactCoupling(Workflow):
                     f"{self.dt_stable:.6g} s")
         self.dt = float(self.dt_given) if self.dt_given is not None else self.dt_stable
         self.extent = float(np.ptp(self.x, axis=0).max())
+        # the window stops this much before the gap: far above the round-off of distances of O(extent)
+        self.gap_margin = 1e-9 * max(self.extent, 1e-3)
+        self.window_sent: dict[str, Any] = {"steps": 1, "gap": None}
+        self.force_sent_empty = False
+        fem.setProperty(Property("step_window", {**self.window_sent, "watch": self.ids, "watch_body": self.body,
+                                                 "record_sets": list(self.record_sets),
+                                                 "energy_every": self.energy_every}))
 
     def time_step(self, n: int) -> TimeStep:
         return TimeStep(n, n * self.dt, self.dt, self.steps * self.dt)
 
     # --- hooks for scenes ----------------------------------------------------------------------------
+    record_sets: tuple[str, ...] = ()   # FEM node sets whose mean displacement every step records (record_row)
+    probe_every = 0                     # fem_probes(n) is due at the steps n with (n - 1) % probe_every == 0
+
     def fem_probes(self, n: int) -> list[tuple]:
         """Extra FEM calls on state n-1 (before the step) in the step's FEM batch; see record_probes."""
         return []
@@ -156,40 +185,88 @@ class ContactCoupling(Workflow):
     def record_probes(self, row: dict[str, Any], results: list[Any]) -> None:
         pass
 
-    # --- one step ------------------------------------------------------------------------------------
-    def coupling_step(self, n: int) -> dict[str, Any]:
+    def record_row(self, row: dict[str, Any], records: dict[str, Any], j: int) -> None:
+        """Fill the row of the window's j-th step from the FEM's step records (record_sets' mean displacements)."""
+
+    # --- one step, or a window of steps while no contact can start ----------------------------------
+    def window_limit(self, n: int) -> int:
+        """The most steps a window from step n may take: it ends at the run's end, at output and checkpoint
+        steps (their state is written) and before a probe step (its probe reads the state before it)."""
+        last = min(self.steps, self.stop_at or self.steps)
+        k = min(self.max_window, last - n + 1)
+        ends = [self.output_every if self.out_dir is not None else 0, checkpointing.run_options(self).checkpoint_every or 0]
+        for every in ends:
+            if every:
+                k = min(k, -(-n // every) * every - n + 1)
+        if self.probe_every:
+            k = min(k, self.probe_every - (n - 1) % self.probe_every)
+        return max(1, k)
+
+    def coupling_step(self, n: int) -> list[dict[str, Any]]:
         t = self.time_step(n)
         t_state = (n - 1) * self.dt
-        dem_out = self.exchange("dem", [
-            ("setField", Field("surface_node_position", self.x, indices=self.ids, time=t_state), SURFACE_OBJECT),
-            ("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT)])[2]
+        dem_calls = [("setField", Field("surface_node_position", self.x, time=t_state), SURFACE_OBJECT)]
+        if self.x_previous is not None:       # the last detection was more than one step ago
+            dem_calls.append(("setField", Field("surface_node_previous_position", self.x_previous, time=t_state),
+                              SURFACE_OBJECT))
+        dem_calls += [("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT)]
+        dem_out = self.exchange("dem", dem_calls, timed=False)[-1]
+        state = dem_out.meta
+        self.timers.record("dem", float(state["compute_time"]))
         loaded = np.asarray(dem_out.indices, np.int64)
         f_loaded = np.asarray(dem_out.values, float).reshape(-1, 3)
-        energy_due = (n - 1) % self.energy_every == 0 or n == self.steps
-        calls: list[tuple] = [("setField", Field("external_force", f_loaded, indices=loaded, meta={"mode": "replace"},
-                                                 time=t_state))]
-        if energy_due:
-            calls += [("getProperty", q, t_state) for q in ("kinetic_energy", "strain_energy", "load_potential_energy")]
+        calls: list[tuple] = []
+        if self.pending_finish is not None:   # the output of the last window's end state
+            calls.append(("finishStep", self.pending_finish))
+            self.pending_finish = None
+        if len(loaded) or not self.force_sent_empty:
+            calls.append(("setField", Field("external_force", f_loaded, indices=loaded, meta={"mode": "replace"},
+                                            time=t_state)))
+            self.force_sent_empty = not len(loaded)
+        steps = self.window_limit(n) if self.windows and not len(loaded) and state["gap"] > self.gap_margin else 1
+        spec = {"steps": steps, "gap": state["gap"] - self.gap_margin if steps > 1 else None, "energy_last": self.steps}
+        changed = {key: v for key, v in spec.items() if self.window_sent.get(key, "unset") != v}
+        if changed:
+            calls.append(("setProperty", Property("step_window", changed)))
+            self.window_sent.update(changed)
         probes = self.fem_probes(n)
         calls += probes
-        calls += [("solveStep", t), ("getField", "position", t.time, CONTACT_SET)]
-        if self.out_dir is not None and self.output_every and (n % self.output_every == 0 or n == self.steps):
-            calls.append(("finishStep", t))
-        fem_out = self.exchange("fem", calls)
+        calls += [("solveStep", t), ("getProperty", "step_records", t_state)]
+        fem_out = self.exchange("fem", calls, timed=False)
+        rec = fem_out[-1].value
+        self.timers.record("fem", float(rec["compute_time"]))
+        k = int(rec["steps"])
         x_eval = self.x                      # the positions the step's contact forces were found at
-        self.x = np.asarray(fem_out[len(calls) - 1 - (calls[-1][0] == "finishStep")].values, float)[self.wire_rows]
-        state = dem_out.meta
-        row: dict[str, Any] = {"step": n, "time": t_state, "contact_energy": float(state["contact_energy"]),
-                               "max_penetration": float(state["max_penetration"]),
-                               "contacts": int(state["contact_count"]), "dissipated": float(state["dissipated_energy"])}
-        row.update(self._balance(x_eval, np.searchsorted(self.ids, loaded), f_loaded))
-        if energy_due:
-            kin, strain, pot = (float(o.value) for o in fem_out[1:4])
-            row.update(kinetic=kin, strain=strain, potential=pot,
-                       total_energy=kin + strain + pot + row["contact_energy"] + row["dissipated"])
-        first = 1 + (3 if energy_due else 0)
-        self.record_probes(row, fem_out[first:first + len(probes)])
-        return row
+        self.x = np.asarray(rec["position"], float)
+        self.x_previous = np.asarray(rec["previous_position"], float) if k > 1 else None
+        self.dem_calls_saved += k - 1
+        end = n + k - 1
+        if self.out_dir is not None and self.output_every and (end % self.output_every == 0 or end == self.steps):
+            self.pending_finish = self.time_step(end)
+            if end in (self.steps, self.stop_at) or checkpointing.run_options(self).due(end):
+                self.exchange("fem", [("finishStep", self.pending_finish)], timed=False)
+                self.pending_finish = None
+        first: dict[str, Any] = {"contact_energy": float(state["contact_energy"]),
+                                 "max_penetration": float(state["max_penetration"]),
+                                 "contacts": int(state["contact_count"]), "dissipated": float(state["dissipated_energy"]),
+                                 "gap": float(state["gap"])}
+        if len(loaded):
+            first.update(self._balance(x_eval, np.searchsorted(self.ids, loaded), f_loaded))
+        else:
+            first.update(contact_force=0.0, force_balance=0.0, moment_balance=0.0)
+        quiet = {**first, "gap": float("nan")}    # the window's later steps: no contact could start (no detection)
+        energy = rec.get("energy")
+        rows = []
+        for j in range(k):
+            row = {"step": n + j, "time": (n + j - 1) * self.dt, **(first if j == 0 else quiet)}
+            if energy is not None and not np.isnan(energy[j, 0]):
+                kin, strain, pot = (float(e) for e in energy[j])
+                row.update(kinetic=kin, strain=strain, potential=pot,
+                           total_energy=kin + strain + pot + row["contact_energy"] + row["dissipated"])
+            self.record_row(row, rec, j)
+            rows.append(row)
+        self.record_probes(rows[0], fem_out[len(calls) - 2 - len(probes):len(calls) - 2])
+        return rows
 
     def _balance(self, x_eval: np.ndarray, rows: np.ndarray, force: np.ndarray) -> dict[str, float]:
         """Contact force per body, and the force / moment the contact loads sum to (zero if conservative),
@@ -230,17 +307,25 @@ class ContactCoupling(Workflow):
     def progress_text(self, row: dict[str, Any]) -> str:
         return f"F {row['contact_force']:.3g} N, pen {row['max_penetration']:.2e} m"
 
+    def plot_panels(self) -> list:
+        """One drawing function per panel of figure.png, ``draw(ax, rows)`` (scenes add theirs in front)."""
+        def force(ax, rows):
+            ax.plot([r["time"] for r in rows], [r["contact_force"] for r in rows])
+            ax.set(xlabel="time [s]", ylabel="contact force [N]", title="contact force (largest body total)")
+
+        def energy(ax, rows):
+            e = [r for r in rows if "total_energy" in r]
+            for key in ("kinetic", "strain", "potential", "contact_energy", "total_energy"):
+                ax.plot([r["time"] for r in e], [r[key] for r in e], label=key)
+            ax.set(xlabel="time [s]", ylabel="energy [J]", title="energy (undamped, frictionless: total constant)")
+            ax.legend(fontsize=8)
+        return [force, energy]
+
     def plot(self, plt):
-        rows = self.rows
-        fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-        t = [r["time"] for r in rows]
-        ax[0].plot(t, [r["contact_force"] for r in rows])
-        ax[0].set(xlabel="time [s]", ylabel="contact force [N]", title="contact force (largest body total)")
-        e = [r for r in rows if "total_energy" in r]
-        for key in ("kinetic", "strain", "potential", "contact_energy", "total_energy"):
-            ax[1].plot([r["time"] for r in e], [r[key] for r in e], label=key)
-        ax[1].set(xlabel="time [s]", ylabel="energy [J]", title="energy")
-        ax[1].legend()
+        panels = self.plot_panels()
+        fig, ax = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4))
+        for a, draw in zip(np.atleast_1d(ax), panels):
+            draw(a, self.rows)
         fig.tight_layout()
         return fig
 

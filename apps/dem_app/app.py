@@ -40,8 +40,8 @@ Fields (``objectID`` selects the scene):
   tie_target_position (particle rows), bond_weight (rows (id1, id2, w): the bond's stiffness and strength x w);
   out: tie_force (rows = tied spheres, indices = their ids: k (target - x)).
 Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surface_contact`):
-``initialize(element_surfaces=DICT, objectID=...)``, in: surface_node_position, out: contact_node_force,
-properties contact_energy, max_penetration, contact_count, critical_time_step.
+``initialize(element_surfaces=DICT, objectID=...)``, in: surface_node_position (+ surface_node_previous_position
+after skipped detections), out: contact_node_force (meta: the detection's energy, gap, counts), properties contact_energy, max_penetration, contact_count, critical_time_step.
 Properties in: state_action ('snapshot' | 'restore' | 'drop' the scene of objectID, in memory; see
 mupif_lite.api.Application) and state (in and out: one scene's or element-surface set's whole state as a
 tree of arrays, the same tree the in-memory snapshot keeps; one per objectID). Properties out: compute_time (every app), kinetic_energy, contact_energy, dissipated_energy, critical_time_step, time_step, porosity,
@@ -141,7 +141,9 @@ class DemApp(ElementSurfaceHost, Application):
         QuantitySpec("tie_stiffness", "particle", "N/m per sphere (indices = ids); replaces every tie, builtin only"),
         QuantitySpec("tie_target_position", "particle", "targets of tied spheres (indices = ids), builtin only"),
         QuantitySpec("bond_weight", "point", "(id1, id2, w): bond stiffness and strength x w (energy weight), builtin only"),
-        QuantitySpec("surface_node_position", "node", "element surfaces: indices = FEM node ids"),
+        QuantitySpec("surface_node_position", "node", "element surfaces: indices = FEM node ids (none: all, in order)"),
+        QuantitySpec("surface_node_previous_position", "node", "element surfaces: one step before the next "
+                     "surface_node_position, after skipped detections (its motion check and friction slip)"),
     ]
     properties_out = [QuantitySpec(q, "global") for q in (
         "kinetic_energy", "contact_energy", "dissipated_energy", "critical_time_step", "time_step", "porosity",

@@ -22,6 +22,12 @@ pair stiffness; combined with the FEM's by ``dt = 2 / sqrt(omega_fem^2 + omega_c
 Tunnelling is never silent: a node that moves more than half the capture depth in one step (two bodies
 closing at twice that) stops the step with the largest step that would be safe, and the narrow phase stops
 when a sample point is inside another body deeper than the capture depth.
+Gap: every detection also bounds the distance between different bodies' surfaces from below,
+``gap = min(closest candidate distance of any sample point, reach - delta_A - delta_B)`` (a point-face pair
+not in the Verlet list was farther than the reach when the list was built, and since then each side moved
+at most its body's largest node displacement delta: points on triangles are convex combinations of
+nodes). While the surface nodes move, relative to those positions, by less than the gap summed over the
+two bodies, no contact can start (the Verlet-skin argument): a caller may skip detections until then.
 Only the builtin numba engine has this body type; the YADE backend refuses it (:func:`refuse_backend`).
 """
 from __future__ import annotations
@@ -131,6 +137,11 @@ class ElementSurfaces:
         self.detect_time = 0.0        # s inside detect (broad phase rebuilds included) and in the rebuilds alone
         self.broad_phase_time = 0.0
         self.pending = x.copy()     # positions set for the next detection (the DEM app's setField)
+        self.pending_previous: np.ndarray | None = None   # the positions one step before pending, when given
+        self.gap = 0.0
+        order = np.argsort(body, kind="stable")               # per-body maxima by one reduceat
+        self._body_order = order
+        self._body_starts = np.flatnonzero(np.r_[True, np.diff(body[order]) != 0])
         self.pairs = self._build()
 
     # --- geometry in ---------------------------------------------------------------------------------
@@ -158,17 +169,20 @@ class ElementSurfaces:
                                       self.capture + self.skin)
 
     # --- one detection -------------------------------------------------------------------------------
-    def detect(self, positions: np.ndarray, dt: float | None = None) -> np.ndarray:
-        """Contact forces (n, 3) at ``positions`` (all surface nodes); raises InstabilityError on tunnelling."""
+    def detect(self, positions: np.ndarray, dt: float | None = None, previous: np.ndarray | None = None) -> np.ndarray:
+        """Contact forces (n, 3) at ``positions`` (all surface nodes); raises InstabilityError on tunnelling.
+        ``previous``: the positions one step before (default: those of the last detection; a caller that
+        skipped detections while no contact could start gives them, for the one-step motion check and the
+        friction's slip)."""
         started = time.perf_counter()
         try:
-            return self._detect(positions, dt)
+            return self._detect(positions, dt, previous)
         finally:
             self.detect_time += time.perf_counter() - started
 
-    def _detect(self, positions: np.ndarray, dt: float | None) -> np.ndarray:
+    def _detect(self, positions: np.ndarray, dt: float | None, previous: np.ndarray | None = None) -> np.ndarray:
         from .surface_contact_kernels import CONTACT_TUNNEL, point_face_forces
-        self.x_prev[:] = self.x
+        self.x_prev[:] = self.x if previous is None else previous
         self.x[:] = positions
         if not np.all(np.isfinite(self.x)):
             raise InstabilityError("element_surfaces: non-finite surface node positions (the FEM run blew up?)")
@@ -180,10 +194,11 @@ class ElementSurfaces:
             raise InstabilityError(f"element_surfaces: tunnelling possible: surface node {int(self.ids[worst])} moved "
                                    f"{step[worst]:.4g} m in one step, two bodies closing that fast pass more than the "
                                    f"capture depth {self.capture:.4g} m{dt_text}")
-        moved = np.sqrt(((self.x - self.x_built) ** 2).sum(axis=1)).max()
-        if moved > 0.5 * self.skin:
+        moved = np.sqrt(((self.x - self.x_built) ** 2).sum(axis=1))
+        if moved.max() > 0.5 * self.skin:
             self.pairs = self._build()
-        nc, energy, depth, self.contact_stiffness, dissipated, status, point, face = point_face_forces(
+            moved[:] = 0.0
+        nc, energy, depth, self.contact_stiffness, dissipated, status, point, face, min_d2 = point_face_forces(
             self.x, self.x_prev, self.tris, self.tri_adj, self.node_tri_ptr, self.node_tri, self.pt_tri,
             self.pt_bary, self.pt_k, self.pairs, self.capture, self.capture + self.skin, self.friction,
             self.shear_ratio, self.shear, self.force, self.pts, self.pts_prev)
@@ -196,6 +211,9 @@ class ElementSurfaces:
                                    f"step, or the bodies overlap); use a smaller time step or a larger capture")
         self.n_contacts = int(nc)
         self.energy, self.max_depth = float(energy), float(depth)
+        per_body = np.sort(np.maximum.reduceat(moved[self._body_order], self._body_starts))
+        unlisted = self.capture + self.skin - per_body[-2:].sum()      # pairs the Verlet list does not hold
+        self.gap = 0.0 if nc else max(0.0, min(float(np.sqrt(min_d2)), unlisted))
         return self.force
 
     # --- answers -------------------------------------------------------------------------------------
@@ -215,7 +233,7 @@ class ElementSurfaces:
 
     _STATE = ("x", "x_prev", "x_built", "force", "pending", "pairs", "shear", "pts", "pts_prev")
     _SCALARS = ("n_contacts", "contact_stiffness", "energy", "max_depth", "rebuilds", "dissipated", "detect_time",
-                "broad_phase_time")
+                "broad_phase_time", "gap")
 
     def snapshot(self) -> dict[str, Any]:
         """The detection's state (positions, candidate lists, friction springs, counters) as a plain tree."""
@@ -234,11 +252,11 @@ class ElementSurfaces:
     def state(self) -> dict[str, Any]:
         return {"contacts": self.n_contacts, "energy": self.energy, "max_penetration": self.max_depth,
                 "rebuilds": self.rebuilds, "candidates": len(self.pairs), "sample_points": len(self.pt_tri),
-                "contact_stiffness": self.contact_stiffness}
+                "contact_stiffness": self.contact_stiffness, "gap": self.gap}
 
 
 register_detection_quantities()
-SURFACE_FIELDS_IN = ("surface_node_position",)
+SURFACE_FIELDS_IN = ("surface_node_position", "surface_node_previous_position")
 SURFACE_FIELDS_OUT = ("contact_node_force",)
 SURFACE_PROPERTIES = ("max_penetration", "contact_count", "detect_time", "broad_phase_time",
                       "broad_phase_rebuilds")
@@ -299,23 +317,34 @@ class ElementSurfaceHost:
     def _surfaces_set_field(self, field: Any, objectID: Any) -> None:
         s = self._surface(objectID)
         vals = np.asarray(field.values, float).reshape(-1, 3)
-        whole = field.indices is None or (len(field.indices) == len(s.ids) and np.array_equal(field.indices, s.ids))
-        rows = np.arange(len(s.ids)) if whole else s.rows_of(field.indices)     # all rows: every step's case
-        if len(rows) != len(vals):
-            raise InvalidInput(f"dem.setField(surface_node_position): {len(vals)} rows for {len(rows)} nodes "
-                               f"(give indices = FEM node ids, or all {len(s.ids)} surface nodes)")
-        s.pending[rows] = vals
+        if field.indices is None:          # every step's case: all surface nodes in the order of ids
+            if len(vals) != len(s.ids):
+                raise InvalidInput(f"dem.setField({field.quantity}): {len(vals)} rows without indices, these surfaces "
+                                   f"have {len(s.ids)} nodes (give indices = FEM node ids for fewer)")
+            rows = slice(None)
+        else:
+            rows = s.rows_of(field.indices)
+            if len(rows) != len(vals):
+                raise InvalidInput(f"dem.setField({field.quantity}): {len(vals)} rows for {len(rows)} node ids")
+        if field.quantity == "surface_node_previous_position":
+            if s.pending_previous is None:
+                s.pending_previous = s.x.copy()
+            s.pending_previous[rows] = vals
+        else:
+            s.pending[rows] = vals
 
     def _surfaces_step(self, dt: float) -> None:
         for s in self.surfaces.values():
-            s.detect(s.pending, dt)
+            previous, s.pending_previous = s.pending_previous, None     # given for this detection only
+            s.detect(s.pending, dt, previous)
 
     def _surfaces_get_field(self, fieldID: str, time: float, objectID: Any) -> Any:
         from mupif_lite.field import Field, Location
         s = self._surface(objectID)
         rows = s.loaded_rows()
         state = {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": s.n_contacts,
-                 "dissipated_energy": s.dissipated}     # the step's state with its forces: no call per number
+                 "dissipated_energy": s.dissipated, "gap": s.gap,
+                 "compute_time": self.compute_time}     # the step's state with its forces: no call per number
         return Field(fieldID, s.force[rows].copy(), Location.NODE, time=time, indices=s.ids[rows], meta=state)
 
     def _surfaces_property(self, propID: str, objectID: Any) -> float:

@@ -226,10 +226,11 @@ def point_face_forces(x, x_prev, tris, tri_adj, node_tri_ptr, node_tri, pt_tri, 
     capped at ``mu * F_n``; the point gets ``-shear``, the closest point ``+shear``. Points out of contact
     lose their spring.
 
-    Returns (contacts, energy, max_depth, stiffness, dissipated, status, point, face): ``stiffness`` the sum
-    of k_p over the points in contact (contact force / stiffness = their stiffness-weighted mean depth);
+    Returns (contacts, energy, max_depth, stiffness, dissipated, status, point, face, min_d2): ``stiffness`` the
+    sum of k_p over the points in contact (contact force / stiffness = their stiffness-weighted mean depth);
     status CONTACT_TUNNEL when a point is inside another body deeper than the capture depth (but within
-    the search reach).
+    the search reach); ``min_d2`` the smallest squared distance of a sample point to its closest candidate
+    face, inside or outside (1e300 without candidates): the gap the caller bounds the next contact by.
     """
     force[:] = 0.0
     sample_positions(x, tris, pt_tri, pt_bary, pts)
@@ -242,6 +243,7 @@ def point_face_forces(x, x_prev, tris, tri_adj, node_tri_ptr, node_tri, pt_tri, 
     max_depth = 0.0
     stiffness = 0.0
     touching = np.zeros(pts.shape[0], np.bool_)
+    min_d2 = 1e300
     q = 0
     while q < m:
         p = pairs[q, 0]
@@ -260,6 +262,7 @@ def point_face_forces(x, x_prev, tris, tri_adj, node_tri_ptr, node_tri, pt_tri, 
             if d2 < best_d2:
                 best, best_d2, bw0, bw1, bw2, feature = f, d2, w0, w1, w2, feat
         q = q_end
+        min_d2 = min(min_d2, best_d2)
         if best < 0 or best_d2 == 0.0 or best_d2 >= reach * reach:
             continue
         a, b, c = tris[best, 0], tris[best, 1], tris[best, 2]
@@ -277,7 +280,7 @@ def point_face_forces(x, x_prev, tris, tri_adj, node_tri_ptr, node_tri, pt_tri, 
             continue                      # outside that body
         depth = np.sqrt(best_d2)
         if depth >= capture:
-            return nc, energy, max_depth, stiffness, dissipated, CONTACT_TUNNEL, p, best
+            return nc, energy, max_depth, stiffness, dissipated, CONTACT_TUNNEL, p, best, min_d2
         k_p = pt_k[p]
         t = pt_tri[p]
         fx, fy, fz = -k_p * gx, -k_p * gy, -k_p * gz              # k_p (c - p): out of the other body
@@ -304,7 +307,7 @@ def point_face_forces(x, x_prev, tris, tri_adj, node_tri_ptr, node_tri, pt_tri, 
         for p in range(pts.shape[0]):
             if not touching[p]:
                 shear[p, 0], shear[p, 1], shear[p, 2] = 0.0, 0.0, 0.0
-    return nc, energy, max_depth, stiffness, dissipated, CONTACT_OK, -1, -1
+    return nc, energy, max_depth, stiffness, dissipated, CONTACT_OK, -1, -1, min_d2
 
 
 @njit(cache=True, error_model="numpy")

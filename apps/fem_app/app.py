@@ -45,6 +45,7 @@ from mupif_lite.timestep import TimeStep
 
 from .model import FemModel
 from .problem import Problem, problem_from_dict, surface_triangles
+from . import step_window
 from .solvers import CentralDifference, ConstrainedSystem, check_solver, stable_time_step
 
 register_quantity("residual_norm", "scalar", "1", "relative norm of the out-of-balance force of the free DOFs")
@@ -70,8 +71,9 @@ class FemApp(Application):
     ]
     properties_out = [QuantitySpec("kinetic_energy", "global"), QuantitySpec("strain_energy", "global"),
                       QuantitySpec("critical_time_step", "global"), QuantitySpec("residual_norm", "global"),
-                      QuantitySpec("load_potential_energy", "global", "potential of constant loads (gravity)")]
-    properties_in: list[QuantitySpec] = []
+                      QuantitySpec("load_potential_energy", "global", "potential of constant loads (gravity)"),
+                      QuantitySpec("step_records", "global", "what the last windowed solveStep recorded")]
+    properties_in = [QuantitySpec("step_window", "global", "explicit: several steps per solveStep (apps/fem_app/step_window.py)")]
     default_solver = "auto"
 
     def __init__(self) -> None:
@@ -129,6 +131,8 @@ class FemApp(Application):
         self._volume_mesh: Mesh | None = None
         self._surface: tuple[np.ndarray, np.ndarray] | None = None
         self.newton_iterations = 0
+        self.window: step_window.StepWindow | None = None      # setProperty("step_window")
+        self.window_records: dict[str, Any] = {}
         if out_dir is not None:
             from .vtk_out import VtkSeries
             self._vtk = VtkSeries(out_dir, "fem")
@@ -181,12 +185,13 @@ class FemApp(Application):
     def _solve_step(self, tstep: TimeStep) -> None:
         self._require()
         kind = self.problem.analysis.kind
+        if kind == "explicit":
+            self._explicit_step(tstep)         # sets time and step (of the last step of a window)
+            return
         if kind == "linear_static":
             self._linear_static(tstep)
-        elif kind == "nonlinear_static":
-            self._nonlinear_static(tstep)
         else:
-            self._explicit_step(tstep)
+            self._nonlinear_static(tstep)
         self.time, self.step = float(tstep.time), int(tstep.number)
 
     def _linear_static(self, tstep: TimeStep) -> None:
@@ -236,8 +241,14 @@ class FemApp(Application):
         return self._dt_crit[1:]
 
     def _explicit_step(self, tstep: TimeStep) -> None:
-        """One central-difference step; everything but the update is prepared only when something changed."""
-        an = self.problem.analysis
+        """One central-difference step, or a window of them (:mod:`.step_window`, after setProperty step_window)."""
+        if self.window is not None:
+            self.window_records = step_window.advance(self, tstep)
+        else:
+            self._explicit_advance(self._explicit_prepare(tstep), tstep)
+
+    def _explicit_prepare(self, tstep: TimeStep) -> CentralDifference:
+        """The integrator for a step to ``tstep``; everything is rebuilt only when something changed."""
         dt = float(tstep.dt)
         cd = self._explicit
         if cd is None or self._explicit_key != self._override_version:
@@ -257,9 +268,13 @@ class FemApp(Application):
             f = self._force(t_now)
             cd.set_force(f)
             self._last_force, self._force_key = f, force_key
+        return cd
+
+    def _explicit_advance(self, cd: CentralDifference, tstep: TimeStep) -> None:
         cd.step(self._constraints(tstep.time)[1] if self._moving else None)
         self.u = cd.u
         self._velocity_cache = None
+        self.time, self.step = float(tstep.time), int(tstep.number)
 
     def _build_explicit(self, time: float, dt: float, v0: np.ndarray) -> CentralDifference:
         fixed, _ = self._constraints(time)
@@ -505,7 +520,17 @@ class FemApp(Application):
             return Property(propID, self._critical_time_step(), time=self.time)
         if propID == "load_potential_energy":
             return Property(propID, float(-m.load(self.time) @ self.u), time=self.time)
+        if propID == "step_records":
+            return Property(propID, {**self.window_records, "compute_time": self.compute_time}, time=self.time)
         return Property(propID, self._residual_norm(), time=self.time)
+
+    def _set_property(self, prop: Property, objectID: int | str) -> None:
+        self._require()
+        if self.problem.analysis.kind != "explicit":
+            raise InvalidInput(f"fem.setProperty(step_window): windows of steps are for the explicit analysis "
+                               f"(this one is {self.problem.analysis.kind})")
+        self.window = (self.window or step_window.StepWindow()).update(prop.value, self.model.n_nodes,
+                                                                        self.problem.node_sets)
 
     def _critical_time_step(self) -> float:
         m = self._require()

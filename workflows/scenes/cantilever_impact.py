@@ -96,20 +96,24 @@ class CantileverImpact(ContactCoupling):
 
     app_name = "cantilever-impact"
     state_attrs = ("stages",)
-
-    def fem_probes(self, n: int) -> list[tuple]:
-        t = (n - 1) * self.dt
-        probes = [("getField", "displacement", t, "tip")]
-        if self.stage_every and (n - 1) % self.stage_every == 0:
-            probes.append(("getField", "displacement", t))
-        return probes
-
+    record_sets = ("tip",)
     stage_every = 0
 
+    @property
+    def probe_every(self) -> int:
+        return self.stage_every
+
+    def fem_probes(self, n: int) -> list[tuple]:
+        if self.stage_every and (n - 1) % self.stage_every == 0:
+            return [("getField", "displacement", (n - 1) * self.dt)]
+        return []
+
+    def record_row(self, row: dict[str, Any], records: dict[str, Any], j: int) -> None:
+        row["tip_deflection"] = float(records["mean_displacement"]["tip"][j, 2])
+
     def record_probes(self, row: dict[str, Any], results: list[Any]) -> None:
-        row["tip_deflection"] = float(np.asarray(results[0].values)[:, 2].mean())
-        if len(results) > 1:
-            self.stages.append((row["time"], np.asarray(results[1].values).copy()))
+        if results:
+            self.stages.append((row["time"], np.asarray(results[0].values).copy()))
 
     def metrics(self) -> dict[str, Any]:
         out = super().metrics()
@@ -117,21 +121,11 @@ class CantileverImpact(ContactCoupling):
             out["tip_deflection_min"] = min(r["tip_deflection"] for r in self.rows)
         return out
 
-    def plot(self, plt):
-        rows = self.rows
-        fig, ax = plt.subplots(1, 3, figsize=(15, 4))
-        t = [r["time"] for r in rows]
-        ax[0].plot(t, [1e3 * r["tip_deflection"] for r in rows])
-        ax[0].set(xlabel="time [s]", ylabel="tip deflection u_z [mm]", title="cantilever tip")
-        ax[1].plot(t, [r["contact_force"] for r in rows])
-        ax[1].set(xlabel="time [s]", ylabel="contact force [N]", title="contact force on the impactor")
-        e = [r for r in rows if "total_energy" in r]
-        for key in ("kinetic", "strain", "potential", "contact_energy", "total_energy"):
-            ax[2].plot([r["time"] for r in e], [r[key] for r in e], label=key)
-        ax[2].set(xlabel="time [s]", ylabel="energy [J]", title="energy (undamped: total constant)")
-        ax[2].legend(fontsize=8)
-        fig.tight_layout()
-        return fig
+    def plot_panels(self) -> list:
+        def tip(ax, rows):
+            ax.plot([r["time"] for r in rows], [1e3 * r["tip_deflection"] for r in rows])
+            ax.set(xlabel="time [s]", ylabel="tip deflection u_z [mm]", title="cantilever tip")
+        return [tip, *super().plot_panels()]
 
     def write_stages(self, path: Path, points: np.ndarray, cells: np.ndarray, magnify: float = 1.0) -> Path | None:
         """Fig. 11: side view (x-z) of both beams at four stages: falling, first contact, peak force, last contact."""
