@@ -7,7 +7,8 @@ workflow Python) from the apps' OWN ``compute_time`` property (the cumulative ti
 solveStep, kept by :class:`mupif_lite.api.Application`), fetched inside the batches a coupling already
 sends (:meth:`Workflow.exchange`), so timing costs no extra round trip.
 
-Subclasses implement ``_setup(**params)`` (called by ``initialize``) and ``coupling_step(n) -> row``, and
+Subclasses implement ``_setup(**params)`` (called by ``initialize``) and ``coupling_step(n) -> row`` (or a
+list of rows: a step that advanced several, ending before ``stop_at``, the step :meth:`Workflow.run` stops at), and
 list in ``state_attrs`` the attributes their steps change (checkpoint and resume, :mod:`workflows.checkpointing`).
 """
 from __future__ import annotations

@@ -48,6 +48,8 @@ for _name, _unit, _desc in (("detect_time", "s", "cumulative time inside the con
                             ("broad_phase_time", "s", "cumulative time in the broad phase's list rebuilds"),
                             ("broad_phase_rebuilds", "1", "broad phase (Verlet list) rebuilds so far")):
     register_quantity(_name, "scalar", _unit, _desc)     # the DEM app's detection timers (decoded here)
+register_quantity("step_window", "array", "1", "several explicit steps per solveStep (apps/fem_app/step_window.py)")
+register_quantity("step_records", "array", "1", "what the last windowed solveStep recorded")
 
 CONTACT_SET = "contact_surface"
 SAFETY = 0.9
@@ -238,7 +240,7 @@ class ContactCoupling(Workflow):
         k = int(rec["steps"])
         x_eval = self.x                      # the positions the step's contact forces were found at
         self.x = np.asarray(rec["position"], float)
-        self.x_previous = np.asarray(rec["previous_position"], float) if k > 1 else None
+        self.x_previous = np.asarray(rec["previous_position"], float) if k > 1 else None   # not sent for k = 1
         self.dem_calls_saved += k - 1
         end = n + k - 1
         if self.out_dir is not None and self.output_every and (end % self.output_every == 0 or end == self.steps):

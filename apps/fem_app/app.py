@@ -10,7 +10,9 @@ initialize(deck=TEXT | deck_path=PATH | problem=DICT, out_dir=None,
   ``problem`` is the description of :func:`.problem.problem_from_dict` (its mesh may be a file name, a
   Mesh or {"points", "cells"}). Analyses: linear_static (one factor, one back-substitution per step),
   nonlinear_static (Newton; Gauss-point stress + tangent from setField or the built-in elastic law),
-  explicit (central differences, lumped mass, C = damping * M; a step above the stable one is refused).
+  explicit (central differences, lumped mass, C = damping * M; a step above the stable one is refused;
+  setProperty("step_window") makes one solveStep advance several steps with a stop rule and records what a
+  coupling needs of each, getProperty("step_records"): :mod:`.step_window`).
 
 Conventions (see also getMetadata()["extra"]):
 - Node ids are 0-based rows of the mesh points (OOFEM labels are used only inside decks and checks).

@@ -22,7 +22,7 @@ explicit solveStep(tstep) runs up to ``steps`` central-difference steps of ``tst
 
 The records: ``{"first", "steps", "stopped" ("gap" | "steps"), "mean_displacement": {set: (k, 3)},
 "energy": (k, 3), "position": (w, 3) the watched nodes after the last step, "previous_position": (w, 3) one
-step before, "compute_time"}`` (the app's compute_time, so a caller needs no call for it).
+step before (windows of more than one step), "compute_time"}`` (the app's compute_time, so a caller needs no call for it).
 """
 from __future__ import annotations
 
@@ -142,8 +142,9 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
             break
     records: dict[str, Any] = {
         "first": first, "steps": k, "stopped": stopped,
-        "mean_displacement": {name: v[:k] for name, v in means.items()},
-        "position": points + current, "previous_position": points + previous}
+        "mean_displacement": {name: v[:k] for name, v in means.items()}, "position": points + current}
+    if k > 1:                 # after one step the caller's last positions are the previous ones
+        records["previous_position"] = points + previous
     if energy is not None:
         records["energy"] = energy[:k]
     return records

@@ -79,3 +79,24 @@ def test_a_point_deeper_than_the_capture_depth_stops_the_detection():
                 s.detect(x2)
         else:
             s.detect(x2)
+
+
+def test_the_gap_is_the_surfaces_distance_near_and_a_lower_bound_from_the_verlet_list_far():
+    """Two unit cubes apart by d (capture 0.5, skin 0.25: the list's reach 0.75): within the reach the gap is
+    d (the lower cube's top against the upper one's bottom); beyond it the list's bound reach - the bodies'
+    largest moves since it was built, never more than the true distance."""
+    s, x = two_cubes((0.3, 0.1), -0.2)                       # depth -0.2: 0.2 m apart
+    s.detect(x)
+    assert s.n_contacts == 0 and s.gap == pytest.approx(0.2, abs=1e-14)     # measured 1.1e-16 off
+    far, xf = two_cubes((0.3, 0.1), -2.0)                   # 2 m apart: no candidate pair
+    far.detect(xf)
+    reach = far.capture + far.skin
+    assert far.gap == reach == 0.75
+    moved = xf.copy()
+    moved[8:, 2] -= 0.05                                     # the upper cube 5 cm down: within the skin, no rebuild
+    moved[:8, 0] += 0.02                                     # the lower one 2 cm sideways
+    far.detect(moved)
+    assert far.rebuilds == 1 and far.gap == pytest.approx(reach - 0.07, abs=1e-14) and far.gap < 1.95
+    s, x = two_cubes((0.3, 0.1), 1e-3)                       # in contact: no gap
+    s.detect(x)
+    assert s.n_contacts > 0 and s.gap == 0.0

@@ -444,3 +444,53 @@ def test_crossing_bars_of_one_element_each_bounce_with_no_node_in_the_overlap():
     assert m["energy_drift_rel"] < 3e-3                       # measured 5.4e-4
     assert m["force_balance_max"] < 1e-12 and m["moment_balance_max"] < 1e-12   # measured 2.5e-16 / 1.5e-16
     assert m["max_penetration"] < 2e-3                        # measured 5.8e-4 m (capture depth 0.1 m)
+
+
+# --- windows: several FEM steps per detection while no contact can start ------------------------------------
+def run_windowed(windows: bool, steps: int, **options):
+    from workflows.scenes import cantilever_impact as ci
+    with AppSet("inprocess") as apps:
+        wf = ci.build(apps, steps=steps, progress=False, **options)
+        wf.windows = windows
+        summary = wf.run()
+    return wf, summary
+
+
+@pytest.mark.parametrize("layout, friction", [("fine", 0.0), ("seed", 0.3)])
+def test_windows_while_apart_give_the_run_of_one_detection_per_step_bit_for_bit(layout, friction):
+    """The fall (1300 steps without contact force), the impact and the bounces of the first 0.2 s: the
+    windowed run skips detections only where no contact could start, so every row is the same number.
+    With friction the detection after a window gets the positions one step before (its slip)."""
+    steps = 2000
+    wf, windowed = run_windowed(True, steps, layout=layout, friction=friction)
+    ref_wf, every_step = run_windowed(False, steps, layout=layout, friction=friction)
+    assert ref_wf.dem_calls_saved == 0 and wf.dem_calls_saved > steps // 2     # measured 1154 (fine) of 2000
+    assert any(r["contacts"] for r in windowed["rows"])                         # it hit (first at step 1303)
+    for key in ("tip_deflection", "kinetic", "strain", "potential", "total_energy", "contact_force", "contacts",
+                "max_penetration", "dissipated"):
+        ours = np.array([r.get(key, np.nan) for r in windowed["rows"]])
+        ref = np.array([r.get(key, np.nan) for r in every_step["rows"]])
+        assert np.array_equal(ours, ref, equal_nan=True), key                   # bitwise
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(wf.stages, ref_wf.stages, strict=True))
+
+
+def test_a_window_stops_at_the_first_state_the_gap_may_have_closed_and_the_contact_starts_there():
+    """Bar B moves at 1 m/s onto bar A at rest, 1 mm apart: the first detection measures the 1 mm gap, the
+    window runs until B's ends have moved 1 mm (A's none: the sum of the two bodies' largest moves) and
+    stops there; the contact starts at the same step as with a detection every step, not later."""
+    def run(windows: bool):
+        with AppSet("inprocess") as apps:
+            wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=1.6e10, progress=False, windows=windows)
+            wf.initialize(fem_problem=two_bars(length=0.5, cells=20, speed=1.0, gap=1e-3), steps=60)
+            return wf, wf.run()["rows"]
+    wf, rows = run(True)
+    _, ref = run(False)
+    assert rows[0]["gap"] == pytest.approx(1e-3, abs=1e-12)           # the bars' end faces: measured 1e-3 + 2e-16
+    detected = [r["step"] for r in rows if not np.isnan(r["gap"])]
+    window = detected[1] - detected[0]
+    # the first state where B moved by the gap: ceil(gap / (v dt)) steps (B moves rigidly at 1 m/s until it touches)
+    assert window == int(np.ceil((1e-3 - wf.gap_margin) / (1.0 * wf.dt)))
+    first = next(r["step"] for r in rows if r["contacts"])
+    assert first == next(r["step"] for r in ref if r["contacts"])      # not missed, not late
+    assert first in detected and first >= detected[1]
+    assert [r["contact_force"] for r in rows] == [r["contact_force"] for r in ref]

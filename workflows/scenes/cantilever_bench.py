@@ -13,9 +13,10 @@ compute_time over ``--detect-steps`` steps from just before the impact) against 
 surface nodes, five mesh sizes: the DEM app's own detect_time / broad_phase_time (inside the detection,
 the Verlet-list rebuilds counted apart), the median of ``--repeats`` repeats, in microseconds per step
 and per surface node per step, and the exponent of a least-squares fit time ~ nodes^p.
-A third table runs ``--overhead-steps`` steps of the scene (the fall, from t = 0: the detection runs,
-no contact yet; the energy monitor off: its kinetic / strain energies are FEM matrix products outside
-solveStep, two per step, which would count as overhead) with the apps as processes and in-process:
+A third table runs ``--overhead-steps`` steps of the scene twice, in the fall (no contact: the FEM advances
+windows of steps between detections) and from the first contact on (the bounces: a detection every step
+while the bodies touch or are close); the energy monitor off (its strain energy is one FEM product per
+step, inside the FEM's solveStep since the windows) with the apps as processes and in-process:
 overhead_fraction = 1 - (FEM solveStep + DEM solveStep time) / wall time, i.e. where the compute starts
 to dominate the round trips (their transfer time is never counted as compute). Beside the process rows,
 the floor of a step's two exchanges measured in the same AppSet right after the run: two bare Zenoh
@@ -101,39 +102,57 @@ def detection_table(sizes: list[int], penalty: float, steps: int, repeats: int) 
     return {"rows": rows, **fit}
 
 
+def timed_phase(wf: Any, phase: str, steps: int) -> dict[str, float]:
+    """Time ``steps`` steps of a built scene: from the start (after 20 warm-up steps: the DEM's first detection
+    loads its kernels) in the fall, or from the first step in contact on (the bounces: detections every step
+    while touching or close, windows in between); ms per step from the run's own timers."""
+    wf.steps = 10 ** 6
+    wf.run(20)
+    while phase == "contact" and not any(r["contacts"] for r in wf.rows):
+        wf.run(wf.n + 25)
+    start = wf.n
+    wf.steps = start + steps
+    wall, fem, dem, saved = wf.timers.wall, wf.timers.compute("fem"), wf.timers.compute("dem"), wf.dem_calls_saved
+    wf.run()
+    wall, fem, dem = wf.timers.wall - wall, wf.timers.compute("fem") - fem, wf.timers.compute("dem") - dem
+    return {"wall_ms_per_step": 1e3 * wall / steps, "fem_ms_per_step": 1e3 * fem / steps,
+            "dem_ms_per_step": 1e3 * dem / steps, "overhead_fraction": 1.0 - (fem + dem) / wall,
+            "dem_calls_per_step": 1.0 - (wf.dem_calls_saved - saved) / steps,
+            "contact_steps": sum(1 for r in wf.rows[start:] if r["contacts"])}
+
+
 def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[str, Any]]:
-    """overhead_fraction against the mesh size, apps as processes and in-process (same sizes, same run)."""
+    """overhead_fraction against the mesh size, apps as processes and in-process (same sizes, same run), in the
+    fall (no contact: windows of FEM steps between detections) and from the first contact on."""
     out = []
     for r in sizes:
         layout, refine = ("seed", 1) if r == 0 else ("fine", r)
-        row: dict[str, Any] = {"mesh": "seed 32 el." if r == 0 else f"refine {r}", "refine": r}
-        for mode in ("process", "inprocess"):
-            with AppSet(mode) as apps:
-                wf = ci.build(apps, steps=steps, refine=refine, penalty=penalty, dt=None, progress=False,
-                              stages=False, layout=layout, energy_every=10 ** 9)
-                m = wf.run()["metrics"]
-                if mode == "process":
-                    row.update(round_trip_floor(apps, wf))
-            row.update({"surface_nodes": len(wf.ids), f"{mode}_wall_ms_per_step": 1e3 * m["wall_s"] / steps,
-                        f"{mode}_fem_ms_per_step": 1e3 * m["fem_s"] / steps,
-                        f"{mode}_dem_ms_per_step": 1e3 * m["dem_s"] / steps,
-                        f"{mode}_overhead_fraction": m["overhead_fraction"]})
-        out.append(row)
-        print(f"  done: overhead, {row['mesh']}: {json.dumps(row, default=float)}", flush=True)
-    print(f"\n{'mesh':>12} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'rest':>6} "
-          f"{'2 x bare':>8} {'2 x call':>8} {'overhead':>8} | {'in-process: wall':>16} {'fem':>6} {'dem':>6} "
-          f"{'overhead':>8}   ({steps} steps from t = 0, ms per step)")
+        for phase in ("fall", "contact"):
+            row: dict[str, Any] = {"mesh": "seed 32 el." if r == 0 else f"refine {r}", "refine": r, "phase": phase}
+            for mode in ("process", "inprocess"):
+                with AppSet(mode) as apps:
+                    wf = ci.build(apps, steps=1, refine=refine, penalty=penalty, dt=None, progress=False,
+                                  stages=False, layout=layout, energy_every=10 ** 9)
+                    timing = timed_phase(wf, phase, steps)
+                    if mode == "process":
+                        row.update(round_trip_floor(apps, wf))
+                row.update({"surface_nodes": len(wf.ids), **{f"{mode}_{k}": v for k, v in timing.items()}})
+            out.append(row)
+            print(f"  done: overhead, {row['mesh']}, {phase}: {json.dumps(row, default=float)}", flush=True)
+    print(f"\n{'mesh':>12} {'phase':>7} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'rest':>6} "
+          f"{'2 x bare':>8} {'2 x call':>8} {'overhead':>8} {'DEM calls/step':>14} | {'in-process: wall':>16} "
+          f"{'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps, ms per step)")
     for row in out:
         rest = row["process_wall_ms_per_step"] - row["process_fem_ms_per_step"] - row["process_dem_ms_per_step"]
-        print(f"{row['mesh']:>12} {row['surface_nodes']:6d} | {row['process_wall_ms_per_step']:21.3f} "
+        print(f"{row['mesh']:>12} {row['phase']:>7} {row['surface_nodes']:6d} | {row['process_wall_ms_per_step']:21.3f} "
               f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} {rest:6.3f} "
               f"{2e-3 * row['bare_zenoh_us']:8.3f} {2e-3 * row['tiny_call_us']:8.3f} "
-              f"{row['process_overhead_fraction']:8.3f} | {row['inprocess_wall_ms_per_step']:16.3f} "
-              f"{row['inprocess_fem_ms_per_step']:6.3f} {row['inprocess_dem_ms_per_step']:6.3f} "
-              f"{row['inprocess_overhead_fraction']:8.3f}")
+              f"{row['process_overhead_fraction']:8.3f} {row['process_dem_calls_per_step']:14.3f} | "
+              f"{row['inprocess_wall_ms_per_step']:16.3f} {row['inprocess_fem_ms_per_step']:6.3f} "
+              f"{row['inprocess_dem_ms_per_step']:6.3f} {row['inprocess_overhead_fraction']:8.3f}")
     print("rest = wall - FEM and DEM solveStep; 2 x bare: two bare Zenoh get/reply round trips (no codec, no API), "
           "2 x call: two tiny API calls (getProperty), both p50 in the same AppSet right after the run: the floor "
-          "of a step's two exchanges")
+          "of a step's two exchanges; DEM calls/step < 1: steps inside windows (no contact could start)")
     return out
 
 

@@ -1,0 +1,84 @@
+"""Several explicit steps in one solveStep (apps/fem_app/step_window.py): the same state as one solveStep
+per step, the stop rule of the gap, the records, refused specs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from apps.fem_app.app import FemApp
+from apps.fem_app.meshes import box_mesh
+from mupif_lite import InvalidInput, Property, TimeStep
+
+DT = 1e-3
+
+
+def two_blocks(speed: float = 2.0) -> dict:
+    """A clamped block and a free block beside it, moving at ``speed`` along x (no load: rigid motion)."""
+    pa, ca = box_mesh("hexahedron", (1.0, 1.0, 1.0), (2, 2, 2))
+    pb, cb = box_mesh("hexahedron", (1.0, 1.0, 1.0), (2, 2, 2))
+    pb = pb + [3.0, 0.0, 0.0]
+    points = np.vstack([pa, pb])
+    v0 = np.zeros_like(points)
+    v0[len(pa):, 0] = speed
+    return {"mesh": {"points": points, "cells": [("hexahedron", np.vstack([ca, cb + len(pa)]))]},
+            "materials": {"m": {"young": 1e5, "poisson": 0.3, "density": 1.0}},
+            "sets": {"clamp": {"box": [[-1, -1, -1], [1e-9, 2, 2]]}, "b": {"nodes": np.arange(len(pa), len(points))},
+                     "a": {"nodes": np.arange(len(pa))}},
+            "bcs": [{"set": "clamp"}], "loads": [{"type": "body", "acceleration": [0.0, 0.0, -1.0]}],
+            "analysis": {"type": "explicit", "dt": DT}, "initial": {"velocity": v0}}
+
+
+def app_with_window(**spec) -> FemApp:
+    app = FemApp()
+    app.initialize(problem=two_blocks())
+    nodes = np.arange(app.model.n_nodes)
+    app.setProperty(Property("step_window", {"watch": nodes, "watch_body": (nodes >= 27).astype(int),
+                                             "record_sets": ["b"], "energy_every": 1, **spec}))
+    return app
+
+
+def test_a_window_of_steps_is_the_state_of_one_solvestep_per_step_bit_for_bit():
+    one = app_with_window(steps=1)
+    per_step = []
+    for n in range(1, 26):
+        one.solveStep(TimeStep(n, n * DT, DT))
+        per_step.append(one.getProperty("step_records", 0.0).value)
+    many = app_with_window(steps=25)
+    many.solveStep(TimeStep(1, DT, DT))
+    rec = many.getProperty("step_records", 0.0).value
+    assert rec["steps"] == 25 and rec["stopped"] == "steps"
+    assert np.array_equal(many.u, one.u) and many.step == one.step == 25
+    assert np.array_equal(rec["energy"], np.vstack([r["energy"] for r in per_step]))
+    assert np.array_equal(rec["mean_displacement"]["b"], np.vstack([r["mean_displacement"]["b"] for r in per_step]))
+    assert np.array_equal(rec["previous_position"], per_step[-2]["position"])
+    # the recorded energies are the app's own of that state (the kinetic one with the step's own increment)
+    fresh = app_with_window(steps=1)
+    fresh.solveStep(TimeStep(1, DT, DT))
+    assert rec["energy"][1, 1] == fresh.getProperty("strain_energy", 0.0).value
+    assert rec["energy"][1, 2] == fresh.getProperty("load_potential_energy", 0.0).value
+
+
+def test_a_window_stops_at_the_first_state_the_watched_bodies_moved_the_gap():
+    """Block b moves rigidly at 2 m/s (z falls by t^2 / 2 too), block a is clamped: the sum of the two bodies'
+    largest moves is b's, |(2 t, 0, -t^2/2)|; the window of 1000 steps stops at the first step past 0.05 m."""
+    app = app_with_window(steps=1000, gap=0.05)
+    app.solveStep(TimeStep(1, DT, DT))
+    rec = app.getProperty("step_records", 0.0).value
+    t = DT * np.arange(1, 1000)
+    expected = int(np.argmax(np.hypot(2.0 * t, 0.5 * t ** 2) >= 0.05)) + 1
+    assert rec["stopped"] == "gap" and rec["steps"] == expected == 25
+    assert app.step == 25 and app.time == pytest.approx(25 * DT, rel=1e-12)
+
+
+@pytest.mark.parametrize("spec, words", [({"steps": 0}, "steps must be an int >= 1"),
+                                         ({"gap": -1.0}, "gap must be a distance >= 0"),
+                                         ({"record_sets": ["nope"]}, "record_sets ['nope']"),
+                                         ({"watch": [0, 1], "watch_body": [0]}, "one label per watched node"),
+                                         ({"stride": 2}, "keys among")])
+def test_a_bad_step_window_is_refused_naming_the_key(spec, words):
+    app = FemApp()
+    app.initialize(problem=two_blocks())
+    with pytest.raises(InvalidInput, match=words.replace("[", r"\[").replace("]", r"\]")):
+        app.setProperty(Property("step_window", spec))
+    app.solveStep(TimeStep(1, DT, DT))            # still serving, one step as before
+    assert app.step == 1
