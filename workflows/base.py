@@ -184,7 +184,8 @@ class Workflow(Application):
 
     # --- the loop ------------------------------------------------------------------------------------
     def step(self) -> dict[str, Any]:
-        """One coupling step (the seed's ``coupler.step()``); returns its row."""
+        """One coupling step (the seed's ``coupler.step()``; it may advance several steps, a window: loop on
+        ``n``); returns its (last) row."""
         before = len(self.rows)
         self.timers.start()
         try:

@@ -288,7 +288,8 @@ class ContactCoupling(Workflow):
         rows = self.rows
         out.update(dt=getattr(self, "dt", None), dt_stable=getattr(self, "dt_stable", None),
                    dt_fem_critical=getattr(self, "dt_fem", None), dt_contact_critical=getattr(self, "dt_contact", None),
-                   penalty=self.penalty, surface_nodes=len(getattr(self, "ids", [])))
+                   penalty=self.penalty, surface_nodes=len(getattr(self, "ids", [])),
+                   detections=self.n - self.dem_calls_saved, detections_saved=self.dem_calls_saved)
         if not rows:
             return out
         e = [r for r in rows if "total_energy" in r]

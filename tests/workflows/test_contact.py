@@ -294,7 +294,7 @@ def test_cantilever_impact_undamped_conserves_energy_and_never_passes_through(ca
     wf, s, meshes = cantilever_fine
     m = s["metrics"]
     assert m["contact_force_peak"] > 1e3                   # it hit: measured 7.5 kN
-    assert m["energy_drift_rel"] < 0.01                    # the 1 % over 12000 steps: measured 2.2e-3
+    assert m["energy_drift_rel"] < 0.01                    # the 1 % over 12000 steps: measured 1.2e-3 (2.2e-3 with the kinetic energy of the previous step's load)
     assert m["max_penetration"] < 0.2 * wf.capture_depth   # measured 3.8 mm against a 50 mm capture depth
     gap = lowest_impactor_gap(wf, meshes)
     print(f"fine layout: lowest impactor node {gap:.3e} m over the cantilever's top centre line")
@@ -311,7 +311,7 @@ def test_seed_coarse_layout_with_every_crossing_at_a_node_holds_the_impactor():
     wf, s, meshes = run_cantilever("seed")
     m = s["metrics"]
     assert m["contact_force_peak"] > 1e3                   # measured 11.2 kN
-    assert m["energy_drift_rel"] < 0.01                    # over the 12000 steps: measured 1.2e-3
+    assert m["energy_drift_rel"] < 0.01                    # over the 12000 steps: measured 1.0e-3 (1.2e-3 before)
     assert m["max_penetration"] < 0.2 * wf.capture_depth   # measured 1.7 mm (capture 50 mm)
     gap = lowest_impactor_gap(wf, meshes)
     print(f"seed layout: lowest impactor node {gap:.3e} m over the cantilever's top centre line")
