@@ -61,6 +61,7 @@ def detection_table(sizes: list[int], penalty: float, steps: int, repeats: int) 
         with AppSet("inprocess") as apps:
             wf = ci.build(apps, steps=1, refine=r, penalty=penalty, dt=None, progress=False, stages=False,
                           energy_every=10 ** 9)
+            wf.windows = False            # a detection every step: the cost of one detection, not the windows' saving
             start = int(CONTACT_FROM / wf.dt)
             wf.steps = start + repeats * steps
             wf.run(start)                                          # to the impact, not timed
