@@ -14,8 +14,9 @@ surface nodes, five mesh sizes: the DEM app's own detect_time / broad_phase_time
 the Verlet-list rebuilds counted apart), the median of ``--repeats`` repeats, in microseconds per step
 and per surface node per step, and the exponent of a least-squares fit time ~ nodes^p.
 A third table runs ``--overhead-steps`` steps of the scene twice, in the fall (no contact: the FEM advances
-windows of steps between detections) and from the first contact on (the bounces: a detection every step
-while the bodies touch or are close); the energy monitor off (its strain energy is one FEM product per
+windows of steps between detections) and from the first contact on (the impactor launched at 2 m/s so that
+it hits within a few hundred steps at every size; then the bounces: a detection every step while the
+bodies touch or are close); the energy monitor off (its strain energy is one FEM product per
 step, inside the FEM's solveStep since the windows) with the apps as processes and in-process:
 overhead_fraction = 1 - (FEM solveStep + DEM solveStep time) / wall time, i.e. where the compute starts
 to dominate the round trips (their transfer time is never counted as compute). Beside the process rows,
@@ -38,6 +39,7 @@ from workflows.contact import SURFACE_OBJECT
 from . import cantilever_impact as ci
 
 CONTACT_FROM = 0.13     # s: the detection table times the steps from here (the first contact is at 0.130 s)
+CONTACT_PHASE_SPEED = 2.0   # m/s downward: the overhead table's contact phase starts a few hundred steps in
 
 
 def one_run(refine: int, penalty: float, t_end: float, mode: str) -> dict[str, Any]:
@@ -132,8 +134,10 @@ def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[st
             row: dict[str, Any] = {"mesh": "seed 32 el." if r == 0 else f"refine {r}", "refine": r, "phase": phase}
             for mode in ("process", "inprocess"):
                 with AppSet(mode) as apps:
+                    # the contact phase: the impactor given 2 m/s hits at ~0.02 s, not after 0.13 s of fall
                     wf = ci.build(apps, steps=1, refine=refine, penalty=penalty, dt=None, progress=False,
-                                  stages=False, layout=layout, energy_every=10 ** 9)
+                                  stages=False, layout=layout, energy_every=10 ** 9,
+                                  speed=CONTACT_PHASE_SPEED if phase == "contact" else 0.0)
                     timing = timed_phase(wf, phase, steps)
                     if mode == "process":
                         row.update(round_trip_floor(apps, wf))
