@@ -1,13 +1,19 @@
 """Threads of the builtin DEM engine: the threading layer and its wait policy, the default thread count, and
 a governor that measures whether the parallel step pays and runs one thread when it does not.
 
-Layer: numba's ``omp`` (GNU libgomp) with ``OMP_WAIT_POLICY=PASSIVE``: a thread that waits at the end of
-a parallel region sleeps at once instead of spinning. libgomp's default spins ~300000 iterations at every
-barrier and between regions; on a core shared with a busy process the spinner burns the time slice its
-descheduled peer needs, and each region then costs a scheduler quantum (ms) instead of microseconds — the
-30x slowdown of issue 15. Both are defaults only: a NUMBA_THREADING_LAYER or OMP_WAIT_POLICY the user set
-wins. They take effect if set before the first parallel call loads libgomp, which importing this module
-(the engine does) ensures.
+Layer: numba's ``omp`` (GNU libgomp) with ``OMP_WAIT_POLICY=PASSIVE`` and a short bounded spin
+(``GOMP_SPINCOUNT=SPIN_COUNT``): a thread that waits at a barrier or between regions spins that many
+iterations (a fraction of a millisecond), then sleeps. libgomp's default spins ~300000 iterations; on a core
+shared with a busy process the spinner burns the time slice its descheduled peer needs — the 30x slowdown of
+issue 15. Sleeping at once (spin 0) costs the idle box instead: a step has two regions, and waking a
+sleeping thread in this VM takes ~0.15 ms, so a 10k-sphere step on 2 threads took 0.91-1.56 ms with spin 0
+against 0.62-0.64 ms spinning (one-thread step 1.2 ms). Measured `bench dem --threads 1,2 --n 10000 50000
+--load`, idle box: spin 3000 / 10000 / 30000 / 300000 gave speedups 1.74 / 1.92 / 1.86 / 1.82 (10k) and
+2.37 / 2.26 / 1.97 / 2.23 (50k); with one busy process, 2 threads forced (no governor) 1.17 / 1.45 / 2.32 /
+1.94 x the one-thread time at 10k — bounded, and the governor (below) takes one thread then. These are
+defaults only: a NUMBA_THREADING_LAYER, OMP_WAIT_POLICY or GOMP_SPINCOUNT the user set wins (a user's
+OMP_WAIT_POLICY also keeps libgomp's own spin for it). They take effect if set before the first parallel
+call loads libgomp, which importing this module (the engine does) ensures.
 
 Because a multi-threaded engine's sums follow a chunking that does not depend on how many threads run it
 (parallel_step.py), its run is bit-identical on any number of threads, so the governor may switch counts
@@ -27,8 +33,13 @@ log = logging.getLogger("apps.dem_app.threads")
 MIN_BODIES_PER_THREAD = 512    # below two chunks a thread has nothing to do: such scenes run on one thread
 
 
+SPIN_COUNT = 10000             # libgomp spin iterations before a waiting thread sleeps (see the module docstring)
+
+
 def _configure_layer() -> None:
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if "OMP_WAIT_POLICY" not in os.environ:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+        os.environ.setdefault("GOMP_SPINCOUNT", str(SPIN_COUNT))
     os.environ.setdefault("KMP_BLOCKTIME", "0")       # the same for an Intel OpenMP runtime, if that is the one
     if not os.environ.get("NUMBA_THREADING_LAYER"):
         numba.config.THREADING_LAYER = "omp"
@@ -61,7 +72,8 @@ def wait_policy() -> str:
         layer = numba.threading_layer()
     except ValueError:                      # no parallel region has run yet
         layer = f"{numba.config.THREADING_LAYER} (not yet loaded)"
-    return f"layer {layer}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}"
+    return (f"layer {layer}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
+            f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', 'unset')}")
 
 
 @dataclass

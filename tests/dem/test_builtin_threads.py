@@ -143,3 +143,19 @@ def test_thread_bounds_cut_at_the_nearest_chunk_boundary():
         targets = cum[-1] * np.arange(nt + 1) / nt
         assert np.all(np.abs(cum[tb] - targets) <= 0.5 * weight.max())
     assert list(thread_bounds(2, nch * cs, start, cs)) == [0, 4, 8]
+
+
+@pytest.mark.parametrize("user_env, expected", [
+    ({}, ("PASSIVE", "10000")),                              # ours: sleep after a short bounded spin
+    ({"OMP_WAIT_POLICY": "PASSIVE"}, ("PASSIVE", "unset")),  # the user's policy wins with libgomp's own spin for it
+    ({"GOMP_SPINCOUNT": "0"}, ("PASSIVE", "0")),             # the user's spin count wins
+])
+def test_wait_policy_defaults_yield_to_what_the_user_set(user_env, expected):
+    import os
+    import subprocess
+    import sys
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")} | user_env
+    code = ("import os, apps.dem_app.thread_policy as t; "
+            "print(os.environ.get('OMP_WAIT_POLICY', 'unset'), os.environ.get('GOMP_SPINCOUNT', 'unset'), t.SPIN_COUNT)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+    assert tuple(out[:2]) == expected and out[2] == "10000"
