@@ -10,10 +10,12 @@ minor page faults per call (``getrusage``: all threads of the process). ``--hold
 call's field alive during the next call (a caller that holds what it got), the default drops it first
 (what the bench does).
 
-Two echo apps are called in turns: ``deferred`` (the server as it is: the reply is sent first and the
+Three echo apps are called in turns: ``deferred`` (the server as it is: the reply is sent first and the
 payload copied into shared memory while it travels, the caller waits for the copy in ``resolve``) and
 ``eager`` (the same server with the copy done before the reply is sent, the order of the previous
-version), so both are measured under the same load. ``--interleave`` runs what
+version), so both are measured under the same load; ``lent``: the same server as ``deferred`` with the field an
+output array the app produced (``initialize(rows=...)``), lent without any copy (the interleaved setField then
+goes to another field, so the lent one stays unchanged). ``--interleave`` runs what
 ``mupif-lite bench transport`` runs between two API getFields (a setField, the best and the naive plain
 socket moving the same bytes both ways) and times the best socket's get in the same turns.
 Medians over ``--calls`` calls per mode, and the median number of page faults per call on each side.
@@ -80,6 +82,7 @@ def _serve(argv: list[str]) -> int:
         setattr(owner, name, wrapper)
     timed(codec, "json_bytes", "header_start", None)
     timed(shm.ShmArena, "alloc", "alloc_start", "alloc_end")
+    timed(shm.ShmArena, "lend", "lend_start", "lend_end")
     timed(server.Server, "_dispatch", None, "dispatch_end")
     encode_deferred = server.encode_deferred
 
@@ -156,6 +159,7 @@ _STAGES = [  # (label, from, to)
     ("app: parse request, getField dispatch", "received", "dispatch_end"),
     ("app: encode walk (tree, descriptors)", "dispatch_end", "alloc_start"),
     ("app: arena chunk alloc", "alloc_start", "alloc_end"),
+    ("app: lend an output array (ticket)", "lend_start", "lend_end"),
     ("app: header JSON + message join", "header_start", "encoded"),
     ("app: copy the payload into the chunk", "copy_start", "copy_end"),
     ("app: query.reply (hand to Zenoh)", "reply_start", "reply_end"),
@@ -188,7 +192,7 @@ def measure(mb: float, calls: int, hold: bool, interleave: bool, modes: list[str
     procs: dict[str, Any] = {}
     tcp_proc, tcp = _start_tcp_reference()
     values = np.random.rand(int(mb * 2 ** 20) // 24, 3)
-    field = Field("displacement", values)
+    field, force = Field("displacement", values), Field("external_force", values)
     flat = values.ravel()
     rec: dict[str, int] = {}
     caller: dict[str, list[dict[str, int]]] = {m: [] for m in modes}
@@ -198,7 +202,10 @@ def measure(mb: float, calls: int, hold: bool, interleave: bool, modes: list[str
         for m in modes:
             procs[m] = _start_app(node, f"stages-{m}", outs[m], m == "eager")
             apps[m] = AppProxy(f"stages-{m}", node)
-            apps[m].setField(field)
+            if m == "lent":
+                apps[m].initialize(rows=len(values))
+            else:
+                apps[m].setField(field)
             for _ in range(5):
                 apps[m].getField("displacement", 0.0)
             apps[m]._queriers = {t: _TimedQuerier(q, rec) for t, q in apps[m]._queriers.items()}
@@ -207,7 +214,7 @@ def measure(mb: float, calls: int, hold: bool, interleave: bool, modes: list[str
         for _ in range(calls):
             for m in modes:
                 if interleave:  # what the transport bench runs between two API getFields
-                    apps[m].setField(field)
+                    apps[m].setField(force if m == "lent" else field)
                     t0 = time.perf_counter()
                     tcp.get(flat.nbytes)
                     tcp_s.append(time.perf_counter() - t0)
@@ -241,17 +248,22 @@ def measure(mb: float, calls: int, hold: bool, interleave: bool, modes: list[str
         result["tcp_get_us"] = float(np.median(tcp_s) * 1e6)
     for m in modes:
         with open(outs[m]) as f:
-            app_records = [r for r in json.load(f) if "copy_start" in r][-calls:]
+            app_records = [r for r in json.load(f) if "copy_start" in r or "lend_end" in r][-calls:]
         os.unlink(outs[m])
         merged = [{**a, **c, "app_faults": a["faults"], "caller_faults": c["faults"]}
                   for a, c in zip(app_records, caller[m])]
         total = float(np.median([(r["returned"] - r["sent"]) / 1e3 for r in merged]))
         result["modes"][m] = {
-            "stages_us": {label: float(np.median([(r[b] - r[a]) / 1e3 for r in merged])) for label, a, b in _STAGES},
+            "stages_us": {label: float(np.median([(r[b] - r[a]) / 1e3 for r in merged])) if a in merged[0] and b in merged[0]
+                          else None for label, a, b in _STAGES},
             "total_us": total, "MBps": values.nbytes / total,
             "app_faults_per_call": float(np.median([r["app_faults"] for r in merged])),
             "caller_faults_per_call": float(np.median([r["caller_faults"] for r in merged]))}
     return result
+
+
+def _us(x: float | None) -> str:
+    return f"{x:10.1f}" if x is not None else f"{'-':>10}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hold", action="store_true", help="keep the previous call's field alive during the next")
     p.add_argument("--interleave", action="store_true",
                    help="run what the transport bench runs between two getFields (setField, plain sockets)")
-    p.add_argument("--modes", nargs="+", choices=("eager", "deferred"), default=["eager", "deferred"])
+    p.add_argument("--modes", nargs="+", choices=("eager", "deferred", "lent"), default=["eager", "deferred", "lent"])
     p.add_argument("--json", help="write the result to this file")
     a = p.parse_args(argv)
     r = measure(a.mb, a.calls, a.hold, a.interleave, a.modes)
@@ -273,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{', previous field held' if a.hold else ''}; medians in us")
     print(f"  {'stage':<46}" + "".join(f"{m:>10}" for m in a.modes))
     for label, _, _ in _STAGES:
-        print(f"  {label:<46}" + "".join(f"{r['modes'][m]['stages_us'][label]:10.1f}" for m in a.modes))
+        print(f"  {label:<46}" + "".join(_us(r['modes'][m]['stages_us'][label]) for m in a.modes))
     print(f"  {'total (caller sends -> getField returns)':<46}" + "".join(f"{r['modes'][m]['total_us']:10.1f}" for m in a.modes))
     print(f"  {'minor page faults per call: app / caller':<46}" + "".join(
         f"{r['modes'][m]['app_faults_per_call']:>5.0f} /{r['modes'][m]['caller_faults_per_call']:>2.0f}" for m in a.modes))

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass, field
 from enum import Enum
 from typing import Any
 
+import numpy as np
+
 from .errors import InvalidInput, UnknownQuantity
 from .field import Field
 from .property import Property
@@ -146,6 +148,10 @@ class Application:
     tree of dicts, lists, arrays and scalars: the codec's types, so it crosses the wire and goes into an HDF5
     checkpoint as it is) and ``setProperty(Property("state", tree), objectID)`` restores it, also in a fresh
     app initialised as the first one was (a checkpoint resumed in new processes).
+
+    Output values an app returns from getField are best written into :meth:`output_array` and then
+    published (:meth:`publish`): served on a host with shared memory, getField then hands the caller a read-only view
+    of them without any copy (in-process, or without shared memory, they are ordinary arrays).
     """
 
     app_name: str = "application"
@@ -161,6 +167,34 @@ class Application:
         self.last_error = ""
         self.compute_time = 0.0
         self._snapshots: dict[Any, Any] = {}
+        self._arrays: Any = None  # where output_array allocates (the server's node), None: ordinary arrays
+
+    # --- output arrays -------------------------------------------------------------------------------
+    def use_output_arrays(self, source: Any) -> None:
+        """Allocate :meth:`output_array` from ``source`` (an object with ``output_array(shape, dtype)`` and
+        ``publish(a)``; the server passes its node, whose shared-memory arena lends published arrays)."""
+        self._arrays = source
+
+    def output_array(self, shape: int | tuple[int, ...], dtype: Any = float) -> Any:
+        """A new writable array for values this app will return; in the app's shared-memory arena when it is
+        served with one (else an ordinary ``numpy.empty``). Write it, then :meth:`publish` it.
+
+        >>> app = Application(); u = app.output_array((2, 3)); u[:] = 1.0
+        >>> app.publish(u).flags.writeable
+        False
+        """
+        a = self._arrays.output_array(shape, dtype) if getattr(self, "_arrays", None) is not None else None
+        return np.empty(shape, dtype) if a is None else a
+
+    def publish(self, a: Any) -> Any:
+        """Make ``a`` read-only and return it. A published output array is lent to callers by reference:
+        **never write it again** (a caller may hold it; its view must not change) — write the next version
+        into a new :meth:`output_array` (its memory is reused once no caller holds the old one and the app
+        has dropped it)."""
+        if getattr(self, "_arrays", None) is not None:
+            return self._arrays.publish(a)
+        a.flags.writeable = False
+        return a
 
     # --- the API -----------------------------------------------------------------------------------
     def initialize(self, **params: Any) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import socket
 import subprocess
 import sys
@@ -15,6 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .field import Field
+from .timestep import TimeStep
 from .frames import decode_value, encode_value, parse_request, request_frame
 from .launch import Launcher
 from .tcp_reference import Client
@@ -29,8 +31,11 @@ TARGETS = [("getfield_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0),
 
 def interleaved_medians(fns: dict[str, Callable[[], Any]], min_reps: int, budget_s: float) -> dict[str, float]:
     """Median time of each function, run in turns (one call of each per round) so that load changes on a
-    shared machine hit all of them alike. Each runs once to warm up, then ``min_reps`` times or, for
-    fast ones, as often as fits in ``budget_s``; a function slower than ``budget_s`` counts its warm-up."""
+    shared machine hit all of them alike; the order is shuffled every round (seeded) so that the work a
+    call leaves behind in another process (Pyro5's server freeing a million-element list after it replied)
+    lands on every function alike, not always on the one after it. Each runs once to warm up, then
+    ``min_reps`` times or, for fast ones, as often as fits in ``budget_s``; a function slower than
+    ``budget_s`` counts its warm-up."""
     warm = {}
     for name, fn in fns.items():
         t0 = time.perf_counter()
@@ -38,8 +43,10 @@ def interleaved_medians(fns: dict[str, Callable[[], Any]], min_reps: int, budget
         warm[name] = time.perf_counter() - t0
     reps = {name: max(min_reps, min(200, int(budget_s / max(t, 1e-6)))) for name, t in warm.items()}
     times: dict[str, list[float]] = {name: ([t] if t > budget_s else []) for name, t in warm.items()}
+    order, shuffle = list(fns.items()), random.Random(0).shuffle
     for round_ in range(max(reps.values())):
-        for name, fn in fns.items():
+        shuffle(order)
+        for name, fn in order:
             if len(times[name]) < reps[name]:
                 t0 = time.perf_counter()
                 fn()
@@ -135,28 +142,49 @@ def _serve_raw(key: str, endpoints: list[str]) -> None:
         node.close()
 
 
+# the rows: (key in the metrics, pattern printed, the API function's and the socket's names in the timings)
+ROWS = [("getfield", "getField", "api_get", "tcp_get"), ("getfield_new", "getField new", "api_new", "tcp_new"),
+        ("getfield_copy", "getField copy", "api_copy", "tcp_get"), ("setfield", "setField", "api_set", "tcp_set")]
+
+
 def _throughput(app, tcp: Client, pyro, label: str) -> list[dict[str, Any]]:
+    """The rows of one size. The echo app holds ``displacement`` as an output array it produced (a solver's
+    result: lent to the caller, no copy) and ``external_force`` as it was given by setField (the caller's
+    shared memory: copied into a reply chunk on each getField, as any array an app did not publish)."""
     nbytes = SIZES[label]
     values = np.random.rand(nbytes // 24, 3)
-    field = Field("displacement", values)
+    field, force = Field("displacement", values), Field("external_force", values)
+    step = [TimeStep(1, 1.0, 1.0)]
+
+    def api_new() -> Any:  # one round trip: the app writes displacement + 1.0 into a new output array, replies it
+        step[0] = step[0].next()
+        return app.batch([("solveStep", step[0]), ("getField", "displacement", step[0].time)])[1]
     flat = values.ravel()
     fns: dict[str, Callable[[], Any]] = {
-        "api_get": lambda: app.getField("displacement", 0.0), "api_set": lambda: app.setField(field),
-        "tcp_get": lambda: tcp.get(flat.nbytes), "tcp_set": lambda: tcp.set(flat),
+        "api_get": lambda: app.getField("displacement", 0.0), "api_new": api_new,
+        "api_copy": lambda: app.getField("external_force", 0.0), "api_set": lambda: app.setField(force),
+        "tcp_get": lambda: tcp.get(flat.nbytes), "tcp_new": lambda: tcp.get_new(flat.nbytes),
+        "tcp_set": lambda: tcp.set(flat),
         "naive_get": lambda: tcp.get_naive(flat.nbytes), "naive_set": lambda: tcp.set_naive(flat)}
     if pyro is not None and nbytes <= PYRO5_MAX_BYTES:
         fns.update({"pyro5_list_get": lambda: pyro.get_list(flat.nbytes), "pyro5_list_set": lambda: pyro.set_list(flat),
                     "pyro5_bytes_get": lambda: pyro.get_bytes(flat.nbytes), "pyro5_bytes_set": lambda: pyro.set_bytes(flat)})
-    app.setField(field)  # getField returns what was set
+    app.setField(field)
+    app.solveStep(step[0])  # displacement + 1.0, now an output array of the app
+    app.setField(force)
     t = interleaved_medians(fns, min_reps=3 if pyro is not None else 5, budget_s=float(np.clip(nbytes / 4e7, 0.3, 2.0)))
     rows = []
-    for pattern, op in (("getField", "get"), ("setField", "set")):
-        mbps = {k[:-4]: values.nbytes / v / 1e6 for k, v in t.items() if k.endswith("_" + op)}
-        row = {"pattern": pattern, "size": label, "bytes": values.nbytes, "api_MBps": mbps["api"],
-               "tcp_MBps": mbps["tcp"], "tcp_naive_MBps": mbps["naive"],
-               "pyro5_list_MBps": mbps.get("pyro5_list"), "pyro5_bytes_MBps": mbps.get("pyro5_bytes")}
+    for key, pattern, api, ref in ROWS:
+        op = ref.rpartition("_")[2]
+        plain = key in ("getfield", "setfield")  # the naive socket and Pyro5 move the same bytes as these rows
+        mbps = {name: values.nbytes / t[name] / 1e6 for name in (f"naive_{op}", f"pyro5_list_{op}", f"pyro5_bytes_{op}")
+                if plain and name in t}
+        row = {"pattern": pattern, "key": key, "size": label, "bytes": values.nbytes,
+               "api_MBps": values.nbytes / t[api] / 1e6, "tcp_MBps": values.nbytes / t[ref] / 1e6,
+               "tcp_naive_MBps": mbps.get(f"naive_{op}"), "pyro5_list_MBps": mbps.get(f"pyro5_list_{op}"),
+               "pyro5_bytes_MBps": mbps.get(f"pyro5_bytes_{op}")}
         row["ratio"] = row["api_MBps"] / row["tcp_MBps"]
-        row["ratio_naive"] = row["api_MBps"] / row["tcp_naive_MBps"]
+        row["ratio_naive"] = row["api_MBps"] / row["tcp_naive_MBps"] if row["tcp_naive_MBps"] else None
         rows.append(row)
     return rows
 
@@ -171,7 +199,7 @@ def run(sizes: list[str] | None = None, rpc_calls: int = 3000, pyro5: bool = Tru
     try:
         with Launcher() as run_:
             app = run_.start("echo", name=f"bench-echo-{int(time.time() * 1e3) % 100000}")
-            app.initialize()
+            app.initialize(advance=True)  # each solveStep writes a new displacement version (the getField new rows)
             bare = BareZenoh(run_.node)
             try:
                 for label in sizes:
@@ -189,9 +217,10 @@ def run(sizes: list[str] | None = None, rpc_calls: int = 3000, pyro5: bool = Tru
         if pyro is not None:
             pyro.close()
     for row in rows:
-        key = f"{row['pattern'].lower()}_{row['size']}"
+        key = f"{row['key']}_{row['size']}"
         metrics[f"{key}_ratio"] = row["ratio"]
-        metrics[f"{key}_ratio_naive"] = row["ratio_naive"]
+        if row["ratio_naive"] is not None:
+            metrics[f"{key}_ratio_naive"] = row["ratio_naive"]
         if row["pyro5_list_MBps"]:
             metrics[f"{key}_vs_pyro5"] = row["api_MBps"] / row["pyro5_list_MBps"]
             metrics[f"{key}_vs_pyro5_bytes"] = row["api_MBps"] / row["pyro5_bytes_MBps"]
@@ -214,12 +243,19 @@ def _fmt(x: float | None) -> str:
 def print_table(result: dict[str, Any]) -> None:
     print("MB/s; TCP = best plain socket (sendall(memoryview) / recv_into a reused array), naive = tobytes / new "
           "bytearray; Pyro5 = serpent, {'arr': a.tolist()} and raw bytes")
-    print(f"{'pattern':<9} {'size':>5} {'API':>9} {'TCP':>9} {'naive':>9} {'Pyro5':>9} {'P5 bytes':>9} "
+    print("getField: a field the app produced in an output array and has not changed since (the socket server's "
+          "source array does not change either): lent, no copy (API) / 2 kernel copies (socket)")
+    print("getField new: the app writes a new version (previous + 1.0) just before each reply, so does the socket "
+          "server (two arrays in turn); API 0 copies + the write, socket 2 copies + the write")
+    print("getField copy: a field the app did not publish (what setField gave it): 1 copy into shared memory, "
+          "against the same socket get; setField: 1 copy (the caller's, into shared memory)")
+    print(f"{'pattern':<13} {'size':>5} {'API':>9} {'TCP':>9} {'naive':>9} {'Pyro5':>9} {'P5 bytes':>9} "
           f"{'API/TCP':>8} {'API/naive':>9} {'API/Pyro5':>9}")
     for r in result["rows"]:
         vs_pyro = f"{r['api_MBps'] / r['pyro5_list_MBps']:9.0f}" if r["pyro5_list_MBps"] else f"{'-':>9}"
-        print(f"{r['pattern']:<9} {r['size']:>5} {_fmt(r['api_MBps'])} {_fmt(r['tcp_MBps'])} {_fmt(r['tcp_naive_MBps'])} "
-              f"{_fmt(r['pyro5_list_MBps'])} {_fmt(r['pyro5_bytes_MBps'])} {r['ratio']:8.2f} {r['ratio_naive']:9.2f} {vs_pyro}")
+        vs_naive = f"{r['ratio_naive']:9.2f}" if r["ratio_naive"] else f"{'-':>9}"
+        print(f"{r['pattern']:<13} {r['size']:>5} {_fmt(r['api_MBps'])} {_fmt(r['tcp_MBps'])} {_fmt(r['tcp_naive_MBps'])} "
+              f"{_fmt(r['pyro5_list_MBps'])} {_fmt(r['pyro5_bytes_MBps'])} {r['ratio']:8.2f} {vs_naive} {vs_pyro}")
     m = result["metrics"]
     print(f"tiny call p50 / p99 (us): API {m['rpc_p50_us']:.0f} / {m['rpc_p99_us']:.0f}; bare Zenoh get/reply, same "
           f"topology {m['zenoh_rpc_p50_us']:.0f} / {m['zenoh_rpc_p99_us']:.0f}; plain TCP {m['tcp_rpc_p50_us']:.0f} / "
@@ -228,6 +264,10 @@ def print_table(result: dict[str, Any]) -> None:
     print(f"  rpc_overhead_us = {m['rpc_overhead_us']:.0f} (API p50 - bare Zenoh p50; of it rpc_codec_us = "
           f"{m['rpc_codec_us']:.0f}: the same get/reply with the API's frames on both sides, p50 {m['zenoh_codec_rpc_p50_us']:.0f})"
           + (f"; rpc_p50_vs_pyro5 = {m['rpc_p50_vs_pyro5']:.2f} (ours / Pyro5's)" if "rpc_p50_vs_pyro5" in m else ""))
+    for size in ("8MB", "64MB"):
+        if f"getfield_new_{size}_ratio" in m:
+            print(f"  {size}: getfield_new_{size}_ratio = {m[f'getfield_new_{size}_ratio']:.2f}, getfield_copy_{size}_ratio = "
+                  f"{m[f'getfield_copy_{size}_ratio']:.2f} (no target: the rows above them, explained in the header)")
     for key, op, target in TARGETS:
         if key in m:
             ok = m[key] >= target if op == ">=" else m[key] <= target

@@ -9,7 +9,9 @@ where the tree is JSON with tagged objects: ``{"$nd": i}`` (array buffer i), ``{
 ``{"$mesh": {...}}``, ``{"$meshref": hash}``, ``{"$ts": {...}}``, ``{"$prop": {...}}``, ``{"$f": "nan"}``
 (non-finite floats), ``{"$t": [...]}`` (tuple). Only numeric and boolean dtypes travel. With
 ``"shm": {"seg", "off", "len", "gen"}`` in the header the buffers are not in the message but in that
-shared-memory chunk, offsets counted from its start (:mod:`mupif_lite.shm`).
+shared-memory chunk, offsets counted from its start (:mod:`mupif_lite.shm`). A buffer descriptor with its own
+``"shm"`` reference (``{..., "at"}``) is a sender's published output array lent where it lies (no copy at
+all; its ``offset`` counts from that reference's bytes).
 
 Meshes: :func:`encode` takes ``known_meshes`` (hashes the receiver already holds) and writes a
 ``$meshref`` for those; :func:`decode` resolves references from ``mesh_cache`` and adds every mesh it
@@ -205,12 +207,17 @@ def encode(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], 
 
 
 def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callable[[int], tuple | None] | None = None,
-                    sent_meshes: set[str] | None = None) -> tuple[bytes, Callable[[], None] | None]:
+                    sent_meshes: set[str] | None = None,
+                    lend: Callable[[np.ndarray], dict | None] | None = None) -> tuple[bytes, Callable[[], None] | None]:
     """:func:`encode` that leaves the copy into a shared-memory chunk to the caller: ``(message, fill)``
     where ``fill`` (None when nothing went to shared memory) writes the buffers into the chunk and calls
     its ``done(complete)``. A sender sends the message first and fills while it travels: the receiver's
     :meth:`ShmMaps.resolve <mupif_lite.shm.ShmMaps.resolve>` waits for the payload when the chunk came
-    from an allocator with ``deferred`` (``(ref, view, done)``); ``fill`` must be called in any case."""
+    from an allocator with ``deferred`` (``(ref, view, done)``); ``fill`` must be called in any case.
+
+    ``lend(array)`` may return a shared-memory reference for an array that already lies in the sender's
+    shared memory, published (:meth:`ShmArena.lend <mupif_lite.shm.ShmArena.lend>`): that buffer is neither
+    copied nor inlined, its descriptor carries the reference."""
     if is_plain(obj):  # JSON as it is (most small calls): no walk that rebuilds it
         header = json_bytes({"v": 1, "body": obj, "buffers": []})
         return b"".join((MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7])), None
@@ -220,18 +227,25 @@ def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callabl
         sent_meshes.update(w.sent_meshes)
     offset = 0
     descs = []
+    buffers = []  # (array, descriptor) of the buffers the message carries (inline or in a chunk)
     for a in w.buffers:
-        descs.append({"dtype": a.dtype.str, "shape": list(a.shape), "offset": offset, "nbytes": a.nbytes})
-        offset += (a.nbytes + 7) & ~7
+        d = {"dtype": a.dtype.str, "shape": list(a.shape), "offset": 0, "nbytes": a.nbytes}
+        descs.append(d)
+        lent = lend(a) if lend is not None else None
+        if lent is not None:
+            d["shm"] = lent
+        else:
+            d["offset"] = offset
+            offset += (a.nbytes + 7) & ~7
+            buffers.append((a, d))
     chunk = shm(offset) if shm is not None and offset else None
     if chunk is not None:
         ref, view, *done = chunk
-        buffers = w.buffers
 
         def fill() -> None:
             complete = False
             try:
-                for a, d in zip(buffers, descs):
+                for a, d in buffers:
                     if a.nbytes:
                         view[d["offset"]:d["offset"] + a.nbytes] = memoryview(a).cast("B")
                 complete = True
@@ -247,7 +261,7 @@ def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callabl
         return b"".join((MAGIC, struct.pack("<I", len(header)), header)), fill
     header = json_bytes({"v": 1, "body": body, "buffers": descs})
     parts: list[bytes | memoryview] = [MAGIC, struct.pack("<I", len(header)), header, _PADS[(-(8 + len(header))) & 7]]
-    for a in w.buffers:
+    for a, _ in buffers:
         parts.append(memoryview(a).cast("B") if a.nbytes else b"")
         parts.append(_PADS[(-a.nbytes) & 7])
     return b"".join(parts), None
@@ -255,9 +269,10 @@ def encode_deferred(obj: Any, known_meshes: set[str] | None = None, shm: Callabl
 
 class _Reader:
     def __init__(self, data: bytes | bytearray | memoryview, descs: Any, base: int, mesh_cache: dict[str, Mesh] | None,
-                 copy: bool):
+                 copy: bool, shm: Callable[[Any], np.ndarray] | None = None):
         self.data = memoryview(data)
         self.base = base
+        self.shm = shm
         self.cache = mesh_cache if mesh_cache is not None else {}
         self.copy = copy
         if not isinstance(descs, list):
@@ -265,8 +280,8 @@ class _Reader:
         self.arrays: list[np.ndarray] = [self._buffer(i, d) for i, d in enumerate(descs)]
 
     def _buffer(self, i: int, d: Any) -> np.ndarray:
-        if type(d) is not dict or d.keys() != _DESC_KEYS:
-            raise CodecError(f"buffer {i}: descriptor must have dtype, shape, offset, nbytes")
+        if type(d) is not dict or (d.keys() != _DESC_KEYS and d.keys() != _LENT_DESC_KEYS):
+            raise CodecError(f"buffer {i}: descriptor must have dtype, shape, offset, nbytes[, shm]")
         dt, shape, off, nb = d["dtype"], d["shape"], d["offset"], d["nbytes"]
         if dt not in _ALLOWED_DTYPES:
             raise CodecError(f"buffer {i}: dtype {dt!r} not allowed")
@@ -278,10 +293,14 @@ class _Reader:
         count = math.prod(shape)
         if count * dtype.itemsize != nb:
             raise CodecError(f"buffer {i}: shape {shape} of {dt} needs {count * dtype.itemsize} bytes, header says {nb}")
-        start = self.base + off
-        if start + nb > len(self.data):
-            raise CodecError(f"buffer {i}: bytes {start}..{start + nb} lie beyond the message end {len(self.data)}")
-        a = np.frombuffer(self.data, dtype=dtype, count=count, offset=start).reshape(shape)
+        data, start = self.data, self.base + off
+        if "shm" in d:  # lent where it lies in the sender's shared memory
+            if self.shm is None:
+                raise CodecError(f"buffer {i} is in shared memory, which this receiver does not read")
+            data, start = self.shm(d["shm"]), off
+        if start + nb > len(data):
+            raise CodecError(f"buffer {i}: bytes {start}..{start + nb} lie beyond the end of its bytes ({len(data)})")
+        a = np.frombuffer(data, dtype=dtype, count=count, offset=start).reshape(shape)
         return a.copy() if self.copy else a
 
     def tree(self, node: Any) -> Any:
@@ -390,6 +409,7 @@ def _learn_quantity(name: str, unit: Any, component_shape: tuple[int, ...] | Non
 
 
 _DESC_KEYS = frozenset(("dtype", "shape", "offset", "nbytes"))
+_LENT_DESC_KEYS = _DESC_KEYS | {"shm"}
 _HEADER_KEYS = ({"v", "body", "buffers"}, {"v", "body", "buffers", "shm"})
 
 
@@ -422,7 +442,7 @@ def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | N
         if shm is None:
             raise CodecError("the message's buffers are in shared memory, which this receiver does not read")
         mv, base = memoryview(shm(header["shm"])), 0
-    reader = _Reader(mv, header["buffers"], base, mesh_cache, copy)
+    reader = _Reader(mv, header["buffers"], base, mesh_cache, copy, shm)
     try:
         return reader.tree(header["body"])
     except RecursionError:

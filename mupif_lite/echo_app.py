@@ -1,6 +1,7 @@
 """A small real app for transport tests and benchmarks: it keeps the fields it is given, returns
-fields of a requested size, sleeps in ``solveStep`` for ``tstep.dt`` seconds when asked to, and raises
-on request. ``python -m mupif_lite.echo_app`` serves it."""
+fields of a requested size, sleeps in ``solveStep`` for ``tstep.dt`` seconds when asked to, raises
+on request, and with ``advance`` produces a new version of its displacement in every ``solveStep`` (in an
+output array: getField lends it without a copy). ``python -m mupif_lite.echo_app`` serves it."""
 from __future__ import annotations
 
 import time
@@ -26,6 +27,16 @@ class EchoApp(Application):
            [3., 4., 5.]])
     >>> app.getProperty("kinetic_energy", 0.0).value     # the sum of the squared values, for checks
     55.0
+
+    With ``advance``, each solveStep writes displacement + dt into a new output array (the old version,
+    which a caller may hold, is never written again):
+
+    >>> app.initialize(rows=2, advance=True)
+    >>> old = app.getField("displacement", 0.0).values
+    >>> app.solveStep(TimeStep(1, 0.5, 0.5)); app.getField("displacement", 0.5).values[0]
+    array([0.5, 1.5, 2.5])
+    >>> old[0], old.flags.writeable
+    (array([0., 1., 2.]), False)
     """
 
     app_name = "echo"
@@ -44,21 +55,31 @@ class EchoApp(Application):
         self.fail_at_step: int | None = None
         self.steps_done = 0
         self.dt = 1.0
+        self.advance = False
 
     def _initialize(self, rows: int = 0, sleep_in_solve: bool = False, fail_at_step: int | None = None,
-                    **unknown: Any) -> None:
+                    advance: bool = False, **unknown: Any) -> None:
         if unknown:
-            raise InvalidInput(f"echo.initialize: unknown parameters {sorted(unknown)}; accepted: rows, sleep_in_solve, fail_at_step")
+            raise InvalidInput(f"echo.initialize: unknown parameters {sorted(unknown)}; "
+                               "accepted: rows, sleep_in_solve, fail_at_step, advance")
         self.sleep_in_solve = bool(sleep_in_solve)
         self.fail_at_step = fail_at_step
+        self.advance = bool(advance)
         if rows:
-            self.fields["displacement"] = Field("displacement", np.arange(rows * 3, dtype=float).reshape(rows, 3))
+            values = self.output_array((rows, 3))
+            values[:] = np.arange(rows * 3, dtype=float).reshape(rows, 3)
+            self.fields["displacement"] = Field("displacement", self.publish(values))
 
     def _solve_step(self, tstep: TimeStep) -> None:
         if self.sleep_in_solve:
             time.sleep(tstep.dt)
         if self.fail_at_step is not None and tstep.number == self.fail_at_step:
             raise InstabilityError(f"echo: NaN in displacement at step {tstep.number} (requested failure)")
+        u = self.fields.get("displacement")
+        if self.advance and u is not None:  # a new version, never the one a caller may hold
+            values = self.output_array(u.values.shape, u.values.dtype)
+            np.add(u.values, tstep.dt, out=values)
+            self.fields["displacement"] = Field("displacement", self.publish(values), u.location, u.unit, tstep.time)
         self.steps_done += 1
 
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:

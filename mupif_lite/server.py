@@ -66,6 +66,9 @@ class Server:
         # the request frames of every argument-free call, from callers with and without our shm token
         self._known_frames = {request_frame(m, token): (m, bool(token) and node.shm_enabled)
                               for m in CALL_METHODS for token in {"", SHM_TOKEN}}
+        self._lend = node.shm_lend(REPLY_PICKUP_S)  # published output arrays go by reference, no copy
+        if node.shm_enabled and hasattr(app, "use_output_arrays"):
+            app.use_output_arrays(node)
         self._queryable = node.session.declare_queryable(self.key)
         self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
         self._thread = threading.Thread(target=self._serve_queries, name=f"serve-{name}", daemon=True)
@@ -127,7 +130,8 @@ class Server:
                 if out is None:  # a large payload is copied into shared memory after the reply is sent,
                     # while it travels and the caller decodes its header (the caller waits for the copy)
                     out, fill = encode_deferred({"ok": result}, known_meshes=caller_meshes,
-                                                shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True) if reply_shm else None)
+                                                shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True) if reply_shm else None,
+                                                lend=self._lend if reply_shm else None)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:

@@ -18,6 +18,14 @@ reclaims chunks held by dead processes and chunks it abandons (a call whose app 
 receiver cannot exhaust the arena; a full arena makes the sender fall back to inline bytes, it never
 blocks.
 
+Output arrays (:meth:`ShmArena.output_array`) are chunks an app writes its results into: once
+published (:meth:`ShmArena.publish`: read-only, never written again) they are *lent*, not copied
+(:meth:`ShmArena.lend`): each hand-out gets a ticket, a header-only chunk that carries the hand-off state
+above, and the reference ``{"seg", "off": ticket, "len", "gen", "at": offset of the data}``. Any number of
+tickets may lend one output chunk at a time; the chunk returns to the free list once the app has dropped
+every array on it and every ticket is back (returned, its holder dead, or never picked up in time), so a
+view a caller holds never changes: an app that produces a new version writes a new output array.
+
 Zenoh's own segments (``*.zenoh``) are cleaned too: ownership is read from ``/proc/<pid>/maps``; a
 process removes the segments it maps when it shuts down, and a launcher removes segments no live
 process maps after one of its children died (a SIGKILL leaves them behind).
@@ -25,11 +33,14 @@ process maps after one of its children died (a SIGKILL leaves them behind).
 from __future__ import annotations
 
 import atexit
+import bisect
+import collections
 import ctypes
 import functools
 import glob
 import hashlib
 import itertools
+import math
 import mmap
 import os
 import re
@@ -47,6 +58,7 @@ from .futex import load32, store32, wait_while, wake
 SHM_DIR = "/dev/shm"
 SHM_GLOBS = (f"{SHM_DIR}/*.zenoh", f"{SHM_DIR}/mupif-lite-*.shm")
 SHM_GLOB = SHM_GLOBS[0]
+_REF_KEYS = ({"seg", "off", "len", "gen"}, {"seg", "off", "len", "gen", "at"})
 _SEGMENT_NAME = re.compile(r"mupif-lite-(\d+)-[0-9a-f]{16}\.shm")
 CHUNK_HEADER = 64
 CHUNK_ALIGN = 4096
@@ -97,7 +109,7 @@ def _token() -> str:
 SHM_TOKEN = _token()
 
 
-def pid_alive(pid: int) -> bool:
+def _signal_reaches(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -107,16 +119,21 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-def process_running(pid: int) -> bool:
-    """:func:`pid_alive` that takes a zombie for dead: an app that died stays a zombie until its launcher
-    (often the very caller waiting on it) reaps it."""
-    if not pid_alive(pid):
+def pid_alive(pid: int) -> bool:
+    """True while process ``pid`` runs. A zombie counts as dead: a process that died stays a zombie until
+    its parent (often the very caller waiting on it) reaps it, and it holds nothing any more."""
+    if not _signal_reaches(pid):
         return False
     try:
         with open(f"/proc/{pid}/stat") as f:
             return f.read().rpartition(")")[2].split()[0] != "Z"
+    except FileNotFoundError:
+        return False  # it went between the signal and the read
     except (OSError, IndexError):
         return True  # no /proc: trust the signal
+
+
+process_running = pid_alive  # the name the fill wait and the proxies use
 
 
 class ShmArena:
@@ -128,6 +145,14 @@ class ShmArena:
     1000
     >>> arena.alloc(2 << 20) is None        # larger than the arena: the caller sends inline
     True
+
+    An output array is written once, published, then lent to any number of receivers without a copy:
+
+    >>> out = arena.output_array((1000,)); out[:] = 7.0
+    >>> arena.publish(out) is out, out.flags.writeable
+    (True, False)
+    >>> ref = arena.lend(out); sorted(ref), ref["len"]
+    (['at', 'gen', 'len', 'off', 'seg'], 8000)
     >>> arena.close()
     """
 
@@ -141,13 +166,20 @@ class ShmArena:
             self._mm = mmap.mmap(fd, self.size)
         finally:
             os.close(fd)
+        self._base = ctypes.addressof(ctypes.c_char.from_buffer(self._mm))
         self._free: list[list[int]] = [[0, self.size]]     # [offset, size], sorted by offset
         self._out: dict[int, tuple[int, int, float]] = {}  # offset -> (size, gen, unpicked-by deadline)
         self._filling: set[int] = set()                    # offsets of deferred chunks not yet written
         self._abandoned: set[int] = set()                  # of those, the ones to take back once written
+        # output chunks: offset -> [size, tickets out, dropped by the app, published]; their offsets, sorted
+        self._outputs: dict[int, list] = {}
+        self._output_starts: list[int] = []
+        self._tickets: dict[int, int] = {}                 # ticket offset -> the output chunk it lends
+        self._dropped: collections.deque[int] = collections.deque()  # output chunks whose arrays are all gone
         self._gen = itertools.count(1)
         self._lock = threading.Lock()
         self.sent = 0
+        self.lent = 0
         # a process that exits without closing its node leaves no file (a forked child leaves its parent's alone)
         atexit.register(_unlink_at_exit, self.path, os.getpid())
 
@@ -158,22 +190,97 @@ class ShmArena:
         ``deferred``: the message may be sent before the payload is written; the result is then ``(ref,
         view, done)`` and ``done(complete)`` must be called once the view is written (a receiver waits for
         it), ``done(False)`` when writing it failed (the receiver gets a CodecError)."""
-        need = -(-(nbytes + CHUNK_HEADER) // CHUNK_ALIGN) * CHUNK_ALIGN
+        need = _chunk_bytes(nbytes)
         with self._lock:
             self._reclaim()  # first: reusing returned chunks keeps to pages already touched (a fresh page faults)
             off = self._take(need)
             if off is None:
                 return None
-            gen = next(self._gen)
-            store32(self._mm, off + FILL_WORD, 0 if deferred else _fill_mark(gen))
-            _store_state(self._mm, off, gen)
-            self._out[off] = (need, gen, time.monotonic() + expires_s if expires_s is not None else float("inf"))
+            gen = self._hand_out(off, need, expires_s, deferred)
             if deferred:
                 self._filling.add(off)
             self.sent += 1
         start = off + CHUNK_HEADER
         ref, view = {"seg": self.name, "off": off, "len": nbytes, "gen": gen}, memoryview(self._mm)[start:start + nbytes]
         return (ref, view, functools.partial(self._filled, off, gen)) if deferred else (ref, view)
+
+    def _hand_out(self, off: int, need: int, expires_s: float | None, deferred: bool) -> int:
+        gen = next(self._gen)
+        store32(self._mm, off + FILL_WORD, 0 if deferred else _fill_mark(gen))
+        _store_state(self._mm, off, gen)
+        self._out[off] = (need, gen, time.monotonic() + expires_s if expires_s is not None else float("inf"))
+        return gen
+
+    def output_array(self, shape: int | tuple[int, ...], dtype: Any = np.float64) -> np.ndarray | None:
+        """A writable array in the arena for values the process will send, or None when the arena is
+        full. Once published (:meth:`publish`) it is sent by reference (:meth:`lend`); its chunk returns to the
+        arena when every array on it is gone and no receiver holds it."""
+        dtype = np.dtype(dtype)
+        shape = (int(shape),) if isinstance(shape, (int, np.integer)) else tuple(int(n) for n in shape)
+        if any(n < 0 for n in shape):
+            raise ValueError(f"output_array: negative dimension in shape {shape}")
+        nbytes = math.prod(shape) * dtype.itemsize
+        need = _chunk_bytes(nbytes)
+        with self._lock:
+            self._reclaim()
+            off = self._take(need)
+            if off is None:
+                return None
+            self._outputs[off] = [need, 0, False, False]
+            bisect.insort(self._output_starts, off)
+        root = np.frombuffer(self._mm, dtype=np.uint8, count=nbytes, offset=off + CHUNK_HEADER)
+        weakref.finalize(root, self._dropped.append, off)  # every view's base is root: it goes with the last one
+        return root.view(dtype).reshape(shape)
+
+    def publish(self, a: np.ndarray) -> np.ndarray:
+        """Make ``a`` read-only for good; if it lies in an output array it may be lent from now on (the
+        process promises not to write that chunk again)."""
+        a.flags.writeable = False
+        with self._lock:
+            off = self._output_of(_address(a) - self._base, a.nbytes)
+            if off is not None:
+                self._outputs[off][3] = True
+        return a
+
+    def lend(self, a: np.ndarray, expires_s: float | None = None) -> dict[str, Any] | None:
+        """A reference that lets a receiver map ``a`` where it is, or None if ``a`` is not (a contiguous,
+        read-only part of) a published output array or no ticket is free. ``expires_s`` as in :meth:`alloc`."""
+        if a.flags.writeable or not a.flags.c_contiguous:
+            return None
+        at = _address(a) - self._base
+        with self._lock:
+            self._drain_dropped()
+            if len(self._out) >= self._reclaim_at:  # tickets come back by themselves; collect them now and then
+                self._reclaim()
+            off = self._output_of(at, a.nbytes)
+            if off is None or not self._outputs[off][3]:
+                return None
+            ticket = self._take(CHUNK_ALIGN, from_top=True)  # tickets at the top, outputs and payloads below
+            if ticket is None:
+                return None
+            gen = self._hand_out(ticket, CHUNK_ALIGN, expires_s, False)
+            self._tickets[ticket] = off
+            self._outputs[off][1] += 1
+            self.lent += 1
+        return {"seg": self.name, "off": ticket, "len": a.nbytes, "gen": gen, "at": at}
+
+    _reclaim_at = 64
+
+    def _output_of(self, at: int, nbytes: int) -> int | None:
+        """The output chunk that holds all of the ``nbytes`` at offset ``at``, if any (under the lock)."""
+        if not 0 <= at < self.size or not self._output_starts:
+            return None
+        i = bisect.bisect_right(self._output_starts, at) - 1
+        if i < 0:
+            return None
+        off = self._output_starts[i]
+        return off if at + nbytes <= off + self._outputs[off][0] else None
+
+    def output_bytes(self) -> int:
+        """Bytes in output chunks (held by the process's arrays or by receivers), after collecting returns."""
+        with self._lock:
+            self._reclaim()
+            return sum(entry[0] for entry in self._outputs.values())
 
     def _filled(self, off: int, gen: int, complete: bool = True) -> None:
         """The payload of a deferred chunk is written (or failed): tell its receiver (who may be waiting)."""
@@ -199,16 +306,17 @@ class ShmArena:
             self._release(off)
 
     def in_use(self) -> int:
-        """Bytes in chunks not yet returned (after collecting the returned ones)."""
+        """Bytes in chunks and tickets not yet returned by receivers (after collecting the returned ones)."""
         with self._lock:
             self._reclaim()
             return sum(size for size, _, _ in self._out.values())
 
-    def _take(self, need: int) -> int | None:
-        for block in self._free:
+    def _take(self, need: int, from_top: bool = False) -> int | None:
+        for block in (reversed(self._free) if from_top else self._free):
             if block[1] >= need:
-                off = block[0]
-                block[0] += need
+                off = block[0] + block[1] - need if from_top else block[0]
+                if not from_top:
+                    block[0] += need
                 block[1] -= need
                 if block[1] == 0:
                     self._free.remove(block)
@@ -216,17 +324,50 @@ class ShmArena:
         return None
 
     def _reclaim(self) -> None:
+        """Take back the chunks receivers returned, those held by dead processes (one liveness check per
+        holder per pass) and those never picked up in time."""
+        self._drain_dropped()
         now = time.monotonic()
+        alive: dict[int, bool] = {}
         for off, (_, gen, deadline) in list(self._out.items()):
             if off in self._filling:  # its sender is still writing it, whatever the receiver did
                 continue
             state = _load_state(self._mm, off)
-            if state == 0 or (state < 0 and not pid_alive(-state)) or (state == gen and now > deadline):
+            if state < 0:
+                holder = alive.get(state)
+                if holder is None:
+                    holder = alive[state] = pid_alive(-state)
+                if not holder:
+                    self._release(off)
+            elif state == 0 or (state == gen and now > deadline):
                 self._release(off)
+        self._reclaim_at = 2 * len(self._out) + 64
+
+    def _drain_dropped(self) -> None:
+        while self._dropped:
+            off = self._dropped.popleft()
+            entry = self._outputs[off]
+            entry[2] = True
+            if entry[1] == 0:
+                self._free_output(off)
+
+    def _free_output(self, off: int) -> None:
+        size = self._outputs.pop(off)[0]
+        self._output_starts.remove(off)
+        self._give_back(off, size)
 
     def _release(self, off: int) -> None:
         size, _, _ = self._out.pop(off)
         _store_state(self._mm, off, 0)
+        self._give_back(off, size)
+        lent = self._tickets.pop(off, None)
+        if lent is not None:
+            entry = self._outputs[lent]
+            entry[1] -= 1
+            if entry[1] == 0 and entry[2]:
+                self._free_output(lent)
+
+    def _give_back(self, off: int, size: int) -> None:
         self._free.append([off, size])
         self._free.sort()
         merged = [self._free[0]]
@@ -243,6 +384,14 @@ class ShmArena:
             self._mm.close()
         except BufferError:  # a view is still alive; the mapping goes with the process
             pass
+
+
+def _chunk_bytes(nbytes: int) -> int:
+    return -(-(nbytes + CHUNK_HEADER) // CHUNK_ALIGN) * CHUNK_ALIGN
+
+
+def _address(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
 
 
 class ShmMaps:
@@ -267,15 +416,16 @@ class ShmMaps:
     def resolve(self, ref: Any) -> np.ndarray:
         """The chunk ``ref`` names as a read-only uint8 array; the chunk is released when it (and every
         view of it) is freed."""
-        if not (isinstance(ref, dict) and set(ref) == {"seg", "off", "len", "gen"} and isinstance(ref["seg"], str)
-                and all(type(ref[k]) is int and ref[k] >= 0 for k in ("off", "len", "gen"))):
-            raise CodecError(f"shm: expected {{seg, off, len, gen}} with non-negative ints, got {str(ref)[:120]}")
+        if not (isinstance(ref, dict) and ref.keys() in _REF_KEYS and isinstance(ref["seg"], str)
+                and all(type(v) is int and v >= 0 for k, v in ref.items() if k != "seg")):
+            raise CodecError(f"shm: expected {{seg, off, len, gen[, at]}} with non-negative ints, got {str(ref)[:120]}")
         if not _SEGMENT_NAME.fullmatch(ref["seg"]):
             raise CodecError(f"shm: {ref['seg'][:80]!r} is not a mupif-lite segment name")
         mm = self._map(ref["seg"])
         off, n = ref["off"], ref["len"]
-        if off % CHUNK_ALIGN or off + CHUNK_HEADER + n > len(mm):
-            raise CodecError(f"shm: chunk {off}+{n} does not fit segment {ref['seg']} ({len(mm)} bytes)")
+        at = ref.get("at", off + CHUNK_HEADER)  # a lent output array lies elsewhere; the chunk is its ticket
+        if off % CHUNK_ALIGN or off + CHUNK_HEADER > len(mm) or at < CHUNK_HEADER or at + n > len(mm):
+            raise CodecError(f"shm: chunk {off} ({n} bytes at {at}) does not fit segment {ref['seg']} ({len(mm)} bytes)")
         state = _load_state(mm, off)
         if state != ref["gen"] or state <= 0:
             raise CodecError(f"shm: chunk {off} of {ref['seg']} is not the one sent (state {state}, expected {ref['gen']})")
@@ -283,7 +433,7 @@ class ShmMaps:
         mark = _fill_mark(ref["gen"])
         if load32(mm, off + FILL_WORD) != mark:
             self._wait_filled(mm, ref, mark)
-        region = np.frombuffer(mm, dtype=np.uint8, count=n, offset=off + CHUNK_HEADER)
+        region = np.frombuffer(mm, dtype=np.uint8, count=n, offset=at)
         region.flags.writeable = False
         weakref.finalize(region, _store_state, mm, off, 0)
         self.received += 1

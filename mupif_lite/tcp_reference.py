@@ -7,8 +7,9 @@ Two ways a user would move an array through a socket:
 * naive: ``sendall(header + a.tobytes())`` (two extra copies) and a new ``bytearray`` per receive.
 
 Protocol: 1 byte op + 8 byte length. ``g`` / ``G`` (get n bytes, best / naive): reply 8-byte length +
-n bytes; ``s`` / ``S`` (set): the n payload bytes follow, reply 8 bytes; ``p`` (ping): reply 8 bytes;
-``q``: quit.
+n bytes; ``n`` (get a new version, best): the server first writes ``previous + 1.0`` into its other array
+of that size (two arrays in turn, as a solver producing a result), then replies as ``g``; ``s`` / ``S``
+(set): the n payload bytes follow, reply 8 bytes; ``p`` (ping): reply 8 bytes; ``q``: quit.
 """
 from __future__ import annotations
 
@@ -55,6 +56,7 @@ def serve(port: int) -> None:
         conn, _ = srv.accept()
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sources: dict[int, np.ndarray] = {}
+        versions: dict[int, list[np.ndarray]] = {}  # two arrays per size: the last version, the next one
         sinks = _Buffers()
         with conn:
             while True:
@@ -69,6 +71,14 @@ def serve(port: int) -> None:
                         conn.sendall(memoryview(a))
                     else:
                         conn.sendall(_LEN.pack(a.nbytes) + a.tobytes())
+                elif op == b"n":
+                    pair = versions.get(n)
+                    if pair is None:
+                        pair = versions[n] = [np.random.rand(n // 8), np.empty(n // 8)]
+                    np.add(pair[0], 1.0, out=pair[1])
+                    pair.reverse()
+                    conn.sendall(_LEN.pack(n))
+                    conn.sendall(memoryview(pair[0]))
                 elif op == b"s":
                     a = sinks.get(n)
                     recv_into(conn, memoryview(a).cast("B"))
@@ -95,8 +105,10 @@ class Client:
     ...         client = Client(port); break
     ...     except ConnectionRefusedError:
     ...         time.sleep(0.05)
-    >>> bool((client.get(800) == client.get_naive(800)).all()), client.set(np.ones(100)), client.close()
-    (True, None, None)
+    >>> bool((client.get(800) == client.get_naive(800)).all()), client.set(np.ones(100))
+    (True, None)
+    >>> first = client.get_new(800).copy(); bool((client.get_new(800) == first + 1.0).all()), client.close()
+    (True, None)
     >>> server.wait(5)
     0
     """
@@ -109,10 +121,18 @@ class Client:
 
     def get(self, nbytes: int) -> np.ndarray:
         self.sock.sendall(_HEAD.pack(b"g", nbytes))
+        return self._receive()
+
+    def _receive(self) -> np.ndarray:
         recv_into(self.sock, memoryview(self._len))
         a = self._sinks.get(_LEN.unpack(self._len)[0])
         recv_into(self.sock, memoryview(a).cast("B"))
         return a
+
+    def get_new(self, nbytes: int) -> np.ndarray:
+        """``get`` of a version the server writes just before sending it."""
+        self.sock.sendall(_HEAD.pack(b"n", nbytes))
+        return self._receive()
 
     def set(self, a: np.ndarray) -> None:
         self.sock.sendall(_HEAD.pack(b"s", a.nbytes))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import builtins
 import json
+import math
 import os
 import socket
 import threading
@@ -29,6 +30,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
 import zenoh
 
 from . import errors as _errors
@@ -155,16 +157,48 @@ class Node:
         def alloc(nbytes: int):
             if nbytes < SHM_PAYLOAD_MIN:
                 return None
-            with self._arena_lock:
-                if self._arena is None:
-                    self._arena = ShmArena(self.config.shm_pool_bytes)
-            chunk = self._arena.alloc(nbytes, expires_s, deferred)
+            chunk = self.shm_arena().alloc(nbytes, expires_s, deferred)
             if chunk is None:
                 self.shm_fallbacks += 1
             elif refs is not None:
                 refs.append(chunk[0])
             return chunk
         return alloc
+
+    def shm_arena(self) -> ShmArena | None:
+        """This process's arena (made on first use), None without shared memory."""
+        if not self.shm_enabled:
+            return None
+        with self._arena_lock:
+            if self._arena is None:
+                self._arena = ShmArena(self.config.shm_pool_bytes)
+            return self._arena
+
+    def shm_lend(self, expires_s: float | None = None) -> Callable[[Any], dict | None] | None:
+        """The ``lend`` argument of :func:`codec.encode_deferred`: published output arrays of at least
+        ``SHM_PAYLOAD_MIN`` bytes go by reference (smaller ones are cheaper inline)."""
+        if not self.shm_enabled:
+            return None
+
+        def lend(a: Any) -> dict | None:
+            arena = self._arena
+            return arena.lend(a, expires_s) if arena is not None and a.nbytes >= SHM_PAYLOAD_MIN else None
+        return lend
+
+    def output_array(self, shape: Any, dtype: Any) -> Any:
+        """An array in this process's arena (:meth:`ShmArena.output_array`); None without one, when it is full,
+        or for arrays under ``SHM_PAYLOAD_MIN`` bytes (sent inline anyway)."""
+        dtype = np.dtype(dtype)
+        nbytes = math.prod((shape,) if isinstance(shape, (int, np.integer)) else shape) * dtype.itemsize
+        arena = self.shm_arena() if nbytes >= SHM_PAYLOAD_MIN else None
+        return arena.output_array(shape, dtype) if arena is not None else None
+
+    def publish(self, a: Any) -> Any:
+        """Read-only for good, and lendable if it is an output array (:meth:`ShmArena.publish`)."""
+        if self._arena is None:
+            a.flags.writeable = False
+            return a
+        return self._arena.publish(a)
 
     def shm_abandon(self, refs: list) -> None:
         if self._arena is not None:
