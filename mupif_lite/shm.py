@@ -167,6 +167,8 @@ class ShmArena:
         finally:
             os.close(fd)
         self._base = ctypes.addressof(ctypes.c_char.from_buffer(self._mm))
+        self._words = np.frombuffer(self._mm, dtype=np.int64)  # the chunks' state words, read in one gather
+        self._next_deadline = float("inf")  # the earliest pick-up deadline of a chunk handed out
         self._free: list[list[int]] = [[0, self.size]]     # [offset, size], sorted by offset
         self._out: dict[int, tuple[int, int, float]] = {}  # offset -> (size, gen, unpicked-by deadline)
         self._filling: set[int] = set()                    # offsets of deferred chunks not yet written
@@ -208,7 +210,9 @@ class ShmArena:
         gen = next(self._gen)
         store32(self._mm, off + FILL_WORD, 0 if deferred else _fill_mark(gen))
         _store_state(self._mm, off, gen)
-        self._out[off] = (need, gen, time.monotonic() + expires_s if expires_s is not None else float("inf"))
+        deadline = time.monotonic() + expires_s if expires_s is not None else float("inf")
+        self._out[off] = (need, gen, deadline)
+        self._next_deadline = min(self._next_deadline, deadline)
         return gen
 
     def output_array(self, shape: int | tuple[int, ...], dtype: Any = np.float64) -> np.ndarray | None:
@@ -325,22 +329,38 @@ class ShmArena:
 
     def _reclaim(self) -> None:
         """Take back the chunks receivers returned, those held by dead processes (one liveness check per
-        holder per pass) and those never picked up in time."""
+        holder process and pass) and those never picked up in time. Many state words are read in one gather
+        (each an aligned 8-byte load): a pass over thousands of held chunks costs a fraction of a millisecond."""
         self._drain_dropped()
+        offs = list(self._out)
+        if len(offs) > 32:
+            states = self._words[np.array(offs, dtype=np.int64) >> 3].tolist()
+        else:
+            states = [_load_state(self._mm, off) for off in offs]
         now = time.monotonic()
+        expiry = now > self._next_deadline  # rare: a chunk was not picked up in time; look at every unclaimed one
+        if expiry:
+            self._next_deadline = float("inf")
         alive: dict[int, bool] = {}
-        for off, (_, gen, deadline) in list(self._out.items()):
+        for off, state in zip(offs, states):
+            if state > 0 and not expiry:
+                continue
             if off in self._filling:  # its sender is still writing it, whatever the receiver did
                 continue
-            state = _load_state(self._mm, off)
             if state < 0:
                 holder = alive.get(state)
                 if holder is None:
                     holder = alive[state] = pid_alive(-state)
                 if not holder:
                     self._release(off)
-            elif state == 0 or (state == gen and now > deadline):
+            elif state == 0:
                 self._release(off)
+            else:
+                _, gen, deadline = self._out[off]
+                if state == gen and now > deadline:
+                    self._release(off)
+                elif state == gen:
+                    self._next_deadline = min(self._next_deadline, deadline)
         self._reclaim_at = 2 * len(self._out) + 64
 
     def _drain_dropped(self) -> None:
@@ -380,6 +400,7 @@ class ShmArena:
 
     def close(self) -> None:
         _unlink_quietly(self.path)
+        self._words = np.empty(0, dtype=np.int64)  # its export of the mapping would keep it open
         try:
             self._mm.close()
         except BufferError:  # a view is still alive; the mapping goes with the process

@@ -92,6 +92,21 @@ def _filled(a: np.ndarray, value: float) -> np.ndarray:
     return a
 
 
+def test_a_lent_array_nobody_picks_up_comes_back_at_its_deadline():
+    arena = ShmArena(4 << 20)
+    try:
+        out = arena.publish(_filled(arena.output_array(100_000), 1.0))
+        kept = arena.lend(out, expires_s=3600.0)
+        arena.lend(out, expires_s=0.05)                  # a reply whose caller stopped waiting
+        del out
+        time.sleep(0.1)
+        assert arena.output_bytes() == _chunk(800_000)   # the other ticket is not due yet
+        ShmMaps().resolve(kept)                          # picked up and dropped at once
+        assert arena.output_bytes() == 0 and arena.in_use() == 0
+    finally:
+        arena.close()
+
+
 @pytest.mark.parametrize("reap", [True, False], ids=["reaped", "zombie"])
 def test_a_holder_that_dies_gives_its_hold_back(reap):
     arena = ShmArena(4 << 20)
@@ -102,8 +117,11 @@ def test_a_holder_that_dies_gives_its_hold_back(reap):
         proc.stdin.write(json.dumps(arena.lend(out)) + "\n")
         proc.stdin.flush()
         assert proc.stdout.readline().strip() == "4.0"     # the holder has it
-        del out
-        assert arena.output_bytes() == _chunk(800_000)     # the app let go, the holder has not
+        other = arena.publish(_filled(arena.output_array(50_000), 5.0))
+        maps = ShmMaps()
+        mine = [maps.resolve(arena.lend(other)) for _ in range(3)]   # held by this live process
+        del out, other
+        assert arena.output_bytes() == _chunk(800_000) + _chunk(400_000)   # the app let go, the holders have not
         os.kill(proc.pid, signal.SIGKILL)
         if reap:
             proc.wait(10)
@@ -113,6 +131,8 @@ def test_a_holder_that_dies_gives_its_hold_back(reap):
                 time.sleep(0.01)
             with open(f"/proc/{proc.pid}/stat") as f:
                 assert f.read().rpartition(")")[2].split()[0] == "Z"
+        assert arena.output_bytes() == _chunk(400_000)     # the dead holder's is back, ours is not
+        del mine
         assert arena.output_bytes() == 0 and arena.in_use() == 0
     finally:
         if proc.poll() is None:
