@@ -25,7 +25,10 @@ from .transport import free_tcp_port
 SIZES = {"8KB": 8 * 1024, "800KB": 800 * 1024, "8MB": 8 * 1024 * 1024, "64MB": 64 * 1024 * 1024}
 _TINY_REQUEST = request_frame("getCriticalTimeStep", "0" * 16)  # what the API sends for this call
 PYRO5_MAX_BYTES = 8 * 1024 * 1024  # its tolist path moves ~2 MB/s: 64 MB would take a minute per call
-TARGETS = [("getfield_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0), ("getfield_64MB_ratio", ">=", 1.0),
+# getField's targets hold for the unchanged field (lent) AND for a new version per call (what a coupled run reads
+# each step: both sides write the new values first, so it is no cache effect)
+TARGETS = [("getfield_8MB_ratio", ">=", 1.5), ("getfield_new_8MB_ratio", ">=", 1.5), ("setfield_8MB_ratio", ">=", 1.0),
+           ("getfield_64MB_ratio", ">=", 1.0), ("getfield_new_64MB_ratio", ">=", 1.0),
            ("setfield_64MB_ratio", ">=", 1.0), ("rpc_p50_ratio", "<=", 1.3), ("getfield_8MB_vs_pyro5", ">=", 300.0)]
 
 
@@ -265,9 +268,9 @@ def print_table(result: dict[str, Any]) -> None:
           f"{m['rpc_codec_us']:.0f}: the same get/reply with the API's frames on both sides, p50 {m['zenoh_codec_rpc_p50_us']:.0f})"
           + (f"; rpc_p50_vs_pyro5 = {m['rpc_p50_vs_pyro5']:.2f} (ours / Pyro5's)" if "rpc_p50_vs_pyro5" in m else ""))
     for size in ("8MB", "64MB"):
-        if f"getfield_new_{size}_ratio" in m:
-            print(f"  {size}: getfield_new_{size}_ratio = {m[f'getfield_new_{size}_ratio']:.2f}, getfield_copy_{size}_ratio = "
-                  f"{m[f'getfield_copy_{size}_ratio']:.2f} (no target: the rows above them, explained in the header)")
+        if f"getfield_copy_{size}_ratio" in m:
+            print(f"  {size}: getfield_copy_{size}_ratio = {m[f'getfield_copy_{size}_ratio']:.2f} (no target: a field the "
+                  "app did not publish, explained in the header)")
     for key, op, target in TARGETS:
         if key in m:
             ok = m[key] >= target if op == ">=" else m[key] <= target
