@@ -397,16 +397,17 @@ class MasterSlaveCoupling(Workflow):
         return dict(step=n, iterations=it, dem_steps=dem_steps, unbalanced_force=unb, change_u=du, change_f=df,
                     reaction=sums, omega=omega, **self._balance(f_s, f_dem))
 
-    def exchange(self, role: str, calls: list[tuple]) -> list[Any]:
+    def exchange(self, role: str, calls: list[tuple], timed: bool = True) -> list[Any]:
         self.round_trips += 1
-        return super().exchange(role, calls)
+        return super().exchange(role, calls, timed)
 
     def _fem_correction(self, ts: TimeStep, reaction: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """One FEM round trip: the loads in, one correction, the coupling nodes' displacement (and the reaction
         field when asked) out."""
-        load = Field("external_force", self.f_nodes, Location.NODE, indices=self.nodes, meta={"mode": "replace"})
-        calls = [("setField", load), ("solveStep", ts), ("getField", "displacement", ts.time, COUPLING_SET)]
-        out = self.exchange("fem", calls + ([("getField", "reaction_force", ts.time)] if reaction else []))
+        load = Field("external_force", self.f_nodes, Location.NODE, meta={"mode": "replace"})   # rows: the set's nodes
+        calls = [("setField", load, COUPLING_SET), ("solveStep", ts), ("getField", "displacement", ts.time, COUPLING_SET)]
+        out = self.exchange("fem", calls + ([("getField", "reaction_force", ts.time)] if reaction else []), timed=False)
+        self.timers.record("fem", float(out[2].meta["compute_time"]))   # the set's displacement carries it
         return np.asarray(out[2].values, float), (np.asarray(out[3].values) if reaction else None)
 
     def _relax_dem(self, u_s: np.ndarray) -> tuple[int, float]:
@@ -416,12 +417,12 @@ class MasterSlaveCoupling(Workflow):
         the weighted slave forces of the relaxed state come back in the same batch (slave rows only)."""
         self.t_dem += self.relax_chunk * self.dt_dem       # loading time: the relaxation steps do not advance it
         ts = TimeStep(self.n, self.t_dem, self.relax_chunk * self.dt_dem)
-        out = self.exchange("dem", [
-            ("setField", self._slave_motion(u_s)),
-            ("solveStep", ts), ("getProperty", "relaxation_steps", self.t_dem),
-            ("getProperty", "unbalanced_force", self.t_dem), ("getField", self.slave_force_field, self.t_dem)])
-        steps, unb = self.relax_chunk + int(out[2].value), float(out[3].value)
-        self._last_weighted = out[4]
+        out = self.exchange("dem", [("setField", self._slave_motion(u_s)), ("solveStep", ts),
+                                    ("getField", self.slave_force_field, self.t_dem)], timed=False)
+        self._last_weighted = out[2]
+        step = out[2].meta           # the step's relaxation and the app's compute_time ride in the forces' reply
+        self.timers.record("dem", float(step["compute_time"]))
+        steps, unb = self.relax_chunk + int(step["relaxation_steps"]), float(step["unbalanced_force"])
         if unb > self.relax_tol:
             raise CouplingDiverged(f"{self.app_name}: step {self.n}: the DEM did not relax below unbalanced force "
                                    f"{self.relax_tol:g} in {steps} steps (now {unb:.3g}); {self.relax_hint}")

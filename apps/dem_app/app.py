@@ -27,7 +27,8 @@ Fields (``objectID`` selects the scene):
   facet_node_force (node rows: facet forces spread with barycentric weights), facet_node_position,
   contact_force / contact_ids (point rows = real sphere-sphere contacts: the force on id2, and (id1, id2);
   ask both in one batch, their rows match), weighted_contact_force (particle rows of the slaves, indices =
-  their ids: sum over their sphere-sphere contacts of w f, w from contact_weight, 1 for a pair not given),
+  their ids: sum over their sphere-sphere contacts of w f, w from contact_weight, 1 for a pair not given;
+  meta: compute_time, the last solveStep's relaxation_steps and the unbalanced-force ratio it ended at),
   rve_stress (global, Voigt, eq. 15), rve_tangent (global 6x6: numerical by strain perturbation, or eq. 17;
   the time a numerical tangent takes counts in compute_time like a solveStep).
 - in: facet_node_position / facet_node_velocity (node rows, optional indices), prescribed_displacement
@@ -39,7 +40,7 @@ Fields (``objectID`` selects the scene):
   = sphere ids; replaces every tie; enters critical_time_step; a dt_safety step is rescaled with it),
   tie_target_position (particle rows), bond_weight (rows (id1, id2, w): the bond's stiffness and strength x w),
   mass_weight (particle rows, indices = ids: mass and rotational inertia x w, w > 0; replaces earlier ones);
-  out: tie_force (rows = tied spheres, indices = their ids: k (target - x)).
+  out: tie_force (rows = tied spheres, indices = their ids: k (target - x); meta as weighted_contact_force).
 Element-shaped bodies (FEM boundary surfaces, builtin engine only; :mod:`.surface_contact`):
 ``initialize(element_surfaces=DICT, objectID=...)``, in: surface_node_position (+ surface_node_previous_position
 after skipped detections), out: contact_node_force (meta: the detection's energy, gap, counts), properties contact_energy, max_penetration, contact_count, critical_time_step.
@@ -117,6 +118,7 @@ class _Slot:
         self.weight_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None   # (id1, id2, w) of the last sum
         self.relax_time = 0.0          # time of the relaxation steps, not loading time
         self.relaxation_steps = 0      # of the last solveStep
+        self.relaxed_ratio: float | None = None   # unbalanced-force ratio the last solveStep's relaxation ended at
 
 
 # fields that are one Backend method's array as it is: id -> (method, location)
@@ -247,11 +249,13 @@ class DemApp(ElementSurfaceHost, Application):
         """Steps in chunks until the unbalanced-force ratio is <= step_relax_tol or the cap is reached."""
         b, tol, chunk, cap = slot.backend, slot.opts["step_relax_tol"], slot.opts["step_relax_chunk"], slot.opts["step_relax_max"]
         done = 0
-        while done < cap and b.unbalanced_force() > tol:
+        ratio = b.unbalanced_force()
+        while done < cap and ratio > tol:
             m = min(chunk, cap - done)
             b.step(m)
             done += m
-        slot.relaxation_steps = done
+            ratio = b.unbalanced_force()
+        slot.relaxation_steps, slot.relaxed_ratio = done, ratio
         slot.relax_time += done * b.dt
 
     def _finish_step(self, tstep: TimeStep) -> None:
@@ -298,7 +302,7 @@ class DemApp(ElementSurfaceHost, Application):
         pending = snapshot["pending_strain"]
         slot.pending_strain = None if pending is None else np.array(pending, float)
         slot.strain_driven, slot.relax_time = bool(snapshot["strain_driven"]), float(snapshot["relax_time"])
-        slot.relaxation_steps = int(snapshot["relaxation_steps"])
+        slot.relaxation_steps, slot.relaxed_ratio = int(snapshot["relaxation_steps"]), None
         slot.slave_ids = np.array(snapshot["slave_ids"], np.int64)
         slot.weight_keys = np.array(snapshot["weight_keys"], np.int64)
         slot.weight_values = np.array(snapshot["weight_values"], float)
@@ -327,10 +331,11 @@ class DemApp(ElementSurfaceHost, Application):
             values = c["force"] if fieldID == "contact_force" else np.stack([c["id1"], c["id2"]], axis=1).astype(np.int64)
             return Field(fieldID, values, Location.POINT, time=time)
         if fieldID == "weighted_contact_force":
-            return self._weighted_contact_force(self.slot(objectID), time)
+            return self._weighted_contact_force(self.slot(objectID), time, self._step_meta(objectID))
         if fieldID == "tie_force":
             ids = b.tied_ids()
-            return Field(fieldID, b.tie_forces()[ids], Location.PARTICLE, time=time, indices=ids)
+            return Field(fieldID, b.tie_forces()[ids], Location.PARTICLE, time=time, indices=ids,
+                         meta=self._step_meta(objectID))
         if fieldID == "rve_stress":
             return Field(fieldID, b.stress().reshape(1, 6), Location.GLOBAL, time=time)
         if fieldID == "rve_tangent":
@@ -342,8 +347,17 @@ class DemApp(ElementSurfaceHost, Application):
             return Field(fieldID, d.reshape(1, 6, 6), Location.GLOBAL, time=time)
         raise InvalidInput(f"dem.getField: {fieldID!r} not handled")  # unreachable: checked by the API
 
+    def _step_meta(self, objectID: int | str) -> dict[str, Any]:
+        """What a quasi-static coupling reads after each solveStep, riding in the reply of the field it reads
+        (weighted_contact_force, tie_force), so it costs no call of its own: the app's compute_time, the last
+        solveStep's relaxation_steps and the unbalanced-force ratio its relaxation ended at (None when the scene
+        does not relax in its steps; the property unbalanced_force computes the same ratio of the state now)."""
+        slot = self.slot(objectID)
+        return {"compute_time": self.compute_time, "relaxation_steps": slot.relaxation_steps,
+                "unbalanced_force": slot.relaxed_ratio}
+
     @staticmethod
-    def _weighted_contact_force(slot: _Slot, time: float) -> Field:
+    def _weighted_contact_force(slot: _Slot, time: float, meta: dict[str, Any]) -> Field:
         """sum_c w_c f_c on each slave (the force on id2, minus it on id1), every coupling iteration: the pair
         weights are looked up again only when the contact list changed, and the sums are one bincount (the same
         additions in the same order as adding contact by contact, so the same bits)."""
@@ -368,7 +382,7 @@ class DemApp(ElementSurfaceHost, Application):
         total = np.empty((len(ids), 3))
         for k in range(3):
             total[:, k] = np.bincount(rows, weights=signed[:, k], minlength=n)[ids]
-        return Field("weighted_contact_force", total, Location.PARTICLE, time=time, indices=ids)
+        return Field("weighted_contact_force", total, Location.PARTICLE, time=time, indices=ids, meta=meta)
 
     @staticmethod
     def _facet_nodes(b: Backend) -> np.ndarray:

@@ -23,7 +23,8 @@ Conventions (see also getMetadata()["extra"]):
   the surface (points = current positions of the surface nodes, cells = outward triangles in local
   numbering) and whose ``indices`` are the FEM node ids of those nodes. objectID "surface" also works
   for displacement / velocity / external_force-style nodal fields (rows = the same surface nodes);
-  an integer or a set name selects a node set of the problem.
+  an integer or a set name selects a node set of the problem. Such a subset (a coupling's interface, read after
+  each solveStep) carries the app's compute_time in its meta, so a workflow's timers cost it no call.
 - external_force (nodal, meta mode "replace" (default: rows not given become 0) or "add") stays applied
   until replaced; it adds to the problem's own loads. prescribed_displacement (nodal; NaN = leave that
   DOF alone) fixes DOFs from then on. stress / tangent at Gauss points (optionally ``indices`` = Gauss
@@ -416,7 +417,9 @@ class FemApp(Application):
         vals = values.reshape(self.model.n_nodes, -1)
         if rows is None:
             return Field(qid, vals.copy(), Location.NODE, time=time, mesh=self.volume_mesh)
-        return Field(qid, vals[rows].copy(), Location.NODE, time=time, indices=rows)
+        # a coupling reads its interface nodes after each solveStep: the compute time rides in that reply
+        return Field(qid, vals[rows].copy(), Location.NODE, time=time, indices=rows,
+                     meta={"compute_time": self.compute_time})
 
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:
         m = self._require()
