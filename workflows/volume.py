@@ -50,7 +50,12 @@ The DEM is elastic and relaxed to equilibrium, so it needs no rollback between i
 app per iteration: the FEM gets the loads, corrects and returns the coupling nodes' displacement (the reaction
 field only in the last one of a step, where it is reported); the DEM gets the slave displacements and relaxes
 inside one solveStep (the DEM app's ``step_relax_tol``: the ratio is checked every ``relax_chunk`` steps in the
-app, so the check is DEM compute time), returning the weighted slave forces of the relaxed state. Per step the
+app, so the check is DEM compute time), returning the weighted slave forces of the relaxed state. Three calls per
+round trip: the loads go to the FEM's coupling-node set by name (no index rows), and what the workflow reads besides
+the fields (each app's compute_time; the DEM's relaxation steps and final unbalanced-force ratio) rides in the meta
+of the field it reads. The step's last FEM correction (the loads of the converged forces, the reaction read at the
+prescribed nodes only) carries the next step's first correction in the same round trip when the run goes on: that
+one needs only the predicted loads, nothing from the DEM (one FEM round trip fewer per step). Per step the
 summary row holds the iterations, the DEM steps, the unbalanced force,
 the force and moment balance of the transfer (``force_balance_rel``, ``moment_balance_rel``) and the
 FEM reaction at the prescribed nodes.
@@ -71,6 +76,7 @@ from .base import CouplingDiverged, Workflow
 
 DEFAULT_LAYER_RADII = 2.5
 COUPLING_SET = "volume_coupling_nodes"
+REACTION_SET = "volume_reaction_nodes"   # the nodes of every set with a bc: the reaction is read there only
 GEOM_TOL = 1e-9          # relative to the region size: "on a face"
 OMEGA_MIN, OMEGA_MAX = 0.01, 1.0
 CONTACT_MARGIN = 0.1     # slave pairs weighted in the DEM app: centres within (r_i + r_j)(1 + margin) at the start
@@ -146,8 +152,11 @@ class MasterSlaveCoupling(Workflow):
 
     app_name = "volume-master-slave"
     state_attrs = ("t_dem", "f_nodes", "load_history", "u_slaves", "f_slaves", "_last_weighted", "contact_forces",
-                   "round_trips")
-    optional_state_attrs = ("contact_forces",)  # fetched for the final stresses only (after the last step)
+                   "round_trips", "u_next")
+    # contact_forces: fetched for the final stresses only (after the last step); u_next: absent from checkpoints
+    # written before the next step's first correction rode with the last one (None: that step sends its own)
+    optional_state_attrs = ("contact_forces", "u_next")
+    u_next: np.ndarray | None = None    # the coupling nodes' displacement of the next step's first FEM correction
     round_trips = 0          # exchanges with the apps (one batch = one round trip), for the overhead account
     description = "FEM with a DEM region whose boundary layer is slaved to the FEM (master/slave, quasi-static)"
 
@@ -247,6 +256,10 @@ class MasterSlaveCoupling(Workflow):
         self.x0, self.rad, self.mesh, self.core_cells = x0, rad, mesh, core_cells
         self.layer_used = layer
         scene = self._slaved_scene(dem_scene)
+        self.prescribed = self._prescribed_nodes(fem_problem, pts)
+        self.reaction_nodes = np.unique(np.concatenate([np.zeros(0, np.int64), *self.prescribed.values()]))
+        # each set's rows in REACTION_SET, in the set's own order (the same sums as over the full reaction field)
+        self.reaction_rows = {name: np.searchsorted(self.reaction_nodes, nodes) for name, nodes in self.prescribed.items()}
         problem = self._weighted_problem(fem_problem, pts, mesh.cells[0][0], conn)
         out = str(self.out_dir) if self.out_dir is not None else None
         fem.initialize(problem=problem, out_dir=out)
@@ -270,7 +283,6 @@ class MasterSlaveCoupling(Workflow):
         self.is_slave[self.slaves] = True
         self.slave_row = np.full(len(x0), -1)
         self.slave_row[self.slaves] = np.arange(len(self.slaves))
-        self.prescribed = self._prescribed_nodes(fem_problem, pts)
         self._send_contact_weights()
 
     def _element_alpha(self, pts: np.ndarray, conn: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray,
@@ -299,7 +311,8 @@ class MasterSlaveCoupling(Workflow):
             order.append(cells)
         self.cell_order = np.concatenate(order)
         return dict(fem_problem, mesh={"points": pts, "cells": blocks}, materials=materials, material=names,
-                    sets=dict(fem_problem.get("sets", {}), **{COUPLING_SET: {"nodes": self.nodes}}),
+                    sets=dict(fem_problem.get("sets", {}), **{COUPLING_SET: {"nodes": self.nodes},
+                                                              REACTION_SET: {"nodes": self.reaction_nodes}}),
                     analysis={"type": "nonlinear_static", "stiffness_mode": "elastic", "nsteps": self.steps})
 
     def _contact_weights(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -361,11 +374,13 @@ class MasterSlaveCoupling(Workflow):
     def coupling_step(self, n: int) -> dict[str, Any]:
         ts = self.time_step(n)
         dem_steps, unb = 0, 0.0
-        if len(self.load_history) >= 2:       # predictor: linear in the load history (exact for a ramp)
-            self.f_nodes = 2 * self.load_history[-1] - self.load_history[-2]
+        self.f_nodes = self._predicted_load()
         omega, r_prev = self.omega0, None
         for it in range(1, self.max_iter + 1):
-            u_nodes = self._fem_correction(ts)[0]
+            if it == 1 and self.u_next is not None:    # done with the last step's final correction
+                u_nodes, self.u_next = self.u_next, None
+            else:
+                u_nodes = self._fem_correction(ts)
             u_s = self.P @ u_nodes
             steps, unb = self._relax_dem(u_s)
             dem_steps += steps
@@ -389,11 +404,9 @@ class MasterSlaveCoupling(Workflow):
                                    f"(last change: displacement {du:.3g} (rtol {self.rtol:g}), force {df:.3g} "
                                    f"(ftol {self.ftol:g})); raise "
                                    f"max_iter, or check that the packing's modulus matches the FEM's")
-        # the loads of the last iteration's forces go in with one more correction (FEM equilibrium with them);
-        # the reaction (reported once per step) rides in the same round trip
-        _, reaction = self._fem_correction(ts, reaction=True)
         self.load_history = [*self.load_history[-1:], self.f_nodes.copy()]
-        sums = {name: reaction[nodes].sum(axis=0).tolist() for name, nodes in self.prescribed.items()}
+        reaction = self._final_correction(ts, n)
+        sums = {name: reaction[rows].sum(axis=0).tolist() for name, rows in self.reaction_rows.items()}
         return dict(step=n, iterations=it, dem_steps=dem_steps, unbalanced_force=unb, change_u=du, change_f=df,
                     reaction=sums, omega=omega, **self._balance(f_s, f_dem))
 
@@ -401,14 +414,40 @@ class MasterSlaveCoupling(Workflow):
         self.round_trips += 1
         return super().exchange(role, calls, timed)
 
-    def _fem_correction(self, ts: TimeStep, reaction: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-        """One FEM round trip: the loads in, one correction, the coupling nodes' displacement (and the reaction
-        field when asked) out."""
-        load = Field("external_force", self.f_nodes, Location.NODE, meta={"mode": "replace"})   # rows: the set's nodes
-        calls = [("setField", load, COUPLING_SET), ("solveStep", ts), ("getField", "displacement", ts.time, COUPLING_SET)]
-        out = self.exchange("fem", calls + ([("getField", "reaction_force", ts.time)] if reaction else []), timed=False)
-        self.timers.record("fem", float(out[2].meta["compute_time"]))   # the set's displacement carries it
-        return np.asarray(out[2].values, float), (np.asarray(out[3].values) if reaction else None)
+    def _predicted_load(self) -> np.ndarray:
+        """The first loads of a step: linear in the load history (exact for a ramp); zero before the first step."""
+        h = self.load_history
+        return 2 * h[-1] - h[-2] if len(h) >= 2 else self.f_nodes
+
+    @staticmethod
+    def _correction_calls(ts: TimeStep, load: np.ndarray) -> list[tuple]:
+        """The loads on the coupling nodes (the set by name: no index rows), one FEM correction."""
+        return [("setField", Field("external_force", load, Location.NODE, meta={"mode": "replace"}), COUPLING_SET),
+                ("solveStep", ts)]
+
+    def _fem_correction(self, ts: TimeStep) -> np.ndarray:
+        """One FEM round trip: the loads in, one correction, the coupling nodes' displacement out (its meta carries
+        the FEM's compute_time)."""
+        out = self.exchange("fem", [*self._correction_calls(ts, self.f_nodes),
+                                    ("getField", "displacement", ts.time, COUPLING_SET)], timed=False)
+        self.timers.record("fem", float(out[2].meta["compute_time"]))
+        return np.asarray(out[2].values, float)
+
+    def _final_correction(self, ts: TimeStep, n: int) -> np.ndarray:
+        """The step's last FEM correction, with the loads of its converged forces (FEM equilibrium with them), and
+        the reaction at the prescribed nodes (reported once per step). When this run goes on to step n + 1, that
+        step's first correction (with its predicted loads: nothing it needs comes from the DEM) rides in the same
+        round trip; its displacement is kept in ``u_next``. Returns the reaction rows of REACTION_SET."""
+        calls = [*self._correction_calls(ts, self.f_nodes), ("getField", "reaction_force", ts.time, REACTION_SET)]
+        goes_on = n < min(self.steps, self.stop_at or self.steps)
+        if goes_on:
+            t_next = self.time_step(n + 1)
+            calls += [*self._correction_calls(t_next, self._predicted_load()),
+                      ("getField", "displacement", t_next.time, COUPLING_SET)]
+        out = self.exchange("fem", calls, timed=False)
+        self.timers.record("fem", float(out[-1].meta["compute_time"]))
+        self.u_next = np.asarray(out[5].values, float) if goes_on else None
+        return np.asarray(out[2].values, float)
 
     def _relax_dem(self, u_s: np.ndarray) -> tuple[int, float]:
         """Slaves to x0 + u_s over relax_chunk DEM steps, then the DEM relaxes until its unbalanced force ratio is

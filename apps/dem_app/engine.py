@@ -410,9 +410,17 @@ class BuiltinBackend(TieHost, Backend):
                 "ks": rows[:, 7].copy(), "force": f2, "shift": rows[:, 9:12].copy()}
 
     def contact_forces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(id1, id2, force on id2) of :meth:`contacts`, computed as there, without the other columns."""
-        i, j, rows = self._sphere_rows()
-        return self.perm[i], self.perm[j], rows[:, 12:13] * rows[:, 3:6] + rows[:, 0:3]
+        """(id1, id2, force on id2) of :meth:`contacts`, computed as there (the same products and sums of the same
+        numbers, so the same bits), without the other columns: only the force columns of the pair and bond rows are
+        read, and rows are selected only when some are not contacts (every row of a bonded lattice is one)."""
+        ii, jj, ff = [], [], []
+        for ij, rows, live in ((self.pij, self.pf, self.pij[:, 2] != 0), (self.bij, self.bf, self.bij[:, 2] != K.BOND_GONE)):
+            if not live.all():
+                ij, rows = ij[live], rows[live]
+            ii.append(ij[:, 0])
+            jj.append(ij[:, 1])
+            ff.append(rows[:, 12:13] * rows[:, 3:6] + rows[:, 0:3])
+        return self.perm[np.concatenate(ii)], self.perm[np.concatenate(jj)], np.concatenate(ff)
 
     def unbalanced_force(self) -> float:
         return float(unbalanced_ratio(self.force, self.ext_force, self.mass, self.params[K.P_GX:K.P_GZ + 1],
