@@ -112,3 +112,41 @@ def test_region_touching_a_support_is_refused():
 def test_spheres_outside_the_region_are_refused():
     with pytest.raises(InvalidInput, match="outside region"):
         _setup(Box((0.15,) * 3, (0.25,) * 3))
+
+
+def test_carried_first_correction_and_step_meta_change_nothing_but_the_calls():
+    """Three load steps of the tension patch. The step's last FEM correction carrying the next step's first (one
+    FEM round trip fewer per step after the first: 2 x iterations + 1 round trips in all) gives bit for bit the rows
+    of separate round trips (every row value compared with ==, not a tolerance). The DEM's relaxation steps,
+    unbalanced-force ratio and both apps' compute_time, read from the meta of the fields the batches return, are
+    the apps' own properties of the same state (==)."""
+
+    class Separate(MasterSlaveCoupling):
+        def _final_correction(self, ts, n):        # as if each step were the run's last: nothing carried
+            stop_at, self.stop_at = self.stop_at, n
+            try:
+                return super()._final_correction(ts, n)
+            finally:
+                self.stop_at = stop_at
+
+    problem = patch_problem("tension", 1e-6)
+    problem = dict(problem, functions={"ramp": {"type": "piecewise_linear", "t": [0, 3], "f": [0, 1]}})
+    out = {}
+    for cls in (MasterSlaveCoupling, Separate):
+        with AppSet("inprocess") as apps:
+            fem, dem = apps.get("fem"), apps.get("dem")
+            wf = cls(fem, dem, region=REGION, rtol=1e-9, progress=False, **TIGHT)
+            wf.initialize(fem_problem=problem, dem_scene=patch_scene(), steps=3)
+            summary = wf.run()
+            step = wf._last_weighted.meta
+            t = wf.t_dem
+            assert step["relaxation_steps"] == dem.getProperty("relaxation_steps", t).value
+            assert step["unbalanced_force"] == dem.getProperty("unbalanced_force", t).value
+            assert wf.timers.latest["dem"] == step["compute_time"] == dem.getProperty("compute_time", t).value
+            assert wf.timers.latest["fem"] == fem.getProperty("compute_time", 3.0).value
+            out[cls] = summary, wf.round_trips
+    (carried, n_carried), (separate, n_separate) = out[MasterSlaveCoupling], out[Separate]
+    iterations = sum(r["iterations"] for r in carried["rows"])
+    assert n_carried == 2 * iterations + 1 and n_separate == n_carried + 2
+    assert len(carried["rows"]) == 3 and carried["rows"] == separate["rows"]
+    assert carried["rows"][-1]["reaction"]["x1"][0] != carried["rows"][0]["reaction"]["x1"][0]   # the load moved
