@@ -139,6 +139,7 @@ class ContactCoupling(Workflow):
         self.ids, local = np.unique(tris, return_inverse=True)
         self.tris = local.reshape(-1, 3)
         self.body = surface_bodies(self.tris)
+        self.n_bodies = int(self.body.max()) + 1
         rows = np.searchsorted(np.asarray(wire.indices, np.int64), self.ids)
         self.wire_rows = rows
         self.x = np.asarray(wire.values, float)[rows]
@@ -274,13 +275,23 @@ class ContactCoupling(Workflow):
         """Contact force per body, and the force / moment the contact loads sum to (zero if conservative),
         from the loaded ``rows`` and their ``force`` only (the other rows carry none)."""
         body = self.body[rows]
-        per_body = np.zeros((int(self.body.max()) + 1, 3))
-        np.add.at(per_body, body, force)
-        scale = max(np.abs(force).sum(), 1e-300)
-        moment = np.cross(x_eval[rows], force).sum(axis=0)
-        return {"contact_force": float(np.linalg.norm(per_body, axis=1).max()),
-                "force_balance": float(np.linalg.norm(force.sum(axis=0)) / scale),
-                "moment_balance": float(np.linalg.norm(moment) / (scale * max(self.extent, 1e-300)))}
+        per_body = np.empty((self.n_bodies, 3))
+        for c in range(3):                     # the sums of np.add.at, in the same order, without its slow path
+            per_body[:, c] = np.bincount(body, force[:, c], minlength=self.n_bodies)
+        scale = max(float(np.abs(force).sum()), 1e-300)
+        r = x_eval.take(rows, axis=0)
+        fx, fy, fz = force[:, 0], force[:, 1], force[:, 2]
+        moment = np.empty_like(force)          # r x f, component by component as np.cross forms it
+        np.multiply(r[:, 1], fz, out=moment[:, 0])
+        moment[:, 0] -= r[:, 2] * fy
+        np.multiply(r[:, 2], fx, out=moment[:, 1])
+        moment[:, 1] -= r[:, 0] * fz
+        np.multiply(r[:, 0], fy, out=moment[:, 2])
+        moment[:, 2] -= r[:, 1] * fx
+        m, f = moment.sum(axis=0), force.sum(axis=0)
+        return {"contact_force": float(np.sqrt((per_body * per_body).sum(axis=1)).max()),
+                "force_balance": float(np.sqrt(f @ f)) / scale,
+                "moment_balance": float(np.sqrt(m @ m)) / (scale * max(self.extent, 1e-300))}
 
     # --- summary -------------------------------------------------------------------------------------
     def metrics(self) -> dict[str, Any]:

@@ -129,6 +129,7 @@ class ElementSurfaces:
         self.x_prev = x.copy()
         self.x_built = x.copy()
         self.force = np.zeros((n, 3))
+        self._moved = np.zeros(n)        # each node's move since the Verlet list was built (scratch of detect)
         self.n_contacts = 0
         self.contact_stiffness = 0.0   # N/m: the sum of k_p over the points in contact
         self.energy = 0.0
@@ -181,21 +182,20 @@ class ElementSurfaces:
             self.detect_time += time.perf_counter() - started
 
     def _detect(self, positions: np.ndarray, dt: float | None, previous: np.ndarray | None = None) -> np.ndarray:
-        from .surface_contact_kernels import CONTACT_TUNNEL, point_face_forces
+        from .surface_contact_kernels import CONTACT_TUNNEL, node_motion, point_face_forces
         self.x_prev[:] = self.x if previous is None else previous
         self.x[:] = positions
-        if not np.all(np.isfinite(self.x)):
+        moved = self._moved
+        finite, worst, step, moved_max = node_motion(self.x, self.x_prev, self.x_built, moved)
+        if not finite:
             raise InstabilityError("element_surfaces: non-finite surface node positions (the FEM run blew up?)")
-        step = np.sqrt(((self.x - self.x_prev) ** 2).sum(axis=1))
-        worst = int(np.argmax(step))
-        if 2.0 * step[worst] > self.capture:
-            dt_text = (f"; the step that keeps it below is dt <= {dt * self.capture / (2.0 * step[worst]):.6g} s "
+        if 2.0 * step > self.capture:
+            dt_text = (f"; the step that keeps it below is dt <= {dt * self.capture / (2.0 * step):.6g} s "
                        f"(this one {dt:.6g} s)") if dt else ""
             raise InstabilityError(f"element_surfaces: tunnelling possible: surface node {int(self.ids[worst])} moved "
-                                   f"{step[worst]:.4g} m in one step, two bodies closing that fast pass more than the "
+                                   f"{step:.4g} m in one step, two bodies closing that fast pass more than the "
                                    f"capture depth {self.capture:.4g} m{dt_text}")
-        moved = np.sqrt(((self.x - self.x_built) ** 2).sum(axis=1))
-        if moved.max() > 0.5 * self.skin:
+        if moved_max > 0.5 * self.skin:
             self.pairs = self._build()
             moved[:] = 0.0
         nc, energy, depth, self.contact_stiffness, dissipated, status, point, face, min_d2 = point_face_forces(
@@ -229,7 +229,8 @@ class ElementSurfaces:
 
     def loaded_rows(self) -> np.ndarray:
         """Rows carrying a contact force (only those cross the wire)."""
-        return np.flatnonzero(np.any(self.force != 0.0, axis=1))
+        from .surface_contact_kernels import nonzero_rows
+        return nonzero_rows(self.force)
 
     _STATE = ("x", "x_prev", "x_built", "force", "pending", "pairs", "shear", "pts", "pts_prev")
     _SCALARS = ("n_contacts", "contact_stiffness", "energy", "max_depth", "rebuilds", "dissipated", "detect_time",
@@ -345,7 +346,7 @@ class ElementSurfaceHost:
         state = {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": s.n_contacts,
                  "dissipated_energy": s.dissipated, "gap": s.gap,
                  "compute_time": self.compute_time}     # the step's state with its forces: no call per number
-        return Field(fieldID, s.force[rows].copy(), Location.NODE, time=time, indices=s.ids[rows], meta=state)
+        return Field(fieldID, s.force.take(rows, axis=0), Location.NODE, time=time, indices=s.ids[rows], meta=state)
 
     def _surfaces_property(self, propID: str, objectID: Any) -> float:
         s = self._surface(objectID)

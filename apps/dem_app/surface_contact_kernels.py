@@ -341,3 +341,39 @@ def _friction(x, x_prev, tris, t, bary, f, w0, w1, w2, n, p, fn, mu, kt, shear, 
         force[tris[f, 1], a] += w1 * st[a]
         force[tris[f, 2], a] += w2 * st[a]
     return energy, dissipated
+
+
+@njit(cache=True, error_model="numpy")
+def node_motion(x, x_prev, x_built, moved):
+    """One pass over the surface nodes before a detection: whether every position is finite, the node that
+    moved most over the step (|x - x_prev|; the first of equals, as argmax) and by how much, and each node's
+    move since the Verlet list was built into ``moved`` (|x - x_built|) with its largest value. The same
+    sums in the same order as numpy's ``sqrt(((a - b) ** 2).sum(axis=1))``, bit for bit."""
+    finite = True
+    worst, worst_step, moved_max = 0, -1.0, 0.0
+    for i in range(x.shape[0]):
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        if not (np.isfinite(x0) and np.isfinite(x1) and np.isfinite(x2)):
+            finite = False
+        d0, d1, d2 = x0 - x_prev[i, 0], x1 - x_prev[i, 1], x2 - x_prev[i, 2]
+        s = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if s > worst_step:
+            worst, worst_step = i, s
+        d0, d1, d2 = x0 - x_built[i, 0], x1 - x_built[i, 1], x2 - x_built[i, 2]
+        m = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        moved[i] = m
+        if m > moved_max:
+            moved_max = m
+    return finite, worst, worst_step, moved_max
+
+
+@njit(cache=True, error_model="numpy")
+def nonzero_rows(force):
+    """Rows of ``force`` (n, 3) with a nonzero component, increasing."""
+    out = np.empty(force.shape[0], np.int64)
+    k = 0
+    for i in range(force.shape[0]):
+        if force[i, 0] != 0.0 or force[i, 1] != 0.0 or force[i, 2] != 0.0:
+            out[k] = i
+            k += 1
+    return out[:k]

@@ -113,6 +113,10 @@ class FemApp(Application):
         self.u = np.zeros(n) if pb.initial_displacement is None else pb.initial_displacement.ravel().copy()
         self.f_applied = np.zeros(n)           # set through setField("external_force")
         self._f_version = 0
+        # node rows of f_applied that may be nonzero (None: unknown) and those changed since the integrator's
+        # force was last set (None: all), so that a contact force on a few nodes updates only their rows
+        self._f_rows: np.ndarray | None = np.zeros(0, np.int64)
+        self._f_dirty: np.ndarray | None = None
         self.override = np.full(n, np.nan)      # prescribed_displacement from setField
         self._override_version = 0
         ng = self.model.n_gauss_total
@@ -266,10 +270,19 @@ class FemApp(Application):
             self._force_key = None
         t_now = tstep.time - dt
         force_key = (self._f_version, None if self._constant_loads else t_now, cd.dt)
-        if force_key != self._force_key:
+        if force_key == self._force_key:
+            return cd
+        if self._force_key is not None and force_key[1:] == self._force_key[1:] and self._f_dirty is not None:
+            # only the given force changed, at a few nodes: their rows (the same sums as _force's)
+            dofs = (3 * self._f_dirty[:, None] + np.arange(3)).ravel()
+            f_rows = self.model.load(t_now)[dofs] + self.f_applied[dofs]
+            cd.set_force_rows(dofs, f_rows)
+            self._last_force[dofs] = f_rows
+        else:
             f = self._force(t_now)
             cd.set_force(f)
-            self._last_force, self._force_key = f, force_key
+            self._last_force = f
+        self._force_key, self._f_dirty = force_key, np.zeros(0, np.int64)
         return cd
 
     def _explicit_advance(self, cd: CentralDifference, tstep: TimeStep) -> None:
@@ -322,6 +335,7 @@ class FemApp(Application):
         target = snap["increment_target"]
         self._increment_target = None if target is None else (int(target[0]), float(target[1]))
         self._f_version += 1          # the caches keyed on the given loads / constraints are stale
+        self._f_rows = self._f_dirty = None
         self._override_version += 1
         self._velocity_cache, self._explicit = None, None
         ex = snap["explicit"]
@@ -473,10 +487,17 @@ class FemApp(Application):
                 if not np.all(np.isfinite(values)):
                     raise InvalidInput("fem.setField('external_force'): values must be finite")
                 f = self.f_applied.reshape(-1, 3)
+                rows = np.asarray(rows, np.int64)
+                old = self._f_rows
                 if mode == "replace":
-                    f[:] = 0.0
+                    f[slice(None) if old is None else old] = 0.0     # the other rows hold 0 already
                 np.add.at(f, rows, values)
                 self._f_version += 1
+                changed = rows if mode == "add" or old is None else np.union1d(old, rows)
+                self._f_rows = None if old is None and mode == "add" else (
+                    np.unique(rows) if mode == "replace" else np.union1d(old, rows))
+                self._f_dirty = (None if old is None or self._f_dirty is None or self._explicit is None
+                                 else np.union1d(self._f_dirty, changed))
             else:
                 ov = self.override.reshape(-1, 3)
                 ov[rows] = values

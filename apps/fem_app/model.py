@@ -23,6 +23,7 @@ class FemModel:
         self.n_nodes = problem.n_nodes
         self.n_dofs = 3 * self.n_nodes
         self.geoms = [assembly.block_geometry(problem.points, b.conn, b.etype, b.labels) for b in problem.blocks]
+        self._load_cache: tuple[tuple[float, ...], np.ndarray] | None = None
         self.gp_offsets = np.cumsum([0] + [g.wdet.size for g in self.geoms])
         self.n_gauss_total = int(self.gp_offsets[-1])
         self._elastic_d, self._density = [], []
@@ -101,9 +102,17 @@ class FemModel:
         return out
 
     def load(self, t: float) -> np.ndarray:
+        """f(t) (read-only): rebuilt only when a time function's value changed since the last call (an explicit
+        run with constant loads asks for it every step and in every energy)."""
+        values = tuple(self.problem.function_value(key, t) for key in self.load_vectors)
+        cached = self._load_cache
+        if cached is not None and cached[0] == values:
+            return cached[1]
         f = np.zeros(self.n_dofs)
-        for key, vec in self.load_vectors.items():
-            f += self.problem.function_value(key, t) * vec
+        for value, vec in zip(values, self.load_vectors.values()):
+            f += value * vec
+        f.flags.writeable = False
+        self._load_cache = (values, f)
         return f
 
     @cached_property

@@ -236,6 +236,11 @@ class CentralDifference:
         self._force = np.array(f, float)
         np.multiply(self.scale, self._force, out=self._g)
 
+    def set_force_rows(self, dofs: np.ndarray, values: np.ndarray) -> None:
+        """The force at ``dofs`` only (the others keep theirs): as set_force with the whole vector, bit for bit."""
+        self._force[dofs] = values
+        self._g[dofs] = self.scale[dofs] * self._force[dofs]
+
     def _increment(self, out: np.ndarray) -> np.ndarray:
         """dt^2/((1+a) m) (f - K u) into ``out``: one in-place sparse product."""
         if _csr_matvec is None:  # pragma: no cover

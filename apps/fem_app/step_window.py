@@ -16,7 +16,8 @@ explicit solveStep(tstep) runs up to ``steps`` central-difference steps of ``tst
   whose positions the records return (the contact surface, in the caller's order);
 - ``record_sets`` (node-set names): the mean displacement of each, of the state before every step;
 - ``energy_every`` (0: none), ``energy_last``: the kinetic, strain and load-potential energy of the state
-  before step n when (n - 1) % energy_every == 0 or n == energy_last (NaN rows otherwise). The kinetic
+  before step n when (n - 1) % energy_every == 0 or n == energy_last (NaN rows otherwise; no ``energy`` in
+  the records when none of the window's steps was due). The kinetic
   energy uses the step's own increment (central differences' v_n = (u_{n+1} - u_{n-1}) / 2 dt, with the
   load that step n applies), so it costs no product; the strain energy one product with K when due.
 
@@ -60,6 +61,7 @@ class StepWindow:
 
     def __post_init__(self) -> None:
         self._order, self._starts = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        self._points: np.ndarray | None = None
 
     def update(self, spec: Any, n_nodes: int, sets: dict) -> "StepWindow":
         if not isinstance(spec, dict) or set(spec) - set(SPEC_KEYS):
@@ -82,6 +84,7 @@ class StepWindow:
                                    f"watch_body one label per watched node ({len(watch)} ids, {len(body)} labels)")
             order = np.argsort(body, kind="stable")
             self.watch, self.watch_body = watch, body
+            self._points = None
             self._order = order
             self._starts = np.flatnonzero(np.r_[True, np.diff(body[order]) != 0]) if len(body) else np.zeros(0, np.int64)
         if "record_sets" in spec:
@@ -114,9 +117,10 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
     k_max = max(1, win.steps)
     means = {name: np.empty((k_max, 3)) for name in win.record_sets}
     energy = np.full((k_max, 3), np.nan) if win.energy_every else None
-    points = app.problem.points[win.watch]
-    u_nodes = app.u.reshape(-1, 3)
-    start = u_nodes[win.watch]
+    if win._points is None:             # the watched nodes' reference positions, gathered once per watch set
+        win._points = app.problem.points[win.watch]
+    points = win._points
+    start = app.u.reshape(-1, 3).take(win.watch, axis=0)
     current = start
     stopped, k = "steps", 0
     for j in range(k_max):
@@ -135,7 +139,7 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
         if due:
             v = (w_before + cd.w) / (2.0 * dt)
             energy[j, 0] = 0.5 * v @ (m.lumped_mass * v)
-        previous, current = current, app.u.reshape(-1, 3)[win.watch]
+        previous, current = current, app.u.reshape(-1, 3).take(win.watch, axis=0)
         k = j + 1
         if win.gap is not None and win.moved(current - start) >= win.gap:
             stopped = "gap"
@@ -145,6 +149,6 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
         "mean_displacement": {name: v[:k] for name, v in means.items()}, "position": points + current}
     if k > 1:                 # after one step the caller's last positions are the previous ones
         records["previous_position"] = points + previous
-    if energy is not None:
+    if energy is not None and not np.isnan(energy[:k, 0]).all():     # not when no step of it was due
         records["energy"] = energy[:k]
     return records
