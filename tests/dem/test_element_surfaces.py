@@ -100,3 +100,25 @@ def test_the_gap_is_the_surfaces_distance_near_and_a_lower_bound_from_the_verlet
     s, x = two_cubes((0.3, 0.1), 1e-3)                       # in contact: no gap
     s.detect(x)
     assert s.n_contacts > 0 and s.gap == 0.0
+
+
+def test_node_motion_and_loaded_rows_kernels_are_numpys_formulas_bit_for_bit():
+    from apps.dem_app.surface_contact_kernels import node_motion, nonzero_rows
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal((5000, 3))
+    x_prev = x + 1e-3 * rng.standard_normal((5000, 3)) * rng.random((5000, 1))
+    x_built = x + 1e-2 * rng.standard_normal((5000, 3))
+    x_prev[17] = x[17] - 1.0                      # the largest step, twice: argmax keeps the first
+    x_prev[4000] = x[4000] + 1.0
+    moved = np.empty(5000)
+    finite, worst, step, moved_max = node_motion(x, x_prev, x_built, moved)
+    numpy_step = np.sqrt(((x - x_prev) ** 2).sum(axis=1))
+    numpy_moved = np.sqrt(((x - x_built) ** 2).sum(axis=1))
+    assert finite and worst == int(np.argmax(numpy_step)) == 17 and step == numpy_step[17]
+    assert moved.tobytes() == numpy_moved.tobytes() and moved_max == numpy_moved.max()
+    x[123, 1] = np.nan
+    assert not node_motion(x, x_prev, x_built, moved)[0]
+    force = np.zeros((300, 3))
+    force[[3, 50, 299], [0, 2, 1]] = [1.0, -2.0, 1e-300]
+    force[7] = -0.0                               # a negative zero is no load
+    assert nonzero_rows(force).tolist() == np.flatnonzero(np.any(force != 0.0, axis=1)).tolist() == [3, 50, 299]
