@@ -133,6 +133,7 @@ class CantileverImpact(ContactCoupling):
             import matplotlib
             matplotlib.use("Agg")
             import matplotlib.pyplot as plt
+            from matplotlib.collections import LineCollection
         except ImportError:
             return None
         if not self.stages:
@@ -148,9 +149,8 @@ class CantileverImpact(ContactCoupling):
         for a, tw, title in zip(ax, wanted, titles):
             k = int(np.argmin(abs(times - tw)))
             x = points + magnify * self.stages[k][1]
-            seg = x[cells[:, edges]].reshape(-1, 2, 3)
-            for s in seg:
-                a.plot(s[:, 0], s[:, 2], "k-", lw=0.4)
+            seg = x[cells[:, edges]][..., [0, 2]].reshape(-1, 2, 2)      # every element edge, x-z
+            a.add_collection(LineCollection(seg, colors="k", linewidths=0.4))   # one artist (was one plot each)
             a.set(title=f"{title}, t = {times[k]:.3f} s", xlabel="x [m]", xlim=(-0.1, 1.8), ylim=(-0.5, 0.6))
             a.set_aspect("equal")
         ax[0].set_ylabel("z [m]" + (f" (displacement x{magnify:g})" if magnify != 1 else ""))
