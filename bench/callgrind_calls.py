@@ -8,7 +8,10 @@ the timings of ``mupif-lite bench transport``.
 the counters are zeroed, ``--calls`` calls are made, and the counts are dumped; the first dump of a
 process is discarded (it carries the set-up of the zeroing itself). Kinds: ``zenoh`` (the bench's bare
 floor: a querier's get, replied from the callback), ``api`` (``getCriticalTimeStep()``), ``getprop``
-(``getProperty("time_step", 0.0)``). Printed per call: all instructions, and those of the Python
+(``getProperty("time_step", 0.0)``), and array-carrying calls with N float64 values (N/3 rows of a vector
+field): ``set:N`` (``setField``), ``get:N`` (``getField`` of the field just set), ``batch:N`` (the contact
+workflow's batch ``[setField(positions), solveStep(ts), getField(forces, t, "surface")]``, the reply a
+field with indices and meta, as the DEM app sends it). Printed per call: all instructions, and those of the Python
 interpreter plus its json and struct modules (the part our code adds). Zenoh's own share moves by about
 ±3k with the wall time per call under valgrind (its timers).
 """
@@ -24,6 +27,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Any, Callable
+
+import numpy as np
 
 _PYTHON_OBJECTS = ("libpython", "_json.", "_struct.")
 
@@ -74,9 +80,15 @@ def _measure(kinds: list[str], calls: int, under_valgrind: str | None, out_dir: 
         try:
             fns = {"zenoh": bare.get, "api": app.getCriticalTimeStep, "getprop": lambda: app.getProperty("time_step", 0.0)}
             targets = {"zenoh": bare.proc.pid, "api": run.apps[0].proc.pid, "getprop": run.apps[0].proc.pid}
+            prepare: dict[str, Callable[[], Any]] = {}
+            for kind in kinds:
+                if ":" in kind:
+                    fns[kind], targets[kind] = array_call(app, kind), run.apps[0].proc.pid
+                    prepare[kind] = fns[kind].prepare
             warm_up = ["api", "zenoh"] if under_valgrind else ["api"]  # the first dump of each process is discarded
             for kind in warm_up + kinds:
                 fn, pid = fns[kind], (targets[kind] if under_valgrind else os.getpid())
+                prepare.get(kind, lambda: None)()
                 for _ in range(30):
                     fn()
                 _control("-z", pid)
@@ -89,12 +101,40 @@ def _measure(kinds: list[str], calls: int, under_valgrind: str | None, out_dir: 
     return dumped
 
 
+def array_call(app, kind: str) -> Callable[[], Any]:
+    """The call of an array kind (``set:N``, ``get:N``, ``batch:N``) on the echo ``app``; its ``prepare()``
+    stores what the call reads, before the call's turn."""
+    from mupif_lite.field import Field
+    from mupif_lite.timestep import TimeStep
+    what, n = kind.split(":")
+    values = np.random.default_rng(int(n)).random((int(n) // 3, 3))
+    field = Field("displacement", values, time=0.5)
+    rows = len(values) // 10   # batch: the loaded rows' forces come back, a tenth of the surface
+    forces = Field("external_force", values[:rows], indices=np.arange(rows), meta={"gap": 0.1, "compute_time": 1e-4})
+    ts = TimeStep(3, 0.3, 0.1)
+    calls = {"set": (lambda: app.setField(field), lambda: None),
+             "get": (lambda: app.getField("displacement", 0.5), lambda: app.setField(field)),
+             "batch": (lambda: app.batch([("setField", field), ("solveStep", ts), ("getField", "external_force", 0.2, "surface")]),
+                       lambda: app.setField(forces))}
+    if what not in calls:
+        raise ValueError(f"unknown array kind {kind!r} (set:N, get:N, batch:N)")
+    fn, prepare = calls[what]
+    fn.prepare = prepare  # type: ignore[attr-defined]
+    return fn
+
+
+def _kind(text: str) -> str:
+    if text in ("zenoh", "api", "getprop") or re.fullmatch(r"(set|get|batch):\d+", text):
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: expected zenoh, api, getprop, set:N, get:N or batch:N")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.callgrind_calls", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--side", choices=("app", "caller"), default="app")
     p.add_argument("--calls", type=int, default=1000)
-    p.add_argument("--kinds", nargs="+", choices=("zenoh", "api", "getprop"), default=["zenoh", "api", "getprop"])
+    p.add_argument("--kinds", nargs="+", type=_kind, default=["zenoh", "api", "getprop"])
     p.add_argument("--inner", help=argparse.SUPPRESS)  # the re-run of this script under valgrind (--side caller)
     a = p.parse_args(argv)
     if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
@@ -126,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         costs = self_costs(path)
         python = sum(c for ob, c in costs.items() if any(k in ob for k in _PYTHON_OBJECTS))
-        print(f"  {kind:8s} {sum(costs.values()) / a.calls:10,.0f} / {python / a.calls:8,.0f}")
+        print(f"  {kind:12s} {sum(costs.values()) / a.calls:10,.0f} / {python / a.calls:8,.0f}")
     return 0
 
 

@@ -22,6 +22,7 @@ import zenoh
 from .api import Application, Metadata
 from .codec import CodecError, MeshMissing, decode, encode, encode_deferred
 from .errors import InvalidInput, MupifError
+from .call_frames import CALL_MAGIC, parse_call, reply_frame
 from .frames import (ARGS_MAGIC, CALL_METHODS, REQUEST_MAGIC, encode_value, parse_args_request, parse_request,
                      request_frame)
 from .mesh import Mesh
@@ -117,6 +118,9 @@ class Server:
                 elif data[:4] == ARGS_MAGIC:  # plain arguments: their JSON, no codec walk
                     method, token, args, kwargs, meshes = parse_args_request(data)
                     caller_meshes, reply_shm = set(meshes), token == SHM_TOKEN and self.node.shm_enabled
+                elif data[:4] == CALL_MAGIC:  # arrays, fields, batches: struct-packed, no codec walk
+                    method, token, args, kwargs, meshes = parse_call(data, self.mesh_cache, self.node.shm_maps.resolve)
+                    caller_meshes, reply_shm = set(meshes), token == SHM_TOKEN and self.node.shm_enabled
                 elif data[:4] == REQUEST_MAGIC:
                     method, token = parse_request(data)  # CodecError for a malformed frame
                     args, kwargs, caller_meshes, reply_shm = (), {}, _NO_MESHES, False  # a token not ours
@@ -124,6 +128,8 @@ class Server:
                     method, args, kwargs, caller_meshes, reply_shm = self._parse(data)
                 result = self._dispatch(method, args, kwargs)
                 out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
+                if out is None:  # arrays inline (below the shared-memory size when the caller can read ours)
+                    out = reply_frame(result, caller_meshes, self.node.shm_payload_min if reply_shm else None)
                 if out is None:  # a large payload is copied into shared memory after the reply is sent,
                     # while it travels and the caller decodes its header (the caller waits for the copy)
                     out, fill = encode_deferred({"ok": result}, known_meshes=caller_meshes,

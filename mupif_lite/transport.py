@@ -34,6 +34,7 @@ import zenoh
 from . import errors as _errors
 from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
+from .call_frames import OK_MAGIC, call_frame, parse_reply
 from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value, request_frame
 from .mesh import Mesh
 from .proxy_api import ApplicationCalls
@@ -44,7 +45,7 @@ DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
 QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when something hangs
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
-SHM_PAYLOAD_MIN = 256 << 10
+SHM_PAYLOAD_MIN = int(os.environ.get("MUPIF_LITE_SHM_MIN", 256 << 10))  # bytes; smaller payloads go inline
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
 _BLOCK = zenoh.CongestionControl.BLOCK
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
@@ -129,6 +130,7 @@ class Node:
         self.shm_maps = ShmMaps()
         self.shm_enabled = bool(config.shm_pool_bytes) and bool(SHM_TOKEN)
         self.shm_fallbacks = 0  # large payloads sent inline because the arena was full
+        self.shm_payload_min = SHM_PAYLOAD_MIN  # smaller buffers travel inline (requests and replies)
 
     @property
     def shm_sent(self) -> int:
@@ -146,14 +148,14 @@ class Node:
 
     def shm_alloc(self, expires_s: float | None = None, refs: list | None = None, deferred: bool = False):
         """The ``shm`` argument of :func:`codec.encode`: a chunk of this process's arena for payloads of
-        at least ``SHM_PAYLOAD_MIN`` bytes (smaller ones are cheaper inline); ``refs`` collects the chunks
+        at least ``shm_payload_min`` bytes (smaller ones are cheaper inline); ``refs`` collects the chunks
         handed out, so a caller can take them back when the receiver never picks them up; ``deferred``:
         for :func:`codec.encode_deferred` (the message goes out before the payload is copied)."""
         if not self.shm_enabled:
             return None
 
         def alloc(nbytes: int):
-            if nbytes < SHM_PAYLOAD_MIN:
+            if nbytes < self.shm_payload_min:
                 return None
             with self._arena_lock:
                 if self._arena is None:
@@ -372,22 +374,27 @@ class AppProxy(ApplicationCalls):
         return frame
 
     def _call_with_codec(self, method: str, args: tuple, kwargs: dict[str, Any], timeout: float) -> Any:
-        """A request with arrays or objects (fields, meshes, time steps): the codec, shared memory for large
-        arrays, and a resend when the app cannot open our segments or has lost a mesh."""
-        request = {"method": method, "args": list(args), "kwargs": kwargs, "meshes": list(self._mesh_cache)}
+        """A request with arrays or objects (fields, time steps, batches of them): a call frame
+        (:mod:`mupif_lite.call_frames`), or the codec for what a frame does not carry (a mesh the app does not
+        hold yet); shared memory for large arrays, and a resend when the app cannot open our segments or has
+        lost a mesh."""
+        meshes = list(self._mesh_cache)
+        request = {"method": method, "args": list(args), "kwargs": kwargs, "meshes": meshes}
         if self._token:
             request["shm"] = self._token  # the app may reply through shared memory when it has the same token
         sent: set[str] = set()
         for attempt in range(3):
             refs: list = []
             shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None  # arrays travel only in arguments
-            payload = encode(request, known_meshes=self._app_has, shm=shm, sent_meshes=sent)
+            payload = call_frame(method, self._token, request["args"], kwargs, meshes, self._app_has, shm)
+            if payload is None:
+                payload = encode(request, known_meshes=self._app_has, shm=shm, sent_meshes=sent)
             try:
                 got = self._get(payload, method, timeout)
             except AppDied:
                 self.node.shm_abandon(refs)
                 raise
-            if got[:4] == VALUE_MAGIC:
+            if got[:4] == VALUE_MAGIC or got[:4] == OK_MAGIC:
                 break
             reply = self._decode_reply(got, method)
             error_type = reply["error"].get("type") if "error" in reply else None
@@ -401,11 +408,17 @@ class AppProxy(ApplicationCalls):
             break
         self._app_has.update(sent)  # meshes travel only in arguments (those sent by reference it has already)
         # the reply is decoded once: a second decode of a shared-memory reply would claim its chunk again
-        return decode_value(got) if got[:4] == VALUE_MAGIC else _ok_value(reply)
+        return _ok_value(reply) if got[:4] != VALUE_MAGIC and got[:4] != OK_MAGIC else self._reply_value(got, method)
 
     def _reply_value(self, got: bytes, method: str) -> Any:
-        if got[:4] == VALUE_MAGIC:  # None, bool, int, float: no codec
+        magic = got[:4]
+        if magic == VALUE_MAGIC:  # None, bool, int, float: no codec
             return decode_value(got)
+        if magic == OK_MAGIC:  # arrays, fields, lists of them inline: no codec
+            try:
+                return parse_reply(got, self._mesh_cache)
+            except CodecError as exc:
+                raise CodecError(f"{self.name}.{method}: malformed reply: {exc}") from None
         return _ok_value(self._decode_reply(got, method))
 
     def _get(self, payload: bytes, method: str, timeout: float) -> bytes:

@@ -14,6 +14,7 @@ import pytest
 
 from mupif_lite import (AppDied, CallTimeout, Field, InstabilityError, InvalidInput, Mesh, Property, TimeStep,
                         UnknownQuantity)
+from mupif_lite.call_frames import CALL_MAGIC, OK_MAGIC, call_frame, parse_reply, reply_frame
 from mupif_lite.codec import decode, encode
 from mupif_lite.frames import ARGS_MAGIC, REQUEST_MAGIC, decode_value, encode_value, request_frame
 from mupif_lite.launch import Launcher, launch
@@ -136,13 +137,20 @@ def test_sigkill_during_solve_step_raises_app_died_within_1s(run):
 def test_malformed_messages_get_error_replies_and_the_app_keeps_serving(run, echo):
     session = run.node.session
     key = rpc_key(run.node.namespace, echo.name)
+    good_call = call_frame("batch", "", [[["setField", [Field("displacement", np.zeros((2, 3)))], {}]]], {}, [])
     garbage = [b"", b"hello", b"MPL1\xff\xff\xff\xff", encode({"method": "solveStep"}),
                encode({"method": "__class__", "args": [], "kwargs": {}, "meshes": []}),
                encode({"method": "getField", "args": [1, 2, 3, 4, 5], "kwargs": {}, "meshes": []}),
                # tiny frames (mupif_lite.frames): truncated, unknown method index, bad token, a reply frame as request
                REQUEST_MAGIC, REQUEST_MAGIC + b"\xff", REQUEST_MAGIC + b"\x00abc", REQUEST_MAGIC + b"\x00" + b"\xff" * 16,
                encode_value(0.5), ARGS_MAGIC + b"\x00\x00[[],{}", ARGS_MAGIC + b"\x04\x00[[1, 2, 3, 4, 5], {}, []]",
-               ARGS_MAGIC + b"\x00\x00" + b"[" * 100000, ARGS_MAGIC + b"\x05\x00[[\"nope\", 0.0, 0], {}, []]"]
+               ARGS_MAGIC + b"\x00\x00" + b"[" * 100000, ARGS_MAGIC + b"\x05\x00[[\"nope\", 0.0, 0], {}, []]",
+               # call frames (mupif_lite.call_frames): truncated, a bad tag, a reply frame as request, a field of the
+               # wrong shape, buffers in a shared-memory segment that is not ours
+               CALL_MAGIC + b"\x00", good_call[:-8], good_call[:11] + b"q" + good_call[12:], reply_frame([1.0]),
+               call_frame("setField", "", [Field("displacement", np.zeros((2, 3)))], {}, []).replace(b"\x03\x00", b"\x02\x00", 1),
+               call_frame("setField", "", [Field("displacement", np.zeros((2, 3)))], {}, [],
+                          shm=lambda n: ({"seg": "mupif-lite-1-x", "off": 0, "len": n, "gen": 1}, bytearray(n)))]
     for payload in garbage:
         replies = [r for r in session.get(key, payload=payload or None, timeout=5.0)]
         assert len(replies) == 1 and replies[0].ok is not None
@@ -153,6 +161,27 @@ def test_malformed_messages_get_error_replies_and_the_app_keeps_serving(run, ech
     # a well-formed frame gets a reply frame with the value
     replies = list(session.get(key, payload=request_frame("getCriticalTimeStep", ""), timeout=5.0))
     assert len(replies) == 1 and decode_value(replies[0].ok.payload.to_bytes()) == 0.5
+
+
+def test_array_calls_and_batches_travel_as_call_frames(run, echo):
+    """A batch of arrays, fields and time steps goes out as a call frame and its reply comes back as one
+    (no codec on either side) with the values bit for bit; a batch with a mesh the app does not hold goes
+    through the codec once, and then by reference."""
+    session = run.node.session
+    key = rpc_key(run.node.namespace, echo.name)
+    x = np.random.default_rng(3).random((100, 3))
+    batch = [["setField", [Field("displacement", x, meta={"mode": "replace"}, time=0.5)], {}],
+             ["solveStep", [TimeStep(1, 0.5, 0.5)], {}], ["getField", ["displacement", 0.5], {}]]
+    replies = list(session.get(key, payload=call_frame("batch", "", [batch], {}, []), timeout=5.0))
+    got = replies[0].ok.payload.to_bytes()
+    assert got[:4] == OK_MAGIC
+    none, none2, field = parse_reply(got)
+    assert none is None and none2 is None and field.values.tobytes() == x.tobytes() and field.meta == {"mode": "replace"}
+    mesh = Mesh(np.random.default_rng(4).random((4, 3)), [("tetra", [[0, 1, 2, 3]])])
+    on_mesh = Field("displacement", x[:4], mesh=mesh)
+    assert echo.batch([("setField", on_mesh), ("getField", "displacement", 0.0)])[1].mesh.content_hash == mesh.content_hash
+    assert mesh.content_hash in echo._app_has
+    assert call_frame("setField", "", [on_mesh], {}, [], echo._app_has) is not None  # the next call: a frame
 
 
 def test_app_that_fails_to_start_reports_its_log(tmp_path):
