@@ -23,8 +23,9 @@ Reply whose value is None, a bool, an int that fits int64 or a float (every ``se
     b"MPLv" | b"i" | int64 (LE)         int
     b"MPLv" | b"d" | float64 (LE)       float (nan and inf too)
 
-Everything else (arguments, arrays, objects, errors) goes through the codec. A frame of the wrong length
-or with an unknown tag or method raises :class:`CodecError`, never another exception.
+Calls with arrays, Fields, time steps and batches travel as call frames (:mod:`mupif_lite.call_frames`);
+errors and what neither carries go through the codec. A frame of the wrong length or with an unknown tag or
+method raises :class:`CodecError`, never another exception.
 
 >>> decode_value(encode_value(0.5)), decode_value(encode_value(None)), decode_value(encode_value(-3))
 (0.5, None, -3)

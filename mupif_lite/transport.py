@@ -13,7 +13,8 @@ process (or ``mupif-lite router``) opens a *router* session on 127.0.0.1 and app
 Requests are ``{"method", "args", "kwargs", "meshes"}`` (``meshes``: hashes the caller holds, so a
 reply refers to them instead of resending); replies are ``{"ok": value}`` or ``{"error": {"type",
 "message", "traceback"}}``. Calls without arguments or with plain JSON arguments, and replies whose
-value is None, a bool, an int or a float, travel as frames (:mod:`mupif_lite.frames`) instead of codec
+value is None, a bool, an int or a float, travel as frames (:mod:`mupif_lite.frames`), calls and replies
+with arrays, Fields, time steps and batches as call frames (:mod:`mupif_lite.call_frames`), instead of codec
 messages. A get with zero replies means the app is gone: :class:`AppDied`.
 """
 from __future__ import annotations
@@ -45,7 +46,7 @@ DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
 QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when something hangs
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
-SHM_PAYLOAD_MIN = int(os.environ.get("MUPIF_LITE_SHM_MIN", 256 << 10))  # bytes; smaller payloads go inline
+SHM_PAYLOAD_MIN = int(os.environ.get("MUPIF_LITE_SHM_MIN", 64 << 10))  # bytes; smaller go inline (bench.shm_threshold)
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
 _BLOCK = zenoh.CongestionControl.BLOCK
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
