@@ -20,6 +20,8 @@ named by the header's first value (as the codec's ``"shm"``). Values, one tag by
     j uint32 n, UTF-8 JSON      a plain list or dict (codec.is_plain), or an int beyond int64
     l | u uint32 count, values  list | tuple
     m uint32 count, (key: s value, value) pairs                      dict
+    e                                                                {} (no keyword arguments)
+    B uint32 count, (uint8 method index, args, kwargs) per call      a batch's [[method, args, kwargs], ...]
     a uint8 dtype, uint8 ndim, int64 shape[ndim], uint64 offset      array (offset in the buffer section)
     F quantity (s) uint8 location, unit (s or n), float64 time, values (a), indices (a or n), meta (a dict),
       mesh (n, or M uint32 n + hash of a mesh the receiver holds)     Field
@@ -79,6 +81,7 @@ _PADS = [b"\0" * i for i in range(8)]
 _INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
 _NONE, _TRUE, _FALSE = b"n", b"t", b"f"
 _SCALARS = frozenset((str, int, float, bool, type(None)))
+_EMPTY = b"e"
 
 
 class _Unframed(Exception):
@@ -122,6 +125,9 @@ class _Packer:
             for x in v:
                 self.value(x, depth + 1)
         elif t is dict:
+            if not v:
+                put(_EMPTY)
+                return
             if depth > _MAX_DEPTH:
                 raise _Unframed
             if all(type(x) in _SCALARS for x in v.values()) and is_plain(v) and self.json(v, nan_ok=False):
@@ -143,6 +149,22 @@ class _Packer:
             put(_F64.pack(v.time))
         else:
             self.other(v, depth)
+
+    def batch(self, entries: Any) -> None:
+        """A batch's ``[[method, args, kwargs], ...]`` (what ``batch_entries`` makes): tag B, uint32 count, then
+        per call its method index (uint8), args and kwargs as values."""
+        if type(entries) is not list:
+            raise _Unframed
+        self.parts.append(b"B" + _U32.pack(len(entries)))
+        for entry in entries:
+            if type(entry) is not list or len(entry) != 3 or type(entry[1]) is not list or type(entry[2]) is not dict:
+                raise _Unframed  # the codec carries it and the app names what is wrong
+            index = _METHOD_INDEX.get(entry[0]) if type(entry[0]) is str else None
+            if index is None:
+                raise _Unframed
+            self.parts.append(bytes((index,)))
+            self.value(entry[1], 2)
+            self.value(entry[2], 2)
 
     def other(self, v: Any, depth: int) -> None:
         """numpy scalars as the Python numbers the codec makes of them; objects with ``to_dict``."""
@@ -268,7 +290,15 @@ def call_frame(method: str, shm_token: str, args: list, kwargs: dict, meshes: li
         return None
     p = _Packer(known_meshes)
     try:
-        p.value(list(args))
+        if method == "batch" and len(args) == 1:
+            try:
+                p.parts.append(b"l\x01\0\0\0")
+                p.batch(args[0])
+            except _Unframed:  # not a list of [method, args, kwargs]: as any other argument
+                p = _Packer(known_meshes)
+                p.value(list(args))
+        else:
+            p.value(list(args))
         p.mapping(kwargs, 0)
         p.json(meshes)
     except (_Unframed, RecursionError, struct.error, TypeError, ValueError):  # the codec names what is wrong
@@ -365,8 +395,12 @@ class _Unpacker:
                 return {self.text("a dict key"): self.value(depth + 1) for _ in range(count)}
             items = [self.value(depth + 1) for _ in range(count)]
             return items if tag == 108 else tuple(items)
+        if tag == 101:  # b"e"
+            return {}
         if tag == 97:  # b"a"
             return self.array()
+        if tag == 66:  # b"B"
+            return self.batch(depth)
         if tag == 70:  # b"F"
             return self.field(depth)
         if tag == 84:  # b"T"
@@ -384,6 +418,18 @@ class _Unpacker:
         if tag == 102:
             return False
         raise CodecError(f"frame header: unknown value tag {bytes((tag,))!r} at byte {pos}")
+
+    def batch(self, depth: int) -> list[list]:
+        count = _U32.unpack_from(self.data, self.take(4))[0]
+        if count > self.end - self.pos:
+            raise CodecError(f"frame header: a batch of {count} calls does not fit the header")
+        entries = []
+        for i in range(count):
+            index = self.data[self.take(1)]
+            if index >= len(CALL_METHODS):
+                raise CodecError(f"frame header: batch call {i}: method index {index} out of range (0..{len(CALL_METHODS) - 1})")
+            entries.append([CALL_METHODS[index], self.value(depth + 1), self.value(depth + 1)])
+        return entries
 
     def unit(self, what: str) -> str | None:
         if self.pos < self.end and self.data[self.pos] == 110:  # b"n"

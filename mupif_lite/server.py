@@ -20,9 +20,9 @@ from typing import Any, Callable
 import zenoh
 
 from .api import Application, Metadata
+from .call_frames import CALL_MAGIC, parse_call, reply_frame
 from .codec import CodecError, MeshMissing, decode, encode, encode_deferred
 from .errors import InvalidInput, MupifError
-from .call_frames import CALL_MAGIC, parse_call, reply_frame
 from .frames import (ARGS_MAGIC, CALL_METHODS, REQUEST_MAGIC, encode_value, parse_args_request, parse_request,
                      request_frame)
 from .mesh import Mesh

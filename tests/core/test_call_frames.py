@@ -86,6 +86,12 @@ def test_requests_decode_to_what_the_codec_decodes(value, token):
     same(kwargs, ref["kwargs"])
 
 
+def test_a_batch_is_packed_as_method_indices_not_names():
+    frame = call_frame("batch", "", [contact_batch(8)], {}, [])
+    assert b"setField" not in frame and b"solveStep" not in frame
+    assert parse_call(frame)[2][0][2] == ["solveStep", [TimeStep(4, 0.4, 0.1)], {}]
+
+
 def test_arrays_are_read_only_views_on_the_frame_not_copies():
     x = RNG.random((1000, 3))
     frame = call_frame("setField", "", [Field("displacement", x), 0], {}, [])
@@ -175,6 +181,8 @@ F8 = sorted(_ALLOWED_DTYPES).index("<f8")
     (_header(b"l" + struct.pack("<I", 1) * 1 + b"l" * 0 + b"q"), "unknown value tag"),
     (_header((b"l" + struct.pack("<I", 1)) * 70 + b"n"), "nested deeper than 64"),
     (_header(b"m" + struct.pack("<I", 1) + b"nn"), "a dict key must be a string"),
+    (_header(b"B" + struct.pack("<I", 1) + b"\xf0ee"), "batch call 0: method index 240 out of range"),
+    (_header(b"B" + struct.pack("<I", 99) + b"\x00ee"), "a batch of 99 calls does not fit"),
     (_header(_array(200, (2,))), "dtype code 200"),
     (_header(_array(F8, (2,)) [:8]), "runs past the header's end"),
     (_header(_array(F8, (-1, 3))), "negative extent"),
