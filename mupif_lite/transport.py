@@ -364,7 +364,7 @@ class AppProxy(ApplicationCalls):
             frame = args_request_frame(method, self._token, list(args), kwargs or {}, list(self._mesh_cache))
         if frame is not None:
             return self._reply_value(self._get(frame, method, timeout), method)
-        return self._call_with_codec(method, args, kwargs or {}, timeout)
+        return self._call_with_objects(method, args, kwargs or {}, timeout)
 
     def _argument_free_frame(self, method: str) -> bytes | None:
         """The request frame of ``method()``, built once; None for a name the API does not have (its codec
@@ -374,7 +374,7 @@ class AppProxy(ApplicationCalls):
         frame = self._frames[method] = request_frame(method, self._token)
         return frame
 
-    def _call_with_codec(self, method: str, args: tuple, kwargs: dict[str, Any], timeout: float) -> Any:
+    def _call_with_objects(self, method: str, args: tuple, kwargs: dict[str, Any], timeout: float) -> Any:
         """A request with arrays or objects (fields, time steps, batches of them): a call frame
         (:mod:`mupif_lite.call_frames`), or the codec for what a frame does not carry (a mesh the app does not
         hold yet); shared memory for large arrays, and a resend when the app cannot open our segments or has
