@@ -4,8 +4,9 @@ load swings hit both alike).
 
     python -m bench.shm_threshold [--sizes-kb 8 16 32 64 128 256 512 1024] [--calls 200] [--rounds 3]
 
-Two echo apps serve: one sends everything inline (``MUPIF_LITE_SHM_MIN`` huge), one everything through shared
-memory (``MUPIF_LITE_SHM_MIN=1``); this process switches its own threshold the same way for the request.
+Two echo apps serve: one replies inline (``MUPIF_LITE_SHM_REPLY_MIN`` huge), one through shared memory
+(``MUPIF_LITE_SHM_REPLY_MIN=1``); this process switches its request threshold (``Node.shm_payload_min``)
+the same way call by call.
 Printed per size and path: p50 wall-clock µs per call, and the CPU µs per call of the caller (this process)
 and of the app (from /proc/PID/stat), so both sides' work is seen apart from the waiting.
 """
@@ -44,8 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=3)
     a = p.parse_args(argv)
     with Launcher() as run:
-        apps = {"inline": run.start("echo", name=f"thr-inline-{os.getpid()}", env={"MUPIF_LITE_SHM_MIN": str(1 << 62)}),
-                "shm": run.start("echo", name=f"thr-shm-{os.getpid()}", env={"MUPIF_LITE_SHM_MIN": "1"})}
+        never, always = str(1 << 62), "1"
+        apps = {"inline": run.start("echo", name=f"thr-inline-{os.getpid()}",
+                                    env={"MUPIF_LITE_SHM_MIN": never, "MUPIF_LITE_SHM_REPLY_MIN": never}),
+                "shm": run.start("echo", name=f"thr-shm-{os.getpid()}",
+                                 env={"MUPIF_LITE_SHM_MIN": always, "MUPIF_LITE_SHM_REPLY_MIN": always})}
         pids = {k: run.apps[i].proc.pid for i, k in enumerate(apps)}
         caller_min = {"inline": 1 << 62, "shm": 1}
         print(f"{'size':>8s} {'call':8s} {'path':6s} {'p50 us':>8s} {'caller cpu us':>14s} {'app cpu us':>11s}")

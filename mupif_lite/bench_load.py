@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--processes", type=int, default=5, help="client processes the clients are spread over")
     b.add_argument("--rows", type=int, default=100, help="rows (x 3 floats) of the getField calls")
     b.add_argument("--large-rows", type=int, default=12000,
-                   help="rows (x 3 floats) of the large getField, >= 64 KB so it goes through shared memory")
+                   help="rows (x 3 floats) of the large getField, >= 256 KB so it goes through shared memory")
     b.add_argument("--large-every", type=int, default=10, help="every N-th call of a client is the large one (0: none)")
     b.add_argument("--reference-seconds", type=float, default=5.0, help="the one-client reference row (0: none)")
     b.add_argument("--json", help="write {rows, metrics, app, pids (of every process started), leaked_pids, shm_left_paths}")

@@ -129,11 +129,12 @@ class Server:
                 result = self._dispatch(method, args, kwargs)
                 out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
                 if out is None:  # arrays inline (below the shared-memory size when the caller can read ours)
-                    out = reply_frame(result, caller_meshes, self.node.shm_payload_min if reply_shm else None)
+                    out = reply_frame(result, caller_meshes, self.node.shm_reply_min if reply_shm else None)
                 if out is None:  # a large payload is copied into shared memory after the reply is sent,
                     # while it travels and the caller decodes its header (the caller waits for the copy)
                     out, fill = encode_deferred({"ok": result}, known_meshes=caller_meshes,
-                                                shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True) if reply_shm else None)
+                                                shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True, min_bytes=self.node.shm_reply_min)
+                                                if reply_shm else None)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:

@@ -46,7 +46,11 @@ DEFAULT_NAMESPACE = os.environ.get("MUPIF_LITE_NAMESPACE", "mupif")
 DEFAULT_TIMEOUT_S = 3600.0          # a solveStep may legitimately take long
 QUICK_TIMEOUT_S = 60.0              # metadata, properties: fail fast when something hangs
 QUICK_METHODS = ("getMetadata", "getCriticalTimeStep", "ping")
-SHM_PAYLOAD_MIN = int(os.environ.get("MUPIF_LITE_SHM_MIN", 64 << 10))  # bytes; smaller go inline (bench.shm_threshold)
+# buffers of at least these many bytes go through shared memory, smaller ones inline (bench.shm_threshold):
+# requests from 64 KB; replies from 256 KB (a deferred reply adds a wake-up of the caller, which a loaded box
+# makes cost more than the inline copy saves up to there)
+SHM_PAYLOAD_MIN = int(os.environ.get("MUPIF_LITE_SHM_MIN", 64 << 10))
+SHM_REPLY_MIN = int(os.environ.get("MUPIF_LITE_SHM_REPLY_MIN", 256 << 10))
 SHM_POOL_BYTES = int(os.environ.get("MUPIF_LITE_SHM_POOL", 256 << 20))  # fields up to 64 MB and more go through SHM
 _BLOCK = zenoh.CongestionControl.BLOCK
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
@@ -131,7 +135,8 @@ class Node:
         self.shm_maps = ShmMaps()
         self.shm_enabled = bool(config.shm_pool_bytes) and bool(SHM_TOKEN)
         self.shm_fallbacks = 0  # large payloads sent inline because the arena was full
-        self.shm_payload_min = SHM_PAYLOAD_MIN  # smaller buffers travel inline (requests and replies)
+        self.shm_payload_min = SHM_PAYLOAD_MIN  # smaller request buffers travel inline
+        self.shm_reply_min = SHM_REPLY_MIN      # smaller reply buffers travel inline
 
     @property
     def shm_sent(self) -> int:
@@ -147,16 +152,17 @@ class Node:
         """Bytes of this process's arena still held by receivers."""
         return self._arena.in_use() if self._arena is not None else 0
 
-    def shm_alloc(self, expires_s: float | None = None, refs: list | None = None, deferred: bool = False):
+    def shm_alloc(self, expires_s: float | None = None, refs: list | None = None, deferred: bool = False,
+                  min_bytes: int | None = None):
         """The ``shm`` argument of :func:`codec.encode`: a chunk of this process's arena for payloads of
-        at least ``shm_payload_min`` bytes (smaller ones are cheaper inline); ``refs`` collects the chunks
+        at least ``min_bytes`` (default ``shm_payload_min``) bytes (smaller ones are cheaper inline); ``refs`` collects the chunks
         handed out, so a caller can take them back when the receiver never picks them up; ``deferred``:
         for :func:`codec.encode_deferred` (the message goes out before the payload is copied)."""
         if not self.shm_enabled:
             return None
 
         def alloc(nbytes: int):
-            if nbytes < self.shm_payload_min:
+            if nbytes < (self.shm_payload_min if min_bytes is None else min_bytes):
                 return None
             with self._arena_lock:
                 if self._arena is None:

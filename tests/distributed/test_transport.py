@@ -81,7 +81,7 @@ def test_batch_with_array_arguments_gets_its_large_reply_through_shared_memory_o
     """A call with array arguments (the codec path) whose reply travels through shared memory: the reply's
     chunk is claimed once (a second decode of the same reply failed with 'chunk ... is not the one sent')."""
     node = run.node
-    values = np.random.rand(512 * 1024 // 24 + 1, 3)             # > SHM_PAYLOAD_MIN (64 KB) both ways
+    values = np.random.rand(512 * 1024 // 24 + 1, 3)             # > SHM_REPLY_MIN (256 KB) both ways
     for _ in range(3):
         received, fallbacks = node.shm_received, node.shm_fallbacks
         out = echo.batch([("setField", Field("displacement", values)), ("getField", "displacement", 0.0)])
@@ -91,18 +91,21 @@ def test_batch_with_array_arguments_gets_its_large_reply_through_shared_memory_o
 
 
 @pytest.mark.parametrize("offset, shared", [(-4096, False), (4096, True)])
-def test_fields_from_the_shm_threshold_up_go_through_shared_memory_both_ways(run, echo, offset, shared):
-    """SHM_PAYLOAD_MIN (64 KB unless MUPIF_LITE_SHM_MIN says otherwise; bench.shm_threshold): a field 4 KB
-    below it goes inline as a call frame both ways, one 4 KB above through the arenas both ways; the values
-    bit for bit either way."""
-    from mupif_lite.transport import SHM_PAYLOAD_MIN
+@pytest.mark.parametrize("way", ["request", "reply"])
+def test_fields_from_the_shm_thresholds_up_go_through_shared_memory(run, echo, way, offset, shared):
+    """SHM_PAYLOAD_MIN for requests (64 KB), SHM_REPLY_MIN for replies (256 KB; MUPIF_LITE_SHM_MIN and
+    MUPIF_LITE_SHM_REPLY_MIN override them; bench.shm_threshold): a field 4 KB below goes inline as a call
+    frame, one 4 KB above through the arena; the values bit for bit either way."""
+    from mupif_lite.transport import SHM_PAYLOAD_MIN, SHM_REPLY_MIN
     node = run.node
-    values = np.random.default_rng(abs(offset)).random(((SHM_PAYLOAD_MIN + offset) // 24, 3))
+    values = np.random.default_rng(abs(offset)).random((((SHM_PAYLOAD_MIN if way == "request" else SHM_REPLY_MIN)
+                                                         + offset) // 24, 3))
     sent, received = node.shm_sent, node.shm_received
     echo.setField(Field("displacement", values))
     back = echo.getField("displacement", 0.0)
     assert back.values.tobytes() == values.tobytes()
-    assert (node.shm_sent - sent, node.shm_received - received) == ((1, 1) if shared else (0, 0))
+    counted = node.shm_sent - sent if way == "request" else node.shm_received - received
+    assert counted == (1 if shared else 0)
     del back
 
 
