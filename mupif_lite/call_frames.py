@@ -72,7 +72,6 @@ _U32 = struct.Struct("<I")
 _I64 = struct.Struct("<q")
 _F64 = struct.Struct("<d")
 _ARRAY_HEAD = struct.Struct("<cBB")
-_U64 = struct.Struct("<Q")
 _SHAPES = [struct.Struct(f"<{ndim}qQ") for ndim in range(33)]  # an array's shape and offset
 _TS = struct.Struct("<cqddd")
 _TS_BODY = struct.Struct("<qddd")
