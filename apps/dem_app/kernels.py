@@ -191,6 +191,14 @@ def _fill_pair(i, j, m, rad, frac, periodic, young, pois, tanphi, mat, old_pij, 
 
 
 @njit(cache=True, error_model="numpy")
+def _wrap(x, nc_a, periodic):
+    """Cell x of an axis of nc_a cells: wrapped into the periodic cell, else -1 past the grid's ends."""
+    if periodic:
+        return x % nc_a
+    return x if 0 <= x < nc_a else -1
+
+
+@njit(cache=True, error_model="numpy")
 def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young, pois, tanphi, mat,
               old_pij, old_pf, old_start, bij, bf, bstart, pij, pf, cand):
     """Candidates j > i of sphere i (gap < skin, not an intact bond), in stencil order: the search pass
@@ -203,22 +211,16 @@ def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, ord
     cy = (k // nc[2]) % nc[1]
     cx = k // (nc[1] * nc[2])
     for ox in range(st[0, 0], st[0, 1] + 1):
-        x = cx + ox
-        if periodic:
-            x %= nc[0]
-        elif x < 0 or x >= nc[0]:
+        x = _wrap(cx + ox, nc[0], periodic)
+        if x < 0:
             continue
         for oy in range(st[1, 0], st[1, 1] + 1):
-            y = cy + oy
-            if periodic:
-                y %= nc[1]
-            elif y < 0 or y >= nc[1]:
+            y = _wrap(cy + oy, nc[1], periodic)
+            if y < 0:
                 continue
             for oz in range(st[2, 0], st[2, 1] + 1):
-                z = cz + oz
-                if periodic:
-                    z %= nc[2]
-                elif z < 0 or z >= nc[2]:
+                z = _wrap(cz + oz, nc[2], periodic)
+                if z < 0:
                     continue
                 kk = (x * nc[1] + y) * nc[2] + z
                 t1 = count[kk + 1]
