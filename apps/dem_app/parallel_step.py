@@ -8,10 +8,7 @@ force copies:
 
 - region A (``pair_phase``), per chunk: the touching test of the chunk's candidate rows (pairs i < j, i in
   the chunk), the contact law, the forces added to both spheres when j is in the chunk too (both owned),
-  else to i, and the force and torque on j stored in the pair's ``pbuf`` row (the pair is owned). Without
-  a branch: whether j is in the chunk comes in no predictable order, so every pair stores its pbuf row (a pair
-  inside the chunk the spare last row) and adds w = 1 (j in the chunk) or w = 0 (to its own i) times its
-  force — bit-identical to the branch it replaced;
+  else to i, and the force and torque on j stored in the pair's ``pbuf`` row (the pair is owned);
 - serial between the regions: bonds and facets (rare in large scenes), adding into force / torque;
 - region B (``body_phase``), per chunk: the wall contacts, then sphere p sums its rows of ``pbuf`` (the
   cross-chunk pairs where it is j, in ascending pair index) and is integrated; kinetic energy, damping work and the
@@ -79,8 +76,8 @@ def thread_bounds(nt, n, start, cs):
 def pair_layout(pij, n, cs):
     """The pairs whose j lies in another chunk than i (cross pairs), by j: ``slot[k]`` is cross pair k's row of
     ``pbuf``, rows jstart[p]..jstart[p + 1] are those with j == p in ascending k (a counting sort, so the order
-    is fixed), so region B reads pbuf in order; a pair inside a chunk has the spare last row (written, never
-    read: the store needs no branch). Returns (jstart, slot, zeroed pbuf, compaction scratch)."""
+    is fixed), so region B reads pbuf in order; slot -1 for a pair inside a chunk. Returns (jstart, slot,
+    zeroed pbuf, compaction scratch)."""
     m = pij.shape[0]
     jstart = np.zeros(n + 1, np.int64)
     for k in range(m):
@@ -89,13 +86,13 @@ def pair_layout(pij, n, cs):
     for p in range(n):
         jstart[p + 1] += jstart[p]
     fill = jstart[:-1].copy()
-    slot = np.full(m, jstart[n], np.int64)
+    slot = np.full(m, -1, np.int64)
     for k in range(m):
         j = pij[k, 1]
         if j // cs != pij[k, 0] // cs:
             slot[k] = fill[j]
             fill[j] += 1
-    return jstart, slot, np.zeros((jstart[n] + 1, PB_W)), np.empty(m, np.int64)
+    return jstart, slot, np.zeros((jstart[n], PB_W)), np.empty(m, np.int64)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -125,8 +122,9 @@ def _touching(k0, k1, idx, pos, rad, pij, pf, pbuf, slot, h, periodic):
             pf[k, 1] = 0.0
             pf[k, 2] = 0.0
             pf[k, 12] = 0.0
-            for a in range(PB_W):
-                pbuf[slot[k], a] = 0.0
+            if slot[k] >= 0:
+                for a in range(PB_W):
+                    pbuf[slot[k], a] = 0.0
     return cnt
 
 
@@ -150,8 +148,6 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
     rot = flags[F_ROT] != 0
     periodic = flags[F_PERIODIC] != 0
     track = flags[F_ENERGY] != 0
-    single = i1 - i0 == pos.shape[0]
-    r = 0
     for i in range(i0, i1):
         for a in range(3):
             force[i, a] = 0.0
@@ -242,22 +238,17 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
         fi0 += f0
         fi1 += f1
         fi2 += f2
-        # j in this chunk: its force is ours to add to; else the chunk that owns j gathers it from pbuf. One
-        # chunk of all: always ours. Chunked: without a branch (a cross pair comes in no predictable order):
-        # pbuf takes the pair (a pair inside the chunk writes the spare row), force adds w = 0 to owned i
+        # j in this chunk: its force is ours to add to; else the chunk that owns j gathers it from pbuf
         own = j < i1
-        jo = j
-        w = 1.0
-        if not single:
-            jo = j if own else i
-            w = np.float64(own)
+        if own:
+            force[j, 0] -= f0
+            force[j, 1] -= f1
+            force[j, 2] -= f2
+        else:
             r = slot[k]
             pbuf[r, 0] = -f0
             pbuf[r, 1] = -f1
             pbuf[r, 2] = -f2
-        force[jo, 0] -= w * f0
-        force[jo, 1] -= w * f1
-        force[jo, 2] -= w * f2
         if rot:
             # torque on both = (r - pen/2) n x F1
             c0 = n1 * f2 - n2 * f1
@@ -268,14 +259,14 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
             ti0 += ai * c0
             ti1 += ai * c1
             ti2 += ai * c2
-            if not single:
+            if own:
+                torque[j, 0] += aj * c0
+                torque[j, 1] += aj * c1
+                torque[j, 2] += aj * c2
+            else:
                 pbuf[r, 3] = aj * c0
                 pbuf[r, 4] = aj * c1
                 pbuf[r, 5] = aj * c2
-            aw = w * aj         # (w aj) c: the product contracts into the add as it did before the spare row
-            torque[jo, 0] += aw * c0
-            torque[jo, 1] += aw * c1
-            torque[jo, 2] += aw * c2
     _add_row(force, torque, cur, fi0, fi1, fi2, ti0, ti1, ti2)
     ech[c, E_CONTACT] = econ
     ech[c, E_FRICTION] = efric
