@@ -129,6 +129,18 @@ def _touching(k0, k1, idx, pos, rad, pij, pf, pbuf, slot, h, periodic):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
+def _add_row(force, torque, i, f0, f1, f2, t0, t1, t2):
+    """Sphere i's row sums (kept in registers along its row) into its force / torque; i -1: no row yet."""
+    if i >= 0:
+        force[i, 0] += f0
+        force[i, 1] += f1
+        force[i, 2] += f2
+        torque[i, 0] += t0
+        torque[i, 1] += t1
+        torque[i, 2] += t2
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, slot, h, velgrad, dt, flags,
                ech):
     """Contact law for the touching pairs idx[q0:q1] of spheres i0..i1 (the chunk): their force / torque from
@@ -150,13 +162,7 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
         k = idx[q]
         i = pij[k, 0]
         if i != cur:
-            if cur >= 0:
-                force[cur, 0] += fi0
-                force[cur, 1] += fi1
-                force[cur, 2] += fi2
-                torque[cur, 0] += ti0
-                torque[cur, 1] += ti1
-                torque[cur, 2] += ti2
+            _add_row(force, torque, cur, fi0, fi1, fi2, ti0, ti1, ti2)
             fi0 = fi1 = fi2 = ti0 = ti1 = ti2 = 0.0
             cur = i
             xi0, xi1, xi2 = pos[i, 0], pos[i, 1], pos[i, 2]
@@ -261,13 +267,7 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
                 pbuf[r, 3] = aj * c0
                 pbuf[r, 4] = aj * c1
                 pbuf[r, 5] = aj * c2
-    if cur >= 0:
-        force[cur, 0] += fi0
-        force[cur, 1] += fi1
-        force[cur, 2] += fi2
-        torque[cur, 0] += ti0
-        torque[cur, 1] += ti1
-        torque[cur, 2] += ti2
+    _add_row(force, torque, cur, fi0, fi1, fi2, ti0, ti1, ti2)
     ech[c, E_CONTACT] = econ
     ech[c, E_FRICTION] = efric
     return OK, -1, -1
