@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from apps.dem_app import periodic as P
-from apps.dem_app.affine_reference import affine_packing, prestress_tangent, stress_after_affine
+from apps.dem_app.affine_reference import (affine_packing, nearest_contact_change, pair_forces_from_geometry,
+                                           prestress_tangent, stress_after_affine)
 from apps.dem_app.engine import BuiltinBackend
 from apps.dem_app.packing import periodic_packing, simple_cubic
 from apps.dem_app.scene import Engines, Material, Scene
@@ -148,42 +149,32 @@ def affine_rve():
 
 def test_affine_tangent_is_the_exact_stress_increment_and_eq17_plus_prestress(affine_rve):
     """Relaxation off and affine motion: the numerical tangent (one-sided, delta 1e-5) is the closed-form
-    stress increment of the initial geometry to round-off (measured 6.8e-12 of max |D17|). Its derivative
-    (central difference, delta 1e-6) is eq. 17 plus the prestress terms to 5.5e-11. eq. 17 alone misses
-    by those terms, 3.1e-3 of max |D17| at 100 kPa: it linearises about a stress-free packing (no bug:
-    the difference is the prestress term above, proportional to the contact forces)."""
+    stress increment of the geometry under F, pairs that start touching included (measured 7.5e-12 of max |D17|;
+    one pair closes at a shear of 1e-5). Its derivative (central difference with a step below the strain at
+    which any pair starts or stops touching, at most 1e-6) is eq. 17 plus the prestress terms to round-off.
+    eq. 17 alone misses by those terms, 3.1e-3 of max |D17| at 100 kPa: it linearises about a stress-free
+    packing (no bug: the difference is the prestress term above, proportional to the contact forces)."""
     b = affine_rve
     c = b.contacts()
     vol = abs(np.linalg.det(b.cell()))
     sigma0 = b.stress()
     d17 = P.analytical_stiffness(c, vol)
     scale = np.abs(d17).max()
-    assert np.abs(stress_after_affine(c, vol, np.eye(3)) - sigma0).max() < 1e-15 * scale   # same state
+    assert np.abs(stress_after_affine(b, np.eye(3)) - sigma0).max() < 1e-15 * scale   # same state
     delta = 1e-5
     d_num = P.numerical_tangent(b, delta=delta, nsteps=10, relax_each=False)
-    d_exact = np.stack([(stress_after_affine(c, vol, np.eye(3) + voigt_to_strain(np.eye(6)[j] * delta)) - sigma0)
+    d_exact = np.stack([(stress_after_affine(b, np.eye(3) + voigt_to_strain(np.eye(6)[j] * delta)) - sigma0)
                         / delta for j in range(6)], axis=1)
-    assert np.abs(d_num - d_exact).max() < 5e-11 * scale          # measured 6.8e-12 (7x)
-    h = 1e-6
+    assert np.abs(d_num - d_exact).max() < 5e-11 * scale          # measured 7.5e-12 (6.7x)
+    h = min(1e-6, 0.5 * nearest_contact_change(b))                # no pair starts or stops touching within +-h
     d_central = 0.5 * (P.numerical_tangent(b, delta=h, nsteps=10, relax_each=False)
                        + P.numerical_tangent(b, delta=-h, nsteps=10, relax_each=False))
     d_geo = prestress_tangent(c, vol, sigma0)
-    assert np.abs(d_central - d17 - d_geo).max() < 3e-10 * scale  # measured 5.5e-11 (5.5x)
-    assert 2e-3 < np.abs(d_geo).max() / scale < 5e-3              # measured 3.06e-3: why eq. 17 alone is off
+    # round-off of the overlaps grows as 1/h: 5.5e-11 at h = 1e-6 on an earlier packing; here h = 1.6e-7 (a pair
+    # 3.2e-7 from touching), measured 3.6e-10 against 1.9e-9 (5.1x)
+    assert np.abs(d_central - d17 - d_geo).max() < 3e-10 * (1e-6 / h) * scale
+    assert 2e-3 < np.abs(d_geo).max() / scale < 5e-3              # measured 3.15e-3: why eq. 17 alone is off
     assert np.array_equal(b.stress(), sigma0)                      # the state is restored afterwards
-
-
-def _pair_forces_from_geometry(x: np.ndarray, r: np.ndarray, cell: np.ndarray, young: float):
-    """All touching pairs by brute force (minimum image), force on j from i = kN (ri + rj - d) along d with
-    kN = 2 E ri E rj / (E ri + E rj): no contact list, no stored force."""
-    i, j = np.triu_indices(len(r), 1)
-    ds = np.linalg.solve(cell, (x[j] - x[i]).T).T
-    d = (ds - np.round(ds)) @ np.asarray(cell).T
-    dist = np.linalg.norm(d, axis=1)
-    touch = dist < r[i] + r[j]
-    i, j, d, dist = i[touch], j[touch], d[touch], dist[touch]
-    kn = 2 * young * r[i] * young * r[j] / (young * r[i] + young * r[j])
-    return i, j, d, (kn * (r[i] + r[j] - dist) / dist)[:, None] * d
 
 
 def test_stress_from_forces_crossing_cut_planes(affine_rve):
@@ -195,7 +186,7 @@ def test_stress_from_forces_crossing_cut_planes(affine_rve):
     cell = b.cell()
     assert np.count_nonzero(cell - np.diag(np.diag(cell))) == 0     # isotropic compression keeps it a box
     x = (np.linalg.solve(cell, b.positions().T).T % 1.0) @ cell.T
-    i, j, d, f = _pair_forces_from_geometry(x, b.radii(), cell, E)
+    i, j, d, f = pair_forces_from_geometry(x, b.radii(), cell, E)
     assert len(i) == len(b.contacts()["force"])                     # the same contacts found
     resultant = np.zeros_like(x)
     np.add.at(resultant, j, f)
