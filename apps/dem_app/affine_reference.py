@@ -63,7 +63,8 @@ def nearest_contact_change(backend: BuiltinBackend) -> float:
 def stress_after_affine(backend: BuiltinBackend, f: np.ndarray, young: float = YOUNG) -> np.ndarray:
     """Love-Weber stress once every centre x became F x and the cell F h: normal force kN (r1 + r2 - |d|)
     along d of every pair that touches then, over det(F) V. From the geometry alone, so a pair that comes
-    into contact under F counts (a gap of 4.3e-8 m, 2.2e-6 of its branch, closes at a shear of 1e-5 in the 300-sphere packing)."""
+    into contact under F counts (a gap of 4.3e-8 m, 2.2e-6 of its branch, closes at a shear of 1e-5 in the
+    300-sphere packing)."""
     f = np.asarray(f, float)
     cell = f @ backend.cell()
     _, _, d, force = pair_forces_from_geometry(backend.positions() @ f.T, backend.radii(), cell, young)

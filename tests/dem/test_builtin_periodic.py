@@ -18,7 +18,7 @@ from apps.dem_app.affine_reference import (affine_packing, nearest_contact_chang
                                            prestress_tangent, stress_after_affine)
 from apps.dem_app.engine import BuiltinBackend
 from apps.dem_app.packing import periodic_packing, simple_cubic
-from apps.dem_app.scene import Engines, Material, Scene
+from apps.dem_app.scene import Engines, Material, Scene, Spheres
 from mupif_lite.voigt import voigt_to_strain, voigt_to_stress
 
 R, E = 0.01, 1e8
@@ -104,19 +104,31 @@ def _energy_drift(rve, dt_fraction: float, steps: int) -> tuple[float, dict]:
         rve.set_dt(dt0)
 
 
-def test_energy_conserved_without_damping_in_dense_packing(rve):
-    """10^4 steps at 0.5 x critical: drift measured 3.9e-4 (not the 2e-5 the closing note of the DEM
-    issue claimed: that is the figure up to step ~9500). Near step 9600 a slip avalanche releases 0.042 J
-    of contact energy (2 % of E0) into friction and kinetic energy, and the leapfrog's O((omega dt)^2)
-    energy error acts on the energy that moves (the drift is ~2 % of it). YADE's plastic-dissipation
-    formula is not the cause: the trapezoidal work of the shear spring gives 3.4e-4. The same simulated
-    time at 0.25 x critical (2 x 10^4 steps): 2.7e-5."""
-    worst, e = _energy_drift(rve, 0.5, 10_000)
+@pytest.fixture(scope="module")
+def dense_rve():
+    """The rve recipe compressed frictionless (porosity 0.352, coordination 6.4: jammed without friction),
+    then copied into a 30 deg frictional scene. The frictional compression of ``rve`` stops at porosity 0.434,
+    coordination 4.3, the frictional isostatic limit: with damping off and 2 mm/s noise it may unjam as a
+    whole (AMD EPYC here: contact energy 2.19 J -> 1e-5 J within 1000 steps, a 1.4e-2 drift), or only slip
+    locally (the earlier CI machine: a 2 % avalanche, 3.9e-4), as the last bits of its history fall."""
+    pk = periodic_packing(400, R, 0.2, Material(young=E, poisson=0.3, friction_angle=0.0), pressure=1e5, tol=1e-3,
+                          seed=2)
+    mat = Material(young=E, poisson=0.3, friction_angle=math.radians(30))
+    b = BuiltinBackend(Scene(materials=[mat], spheres=Spheres(pk.positions(), pk.radii()), cell=pk.cell(),
+                             engines=Engines(damping=0.4, dt=pk.dt)))
+    b.step(1)
+    return b
+
+
+def test_energy_conserved_without_damping_in_dense_packing(dense_rve):
+    """10^4 steps at 0.5 x critical, and the same simulated time at 0.25 x critical (2 x 10^4 steps): kinetic +
+    elastic + friction dissipation stay constant while the packing vibrates and some contacts slide."""
+    worst, e = _energy_drift(dense_rve, 0.5, 10_000)
     assert e["kinetic"] > 0 and e["contact"] > 0
     assert e["friction"] > 0                      # some contacts slide: their dissipation is counted
-    assert worst <= 1e-3                          # measured 3.9e-4 (2.6x)
-    worst_half_dt, _ = _energy_drift(rve, 0.25, 20_000)
-    assert worst_half_dt <= 1e-4                  # measured 2.7e-5 (3.7x)
+    assert worst <= 5e-6                          # measured 1.2e-6 (4.2x; 7.3e-7 with NUMBA_CPU_NAME=generic)
+    worst_quarter_dt, _ = _energy_drift(dense_rve, 0.25, 20_000)
+    assert worst_quarter_dt <= 3e-6              # measured 7.3e-7 (4.1x; 4.8e-7 generic)
 
 
 def test_periodic_packing_at_target_porosity():
