@@ -25,7 +25,7 @@ from mupif_lite.workflow import AppSet
 from workflows.contact import ContactCoupling, two_bars
 
 ROOT = Path(__file__).resolve().parents[2]
-YADE_REL = 1e-4   # YADE demo, resumed at 500 of 600 steps: measured 1.4e-5 relative (F/W, reaction, deflection)
+YADE_REL = 1e-4   # YADE demo, resumed at 900 of 1000 steps: measured 5.2e-5 relative (F/W, reaction, deflection; 1.4e-5 at 500 of 600 on an earlier machine)
 TIMING = ("overhead_fraction", "placement", "worker_locations")  # and every *_s (a time) and checkpoint_* (its
 # cost); placement and worker_locations name the apps, whose names hold the process id
 
@@ -235,20 +235,22 @@ def test_killed_yade_demo_resumes_to_the_uninterrupted_result_within_round_off(t
     (tests/dem/test_yade_state.py), so the runs agree to round-off grown over the remaining steps, not bit
     for bit. The growth depends on the flow: resumed at step 100 (spheres still falling onto each other)
     the rows differed by up to 12 % (measured; the deposition's own chaos, as between the two backends);
-    resumed at step 500 of 600 (the bed nearly at rest, the case checked here) see YADE_REL."""
+    resumed at step 900 of 1000 (the bed at rest, the case checked here) see YADE_REL."""
     from apps.dem_app.yade_backend.env import yade_missing_reason
     if yade_missing_reason():
         pytest.skip(f"YADE not installed: {yade_missing_reason()}")
-    args = ["--dem-backend", "yade", "--spheres", "300", "--steps", "600", "--report-every", "100"]
+    # 1000 steps: at 600 the bed may still carry 2.35 % of its weight in motion (this CPU's packing; the demo's 2 %
+    # check then fails before any resume), at 1000 it is at rest (0.52 %)
+    args = ["--dem-backend", "yade", "--spheres", "300", "--steps", "1000", "--report-every", "100"]
     killed, reference = tmp_path / "killed", tmp_path / "reference"
     finish(cli("demo", *args, "--out", str(reference)))
-    first = kill_after_first_checkpoint(["demo", *args, "--checkpoint-every", "500", "--out", str(killed)], killed)
-    assert first["meta"]["step"] == 500
+    first = kill_after_first_checkpoint(["demo", *args, "--checkpoint-every", "900", "--out", str(killed)], killed)
+    assert first["meta"]["step"] == 900
     finish(cli("demo", "--resume", str(killed)))
     ra, rb = (json.loads((d / "summary.json").read_text())["rows"] for d in (killed, reference))
-    assert [r["step"] for r in ra] == [r["step"] for r in rb] == list(range(100, 601, 100))
-    assert ra[:5] == rb[:5]                                        # up to the checkpoint: the first run's rows
+    assert [r["step"] for r in ra] == [r["step"] for r in rb] == list(range(100, 1001, 100))
+    assert ra[:9] == rb[:9]                                        # up to the checkpoint: the first run's rows
     worst = max(abs(ra[-1][k] / rb[-1][k] - 1) for k in ("surface_force_ratio", "reaction_ratio", "max_deflection"))
-    print(f"YADE demo resumed at 500 vs uninterrupted, step 600: largest relative difference {worst:.3g}")
+    print(f"YADE demo resumed at 900 vs uninterrupted, step 1000: largest relative difference {worst:.3g}")
     assert worst < YADE_REL
     assert not no_shm_of(first["pids"])

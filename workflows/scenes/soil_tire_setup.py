@@ -396,9 +396,13 @@ def soil_packing(lo=SOIL_LO, hi=SOIL_HI, radius: float = SPHERE_RADIUS, seed: in
     spheres, bulk porosity 0.369, 8 s; r = 5 mm 9870 spheres, bulk porosity 0.373, 74 s.
 
     >>> import tempfile
-    >>> centers, radii = soil_packing((0, 0, 0), (0.08, 0.07, 0.08), radius=0.008, cache_dir=tempfile.mkdtemp())
-    >>> len(centers), bool(np.all(centers[:, 1] + radii <= 0.07))
-    (95, True)
+    >>> centers, radii, info = soil_packing((0, 0, 0), (0.08, 0.07, 0.08), radius=0.008, cache_dir=tempfile.mkdtemp(),
+    ...                                     return_info=True)
+    >>> bool(np.all(centers[:, 1] + radii <= 0.07)), 0.33 < info["porosity_bulk"] < 0.43   # a sand-like bulk, 0.384 here
+    (True, True)
+
+    The deposition is chaotic and the DEM kernels' fastmath code differs by CPU, so the exact count does
+    too (95 spheres on one machine, 97 on another here).
     """
     lo_a, hi_a = np.asarray(lo, float), np.asarray(hi, float)
     if lo_a.shape != (3,) or hi_a.shape != (3,) or not (hi_a > lo_a).all():
