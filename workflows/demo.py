@@ -34,6 +34,7 @@ YOUNG_BLOCK, POISSON_BLOCK = 2e7, 0.3
 SPHERE_DENSITY, SPHERE_YOUNG = 2600.0, 1e6
 G = 9.81
 WEIGHT_TOL = 0.02  # at rest the side walls hold ~1 % of the weight by friction (measured 0.9 %)
+REST_WINDOW = 0.1  # the at-rest check averages the surface force over this last fraction of the coupling steps
 
 
 def sphere_cloud(n: int, r_min: float, r_max: float, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -71,7 +72,8 @@ class DemoCoupling(Workflow):
     """
 
     app_name = "demo"
-    state_attrs = ("u_top", "f_top")
+    state_attrs = ("u_top", "f_top", "tail_force")
+    optional_state_attrs = ("tail_force",)
 
     def __init__(self, fem: Any, dem: Any, n_spheres: int, substeps: int, report_every: int,
                  dem_backend: str = "builtin", out_dir: str | None = None, progress: bool | None = None):
@@ -113,6 +115,7 @@ class DemoCoupling(Workflow):
         self.x0 = nodes.copy()
         self.u_top = np.zeros_like(nodes)
         self.f_top = np.zeros_like(nodes)
+        self.tail_force = np.zeros(2)   # sum and count of the surface force over the last REST_WINDOW of the steps
 
     def time_step(self, n: int) -> TimeStep:
         return TimeStep(n, n * self.dt, self.dt, self.steps * self.dt)
@@ -126,6 +129,8 @@ class DemoCoupling(Workflow):
         force = Field("external_force", self.f_top, indices=self.fem_ids, meta={"mode": "replace"}, time=ts.time)
         _, _, u = self.exchange("fem", [("setField", force), ("solveStep", ts), ("getField", "displacement", ts.time, "top")])
         self.u_top = _rows_for(u, self.fem_ids)
+        if k > self.steps * (1 - REST_WINDOW):
+            self.tail_force += (-self.f_top[:, 2].sum(), 1.0)
         if not (k % self.report_every == 0 or k == self.steps):
             return {}
         fem.finishStep(ts)
@@ -135,7 +140,9 @@ class DemoCoupling(Workflow):
         return {"step": k, "time": ts.time, "kinetic_energy": ke,
                 "surface_force_ratio": float(-self.f_top[:, 2].sum() / self.weight),
                 "reaction_ratio": float(reaction[:, 2].sum() / self.weight),
-                "max_deflection": float(np.abs(self.u_top[:, 2]).max())}
+                "max_deflection": float(np.abs(self.u_top[:, 2]).max()),
+                # the time average over the last steps: a rattler's impact in the very last step is not the weight
+                "surface_force_ratio_tail": float(self.tail_force[0] / max(self.tail_force[1], 1.0) / self.weight)}
 
 
 def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str = "process",
@@ -163,11 +170,12 @@ def run(n_spheres: int = 400, steps: int = 1200, substeps: int = 10, mode: str =
                       f"{row['reaction_ratio']:9.5f} {row['max_deflection']:12.4e}", flush=True)
         summary = wf.run(on_row=show)
         row = dict(summary["rows"][-1], wall_s=summary["metrics"]["wall_s"])
-    balance = abs(row["surface_force_ratio"] - 1.0)
+    balance = abs(row["surface_force_ratio_tail"] - 1.0)
     equilibrium = abs(row["reaction_ratio"] - row["surface_force_ratio"])
-    print(f"demo: {row['wall_s']:.2f} s; at the end the surface carries {row['surface_force_ratio']:.4f} W "
-          f"(|1 - F/W| = {balance:.2e}, the part of the weight still in motion or on the side walls) and the "
-          f"base reaction balances it to {equilibrium:.1e} W")
+    print(f"demo: {row['wall_s']:.2f} s; over the last {REST_WINDOW:.0%} of the steps the surface carries "
+          f"{row['surface_force_ratio_tail']:.4f} W on average (|1 - F/W| = {balance:.2e}, the part of the weight still "
+          f"in motion or on the side walls; {row['surface_force_ratio']:.4f} W in the last step) and the base reaction "
+          f"balances the last step's to {equilibrium:.1e} W")
     return row
 
 
@@ -219,8 +227,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     row = run(a.spheres, a.steps, a.substeps, "inprocess" if a.inprocess else "process", a.out, a.report_every,
               dem_backend=a.dem_backend)
-    ok = abs(row["surface_force_ratio"] - 1.0) < WEIGHT_TOL and abs(row["reaction_ratio"] - row["surface_force_ratio"]) < 1e-9
-    print(f"demo: {'PASS' if ok else 'FAIL'}: surface force within {WEIGHT_TOL:.0%} of the weight, reaction equal to it")
+    ok = abs(row["surface_force_ratio_tail"] - 1.0) < WEIGHT_TOL and abs(row["reaction_ratio"] - row["surface_force_ratio"]) < 1e-9
+    print(f"demo: {'PASS' if ok else 'FAIL'}: surface force (mean of the last {REST_WINDOW:.0%} of the steps) within "
+          f"{WEIGHT_TOL:.0%} of the weight, reaction equal to the surface force")
     return 0 if ok else 1
 
 

@@ -6,7 +6,7 @@ from workflows.demo import run
 
 def test_demo_spheres_on_fem_block_carry_their_weight(tmp_path):
     row = run(n_spheres=200, steps=300, substeps=10, mode="process", out_dir=str(tmp_path), report_every=100)
-    assert abs(row["surface_force_ratio"] - 1.0) < 0.02
+    assert abs(row["surface_force_ratio_tail"] - 1.0) < 0.02
     assert abs(row["reaction_ratio"] - row["surface_force_ratio"]) < 1e-9
     assert row["kinetic_energy"] < 1e-4
     assert list(tmp_path.glob("*.log")), "each app logs to the run folder"
