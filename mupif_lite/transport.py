@@ -185,21 +185,21 @@ class Node:
 
     def shm_lend(self, expires_s: float | None = None) -> Callable[[Any], dict | None] | None:
         """The ``lend`` argument of :func:`codec.encode_deferred`: published output arrays of at least
-        ``SHM_PAYLOAD_MIN`` bytes go by reference (smaller ones are cheaper inline)."""
+        ``shm_reply_min`` bytes go by reference (smaller ones travel inline in the reply frame anyway)."""
         if not self.shm_enabled:
             return None
 
         def lend(a: Any) -> dict | None:
             arena = self._arena
-            return arena.lend(a, expires_s) if arena is not None and a.nbytes >= SHM_PAYLOAD_MIN else None
+            return arena.lend(a, expires_s) if arena is not None and a.nbytes >= self.shm_reply_min else None
         return lend
 
     def output_array(self, shape: Any, dtype: Any) -> Any:
         """An array in this process's arena (:meth:`ShmArena.output_array`); None without one, when it is full,
-        or for arrays under ``SHM_PAYLOAD_MIN`` bytes (sent inline anyway)."""
+        or for arrays under ``shm_reply_min`` bytes (replies inline anyway: they would only take arena space)."""
         dtype = np.dtype(dtype)
         nbytes = math.prod((shape,) if isinstance(shape, (int, np.integer)) else shape) * dtype.itemsize
-        arena = self.shm_arena() if nbytes >= SHM_PAYLOAD_MIN else None
+        arena = self.shm_arena() if nbytes >= self.shm_reply_min else None
         return arena.output_array(shape, dtype) if arena is not None else None
 
     def publish(self, a: Any) -> Any:
