@@ -94,13 +94,14 @@ class ContactCoupling(Workflow):
     """
 
     app_name = "contact"
-    # the surface positions of the last step and the one before it after a window (forces live in the apps)
-    state_attrs = ("x", "x_previous", "dem_calls_saved")
+    # the surface positions of the last step (all, or the DEM's rows) and the one before it when sent, the
+    # motion of all nodes, the DEM's rows and the positions its list was built at (forces live in the apps)
+    state_attrs = ("x", "x_previous", "dem_calls_saved", "motion", "x_built", "dem_rows", "dem_rows_version")
 
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
                  contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,
                  energy_every: int = 1, spacing: float | None = None, windows: bool = True,
-                 max_window: int = MAX_WINDOW, output_every: int = 0, out_dir: Any = None,
+                 max_window: int = MAX_WINDOW, node_rows: bool = True, output_every: int = 0, out_dir: Any = None,
                  progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not penalty > 0:
@@ -112,7 +113,9 @@ class ContactCoupling(Workflow):
         self.energy_every, self.output_every = max(1, int(energy_every)), int(output_every)
         self.spacing = spacing
         self.windows, self.max_window = bool(windows), max(1, int(max_window))
+        self.node_rows = bool(node_rows)       # send the DEM only its Verlet list's rows (False: all, every step)
         self.x_previous: np.ndarray | None = None
+        self.motion: dict[str, Any] | None = None     # the FEM's motion of all surface nodes at x (None: x is all)
         self.dem_calls_saved = 0          # steps advanced without a detection (inside windows)
         self.pending_finish: TimeStep | None = None
 
@@ -170,9 +173,24 @@ class ContactCoupling(Workflow):
         self.gap_margin = 1e-9 * max(self.extent, 1e-3)
         self.window_sent: dict[str, Any] = {"steps": 1, "gap": None}
         self.force_sent_empty = False
+        rows = dem.getProperty("surface_node_rows", 0.0, SURFACE_OBJECT).value
+        self.dem_rows, self.dem_rows_version = np.asarray(rows["rows"], np.int64), int(rows["rows_version"])
+        self.x_built = np.asarray(rows["built"], float)
         fem.setProperty(Property("step_window", {**self.window_sent, "watch": self.ids, "watch_body": self.body,
                                                  "record_sets": list(self.record_sets),
-                                                 "energy_every": self.energy_every}))
+                                                 "energy_every": self.energy_every,
+                                                 **(self._rows_spec() if self.node_rows else {}),
+                                                 "rebuild_moved": float(rows["rebuild_moved"]),
+                                                 "previous": bool(rows["previous"]) or not self.node_rows}))
+
+    def _rows_spec(self) -> dict[str, Any]:
+        """The FEM's step window: return only the DEM's rows (and all nodes' motion) until its next rebuild."""
+        return {"rows": self.dem_rows, "rows_version": self.dem_rows_version, "built": self.x_built}
+
+    def restore_extra(self, tree: dict[str, Any], source: str) -> None:
+        """After a resume: the FEM's step window gets the restored rows and build positions back."""
+        if self.node_rows:
+            self.apps["fem"].setProperty(Property("step_window", self._rows_spec()))
 
     def time_step(self, n: int) -> TimeStep:
         return TimeStep(n, n * self.dt, self.dt, self.steps * self.dt)
@@ -208,16 +226,31 @@ class ContactCoupling(Workflow):
     def coupling_step(self, n: int) -> list[dict[str, Any]]:
         t = self.time_step(n)
         t_state = (n - 1) * self.dt
-        dem_calls = [("setField", Field("surface_node_position", self.x, time=t_state), SURFACE_OBJECT)]
-        if self.x_previous is not None:       # the last detection was more than one step ago
-            dem_calls.append(("setField", Field("surface_node_previous_position", self.x_previous, time=t_state),
-                              SURFACE_OBJECT))
+        rows_meta = {} if self.motion is None else {"rows_version": self.motion["rows_version"]}
+        dem_calls = [("setField", Field("surface_node_position", self.x, time=t_state,
+                                        meta=rows_meta and {**rows_meta, "motion": self.motion}), SURFACE_OBJECT)]
+        if self.x_previous is not None:       # the last detection was more than one step ago, or a rebuild is due
+            dem_calls.append(("setField", Field("surface_node_previous_position", self.x_previous, time=t_state,
+                                                meta=rows_meta), SURFACE_OBJECT))
         dem_calls += [("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT)]
         dem_out = self.exchange("dem", dem_calls, timed=False)[-1]
         state = dem_out.meta
         self.timers.record("dem", float(state["compute_time"]))
         loaded = np.asarray(dem_out.indices, np.int64)
         f_loaded = np.asarray(dem_out.values, float).reshape(-1, 3)
+        if len(loaded):                       # at the positions the forces were found at: x, all or the DEM's rows
+            local = np.searchsorted(self.ids, loaded)
+            in_x = local if self.motion is None or self.motion["full"] else np.searchsorted(self.dem_rows, local)
+            balance = self._balance(self.x.take(in_x, axis=0), local, f_loaded)
+        else:
+            balance = {"contact_force": 0.0, "force_balance": 0.0, "moment_balance": 0.0}
+        window_rows: dict[str, Any] = {}
+        if int(state["rows_version"]) != self.dem_rows_version:    # the DEM rebuilt its list: its new rows
+            new_rows = state.get("rows")
+            if new_rows is None:
+                new_rows = self.apps["dem"].getProperty("surface_node_rows", 0.0, SURFACE_OBJECT).value["rows"]
+            self.dem_rows, self.dem_rows_version = np.asarray(new_rows, np.int64), int(state["rows_version"])
+            window_rows = {"rows": self.dem_rows, "rows_version": self.dem_rows_version} if self.node_rows else {}
         calls: list[tuple] = []
         if self.pending_finish is not None:   # the output of the last window's end state
             calls.append(("finishStep", self.pending_finish))
@@ -229,8 +262,8 @@ class ContactCoupling(Workflow):
         steps = self.window_limit(n) if self.windows and not len(loaded) and state["gap"] > self.gap_margin else 1
         spec = {"steps": steps, "gap": state["gap"] - self.gap_margin if steps > 1 else None, "energy_last": self.steps}
         changed = {key: v for key, v in spec.items() if self.window_sent.get(key, "unset") != v}
-        if changed:
-            calls.append(("setProperty", Property("step_window", changed)))
+        if changed or window_rows:
+            calls.append(("setProperty", Property("step_window", {**changed, **window_rows})))
             self.window_sent.update(changed)
         probes = self.fem_probes(n)
         calls += probes
@@ -239,9 +272,12 @@ class ContactCoupling(Workflow):
         rec = fem_out[-1].value
         self.timers.record("fem", float(rec["compute_time"]))
         k = int(rec["steps"])
-        x_eval = self.x                      # the positions the step's contact forces were found at
-        self.x = np.asarray(rec["position"], float)
-        self.x_previous = np.asarray(rec["previous_position"], float) if k > 1 else None   # not sent for k = 1
+        self.x = np.asarray(rec["position"], float)           # all surface nodes, or the DEM's rows
+        self.motion = rec.get("motion")      # None: all rows (node_rows off)
+        if self.motion is not None and self.motion["full"]:               # the DEM rebuilds its list at these positions
+            self.x_built = self.x
+        previous = rec.get("previous_position")    # after a window (k > 1) with friction, or a rebuild's
+        self.x_previous = None if previous is None else np.asarray(previous, float)
         self.dem_calls_saved += k - 1
         end = n + k - 1
         if self.out_dir is not None and self.output_every and (end % self.output_every == 0 or end == self.steps):
@@ -252,11 +288,7 @@ class ContactCoupling(Workflow):
         first: dict[str, Any] = {"contact_energy": float(state["contact_energy"]),
                                  "max_penetration": float(state["max_penetration"]),
                                  "contacts": int(state["contact_count"]), "dissipated": float(state["dissipated_energy"]),
-                                 "gap": float(state["gap"])}
-        if len(loaded):
-            first.update(self._balance(x_eval, np.searchsorted(self.ids, loaded), f_loaded))
-        else:
-            first.update(contact_force=0.0, force_balance=0.0, moment_balance=0.0)
+                                 "gap": float(state["gap"]), **balance}
         quiet = {**first, "gap": float("nan")}    # the window's later steps: no contact could start (no detection)
         energy = rec.get("energy")
         rows = []
@@ -271,15 +303,14 @@ class ContactCoupling(Workflow):
         self.record_probes(rows[0], fem_out[len(calls) - 2 - len(probes):len(calls) - 2])
         return rows
 
-    def _balance(self, x_eval: np.ndarray, rows: np.ndarray, force: np.ndarray) -> dict[str, float]:
+    def _balance(self, r: np.ndarray, rows: np.ndarray, force: np.ndarray) -> dict[str, float]:
         """Contact force per body, and the force / moment the contact loads sum to (zero if conservative),
-        from the loaded ``rows`` and their ``force`` only (the other rows carry none)."""
+        from the loaded ``rows``, their positions ``r`` and their ``force`` only (the other rows carry none)."""
         body = self.body[rows]
         per_body = np.empty((self.n_bodies, 3))
         for c in range(3):                     # the sums of np.add.at, in the same order, without its slow path
             per_body[:, c] = np.bincount(body, force[:, c], minlength=self.n_bodies)
         scale = max(float(np.abs(force).sum()), 1e-300)
-        r = x_eval.take(rows, axis=0)
         fx, fy, fz = force[:, 0], force[:, 1], force[:, 2]
         moment = np.empty_like(force)          # r x f, component by component as np.cross forms it
         np.multiply(r[:, 1], fz, out=moment[:, 0])

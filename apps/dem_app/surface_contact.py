@@ -46,6 +46,7 @@ def register_detection_quantities() -> None:
     register_quantity("detect_time", "scalar", "s", "cumulative time inside the contact detection")
     register_quantity("broad_phase_time", "scalar", "s", "cumulative time in the broad phase's list rebuilds")
     register_quantity("broad_phase_rebuilds", "scalar", "1", "broad phase (Verlet list) rebuilds so far")
+    register_quantity("surface_node_rows", "array", "1", "the node rows the detection reads until the next rebuild")
 
 
 def refuse_backend(backend: str) -> None:
@@ -139,10 +140,13 @@ class ElementSurfaces:
         self.broad_phase_time = 0.0
         self.pending = x.copy()     # positions set for the next detection (the DEM app's setField)
         self.pending_previous: np.ndarray | None = None   # the positions one step before pending, when given
+        self.pending_motion: dict[str, Any] | None = None  # the sender's motion numbers and the rows given, if
+        self.pending_rows: np.ndarray | None = None        # only the Verlet list's rows were (surface_node_rows)
         self.gap = 0.0
         order = np.argsort(body, kind="stable")               # per-body maxima by one reduceat
         self._body_order = order
         self._body_starts = np.flatnonzero(np.r_[True, np.diff(body[order]) != 0])
+        self.rebuilt = False          # the last detection rebuilt the Verlet list (its node rows changed)
         self.pairs = self._build()
 
     # --- geometry in ---------------------------------------------------------------------------------
@@ -157,9 +161,20 @@ class ElementSurfaces:
     def _build(self) -> np.ndarray:
         started = time.perf_counter()
         try:
-            return self._build_pairs()
+            pairs = self._build_pairs()
+            self.rows = self._rows_of_pairs(pairs)
+            return pairs
         finally:
             self.broad_phase_time += time.perf_counter() - started
+
+    def _rows_of_pairs(self, pairs: np.ndarray) -> np.ndarray:
+        from .surface_contact_kernels import pair_nodes
+        return pair_nodes(pairs, self.pt_tri, self.tris, self.node_tri_ptr, self.node_tri, len(self.ids))
+
+    @property
+    def rows_version(self) -> int:
+        """Which Verlet list :attr:`rows` (the node rows the detection reads until the next rebuild) belong to."""
+        return self.rebuilds
 
     def _build_pairs(self) -> np.ndarray:
         from .surface_contact_kernels import build_point_face_pairs, sample_positions
@@ -170,23 +185,43 @@ class ElementSurfaces:
                                       self.capture + self.skin)
 
     # --- one detection -------------------------------------------------------------------------------
-    def detect(self, positions: np.ndarray, dt: float | None = None, previous: np.ndarray | None = None) -> np.ndarray:
+    def detect(self, positions: np.ndarray, dt: float | None = None, previous: np.ndarray | None = None,
+               motion: dict[str, Any] | None = None, rows: np.ndarray | None = None) -> np.ndarray:
         """Contact forces (n, 3) at ``positions`` (all surface nodes); raises InstabilityError on tunnelling.
         ``previous``: the positions one step before (default: those of the last detection; a caller that
         skipped detections while no contact could start gives them, for the one-step motion check and the
-        friction's slip)."""
+        friction's slip).
+
+        ``motion`` (:func:`check_motion`): the node-motion numbers of ALL nodes, measured by the sender (the
+        FEM's step window, on the same positions by the same arithmetic): then only ``rows`` (:attr:`rows`)
+        of ``positions`` / ``previous`` are read, the rows the narrow phase of the current Verlet list reads,
+        and a rebuild (all positions, ``rows`` None) is due only when motion says so."""
         started = time.perf_counter()
         try:
-            return self._detect(positions, dt, previous)
+            return self._detect(positions, dt, previous, motion, rows)
         finally:
             self.detect_time += time.perf_counter() - started
 
-    def _detect(self, positions: np.ndarray, dt: float | None, previous: np.ndarray | None = None) -> np.ndarray:
+    def _detect(self, positions: np.ndarray, dt: float | None, previous: np.ndarray | None = None,
+                motion: dict[str, Any] | None = None, rows: np.ndarray | None = None) -> np.ndarray:
         from .surface_contact_kernels import CONTACT_TUNNEL, node_motion, point_face_forces
-        self.x_prev[:] = self.x if previous is None else previous
-        self.x[:] = positions
+        if rows is None:
+            if motion is not None and previous is None and self.friction > 0:
+                raise InvalidInput("element_surfaces: a detection on all positions with the sender's motion needs "
+                                   "the previous positions of all nodes too (surface_node_previous_position: the "
+                                   "friction's slip on the rows the rebuilt Verlet list reads)")
+            self.x_prev[:] = self.x if previous is None else previous
+            self.x[:] = positions
+        else:
+            self.x_prev[rows] = self.x[rows] if previous is None else previous[rows]
+            self.x[rows] = positions[rows]
         moved = self._moved
-        finite, worst, step, moved_max = node_motion(self.x, self.x_prev, self.x_built, moved)
+        if motion is None:
+            finite, worst, step, moved_max = node_motion(self.x, self.x_prev, self.x_built, moved)
+            moved_body = None
+        else:
+            finite, worst, step, moved_max, moved_body = (motion[k] for k in ("finite", "worst", "step", "moved",
+                                                                              "moved_body"))
         if not finite:
             raise InstabilityError("element_surfaces: non-finite surface node positions (the FEM run blew up?)")
         if 2.0 * step > self.capture:
@@ -195,9 +230,15 @@ class ElementSurfaces:
             raise InstabilityError(f"element_surfaces: tunnelling possible: surface node {int(self.ids[worst])} moved "
                                    f"{step:.4g} m in one step, two bodies closing that fast pass more than the "
                                    f"capture depth {self.capture:.4g} m{dt_text}")
-        if moved_max > 0.5 * self.skin:
+        self.rebuilt = moved_max > 0.5 * self.skin
+        if self.rebuilt:
+            if rows is not None:
+                raise InvalidInput(f"element_surfaces: a node moved {moved_max:.4g} m since the Verlet list was "
+                                   f"built, beyond half the skin ({0.5 * self.skin:.4g} m): the rebuild needs all "
+                                   f"node positions, got only the list's {len(rows)} rows")
             self.pairs = self._build()
             moved[:] = 0.0
+            moved_body = None
         nc, energy, depth, self.contact_stiffness, dissipated, status, point, face, min_d2 = point_face_forces(
             self.x, self.x_prev, self.tris, self.tri_adj, self.node_tri_ptr, self.node_tri, self.pt_tri,
             self.pt_bary, self.pt_k, self.pairs, self.capture, self.capture + self.skin, self.friction,
@@ -211,10 +252,29 @@ class ElementSurfaces:
                                    f"step, or the bodies overlap); use a smaller time step or a larger capture")
         self.n_contacts = int(nc)
         self.energy, self.max_depth = float(energy), float(depth)
-        per_body = np.sort(np.maximum.reduceat(moved[self._body_order], self._body_starts))
+        if moved_body is None:
+            moved_body = np.maximum.reduceat(moved[self._body_order], self._body_starts)
+        per_body = np.sort(moved_body)
         unlisted = self.capture + self.skin - per_body[-2:].sum()      # pairs the Verlet list does not hold
         self.gap = 0.0 if nc else max(0.0, min(float(np.sqrt(min_d2)), unlisted))
         return self.force
+
+    def check_motion(self, motion: Any) -> dict[str, Any]:
+        """The sender's node-motion numbers of all nodes, validated: ``finite`` (every position finite),
+        ``worst`` (the row that moved most in the step, the first of equals) and ``step`` (by how much),
+        ``moved`` (the largest move since the Verlet list was built, :attr:`x_built`), ``moved_body`` (each
+        body's largest, bodies in increasing id). The same sums as :func:`.surface_contact_kernels.node_motion`."""
+        try:
+            out = {"finite": bool(motion["finite"]), "worst": int(motion["worst"]), "step": float(motion["step"]),
+                   "moved": float(motion["moved"]), "moved_body": np.asarray(motion["moved_body"], float).ravel()}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidInput(f"element_surfaces: motion must be a dict with finite, worst, step, moved and "
+                               f"moved_body ({exc!r})") from None
+        if not 0 <= out["worst"] < len(self.ids) or len(out["moved_body"]) != len(self._body_starts):
+            raise InvalidInput(f"element_surfaces: motion's worst must be a row in 0..{len(self.ids) - 1} and "
+                               f"moved_body one value per body ({len(self._body_starts)}), got {out['worst']} and "
+                               f"{len(out['moved_body'])} values")
+        return out
 
     # --- answers -------------------------------------------------------------------------------------
     def omega_squared(self) -> float:
@@ -231,6 +291,14 @@ class ElementSurfaces:
         """Rows carrying a contact force (only those cross the wire)."""
         from .surface_contact_kernels import nonzero_rows
         return nonzero_rows(self.force)
+
+    def node_rows(self) -> dict[str, Any]:
+        """What a sender of the positions needs to send fewer of them (surface_node_rows): the rows the
+        detection reads until the next rebuild and their version, the move since the build beyond which a
+        detection rebuilds (then it needs all positions), whether it needs the previous positions (friction)
+        and the positions the list was built at."""
+        return {"rows_version": self.rows_version, "rows": self.rows, "rebuild_moved": 0.5 * self.skin,
+                "previous": self.friction > 0, "built": self.x_built.copy()}
 
     _STATE = ("x", "x_prev", "x_built", "force", "pending", "pairs", "shear", "pts", "pts_prev")
     _SCALARS = ("n_contacts", "contact_stiffness", "energy", "max_depth", "rebuilds", "dissipated", "detect_time",
@@ -249,6 +317,8 @@ class ElementSurfaces:
             setattr(self, k, np.array(snap[k], dtype=getattr(self, k).dtype))
         for k in self._SCALARS:
             setattr(self, k, type(getattr(self, k))(snap[k]))
+        self.rows = self._rows_of_pairs(self.pairs)
+        self.rebuilt = False
 
     def state(self) -> dict[str, Any]:
         return {"contacts": self.n_contacts, "energy": self.energy, "max_penetration": self.max_depth,
@@ -260,7 +330,7 @@ register_detection_quantities()
 SURFACE_FIELDS_IN = ("surface_node_position", "surface_node_previous_position")
 SURFACE_FIELDS_OUT = ("contact_node_force",)
 SURFACE_PROPERTIES = ("max_penetration", "contact_count", "detect_time", "broad_phase_time",
-                      "broad_phase_rebuilds")
+                      "broad_phase_rebuilds", "surface_node_rows")
 
 
 class ElementSurfaceHost:
@@ -318,7 +388,18 @@ class ElementSurfaceHost:
     def _surfaces_set_field(self, field: Any, objectID: Any) -> None:
         s = self._surface(objectID)
         vals = np.asarray(field.values, float).reshape(-1, 3)
-        if field.indices is None:          # every step's case: all surface nodes in the order of ids
+        meta = field.meta or {}
+        partial = False
+        if "rows_version" in meta:         # the node rows protocol (surface_node_rows): all rows, or the list's
+            if field.indices is not None or int(meta["rows_version"]) != s.rows_version:
+                raise InvalidInput(f"dem.setField({field.quantity}): rows_version {meta['rows_version']!r} (without "
+                                   f"indices) is not this Verlet list's, {s.rows_version}: get surface_node_rows again")
+            partial = len(vals) != len(s.ids)
+            if partial and len(vals) != len(s.rows):
+                raise InvalidInput(f"dem.setField({field.quantity}): {len(vals)} rows; expected all {len(s.ids)} "
+                                   f"nodes or the {len(s.rows)} rows of surface_node_rows")
+            rows = s.rows if partial else slice(None)
+        elif field.indices is None:          # all surface nodes in the order of ids
             if len(vals) != len(s.ids):
                 raise InvalidInput(f"dem.setField({field.quantity}): {len(vals)} rows without indices, these surfaces "
                                    f"have {len(s.ids)} nodes (give indices = FEM node ids for fewer)")
@@ -331,27 +412,38 @@ class ElementSurfaceHost:
             if s.pending_previous is None:
                 s.pending_previous = s.x.copy()
             s.pending_previous[rows] = vals
-        else:
-            s.pending[rows] = vals
+            return
+        s.pending[rows] = vals
+        s.pending_motion = s.check_motion(meta["motion"]) if "motion" in meta else None
+        s.pending_rows = s.rows if partial else None
+        if partial and s.pending_motion is None:
+            raise InvalidInput(f"dem.setField({field.quantity}): the rows of surface_node_rows alone need the motion "
+                               f"of all nodes in meta['motion'] (finite, worst, step, moved, moved_body)")
 
     def _surfaces_step(self, dt: float) -> None:
         for s in self.surfaces.values():
             previous, s.pending_previous = s.pending_previous, None     # given for this detection only
-            s.detect(s.pending, dt, previous)
+            motion, rows = s.pending_motion, s.pending_rows
+            s.pending_motion = s.pending_rows = None
+            s.detect(s.pending, dt, previous, motion, rows)
 
     def _surfaces_get_field(self, fieldID: str, time: float, objectID: Any) -> Any:
         from mupif_lite.field import Field, Location
         s = self._surface(objectID)
         rows = s.loaded_rows()
         state = {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": s.n_contacts,
-                 "dissipated_energy": s.dissipated, "gap": s.gap,
+                 "dissipated_energy": s.dissipated, "gap": s.gap, "rows_version": s.rows_version,
                  "compute_time": self.compute_time}     # the step's state with its forces: no call per number
+        if s.rebuilt:                                   # the node rows of the new Verlet list
+            state["rows"] = s.rows
         return Field(fieldID, s.force.take(rows, axis=0), Location.NODE, time=time, indices=s.ids[rows], meta=state)
 
     def _surfaces_property(self, propID: str, objectID: Any) -> float:
         s = self._surface(objectID)
         if propID == "critical_time_step":
             return s.critical_time_step()
+        if propID == "surface_node_rows":
+            return s.node_rows()
         return {"contact_energy": s.energy, "max_penetration": s.max_depth, "contact_count": float(s.n_contacts),
                 "dissipated_energy": s.dissipated, "detect_time": s.detect_time,
                 "broad_phase_time": s.broad_phase_time, "broad_phase_rebuilds": float(s.rebuilds)}[propID]

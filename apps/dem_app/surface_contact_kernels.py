@@ -377,3 +377,27 @@ def nonzero_rows(force):
             out[k] = i
             k += 1
     return out[:k]
+
+
+@njit(cache=True, error_model="numpy")
+def pair_nodes(pairs, pt_tri, tris, node_tri_ptr, node_tri, n):
+    """The node rows the narrow phase of ``pairs`` reads (increasing): the nodes of every candidate point's
+    triangle and of every triangle around a vertex of a candidate face (the face itself, its edge neighbours'
+    normals and its vertices' pseudo-normals)."""
+    mark = np.zeros(n, np.bool_)
+    face_seen = np.zeros(tris.shape[0], np.bool_)
+    for q in range(pairs.shape[0]):
+        t = pt_tri[pairs[q, 0]]
+        for j in range(3):
+            mark[tris[t, j]] = True
+        f = pairs[q, 1]
+        if face_seen[f]:
+            continue
+        face_seen[f] = True
+        for j in range(3):
+            v = tris[f, j]
+            for r in range(node_tri_ptr[v], node_tri_ptr[v + 1]):
+                g = node_tri[r]
+                for i in range(3):
+                    mark[tris[g, i]] = True
+    return np.flatnonzero(mark)

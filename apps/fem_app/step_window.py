@@ -24,6 +24,20 @@ explicit solveStep(tstep) runs up to ``steps`` central-difference steps of ``tst
 The records: ``{"first", "steps", "stopped" ("gap" | "steps"), "mean_displacement": {set: (k, 3)},
 "energy": (k, 3), "position": (w, 3) the watched nodes after the last step, "previous_position": (w, 3) one
 step before (windows of more than one step), "compute_time"}`` (the app's compute_time, so a caller needs no call for it).
+
+Fewer positions (a contact detection with a Verlet list reads only the nodes of its candidate pairs until its
+next rebuild; :meth:`apps.dem_app.surface_contact.ElementSurfaces.node_rows`):
+
+- ``rows`` (increasing rows of ``watch``, or None: all) and ``rows_version`` (echoed): the records' positions
+  are only those rows, with ``motion`` of ALL watched nodes at the last step's state x (previous state x'):
+  ``finite``, ``worst`` (the row of the largest |x - x'|, the first of equals), ``step`` (that move), ``moved``
+  (the largest |x - built|), ``moved_body`` (each body's largest, bodies in increasing label), ``full`` and
+  ``rows_version``; the same arithmetic on the same positions as the detection's own check, so the same bits;
+- ``built`` (w, 3): the positions the list was built at; ``rebuild_moved`` (m): when ``moved`` exceeds it the
+  detection rebuilds its list and needs all positions: the records then hold all rows (``full``), and
+  ``built`` becomes those positions (the ones the list is rebuilt at);
+- ``previous`` (bool, default True): ``previous_position`` when the window had more than one step (or the
+  records are ``full``, with rows); False: never (a detection without friction needs none beside motion).
 """
 from __future__ import annotations
 
@@ -39,7 +53,8 @@ from mupif_lite.timestep import TimeStep
 register_quantity("step_window", "array", "1", "several explicit steps per solveStep: steps, gap, watch, records")
 register_quantity("step_records", "array", "1", "what the last solveStep's steps recorded (see step_window)")
 
-SPEC_KEYS = ("steps", "gap", "watch", "watch_body", "record_sets", "energy_every", "energy_last")
+SPEC_KEYS = ("steps", "gap", "watch", "watch_body", "record_sets", "energy_every", "energy_last", "rows", "rows_version",
+             "built", "rebuild_moved", "previous")
 
 
 @dataclass
@@ -58,6 +73,11 @@ class StepWindow:
     record_sets: dict[str, np.ndarray] = field(default_factory=dict)
     energy_every: int = 0
     energy_last: int = -1
+    rows: np.ndarray | None = None
+    rows_version: int = -1
+    built: np.ndarray | None = None
+    rebuild_moved: float = 0.0
+    previous: bool = True
 
     def __post_init__(self) -> None:
         self._order, self._starts = np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -87,6 +107,34 @@ class StepWindow:
             self._points = None
             self._order = order
             self._starts = np.flatnonzero(np.r_[True, np.diff(body[order]) != 0]) if len(body) else np.zeros(0, np.int64)
+            if "rows" not in spec:
+                self.rows = None          # rows of another watch set
+            if "built" not in spec:
+                self.built = None
+        if "rows" in spec:
+            rows = spec["rows"]
+            if rows is not None:
+                rows = np.asarray(rows, np.int64).ravel()
+                if len(rows) and (rows.min() < 0 or rows.max() >= len(self.watch) or np.any(np.diff(rows) <= 0)):
+                    raise InvalidInput(f"fem.setProperty(step_window): rows must increase strictly in 0..{len(self.watch) - 1} "
+                                       f"(rows of watch), got {len(rows)} values in {rows.min()}..{rows.max()}")
+            self.rows = rows
+        if "rows_version" in spec:
+            self.rows_version = int(spec["rows_version"])
+        if "built" in spec:
+            built = np.array(spec["built"], float)
+            if built.shape != (len(self.watch), 3):
+                raise InvalidInput(f"fem.setProperty(step_window): built must be ({len(self.watch)}, 3) positions of "
+                                   f"the watched nodes, got shape {built.shape}")
+            built.flags.writeable = False
+            self.built = built
+        if "rebuild_moved" in spec:
+            moved = spec["rebuild_moved"]
+            if not (isinstance(moved, (int, float)) and moved >= 0):
+                raise InvalidInput(f"fem.setProperty(step_window): rebuild_moved must be a distance >= 0 (m), got {moved!r}")
+            self.rebuild_moved = float(moved)
+        if "previous" in spec:
+            self.previous = bool(spec["previous"])
         if "record_sets" in spec:
             names = list(spec["record_sets"])
             missing = [n for n in names if n not in sets]
@@ -102,6 +150,32 @@ class StepWindow:
 
     def energy_due(self, n: int) -> bool:
         return bool(self.energy_every) and ((n - 1) % self.energy_every == 0 or n == self.energy_last)
+
+    def row_records(self, x: np.ndarray, x_prev: np.ndarray, k: int) -> dict[str, Any]:
+        """The positions ``x`` (all watched nodes) and ``x_prev`` (one step before) as the records give them
+        with ``rows``: those rows and the motion of all (see the module docstring)."""
+        if self.built is None:
+            raise InvalidInput("fem.setProperty(step_window): rows need built (the positions the list was built at)")
+        step = np.sqrt(((x - x_prev) ** 2).sum(axis=1))      # as the detection's node_motion sums, bit for bit
+        moved = np.sqrt(((x - self.built) ** 2).sum(axis=1))
+        worst = int(np.argmax(step)) if len(step) else 0
+        moved_max = float(moved.max()) if len(moved) else 0.0
+        full = moved_max > self.rebuild_moved
+        motion = {"finite": bool(np.isfinite(x).all()), "worst": worst, "step": float(step[worst]) if len(step) else 0.0,
+                  "moved": moved_max, "moved_body": np.maximum.reduceat(moved[self._order], self._starts),
+                  "full": full, "rows_version": self.rows_version}
+        out: dict[str, Any] = {"motion": motion}
+        if full:                 # the detection rebuilds its list at x: the next moves count from there
+            x.flags.writeable = False
+            self.built = x
+            out["position"] = x
+            if self.previous:
+                out["previous_position"] = x_prev
+        else:
+            out["position"] = x.take(self.rows, axis=0)
+            if self.previous and k > 1:
+                out["previous_position"] = x_prev.take(self.rows, axis=0)
+        return out
 
     def moved(self, disp: np.ndarray) -> float:
         """The sum over the watched bodies of their largest node displacement ``disp`` (w, 3)."""
@@ -146,9 +220,13 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
             break
     records: dict[str, Any] = {
         "first": first, "steps": k, "stopped": stopped,
-        "mean_displacement": {name: v[:k] for name, v in means.items()}, "position": points + current}
-    if k > 1:                 # after one step the caller's last positions are the previous ones
-        records["previous_position"] = points + previous
+        "mean_displacement": {name: v[:k] for name, v in means.items()}}
+    if win.rows is not None:
+        records.update(win.row_records(points + current, points + previous, k))
+    else:
+        records["position"] = points + current
+        if k > 1 and win.previous:     # after one step the caller's last positions are the previous ones
+            records["previous_position"] = points + previous
     if energy is not None and not np.isnan(energy[:k, 0]).all():     # not when no step of it was due
         records["energy"] = energy[:k]
     return records

@@ -122,3 +122,94 @@ def test_node_motion_and_loaded_rows_kernels_are_numpys_formulas_bit_for_bit():
     force[[3, 50, 299], [0, 2, 1]] = [1.0, -2.0, 1e-300]
     force[7] = -0.0                               # a negative zero is no load
     assert nonzero_rows(force).tolist() == np.flatnonzero(np.any(force != 0.0, axis=1)).tolist() == [3, 50, 299]
+
+
+def box_surface(nx: int) -> tuple[np.ndarray, np.ndarray]:
+    """The closed surface of an nx x 1 x 1 box of unit cells: nodes and outward triangles (convex: each
+    triangle turned to face away from the box's centre)."""
+    corners = [(i, j, k) for i in range(nx + 1) for j in (0, 1) for k in (0, 1)]
+    node = {c: n for n, c in enumerate(corners)}
+    quads = [q for i in range(nx) for q in (
+        [(i, 0, 0), (i + 1, 0, 0), (i + 1, 1, 0), (i, 1, 0)], [(i, 0, 1), (i + 1, 0, 1), (i + 1, 1, 1), (i, 1, 1)],
+        [(i, 0, 0), (i + 1, 0, 0), (i + 1, 0, 1), (i, 0, 1)], [(i, 1, 0), (i + 1, 1, 0), (i + 1, 1, 1), (i, 1, 1)])]
+    quads += [[(i, 0, 0), (i, 1, 0), (i, 1, 1), (i, 0, 1)] for i in (0, nx)]
+    x = np.array(corners, float)
+    tris = []
+    for q in quads:
+        a, b, c, d = (node[v] for v in q)
+        for t in ([a, b, c], [a, c, d]):
+            normal = np.cross(x[t[1]] - x[t[0]], x[t[2]] - x[t[0]])
+            tris.append(t if normal @ (x[t].mean(axis=0) - [nx / 2, 0.5, 0.5]) > 0 else t[::-1])
+    return x, np.array(tris)
+
+
+def strip_and_cube(depth: float, friction: float = 0.3) -> tuple[ElementSurfaces, np.ndarray]:
+    """A 6 x 1 x 1 box and a unit cube on its first cell, ``depth`` into it: most of the box's nodes are far
+    from the cube."""
+    lower, lt = box_surface(6)
+    upper, ut = box_surface(1)
+    x = np.vstack([lower, upper + [0.2, 0.0, 1.0 - depth]])
+    return ElementSurfaces(np.arange(len(x)), x, np.vstack([lt, ut + len(lower)]),
+                           np.repeat([0, 1], [len(lower), len(upper)]), penalty=1e6, friction=friction), x
+
+
+def test_the_lists_rows_with_the_senders_motion_detect_as_all_positions_bit_for_bit():
+    """The cube slides along the box (rebuilds on the way) with every node jittering: a detection given
+    only the Verlet list's rows (the others NaN: any read of them would show) and the FEM step window's motion
+    of all nodes gives the forces, energies, gaps and slip of one given all positions, bit for bit."""
+    from apps.fem_app.step_window import StepWindow
+    a, x = strip_and_cube(1e-3)
+    b, _ = strip_and_cube(1e-3)
+    n = len(x)
+    win = StepWindow().update({"watch": np.arange(n), "watch_body": b.body, "rows": b.rows, "rows_version": b.rows_version,
+                               "built": b.x_built, "rebuild_moved": 0.5 * b.skin, "previous": True}, n_nodes=n, sets={})
+    rng = np.random.default_rng(2)
+    x_prev, partial = x.copy(), 0
+    for step in range(200):
+        x = x_prev + 1e-5 * rng.standard_normal(x.shape)
+        x[28:, 0] += 0.02                                   # 2 cm per step along the box
+        fa = a.detect(x).copy()
+        rec = win.row_records(x.copy(), x_prev.copy(), 1)
+        motion = b.check_motion(rec["motion"])
+        if rec["motion"]["full"]:
+            fb = b.detect(rec["position"], previous=rec["previous_position"], motion=motion)
+        else:
+            given = np.full_like(x, np.nan)
+            given[b.rows] = rec["position"]
+            fb = b.detect(given, motion=motion, rows=b.rows)
+            partial += len(b.rows) < n
+        if b.rebuilt:
+            win.update({"rows": b.rows, "rows_version": b.rows_version}, n_nodes=n, sets={})
+        assert fa.tobytes() == fb.tobytes(), step
+        assert (a.energy, a.dissipated, a.gap, a.n_contacts, a.rebuilds) == (b.energy, b.dissipated, b.gap,
+                                                                            b.n_contacts, b.rebuilds), step
+        x_prev = x
+    assert a.rebuilds >= 10 and partial > 100 and a.dissipated > 0     # measured 29 rebuilds, 148 on fewer rows
+
+
+def test_the_lists_rows_are_refused_without_motion_at_another_version_or_when_a_rebuild_is_due():
+    from apps.dem_app.app import DemApp
+    from mupif_lite import Field, TimeStep
+    from mupif_lite.errors import InvalidInput
+    s, x = strip_and_cube(1e-3, friction=0.0)
+    spec = {"ids": np.arange(len(x)), "positions": x, "triangles": s.tris, "body": s.body, "penalty": 1e6}
+    dem = DemApp()
+    dem.initialize(element_surfaces=spec, objectID="s")
+    info = dem.getProperty("surface_node_rows", 0.0, "s").value
+    rows, version = info["rows"], info["rows_version"]
+    assert 0 < len(rows) < len(x) and info["rebuild_moved"] == 0.5 * s.skin and not info["previous"]
+    motion = {"finite": True, "worst": 0, "step": 0.0, "moved": 0.0, "moved_body": [0.0, 0.0]}
+    with pytest.raises(InvalidInput, match="need the motion of all nodes"):
+        dem.setField(Field("surface_node_position", x[rows], meta={"rows_version": version}), "s")
+    with pytest.raises(InvalidInput, match="is not this Verlet list's"):
+        dem.setField(Field("surface_node_position", x[rows], meta={"rows_version": version + 1, "motion": motion}), "s")
+    with pytest.raises(InvalidInput, match="moved_body one value per body"):
+        dem.setField(Field("surface_node_position", x[rows], meta={"rows_version": version,
+                                                                   "motion": {**motion, "moved_body": [0.0]}}), "s")
+    dem.setField(Field("surface_node_position", x[rows], meta={"rows_version": version, "motion": {**motion, "moved": 1.0}}), "s")
+    with pytest.raises(InvalidInput, match="the rebuild needs all node positions"):
+        dem.solveStep(TimeStep(1, 1e-4, 1e-4, 1.0))
+    dem.setField(Field("surface_node_position", x[rows], meta={"rows_version": version, "motion": motion}), "s")
+    dem.solveStep(TimeStep(1, 1e-4, 1e-4, 1.0))                  # the app serves on
+    f = dem.getField("contact_node_force", 0.0, "s")
+    assert len(f.indices) and np.isin(f.indices, rows).all() and "rows" not in f.meta

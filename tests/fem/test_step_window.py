@@ -70,11 +70,45 @@ def test_a_window_stops_at_the_first_state_the_watched_bodies_moved_the_gap():
     assert app.step == 25 and app.time == pytest.approx(25 * DT, rel=1e-12)
 
 
+def test_rows_give_those_positions_and_the_motion_of_all_nodes_and_all_rows_when_a_rebuild_is_due():
+    """Block b moves at 2 m/s: with rows, the records hold only those rows and the motion of all nodes (the
+    numbers the DEM's check takes); once b moved more than rebuild_moved since built, all rows, and built
+    becomes those positions (the moves count from there)."""
+    every = app_with_window(steps=1)
+    nodes = np.arange(every.model.n_nodes)
+    built = every.problem.points.copy()
+    rows = np.array([0, 5, 30, 40])
+    fewer = app_with_window(steps=1, rows=rows, rows_version=7, built=built, rebuild_moved=0.01, previous=False)
+    full_at = []
+    for n in range(1, 13):
+        before = every.getProperty("step_records", 0.0).value.get("position", built) if n > 1 else built
+        for app in (every, fewer):
+            app.solveStep(TimeStep(n, n * DT, DT))
+        x = every.getProperty("step_records", 0.0).value["position"]
+        rec = fewer.getProperty("step_records", 0.0).value
+        m = rec["motion"]
+        step = np.sqrt(((x - before) ** 2).sum(axis=1))
+        moved = np.sqrt(((x - built) ** 2).sum(axis=1))
+        assert (m["worst"], m["step"], m["moved"], m["rows_version"]) == (int(np.argmax(step)), step.max(), moved.max(), 7)
+        assert m["moved_body"].tolist() == [moved[nodes < 27].max(), moved[nodes >= 27].max()] and m["finite"]
+        assert "previous_position" not in rec
+        if m["full"]:
+            assert moved.max() > 0.01 and np.array_equal(rec["position"], x)
+            built = x
+            full_at.append(n)
+        else:
+            assert moved.max() <= 0.01 and np.array_equal(rec["position"], x[rows])
+    assert full_at == [5, 10]     # |(2 t, 0, -t^2 / 2)| passes 0.01 m at step 5 (the fall adds to 2 m/s x 5 DT), again 5 later
+
+
 @pytest.mark.parametrize("spec, words", [({"steps": 0}, "steps must be an int >= 1"),
                                          ({"gap": -1.0}, "gap must be a distance >= 0"),
                                          ({"record_sets": ["nope"]}, "record_sets ['nope']"),
                                          ({"watch": [0, 1], "watch_body": [0]}, "one label per watched node"),
-                                         ({"stride": 2}, "keys among")])
+                                         ({"stride": 2}, "keys among"),
+                                         ({"rows": [3, 1]}, "rows must increase strictly"),
+                                         ({"built": [[0.0, 0.0, 0.0]]}, "built must be .0, 3. positions"),
+                                         ({"rebuild_moved": -1.0}, "rebuild_moved must be a distance")])
 def test_a_bad_step_window_is_refused_naming_the_key(spec, words):
     app = FemApp()
     app.initialize(problem=two_blocks())

@@ -474,6 +474,55 @@ def test_windows_while_apart_give_the_run_of_one_detection_per_step_bit_for_bit(
     assert all(np.array_equal(a[1], b[1]) for a, b in zip(wf.stages, ref_wf.stages, strict=True))
 
 
+def run_counting_rows(node_rows: bool, steps: int, **options):
+    """A cantilever run in-process that counts the rows the workflow sends the DEM per detection: (positions,
+    positions and previous positions)."""
+    from workflows.scenes import cantilever_impact as ci
+    with AppSet("inprocess") as apps:
+        wf = ci.build(apps, steps=steps, progress=False, node_rows=node_rows, **options)
+        sent = []
+        exchange = wf.exchange
+
+        def counting(role, calls, timed=True):
+            if role == "dem":
+                rows = {c[1].quantity: len(c[1].values) for c in calls if c[0] == "setField"}
+                sent.append((rows["surface_node_position"], sum(rows.values())))
+            return exchange(role, calls, timed)
+        wf.exchange = counting
+        summary = wf.run()
+        rebuilds = int(wf.apps["dem"].getProperty("broad_phase_rebuilds", 0.0, SURFACE_OBJECT).value)
+    return wf, summary, np.array(sent), rebuilds
+
+
+@pytest.mark.parametrize("layout, refine, friction, speed, rows_ratio", [
+    ("fine", 1, 0.0, 0.0, 0.7),      # measured 0.654 (93 of 115 rows; the windows' previous positions go)
+    ("seed", 1, 0.3, 0.0, 1.0),      # measured 0.945: the seed's few nodes are nearly all near the contact
+    ("fine", 2, 0.3, 2.0, 0.4)])     # measured 0.355 (443 nodes; friction: a rebuild sends the previous ones too)
+def test_the_dem_gets_only_its_verlet_lists_rows_and_the_run_is_the_same_bit_for_bit(layout, refine, friction, speed,
+                                                                                    rows_ratio):
+    """The FEM returns only the node rows the DEM's Verlet list reads, with the motion of all nodes (the
+    one-step and since-the-build moves, by the detection's own arithmetic), and all rows when the list is
+    rebuilt: every row of the run is the same number as with all positions every step, fewer rows cross."""
+    steps = 2000 if speed == 0 else 600
+    wf, ours, sent, rebuilds = run_counting_rows(True, steps, layout=layout, refine=refine, friction=friction,
+                                                 speed=speed, dt=None)
+    _, ref, sent_all, rebuilds_all = run_counting_rows(False, steps, layout=layout, refine=refine, friction=friction,
+                                                       speed=speed, dt=None)
+    assert any(r["contacts"] for r in ours["rows"]) and rebuilds == rebuilds_all
+    for key in ("tip_deflection", "kinetic", "strain", "potential", "total_energy", "contact_force", "contacts",
+                "max_penetration", "dissipated", "gap", "force_balance", "moment_balance"):
+        a = np.array([r.get(key, np.nan) for r in ours["rows"]])
+        b = np.array([r.get(key, np.nan) for r in ref["rows"]])
+        assert np.array_equal(a, b, equal_nan=True), key                         # bitwise
+    n = len(wf.ids)
+    full = np.count_nonzero(sent[:, 0] == n)     # the first detection's and the rebuilds'
+    assert 0 < full <= rebuilds and sent[sent[:, 0] < n, 0].max() < n
+    ratio = sent[:, 1].sum() / sent_all[:, 1].sum()
+    print(f"{layout} refine {refine}: {n} surface nodes, rows sent {sent[:, 1].sum()} against {sent_all[:, 1].sum()} "
+          f"({ratio:.3f}; {len(sent)} detections, {full} with all rows, {rebuilds} rebuilds)")
+    assert ratio < rows_ratio
+
+
 def test_a_window_stops_at_the_first_state_the_gap_may_have_closed_and_the_contact_starts_there():
     """Bar B moves at 1 m/s onto bar A at rest, 1 mm apart: the first detection measures the 1 mm gap, the
     window runs until B's ends have moved 1 mm (A's none: the sum of the two bodies' largest moves) and
