@@ -57,6 +57,22 @@ SPEC_KEYS = ("steps", "gap", "watch", "watch_body", "record_sets", "energy_every
              "built", "rebuild_moved", "previous")
 
 
+def distances(a: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
+    """|a - b| per row of (n, 3) arrays: the sums of ``sqrt(((a - b) ** 2).sum(axis=1))`` (and of the
+    detection's node_motion) in the same order, bit for bit, column by column (numpy's reduction over a
+    3-long axis costs ~100 ns a row).
+
+    >>> a = np.array([[3.0, 4.0, 12.0], [1.0, 1.0, 1.0]])
+    >>> distances(a).tolist(), bool(np.array_equal(distances(a, a / 3), np.sqrt(((a - a / 3) ** 2).sum(axis=1))))
+    ([13.0, 1.7320508075688772], True)
+    """
+    d = a if b is None else a - b
+    s = d[:, 0] * d[:, 0]
+    s += d[:, 1] * d[:, 1]
+    s += d[:, 2] * d[:, 2]
+    return np.sqrt(s, out=s)
+
+
 @dataclass
 class StepWindow:
     """The stored step_window spec (validated against the app's problem).
@@ -156,8 +172,7 @@ class StepWindow:
         with ``rows``: those rows and the motion of all (see the module docstring)."""
         if self.built is None:
             raise InvalidInput("fem.setProperty(step_window): rows need built (the positions the list was built at)")
-        step = np.sqrt(((x - x_prev) ** 2).sum(axis=1))      # as the detection's node_motion sums, bit for bit
-        moved = np.sqrt(((x - self.built) ** 2).sum(axis=1))
+        step, moved = distances(x, x_prev), distances(x, self.built)
         worst = int(np.argmax(step)) if len(step) else 0
         moved_max = float(moved.max()) if len(moved) else 0.0
         full = moved_max > self.rebuild_moved
@@ -179,7 +194,7 @@ class StepWindow:
 
     def moved(self, disp: np.ndarray) -> float:
         """The sum over the watched bodies of their largest node displacement ``disp`` (w, 3)."""
-        d = np.sqrt((disp * disp).sum(axis=1))
+        d = distances(disp)
         return float(np.maximum.reduceat(d[self._order], self._starts).sum()) if len(d) else 0.0
 
 

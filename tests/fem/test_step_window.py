@@ -70,6 +70,14 @@ def test_a_window_stops_at_the_first_state_the_watched_bodies_moved_the_gap():
     assert app.step == 25 and app.time == pytest.approx(25 * DT, rel=1e-12)
 
 
+def test_distances_are_numpys_row_norms_bit_for_bit():
+    from apps.fem_app.step_window import distances
+    rng = np.random.default_rng(4)
+    a, b = rng.standard_normal((5000, 3)), rng.standard_normal((5000, 3)) * rng.random((5000, 1))
+    assert distances(a, b).tobytes() == np.sqrt(((a - b) ** 2).sum(axis=1)).tobytes()
+    assert distances(a).tobytes() == np.sqrt((a * a).sum(axis=1)).tobytes()
+
+
 def test_rows_give_those_positions_and_the_motion_of_all_nodes_and_all_rows_when_a_rebuild_is_due():
     """Block b moves at 2 m/s: with rows, the records hold only those rows and the motion of all nodes (the
     numbers the DEM's check takes); once b moved more than rebuild_moved since built, all rows, and built
