@@ -11,8 +11,9 @@ phase in both directions: sample points inside every triangle against the other 
 edge or vertex; penalty per unit area, optional Coulomb friction). The total energy counts the
 friction's dissipated work, so it stays constant with friction too.
 
-Per step n (state u_n): the DEM gets the current positions of the contact surfaces' nodes (only those
-rows, in its own order: no indices), detects and returns the contact forces (only loaded rows) with the
+Per step n (state u_n): the DEM gets the current positions of the contact surfaces' nodes (in its own
+order: no indices; only the rows its Verlet list reads, with the FEM's motion of all nodes, and all rows when
+the list is due to be rebuilt: see below), detects and returns the contact forces (only loaded rows) with the
 detection's energy, counts, its compute time and the gap between the bodies in the reply's meta; the FEM
 gets them as ``external_force`` (replace; not sent again while it stays empty), steps to u_{n+1} and
 returns, in one property, the new surface positions, the energies of state n when due, the scene's
@@ -26,6 +27,14 @@ Verlet-skin argument: points on triangles move by convex combinations of their n
 steps before that state had no contact force whether detected or not, so the run is the same, bit for bit,
 as one detection per step (``windows=False``); the DEM detects at the state the window stopped at, given the
 positions one step before it (its one-step motion check and the friction's slip).
+
+Only the Verlet list's rows (``node_rows``, default on): between two rebuilds the DEM's narrow phase reads
+only the nodes of its candidate pairs (``surface_node_rows``); its other uses of the positions are maxima
+over all nodes (the one-step move, the move since the list was built, per body), which the FEM's step window
+computes on the same positions by the same sums (``motion``), so the FEM returns only those rows until the
+move since the build passes half the skin, then all rows (the DEM rebuilds there; its reply carries the new
+rows, which go to the FEM in the next batch). The previous positions cross only with friction. The run is
+the same, bit for bit, as with all positions every step (``node_rows=False``).
 
 Time step: ``dt = safety * 2 / sqrt(omega_fem^2 + omega_contact^2)`` (<= min of the two critical steps),
 or a given ``dt`` above that is refused with the stable value. Tunnelling (a node crossing a face in
