@@ -59,6 +59,7 @@ for _name, _unit, _desc in (("detect_time", "s", "cumulative time inside the con
     register_quantity(_name, "scalar", _unit, _desc)     # the DEM app's detection timers (decoded here)
 register_quantity("step_window", "array", "1", "several explicit steps per solveStep (apps/fem_app/step_window.py)")
 register_quantity("step_records", "array", "1", "what the last windowed solveStep recorded")
+register_quantity("surface_node_rows", "array", "1", "the node rows the detection reads until the next rebuild")
 
 CONTACT_SET = "contact_surface"
 SAFETY = 0.9
