@@ -66,6 +66,7 @@ FILL_WORD = 8            # offset of the int32 "payload complete" word in a chun
 FILL_FAILED = -1         # the fill word of a chunk whose sender failed to write it
 FILL_WAIT_S = 120.0      # a receiver gives up on a chunk whose live sender has not filled it by then
 _FILL_POLL_S = 0.1       # how often a waiting receiver checks that the sender is still alive
+HOLDER_RECHECK_S = 1.0   # a sender's routine collection asks again whether a holder lives only after this long
 
 
 def _fill_mark(gen: int) -> int:
@@ -177,6 +178,9 @@ class ShmArena:
         self._outputs: dict[int, list] = {}
         self._output_starts: list[int] = []
         self._tickets: dict[int, int] = {}                 # ticket offset -> the output chunk it lends
+        # holder pid -> when it was last found alive: a receiver keeps the arrays of a setup call (a mesh) for
+        # good, and asking /proc about it at every send cost two file reads per call
+        self._holders_seen: dict[int, float] = {}
         self._dropped: collections.deque[int] = collections.deque()  # output chunks whose arrays are all gone
         self._gen = itertools.count(1)
         self._lock = threading.Lock()
@@ -196,6 +200,9 @@ class ShmArena:
         with self._lock:
             self._reclaim()  # first: reusing returned chunks keeps to pages already touched (a fresh page faults)
             off = self._take(need)
+            if off is None:          # full: are the holders of what is out still alive, now
+                self._reclaim(fresh=True)
+                off = self._take(need)
             if off is None:
                 return None
             gen = self._hand_out(off, need, expires_s, deferred)
@@ -228,6 +235,9 @@ class ShmArena:
         with self._lock:
             self._reclaim()
             off = self._take(need)
+            if off is None:
+                self._reclaim(fresh=True)
+                off = self._take(need)
             if off is None:
                 return None
             self._outputs[off] = [need, 0, False, False]
@@ -283,7 +293,7 @@ class ShmArena:
     def output_bytes(self) -> int:
         """Bytes in output chunks (held by the process's arrays or by receivers), after collecting returns."""
         with self._lock:
-            self._reclaim()
+            self._reclaim(fresh=True)
             return sum(entry[0] for entry in self._outputs.values())
 
     def _filled(self, off: int, gen: int, complete: bool = True) -> None:
@@ -312,7 +322,7 @@ class ShmArena:
     def in_use(self) -> int:
         """Bytes in chunks and tickets not yet returned by receivers (after collecting the returned ones)."""
         with self._lock:
-            self._reclaim()
+            self._reclaim(fresh=True)
             return sum(size for size, _, _ in self._out.values())
 
     def _take(self, need: int, from_top: bool = False) -> int | None:
@@ -327,10 +337,12 @@ class ShmArena:
                 return off
         return None
 
-    def _reclaim(self) -> None:
-        """Take back the chunks receivers returned, those held by dead processes (one liveness check per
-        holder process and pass) and those never picked up in time. Many state words are read in one gather
-        (each an aligned 8-byte load): a pass over thousands of held chunks costs a fraction of a millisecond."""
+    def _reclaim(self, fresh: bool = False) -> None:
+        """Take back the chunks receivers returned, those held by dead processes and those never picked up in
+        time. A holder is asked whether it lives once per pass when it was not found alive within
+        HOLDER_RECHECK_S (``fresh``: always; a full arena and the byte counts ask afresh). Many state words are
+        read in one gather (each an aligned 8-byte load): a pass over thousands of held chunks costs a fraction
+        of a millisecond."""
         self._drain_dropped()
         offs = list(self._out)
         if len(offs) > 32:
@@ -342,6 +354,7 @@ class ShmArena:
         if expiry:
             self._next_deadline = float("inf")
         alive: dict[int, bool] = {}
+        seen, recheck = self._holders_seen, now - HOLDER_RECHECK_S
         for off, state in zip(offs, states):
             if state > 0 and not expiry:
                 continue
@@ -350,7 +363,14 @@ class ShmArena:
             if state < 0:
                 holder = alive.get(state)
                 if holder is None:
-                    holder = alive[state] = pid_alive(-state)
+                    holder = not fresh and seen.get(state, -math.inf) > recheck
+                    if not holder:
+                        holder = pid_alive(-state)
+                        if holder:
+                            seen[state] = now
+                        else:
+                            seen.pop(state, None)
+                    alive[state] = holder
                 if not holder:
                     self._release(off)
             elif state == 0:

@@ -54,6 +54,17 @@ from .solvers import CentralDifference, ConstrainedSystem, check_solver, stable_
 register_quantity("residual_norm", "scalar", "1", "relative norm of the out-of-balance force of the free DOFs")
 
 
+def _touched(a: np.ndarray, b: np.ndarray, n_nodes: int) -> np.ndarray:
+    """The node rows of ``a`` and ``b`` (repeats allowed: a concatenation, no sort), made distinct only when the
+    list outgrows the mesh's node count (many "add" calls between two steps).
+
+    >>> _touched(np.array([3, 1]), np.array([1, 5]), 10).tolist(), _touched(np.array([1, 1]), np.array([1]), 2).tolist()
+    ([3, 1, 1, 5], [1])
+    """
+    out = np.concatenate([a, b])
+    return np.unique(out) if len(out) > n_nodes else out
+
+
 class FemApp(Application):
     app_name = "fem"
     description = "3D small-strain FEM (tet4, tet10, hex8, B-bar hex8, hex20, hex27): linear static, Newton, explicit central differences"
@@ -115,7 +126,8 @@ class FemApp(Application):
         self.f_applied = np.zeros(n)           # set through setField("external_force")
         self._f_version = 0
         # node rows of f_applied that may be nonzero (None: unknown) and those changed since the integrator's
-        # force was last set (None: all), so that a contact force on a few nodes updates only their rows
+        # force was last set (None: all), so that a contact force on a few nodes updates only their rows; a row
+        # may be listed twice (both are only ever assigned to: zeroed, or the integrator's force rows), see _touched
         self._f_rows: np.ndarray | None = np.zeros(0, np.int64)
         self._f_dirty: np.ndarray | None = None
         self.override = np.full(n, np.nan)      # prescribed_displacement from setField
@@ -494,13 +506,16 @@ class FemApp(Application):
                 old = self._f_rows
                 if mode == "replace":
                     f[slice(None) if old is None else old] = 0.0     # the other rows hold 0 already
-                np.add.at(f, rows, values)
+                if len(rows) < 2 or (rows[1:] > rows[:-1]).all():    # distinct rows (a contact's, sorted): one
+                    f[rows] += values                                # addition each, as np.add.at, without its slow path
+                else:
+                    np.add.at(f, rows, values)
                 self._f_version += 1
-                changed = rows if mode == "add" or old is None else np.union1d(old, rows)
+                changed = rows if mode == "add" or old is None else _touched(old, rows, m.n_nodes)
                 self._f_rows = None if old is None and mode == "add" else (
-                    np.unique(rows) if mode == "replace" else np.union1d(old, rows))
+                    rows if mode == "replace" else _touched(old, rows, m.n_nodes))
                 self._f_dirty = (None if old is None or self._f_dirty is None or self._explicit is None
-                                 else np.union1d(self._f_dirty, changed))
+                                 else _touched(self._f_dirty, changed, m.n_nodes))
             else:
                 ov = self.override.reshape(-1, 3)
                 ov[rows] = values

@@ -329,6 +329,36 @@ def test_chunks_held_by_a_killed_receiver_are_taken_back(tmp_path):
         arena.close()
 
 
+
+def test_a_live_holder_is_asked_about_once_a_second_and_a_full_arena_asks_at_once(tmp_path, monkeypatch):
+    """A receiver keeps a setup call's arrays for good: routine sends must not read /proc about it every time,
+    yet a full arena takes back a dead holder's chunk at once."""
+    from mupif_lite import shm
+    from mupif_lite.codec import encode
+    asked = []
+    monkeypatch.setattr(shm, "pid_alive", lambda pid: asked.append(pid) or shm._signal_reaches(pid))
+    arena = shm.ShmArena(1 << 20)
+    try:
+        (tmp_path / "m").write_bytes(encode({"a": np.ones(80_000)}, shm=arena.alloc))    # 640 KB, held
+        holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+            import time
+            from mupif_lite.codec import decode
+            from mupif_lite.shm import ShmMaps
+            held = decode(open({str(tmp_path / "m")!r}, "rb").read(), shm=ShmMaps().resolve)
+            print(held["a"].sum(), flush=True)
+            time.sleep(60)
+        """)], stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+        assert float(holder.stdout.readline()) == 80_000.0
+        for _ in range(20):                              # small sends: each collects returned chunks
+            ref, _ = arena.alloc(1000)
+            arena.abandon(ref)
+        assert asked == [holder.pid]                     # once, not 20 times
+        holder.kill()
+        holder.wait()
+        assert arena.alloc(600_000) is not None          # full without the dead holder's chunk: asked at once
+    finally:
+        arena.close()
+
 def _own_dev_shm_python(tmp_path) -> str | None:
     """A python that runs in its own mount namespace with a fresh /dev/shm (as in another container),
     or None where that cannot be made (not root, no unshare)."""

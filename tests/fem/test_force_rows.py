@@ -44,6 +44,10 @@ def test_contact_like_forces_on_changing_nodes_step_as_the_whole_force_vector_bi
     plan = []
     for n in range(1, 41):           # replace on 0-4 random nodes (empty steps too), an "add" now and then
         rows = rng.choice(n_nodes, size=int(rng.integers(0, 5)), replace=False)
+        if n % 2:                    # sorted rows (as a contact's): one addition per row, not np.add.at
+            rows = np.sort(rows)
+        if n % 5 == 0 and len(rows):  # a node given twice: both add up
+            rows = np.r_[rows, rows[:1]]
         plan.append(("add" if n % 7 == 0 else "replace", rows, rng.standard_normal((len(rows), 3))))
     for n, (mode, rows, values) in enumerate(plan, start=1):
         if len(rows) or n % 3 == 0:
@@ -58,7 +62,8 @@ def test_contact_like_forces_on_changing_nodes_step_as_the_whole_force_vector_bi
         assert app._explicit._force.tobytes() == ref._force.tobytes()
         assert app._last_force.tobytes() == ref._force.tobytes()    # the state a checkpoint writes
     assert np.abs(applied).sum() > 0 and np.abs(app.u).max() > 0
-    assert len(row_updates) >= 25 and max(row_updates) <= 3 * 8     # the rows path ran, on <= old + new rows
+    # the rows path ran, on the old and the new rows (a row may be listed twice)
+    assert len(row_updates) >= 25 and max(row_updates) <= 3 * 10
 
 
 def test_the_load_vector_is_rebuilt_only_when_its_time_function_changed():
