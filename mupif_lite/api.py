@@ -100,6 +100,9 @@ def _names(specs: list[QuantitySpec]) -> list[str]:
     return [s.name for s in specs]
 
 
+_ACCEPTED: dict[tuple[type, str], tuple[list, int, frozenset[str]]] = {}   # see Application._accepted
+
+
 # Declared by the base class for every app (the subclass lists need not repeat them).
 COMPUTE_TIME = QuantitySpec("compute_time", "global", "cumulative wall time spent inside solveStep, s")
 STATE_ACTION = QuantitySpec("state_action", "global", "'snapshot' | 'restore' | 'drop' the state of objectID "
@@ -228,7 +231,7 @@ class Application:
         self._set_field(field, objectID)
 
     def getProperty(self, propID: str, time: float, objectID: int | str = 0) -> Property:
-        self._check(propID, self._properties_out(), "getProperty", "returns")
+        self._check(propID, self.properties_out, "getProperty", "returns")
         if propID == COMPUTE_TIME.name:
             return Property(propID, float(self.compute_time), time=float(time))
         if propID == STATE.name:
@@ -238,7 +241,7 @@ class Application:
     def setProperty(self, prop: Property, objectID: int | str = 0) -> None:
         if not isinstance(prop, Property):
             raise InvalidInput(f"setProperty: expected a Property, got {type(prop).__name__}")
-        self._check(prop.quantity, self._properties_in(), "setProperty", "accepts")
+        self._check(prop.quantity, self.properties_in, "setProperty", "accepts")
         if prop.quantity == STATE_ACTION.name:
             self._state_action(str(prop.value), objectID)
             return
@@ -341,10 +344,25 @@ class Application:
         pass
 
     # --- helpers -------------------------------------------------------------------------------------
-    def _check(self, qid: str, specs: list[QuantitySpec], call: str, verb: str) -> None:
-        if qid not in _names(specs):
+    def _check(self, qid: str, base: list[QuantitySpec], call: str, verb: str) -> None:
+        """``qid`` is one ``call`` accepts: declared in ``base`` (the class's list; for properties plus the
+        base class's own), or an UnknownQuantity naming those accepted."""
+        if qid not in self._accepted(call, base):
+            specs = self._properties_out() if call == "getProperty" else (
+                self._properties_in() if call == "setProperty" else base)
             accepted = ", ".join(_names(specs)) or "nothing"
             raise UnknownQuantity(f"{self.app_name}.{call}: {qid!r} is not one it {verb}; it {verb}: {accepted}")
+
+    def _accepted(self, call: str, base: list[QuantitySpec]) -> frozenset[str]:
+        """The ids ``call`` accepts, built once per class and call (again when its list ``base`` changes), not
+        a list of names per request."""
+        key = (type(self), call)
+        hit = _ACCEPTED.get(key)
+        if hit is None or hit[0] is not base or hit[1] != len(base):
+            specs = self._properties_out() if call == "getProperty" else (
+                self._properties_in() if call == "setProperty" else base)
+            _ACCEPTED[key] = hit = (base, len(base), frozenset(_names(specs)))
+        return hit[2]
 
     def _run(self, fn, *args: Any, **kwargs: Any) -> None:
         try:

@@ -37,8 +37,10 @@ log = logging.getLogger("mupif_lite.server")
 MESH_CACHE_SIZE = 32
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 _METHODS = frozenset(API_METHODS + CONTROL_METHODS)
+_API = frozenset(API_METHODS)
 _NO_MESHES: frozenset[str] = frozenset()
 _REQUEST_KEYS = ({"method", "args", "kwargs", "meshes"}, {"method", "args", "kwargs", "meshes", "shm"})
+_KNOWN_FRAME_MAX = 21     # bytes of the longest argument-free request frame (magic, method index, 16-byte token)
 
 
 class _MeshCache(OrderedDict):
@@ -67,6 +69,7 @@ class Server:
         # the request frames of every argument-free call, from callers with and without our shm token
         self._known_frames = {request_frame(m, token): (m, bool(token) and node.shm_enabled)
                               for m in CALL_METHODS for token in {"", SHM_TOKEN}}
+        assert max(map(len, self._known_frames)) <= _KNOWN_FRAME_MAX
         self._lend = node.shm_lend(REPLY_PICKUP_S)  # published output arrays go by reference, no copy
         if node.shm_enabled and hasattr(app, "use_output_arrays"):
             app.use_output_arrays(node)
@@ -114,7 +117,9 @@ class Server:
                 if payload is None:
                     raise CodecError("empty request (expected a codec message with method, args, kwargs, meshes)")
                 data = payload.to_bytes()
-                framed = self._known_frames.get(data)  # a call without arguments: no codec on the way in
+                # a call without arguments: no codec on the way in (looked up only when short: hashing a
+                # request with inline arrays would read all of its bytes)
+                framed = self._known_frames.get(data) if len(data) <= _KNOWN_FRAME_MAX else None
                 if framed is not None:
                     method, reply_shm = framed
                     args, kwargs, caller_meshes = (), {}, _NO_MESHES
@@ -180,7 +185,7 @@ class Server:
                 raise InvalidInput("batch: expected one list of [method, args, kwargs] triples")
             results = []
             for sub_method, sub_args, sub_kwargs in args[0]:
-                if sub_method not in API_METHODS:
+                if sub_method not in _API:
                     raise InvalidInput(f"batch: {sub_method!r} is not an API method; the API has: {', '.join(API_METHODS)}")
                 results.append(self._dispatch(sub_method, sub_args, sub_kwargs))
             return results
