@@ -2,9 +2,10 @@
 and the leapfrog update.
 
 Work is cut into chunks of consecutive spheres (Morton order, so a chunk is a compact blob) whose size
-depends on the sphere count only, never on the thread count; a thread takes a contiguous run of chunks (``thread_bounds``,
-balanced by pair count). Every array element has one writer, so there are no atomics and no per-thread
-force copies:
+depends on the sphere count only, never on the thread count. Each step, each region shares the chunks
+among the threads by their estimated cost (``chunk_costs``, ``share_chunks``: not necessarily contiguous;
+which thread runs a chunk changes no number). Every array element has one
+writer, so there are no atomics and no per-thread force copies:
 
 - region A (``pair_phase``), per chunk: the touching test of the chunk's candidate rows (pairs i < j, i in
   the chunk), the contact law, the forces added to both spheres when j is in the chunk too (both owned),
@@ -49,27 +50,49 @@ def chunk_count(n, cs):
     return (n + cs - 1) // cs
 
 
+# A chunk's cost in ns, fitted to single-chunk timings of the 10k deposition (residual < 1.5 %): region A 9.4 per
+# candidate pair + 42 per touching pair + 0.9 per sphere, region B 39 per sphere + 33 per wall candidate (the
+# pbuf gather is in the noise). Only the ratios matter.
+NS_CANDIDATE, NS_TOUCHING, NS_SPHERE, NS_WALL = 9.4, 42.0, 40.0, 33.0
+
+
 @njit(cache=True)
-def thread_bounds(nt, n, start, cs):
-    """Chunks [tb[t], tb[t + 1]) of thread t: contiguous runs with about equal candidate pairs + 4 per sphere,
-    each cut at the chunk boundary nearest its share (a cut below it left one thread of two 3 chunks of 8)."""
-    nch = chunk_count(n, cs)
-    w = np.zeros(nch + 1)
-    for c in range(nch):
+def chunk_costs(n, cs, start, wstart, sti, w):
+    """Estimated cost ``w`` of each chunk in a step (both regions): its candidates, its touching pairs of the last
+    step (``pair_chunks`` leaves them in sti[c, 3]), spheres and wall candidates. Both regions share the chunks
+    the same way: region B's cost per chunk is nearly uniform, and a chunk that changed threads between A and B
+    would move its force rows to the other core's cache."""
+    walls = wstart.shape[0] == n + 1
+    for c in range(w.shape[0]):
         i0 = c * cs
         i1 = min(n, i0 + cs)
-        w[c + 1] = w[c] + (start[i1] - start[i0]) + 4.0 * (i1 - i0)
-    tb = np.zeros(nt + 1, np.int64)
-    c = 0
-    for t in range(1, nt):
-        target = w[nch] * t / nt
-        while c < nch and w[c + 1] <= target:
-            c += 1
-        if c < nch and w[c + 1] - target < target - w[c]:
-            c += 1
-        tb[t] = c
-    tb[nt] = nch
-    return tb
+        w[c] = NS_CANDIDATE * (start[i1] - start[i0]) + NS_TOUCHING * sti[c, 3] + NS_SPHERE * (i1 - i0)
+        if walls:
+            w[c] += NS_WALL * (wstart[i1] - wstart[i0])
+
+
+@njit(cache=True)
+def share_chunks(nt, w, tc, tb):
+    """Chunks to threads by cost ``w`` (longest first, each to the least loaded thread): thread t runs chunks
+    tc[tb[t]:tb[t + 1]], ascending. The chunks need not be contiguous: which thread runs a chunk changes
+    no number, so the share may follow the cost step by step. A contiguous cut could only split the 10k scene's
+    8 chunks 4 + 4, 53 / 47 % of region A's time; this gives 50.3 / 49.7 %, and region B 50.4 / 49.6."""
+    nch = w.shape[0]
+    load = np.zeros(nt)
+    owner = np.empty(nch, np.int64)
+    for c in np.argsort(-w, kind="mergesort"):
+        t = np.argmin(load)
+        owner[c] = t
+        load[t] += w[c]
+    tb[:] = 0
+    for c in range(nch):
+        tb[owner[c] + 1] += 1
+    for t in range(nt):
+        tb[t + 1] += tb[t]
+    fill = tb[:nt].copy()
+    for c in range(nch):
+        tc[fill[owner[c]]] = c
+        fill[owner[c]] += 1
 
 
 @njit(cache=True)
@@ -276,7 +299,7 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags, ech,
                 sti):
-    """Region A for chunks c0..c1; chunk c's status (code, body, other) goes to sti[c]."""
+    """Region A for chunks c0..c1; chunk c's status (code, body, other) and its touching pairs go to sti[c]."""
     n = pos.shape[0]
     periodic = flags[F_PERIODIC] != 0
     cs = flags[F_CHUNK]
@@ -290,15 +313,17 @@ def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pb
         sti[c, 0] = code
         sti[c, 1] = b1
         sti[c, 2] = b2
+        sti[c, 3] = q1 - k0
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def pair_phase(nt, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
-               ech, sti):
-    """Region A on ``nt`` threads, chunks tb[t]..tb[t + 1] on thread t."""
+def pair_phase(nt, tc, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt,
+               flags, ech, sti):
+    """Region A on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``)."""
     for t in prange(nt):
-        pair_chunks(tb[t], tb[t + 1], pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad,
-                    dt, flags, ech, sti)
+        for q in range(tb[t], tb[t + 1]):
+            pair_chunks(tc[q], tc[q] + 1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h,
+                        velgrad, dt, flags, ech, sti)
 
 
 @njit(cache=True, error_model="numpy")
@@ -427,11 +452,12 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def body_phase(nt, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-               flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+def body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
+               params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
                won, ech, sti, stv, dch):
-    """Region B on ``nt`` threads, chunks tb[t]..tb[t + 1] on thread t."""
+    """Region B on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``)."""
     for t in prange(nt):
-        body_chunks(tb[t], tb[t + 1], pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad,
-                    blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense,
-                    wkn, wks, wmu, wfs, won, ech, sti, stv, dch)
+        for q in range(tb[t], tb[t + 1]):
+            body_chunks(tc[q], tc[q] + 1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia,
+                        rad, blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos,
+                        wsense, wkn, wks, wmu, wfs, won, ech, sti, stv, dch)

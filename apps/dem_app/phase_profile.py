@@ -7,7 +7,7 @@ Each phase kernel runs alone on one thread, timed by the process's CPU time (a c
 processes stretches wall time, far less CPU time), all phases called in turn in every round and the min over
 rounds kept, so every figure saw the same box: region A (contact forces) and region B (walls, force sum,
 update) for the one-chunk engine (one thread) and the chunked one (whole, and each of the two threads'
-runs of chunks as ``thread_bounds`` splits them), the neighbour-list rebuild (search; layout and wall
+shares of chunks as ``share_chunks`` splits them), the neighbour-list rebuild (search; layout and wall
 candidates) weighted by how often the scene rebuilds, and pieces of whole steps (what they take beyond A
 and B is the bookkeeping between the kernels).
 
@@ -63,23 +63,43 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
     for layout, e in engines.items():
         cs = int(e.flags[K.F_CHUNK])
         nch = ps.chunk_count(n, cs)
-        tb = ps.thread_bounds(2, n, e.start, cs) if layout == "chunked" else np.array([0, nch, nch])
-        if layout == "chunked":
-            facts.update(chunks=nch, thread_bounds=[int(x) for x in tb],
-                         cross_pair_fraction=float(np.mean(e.pij[:, 0] // cs != e.pij[:, 1] // cs)))
-        ech, sti, stv, dch = np.zeros((nch, 4)), np.zeros((nch, 3), np.int64), np.zeros(nch), np.zeros(nch)
+        ech, sti, stv, dch = np.zeros((nch, 4)), np.zeros((nch, 4), np.int64), np.zeros(nch), np.zeros(nch)
         keep = [a.copy() for a in (e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won)]
+        shares = {}
+        split = hasattr(ps, "share_chunks")      # False: an older commit's contiguous thread_bounds
+        if layout == "chunked":
+            ps.pair_chunks(0, nch, e.pos, e.vel, e.angvel, e.rad, e.force, e.torque, e.pij, e.pf, e.start, e.pbuf,
+                           e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti)     # touching counts for the share
+            if split:
+                w, tc, tb = np.zeros(nch), np.empty(nch, np.int64), np.zeros(3, np.int64)
+                ps.chunk_costs(n, cs, e.start, e.wstart, sti, w)
+                ps.share_chunks(2, w, tc, tb)
+                shares = [[int(c) for c in tc[tb[t]:tb[t + 1]]] for t in range(2)]
+            else:
+                tb = ps.thread_bounds(2, n, e.start, cs)
+                shares = [list(range(tb[t], tb[t + 1])) for t in range(2)]
+            facts.update(chunks=nch, shares=shares, cross_pair_fraction=float(np.mean(e.pij[:, 0] // cs != e.pij[:, 1] // cs)))
 
-        def region_a(c0, c1, e=e, ech=ech, sti=sti):
-            return lambda: ps.pair_chunks(c0, c1, e.pos, e.vel, e.angvel, e.rad, e.force, e.torque, e.pij, e.pf,
-                                          e.start, e.pbuf, e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti)
+        def region_a(chunks, e=e, ech=ech, sti=sti, split=split):
+            tc, tb = np.asarray(chunks, np.int64), np.array([0, len(chunks)], np.int64)
+            if not split:           # contiguous
+                return lambda: ps.pair_chunks(int(tc[0]), int(tc[-1]) + 1, e.pos, e.vel, e.angvel, e.rad, e.force,
+                                              e.torque, e.pij, e.pf, e.start, e.pbuf, e.slot, e.idx, e.h, e.velgrad, dt,
+                                              e.flags, ech, sti)
+            return lambda: ps.pair_phase(1, tc, tb, e.pos, e.vel, e.angvel, e.rad, e.force, e.torque, e.pij, e.pf,
+                                         e.start, e.pbuf, e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti)
 
-        def region_b(c0, c1, e=e, ech=ech, sti=sti, stv=stv, dch=dch, keep=keep):
+        def region_b(chunks, e=e, ech=ech, sti=sti, stv=stv, dch=dch, keep=keep, split=split):
+            tc, tb = np.asarray(chunks, np.int64), np.array([0, len(chunks)], np.int64)
+
             def run():
-                ps.body_chunks(c0, c1, e.pos, e.vel, e.angvel, e.force, e.torque, e.ext_force, e.mass, e.inv_mass,
-                               e.inv_inertia, e.rad, e.blocked, e.params, e.flags, e.velgrad, e.pos_ref, e.pbuf,
-                               e.jstart, e.wcand, e.wstart, e.waxis, e.wpos, e.wsense, e.wkn, e.wks, e.wmu, e.wfs,
-                               e.won, ech, sti, stv, dch)
+                args = (e.pos, e.vel, e.angvel, e.force, e.torque, e.ext_force, e.mass, e.inv_mass, e.inv_inertia,
+                        e.rad, e.blocked, e.params, e.flags, e.velgrad, e.pos_ref, e.pbuf, e.jstart, e.wcand,
+                        e.wstart, e.waxis, e.wpos, e.wsense, e.wkn, e.wks, e.wmu, e.wfs, e.won, ech, sti, stv, dch)
+                if split:
+                    ps.body_phase(1, tc, tb, *args)
+                else:
+                    ps.body_chunks(int(tc[0]), int(tc[-1]) + 1, *args)
                 for a, k in zip((e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won), keep):
                     a[...] = k          # back to the same state (the copy is timed as "restore" and taken off)
             return run
@@ -93,14 +113,14 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
             restore()
             e.counters[0] -= STEP_PIECE
 
-        calls[f"A_{layout}"] = region_a(0, nch)
-        calls[f"B_{layout}"] = region_b(0, nch)
+        calls[f"A_{layout}"] = region_a(range(nch))
+        calls[f"B_{layout}"] = region_b(range(nch))
         calls[f"restore_{layout}"] = restore
         calls[f"piece_{layout}"] = piece
         if layout == "chunked":
             for t in range(2):
-                calls[f"A_t{t}"] = region_a(tb[t], tb[t + 1])
-                calls[f"B_t{t}"] = region_b(tb[t], tb[t + 1])
+                calls[f"A_t{t}"] = region_a(shares[t])
+                calls[f"B_t{t}"] = region_b(shares[t])
             calls["search"] = lambda e=e: K.build_sphere_pairs(e.pos, e.rad, e.young, e.pois, e.tanphi, e.mat, skin,
                                                                e.h, False, e.pij, e.pf, e.start, e.bij, e.bf, e.bstart)
             calls["layout_walls"] = lambda e=e, cs=cs: (ps.pair_layout(e.pij, n, cs),
@@ -111,12 +131,20 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
 STEP_PIECE = 10      # steps per timed piece of whole steps (pieces without a rebuild are the fastest: min)
 
 
+WARM_CALLS = 2       # untimed calls before each timed one: its data in the caches, as in a running step loop
+
+
 def time_round_robin(calls: dict, reps: int) -> dict:
-    """Min CPU seconds of each callable over ``reps`` rounds, every round calling each once in turn (all see
-    the same box)."""
+    """Min CPU seconds of each callable over ``reps`` rounds, every round calling each in turn (all see the same
+    box), ``WARM_CALLS`` times untimed, then once timed. Timed cold (right after the other engine's calls), the
+    10k one-chunk region A took 1459 µs against 917 warm and 957 inside the running step loop (TSC stamps), and
+    the prediction (2.49x) overstated the speedup: the one-chunk kernels lost more to the cold caches than the
+    half-size runs of one thread."""
     best = {k: float("inf") for k in calls}
     for _ in range(reps):
         for k, f in calls.items():
+            for _ in range(WARM_CALLS):
+                f()
             t0 = time.process_time()
             f()
             best[k] = min(best[k], time.process_time() - t0)
@@ -157,7 +185,7 @@ def format_profile(p: dict) -> str:
             ("bookkeeping between kernels, one chunk", "bookkeeping_one"),
             ("bookkeeping between kernels, chunked", "bookkeeping_chunked"), ("whole step, one chunk (1 thread)", "step_one"),
             ("whole step, chunked on 1 thread", "step_chunked"), ("predicted step on 2 threads", "step_2_predicted")]
-    lines = [f"N {p['N']}: {p['chunks']} chunks, thread bounds {p['thread_bounds']}, cross-chunk candidates "
+    lines = [f"N {p['N']}: {p['chunks']} chunks, chunks of 2 threads {p['shares']}, cross-chunk candidates "
              f"{p['cross_pair_fraction']:.3f}, rebuilds per step {p['rebuilds_per_step']:.4f}; CPU µs per step"]
     lines += [f"  {label:<44} {p[key]:9.1f}" for label, key in rows]
     lines.append(f"  predicted 2-thread speedup over one chunk: {p['speedup_2_predicted']:.2f} "

@@ -16,7 +16,7 @@ from numba import njit
 from .kernels import (E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_ENERGY, F_FACETS, F_PERIODIC, F_THREADS,
                       F_TIES, F_WALLS, OK, P_DT, P_SKIN, build_sphere_pairs, wall_candidates)
 from .parallel_step import (body_chunks, body_phase, chunk_count, pair_chunks, pair_layout, pair_phase,
-                            thread_bounds)
+                            chunk_costs, share_chunks)
 from .facet_kernels import build_facet_pairs, facet_forces
 from .bond_kernels import bond_forces, compact_bonds
 
@@ -80,11 +80,12 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     cs = max(1, flags[F_CHUNK])
     nch = chunk_count(n, cs)
     ech = np.zeros((nch, 4))
-    sti = np.zeros((nch, 3), np.int64)
+    sti = np.zeros((nch, 4), np.int64)
     stv = np.zeros(nch)
     no_value = np.zeros(0)
     dch = np.zeros(nch)
-    tb = thread_bounds(nt, n, start, cs) if start.shape[0] == n + 1 else np.zeros(0, np.int64)
+    cost = np.zeros(nch)
+    tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
     dmax = 0.0
     for i in range(n):
         d = (pos[i, 0] - pos_ref[i, 0]) ** 2 + (pos[i, 1] - pos_ref[i, 1]) ** 2 + (pos[i, 2] - pos_ref[i, 2]) ** 2
@@ -112,7 +113,6 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             pij, pf, start = build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, pij, pf, start,
                                                 bij, bf, bstart)
             jstart, slot, pbuf, idx = pair_layout(pij, n, cs)
-            tb = thread_bounds(nt, n, start, cs)
             if counters[2] != 0:
                 bij, bf, bstart = compact_bonds(bij, bf, n)
                 counters[2] = 0
@@ -126,7 +126,9 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             counters[1] += 1
         energy[E_CONTACT] = 0.0
         if nt > 1:
-            pair_phase(nt, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
+            chunk_costs(n, cs, start, wstart, sti, cost)
+            share_chunks(nt, cost, tc, tb)
+            pair_phase(nt, tc, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
                        ech, sti)
         else:
             pair_chunks(0, nch, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
@@ -147,7 +149,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         if flags[F_TIES] != 0:
             tie_forces(pos, force, tie_k, tie_target)
         if nt > 1:
-            body_phase(nt, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
+            body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                        params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
                        wks, wmu, wfs, won, ech, sti, stv, dch)
         else:

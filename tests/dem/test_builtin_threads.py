@@ -126,23 +126,53 @@ def test_small_scenes_stay_on_one_thread():
     assert ThreadGovernor(8, 700).threads == 1 and ThreadGovernor(8, 1100).threads == 2
 
 
-def test_thread_bounds_cut_at_the_nearest_chunk_boundary():
-    """Uneven chunks (the dense bed and the falling cloud): every cut within half a chunk of its target share of
-    the weight. The earlier cut (the last boundary at or below the target) gave thread 0 of 2 three chunks of
-    eight here (weight 0.38 of the total against 0.51 for four)."""
-    from apps.dem_app.parallel_step import thread_bounds
-    cs, nch = 100, 8
-    pairs_per_chunk = np.array([420, 400, 400, 420, 380, 380, 380, 380])
-    start = np.concatenate(
-        [[0], np.cumsum(np.repeat(pairs_per_chunk / cs, cs)).round()]).astype(np.int64)
-    weight = pairs_per_chunk + 4.0 * cs
-    cum = np.concatenate([[0], np.cumsum(weight)])
-    for nt in (2, 3, 4, 8):
-        tb = thread_bounds(nt, nch * cs, start, cs)
-        assert tb[0] == 0 and tb[-1] == nch and np.all(np.diff(tb) >= 1)
-        targets = cum[-1] * np.arange(nt + 1) / nt
-        assert np.all(np.abs(cum[tb] - targets) <= 0.5 * weight.max())
-    assert list(thread_bounds(2, nch * cs, start, cs)) == [0, 4, 8]
+def test_share_chunks_balances_the_measured_cost():
+    """Region A's cost of the 10k deposition's 8 chunks (µs, each chunk timed alone on this machine): a
+    contiguous cut can only split them 4 + 4, 503 / 444 µs (53.1 % on one thread); the cost-ordered share
+    gives 476 / 471 (50.3 %)."""
+    from apps.dem_app.parallel_step import share_chunks
+    cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
+    tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
+    share_chunks(2, cost, tc, tb)
+    loads = [cost[tc[tb[t]:tb[t + 1]]].sum() for t in range(2)]
+    assert max(loads) / cost.sum() < 0.504 and cost[:4].sum() / cost.sum() > 0.53
+
+
+def test_share_chunks_runs_every_chunk_once_within_the_largest_chunk_of_balance():
+    from apps.dem_app.parallel_step import share_chunks
+    rng = np.random.default_rng(5)
+    for nch in (1, 3, 8, 25, 100):
+        w = rng.uniform(0.5, 2.0, nch)
+        for nt in (2, 3, 8, 16):
+            tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
+            share_chunks(nt, w, tc, tb)
+            assert tb[0] == 0 and tb[-1] == nch and np.all(np.diff(tb) >= 0)
+            assert sorted(tc) == list(range(nch))
+            loads = np.array([w[tc[tb[t]:tb[t + 1]]].sum() for t in range(nt)])
+            assert all(np.all(np.diff(tc[tb[t]:tb[t + 1]]) > 0) for t in range(nt))
+            if nch >= nt:
+                assert loads.max() - loads.min() <= w.max() + 1e-12
+
+
+@needs_two
+def test_region_a_leaves_the_touching_count_of_each_chunk_for_its_cost():
+    from apps.dem_app.parallel_step import chunk_costs
+    b = _run(2)
+    cs, n = int(b.flags[7]), N
+    nch = chunk_count(n, cs)
+    sti = np.zeros((nch, 4), np.int64)
+    ech = np.zeros((nch, 4))
+    from apps.dem_app.parallel_step import pair_chunks
+    pair_chunks(0, nch, b.pos, b.vel, b.angvel, b.rad, b.force, b.torque, b.pij, b.pf, b.start, b.pbuf, b.slot, b.idx,
+                b.h, b.velgrad, b.dt, b.flags, ech, sti)
+    touching = [int(b.pij[b.start[c * cs]:b.start[min(n, (c + 1) * cs)], 2].sum()) for c in range(nch)]
+    assert list(sti[:, 3]) == touching and sum(touching) > 1000
+    w = np.zeros(nch)
+    chunk_costs(n, cs, b.start, b.wstart, sti, w)
+    ends = np.minimum(n, np.arange(nch + 1) * cs)
+    expected = 9.4 * np.diff(b.start[ends]) + 42.0 * np.array(touching) + 40.0 * np.diff(ends) + 33.0 * np.diff(
+        b.wstart[ends])
+    assert np.allclose(w, expected) and np.diff(b.wstart[ends]).sum() > 100
 
 
 @pytest.mark.parametrize("user_env, expected", [
