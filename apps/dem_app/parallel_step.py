@@ -26,7 +26,10 @@ from __future__ import annotations
 
 import numpy as np
 from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
+from llvmlite import ir
 from numba import njit, prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 from .kernels import (BLOWUP, COINCIDENT, E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_DAMP, F_ENERGY,
                       F_PERIODIC,
@@ -71,17 +74,30 @@ def chunk_costs(n, cs, start, wstart, sti, w):
             w[c] += NS_WALL * (wstart[i1] - wstart[i0])
 
 
+@intrinsic
+def cycles(typingctx):
+    """The CPU's cycle counter (``llvm.readcyclecounter``: rdtsc on x86-64, the virtual counter on arm64; 0 on a
+    target without one, and then every thread keeps speed 1)."""
+    def codegen(context, builder, signature, args):
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), []),
+                                            "llvm.readcyclecounter")
+        return builder.call(fn, [])
+    return types.int64(), codegen
+
+
 @njit(cache=True)
-def share_chunks(nt, w, tc, tb):
-    """Chunks to threads by cost ``w`` (longest first, each to the least loaded thread): thread t runs chunks
-    tc[tb[t]:tb[t + 1]], ascending. The chunks need not be contiguous: which thread runs a chunk changes
-    no number, so the share may follow the cost step by step. A contiguous cut could only split the 10k scene's
-    8 chunks 4 + 4, 53 / 47 % of region A's time; this gives 50.3 / 49.7 %, and region B 50.4 / 49.6."""
+def share_chunks(nt, w, speed, tc, tb):
+    """Chunks to threads by cost ``w`` and thread speed ``speed`` (longest first, each to the thread that would
+    finish it first): thread t runs chunks tc[tb[t]:tb[t + 1]], ascending. The chunks need not be contiguous:
+    which thread runs a chunk changes no number, so the share may follow cost and speed step by step. A
+    contiguous cut could only split the 10k scene's 8 chunks 4 + 4, 53 / 47 % of region A's time; this gives
+    50.3 / 49.7 %, and region B 50.4 / 49.6."""
     nch = w.shape[0]
     load = np.zeros(nt)
     owner = np.empty(nch, np.int64)
+    rate = speed if speed.min() > 0.0 else np.ones(nt)      # a speed not measured yet: all equal
     for c in np.argsort(-w, kind="mergesort"):
-        t = np.argmin(load)
+        t = np.argmin((load + w[c]) / rate)
         owner[c] = t
         load[t] += w[c]
     tb[:] = 0
@@ -93,6 +109,34 @@ def share_chunks(nt, w, tc, tb):
     for c in range(nch):
         tc[fill[owner[c]]] = c
         fill[owner[c]] += 1
+
+
+SPEED_GAIN = 0.05        # weight of the last step in a thread's speed (exponential average over ~20 steps: one
+                         # step's noise must not move a chunk to the other thread)
+
+
+@njit(cache=True)
+def update_speeds(nt, w, tc, tb, tt, speed):
+    """Each thread's speed (estimated cost per cycle it was busy in both regions, ``tt``: its start and end
+    cycles), averaged over steps: a thread on a slower core (a host sibling busy, a core shared with another
+    process) gets fewer chunks. One step's figure moves the average by at most 2x (a thread descheduled
+    mid-region says little about the next step); speeds stay within 4x of the fastest. 0: not measured yet (the
+    first measurement sets it; only the ratios count)."""
+    for t in range(nt):
+        busy = (tt[t, 1] - tt[t, 0]) + (tt[t, 3] - tt[t, 2])
+        if busy <= 0 or tb[t + 1] == tb[t]:
+            continue
+        est = 0.0
+        for q in range(tb[t], tb[t + 1]):
+            est += w[tc[q]]
+        if speed[t] <= 0.0:
+            speed[t] = est / busy
+        else:
+            speed[t] += SPEED_GAIN * (min(2.0 * speed[t], max(0.5 * speed[t], est / busy)) - speed[t])
+    top = speed.max()
+    for t in range(nt):
+        if speed[t] > 0.0:
+            speed[t] = max(speed[t], 0.25 * top)
 
 
 @njit(cache=True)
@@ -318,12 +362,15 @@ def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pb
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def pair_phase(nt, tc, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt,
-               flags, ech, sti):
-    """Region A on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``)."""
+               flags, ech, sti, tt):
+    """Region A on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``); its start and end
+    cycles to tt[t, :2]."""
     for t in prange(nt):
+        tt[t, 0] = cycles()
         for q in range(tb[t], tb[t + 1]):
             pair_chunks(tc[q], tc[q] + 1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h,
                         velgrad, dt, flags, ech, sti)
+        tt[t, 1] = cycles()
 
 
 @njit(cache=True, error_model="numpy")
@@ -454,10 +501,13 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
 @njit(cache=True, error_model="numpy", parallel=True)
 def body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
-               won, ech, sti, stv, dch):
-    """Region B on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``)."""
+               won, ech, sti, stv, dch, tt):
+    """Region B on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``); its start and end
+    cycles to tt[t, 2:]."""
     for t in prange(nt):
+        tt[t, 2] = cycles()
         for q in range(tb[t], tb[t + 1]):
             body_chunks(tc[q], tc[q] + 1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia,
                         rad, blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos,
                         wsense, wkn, wks, wmu, wfs, won, ech, sti, stv, dch)
+        tt[t, 3] = cycles()

@@ -73,7 +73,7 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
             if split:
                 w, tc, tb = np.zeros(nch), np.empty(nch, np.int64), np.zeros(3, np.int64)
                 ps.chunk_costs(n, cs, e.start, e.wstart, sti, w)
-                ps.share_chunks(2, w, tc, tb)
+                ps.share_chunks(2, w, np.ones(2), tc, tb)
                 shares = [[int(c) for c in tc[tb[t]:tb[t + 1]]] for t in range(2)]
             else:
                 tb = ps.thread_bounds(2, n, e.start, cs)
@@ -86,8 +86,9 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
                 return lambda: ps.pair_chunks(int(tc[0]), int(tc[-1]) + 1, e.pos, e.vel, e.angvel, e.rad, e.force,
                                               e.torque, e.pij, e.pf, e.start, e.pbuf, e.slot, e.idx, e.h, e.velgrad, dt,
                                               e.flags, ech, sti)
+            tt = np.zeros((1, 4), np.int64)
             return lambda: ps.pair_phase(1, tc, tb, e.pos, e.vel, e.angvel, e.rad, e.force, e.torque, e.pij, e.pf,
-                                         e.start, e.pbuf, e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti)
+                                         e.start, e.pbuf, e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti, tt)
 
         def region_b(chunks, e=e, ech=ech, sti=sti, stv=stv, dch=dch, keep=keep, split=split):
             tc, tb = np.asarray(chunks, np.int64), np.array([0, len(chunks)], np.int64)
@@ -97,7 +98,7 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
                         e.rad, e.blocked, e.params, e.flags, e.velgrad, e.pos_ref, e.pbuf, e.jstart, e.wcand,
                         e.wstart, e.waxis, e.wpos, e.wsense, e.wkn, e.wks, e.wmu, e.wfs, e.won, ech, sti, stv, dch)
                 if split:
-                    ps.body_phase(1, tc, tb, *args)
+                    ps.body_phase(1, tc, tb, *args, np.zeros((1, 4), np.int64))
                 else:
                     ps.body_chunks(int(tc[0]), int(tc[-1]) + 1, *args)
                 for a, k in zip((e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won), keep):

@@ -16,7 +16,7 @@ from numba import njit
 from .kernels import (E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_ENERGY, F_FACETS, F_PERIODIC, F_THREADS,
                       F_TIES, F_WALLS, OK, P_DT, P_SKIN, build_sphere_pairs, wall_candidates)
 from .parallel_step import (body_chunks, body_phase, chunk_count, pair_chunks, pair_layout, pair_phase,
-                            chunk_costs, share_chunks)
+                            chunk_costs, share_chunks, update_speeds)
 from .facet_kernels import build_facet_pairs, facet_forces
 from .bond_kernels import bond_forces, compact_bonds
 
@@ -86,6 +86,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     dch = np.zeros(nch)
     cost = np.zeros(nch)
     tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
+    speed, tt = np.zeros(nt), np.zeros((nt, 4), np.int64)
     dmax = 0.0
     for i in range(n):
         d = (pos[i, 0] - pos_ref[i, 0]) ** 2 + (pos[i, 1] - pos_ref[i, 1]) ** 2 + (pos[i, 2] - pos_ref[i, 2]) ** 2
@@ -127,9 +128,9 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         energy[E_CONTACT] = 0.0
         if nt > 1:
             chunk_costs(n, cs, start, wstart, sti, cost)
-            share_chunks(nt, cost, tc, tb)
-            pair_phase(nt, tc, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
-                       ech, sti)
+            share_chunks(nt, cost, speed, tc, tb)
+            pair_phase(nt, tc, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt,
+                       flags, ech, sti, tt)
         else:
             pair_chunks(0, nch, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
                         ech, sti)
@@ -151,7 +152,8 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         if nt > 1:
             body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                        params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
-                       wks, wmu, wfs, won, ech, sti, stv, dch)
+                       wks, wmu, wfs, won, ech, sti, stv, dch, tt)
+            update_speeds(nt, cost, tc, tb, tt, speed)
         else:
             body_chunks(0, nch, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                         params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,

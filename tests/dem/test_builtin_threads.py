@@ -133,7 +133,7 @@ def test_share_chunks_balances_the_measured_cost():
     from apps.dem_app.parallel_step import share_chunks
     cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
     tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
-    share_chunks(2, cost, tc, tb)
+    share_chunks(2, cost, np.ones(2), tc, tb)
     loads = [cost[tc[tb[t]:tb[t + 1]]].sum() for t in range(2)]
     assert max(loads) / cost.sum() < 0.504 and cost[:4].sum() / cost.sum() > 0.53
 
@@ -145,13 +145,39 @@ def test_share_chunks_runs_every_chunk_once_within_the_largest_chunk_of_balance(
         w = rng.uniform(0.5, 2.0, nch)
         for nt in (2, 3, 8, 16):
             tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
-            share_chunks(nt, w, tc, tb)
+            share_chunks(nt, w, np.ones(nt), tc, tb)
             assert tb[0] == 0 and tb[-1] == nch and np.all(np.diff(tb) >= 0)
             assert sorted(tc) == list(range(nch))
             loads = np.array([w[tc[tb[t]:tb[t + 1]]].sum() for t in range(nt)])
             assert all(np.all(np.diff(tc[tb[t]:tb[t + 1]]) > 0) for t in range(nt))
             if nch >= nt:
                 assert loads.max() - loads.min() <= w.max() + 1e-12
+
+
+def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
+    """Thread 1 at half the speed of thread 0 (its core shared, a host sibling busy): it gets about a third of 24
+    equal chunks (8 of 24; within one chunk of the ideal 8), and the speeds measured from busy cycles move there,
+    a descheduled step moves them by at most 2x of the step's weight, never below a quarter of the fastest."""
+    from apps.dem_app.parallel_step import SPEED_GAIN, share_chunks, update_speeds
+    w = np.ones(24)
+    tc, tb = np.empty(24, np.int64), np.zeros(3, np.int64)
+    share_chunks(2, w, np.array([1.0, 0.5]), tc, tb)
+    assert abs((tb[2] - tb[1]) - 8) <= 1 and sorted(tc) == list(range(24))
+    speed = np.zeros(2)                       # not measured yet: an even share
+    share_chunks(2, w, speed, tc, tb)
+    assert tb[1] == 12
+    tt = np.zeros((2, 4), np.int64)
+    for _ in range(40):                       # busy cycles: 100 per unit cost on thread 0, 200 on thread 1
+        for t, per in ((0, 100), (1, 200)):
+            k = tb[t + 1] - tb[t]
+            tt[t] = (0, 60 * per * k // 100, 0, 40 * per * k // 100)
+        update_speeds(2, w, tc, tb, tt, speed)
+        share_chunks(2, w, speed, tc, tb)
+    assert speed[1] / speed[0] == pytest.approx(0.5, rel=1e-3) and abs((tb[2] - tb[1]) - 8) <= 1
+    tt[1] = (0, 10 ** 9, 0, 0)                # thread 1 descheduled in one step: its speed halves, not more
+    before = speed.copy()
+    update_speeds(2, w, tc, tb, tt, speed)
+    assert speed[1] >= 0.25 * speed[0] and speed[1] == pytest.approx(before[1] * (1 - SPEED_GAIN * 0.5))
 
 
 @needs_two
