@@ -2,10 +2,10 @@
 and the leapfrog update.
 
 Work is cut into chunks of consecutive spheres (Morton order, so a chunk is a compact blob) whose size
-depends on the sphere count only, never on the thread count. Each step, each region shares the chunks
-among the threads by their estimated cost (``chunk_costs``, ``share_chunks``: not necessarily contiguous;
-which thread runs a chunk changes no number). Every array element has one
-writer, so there are no atomics and no per-thread force copies:
+depends on the sphere count only, never on the thread count. Each step shares the chunks among the threads
+by their estimated cost and the threads' measured speeds (``chunk_costs``, ``share_chunks``, ``update_speeds``;
+one share for both regions, not necessarily contiguous; which thread runs a chunk changes no number). Every
+array element has one writer, so there are no atomics and no per-thread force copies:
 
 - region A (``pair_phase``), per chunk: the touching test of the chunk's candidate rows (pairs i < j, i in
   the chunk), the contact law, the forces added to both spheres when j is in the chunk too (both owned),
