@@ -2,9 +2,10 @@
 and the leapfrog update.
 
 Work is cut into chunks of consecutive spheres (Morton order, so a chunk is a compact blob) whose size
-depends on the sphere count only, never on the thread count; a thread takes a contiguous run of chunks (``thread_bounds``,
-balanced by pair count). Every array element has one writer, so there are no atomics and no per-thread
-force copies:
+depends on the sphere count only, never on the thread count. Each step shares the chunks among the threads
+by their estimated cost and the threads' measured speeds (``chunk_costs``, ``share_chunks``, ``update_speeds``;
+one share for both regions, not necessarily contiguous; which thread runs a chunk changes no number). Every
+array element has one writer, so there are no atomics and no per-thread force copies:
 
 - region A (``pair_phase``), per chunk: the touching test of the chunk's candidate rows (pairs i < j, i in
   the chunk), the contact law, the forces added to both spheres when j is in the chunk too (both owned),
@@ -25,7 +26,10 @@ from __future__ import annotations
 
 import numpy as np
 from . import _numba_cache  # noqa: F401  (sets the cache folder before any @njit(cache=True))
+from llvmlite import ir
 from numba import njit, prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 from .kernels import (BLOWUP, COINCIDENT, E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_DAMP, F_ENERGY,
                       F_PERIODIC,
@@ -49,27 +53,90 @@ def chunk_count(n, cs):
     return (n + cs - 1) // cs
 
 
+# A chunk's cost in ns, fitted to single-chunk timings of the 10k deposition (residual < 1.5 %): region A 9.4 per
+# candidate pair + 42 per touching pair + 0.9 per sphere, region B 39 per sphere + 33 per wall candidate (the
+# pbuf gather is in the noise). Only the ratios matter.
+NS_CANDIDATE, NS_TOUCHING, NS_SPHERE, NS_WALL = 9.4, 42.0, 40.0, 33.0
+
+
 @njit(cache=True)
-def thread_bounds(nt, n, start, cs):
-    """Chunks [tb[t], tb[t + 1]) of thread t: contiguous runs with about equal candidate pairs + 4 per sphere,
-    each cut at the chunk boundary nearest its share (a cut below it left one thread of two 3 chunks of 8)."""
-    nch = chunk_count(n, cs)
-    w = np.zeros(nch + 1)
-    for c in range(nch):
+def chunk_costs(n, cs, start, wstart, sti, w):
+    """Estimated cost ``w`` of each chunk in a step (both regions): its candidates, its touching pairs of the last
+    step (``pair_chunks`` leaves them in sti[c, 3]), spheres and wall candidates. Both regions share the chunks
+    the same way: region B's cost per chunk is nearly uniform, and a chunk that changed threads between A and B
+    would move its force rows to the other core's cache."""
+    walls = wstart.shape[0] == n + 1
+    for c in range(w.shape[0]):
         i0 = c * cs
         i1 = min(n, i0 + cs)
-        w[c + 1] = w[c] + (start[i1] - start[i0]) + 4.0 * (i1 - i0)
-    tb = np.zeros(nt + 1, np.int64)
-    c = 0
-    for t in range(1, nt):
-        target = w[nch] * t / nt
-        while c < nch and w[c + 1] <= target:
-            c += 1
-        if c < nch and w[c + 1] - target < target - w[c]:
-            c += 1
-        tb[t] = c
-    tb[nt] = nch
-    return tb
+        w[c] = NS_CANDIDATE * (start[i1] - start[i0]) + NS_TOUCHING * sti[c, 3] + NS_SPHERE * (i1 - i0)
+        if walls:
+            w[c] += NS_WALL * (wstart[i1] - wstart[i0])
+
+
+@intrinsic
+def cycles(typingctx):
+    """The CPU's cycle counter (``llvm.readcyclecounter``: rdtsc on x86-64, the virtual counter on arm64; 0 on a
+    target without one, and then every thread keeps speed 1)."""
+    def codegen(context, builder, signature, args):
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), []),
+                                            "llvm.readcyclecounter")
+        return builder.call(fn, [])
+    return types.int64(), codegen
+
+
+@njit(cache=True)
+def share_chunks(nt, w, speed, tc, tb):
+    """Chunks to threads by cost ``w`` and thread speed ``speed`` (longest first, each to the thread that would
+    finish it first): thread t runs chunks tc[tb[t]:tb[t + 1]], ascending. The chunks need not be contiguous:
+    which thread runs a chunk changes no number, so the share may follow cost and speed step by step. A
+    contiguous cut could only split the 10k scene's 8 chunks 4 + 4, 53 / 47 % of region A's time; this gives
+    50.3 / 49.7 %, and region B 50.4 / 49.6."""
+    nch = w.shape[0]
+    load = np.zeros(nt)
+    owner = np.empty(nch, np.int64)
+    rate = speed if speed.min() > 0.0 else np.ones(nt)      # a speed not measured yet: all equal
+    for c in np.argsort(-w, kind="mergesort"):
+        t = np.argmin((load + w[c]) / rate)
+        owner[c] = t
+        load[t] += w[c]
+    tb[:] = 0
+    for c in range(nch):
+        tb[owner[c] + 1] += 1
+    for t in range(nt):
+        tb[t + 1] += tb[t]
+    fill = tb[:nt].copy()
+    for c in range(nch):
+        tc[fill[owner[c]]] = c
+        fill[owner[c]] += 1
+
+
+SPEED_GAIN = 0.05        # weight of the last step in a thread's speed (exponential average over ~20 steps: one
+                         # step's noise must not move a chunk to the other thread)
+
+
+@njit(cache=True)
+def update_speeds(nt, w, tc, tb, tt, speed):
+    """Each thread's speed (estimated cost per cycle it was busy in both regions, ``tt``: its start and end
+    cycles), averaged over steps: a thread on a slower core (a host sibling busy, a core shared with another
+    process) gets fewer chunks. One step's figure moves the average by at most 2x (a thread descheduled
+    mid-region says little about the next step); speeds stay within 4x of the fastest. 0: not measured yet (the
+    first measurement sets it; only the ratios count)."""
+    for t in range(nt):
+        busy = (tt[t, 1] - tt[t, 0]) + (tt[t, 3] - tt[t, 2])
+        if busy <= 0 or tb[t + 1] == tb[t]:
+            continue
+        est = 0.0
+        for q in range(tb[t], tb[t + 1]):
+            est += w[tc[q]]
+        if speed[t] <= 0.0:
+            speed[t] = est / busy
+        else:
+            speed[t] += SPEED_GAIN * (min(2.0 * speed[t], max(0.5 * speed[t], est / busy)) - speed[t])
+    top = speed.max()
+    for t in range(nt):
+        if speed[t] > 0.0:
+            speed[t] = max(speed[t], 0.25 * top)
 
 
 @njit(cache=True)
@@ -276,7 +343,7 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags, ech,
                 sti):
-    """Region A for chunks c0..c1; chunk c's status (code, body, other) goes to sti[c]."""
+    """Region A for chunks c0..c1; chunk c's status (code, body, other) and its touching pairs go to sti[c]."""
     n = pos.shape[0]
     periodic = flags[F_PERIODIC] != 0
     cs = flags[F_CHUNK]
@@ -290,15 +357,20 @@ def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pb
         sti[c, 0] = code
         sti[c, 1] = b1
         sti[c, 2] = b2
+        sti[c, 3] = q1 - k0
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def pair_phase(nt, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
-               ech, sti):
-    """Region A on ``nt`` threads, chunks tb[t]..tb[t + 1] on thread t."""
+def pair_phase(nt, tc, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt,
+               flags, ech, sti, tt):
+    """Region A on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``); its start and end
+    cycles to tt[t, :2]."""
     for t in prange(nt):
-        pair_chunks(tb[t], tb[t + 1], pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad,
-                    dt, flags, ech, sti)
+        tt[t, 0] = cycles()
+        for q in range(tb[t], tb[t + 1]):
+            pair_chunks(tc[q], tc[q] + 1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h,
+                        velgrad, dt, flags, ech, sti)
+        tt[t, 1] = cycles()
 
 
 @njit(cache=True, error_model="numpy")
@@ -427,11 +499,15 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def body_phase(nt, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-               flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
-               won, ech, sti, stv, dch):
-    """Region B on ``nt`` threads, chunks tb[t]..tb[t + 1] on thread t."""
+def body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
+               params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+               won, ech, sti, stv, dch, tt):
+    """Region B on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``); its start and end
+    cycles to tt[t, 2:]."""
     for t in prange(nt):
-        body_chunks(tb[t], tb[t + 1], pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad,
-                    blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense,
-                    wkn, wks, wmu, wfs, won, ech, sti, stv, dch)
+        tt[t, 2] = cycles()
+        for q in range(tb[t], tb[t + 1]):
+            body_chunks(tc[q], tc[q] + 1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia,
+                        rad, blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos,
+                        wsense, wkn, wks, wmu, wfs, won, ech, sti, stv, dch)
+        tt[t, 3] = cycles()

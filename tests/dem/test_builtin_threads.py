@@ -126,23 +126,79 @@ def test_small_scenes_stay_on_one_thread():
     assert ThreadGovernor(8, 700).threads == 1 and ThreadGovernor(8, 1100).threads == 2
 
 
-def test_thread_bounds_cut_at_the_nearest_chunk_boundary():
-    """Uneven chunks (the dense bed and the falling cloud): every cut within half a chunk of its target share of
-    the weight. The earlier cut (the last boundary at or below the target) gave thread 0 of 2 three chunks of
-    eight here (weight 0.38 of the total against 0.51 for four)."""
-    from apps.dem_app.parallel_step import thread_bounds
-    cs, nch = 100, 8
-    pairs_per_chunk = np.array([420, 400, 400, 420, 380, 380, 380, 380])
-    start = np.concatenate(
-        [[0], np.cumsum(np.repeat(pairs_per_chunk / cs, cs)).round()]).astype(np.int64)
-    weight = pairs_per_chunk + 4.0 * cs
-    cum = np.concatenate([[0], np.cumsum(weight)])
-    for nt in (2, 3, 4, 8):
-        tb = thread_bounds(nt, nch * cs, start, cs)
-        assert tb[0] == 0 and tb[-1] == nch and np.all(np.diff(tb) >= 1)
-        targets = cum[-1] * np.arange(nt + 1) / nt
-        assert np.all(np.abs(cum[tb] - targets) <= 0.5 * weight.max())
-    assert list(thread_bounds(2, nch * cs, start, cs)) == [0, 4, 8]
+def test_share_chunks_balances_the_measured_cost():
+    """Region A's cost of the 10k deposition's 8 chunks (µs, each chunk timed alone on this machine): a
+    contiguous cut can only split them 4 + 4, 503 / 444 µs (53.1 % on one thread); the cost-ordered share
+    gives 476 / 471 (50.3 %)."""
+    from apps.dem_app.parallel_step import share_chunks
+    cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
+    tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
+    share_chunks(2, cost, np.ones(2), tc, tb)
+    loads = [cost[tc[tb[t]:tb[t + 1]]].sum() for t in range(2)]
+    assert max(loads) / cost.sum() < 0.504 and cost[:4].sum() / cost.sum() > 0.53
+
+
+def test_share_chunks_runs_every_chunk_once_within_the_largest_chunk_of_balance():
+    from apps.dem_app.parallel_step import share_chunks
+    rng = np.random.default_rng(5)
+    for nch in (1, 3, 8, 25, 100):
+        w = rng.uniform(0.5, 2.0, nch)
+        for nt in (2, 3, 8, 16):
+            tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
+            share_chunks(nt, w, np.ones(nt), tc, tb)
+            assert tb[0] == 0 and tb[-1] == nch and np.all(np.diff(tb) >= 0)
+            assert sorted(tc) == list(range(nch))
+            loads = np.array([w[tc[tb[t]:tb[t + 1]]].sum() for t in range(nt)])
+            assert all(np.all(np.diff(tc[tb[t]:tb[t + 1]]) > 0) for t in range(nt))
+            if nch >= nt:
+                assert loads.max() - loads.min() <= w.max() + 1e-12
+
+
+def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
+    """Thread 1 at half the speed of thread 0 (its core shared, a host sibling busy): it gets about a third of 24
+    equal chunks (8 of 24; within one chunk of the ideal 8), and the speeds measured from busy cycles move there,
+    a descheduled step moves them by at most 2x of the step's weight, never below a quarter of the fastest."""
+    from apps.dem_app.parallel_step import SPEED_GAIN, share_chunks, update_speeds
+    w = np.ones(24)
+    tc, tb = np.empty(24, np.int64), np.zeros(3, np.int64)
+    share_chunks(2, w, np.array([1.0, 0.5]), tc, tb)
+    assert abs((tb[2] - tb[1]) - 8) <= 1 and sorted(tc) == list(range(24))
+    speed = np.zeros(2)                       # not measured yet: an even share
+    share_chunks(2, w, speed, tc, tb)
+    assert tb[1] == 12
+    tt = np.zeros((2, 4), np.int64)
+    for _ in range(40):                       # busy cycles: 100 per unit cost on thread 0, 200 on thread 1
+        for t, per in ((0, 100), (1, 200)):
+            k = tb[t + 1] - tb[t]
+            tt[t] = (0, 60 * per * k // 100, 0, 40 * per * k // 100)
+        update_speeds(2, w, tc, tb, tt, speed)
+        share_chunks(2, w, speed, tc, tb)
+    assert speed[1] / speed[0] == pytest.approx(0.5, rel=1e-3) and abs((tb[2] - tb[1]) - 8) <= 1
+    tt[1] = (0, 10 ** 9, 0, 0)                # thread 1 descheduled in one step: its speed halves, not more
+    before = speed.copy()
+    update_speeds(2, w, tc, tb, tt, speed)
+    assert speed[1] >= 0.25 * speed[0] and speed[1] == pytest.approx(before[1] * (1 - SPEED_GAIN * 0.5))
+
+
+@needs_two
+def test_region_a_leaves_the_touching_count_of_each_chunk_for_its_cost():
+    from apps.dem_app.parallel_step import chunk_costs
+    b = _run(2)
+    cs, n = int(b.flags[7]), N
+    nch = chunk_count(n, cs)
+    sti = np.zeros((nch, 4), np.int64)
+    ech = np.zeros((nch, 4))
+    from apps.dem_app.parallel_step import pair_chunks
+    pair_chunks(0, nch, b.pos, b.vel, b.angvel, b.rad, b.force, b.torque, b.pij, b.pf, b.start, b.pbuf, b.slot, b.idx,
+                b.h, b.velgrad, b.dt, b.flags, ech, sti)
+    touching = [int(b.pij[b.start[c * cs]:b.start[min(n, (c + 1) * cs)], 2].sum()) for c in range(nch)]
+    assert list(sti[:, 3]) == touching and sum(touching) > 1000
+    w = np.zeros(nch)
+    chunk_costs(n, cs, b.start, b.wstart, sti, w)
+    ends = np.minimum(n, np.arange(nch + 1) * cs)
+    expected = 9.4 * np.diff(b.start[ends]) + 42.0 * np.array(touching) + 40.0 * np.diff(ends) + 33.0 * np.diff(
+        b.wstart[ends])
+    assert np.allclose(w, expected) and np.diff(b.wstart[ends]).sum() > 100
 
 
 @pytest.mark.parametrize("user_env, expected", [
