@@ -281,9 +281,10 @@ class BuiltinBackend(TieHost, Backend):
         left = n
         while left > 0 and self.status[0] == K.OK:
             threads, k = self.governor.next_piece(left)
+            rebuilds = int(self.counters[1])
             t0 = time.perf_counter()
             self._run(k, threads)
-            self.governor.record(threads, k, time.perf_counter() - t0)
+            self.governor.record(threads, k, time.perf_counter() - t0, int(self.counters[1]) - rebuilds)
             left -= k
         self._time += (int(self.counters[0]) - steps0) * dt
         if self.status[0] != K.OK:

@@ -80,23 +80,42 @@ def wait_policy() -> str:
 class _Tally:
     steps: int = 0
     seconds: float = 0.0
+    pieces: int = 0
+
+    def add(self, steps: int, seconds: float) -> None:
+        self.steps += steps
+        self.seconds += seconds
+        self.pieces += 1
 
     def per_step(self) -> float:
         return self.seconds / self.steps if self.steps else float("inf")
 
 
+PROBE_ORDER = (0, 1, 1, 0)      # pieces on (T threads, 1 thread): each count's pieces run in pairs
+CLEAR_RATIO = 2.0              # a probe ends early once one count's step is this much faster (after 2 pieces each)
+
+
 @dataclass
 class ThreadGovernor:
-    """Runs the step on ``threads`` threads while that is faster than one thread, measured now and then.
+    """Runs the step on ``threads`` threads while that is clearly faster than one thread, measured now and then.
 
-    Probe: the next steps alternate between ``threads`` and 1 thread (real steps of the run, none wasted, in
-    pieces of 8 steps, doubled while a piece is shorter than ``probe_s`` / 2) until each count has ``probe_s``
-    of timing; the faster count wins. A chosen count runs in pieces of about ``piece_s``. It probes at the start, when a
-    piece's time per step exceeds ``slowdown`` times the probe's figure for the chosen count, and, while
-    on one thread, again after ``retry_s`` (doubling up to ``retry_max_s``: the load may have gone).
-    A parallel step slower than one thread is logged as a warning with both figures.
+    Warm-up: the first piece (compile / cache load) and then ``warm_s`` of steps on ``threads`` are not timed
+    (a fresh team's first steps run several times slower than later ones). Probe: the next steps alternate
+    between ``threads`` and 1 thread (real steps of the run, none wasted) in pieces of about ``probe_piece_s``,
+    ``threads``, 1, 1, ``threads``, ... until each count has ``probe_s`` of timing in at least two pieces (two
+pieces each if one count is twice as fast as the other). Not
+    timed: the first step after each switch of count (it runs ~15 % slower under load), and a piece in which
+    the neighbour lists were rebuilt (the engine says so: a serial rebuild costs ~8 steps at 10k, and landing
+    in one count's pieces it decided the probe; the same count runs again instead). Only when rebuilds fall in
+    most pieces do they count (they then weigh on both counts alike). ``threads`` wins only if its step is
+    ``margin`` times faster than one thread's: a tie goes to one thread, which leaves a competing process its
+    core. A chosen count runs in pieces of about ``piece_s``. On ``threads``, a piece (its rebuilds taken off
+    at the probe's estimate of their cost) slower than the probe's 1-thread step or ``slowdown`` times the
+    first piece after the probe starts a new probe; one that keeps the count makes the next such probe wait
+    (1 s, doubling to a minute). On one thread it probes again after ``retry_s`` (doubling up to
+    ``retry_max_s``: the load may have gone). Choosing one thread is logged as a warning with both figures.
 
-    >>> def run(g, cost, left):             # cost: seconds per step on each thread count
+    >>> def run(g, cost, left):             # cost: seconds per step on each thread count, no rebuilds
     ...     plan = []
     ...     while left:
     ...         t, k = g.next_piece(left)
@@ -105,87 +124,140 @@ class ThreadGovernor:
     ...         left -= k
     ...     return plan
     >>> g = ThreadGovernor(threads=2, bodies=10000)
-    >>> run(g, {1: 1e-3, 2: 0.5e-3}, 200)  # the first piece (compile / cache load) is not timed
-    [(2, 1), (2, 8), (1, 16), (1, 16), (2, 16), (2, 32), (2, 111)]
-    >>> g.chosen, run(ThreadGovernor(threads=2, bodies=10000), {1: 1e-3, 2: 3e-3}, 200)[-1]
-    (2, (1, 167))
+    >>> plan = run(g, {1: 1e-3, 2: 0.6e-3}, 2000)
+    >>> g.chosen, sum(k for t, k in plan if t == 1), plan[-1]   # 1 thread: 6 pieces (>= 0.1 s), 3 settle steps
+    (2, 136, (2, 1561))
+    >>> g = ThreadGovernor(threads=2, bodies=10000)
+    >>> plan = run(g, {1: 1e-3, 2: 0.95e-3}, 2000)            # 5 % faster on two threads: not clearly
+    >>> g.chosen, g.decisions[0]["reason"], plan[-1]
+    (1, 'start', (1, 681))
     >>> ThreadGovernor(threads=2, bodies=300).next_piece(10)     # too small to share
     (1, 10)
     """
     threads: int
     bodies: int
-    probe_s: float = 0.02
-    slowdown: float = 1.6
+    probe_s: float = 0.1
+    probe_piece_s: float = 0.02
+    margin: float = 1.1
+    slowdown: float = 1.25
+    warm_s: float = 0.05
     retry_s: float = 10.0
     retry_max_s: float = 300.0
     piece_s: float = 1.0
     adaptive: bool = True
     chosen: int = 0
     decisions: list = field(default_factory=list)
-    _tally: dict = field(default_factory=dict)
-    _probe_steps: int = 8
-    _probe_pos: int = 0
-    _probing: bool = True
-    _warm: bool = False
-    _ref: float = 0.0
-    _next_probe: float = float("inf")
-    _retry: float = 0.0
+    _phase: str = field(default="compile", init=False, repr=False)   # compile, warm, probe, run; fixed
+    _reason: str = field(default="start", init=False, repr=False)
+    _tally: dict = field(default_factory=dict, init=False, repr=False)
+    _aside: list = field(default_factory=list, init=False, repr=False)   # probe pieces holding a rebuild
+    _with_rebuilds: bool = field(default=False, init=False, repr=False)
+    _steps: dict = field(default_factory=dict, init=False, repr=False)  # steps of a probe piece, by count
+    _pos: int = field(default=0, init=False, repr=False)
+    _last: int = field(default=0, init=False, repr=False)              # thread count of the last piece
+    _settling: bool = field(default=False, init=False, repr=False)
+    _warm: float = field(default=0.0, init=False, repr=False)
+    _one: float = field(default=0.0, init=False, repr=False)           # the probe's 1-thread s/step
+    _ref: float = field(default=0.0, init=False, repr=False)           # the probe's s/step of the chosen count
+    _steady: float = field(default=0.0, init=False, repr=False)        # the first run piece's s/step
+    _rebuild: float = field(default=0.0, init=False, repr=False)       # extra seconds of a rebuild step
+    _next_probe: float = field(default=float("inf"), init=False, repr=False)
+    _quiet_until: float = field(default=0.0, init=False, repr=False)
+    _gap: float = field(default=0.0, init=False, repr=False)
+    _retry: float = field(default=0.0, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.threads = max(1, min(int(self.threads), self.bodies // MIN_BODIES_PER_THREAD or 1))
         self.chosen = self.threads
         self._retry = self.retry_s
-        self._probing = self.adaptive and self.threads > 1
-        self._warm = self.threads == 1
+        if not (self.adaptive and self.threads > 1):
+            self._phase = "fixed"
 
     def next_piece(self, left: int) -> tuple[int, int]:
         """(threads, steps) of the next piece of a call that has ``left`` steps to go."""
-        if not self._warm:
+        if self._phase == "fixed":
+            return self.chosen, left
+        if self._phase == "compile":
             return self.threads, 1
-        if self._probing:
-            order = (self.threads, 1, 1, self.threads)
-            return order[self._probe_pos % 4], min(left, self._probe_steps)
-        if self.adaptive and self.threads > 1 and self._ref > 0:
-            return self.chosen, min(left, max(self._probe_steps, int(self.piece_s / self._ref)))
-        return self.chosen, left
+        if self._phase == "warm":
+            return self.threads, min(left, self._steps.get(self.threads, 2))
+        if self._phase == "probe":
+            want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]]
+            self._settling = want != self._last
+            return want, 1 if self._settling else min(left, self._steps.get(want, 2))
+        return self.chosen, min(left, max(2, int(self.piece_s / self._ref)))
 
-    def record(self, threads: int, steps: int, seconds: float) -> None:
-        """Time of one piece; ends a probe once both counts have ``probe_s``, watches for slowdowns."""
-        if not self._warm:
-            self._warm = True               # the first piece holds the compile / cache load
-            return
-        if self._probing:
-            self._probe_pos += 1
-            t = self._tally.setdefault(threads, _Tally())
-            t.steps += steps
-            t.seconds += seconds
-            par, one = self._tally.get(self.threads), self._tally.get(1)
-            if par and one and min(par.seconds, one.seconds) >= self.probe_s:
-                self._decide(par.per_step(), one.per_step())
-            elif seconds < 0.5 * self.probe_s:
-                self._probe_steps = min(4096, 2 * self._probe_steps)
-            return
-        if not self.adaptive or self.threads == 1:
+    def record(self, threads: int, steps: int, seconds: float, rebuilds: int = 0) -> None:
+        """Time of one piece and how many neighbour-list rebuilds it held; probes and watches for slowdowns."""
+        self._last = threads
+        if self._phase in ("fixed", "compile"):
+            self._phase = "warm" if self._phase == "compile" else "fixed"
             return
         per = seconds / max(1, steps)
-        if (seconds >= self.probe_s and per > self.slowdown * self._ref) or time.monotonic() >= self._next_probe:
-            self._probing = True
-            self._probe_pos = 0
-            self._tally = {}
+        if self._phase == "warm":
+            self._warm += seconds
+            self._steps = {self.threads: self._piece_steps(per), 1: self._piece_steps(per)}
+            if self._warm >= self.warm_s:
+                self._start_probe("start")
+        elif self._phase == "probe":
+            if self._settling:
+                self._settling = False
+                return
+            self._probe_piece(threads, steps, seconds, rebuilds)
+        else:
+            self._watch(steps, seconds, rebuilds)
 
-    def _decide(self, par: float, one: float) -> None:
-        self._probing = False
-        self._tally = {}
-        self.chosen = self.threads if par < one else 1
-        self._ref = min(par, one)
+    def _piece_steps(self, per: float) -> int:
+        return max(1, min(4096, int(self.probe_piece_s / per))) if per > 0 else 2
+
+    def _start_probe(self, reason: str) -> None:
+        self._phase, self._reason, self._pos = "probe", reason, 0
+        self._tally, self._aside, self._with_rebuilds = {}, [], False
+
+    def _probe_piece(self, threads: int, steps: int, seconds: float, rebuilds: int) -> None:
+        if rebuilds and not self._with_rebuilds:
+            self._aside.append((threads, steps, seconds, rebuilds))     # the same count runs again
+            clean = sum(t.pieces for t in self._tally.values())
+            if len(self._aside) >= 4 and len(self._aside) > clean:        # rebuilds in most pieces
+                self._with_rebuilds = True
+                for t, k, s, _ in self._aside:
+                    self._tally.setdefault(t, _Tally()).add(k, s)
+                self._aside = []
+            return
+        self._tally.setdefault(threads, _Tally()).add(steps, seconds)
+        self._pos += 1
+        self._steps[threads] = self._piece_steps(seconds / max(1, steps))
+        par, one = self._tally.get(self.threads), self._tally.get(1)
+        if not (par and one and min(par.pieces, one.pieces) >= 2):
+            return
+        ratio = par.per_step() / one.per_step()
+        if min(par.seconds, one.seconds) >= self.probe_s or max(ratio, 1 / ratio) >= CLEAR_RATIO:
+            self._decide(par, one)
+
+    def _decide(self, par_t: _Tally, one_t: _Tally) -> None:
+        par, one = par_t.per_step(), one_t.per_step()
+        before = self.chosen
+        self.chosen = self.threads if par * self.margin < one else 1
+        self._one, self._ref, self._steady = one, (par if self.chosen > 1 else one), 0.0
+        extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
+        if extra:
+            self._rebuild = max(0.0, sum(extra) / len(extra))
+        now = time.monotonic()
+        confirmed = self._reason == "slowdown" and self.chosen == before
+        self._gap = min(60.0, max(1.0, 2 * self._gap)) if confirmed else 0.0
+        self._quiet_until = now + self._gap
         event = {"time": time.time(), "threads": self.threads, "ms_per_step_parallel": 1e3 * par,
-                 "ms_per_step_one": 1e3 * one, "chosen": self.chosen}
+                 "ms_per_step_one": 1e3 * one, "chosen": self.chosen, "reason": self._reason,
+                 "pieces": [par_t.pieces, one_t.pieces], "rebuild_pieces_not_timed": len(self._aside),
+                 "ms_rebuild": 1e3 * self._rebuild}
         self.decisions.append(event)
+        self._phase, self._tally, self._aside = "run", {}, []
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         if self.chosen == 1:
-            self._next_probe = time.monotonic() + self._retry
-            log.warning("DEM step on %d threads took %.3g ms, slower than on 1 thread (%.3g ms; load average %.1f, "
-                        "%s): running on 1 thread, probing again in %.0f s", self.threads, 1e3 * par, 1e3 * one,
+            self._next_probe = now + self._retry
+            how = "slower than" if par >= one else f"not {self.margin:g}x faster than"
+            log.warning("DEM step on %d threads took %.3g ms, %s on 1 thread (%.3g ms; load average %.1f, %s): "
+                        "running on 1 thread, probing again in %.0f s", self.threads, 1e3 * par, how, 1e3 * one,
                         load, wait_policy(), self._retry)
             self._retry = min(self.retry_max_s, 2 * self._retry)
         else:
@@ -193,3 +265,17 @@ class ThreadGovernor:
             self._retry = self.retry_s
             log.info("DEM step on %d threads: %.3g ms against %.3g ms on 1 thread (%.2fx)", self.threads, 1e3 * par,
                      1e3 * one, one / par)
+
+    def _watch(self, steps: int, seconds: float, rebuilds: int) -> None:
+        now = time.monotonic()
+        if self.chosen == 1:
+            if now >= self._next_probe:
+                self._start_probe("retry")
+            return
+        if seconds < self.probe_piece_s:        # too short to judge (e.g. a call of one step)
+            return
+        per = (seconds - rebuilds * self._rebuild) / max(1, steps)
+        if not self._steady:
+            self._steady = per
+        if (per > self._one or per > self.slowdown * self._steady) and now >= self._quiet_until:
+            self._start_probe("slowdown")

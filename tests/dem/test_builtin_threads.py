@@ -66,6 +66,23 @@ def test_chunked_on_one_thread_equals_chunked_on_two_bit_for_bit():
 
 
 @needs_two
+def test_a_governed_run_equals_a_forced_one_bit_for_bit():
+    """The governor on the real engine (short probe: it switches counts on this box's timings, whatever they are,
+    and is told of the rebuilds) gives the forced 2-thread run's state bit for bit."""
+    ref = _run(2, 800)
+    scene, _ = deposition_scene(N, seed=3)
+    b = BuiltinBackend(scene)
+    b.governor = ThreadGovernor(2, N, probe_s=0.005, probe_piece_s=0.002, warm_s=0.002)
+    b.track_energy(True)
+    for _ in range(8):
+        b.step(100)
+    assert b.governor.decisions and {d["reason"] for d in b.governor.decisions} <= {"start", "slowdown", "retry"}
+    assert b.counters[1] >= 3                      # rebuilds happened (4 in these 800 steps)
+    for x, y in zip(_state(ref), _state(b)):
+        assert np.array_equal(x, y)
+
+
+@needs_two
 def test_one_chunk_and_chunked_engines_agree_to_round_off():
     """Same state, 20 steps by the one-chunk (1 thread) and the chunked (2 threads) engine: only the order of
     the force sums differs. Measured: forces 4.1e-17 of the largest, positions identical."""
@@ -116,10 +133,126 @@ def test_governor_drops_to_one_thread_and_says_so(caplog):
 
 def test_governor_keeps_threads_that_pay_and_reprobes_on_slowdown():
     g = ThreadGovernor(2, 10000)
-    _simulate(g, {1: 1e-3, 2: 0.55e-3}, 400)
+    _simulate(g, {1: 1e-3, 2: 0.55e-3}, 1000)
     assert g.chosen == 2 and len(g.decisions) == 1
     _simulate(g, {1: 1e-3, 2: 5e-3}, 2000)                    # a competing process appears
     assert len(g.decisions) == 2 and g.chosen == 1
+
+
+class _Box:
+    """A synthetic machine for the governor: seconds per step by thread count (``cost``, changeable), a
+    neighbour-list rebuild every ``every`` steps from step ``first`` costing ``rebuild`` s more on any count (it
+    is serial), the first
+    step after a switch of count ``switch`` s more, and the first ``cold`` steps on the parallel count ten times
+    its cost (a fresh thread team). ``call`` is one ``engine.step(steps)``; ``restore`` rewinds the step counter
+    as the bench does between rounds (so the rebuilds fall on the same steps again)."""
+
+    def __init__(self, cost: dict, every: int = 0, rebuild: float = 0.0, switch: float = 0.0, cold: int = 0,
+                 first: int = 0):
+        self.cost, self.every, self.rebuild, self.switch, self.cold = dict(cost), every, rebuild, switch, cold
+        self.first = first
+        self.step, self.last, self.parallel_steps = 0, None, 0
+
+    def restore(self) -> None:
+        self.step = 0
+
+    def call(self, g: ThreadGovernor, steps: int) -> float:
+        spent = 0.0
+        while steps:
+            t, k = g.next_piece(steps)
+            first, self.step = self.step, self.step + k
+            rebuilds = 0                           # steps first, first + every, ... (0-based) rebuild
+            if self.every:
+                rebuilds = (self.step - 1 - self.first) // self.every - (first - 1 - self.first) // self.every
+            seconds = k * self.cost[t] + rebuilds * self.rebuild + (self.switch if self.last not in (None, t) else 0.0)
+            if t > 1:
+                cold = max(0, min(k, self.cold - self.parallel_steps))
+                seconds += 9 * cold * self.cost[t]
+                self.parallel_steps += k
+            self.last = t
+            g.record(t, k, seconds, rebuilds)
+            spent += seconds
+            steps -= k
+        return spent
+
+
+def _bench_rounds(g: ThreadGovernor, box: _Box, rounds: int = 5, steps: int = 300) -> list[float]:
+    """The bench's governed rounds: from the same snapshot each time, one untimed step, then steps - 1 timed."""
+    out = []
+    for _ in range(rounds):
+        box.restore()
+        box.call(g, 1)
+        out.append(box.call(g, steps - 1) / (steps - 1))
+    return out
+
+
+def test_a_rebuild_or_a_switch_in_the_one_thread_pieces_does_not_decide_the_probe():
+    """The failing pattern of the loaded bench (10k, one busy process): 2 threads 2.1 ms/step, 1 thread 1.60,
+    a serial rebuild of 12 ms at step 22 of the snapshot and every 79 steps after, and the first step after a
+    switch 0.3 ms slower. The old probe (8-step pieces, 20 ms per count) had the rebuild in its 1-thread pieces
+    (steps 9-24), read 2.12 against 2.37 ms (the bench: 2.122 against 2.128) and kept 2 threads, 1.28x the 1-thread
+    time (the bench: 1.556x). The rebuild piece is set aside, the switch step not timed, and 2 threads must be
+    1.1x faster to win: one thread, within the bench's 1.1 of the forced 1-thread rounds."""
+    g = ThreadGovernor(2, 10000)
+    box = _Box({1: 1.60e-3, 2: 2.1e-3}, every=79, first=22, rebuild=12e-3, switch=0.3e-3)
+    governed = _bench_rounds(g, box)
+    forced = _bench_rounds(ThreadGovernor(1, 10000), _Box({1: 1.60e-3}, every=79, first=22, rebuild=12e-3))
+    d = g.decisions[0]
+    assert g.chosen == 1 and len(g.decisions) == 1 and d["reason"] == "start"
+    assert d["rebuild_pieces_not_timed"] >= 1
+    assert d["ms_per_step_one"] == pytest.approx(1.60) and d["ms_per_step_parallel"] == pytest.approx(2.1)
+    assert d["ms_rebuild"] == pytest.approx(12.0, rel=0.1)       # the set-aside piece's excess over its count's step
+    assert sorted(governed)[2] / sorted(forced)[2] < 1.03           # median of the rounds; measured 1.000
+
+
+def test_a_tie_goes_to_one_thread(caplog):
+    g = ThreadGovernor(2, 10000)
+    with caplog.at_level(logging.WARNING, logger="apps.dem_app.threads"):
+        _Box({1: 1e-3, 2: 0.95e-3}).call(g, 2000)
+    assert g.chosen == 1 and "not 1.1x faster than on 1 thread" in caplog.text
+
+
+def test_idle_box_chooses_threads_quickly_despite_a_cold_team_and_rebuilds():
+    """Idle 10k: 0.65 against 1.2 ms/step, rebuilds of 8 ms every 80 steps, the team's first 6 steps 10x slow.
+    The warm-up keeps the cold steps out of the probe; the decision comes within 0.5 s of stepping (measured
+    0.44 s: warm-up 0.05, 0.1 s on each count, the pieces holding a rebuild), and the rebuilds in the long
+    pieces after it (+0.1 ms/step) trigger no second probe."""
+    g = ThreadGovernor(2, 10000)
+    box = _Box({1: 1.2e-3, 2: 0.65e-3}, every=80, rebuild=8e-3, cold=6)
+    spent = 0.0
+    while not g.decisions:
+        spent += box.call(g, 10)
+    assert g.chosen == 2 and g.decisions[0]["ms_per_step_parallel"] == pytest.approx(0.65, rel=0.01)
+    assert spent < 0.5
+    spent += box.call(g, 20000 - box.step)
+    forced = _Box({2: 0.65e-3}, every=80, rebuild=8e-3, cold=6).call(ThreadGovernor(2, 10000, adaptive=False), 20000)
+    assert len(g.decisions) == 1 and spent / forced < 1.03           # measured 1.006
+
+
+def test_reprobes_when_the_parallel_step_slows_by_a_third():
+    """The failing bench's governed 2-thread rounds ran 1.17-1.33x their probe figure and never re-probed (the
+    trigger was 1.6x). At 1.33x the step is re-probed (here 2 threads still win and the next such probe waits);
+    a competing process that makes 2 threads slower than the probe's 1-thread step moves the run to 1 thread."""
+    g = ThreadGovernor(2, 10000)
+    box = _Box({1: 1.2e-3, 2: 0.65e-3})
+    box.call(g, 2000)
+    box.cost = {1: 1.2e-3, 2: 1.33 * 0.65e-3}
+    box.call(g, 5000)
+    assert [d["reason"] for d in g.decisions] == ["start", "slowdown"] and g.chosen == 2
+    g = ThreadGovernor(2, 10000)
+    box = _Box({1: 1.2e-3, 2: 0.65e-3})
+    box.call(g, 2000)
+    box.cost = {1: 1.4e-3, 2: 1.3e-3}                  # 2x its first piece, and not 1.1x faster than 1 thread
+    box.call(g, 3000)
+    assert g.decisions[-1]["reason"] == "slowdown" and g.chosen == 1
+
+
+def test_rebuilds_in_most_probe_pieces_count_for_both():
+    """A rebuild every 5 steps: no piece is free of one, so they are timed (they weigh on both counts alike)
+    rather than set aside for ever."""
+    g = ThreadGovernor(2, 10000)
+    _Box({1: 1.2e-3, 2: 0.65e-3}, every=5, rebuild=2e-3).call(g, 3000)
+    assert g.chosen == 2 and len(g.decisions) == 1
 
 
 def test_small_scenes_stay_on_one_thread():
