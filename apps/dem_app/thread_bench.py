@@ -4,7 +4,8 @@ For each N: one warm-up (6000 steps from the cloud, on the most threads), a snap
 ``plain``: whatever else runs on the box; ``busy``: with the bench's own busy process) in
 which every thread count runs the same ``steps`` from that snapshot, the order alternating per round
 (1,2 / 2,1 / ...), so both counts see the same load. Reported per count: median ms/step, contacts per
-particle and the final state against one thread's (``identical``: bit for bit).
+particle and the final state against one thread's (``identical``: bit for bit). The plain phase also runs T
+threads governed (below): ``thread_governed_ratio_T`` = governed / forced T, what the governor costs there.
 
 ``--load``: the same again while one busy process (``python -c "while True: pass"``, bounded by a time
 limit of its own and killed by the bench) competes for the cores; there each round runs 1 thread, T
@@ -129,7 +130,7 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
         backend.step(warmup)
         warm_s = time.perf_counter() - t0
         snap = backend.snapshot()
-        phases = [("plain", [(c, False) for c in counts])]
+        phases = [("plain", [(c, False) for c in counts] + [(c, True) for c in counts if c > 1])]
         if load:
             phases.append(("busy", [(1, False)] + [(c, mode) for c in counts if c > 1 for mode in (True, False)]))
         for phase, runs in phases:
@@ -166,7 +167,10 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                 if c == 1:
                     continue
                 ratio = one / statistics.median(ts)
-                if phase == "plain":
+                if phase == "plain" and governed:
+                    metrics[f"thread_governed_ratio_{c}_{tag}"] = statistics.median(ts) / statistics.median(
+                        times[(c, False)])
+                elif phase == "plain":
                     metrics[f"thread_speedup_{c}_{tag}"] = ratio
                     metrics[f"serial_fraction_{c}_{tag}"] = (c / ratio - 1.0) / (c - 1.0)   # Amdahl, from this run
                 else:
@@ -195,8 +199,9 @@ def format_rows(rows: list[dict], metrics: dict, tag: str) -> str:
                      f"{r['ms_per_step']:8.3f} {r['contacts_per_particle']:6.3f} {same:>16} "
                      f"{r['loadavg_after'][0]:5.2f}")
         for d in r["governor_decisions"]:
-            lines.append(f"{'':>16}governor: {d['threads']} threads {d['ms_per_step_parallel']:.3f} ms/step, "
-                         f"1 thread {d['ms_per_step_one']:.3f} -> {d['chosen']} thread(s)")
+            lines.append(f"{'':>16}governor ({d['reason']}): {d['threads']} threads {d['ms_per_step_parallel']:.3f} "
+                         f"ms/step, 1 thread {d['ms_per_step_one']:.3f} -> {d['chosen']} thread(s); "
+                         f"{d['rebuild_pieces_not_timed']} piece(s) with a rebuild not timed")
     for key in sorted(metrics):
         if key.endswith(f"_{tag}") and key.startswith(("thread_", "serial_", "bytes_", "working_")):
             lines.append(f"  {key:>36}: {metrics[key]:.3f}")
