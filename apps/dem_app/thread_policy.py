@@ -102,18 +102,19 @@ class ThreadGovernor:
     Warm-up: the first piece (compile / cache load) and then ``warm_s`` of steps on ``threads`` are not timed
     (a fresh team's first steps run several times slower than later ones). Probe: the next steps alternate
     between ``threads`` and 1 thread (real steps of the run, none wasted) in pieces of about ``probe_piece_s``,
-    ``threads``, 1, 1, ``threads``, ... until each count has ``probe_s`` of timing in at least two pieces (two
-pieces each if one count is twice as fast as the other). Not
-    timed: the first step after each switch of count (it runs ~15 % slower under load), and a piece in which
-    the neighbour lists were rebuilt (the engine says so: a serial rebuild costs ~8 steps at 10k, and landing
-    in one count's pieces it decided the probe; the same count runs again instead). Only when rebuilds fall in
-    most pieces do they count (they then weigh on both counts alike). ``threads`` wins only if its step is
-    ``margin`` times faster than one thread's: a tie goes to one thread, which leaves a competing process its
-    core. A chosen count runs in pieces of about ``piece_s``. On ``threads``, a piece (its rebuilds taken off
-    at the probe's estimate of their cost) slower than the probe's 1-thread step or ``slowdown`` times the
-    first piece after the probe starts a new probe; one that keeps the count makes the next such probe wait
-    (1 s, doubling to a minute). On one thread it probes again after ``retry_s`` (doubling up to
-    ``retry_max_s``: the load may have gone). Choosing one thread is logged as a warning with both figures.
+    ``threads``, 1, 1, ``threads``, ..., until each count has ``probe_s`` of timing in at least two pieces (just
+    two pieces each once one count is twice as fast). Not timed: the first step after each switch of count (it
+    runs ~15 % slower under load), and a piece in which the neighbour lists were rebuilt (the engine says so: a
+    serial rebuild costs ~8 steps at 10k, and landing in one count's pieces it decided the probe; the same count
+    runs again instead). Only when rebuilds fall in most pieces do they count (they then weigh on both counts
+    alike). ``threads`` wins only if its step is ``margin`` times faster than one thread's: a tie goes to one
+    thread, which leaves a competing process its core. A chosen count runs in pieces of about ``piece_s``.
+
+    On ``threads``, a piece (its rebuilds taken off at the probe's estimate of their cost) slower than the
+    probe's 1-thread step or ``slowdown`` times the first piece after the probe starts a new probe; one that
+    keeps the count makes the next such probe wait (1 s, doubling to a minute). On one thread it probes again
+    after ``retry_s`` (doubling up to ``retry_max_s``: the load may have gone). Choosing one thread is logged as
+    a warning with both figures.
 
     >>> def run(g, cost, left):             # cost: seconds per step on each thread count, no rebuilds
     ...     plan = []
@@ -185,7 +186,7 @@ pieces each if one count is twice as fast as the other). Not
             want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]]
             self._settling = want != self._last
             return want, 1 if self._settling else min(left, self._steps.get(want, 2))
-        return self.chosen, min(left, max(2, int(self.piece_s / self._ref)))
+        return self.chosen, min(left, max(2, int(self.piece_s / max(self._ref, 1e-6))))
 
     def record(self, threads: int, steps: int, seconds: float, rebuilds: int = 0) -> None:
         """Time of one piece and how many neighbour-list rebuilds it held; probes and watches for slowdowns."""
