@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import statistics
 import time
 from dataclasses import dataclass, field
 
@@ -78,21 +79,25 @@ def wait_policy() -> str:
 
 @dataclass
 class _Tally:
-    steps: int = 0
     seconds: float = 0.0
-    pieces: int = 0
+    per: list = field(default_factory=list)     # s/step of each piece
 
     def add(self, steps: int, seconds: float) -> None:
-        self.steps += steps
         self.seconds += seconds
-        self.pieces += 1
+        self.per.append(seconds / max(1, steps))
+
+    @property
+    def pieces(self) -> int:
+        return len(self.per)
 
     def per_step(self) -> float:
-        return self.seconds / self.steps if self.steps else float("inf")
+        """The median piece: a burst of another process in one piece does not decide (the pieces alternate, so
+        a load that lasts weighs on both counts' pieces alike)."""
+        return statistics.median(self.per) if self.per else float("inf")
 
 
 PROBE_ORDER = (0, 1, 1, 0)      # pieces on (T threads, 1 thread): each count's pieces run in pairs
-CLEAR_RATIO = 2.0              # a probe ends early once one count's step is this much faster (after 2 pieces each)
+CLEAR_RATIO = 2.0              # a probe ends early once one count's step is this much faster (after 3 pieces each)
 
 
 @dataclass
@@ -102,13 +107,14 @@ class ThreadGovernor:
     Warm-up: the first piece (compile / cache load) and then ``warm_s`` of steps on ``threads`` are not timed
     (a fresh team's first steps run several times slower than later ones). Probe: the next steps alternate
     between ``threads`` and 1 thread (real steps of the run, none wasted) in pieces of about ``probe_piece_s``,
-    ``threads``, 1, 1, ``threads``, ..., until each count has ``probe_s`` of timing in at least two pieces (just
-    two pieces each once one count is twice as fast). Not timed: the first step after each switch of count (it
-    runs ~15 % slower under load), and a piece in which the neighbour lists were rebuilt (the engine says so: a
-    serial rebuild costs ~8 steps at 10k, and landing in one count's pieces it decided the probe; the same count
-    runs again instead). Only when rebuilds fall in most pieces do they count (they then weigh on both counts
-    alike). ``threads`` wins only if its step is ``margin`` times faster than one thread's: a tie goes to one
-    thread, which leaves a competing process its core. A chosen count runs in pieces of about ``piece_s``.
+    ``threads``, 1, 1, ``threads``, ..., until each count has ``probe_s`` of timing in at least three pieces
+    (just three once one count is twice as fast); a count's figure is its median piece. Not timed: the
+    first step after each switch of count (it runs ~15 % slower under load), and a piece in which the neighbour
+    lists were rebuilt (the engine says so: a serial rebuild costs ~8 steps at 10k, and landing in one count's
+    pieces it decided the probe; the same count runs again instead). Only when rebuilds fall in most pieces do
+    they count (they then weigh on both counts alike). ``threads`` wins only if its step is ``margin`` times
+    faster than one thread's: a tie goes to one thread, which leaves a competing process its core. A chosen
+    count runs in pieces of about ``piece_s``.
 
     On ``threads``, a piece (its rebuilds taken off at the probe's estimate of their cost) slower than the
     probe's 1-thread step or ``slowdown`` times the first piece after the probe starts a new probe; one that
@@ -229,7 +235,7 @@ class ThreadGovernor:
         self._pos += 1
         self._steps[threads] = self._piece_steps(seconds / max(1, steps))
         par, one = self._tally.get(self.threads), self._tally.get(1)
-        if not (par and one and min(par.pieces, one.pieces) >= 2):
+        if not (par and one and min(par.pieces, one.pieces) >= 3):
             return
         ratio = par.per_step() / one.per_step()
         if min(par.seconds, one.seconds) >= self.probe_s or max(ratio, 1 / ratio) >= CLEAR_RATIO:
@@ -249,7 +255,8 @@ class ThreadGovernor:
         self._quiet_until = now + self._gap
         event = {"time": time.time(), "threads": self.threads, "ms_per_step_parallel": 1e3 * par,
                  "ms_per_step_one": 1e3 * one, "chosen": self.chosen, "reason": self._reason,
-                 "pieces": [par_t.pieces, one_t.pieces], "rebuild_pieces_not_timed": len(self._aside),
+                 "ms_pieces_parallel": [round(1e3 * x, 4) for x in par_t.per],
+                 "ms_pieces_one": [round(1e3 * x, 4) for x in one_t.per], "rebuild_pieces_not_timed": len(self._aside),
                  "ms_rebuild": 1e3 * self._rebuild}
         self.decisions.append(event)
         self._phase, self._tally, self._aside = "run", {}, []

@@ -148,9 +148,9 @@ class _Box:
     as the bench does between rounds (so the rebuilds fall on the same steps again)."""
 
     def __init__(self, cost: dict, every: int = 0, rebuild: float = 0.0, switch: float = 0.0, cold: int = 0,
-                 first: int = 0):
+                 first: int = 0, burst: tuple = (-1, 0.0)):
         self.cost, self.every, self.rebuild, self.switch, self.cold = dict(cost), every, rebuild, switch, cold
-        self.first = first
+        self.first, self.burst = first, burst          # burst: (step, seconds) another process takes then
         self.step, self.last, self.parallel_steps = 0, None, 0
 
     def restore(self) -> None:
@@ -165,6 +165,7 @@ class _Box:
             if self.every:
                 rebuilds = (self.step - 1 - self.first) // self.every - (first - 1 - self.first) // self.every
             seconds = k * self.cost[t] + rebuilds * self.rebuild + (self.switch if self.last not in (None, t) else 0.0)
+            seconds += self.burst[1] if first <= self.burst[0] < self.step else 0.0
             if t > 1:
                 cold = max(0, min(k, self.cold - self.parallel_steps))
                 seconds += 9 * cold * self.cost[t]
@@ -215,7 +216,7 @@ def test_a_tie_goes_to_one_thread(caplog):
 def test_idle_box_chooses_threads_quickly_despite_a_cold_team_and_rebuilds():
     """Idle 10k: 0.65 against 1.2 ms/step, rebuilds of 8 ms every 80 steps, the team's first 6 steps 10x slow.
     The warm-up keeps the cold steps out of the probe; the decision comes within 0.5 s of stepping (measured
-    0.44 s: warm-up 0.05, 0.1 s on each count, the pieces holding a rebuild), and the rebuilds in the long
+    0.41 s: warm-up 0.05, 0.1 s on each count, the pieces holding a rebuild), and the rebuilds in the long
     pieces after it (+0.1 ms/step) trigger no second probe."""
     g = ThreadGovernor(2, 10000)
     box = _Box({1: 1.2e-3, 2: 0.65e-3}, every=80, rebuild=8e-3, cold=6)
@@ -245,6 +246,16 @@ def test_reprobes_when_the_parallel_step_slows_by_a_third():
     box.cost = {1: 1.4e-3, 2: 1.3e-3}                  # 2x its first piece, and not 1.1x faster than 1 thread
     box.call(g, 3000)
     assert g.decisions[-1]["reason"] == "slowdown" and g.chosen == 1
+
+
+def test_a_burst_in_one_probe_piece_does_not_decide():
+    """Another process takes 60 ms in one of the 1-thread pieces (2 threads 1.2, 1 thread 1.0 ms/step): the
+    time-weighted 1-thread figure would read ~1.5 ms and pick 2 threads; the median piece does not."""
+    g = ThreadGovernor(2, 10000)
+    _Box({1: 1.0e-3, 2: 1.2e-3}, burst=(70, 60e-3)).call(g, 2000)
+    d = g.decisions[0]
+    assert max(d["ms_pieces_one"]) > 3.0                      # the burst fell into a 1-thread piece
+    assert g.chosen == 1 and d["ms_per_step_one"] == pytest.approx(1.0)
 
 
 def test_rebuilds_in_most_probe_pieces_count_for_both():
