@@ -97,7 +97,7 @@ class _Tally:
 
 
 PROBE_ORDER = (0, 1, 1, 0)      # pieces on (T threads, 1 thread): each count's pieces run in pairs
-CLEAR_RATIO = 2.0              # a probe ends early once one count's step is this much faster (after 3 pieces each)
+CLEAR_RATIO = 1.5              # a probe ends early once one count's step is this much faster (after 3 pieces each)
 
 
 @dataclass
@@ -108,7 +108,7 @@ class ThreadGovernor:
     (a fresh team's first steps run several times slower than later ones). Probe: the next steps alternate
     between ``threads`` and 1 thread (real steps of the run, none wasted) in pieces of about ``probe_piece_s``,
     ``threads``, 1, 1, ``threads``, ..., until each count has ``probe_s`` of timing in at least three pieces
-    (just three once one count is twice as fast); a count's figure is its median piece. Not timed: the
+    (just three once one count is 1.5x faster); a count's figure is its median piece. Not timed: the
     first step after each switch of count (it runs ~15 % slower under load), and a piece in which the neighbour
     lists were rebuilt (the engine says so: a serial rebuild costs ~8 steps at 10k, and landing in one count's
     pieces it decided the probe; the same count runs again instead). Only when rebuilds fall in most pieces do
@@ -132,8 +132,8 @@ class ThreadGovernor:
     ...     return plan
     >>> g = ThreadGovernor(threads=2, bodies=10000)
     >>> plan = run(g, {1: 1e-3, 2: 0.6e-3}, 2000)
-    >>> g.chosen, sum(k for t, k in plan if t == 1), plan[-1]   # 1 thread: 6 pieces (>= 0.1 s), 3 settle steps
-    (2, 136, (2, 1561))
+    >>> g.chosen, sum(k for t, k in plan if t == 1), plan[-1]   # 1 thread: 3 pieces, 2 settle steps (1.67x: early)
+    (2, 75, (2, 57))
     >>> g = ThreadGovernor(threads=2, bodies=10000)
     >>> plan = run(g, {1: 1e-3, 2: 0.95e-3}, 2000)            # 5 % faster on two threads: not clearly
     >>> g.chosen, g.decisions[0]["reason"], plan[-1]

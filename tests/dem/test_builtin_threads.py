@@ -215,19 +215,19 @@ def test_a_tie_goes_to_one_thread(caplog):
 
 def test_idle_box_chooses_threads_quickly_despite_a_cold_team_and_rebuilds():
     """Idle 10k: 0.65 against 1.2 ms/step, rebuilds of 8 ms every 80 steps, the team's first 6 steps 10x slow.
-    The warm-up keeps the cold steps out of the probe; the decision comes within 0.5 s of stepping (measured
-    0.41 s: warm-up 0.05, 0.1 s on each count, the pieces holding a rebuild), and the rebuilds in the long
-    pieces after it (+0.1 ms/step) trigger no second probe."""
+    The warm-up keeps the cold steps out of the probe; the decision comes within 0.25 s of stepping (measured
+    0.14 s: warm-up 0.05, three pieces of each count as 1.85x ends the probe early, a piece holding a rebuild),
+    and the rebuilds in the long pieces after it (+0.1 ms/step) trigger no second probe."""
     g = ThreadGovernor(2, 10000)
     box = _Box({1: 1.2e-3, 2: 0.65e-3}, every=80, rebuild=8e-3, cold=6)
     spent = 0.0
     while not g.decisions:
         spent += box.call(g, 10)
     assert g.chosen == 2 and g.decisions[0]["ms_per_step_parallel"] == pytest.approx(0.65, rel=0.01)
-    assert spent < 0.5
+    assert spent < 0.25
     spent += box.call(g, 20000 - box.step)
     forced = _Box({2: 0.65e-3}, every=80, rebuild=8e-3, cold=6).call(ThreadGovernor(2, 10000, adaptive=False), 20000)
-    assert len(g.decisions) == 1 and spent / forced < 1.03           # measured 1.006
+    assert len(g.decisions) == 1 and spent / forced < 1.03           # measured 1.001
 
 
 def test_reprobes_when_the_parallel_step_slows_by_a_third():
