@@ -108,7 +108,9 @@ class ThreadGovernor:
     (a fresh team's first steps run several times slower than later ones). Probe: the next steps alternate
     between ``threads`` and 1 thread (real steps of the run, none wasted) in pieces of about ``probe_piece_s``,
     ``threads``, 1, 1, ``threads``, ..., until each count has ``probe_s`` of timing in at least three pieces
-    (just three once one count is 1.5x faster); a count's figure is its median piece. Not timed: the
+    (just three once one count is 1.5x faster); the decision takes the median, over pairs of neighbouring pieces
+    on different counts, of their ratio (a burst of another process in one piece, or a load that changes over a
+    second, does not decide), the figures reported are each count's median piece. Not timed: the
     first step after each switch of count (it runs ~15 % slower under load), and a piece in which the neighbour
     lists were rebuilt (the engine says so: a serial rebuild costs ~8 steps at 10k, and landing in one count's
     pieces it decided the probe; the same count runs again instead). Only when rebuilds fall in most pieces do
@@ -158,6 +160,7 @@ class ThreadGovernor:
     _reason: str = field(default="start", init=False, repr=False)
     _tally: dict = field(default_factory=dict, init=False, repr=False)
     _aside: list = field(default_factory=list, init=False, repr=False)   # probe pieces holding a rebuild
+    _sequence: list = field(default_factory=list, init=False, repr=False)  # (threads, s/step) of timed pieces
     _with_rebuilds: bool = field(default=False, init=False, repr=False)
     _steps: dict = field(default_factory=dict, init=False, repr=False)  # steps of a probe piece, by count
     _pos: int = field(default=0, init=False, repr=False)
@@ -219,7 +222,7 @@ class ThreadGovernor:
 
     def _start_probe(self, reason: str) -> None:
         self._phase, self._reason, self._pos = "probe", reason, 0
-        self._tally, self._aside, self._with_rebuilds = {}, [], False
+        self._tally, self._aside, self._with_rebuilds, self._sequence = {}, [], False, []
 
     def _probe_piece(self, threads: int, steps: int, seconds: float, rebuilds: int) -> None:
         if rebuilds and not self._with_rebuilds:
@@ -229,22 +232,37 @@ class ThreadGovernor:
                 self._with_rebuilds = True
                 for t, k, s, _ in self._aside:
                     self._tally.setdefault(t, _Tally()).add(k, s)
+                    self._sequence.append((t, s / max(1, k)))
                 self._aside = []
             return
         self._tally.setdefault(threads, _Tally()).add(steps, seconds)
+        self._sequence.append((threads, seconds / max(1, steps)))
         self._pos += 1
         self._steps[threads] = self._piece_steps(seconds / max(1, steps))
         par, one = self._tally.get(self.threads), self._tally.get(1)
         if not (par and one and min(par.pieces, one.pieces) >= 3):
             return
-        ratio = par.per_step() / one.per_step()
+        ratio = self._paired_ratio()
         if min(par.seconds, one.seconds) >= self.probe_s or max(ratio, 1 / ratio) >= CLEAR_RATIO:
-            self._decide(par, one)
+            self._decide(par, one, ratio)
 
-    def _decide(self, par_t: _Tally, one_t: _Tally) -> None:
+    def _paired_ratio(self) -> float:
+        """Median over pairs of neighbouring pieces on different counts of parallel / one-thread s/step: the
+        two pieces of a pair ran ~20 ms apart, so a load that changes over a second weighs on both."""
+        ratios, i, seq = [], 0, self._sequence
+        while i + 1 < len(seq):
+            (ta, a), (tb, b) = seq[i], seq[i + 1]
+            if ta == tb:
+                i += 1
+                continue
+            ratios.append(a / b if ta > 1 else b / a)
+            i += 2
+        return statistics.median(ratios) if ratios else 1.0
+
+    def _decide(self, par_t: _Tally, one_t: _Tally, ratio: float) -> None:
         par, one = par_t.per_step(), one_t.per_step()
         before = self.chosen
-        self.chosen = self.threads if par * self.margin < one else 1
+        self.chosen = self.threads if ratio * self.margin < 1.0 else 1
         self._one, self._ref, self._steady = one, (par if self.chosen > 1 else one), 0.0
         extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
         if extra:
@@ -254,12 +272,12 @@ class ThreadGovernor:
         self._gap = min(60.0, max(1.0, 2 * self._gap)) if confirmed else 0.0
         self._quiet_until = now + self._gap
         event = {"time": time.time(), "threads": self.threads, "ms_per_step_parallel": 1e3 * par,
-                 "ms_per_step_one": 1e3 * one, "chosen": self.chosen, "reason": self._reason,
+                 "ms_per_step_one": 1e3 * one, "paired_ratio": ratio, "chosen": self.chosen, "reason": self._reason,
                  "ms_pieces_parallel": [round(1e3 * x, 4) for x in par_t.per],
                  "ms_pieces_one": [round(1e3 * x, 4) for x in one_t.per], "rebuild_pieces_not_timed": len(self._aside),
                  "ms_rebuild": 1e3 * self._rebuild}
         self.decisions.append(event)
-        self._phase, self._tally, self._aside = "run", {}, []
+        self._phase, self._tally, self._aside, self._sequence = "run", {}, [], []
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         if self.chosen == 1:
             self._next_probe = now + self._retry
