@@ -348,9 +348,7 @@ class Application:
         """``qid`` is one ``call`` accepts: declared in ``base`` (the class's list; for properties plus the
         base class's own), or an UnknownQuantity naming those accepted."""
         if qid not in self._accepted(call, base):
-            specs = self._properties_out() if call == "getProperty" else (
-                self._properties_in() if call == "setProperty" else base)
-            accepted = ", ".join(_names(specs)) or "nothing"
+            accepted = ", ".join(_names(self._declared(call, base))) or "nothing"
             raise UnknownQuantity(f"{self.app_name}.{call}: {qid!r} is not one it {verb}; it {verb}: {accepted}")
 
     def _accepted(self, call: str, base: list[QuantitySpec]) -> frozenset[str]:
@@ -359,10 +357,14 @@ class Application:
         key = (type(self), call)
         hit = _ACCEPTED.get(key)
         if hit is None or hit[0] is not base or hit[1] != len(base):
-            specs = self._properties_out() if call == "getProperty" else (
-                self._properties_in() if call == "setProperty" else base)
-            _ACCEPTED[key] = hit = (base, len(base), frozenset(_names(specs)))
+            _ACCEPTED[key] = hit = (base, len(base), frozenset(_names(self._declared(call, base))))
         return hit[2]
+
+    def _declared(self, call: str, base: list[QuantitySpec]) -> list[QuantitySpec]:
+        """What ``call`` accepts: the class's list ``base``, for properties with the base class's own."""
+        if call == "getProperty":
+            return self._properties_out()
+        return self._properties_in() if call == "setProperty" else base
 
     def _run(self, fn, *args: Any, **kwargs: Any) -> None:
         try:

@@ -40,7 +40,6 @@ _METHODS = frozenset(API_METHODS + CONTROL_METHODS)
 _API = frozenset(API_METHODS)
 _NO_MESHES: frozenset[str] = frozenset()
 _REQUEST_KEYS = ({"method", "args", "kwargs", "meshes"}, {"method", "args", "kwargs", "meshes", "shm"})
-_KNOWN_FRAME_MAX = 21     # bytes of the longest argument-free request frame (magic, method index, 16-byte token)
 
 
 class _MeshCache(OrderedDict):
@@ -69,7 +68,7 @@ class Server:
         # the request frames of every argument-free call, from callers with and without our shm token
         self._known_frames = {request_frame(m, token): (m, bool(token) and node.shm_enabled)
                               for m in CALL_METHODS for token in {"", SHM_TOKEN}}
-        assert max(map(len, self._known_frames)) <= _KNOWN_FRAME_MAX
+        self._known_frame_max = max(map(len, self._known_frames))   # longer requests carry arguments
         self._lend = node.shm_lend(REPLY_PICKUP_S)  # published output arrays go by reference, no copy
         if node.shm_enabled and hasattr(app, "use_output_arrays"):
             app.use_output_arrays(node)
@@ -119,7 +118,7 @@ class Server:
                 data = payload.to_bytes()
                 # a call without arguments: no codec on the way in (looked up only when short: hashing a
                 # request with inline arrays would read all of its bytes)
-                framed = self._known_frames.get(data) if len(data) <= _KNOWN_FRAME_MAX else None
+                framed = self._known_frames.get(data) if len(data) <= self._known_frame_max else None
                 if framed is not None:
                     method, reply_shm = framed
                     args, kwargs, caller_meshes = (), {}, _NO_MESHES

@@ -457,14 +457,15 @@ class ShmMaps:
     def resolve(self, ref: Any) -> np.ndarray:
         """The chunk ``ref`` names as a read-only uint8 array; the chunk is released when it (and every
         view of it) is freed."""
-        if not (type(ref) is dict and ref.keys() in _REF_KEYS and type(ref["off"]) is int and type(ref["len"]) is int
+        if not (type(ref) is dict and ref.keys() in _REF_KEYS and type(ref["seg"]) is str
+                and type(ref["off"]) is int and type(ref["len"]) is int
                 and type(ref["gen"]) is int and type(ref.get("at", 0)) is int
                 and min(ref["off"], ref["len"], ref["gen"], ref.get("at", 0)) >= 0):
             raise CodecError(f"shm: expected {{seg, off, len, gen[, at]}} with non-negative ints, got {str(ref)[:120]}")
         mm = self._maps.get(ref["seg"])      # a segment mapped before had its name checked then
         if mm is None:
-            if type(ref["seg"]) is not str or not _SEGMENT_NAME.fullmatch(ref["seg"]):
-                raise CodecError(f"shm: {str(ref['seg'])[:80]!r} is not a mupif-lite segment name")
+            if not _SEGMENT_NAME.fullmatch(ref["seg"]):
+                raise CodecError(f"shm: {ref['seg'][:80]!r} is not a mupif-lite segment name")
             mm = self._map(ref["seg"])
         off, n = ref["off"], ref["len"]
         at = ref.get("at", off + CHUNK_HEADER)  # a lent output array lies elsewhere; the chunk is its ticket

@@ -249,3 +249,13 @@ def test_an_app_killed_between_reply_and_copy_is_reported_as_died(tmp_path):
             proc.wait()
         for path in glob.glob(f"/dev/shm/mupif-lite-{proc.pid}-*.shm"):  # os._exit skipped the app's clean-up
             os.unlink(path)
+
+
+@pytest.mark.parametrize("ref", [{"seg": ["mupif-lite-1-0123456789abcdef.shm"], "off": 0, "len": 8, "gen": 1},
+                                 {"seg": 7, "off": 0, "len": 8, "gen": 1},
+                                 {"seg": "../etc/passwd", "off": 0, "len": 8, "gen": 1},
+                                 {"seg": "mupif-lite-1-0123456789abcdef.shm", "off": -64, "len": 8, "gen": 1},
+                                 {"seg": "mupif-lite-1-0123456789abcdef.shm", "off": 0, "len": 8}])
+def test_a_malformed_shared_memory_reference_is_a_codec_error(ref):
+    with pytest.raises(CodecError, match="shm: "):
+        ShmMaps().resolve(ref)
