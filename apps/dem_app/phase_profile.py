@@ -92,13 +92,14 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
 
         def region_b(chunks, e=e, ech=ech, sti=sti, stv=stv, dch=dch, keep=keep, split=split):
             tc, tb = np.asarray(chunks, np.int64), np.array([0, len(chunks)], np.int64)
+            tt = np.zeros((1, 4), np.int64)
 
             def run():
                 args = (e.pos, e.vel, e.angvel, e.force, e.torque, e.ext_force, e.mass, e.inv_mass, e.inv_inertia,
                         e.rad, e.blocked, e.params, e.flags, e.velgrad, e.pos_ref, e.pbuf, e.jstart, e.wcand,
                         e.wstart, e.waxis, e.wpos, e.wsense, e.wkn, e.wks, e.wmu, e.wfs, e.won, ech, sti, stv, dch)
                 if split:
-                    ps.body_phase(1, tc, tb, *args, np.zeros((1, 4), np.int64))
+                    ps.body_phase(1, tc, tb, *args, tt)
                 else:
                     ps.body_chunks(int(tc[0]), int(tc[-1]) + 1, *args)
                 for a, k in zip((e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won), keep):
