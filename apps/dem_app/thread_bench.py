@@ -8,10 +8,12 @@ particle and the final state against one thread's (``identical``: bit for bit). 
 threads governed (below): ``thread_governed_ratio_T`` = governed / forced T, what the governor costs there.
 
 ``--load``: the same again while one busy process (``python -c "while True: pass"``, bounded by a time
-limit of its own and killed by the bench) competes for the cores; there each round runs 1 thread, T
+limit of its own and killed by the bench; the rounds start once it has run 0.3 s of CPU) competes for
+the cores; there each round runs 1 thread, T
 threads with the governor (the app's default policy: probe, drop to 1 thread while that is faster) and T
 threads forced. The governed runs keep one governor over the rounds, as an app's engine keeps its own
-(the probe runs once, at the start; then only on a slowdown or, on one thread, after 10 s):
+(the probe runs once, at the start; then a check times the other count only on a slowdown or, on one
+thread, after 10 s):
 ``thread_loaded_ratio_T`` = governed T / 1 thread (median of the rounds), ``thread_loaded_ratio_T_probe`` the
 first round alone (fresh governor, its probe included), ``thread_loaded_ratio_T_forced`` the forced one. A
 governed engine that fell back to one thread still runs the multi-thread chunk layout (its results must not
@@ -37,6 +39,7 @@ from .packing import deposition_scene
 STEPS = {1000: 2000, 10000: 300, 50000: 60}
 ROUNDS = 3
 BUSY_LIMIT_S = 1800.0      # the competing process ends itself after this, whatever happens to the bench
+BUSY_SETTLE_S, BUSY_SETTLE_WAIT_S = 0.3, 5.0    # CPU it has run before the rounds start; the longest wait for it
 
 
 def _forced(backend, threads: int, adaptive: bool = False) -> None:
@@ -83,9 +86,13 @@ def traffic_model(backend) -> dict:
 class BusyProcess:
     """One process spinning on a core (``while True: pass``) until stopped, and at most ``limit_s``.
 
+    ``settle()`` waits until it has run ``BUSY_SETTLE_S`` of CPU (at most ``BUSY_SETTLE_WAIT_S``): a Python
+    start-up takes ~50 ms, more on a loaded box, and the scheduler places a new process before it balances
+    it, so rounds that begin at once would time a box without the competitor.
+
     >>> with BusyProcess(limit_s=30) as busy:
-    ...     busy.proc.poll() is None
-    True
+    ...     busy.settle() >= BUSY_SETTLE_S, busy.proc.poll() is None
+    (True, True)
     >>> busy.proc.returncode is not None
     True
     """
@@ -93,6 +100,22 @@ class BusyProcess:
     def __init__(self, limit_s: float = BUSY_LIMIT_S):
         code = f"import time\nend = time.monotonic() + {float(limit_s)}\nwhile time.monotonic() < end:\n    pass\n"
         self.proc = subprocess.Popen([sys.executable, "-c", code])
+
+    def cpu_seconds(self) -> float:
+        """User + system CPU seconds the process has run (Linux /proc; 0 where that is missing)."""
+        try:
+            with open(f"/proc/{self.proc.pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return 0.0
+
+    def settle(self) -> float:
+        """Wait until the process has competed for ``BUSY_SETTLE_S`` of CPU; returns its CPU seconds."""
+        end = time.monotonic() + BUSY_SETTLE_WAIT_S
+        while (cpu := self.cpu_seconds()) < BUSY_SETTLE_S and time.monotonic() < end and self.proc.poll() is None:
+            time.sleep(0.02)
+        return cpu
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -139,6 +162,8 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
             busy = BusyProcess() if phase == "busy" else None
             governors: dict = {}
             try:
+                if busy is not None:
+                    log(f"busy process: {busy.settle():.2f} s CPU before the rounds start")
                 for r in range(rounds):
                     for c, governed in (runs if r % 2 == 0 else runs[::-1]):
                         if governed and c in governors:

@@ -26,6 +26,7 @@ import os
 import statistics
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numba
 
@@ -98,6 +99,8 @@ class _Tally:
 
 PROBE_ORDER = (0, 1, 1, 0)      # pieces on (T threads, 1 thread): each count's pieces run in pairs
 CLEAR_RATIO = 1.5              # a probe ends early once one count's step is this much faster (after 3 pieces each)
+PROBE_MIN_STEPS = 3            # a probe piece covers at least this many steps (50k: a step is 6-12 ms)
+CHECK_PIECES = 3               # a check times at most this many pieces of the count it tries
 
 
 @dataclass
@@ -105,24 +108,31 @@ class ThreadGovernor:
     """Runs the step on ``threads`` threads while that is clearly faster than one thread, measured now and then.
 
     Warm-up: the first piece (compile / cache load) and then ``warm_s`` of steps on ``threads`` are not timed
-    (a fresh team's first steps run several times slower than later ones). Probe: the next steps alternate
-    between ``threads`` and 1 thread (real steps of the run, none wasted) in pieces of about ``probe_piece_s``,
-    ``threads``, 1, 1, ``threads``, ..., until each count has ``probe_s`` of timing in at least three pieces
-    (just three once one count is 1.5x faster); the decision takes the median, over pairs of neighbouring pieces
-    on different counts, of their ratio (a burst of another process in one piece, or a load that changes over a
-    second, does not decide), the figures reported are each count's median piece. Not timed: the
-    first step after each switch of count (it runs ~15 % slower under load), and a piece in which the neighbour
-    lists were rebuilt (the engine says so: a serial rebuild costs ~8 steps at 10k, and landing in one count's
-    pieces it decided the probe; the same count runs again instead). Only when rebuilds fall in most pieces do
-    they count (they then weigh on both counts alike). ``threads`` wins only if its step is ``margin`` times
-    faster than one thread's: a tie goes to one thread, which leaves a competing process its core. A chosen
-    count runs in pieces of about ``piece_s``.
+    (a fresh team's first steps run several times slower than later ones). Probe (at the start, when nothing is
+    known): the next steps alternate between ``threads`` and 1 thread (real steps of the run, none wasted) in
+    pieces of about ``probe_piece_s`` and at least ``PROBE_MIN_STEPS`` steps, ``threads``, 1, 1, ``threads``,
+    ..., until each count has ``probe_s`` of timing in at least three pieces (just three once one count is 1.5x
+    faster); the decision takes the median, over pairs of neighbouring pieces on different counts, of their
+    ratio (a burst of another process in one piece, or a load that changes over a second, does not decide), the
+    figures reported are each count's median piece. Not timed: the first step after each switch of count (it
+    runs ~15 % slower under load), and a probe piece in which the neighbour lists were rebuilt (the engine says
+    so: a serial rebuild costs ~8 steps at 10k, and landing in one count's pieces it decided the probe; the same
+    count runs again instead). Only when rebuilds fall in most pieces do they count (they then weigh on both
+    counts alike). ``threads`` wins only if its step is ``margin`` times faster than one thread's: a tie goes
+    to one thread, which leaves a competing process its core.
 
-    On ``threads``, a piece (its rebuilds taken off at the probe's estimate of their cost) slower than the
-    probe's 1-thread step or ``slowdown`` times the first piece after the probe starts a new probe; one that
-    keeps the count makes the next such probe wait (1 s, doubling to a minute). On one thread it probes again
-    after ``retry_s`` (doubling up to ``retry_max_s``: the load may have gone). Choosing one thread is logged as
-    a warning with both figures.
+    After a decision the chosen count runs in pieces of ``watch_s``, doubling up to ``piece_s`` (of the
+    probe's step: a step that slows is seen within that many steps), so the run's own steady step is judged
+    within ~``watch_s`` (a probe's short pieces can flatter a count: a competitor the scheduler has not yet
+    moved in). The steady step of the running count is then known, and a check times only
+    the other count against it, in probe pieces: at most ``CHECK_PIECES``, and it ends after the first piece if
+    that says 1 thread (at once: one thread is never slower for a competing process) or says ``threads`` by
+    1.5x. A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's estimate of their
+    cost) is slower than the last 1-thread step measured, or ``slowdown`` times the first run piece after the
+    decision (then a check that keeps the count makes the next such check wait 1 s, doubling to a minute); on
+    1 thread after ``retry_s``, doubling up to ``retry_max_s`` while the answer stays 1 thread (a 2-thread choice
+    that its first run piece sends back to 1 thread does not reset it). Every decision is logged with both
+    figures and its reason; choosing one thread as a warning.
 
     >>> def run(g, cost, left):             # cost: seconds per step on each thread count, no rebuilds
     ...     plan = []
@@ -134,12 +144,14 @@ class ThreadGovernor:
     ...     return plan
     >>> g = ThreadGovernor(threads=2, bodies=10000)
     >>> plan = run(g, {1: 1e-3, 2: 0.6e-3}, 2000)
-    >>> g.chosen, sum(k for t, k in plan if t == 1), plan[-1]   # 1 thread: 3 pieces, 2 settle steps (1.67x: early)
-    (2, 75, (2, 57))
+    >>> g.chosen, sum(k for t, k in plan if t == 1)     # 1 thread: 3 pieces + 2 settle steps (1.67x: early)
+    (2, 75)
+    >>> [k for t, k in plan[-4:]]                        # then run pieces of 0.1 s, doubling to 0.25 s
+    [333, 416, 416, 392]
     >>> g = ThreadGovernor(threads=2, bodies=10000)
     >>> plan = run(g, {1: 1e-3, 2: 0.95e-3}, 2000)            # 5 % faster on two threads: not clearly
     >>> g.chosen, g.decisions[0]["reason"], plan[-1]
-    (1, 'start', (1, 681))
+    (1, 'start', (1, 131))
     >>> ThreadGovernor(threads=2, bodies=300).next_piece(10)     # too small to share
     (1, 10)
     """
@@ -152,11 +164,13 @@ class ThreadGovernor:
     warm_s: float = 0.05
     retry_s: float = 10.0
     retry_max_s: float = 300.0
-    piece_s: float = 1.0
+    watch_s: float = 0.1
+    piece_s: float = 0.25
     adaptive: bool = True
+    clock: Callable[[], float] = field(default=time.monotonic, repr=False)   # seconds; a test's box passes its own
     chosen: int = 0
     decisions: list = field(default_factory=list)
-    _phase: str = field(default="compile", init=False, repr=False)   # compile, warm, probe, run; fixed
+    _phase: str = field(default="compile", init=False, repr=False)   # compile, warm, probe, check, run; fixed
     _reason: str = field(default="start", init=False, repr=False)
     _tally: dict = field(default_factory=dict, init=False, repr=False)
     _aside: list = field(default_factory=list, init=False, repr=False)   # probe pieces holding a rebuild
@@ -167,9 +181,13 @@ class ThreadGovernor:
     _last: int = field(default=0, init=False, repr=False)              # thread count of the last piece
     _settling: bool = field(default=False, init=False, repr=False)
     _warm: float = field(default=0.0, init=False, repr=False)
-    _one: float = field(default=0.0, init=False, repr=False)           # the probe's 1-thread s/step
-    _ref: float = field(default=0.0, init=False, repr=False)           # the probe's s/step of the chosen count
+    _one: float = field(default=0.0, init=False, repr=False)           # the last measured 1-thread s/step
+    _ref: float = field(default=0.0, init=False, repr=False)           # s/step of the chosen count
     _steady: float = field(default=0.0, init=False, repr=False)        # the first run piece's s/step
+    _ones: list = field(default_factory=list, init=False, repr=False)  # s/step of the last 1-thread run pieces
+    _try: int = field(default=0, init=False, repr=False)               # the count a check times
+    _known: float = field(default=0.0, init=False, repr=False)         # the other count's steady s/step
+    _run_s: float = field(default=0.0, init=False, repr=False)         # length of the next run piece
     _rebuild: float = field(default=0.0, init=False, repr=False)       # extra seconds of a rebuild step
     _next_probe: float = field(default=float("inf"), init=False, repr=False)
     _quiet_until: float = field(default=0.0, init=False, repr=False)
@@ -191,11 +209,11 @@ class ThreadGovernor:
             return self.threads, 1
         if self._phase == "warm":
             return self.threads, min(left, self._steps.get(self.threads, 2))
-        if self._phase == "probe":
-            want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]]
+        if self._phase in ("probe", "check"):
+            want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]] if self._phase == "probe" else self._try
             self._settling = want != self._last
             return want, 1 if self._settling else min(left, self._steps.get(want, 2))
-        return self.chosen, min(left, max(2, int(self.piece_s / max(self._ref, 1e-6))))
+        return self.chosen, min(left, max(PROBE_MIN_STEPS, int(self._run_s / max(self._ref, 1e-6))))
 
     def record(self, threads: int, steps: int, seconds: float, rebuilds: int = 0) -> None:
         """Time of one piece and how many neighbour-list rebuilds it held; probes and watches for slowdowns."""
@@ -208,20 +226,23 @@ class ThreadGovernor:
             self._warm += seconds
             self._steps = {self.threads: self._piece_steps(per), 1: self._piece_steps(per)}
             if self._warm >= self.warm_s:
-                self._start_probe("start")
-        elif self._phase == "probe":
+                self._start("probe", "start")
+        elif self._phase in ("probe", "check"):
             if self._settling:
                 self._settling = False
                 return
-            self._probe_piece(threads, steps, seconds, rebuilds)
+            if self._phase == "probe":
+                self._probe_piece(threads, steps, seconds, rebuilds)
+            else:
+                self._check_piece(steps, seconds, rebuilds)
         else:
             self._watch(steps, seconds, rebuilds)
 
     def _piece_steps(self, per: float) -> int:
-        return max(1, min(4096, int(self.probe_piece_s / per))) if per > 0 else 2
+        return max(PROBE_MIN_STEPS, min(4096, int(self.probe_piece_s / per))) if per > 0 else 2
 
-    def _start_probe(self, reason: str) -> None:
-        self._phase, self._reason, self._pos = "probe", reason, 0
+    def _start(self, phase: str, reason: str, tried: int = 0, known: float = 0.0) -> None:
+        self._phase, self._reason, self._pos, self._try, self._known = phase, reason, 0, tried, known
         self._tally, self._aside, self._with_rebuilds, self._sequence = {}, [], False, []
 
     def _probe_piece(self, threads: int, steps: int, seconds: float, rebuilds: int) -> None:
@@ -244,7 +265,20 @@ class ThreadGovernor:
             return
         ratio = self._paired_ratio()
         if min(par.seconds, one.seconds) >= self.probe_s or max(ratio, 1 / ratio) >= CLEAR_RATIO:
-            self._decide(par, one, ratio)
+            self._decide(par.per_step(), one.per_step(), ratio, par.per, one.per)
+
+    def _check_piece(self, steps: int, seconds: float, rebuilds: int) -> None:
+        """A piece on the count a check tries, against the running count's steady step (both with their rebuilds
+        taken off at the same estimate, so a rebuild weighs alike on either)."""
+        tally = self._tally.setdefault(self._try, _Tally())
+        tally.add(steps, max(0.0, seconds - rebuilds * self._rebuild))
+        self._steps[self._try] = self._piece_steps(seconds / max(1, steps))
+        tried = tally.per_step()
+        ratio = tried / self._known if self._try > 1 else self._known / tried      # parallel / one thread
+        if ratio >= 1.0 or ratio * CLEAR_RATIO <= 1.0 or tally.pieces >= CHECK_PIECES or tally.seconds >= self.probe_s:
+            par, one = (tried, self._known) if self._try > 1 else (self._known, tried)
+            known = [round(1e3 * self._known, 4)]
+            self._decide(par, one, ratio, tally.per if self._try > 1 else known, known if self._try > 1 else tally.per)
 
     def _paired_ratio(self) -> float:
         """Median over pairs of neighbouring pieces on different counts of parallel / one-thread s/step: the
@@ -259,49 +293,55 @@ class ThreadGovernor:
             i += 2
         return statistics.median(ratios) if ratios else 1.0
 
-    def _decide(self, par_t: _Tally, one_t: _Tally, ratio: float) -> None:
-        par, one = par_t.per_step(), one_t.per_step()
-        before = self.chosen
+    def _decide(self, par: float, one: float, ratio: float, par_pieces: list, one_pieces: list) -> None:
+        before, kind = self.chosen, self._phase
         self.chosen = self.threads if ratio * self.margin < 1.0 else 1
-        self._one, self._ref, self._steady = one, (par if self.chosen > 1 else one), 0.0
+        self._one, self._ref, self._steady, self._ones = one, (par if self.chosen > 1 else one), 0.0, []
         extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
         if extra:
             self._rebuild = max(0.0, sum(extra) / len(extra))
-        now = time.monotonic()
+        now = self.clock()
         confirmed = self._reason == "slowdown" and self.chosen == before
         self._gap = min(60.0, max(1.0, 2 * self._gap)) if confirmed else 0.0
         self._quiet_until = now + self._gap
         event = {"time": time.time(), "threads": self.threads, "ms_per_step_parallel": 1e3 * par,
                  "ms_per_step_one": 1e3 * one, "paired_ratio": ratio, "chosen": self.chosen, "reason": self._reason,
-                 "ms_pieces_parallel": [round(1e3 * x, 4) for x in par_t.per],
-                 "ms_pieces_one": [round(1e3 * x, 4) for x in one_t.per], "rebuild_pieces_not_timed": len(self._aside),
-                 "ms_rebuild": 1e3 * self._rebuild}
+                 "kind": kind, "ms_pieces_parallel": [round(1e3 * x, 4) for x in par_pieces] if kind == "probe"
+                 else list(par_pieces) if self._try == 1 else [round(1e3 * x, 4) for x in par_pieces],
+                 "rebuild_pieces_not_timed": len(self._aside), "ms_rebuild": 1e3 * self._rebuild}
+        event["ms_pieces_one"] = (list(one_pieces) if kind == "check" and self._try > 1
+                                  else [round(1e3 * x, 4) for x in one_pieces])
         self.decisions.append(event)
-        self._phase, self._tally, self._aside, self._sequence = "run", {}, [], []
+        self._phase, self._tally, self._aside, self._sequence, self._run_s = "run", {}, [], [], self.watch_s
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         if self.chosen == 1:
             self._next_probe = now + self._retry
             how = "slower than" if par >= one else f"not {self.margin:g}x faster than"
-            log.warning("DEM step on %d threads took %.3g ms, %s on 1 thread (%.3g ms; load average %.1f, %s): "
-                        "running on 1 thread, probing again in %.0f s", self.threads, 1e3 * par, how, 1e3 * one,
-                        load, wait_policy(), self._retry)
+            log.warning("DEM step on %d threads took %.3g ms, %s on 1 thread (%.3g ms; %s %s; load average %.1f, "
+                        "%s): running on 1 thread, trying %d again in %.0f s", self.threads, 1e3 * par, how,
+                        1e3 * one, self._reason, kind, load, wait_policy(), self.threads, self._retry)
             self._retry = min(self.retry_max_s, 2 * self._retry)
         else:
             self._next_probe = float("inf")
-            self._retry = self.retry_s
-            log.info("DEM step on %d threads: %.3g ms against %.3g ms on 1 thread (%.2fx)", self.threads, 1e3 * par,
-                     1e3 * one, one / par)
+            log.info("DEM step on %d threads: %.3g ms against %.3g ms on 1 thread (%.2fx; %s %s)", self.threads,
+                     1e3 * par, 1e3 * one, one / par, self._reason, kind)
 
     def _watch(self, steps: int, seconds: float, rebuilds: int) -> None:
-        now = time.monotonic()
-        if self.chosen == 1:
-            if now >= self._next_probe:
-                self._start_probe("retry")
-            return
-        if seconds < self.probe_piece_s:        # too short to judge (e.g. a call of one step)
-            return
+        now = self.clock()
+        self._run_s = min(self.piece_s, 2 * self._run_s)
+        judged = seconds >= self.probe_piece_s and steps >= PROBE_MIN_STEPS   # not e.g. a call of one step
         per = (seconds - rebuilds * self._rebuild) / max(1, steps)
+        if self.chosen == 1:
+            if judged:
+                self._ones = (self._ones + [per])[-3:]
+            if now >= self._next_probe:
+                self._start("check", "retry", self.threads, statistics.median(self._ones) if self._ones else self._one)
+            return
+        if not judged:
+            return
         if not self._steady:
             self._steady = per
-        if (per > self._one or per > self.slowdown * self._steady) and now >= self._quiet_until:
-            self._start_probe("slowdown")
+        if per > self._one or (per > self.slowdown * self._steady and now >= self._quiet_until):
+            self._start("check", "slowdown", 1, per)
+        else:
+            self._retry = self.retry_s          # the parallel step holds: a later fall-back retries soon again

@@ -148,10 +148,16 @@ class _Box:
     as the bench does between rounds (so the rebuilds fall on the same steps again)."""
 
     def __init__(self, cost: dict, every: int = 0, rebuild: float = 0.0, switch: float = 0.0, cold: int = 0,
-                 first: int = 0, burst: tuple = (-1, 0.0)):
+                 first: int = 0, burst: tuple = (-1, 0.0), change: tuple = (float("inf"), None)):
         self.cost, self.every, self.rebuild, self.switch, self.cold = dict(cost), every, rebuild, switch, cold
         self.first, self.burst = first, burst          # burst: (step, seconds) another process takes then
-        self.step, self.last, self.parallel_steps = 0, None, 0
+        self.change = change                           # (box second, cost from then on)
+        self.step, self.last, self.parallel_steps, self.now = 0, None, 0, 0.0
+        self.pieces = []                               # (threads, steps, box second at its start) of every piece
+
+    def clock(self) -> float:
+        """The box's own seconds, for a governor made with ``clock=box.clock``."""
+        return self.now
 
     def restore(self) -> None:
         self.step = 0
@@ -160,6 +166,9 @@ class _Box:
         spent = 0.0
         while steps:
             t, k = g.next_piece(steps)
+            if self.now >= self.change[0] and self.change[1] is not None:
+                self.cost, self.change = dict(self.change[1]), (float("inf"), None)
+            self.pieces.append((t, k, self.now))
             first, self.step = self.step, self.step + k
             rebuilds = 0                           # steps first, first + every, ... (0-based) rebuild
             if self.every:
@@ -171,6 +180,7 @@ class _Box:
                 seconds += 9 * cold * self.cost[t]
                 self.parallel_steps += k
             self.last = t
+            self.now += seconds
             g.record(t, k, seconds, rebuilds)
             spent += seconds
             steps -= k
@@ -264,6 +274,76 @@ def test_rebuilds_in_most_probe_pieces_count_for_both():
     g = ThreadGovernor(2, 10000)
     _Box({1: 1.2e-3, 2: 0.65e-3}, every=5, rebuild=2e-3).call(g, 3000)
     assert g.chosen == 2 and len(g.decisions) == 1
+
+
+def _steps_on(box: _Box, threads: int, since: int = 0) -> int:
+    return sum(k for t, k, _ in box.pieces[since:] if t == threads)
+
+
+def test_a_retry_on_one_thread_times_only_the_parallel_pieces_and_falls_back_at_once():
+    """Loaded (2 threads 2.4, 1 thread 1.6 ms/step): the retry after 10 s knows the steady 1-thread step from the
+    run and times only 2-thread pieces; the first is slower, so it falls back at once. Known answer: the settle
+    step and one 20 ms piece of 8 steps on 2 threads (the full probe it replaces ran >= 0.1 s, 42+ steps, on each
+    count), no 1-thread piece re-timed, and the next retry 20 s later."""
+    box = _Box({1: 1.6e-3, 2: 2.4e-3})
+    g = ThreadGovernor(2, 10000, clock=box.clock)
+    box.call(g, 2000)
+    assert g.chosen == 1 and [d["reason"] for d in g.decisions] == ["start"]
+    since = len(box.pieces)
+    box.call(g, int(12.0 / 1.6e-3))                            # crosses the retry at 10 s
+    d = g.decisions[-1]
+    assert [x["reason"] for x in g.decisions] == ["start", "retry"] and d["kind"] == "check" and g.chosen == 1
+    assert d["ms_pieces_parallel"] == [pytest.approx(2.4)] and d["ms_pieces_one"] == [pytest.approx(1.6)]
+    assert _steps_on(box, 2, since) == 1 + 8
+    box.call(g, int(15.0 / 1.6e-3))                            # 27 s: the next retry waits 20 s
+    assert len(g.decisions) == 2
+    box.call(g, int(8.0 / 1.6e-3))
+    assert [x["reason"] for x in g.decisions] == ["start", "retry", "retry"]
+
+
+def test_a_retry_takes_the_threads_back_once_the_load_has_gone():
+    """The competitor leaves at 5 s (1 thread 1.6 -> 1.2, 2 threads 2.4 -> 0.65 ms/step): the retry compares
+    2-thread pieces with the 1-thread run's own steady step since then (1.2, not the probe's 1.6) and, 1.85x
+    faster after one piece, takes 2 threads, which then hold."""
+    box = _Box({1: 1.6e-3, 2: 2.4e-3}, change=(5.0, {1: 1.2e-3, 2: 0.65e-3}))
+    g = ThreadGovernor(2, 10000, clock=box.clock)
+    box.call(g, int(12.0 / 1.2e-3))
+    d = g.decisions[-1]
+    assert [x["reason"] for x in g.decisions] == ["start", "retry"] and g.chosen == 2
+    assert d["ms_pieces_one"] == [pytest.approx(1.2)] and d["ms_pieces_parallel"] == [pytest.approx(0.65)]
+    box.call(g, int(20.0 / 0.65e-3))
+    assert len(g.decisions) == 2 and g.chosen == 2
+
+
+def test_a_slowdown_on_both_counts_is_checked_with_one_single_thread_piece():
+    """Idle 10k (1.2 / 0.65 ms/step), then from 2 s another tenant slows both counts 1.4x: the 2-thread run piece
+    is 1.4x its first, so a check times 1 thread against it; one piece (16 steps) says 2 threads by 1.85x and
+    ends it (the full re-probe it replaces timed >= 3 pieces, 0.1 s, on each count). The check that kept the
+    count makes the new step the steady one: no further check."""
+    box = _Box({1: 1.2e-3, 2: 0.65e-3}, change=(2.0, {1: 1.68e-3, 2: 0.91e-3}))
+    g = ThreadGovernor(2, 10000, clock=box.clock)
+    box.call(g, 2000)
+    since = len(box.pieces)
+    box.call(g, int(10.0 / 0.91e-3))
+    d = g.decisions[-1]
+    assert [x["reason"] for x in g.decisions] == ["start", "slowdown"] and d["kind"] == "check" and g.chosen == 2
+    assert d["ms_pieces_one"] == [pytest.approx(1.68)] and _steps_on(box, 1, since) == 1 + 16
+
+
+def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece():
+    """The 50k bench: the probe sees 2 threads at 5.7 against 1 thread at 10.6 ms/step, then (0.35 s in) the
+    competitor gets its core and 2 threads take 12.4. Run pieces are 0.1 s, doubling to 0.25 s of the probe's
+    step, so the slow step is seen after at most 0.25 / 5.7e-3 = 43 steps; a check of one 1-thread piece,
+    faster, falls back at once. Over the bench's five 60-step rounds (one governor) the median round is then on
+    1 thread: 1.00x the forced 1-thread rounds. (The old governor ran 73 steps at 12.4 here, its 1 s pieces cut
+    only by the bench's 60-step calls, up to 175 in a longer call; its second round 1.17x, this one's 1.12x.)"""
+    box = _Box({1: 10.6e-3, 2: 5.7e-3}, change=(0.35, {1: 10.6e-3, 2: 12.4e-3}))
+    g = ThreadGovernor(2, 50000, clock=box.clock)
+    governed = _bench_rounds(g, box, steps=60)
+    assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 2), ("slowdown", 1)]
+    slow = [k for t, k, at in box.pieces if t == 2 and at >= 0.35]
+    assert max(slow) <= 43 and sum(slow) <= 1 + 43             # + a round's untimed first step
+    assert sorted(governed)[2] / 10.6e-3 == pytest.approx(1.0)
 
 
 def test_small_scenes_stay_on_one_thread():
