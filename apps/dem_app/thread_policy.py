@@ -271,14 +271,18 @@ class ThreadGovernor:
         """A piece on the count a check tries, against the running count's steady step (both with their rebuilds
         taken off at the same estimate, so a rebuild weighs alike on either)."""
         tally = self._tally.setdefault(self._try, _Tally())
-        tally.add(steps, max(0.0, seconds - rebuilds * self._rebuild))
+        tally.add(steps, self._net(seconds, rebuilds))
         self._steps[self._try] = self._piece_steps(seconds / max(1, steps))
-        tried = tally.per_step()
+        tried = max(tally.per_step(), 1e-12)
         ratio = tried / self._known if self._try > 1 else self._known / tried      # parallel / one thread
         if ratio >= 1.0 or ratio * CLEAR_RATIO <= 1.0 or tally.pieces >= CHECK_PIECES or tally.seconds >= self.probe_s:
             par, one = (tried, self._known) if self._try > 1 else (self._known, tried)
             known = [round(1e3 * self._known, 4)]
             self._decide(par, one, ratio, tally.per if self._try > 1 else known, known if self._try > 1 else tally.per)
+
+    def _net(self, seconds: float, rebuilds: int) -> float:
+        """A piece's seconds without its rebuilds at the probe's estimate (which may take at most half of it)."""
+        return max(0.5 * seconds, seconds - rebuilds * self._rebuild)
 
     def _paired_ratio(self) -> float:
         """Median over pairs of neighbouring pieces on different counts of parallel / one-thread s/step: the
@@ -330,7 +334,7 @@ class ThreadGovernor:
         now = self.clock()
         self._run_s = min(self.piece_s, 2 * self._run_s)
         judged = seconds >= self.probe_piece_s and steps >= PROBE_MIN_STEPS   # not e.g. a call of one step
-        per = (seconds - rebuilds * self._rebuild) / max(1, steps)
+        per = self._net(seconds, rebuilds) / max(1, steps)
         if self.chosen == 1:
             if judged:
                 self._ones = (self._ones + [per])[-3:]
