@@ -148,10 +148,12 @@ class _Box:
     as the bench does between rounds (so the rebuilds fall on the same steps again)."""
 
     def __init__(self, cost: dict, every: int = 0, rebuild: float = 0.0, switch: float = 0.0, cold: int = 0,
-                 first: int = 0, burst: tuple = (-1, 0.0), change: tuple = (float("inf"), None)):
+                 first: int = 0, burst: tuple = (-1, 0.0), change: tuple = (float("inf"), None),
+                 flatter: float = 0.0):
         self.cost, self.every, self.rebuild, self.switch, self.cold = dict(cost), every, rebuild, switch, cold
         self.first, self.burst = first, burst          # burst: (step, seconds) another process takes then
         self.change = change                           # (box second, cost from then on)
+        self.flatter, self.fresh = flatter, 3          # s/step of the first two pieces on T after a 1-thread one
         self.step, self.last, self.parallel_steps, self.now = 0, None, 0, 0.0
         self.pieces = []                               # (threads, steps, box second at its start) of every piece
 
@@ -173,7 +175,9 @@ class _Box:
             rebuilds = 0                           # steps first, first + every, ... (0-based) rebuild
             if self.every:
                 rebuilds = (self.step - 1 - self.first) // self.every - (first - 1 - self.first) // self.every
-            seconds = k * self.cost[t] + rebuilds * self.rebuild + (self.switch if self.last not in (None, t) else 0.0)
+            self.fresh = 0 if t == 1 else self.fresh + 1
+            per = self.flatter if t > 1 and self.flatter and self.fresh <= 2 else self.cost[t]
+            seconds = k * per + rebuilds * self.rebuild + (self.switch if self.last not in (None, t) else 0.0)
             seconds += self.burst[1] if first <= self.burst[0] < self.step else 0.0
             if t > 1:
                 cold = max(0, min(k, self.cold - self.parallel_steps))
@@ -313,6 +317,22 @@ def test_a_retry_takes_the_threads_back_once_the_load_has_gone():
     assert d["ms_pieces_one"] == [pytest.approx(1.2)] and d["ms_pieces_parallel"] == [pytest.approx(0.65)]
     box.call(g, int(20.0 / 0.65e-3))
     assert len(g.decisions) == 2 and g.chosen == 2
+
+
+def test_a_retried_choice_its_first_run_piece_sends_back_keeps_the_retry_interval_doubling():
+    """Loaded (2 threads 2.4, 1 thread 1.6 ms/step), but the first two pieces on 2 threads after a 1-thread one run
+    at 0.65 (a competitor not yet moved in): the retry at 10 s takes 2 threads, its first run piece (0.1 s) runs
+    at 2.4, slower than 1 thread, so a check falls back after one piece. That 2-thread choice never held, so the
+    next retry waits 20 s (at 30 s; the same again, then 40 s), not 10 again."""
+    box = _Box({1: 1.6e-3, 2: 2.4e-3}, flatter=0.65e-3)
+    g = ThreadGovernor(2, 10000, clock=box.clock, warm_s=0.0)
+    box.call(g, int(12.0 / 1.6e-3))
+    assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 1), ("retry", 2), ("slowdown", 1)]
+    assert g.decisions[2]["ms_pieces_parallel"] == [pytest.approx(2.4)]
+    box.call(g, int(16.0 / 1.6e-3))                            # 28 s
+    assert len(g.decisions) == 3
+    box.call(g, int(4.0 / 1.6e-3))                             # 32 s
+    assert [(x["reason"], x["chosen"]) for x in g.decisions][3:] == [("retry", 2), ("slowdown", 1)]
 
 
 def test_a_slowdown_on_both_counts_is_checked_with_one_single_thread_piece():
