@@ -101,6 +101,7 @@ PROBE_ORDER = (0, 1, 1, 0)      # pieces on (T threads, 1 thread): each count's 
 CLEAR_RATIO = 1.5              # a probe ends early once one count's step is this much faster (after 3 pieces each)
 PROBE_MIN_STEPS = 3            # a probe piece covers at least this many steps (50k: a step is 6-12 ms)
 CHECK_PIECES = 3               # a check times at most this many pieces of the count it tries
+SETTLE_ONE = 3                 # untimed steps on 1 thread after a switch from T (its caches warm over ~3 steps)
 
 
 @dataclass
@@ -114,8 +115,10 @@ class ThreadGovernor:
     ..., until each count has ``probe_s`` of timing in at least three pieces (just three once one count is 1.5x
     faster); the decision takes the median, over pairs of neighbouring pieces on different counts, of their
     ratio (a burst of another process in one piece, or a load that changes over a second, does not decide), the
-    figures reported are each count's median piece. Not timed: the first step after each switch of count (it
-    runs ~15 % slower under load), and a probe piece in which the neighbour lists were rebuilt (the engine says
+    figures reported are each count's median piece. Not timed: the first step after a switch to ``threads``
+    (it waits ~15-30 % longer, wall clock only, for the sleeping worker to wake), the first ``SETTLE_ONE`` after
+    a switch to 1 thread (10k: +13, +9, +5 % CPU, the data the other core held coming back), and a probe piece
+    in which the neighbour lists were rebuilt (the engine says
     so: a serial rebuild costs ~8 steps at 10k, and landing in one count's pieces it decided the probe; the same
     count runs again instead). Only when rebuilds fall in most pieces do they count (they then weigh on both
     counts alike). ``threads`` wins only if its step is ``margin`` times faster than one thread's: a tie goes
@@ -144,14 +147,14 @@ class ThreadGovernor:
     ...     return plan
     >>> g = ThreadGovernor(threads=2, bodies=10000)
     >>> plan = run(g, {1: 1e-3, 2: 0.6e-3}, 2000)
-    >>> g.chosen, sum(k for t, k in plan if t == 1)     # 1 thread: 3 pieces + 2 settle steps (1.67x: early)
-    (2, 75)
+    >>> g.chosen, sum(k for t, k in plan if t == 1)     # 1 thread: 3 pieces + 2 x 3 settle steps (1.67x: early)
+    (2, 79)
     >>> [k for t, k in plan[-4:]]                        # then run pieces of 0.1 s, doubling to 0.25 s
-    [333, 416, 416, 392]
+    [333, 416, 416, 388]
     >>> g = ThreadGovernor(threads=2, bodies=10000)
     >>> plan = run(g, {1: 1e-3, 2: 0.95e-3}, 2000)            # 5 % faster on two threads: not clearly
     >>> g.chosen, g.decisions[0]["reason"], plan[-1]
-    (1, 'start', (1, 131))
+    (1, 'start', (1, 125))
     >>> ThreadGovernor(threads=2, bodies=300).next_piece(10)     # too small to share
     (1, 10)
     """
@@ -212,7 +215,7 @@ class ThreadGovernor:
         if self._phase in ("probe", "check"):
             want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]] if self._phase == "probe" else self._try
             self._settling = want != self._last
-            return want, 1 if self._settling else min(left, self._steps.get(want, 2))
+            return want, min(left, (SETTLE_ONE if want == 1 else 1) if self._settling else self._steps.get(want, 2))
         return self.chosen, min(left, max(PROBE_MIN_STEPS, int(self._run_s / max(self._ref, 1e-6))))
 
     def record(self, threads: int, steps: int, seconds: float, rebuilds: int = 0) -> None:

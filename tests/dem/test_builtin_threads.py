@@ -13,7 +13,7 @@ import pytest
 from apps.dem_app.engine import BuiltinBackend
 from apps.dem_app.packing import deposition_scene
 from apps.dem_app.parallel_step import chunk_count, chunk_size
-from apps.dem_app.thread_policy import ThreadGovernor
+from apps.dem_app.thread_policy import SETTLE_ONE, ThreadGovernor
 
 N = 3000          # 8 chunks of 375: several per thread, pairs across chunk and thread boundaries
 WARM = 4000       # the cloud has landed in part: sphere, wall contacts and rebuilds (checked below)
@@ -206,18 +206,26 @@ def test_a_rebuild_or_a_switch_in_the_one_thread_pieces_does_not_decide_the_prob
     a serial rebuild of 12 ms at step 22 of the snapshot and every 79 steps after, and the first step after a
     switch 0.3 ms slower. The old probe (8-step pieces, 20 ms per count) had the rebuild in its 1-thread pieces
     (steps 9-24), read 2.12 against 2.37 ms (the bench: 2.122 against 2.128) and kept 2 threads, 1.28x the 1-thread
-    time (the bench: 1.556x). The rebuild piece is set aside, the switch step not timed, and 2 threads must be
-    1.1x faster to win: one thread, within the bench's 1.1 of the forced 1-thread rounds."""
-    g = ThreadGovernor(2, 10000)
-    box = _Box({1: 1.60e-3, 2: 2.1e-3}, every=79, first=22, rebuild=12e-3, switch=0.3e-3)
-    governed = _bench_rounds(g, box)
-    forced = _bench_rounds(ThreadGovernor(1, 10000), _Box({1: 1.60e-3}, every=79, first=22, rebuild=12e-3))
-    d = g.decisions[0]
-    assert g.chosen == 1 and len(g.decisions) == 1 and d["reason"] == "start"
+    time (the bench: 1.556x). The rebuild piece is set aside, the switch steps not timed, and 2 threads must be
+    1.1x faster to win: one thread, within the bench's 1.1 of the forced 1-thread rounds. (Step 22 now falls in
+    the warm-up; the same box with the rebuilds moved into the first timed 1-thread piece checks the set-aside.)"""
+    for first in (22, None):
+        box = _Box({1: 1.60e-3, 2: 2.1e-3}, every=79, first=22, rebuild=12e-3, switch=0.3e-3)
+        if first is None:                            # the middle of the first timed 1-thread piece of the last run
+            (_, k, _), at = next((p, sum(q[1] for q in pieces[:i])) for i, p in enumerate(pieces)
+                                 if p[0] == 1 and pieces[i - 1][0] == 1)
+            first = at + k // 2
+            box.first = first
+        g = ThreadGovernor(2, 10000)
+        governed = _bench_rounds(g, box)
+        pieces = box.pieces
+        forced = _bench_rounds(ThreadGovernor(1, 10000), _Box({1: 1.60e-3}, every=79, first=first, rebuild=12e-3))
+        d = g.decisions[0]
+        assert g.chosen == 1 and len(g.decisions) == 1 and d["reason"] == "start"
+        assert d["ms_per_step_one"] == pytest.approx(1.60) and d["ms_per_step_parallel"] == pytest.approx(2.1)
+        assert sorted(governed)[2] / sorted(forced)[2] < 1.03           # median of the rounds; measured 1.000
     assert d["rebuild_pieces_not_timed"] >= 1
-    assert d["ms_per_step_one"] == pytest.approx(1.60) and d["ms_per_step_parallel"] == pytest.approx(2.1)
     assert d["ms_rebuild"] == pytest.approx(12.0, rel=0.1)       # the set-aside piece's excess over its count's step
-    assert sorted(governed)[2] / sorted(forced)[2] < 1.03           # median of the rounds; measured 1.000
 
 
 def test_a_tie_goes_to_one_thread(caplog):
@@ -337,7 +345,7 @@ def test_a_retried_choice_its_first_run_piece_sends_back_keeps_the_retry_interva
 
 def test_a_slowdown_on_both_counts_is_checked_with_one_single_thread_piece():
     """Idle 10k (1.2 / 0.65 ms/step), then from 2 s another tenant slows both counts 1.4x: the 2-thread run piece
-    is 1.4x its first, so a check times 1 thread against it; one piece (16 steps) says 2 threads by 1.85x and
+    is 1.4x its first, so a check times 1 thread against it; after 3 settle steps one piece (16 steps) says 2 threads by 1.85x and
     ends it (the full re-probe it replaces timed >= 3 pieces, 0.1 s, on each count). The check that kept the
     count makes the new step the steady one: no further check."""
     box = _Box({1: 1.2e-3, 2: 0.65e-3}, change=(2.0, {1: 1.68e-3, 2: 0.91e-3}))
@@ -347,7 +355,7 @@ def test_a_slowdown_on_both_counts_is_checked_with_one_single_thread_piece():
     box.call(g, int(10.0 / 0.91e-3))
     d = g.decisions[-1]
     assert [x["reason"] for x in g.decisions] == ["start", "slowdown"] and d["kind"] == "check" and g.chosen == 2
-    assert d["ms_pieces_one"] == [pytest.approx(1.68)] and _steps_on(box, 1, since) == 1 + 16
+    assert d["ms_pieces_one"] == [pytest.approx(1.68)] and _steps_on(box, 1, since) == SETTLE_ONE + 16
 
 
 def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece():
@@ -356,7 +364,7 @@ def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece(
     step, so the slow step is seen after at most 0.25 / 5.7e-3 = 43 steps; a check of one 1-thread piece,
     faster, falls back at once. Over the bench's five 60-step rounds (one governor) the median round is then on
     1 thread: 1.00x the forced 1-thread rounds. (The old governor ran 73 steps at 12.4 here, its 1 s pieces cut
-    only by the bench's 60-step calls, up to 175 in a longer call; its second round 1.17x, this one's 1.12x.)"""
+    only by the bench's 60-step calls, up to 175 in a longer call; its second round 1.17x, this one's 1.00x.)"""
     box = _Box({1: 10.6e-3, 2: 5.7e-3}, change=(0.35, {1: 10.6e-3, 2: 12.4e-3}))
     g = ThreadGovernor(2, 50000, clock=box.clock)
     governed = _bench_rounds(g, box, steps=60)
