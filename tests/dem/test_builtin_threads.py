@@ -345,9 +345,9 @@ def test_a_retried_choice_its_first_run_piece_sends_back_keeps_the_retry_interva
 
 def test_a_slowdown_on_both_counts_is_checked_with_one_single_thread_piece():
     """Idle 10k (1.2 / 0.65 ms/step), then from 2 s another tenant slows both counts 1.4x: the 2-thread run piece
-    is 1.4x its first, so a check times 1 thread against it; after 3 settle steps one piece (16 steps) says 2 threads by 1.85x and
-    ends it (the full re-probe it replaces timed >= 3 pieces, 0.1 s, on each count). The check that kept the
-    count makes the new step the steady one: no further check."""
+    is 1.4x its first, so a check times 1 thread against it; after 3 settle steps one piece (16 steps) says 2
+    threads by 1.85x and ends it (the full re-probe it replaces timed >= 3 pieces, 0.1 s, on each count). The
+    check that kept the count makes the new step the steady one: no further check."""
     box = _Box({1: 1.2e-3, 2: 0.65e-3}, change=(2.0, {1: 1.68e-3, 2: 0.91e-3}))
     g = ThreadGovernor(2, 10000, clock=box.clock)
     box.call(g, 2000)
