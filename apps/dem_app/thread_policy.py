@@ -128,7 +128,9 @@ class ThreadGovernor:
     probe's step: a step that slows is seen within that many steps), so the run's own steady step is judged
     within ~``watch_s`` (a probe's short pieces can flatter a count: a competitor the scheduler has not yet
     moved in). The steady step of the running count is then known, and a check times only
-    the other count against it, in probe pieces: at most ``CHECK_PIECES``, and it ends after the first piece if
+    the other count against it (the median of its last three run pieces; the last alone after a jump of
+    1.5x), in probe pieces: at most
+    ``CHECK_PIECES``, and it ends after the first piece if
     that says 1 thread (at once: one thread is never slower for a competing process) or says ``threads`` by
     1.5x. A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's estimate of their
     cost) is slower than the last 1-thread step measured, or ``slowdown`` times the first run piece after the
@@ -188,6 +190,7 @@ class ThreadGovernor:
     _ref: float = field(default=0.0, init=False, repr=False)           # s/step of the chosen count
     _steady: float = field(default=0.0, init=False, repr=False)        # the first run piece's s/step
     _ones: list = field(default_factory=list, init=False, repr=False)  # s/step of the last 1-thread run pieces
+    _pars: list = field(default_factory=list, init=False, repr=False)  # and of the last run pieces on ``threads``
     _try: int = field(default=0, init=False, repr=False)               # the count a check times
     _known: float = field(default=0.0, init=False, repr=False)         # the other count's steady s/step
     _run_s: float = field(default=0.0, init=False, repr=False)         # length of the next run piece
@@ -303,7 +306,7 @@ class ThreadGovernor:
     def _decide(self, par: float, one: float, ratio: float, par_pieces: list, one_pieces: list) -> None:
         before, kind = self.chosen, self._phase
         self.chosen = self.threads if ratio * self.margin < 1.0 else 1
-        self._one, self._ref, self._steady, self._ones = one, (par if self.chosen > 1 else one), 0.0, []
+        self._one, self._ref, self._steady, self._ones, self._pars = one, (par if self.chosen > 1 else one), 0.0, [], []
         extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
         if extra:
             self._rebuild = max(0.0, sum(extra) / len(extra))
@@ -348,7 +351,12 @@ class ThreadGovernor:
             return
         if not self._steady:
             self._steady = per
+        self._pars = (self._pars + [per])[-3:]
         if per > self._one or (per > self.slowdown * self._steady and now >= self._quiet_until):
-            self._start("check", "slowdown", 1, per)
+            # a piece picked for being slow overstates the step (a one-off burst would send an idle box to one
+            # thread for 10 s): a small excess is judged by the median of the last pieces, a jump of 1.5x (a
+            # competitor moved in) by the piece itself
+            before = statistics.median(self._pars[:-1]) if len(self._pars) > 1 else per
+            self._start("check", "slowdown", 1, per if per >= CLEAR_RATIO * before else statistics.median(self._pars))
         else:
             self._retry = self.retry_s          # the parallel step holds: a later fall-back retries soon again

@@ -358,6 +358,19 @@ def test_a_slowdown_on_both_counts_is_checked_with_one_single_thread_piece():
     assert d["ms_pieces_one"] == [pytest.approx(1.68)] and _steps_on(box, 1, since) == SETTLE_ONE + 16
 
 
+def test_a_one_off_burst_in_a_run_piece_does_not_send_the_run_to_one_thread():
+    """2 threads 1.3x faster (0.92 against 1.2 ms/step); another process takes 70 ms inside one 0.25 s run piece,
+    which then reads 1.18 ms/step, 1.28x its first: a check. Against that piece alone one thread (1.2) would
+    not be 1.1x slower and the run would go to one thread for 10 s; against the median of the last three
+    pieces (0.92) 2 threads stay, the known answer."""
+    box = _Box({1: 1.2e-3, 2: 0.92e-3}, burst=(1500, 70e-3))
+    g = ThreadGovernor(2, 10000, clock=box.clock)
+    box.call(g, 5000)
+    d = g.decisions[-1]
+    assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 2), ("slowdown", 2)] and g.chosen == 2
+    assert d["ms_per_step_parallel"] == pytest.approx(0.92)
+
+
 def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece():
     """The 50k bench: the probe sees 2 threads at 5.7 against 1 thread at 10.6 ms/step, then (0.35 s in) the
     competitor gets its core and 2 threads take 12.4. Run pieces are 0.1 s, doubling to 0.25 s of the probe's
