@@ -224,8 +224,9 @@ def format_rows(rows: list[dict], metrics: dict, tag: str) -> str:
                      f"{r['ms_per_step']:8.3f} {r['contacts_per_particle']:6.3f} {same:>16} "
                      f"{r['loadavg_after'][0]:5.2f}")
         for d in r["governor_decisions"]:
-            lines.append(f"{'':>16}governor ({d['reason']}): {d['threads']} threads {d['ms_per_step_parallel']:.3f} "
-                         f"ms/step, 1 thread {d['ms_per_step_one']:.3f} -> {d['chosen']} thread(s); "
+            lines.append(f"{'':>16}governor ({d['reason']} {d.get('kind', 'probe')}): {d['threads']} threads "
+                         f"{d['ms_per_step_parallel']:.3f} ms/step, 1 thread {d['ms_per_step_one']:.3f} -> "
+                         f"{d['chosen']} thread(s); "
                          f"{d['rebuild_pieces_not_timed']} piece(s) with a rebuild not timed")
     for key in sorted(metrics):
         if key.endswith(f"_{tag}") and key.startswith(("thread_", "serial_", "bytes_", "working_")):
