@@ -14,7 +14,7 @@ from .bond_kernels import initial_bonds
 from .diagnostics import unbalanced_ratio
 from .scene import DOF_LETTERS, Scene, check_supported
 from .parallel_step import PB_W, chunk_size, pair_layout
-from .steploop import run_steps
+from .steploop import ST_THREAD, run_steps
 from .ties import TieHost
 from .thread_policy import ThreadGovernor, resolve_threads
 
@@ -110,6 +110,7 @@ class BuiltinBackend(TieHost, Backend):
         self.flags[K.F_DAMP] = eng.damping != 0
         self.energy = np.zeros(4)
         self.status = np.zeros(4)
+        self.stamps = np.zeros((0, ST_THREAD), np.int64)     # cycle stamps per step when rows > 0 (steploop)
         self.counters = np.zeros(3, np.int64)      # steps, neighbour-list rebuilds, bonds broken since
         self._setup_bonds(scene)
         self._setup_ties(auto_dt=eng.dt is None)
@@ -326,7 +327,7 @@ class BuiltinBackend(TieHost, Backend):
             self.start, self.pbuf, self.idx, self.jstart, self.slot, self.wcand, self.wstart, self.waxis, self.wpos,
             self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes, self.node_vel, self.nodes_ref,
             self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m, self.node_f, self.bij, self.bf,
-            self.bstart, self.status, self.counters, self.tie_k, self.tie_target)
+            self.bstart, self.status, self.counters, self.tie_k, self.tie_target, self.stamps)
 
     def _raise_instability(self) -> None:
         code, stp, body, value = int(self.status[0]), int(self.status[1]), int(self.status[2]), self.status[3]

@@ -15,10 +15,15 @@ from numba import njit
 
 from .kernels import (E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_ENERGY, F_FACETS, F_PERIODIC, F_THREADS,
                       F_TIES, F_WALLS, OK, P_DT, P_SKIN, build_sphere_pairs, wall_candidates)
-from .parallel_step import (body_chunks, body_phase, chunk_count, pair_chunks, pair_layout, pair_phase,
+from .parallel_step import (body_chunks, body_phase, chunk_count, cycles, pair_chunks, pair_layout, pair_phase,
                             chunk_costs, share_chunks, update_speeds)
 from .facet_kernels import build_facet_pairs, facet_forces
 from .bond_kernels import bond_forces, compact_bonds
+
+# columns of run_steps' ``stamps``: step start, rebuilt (0 / 1), master before / after region A, before / after
+# region B, step end; then thread t's region A start, end, region B start, end at ST_THREAD + 4 t
+ST_STEP, ST_REBUILT, ST_A0, ST_A1, ST_B0, ST_B1, ST_END, ST_THREAD = range(8)
+
 
 @njit(cache=True, error_model="numpy")
 def tie_forces(pos, force, tie_k, tie_target):
@@ -63,12 +68,14 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
               mat, young, pois, tanphi, params, flags, h, velgrad, energy, pos_ref, h_ref,
               pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
               nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, bij, bf, bstart, status,
-              counters, tie_k, tie_target):
+              counters, tie_k, tie_target, stamps):
     """Advance ``nsteps`` on flags[F_THREADS] threads (at most numba.get_num_threads(), set by the caller),
     in chunks of flags[F_CHUNK] spheres.
     ``status`` (4,) gets (code, step, body, value); ``counters`` (3,) counts steps, neighbour-list rebuilds
     and bonds broken since the last rebuild (each forces one); ``tie_k`` (n,) and ``tie_target`` (n, 3) are
-    the penalty springs of :func:`tie_forces` (used when flags[F_TIES]). Returns the (possibly reallocated) pair, layout, candidate and bond arrays."""
+    the penalty springs of :func:`tie_forces` (used when flags[F_TIES]). ``stamps`` (S, ST_THREAD + 4 T) int64,
+    S > 0: cycle stamps of step s into row s % S (``ST_*`` columns, then each thread's start / end of regions A and
+    B; loop_account.py reads them); S = 0 records nothing. Returns the (possibly reallocated) pair, layout, candidate and bond arrays."""
     dt = params[P_DT]
     skin = params[P_SKIN]
     walls = flags[F_WALLS] != 0
@@ -91,7 +98,13 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     for i in range(n):
         d = (pos[i, 0] - pos_ref[i, 0]) ** 2 + (pos[i, 1] - pos_ref[i, 1]) ** 2 + (pos[i, 2] - pos_ref[i, 2]) ** 2
         dmax = max(dmax, d)
+    rec = stamps.shape[0] > 0 and stamps.shape[1] >= ST_THREAD + 4 * nt
+    row = 0
     for s in range(nsteps):
+        if rec:
+            row = s % stamps.shape[0]
+            stamps[row, ST_STEP] = cycles()
+            stamps[row, ST_REBUILT] = 0
         # neighbour lists are valid while no two bodies can have closed the skin
         need = start.shape[0] != n + 1 or counters[2] != 0
         if not need:
@@ -125,15 +138,25 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             pos_ref[:] = pos
             h_ref[:] = h
             counters[1] += 1
+            if rec:
+                stamps[row, ST_REBUILT] = 1
         energy[E_CONTACT] = 0.0
         if nt > 1:
             chunk_costs(n, cs, start, wstart, sti, cost)
             share_chunks(nt, cost, speed, tc, tb)
+            if rec:
+                stamps[row, ST_A0] = cycles()
             pair_phase(nt, tc, tb, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt,
                        flags, ech, sti, tt)
         else:
+            if rec:
+                stamps[row, ST_A0] = tt[0, 0] = cycles()
             pair_chunks(0, nch, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
                         ech, sti)
+            if rec:
+                tt[0, 1] = cycles()
+        if rec:
+            stamps[row, ST_A1] = cycles()
         code, b1, b2 = _first_failure(sti, no_value)
         if code != OK:
             _report(status, code, counters[0], b1, b2)
@@ -149,15 +172,27 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
                          node_f, dt, flags, energy)
         if flags[F_TIES] != 0:
             tie_forces(pos, force, tie_k, tie_target)
+        if rec:
+            stamps[row, ST_B0] = cycles()
         if nt > 1:
             body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                        params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
                        wks, wmu, wfs, won, ech, sti, stv, dch, tt)
+            if rec:
+                stamps[row, ST_B1] = cycles()
             update_speeds(nt, cost, tc, tb, tt, speed)
         else:
+            if rec:
+                tt[0, 2] = cycles()
             body_chunks(0, nch, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                         params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
                         wks, wmu, wfs, won, ech, sti, stv, dch)
+            if rec:
+                stamps[row, ST_B1] = tt[0, 3] = cycles()
+        if rec:
+            for t in range(nt):
+                for a in range(4):
+                    stamps[row, ST_THREAD + 4 * t + a] = tt[t, a]
         code, body, value = _first_failure(sti, stv)
         if code != OK:
             _report(status, code, counters[0], body, value)
@@ -180,5 +215,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         if periodic:
             h[:] = h + dt * (velgrad @ h)
         counters[0] += 1
+        if rec:
+            stamps[row, ST_END] = cycles()
     status[0] = OK
     return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart

@@ -7,6 +7,12 @@ which every thread count runs the same ``steps`` from that snapshot, the order a
 particle and the final state against one thread's (``identical``: bit for bit). The plain phase also runs T
 threads governed (below): ``thread_governed_ratio_T`` = governed / forced T, what the governor costs there.
 
+The plain phase also times the ceiling reference (pair_ceiling.py): T one-thread engines in T processes at once
+(``policy`` ``T procs``; its ms/step is the processes' mean, ``same as 1 thread`` checks their final states),
+interleaved with the other runs. ``thread_pair_ceiling_T`` = T x one-thread time / that per-process time: the
+speedup T cores give this scene when nothing is shared (T for a perfect host); ``thread_pair_fraction_T`` =
+``thread_speedup_T`` / the ceiling: how much of what the host gives the T threads of one engine take.
+
 ``--load``: the same again while one busy process (``python -c "while True: pass"``, bounded by a time
 limit of its own and killed by the bench) competes for the cores; there each round runs 1 thread, T
 threads with the governor (the app's default policy: probe, drop to 1 thread while that is faster) and T
@@ -26,15 +32,19 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from .bench import WARMUP, _loadavg, _tag, contacts_per_particle
 from .packing import deposition_scene
+from .pair_ceiling import IndependentEngines, state_hash
 
 STEPS = {1000: 2000, 10000: 300, 50000: 60}
+PAIR = (1, "procs")        # the run key of the ceiling reference (T processes of one thread each)
 ROUNDS = 3
 BUSY_LIMIT_S = 1800.0      # the competing process ends itself after this, whatever happens to the bench
 
@@ -138,9 +148,19 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
             finals: dict = {}
             busy = BusyProcess() if phase == "busy" else None
             governors: dict = {}
+            tmp = tempfile.TemporaryDirectory()
+            pair = IndependentEngines(top, n, snap, Path(tmp.name)) if phase == "plain" and top > 1 else None
+            if pair is not None:
+                runs = runs + [PAIR]
+                times[PAIR] = []
             try:
                 for r in range(rounds):
                     for c, governed in (runs if r % 2 == 0 else runs[::-1]):
+                        if (c, governed) == PAIR:
+                            per, hashes = pair.run(k)
+                            times[PAIR].append(statistics.mean(per))
+                            finals[PAIR] = hashes
+                            continue
                         if governed and c in governors:
                             backend.governor = governors[c]
                         else:
@@ -153,7 +173,21 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
             finally:
                 if busy is not None:
                     busy.stop()
+                if pair is not None:
+                    pair.close()
+                tmp.cleanup()
             ref = finals[(1, False)][0]
+            pair_row = []
+            if pair is not None:
+                same = all(h == state_hash(ref["pos"], ref["vel"], ref["angvel"]) for h in finals[PAIR])
+                pair_row.append({"engine": "builtin", "N": n, "threads": 1, "phase": phase, "policy": f"{top} procs",
+                             "processes": top, "steps": k, "rounds": rounds,
+                             "ms_per_step": 1e3 * statistics.median(times[PAIR]),
+                             "ms_all": [1e3 * t for t in times[PAIR]], "contacts_per_particle": finals[(1, False)][1],
+                             "loadavg_after": _loadavg(), "warmup_s": warm_s, "governor_decisions": [],
+                             "identical": same, "max_dpos_over_r": 0.0 if same else float("nan"), "max_dvel": 0.0})
+                ceiling = top * statistics.median(times[(1, False)]) / statistics.median(times.pop(PAIR))
+                metrics[f"thread_pair_ceiling_{top}_{tag}"] = ceiling
             for (c, governed), ts in times.items():
                 state, cpp, decisions = finals[(c, governed)]
                 row = {"engine": "builtin", "N": n, "threads": c, "phase": phase,
@@ -162,6 +196,7 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                        "contacts_per_particle": cpp, "loadavg_after": _loadavg(), "warmup_s": warm_s,
                        "governor_decisions": decisions, **_compare(state, ref, backend.rad)}
                 rows.append(row)
+            rows += pair_row
             one = statistics.median(times[(1, False)])
             for (c, governed), ts in times.items():
                 if c == 1:
@@ -177,6 +212,10 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                     metrics[f"thread_loaded_ratio_{c}{'' if governed else '_forced'}_{tag}"] = 1.0 / ratio
                     if governed:
                         metrics[f"thread_loaded_ratio_{c}_probe_{tag}"] = ts[0] / times[(1, False)][0]
+        for c in counts:
+            if f"thread_pair_ceiling_{c}_{tag}" in metrics and f"thread_speedup_{c}_{tag}" in metrics:
+                metrics[f"thread_pair_fraction_{c}_{tag}"] = (metrics[f"thread_speedup_{c}_{tag}"]
+                                                              / metrics[f"thread_pair_ceiling_{c}_{tag}"])
         metrics.update({f"{key}_{tag}": v for key, v in traffic_model(backend).items()})
         log(format_rows([r for r in rows if r["N"] == n], metrics, tag))
     # the headline loaded ratio: the largest N's (the issue's metric name has no size)

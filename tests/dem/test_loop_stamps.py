@@ -1,0 +1,70 @@
+"""Cycle stamps inside the step loop (loop_account.py) and the thread bench's ceiling reference (pair_ceiling.py)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from apps.dem_app.engine import BuiltinBackend
+from apps.dem_app.loop_account import account
+from apps.dem_app.packing import deposition_scene
+from apps.dem_app.pair_ceiling import IndependentEngines, load_snapshot, save_snapshot, state_hash
+from apps.dem_app.steploop import ST_A0, ST_A1, ST_B0, ST_B1, ST_END, ST_REBUILT, ST_STEP, ST_THREAD
+from apps.dem_app.thread_policy import ThreadGovernor
+
+N = 2000
+
+
+def _engine(threads: int) -> BuiltinBackend:
+    b = BuiltinBackend(deposition_scene(N, seed=1)[0])
+    b.governor = ThreadGovernor(threads, N, adaptive=False)
+    return b
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_stamps_follow_the_step_and_change_no_number(threads):
+    plain, stamped = _engine(threads), _engine(threads)
+    plain.step(3000)       # falling: rebuilds every ~75 steps
+    stamped.step(3000)
+    steps = 300
+    stamped.stamps = np.zeros((steps, ST_THREAD + 4 * threads), np.int64)
+    r0 = int(stamped.counters[1])
+    stamped.step(steps)
+    plain.step(steps)
+    for k in ("pos", "vel", "angvel"):
+        assert np.array_equal(getattr(plain, k), getattr(stamped, k))
+    st = stamped.stamps
+    assert st[:, ST_REBUILT].sum() == int(stamped.counters[1]) - r0 > 0     # each rebuild once, in its step
+    order = st[:, [ST_STEP, ST_A0, ST_A1, ST_B0, ST_B1, ST_END]]
+    assert np.all(np.diff(order, axis=1) >= 0) and np.all(st[1:, ST_STEP] >= st[:-1, ST_END])
+    for t in range(threads):
+        a0, a1, b0, b1 = (st[:, ST_THREAD + 4 * t + c] for c in range(4))
+        assert np.all(st[:, ST_A0] <= a0) and np.all(a0 <= a1) and np.all(a1 <= st[:, ST_A1])
+        assert np.all(st[:, ST_B0] <= b0) and np.all(b0 <= b1) and np.all(b1 <= st[:, ST_B1])
+    acc = account(st.astype(float), threads, 0.0)
+    parts = acc["before_A"] + acc["A_region"] + acc["between"] + acc["B_region"] + acc["after_B"]
+    assert acc["A_busy_t0"] <= acc["A_region"] and parts == pytest.approx(acc["step"], rel=0.3)
+
+
+def test_snapshot_files_round_trip_and_refuse_what_is_not_an_array_or_scalar(tmp_path):
+    b = _engine(1)
+    b.step(5)
+    snap = b.snapshot()
+    save_snapshot(snap, tmp_path / "s")
+    back = load_snapshot(tmp_path / "s")
+    assert set(back) == set(snap)
+    assert all(np.array_equal(back[k], v) if isinstance(v, np.ndarray) else back[k] == v for k, v in snap.items())
+    with pytest.raises(ValueError, match="slaves"):
+        save_snapshot({**snap, "slaves": [np.zeros(2)]}, tmp_path / "t")
+
+
+def test_independent_engines_replay_the_one_thread_run_bit_for_bit_and_end(tmp_path):
+    b = _engine(1)
+    b.step(100)
+    snap = b.snapshot()
+    with IndependentEngines(2, N, snap, Path(tmp_path)) as pair:
+        times, hashes = pair.run(40)
+        procs = pair.procs
+    b.restore(snap)
+    b.step(40)
+    assert hashes == [state_hash(b.pos, b.vel, b.angvel)] * 2
+    assert all(t > 0 for t in times) and all(p.poll() is not None for p in procs)
