@@ -138,7 +138,7 @@ def _stencil(nc_a, periodic):
     return -1, 1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")   # see INLINE_WHY
 def find_bond(bij, bstart, i, j):
     """Row of bond (i, j) in the bond list (CSR by i through ``bstart``), or -1."""
     for q in range(bstart[i], bstart[i + 1]):
@@ -147,10 +147,13 @@ def find_bond(bij, bstart, i, j):
     return -1
 
 
+# INLINE_WHY: the search calls _pair_row once per sphere and _fill_pair once per pair; as calls, each
+# increfs and decrefs every array argument (some 40 atomic operations a call on refcounts that both threads
+# of the parallel search share, so the cache lines bounce between the cores). Inlined, numba prunes them.
 CAND_CAP = 16      # candidates a sphere keeps from the search pass for the fill pass; a fuller row searches again
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")   # see INLINE_WHY
 def _fill_pair(i, j, m, rad, frac, periodic, young, pois, tanphi, mat, old_pij, old_pf, old_start, bij, bf, bstart,
                pij, pf):
     """Row m = candidate (i, j): stiffness, friction, image shift, and the shear history of a touching old pair
@@ -198,7 +201,7 @@ def _wrap(x, nc_a, periodic):
     return x if 0 <= x < nc_a else -1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")   # see INLINE_WHY
 def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, order, nc, st, young, pois, tanphi, mat,
               old_pij, old_pf, old_start, bij, bf, bstart, pij, pf, cand):
     """Candidates j > i of sphere i (gap < skin, not an intact bond), in stencil order: the search pass
