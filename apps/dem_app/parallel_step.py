@@ -196,18 +196,6 @@ def _touching(k0, k1, idx, pos, rad, pij, pf, pbuf, slot, h, periodic):
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _add_row(force, torque, i, f0, f1, f2, t0, t1, t2):
-    """Sphere i's row sums (kept in registers along its row) into its force / torque; i -1: no row yet."""
-    if i >= 0:
-        force[i, 0] += f0
-        force[i, 1] += f1
-        force[i, 2] += f2
-        torque[i, 0] += t0
-        torque[i, 1] += t1
-        torque[i, 2] += t2
-
-
-@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, slot, h, velgrad, dt, flags,
                ech):
     """Contact law for the touching pairs idx[q0:q1] of spheres i0..i1 (the chunk): their force / torque from
@@ -225,11 +213,23 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
     cur = -1
     xi0 = xi1 = xi2 = vi0 = vi1 = vi2 = wi0 = wi1 = wi2 = ri = 0.0
     fi0 = fi1 = fi2 = ti0 = ti1 = ti2 = 0.0
-    for q in range(q0, q1):
-        k = idx[q]
-        i = pij[k, 0]
-        if i != cur:
-            _add_row(force, torque, cur, fi0, fi1, fi2, ti0, ti1, ti2)
+    # q == q1 only flushes the last row. The flush is written here, not in a helper: a call (even one LLVM or
+    # numba inlines) increfed and decrefed force and torque per sphere row, 4 atomic operations per sphere and
+    # step on two refcounts every thread of region A shares (their cache lines bounced between the cores)
+    for q in range(q0, q1 + 1):
+        last = q == q1
+        k = idx[q] if not last else 0
+        i = pij[k, 0] if not last else -1
+        if last or i != cur:
+            if cur >= 0:
+                force[cur, 0] += fi0
+                force[cur, 1] += fi1
+                force[cur, 2] += fi2
+                torque[cur, 0] += ti0
+                torque[cur, 1] += ti1
+                torque[cur, 2] += ti2
+            if last:
+                break
             fi0 = fi1 = fi2 = ti0 = ti1 = ti2 = 0.0
             cur = i
             xi0, xi1, xi2 = pos[i, 0], pos[i, 1], pos[i, 2]
@@ -334,7 +334,6 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
                 pbuf[r, 3] = aj * c0
                 pbuf[r, 4] = aj * c1
                 pbuf[r, 5] = aj * c2
-    _add_row(force, torque, cur, fi0, fi1, fi2, ti0, ti1, ti2)
     ech[c, E_CONTACT] = econ
     ech[c, E_FRICTION] = efric
     return OK, -1, -1

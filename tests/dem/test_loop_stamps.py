@@ -40,9 +40,21 @@ def test_stamps_follow_the_step_and_change_no_number(threads):
         a0, a1, b0, b1 = (st[:, ST_THREAD + 4 * t + c] for c in range(4))
         assert np.all(st[:, ST_A0] <= a0) and np.all(a0 <= a1) and np.all(a1 <= st[:, ST_A1])
         assert np.all(st[:, ST_B0] <= b0) and np.all(b0 <= b1) and np.all(b1 <= st[:, ST_B1])
-    acc = account(st.astype(float), threads, 0.0)
-    parts = acc["before_A"] + acc["A_region"] + acc["between"] + acc["B_region"] + acc["after_B"]
-    assert acc["A_busy_t0"] <= acc["A_region"] and parts == pytest.approx(acc["step"], rel=0.3)
+
+
+def test_account_reads_known_stamps():
+    # two threads, every step alike: A forks at 10, thread 0 busy 11..51, thread 1 12..62, master back at 63;
+    # B from 64: thread 0 65..85, thread 1 66..80, master back at 81 + 5; step 0..90; step 1 rebuilds (+400)
+    row = [0, 0, 10, 63, 64, 86, 90, 11, 51, 65, 85, 12, 62, 66, 80]
+    st = np.array([row, row, row], float)
+    st[1, ST_REBUILT] = 1
+    st[1, ST_A0:] += 400
+    acc = account(st, 2, 0.0)
+    assert (acc["step"], acc["before_A"], acc["between"], acc["after_B"]) == (90, 10, 1, 4)
+    assert (acc["A_fork"], acc["A_busy_t0"], acc["A_busy_t1"], acc["A_wait_slower"], acc["A_join"]) == (2, 40, 50, 11, 1)
+    assert (acc["B_fork"], acc["B_busy_sum"], acc["B_wait_slower"], acc["B_join"]) == (2, 34, 5, 1)
+    assert acc["A_slower_share"] == pytest.approx(50 / 45) and acc["rebuilds"] == 1
+    assert acc["rebuild"] == 410 and acc["rebuild_per_step"] == pytest.approx(410 / 3)
 
 
 def test_snapshot_files_round_trip_and_refuse_what_is_not_an_array_or_scalar(tmp_path):
