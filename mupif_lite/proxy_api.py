@@ -44,6 +44,34 @@ def batch_entries(calls: list[tuple] | tuple) -> list[list]:
     return entries
 
 
+def batch_results(entries: list[list], results: list[Any]) -> list[Any]:
+    """A batch's results as the calls return them (getMetadata's dict as :class:`Metadata`)."""
+    return [Metadata.from_dict(r) if m == "getMetadata" and isinstance(r, dict) else r
+            for (m, _, _), r in zip(entries, results)]
+
+
+class Finished:
+    """A call that has run already, held for its ``result()`` (what :meth:`ApplicationCalls.start` gives
+    in-process: there is no other side to compute meanwhile).
+
+    >>> Finished(divmod, 7, 2).result()
+    (3, 1)
+    """
+
+    def __init__(self, fn: Callable[..., Any], *args: Any):
+        self._value: Any = None
+        self._error: BaseException | None = None
+        try:
+            self._value = fn(*args)
+        except Exception as exc:
+            self._error = exc
+
+    def result(self) -> Any:
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
 class ApplicationCalls:
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         raise NotImplementedError
@@ -55,6 +83,12 @@ class ApplicationCalls:
         """Start ``method(*args, **kwargs)`` (an API method, ``batch`` or ``ping``) and return a Future."""
         raise NotImplementedError
 
+    def start(self, method: str, *args: Any) -> Any:
+        """Send ``method(*args)`` (an API method or ``batch``) now; ``.result()`` of what it returns waits for the
+        reply (the call's result, or its error raised). Here: the call runs at once (a remote proxy sends it and
+        returns while the app computes)."""
+        return Finished(self._bound(method), *args)
+
     def _bound(self, method: str) -> Callable[..., Any]:
         if method not in API_METHODS and method not in CONTROL_METHODS:
             raise InvalidInput(f"unknown method {method!r}; the API has: {', '.join(API_METHODS + CONTROL_METHODS)}")
@@ -65,9 +99,7 @@ class ApplicationCalls:
         before it have run). ``calls``: ``[("initialize", {"rows": 3}), ("setField", field),
         ("solveStep", ts), ("getField", "displacement", t)]`` (a trailing dict holds keyword arguments)."""
         entries = batch_entries(calls)
-        results = self._run_batch(entries)
-        return [Metadata.from_dict(r) if m == "getMetadata" and isinstance(r, dict) else r
-                for (m, _, _), r in zip(entries, results)]
+        return batch_results(entries, self._run_batch(entries))
 
     def initialize(self, **params: Any) -> None:
         return self._invoke("initialize", (), params)

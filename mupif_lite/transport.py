@@ -40,7 +40,7 @@ from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .call_frames import OK_MAGIC, call_frame, parse_reply
 from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value, request_frame
 from .mesh import Mesh
-from .proxy_api import ApplicationCalls
+from .proxy_api import ApplicationCalls, batch_entries, batch_results
 from .security import Credentials
 from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmSenderDied, ShmUnavailable, remove_own_segments
 
@@ -414,42 +414,24 @@ class AppProxy(ApplicationCalls):
         frame = self._frames[method] = request_frame(method, self._token)
         return frame
 
+    def start(self, method: str, *args: Any) -> "PendingCall":
+        """Send ``method(*args)`` (an API method or ``batch``) now, packed and sent on this thread, and return at
+        once; its ``result()`` waits for the reply and gives the call's result or raises its error, as the call
+        would. Unlike :meth:`call_async` no worker thread takes the GIL, so the caller's own work runs while the
+        app computes."""
+        if method == "batch":
+            entries = batch_entries(args[0])
+            return PendingCall(self, "batch", (entries,), {}, self.timeouts.get("batch", self.timeout),
+                               lambda results: batch_results(entries, results))
+        self._bound(method)
+        return PendingCall(self, method, args, {}, self.timeouts.get(method, self.timeout))
+
     def _call_with_objects(self, method: str, args: tuple, kwargs: dict[str, Any], timeout: float) -> Any:
         """A request with arrays or objects (fields, time steps, batches of them): a call frame
         (:mod:`mupif_lite.call_frames`), or the codec for what a frame does not carry (a mesh the app does not
         hold yet); shared memory for large arrays, and a resend when the app cannot open our segments or has
-        lost a mesh."""
-        meshes = list(self._mesh_cache)
-        request = {"method": method, "args": list(args), "kwargs": kwargs, "meshes": meshes}
-        if self._token:
-            request["shm"] = self._token  # the app may reply through shared memory when it has the same token
-        sent: set[str] = set()
-        for attempt in range(3):
-            refs: list = []
-            shm = self.node.shm_alloc(refs=refs) if self._shm_ok else None  # arrays travel only in arguments
-            payload = call_frame(method, self._token, request["args"], kwargs, meshes, self._app_has, shm)
-            if payload is None:
-                payload = encode(request, known_meshes=self._app_has, shm=shm, sent_meshes=sent)
-            try:
-                got = self._get(payload, method, timeout)
-            except AppDied:
-                self.node.shm_abandon(refs)
-                raise
-            if got[:4] == VALUE_MAGIC or got[:4] == OK_MAGIC:
-                break
-            reply = self._decode_reply(got, method)
-            error_type = reply["error"].get("type") if "error" in reply else None
-            if error_type == ShmUnavailable.__name__ and self._shm_ok:
-                self.node.shm_abandon(refs)
-                self._shm_ok = False  # the app cannot open our segments (another host or container)
-                continue
-            if error_type == "MeshMissing" and self._app_has:
-                self._app_has.clear()  # the app lost its cache (restarted): resend meshes in full
-                continue
-            break
-        self._app_has.update(sent)  # meshes travel only in arguments (those sent by reference it has already)
-        # the reply is decoded once: a second decode of a shared-memory reply would claim its chunk again
-        return _ok_value(reply) if got[:4] != VALUE_MAGIC and got[:4] != OK_MAGIC else self._reply_value(got, method)
+        lost a mesh (:class:`PendingCall`)."""
+        return PendingCall(self, method, args, kwargs, timeout).result()
 
     def _reply_value(self, got: bytes, method: str) -> Any:
         magic = got[:4]
@@ -463,6 +445,10 @@ class AppProxy(ApplicationCalls):
         return _ok_value(self._decode_reply(got, method))
 
     def _get(self, payload: bytes, method: str, timeout: float) -> bytes:
+        return self._receive(self._send(payload, timeout), method, timeout)
+
+    def _send(self, payload: bytes, timeout: float) -> Any:
+        """Send a request; returns the handler its reply arrives on (:meth:`_receive`)."""
         querier = self._queriers.get(timeout)
         if querier is None and len(self._queriers) < MAX_QUERIERS:
             with self._querier_lock:  # call_async threads: one querier per timeout, none dropped mid-query
@@ -470,10 +456,12 @@ class AppProxy(ApplicationCalls):
                     self.key, timeout=timeout, congestion_control=_BLOCK, consolidation=_NO_CONSOLIDATION)
                 self._queriers[timeout] = querier
         if querier is not None:  # key and options resolved once (~3k fewer instructions per get, callgrind)
-            replies = querier.get(payload=payload)
-        else:  # a caller passing ever new timeouts
-            replies = self.node.session.get(self.key, payload=payload, timeout=timeout, congestion_control=_BLOCK,
-                                            consolidation=_NO_CONSOLIDATION)
+            return querier.get(payload=payload)
+        # a caller passing ever new timeouts
+        return self.node.session.get(self.key, payload=payload, timeout=timeout, congestion_control=_BLOCK,
+                                     consolidation=_NO_CONSOLIDATION)
+
+    def _receive(self, replies: Any, method: str, timeout: float) -> bytes:
         try:
             first = replies.recv()  # one app answers: no need to wait for the query's final message
         except zenoh.ZError:  # the query ended with no reply
@@ -502,6 +490,58 @@ class AppProxy(ApplicationCalls):
 
     def __repr__(self) -> str:
         return f"AppProxy({self.name!r} at {self.key})"
+
+
+class PendingCall:
+    """A request with objects sent to an app and not yet answered (:meth:`AppProxy.start`, and every such call of
+    :meth:`AppProxy.call`): ``result()`` receives and decodes the reply, resending (at most twice) when the app
+    cannot open our shared-memory segments or has lost a mesh."""
+
+    def __init__(self, proxy: AppProxy, method: str, args: tuple, kwargs: dict[str, Any], timeout: float,
+                 finish: Callable[[Any], Any] | None = None):
+        self.proxy, self.method, self.timeout, self.finish = proxy, method, timeout, finish
+        self.meshes = list(proxy._mesh_cache)
+        self.request = {"method": method, "args": list(args), "kwargs": kwargs, "meshes": self.meshes}
+        if proxy._token:
+            self.request["shm"] = proxy._token  # the app may reply through shared memory when it has the same token
+        self.sent: set[str] = set()
+        self._send()
+
+    def _send(self) -> None:
+        p, request = self.proxy, self.request
+        self.refs: list = []
+        shm = p.node.shm_alloc(refs=self.refs) if p._shm_ok else None  # arrays travel only in arguments
+        payload = call_frame(self.method, p._token, request["args"], request["kwargs"], self.meshes, p._app_has, shm)
+        if payload is None:
+            payload = encode(request, known_meshes=p._app_has, shm=shm, sent_meshes=self.sent)
+        self.replies = p._send(payload, self.timeout)
+
+    def result(self) -> Any:
+        p, method = self.proxy, self.method
+        for attempt in range(3):
+            if attempt:
+                self._send()
+            try:
+                got = p._receive(self.replies, method, self.timeout)
+            except AppDied:
+                p.node.shm_abandon(self.refs)
+                raise
+            if got[:4] == VALUE_MAGIC or got[:4] == OK_MAGIC:
+                break
+            reply = p._decode_reply(got, method)
+            error_type = reply["error"].get("type") if "error" in reply else None
+            if error_type == ShmUnavailable.__name__ and p._shm_ok:
+                p.node.shm_abandon(self.refs)
+                p._shm_ok = False  # the app cannot open our segments (another host or container)
+                continue
+            if error_type == "MeshMissing" and p._app_has:
+                p._app_has.clear()  # the app lost its cache (restarted): resend meshes in full
+                continue
+            break
+        p._app_has.update(self.sent)  # meshes travel only in arguments (those sent by reference it has already)
+        # the reply is decoded once: a second decode of a shared-memory reply would claim its chunk again
+        value = _ok_value(reply) if got[:4] != VALUE_MAGIC and got[:4] != OK_MAGIC else p._reply_value(got, method)
+        return value if self.finish is None else self.finish(value)
 
 
 def connect(name: str, node: Node | None = None, wait: float = 10.0, **proxy_options: Any) -> AppProxy:

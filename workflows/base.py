@@ -250,6 +250,22 @@ class Workflow(Application):
         self.timers.record(role, float(out[-1].value))
         return out[:-1]
 
+    def exchange_start(self, role: str, calls: list[tuple]) -> Any:
+        """Send the round trip of ``exchange(role, calls, timed=False)`` now and return at once; the workflow's
+        own work between this and :meth:`exchange_result` runs while the app computes (in-process: the calls
+        have run already)."""
+        try:
+            return self.apps[role].start("batch", calls)
+        except MupifError as exc:
+            raise CouplingFailed(role, self.n, exc) from exc
+
+    def exchange_result(self, role: str, started: Any) -> list[Any]:
+        """The results of :meth:`exchange_start`'s round trip (waits for them); a failure names the app and step."""
+        try:
+            return started.result()
+        except MupifError as exc:
+            raise CouplingFailed(role, self.n, exc) from exc
+
     # --- summary -------------------------------------------------------------------------------------
     def metrics(self) -> dict[str, Any]:
         wall = self.timers.wall

@@ -248,12 +248,8 @@ class ContactCoupling(Workflow):
         self.timers.record("dem", float(state["compute_time"]))
         loaded = np.asarray(dem_out.indices, np.int64)
         f_loaded = np.asarray(dem_out.values, float).reshape(-1, 3)
-        if len(loaded):                       # at the positions the forces were found at: x, all or the DEM's rows
-            local = np.searchsorted(self.ids, loaded)
-            in_x = local if self.motion is None or self.motion["full"] else np.searchsorted(self.dem_rows, local)
-            balance = self._balance(self.x.take(in_x, axis=0), local, f_loaded)
-        else:
-            balance = {"contact_force": 0.0, "force_balance": 0.0, "moment_balance": 0.0}
+        # the positions the forces were found at (x: all, or the DEM's rows before a rebuild changes them)
+        found_at = (self.x, None if self.motion is None or self.motion["full"] else self.dem_rows)
         window_rows: dict[str, Any] = {}
         if int(state["rows_version"]) != self.dem_rows_version:    # the DEM rebuilt its list: its new rows
             new_rows = state.get("rows")
@@ -278,7 +274,14 @@ class ContactCoupling(Workflow):
         probes = self.fem_probes(n)
         calls += probes
         calls += [("solveStep", t), ("getProperty", "step_records", t_state)]
-        fem_out = self.exchange("fem", calls, timed=False)
+        started = self.exchange_start("fem", calls)
+        try:              # while the FEM steps: what the rows take from the detection
+            first = {"step": n, "time": t_state, "contact_energy": float(state["contact_energy"]),
+                     "max_penetration": float(state["max_penetration"]), "contacts": int(state["contact_count"]),
+                     "dissipated": float(state["dissipated_energy"]), "gap": float(state["gap"]),
+                     **self._balance(*found_at, loaded, f_loaded)}
+        finally:          # no call left in flight, whatever happened meanwhile
+            fem_out = self.exchange_result("fem", started)
         rec = fem_out[-1].value
         self.timers.record("fem", float(rec["compute_time"]))
         k = int(rec["steps"])
@@ -295,15 +298,11 @@ class ContactCoupling(Workflow):
             if end in (self.steps, self.stop_at) or checkpointing.run_options(self).due(end):
                 self.exchange("fem", [("finishStep", self.pending_finish)], timed=False)
                 self.pending_finish = None
-        first: dict[str, Any] = {"contact_energy": float(state["contact_energy"]),
-                                 "max_penetration": float(state["max_penetration"]),
-                                 "contacts": int(state["contact_count"]), "dissipated": float(state["dissipated_energy"]),
-                                 "gap": float(state["gap"]), **balance}
-        quiet = {**first, "gap": float("nan")}    # the window's later steps: no contact could start (no detection)
         energy = rec.get("energy")
+        quiet = {**first, "gap": float("nan")}    # the window's later steps: no contact could start (no detection)
         rows = []
         for j in range(k):
-            row = {"step": n + j, "time": (n + j - 1) * self.dt, **(first if j == 0 else quiet)}
+            row = first if j == 0 else {**quiet, "step": n + j, "time": (n + j - 1) * self.dt}
             if energy is not None and not np.isnan(energy[j, 0]):
                 kin, strain, pot = (float(e) for e in energy[j])
                 row.update(kinetic=kin, strain=strain, potential=pot,
@@ -313,13 +312,18 @@ class ContactCoupling(Workflow):
         self.record_probes(rows[0], fem_out[len(calls) - 2 - len(probes):len(calls) - 2])
         return rows
 
-    def _balance(self, r: np.ndarray, rows: np.ndarray, force: np.ndarray) -> dict[str, float]:
+    def _balance(self, x: np.ndarray, x_rows: np.ndarray | None, loaded: np.ndarray, force: np.ndarray
+                 ) -> dict[str, float]:
         """Contact force per body, and the force / moment the contact loads sum to (zero if conservative),
-        from the loaded ``rows``, their positions ``r`` and their ``force`` only (the other rows carry none)."""
-        body = self.body[rows]
-        per_body = np.empty((self.n_bodies, 3))
-        for c in range(3):                     # the sums of np.add.at, in the same order, without its slow path
-            per_body[:, c] = np.bincount(body, force[:, c], minlength=self.n_bodies)
+        from the ``loaded`` nodes (FEM ids) and their ``force`` only (the other nodes carry none), at the positions
+        ``x`` of all surface nodes (``x_rows`` None) or of the surface rows ``x_rows``."""
+        if not len(loaded):
+            return {"contact_force": 0.0, "force_balance": 0.0, "moment_balance": 0.0}
+        rows = np.searchsorted(self.ids, loaded)
+        r = x.take(rows if x_rows is None else np.searchsorted(x_rows, rows), axis=0)
+        # the sums of np.add.at, in the same order (row by row within each body and component), in one pass
+        per_body = np.bincount((3 * self.body[rows, None] + np.arange(3)).ravel(), force.ravel(),
+                               minlength=3 * self.n_bodies).reshape(self.n_bodies, 3)
         scale = max(float(np.abs(force).sum()), 1e-300)
         fx, fy, fz = force[:, 0], force[:, 1], force[:, 2]
         moment = np.empty_like(force)          # r x f, component by component as np.cross forms it
