@@ -17,7 +17,10 @@ the list is due to be rebuilt: see below), detects and returns the contact force
 detection's energy, counts, its compute time and the gap between the bodies in the reply's meta; the FEM
 gets them as ``external_force`` (replace; not sent again while it stays empty), steps to u_{n+1} and
 returns, in one property, the new surface positions, the energies of state n when due, the scene's
-recorded node-set means and its compute time: one round trip per app per step.
+recorded node-set means and its compute time: one round trip per app per step. The FEM batch goes out as soon as
+it is built (it needs only the forces and the window); the workflow's own work on the detection (the force and
+moment balance, the row's detection part) runs while the FEM steps (:meth:`Workflow.exchange_start`): the same
+calls in the same order, so the same numbers, with less of the workflow's Python between the two apps' computes.
 
 While the bodies are apart (no contact force, gap g > 0), no contact can start until the surface nodes
 have moved, relative to each other, by g: the FEM then advances up to ``window_limit`` steps in ONE
