@@ -25,7 +25,7 @@ from .errors import AppDied
 from .registry import module_for
 from .security import ENV_VARS
 from .shm import remove_orphan_segments
-from .transport import AppProxy, Node, default_node
+from .transport import LOCAL_ZENOH_RUNTIME, AppProxy, Node, default_node
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 STOP_GRACE_S = 3.0
@@ -98,6 +98,7 @@ class Launcher:
         for var, _ in ENV_VARS.values():  # the workflow's own credentials, not the environment's: a workflow
             child_env.pop(var, None)      # that is its own local router admits its apps without any
         child_env.update(node.config.credentials.client_env())
+        child_env.setdefault("ZENOH_RUNTIME", LOCAL_ZENOH_RUNTIME)  # one session per app: one Zenoh worker thread
         child_env.update(env or {})
         with open(log_path, "ab") as logf:
             proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

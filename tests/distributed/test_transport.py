@@ -203,6 +203,32 @@ def test_array_calls_and_batches_travel_as_call_frames(run, echo):
     assert call_frame("setField", "", [on_mesh], {}, [], echo._app_has) is not None  # the next call: a frame
 
 
+def _zenoh_threads(pid: int) -> set[str]:
+    names = set()
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            names.add(open(f"/proc/{pid}/task/{task}/comm").read().strip())
+        except OSError:  # a thread that ended meanwhile
+            pass
+    return {n for n in names if n.split("-")[0] in ("app", "acc", "net", "rx", "tx")}
+
+
+def test_launched_apps_run_one_zenoh_worker_unless_the_user_says_otherwise(run, monkeypatch):
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    app = run.start("echo", name=f"echo-rt-{os.getpid()}")
+    assert app.ping() > 0  # serving: its runtime is up
+    threads = _zenoh_threads(run.process(app).proc.pid)  # app-1...: its blocking pool, when used
+    assert "app-0" in threads and not any(n.startswith(("acc-", "net-", "rx-", "tx-")) for n in threads), threads
+    own = run.start("echo", name=f"echo-rt-own-{os.getpid()}", env={"ZENOH_RUNTIME": "()"})  # Zenoh's own pools
+    assert own.ping() > 0
+    assert {"app-0", "rx-0", "tx-0"} <= _zenoh_threads(run.process(own).proc.pid)
+    big = Field("displacement", np.arange(3e5).reshape(-1, 3))  # fragmented inline and through shared memory
+    for proxy in (app, own):
+        proxy.setField(big)
+        assert np.array_equal(proxy.getField("displacement", 0.0).values, big.values)
+        proxy.terminate()
+
+
 def test_app_that_fails_to_start_reports_its_log(tmp_path):
     with pytest.raises(AppDied, match="(?s)exited before it started serving.*bogus"):
         with launch("echo", name="echo-bad", args=["--bogus"], run_dir=tmp_path):
