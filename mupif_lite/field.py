@@ -64,17 +64,20 @@ class Field:
 
     def __post_init__(self) -> None:
         q = quantity(self.quantity)
-        self.location = Location(self.location)
+        if type(self.location) is not Location:  # conversions only where needed: a decoded Field has its types
+            self.location = Location(self.location)
         if self.unit is None:
             self.unit = q.unit
-        self.values = np.asarray(self.values)
+        if type(self.values) is not np.ndarray:
+            self.values = np.asarray(self.values)
         shape = q.component_shape
         if shape is not None and self.values.shape[1:] != shape:
             raise InvalidInput(
                 f"Field {self.quantity!r}: a {q.kind} quantity needs values of shape (rows, {', '.join(map(str, shape))})"
                 f"{'' if shape else ''}, got {self.values.shape}")
         if self.indices is not None:
-            self.indices = np.asarray(self.indices, dtype=np.int64)
+            if type(self.indices) is not np.ndarray or self.indices.dtype != np.int64:
+                self.indices = np.asarray(self.indices, dtype=np.int64)
             if self.indices.shape != (len(self.values),):
                 raise InvalidInput(f"Field {self.quantity!r}: indices must have shape ({len(self.values)},), got {self.indices.shape}")
 

@@ -483,7 +483,7 @@ class FemApp(Application):
         m = self._require()
         q = field.quantity
         if q in ("external_force", "prescribed_displacement"):
-            values = np.array(field.values, float)
+            values = np.asarray(field.values, float)  # only read (added or copied into our arrays): no copy
             values = values.reshape(len(values), -1) if values.size else values.reshape(0, 3)  # 0 rows: no load
             if values.shape[1] != 3:
                 raise InvalidInput(f"fem.setField({q!r}): values must be (rows, 3), got {field.values.shape}")
