@@ -109,7 +109,10 @@ class TransportConfig:
         if self.credentials.any:
             self.credentials.apply(c, self.mode)
         for key, value in zenoh_overrides().items():  # the user's last word on any Zenoh key
-            c.insert_json5(key, json.dumps(value))
+            try:
+                c.insert_json5(key, json.dumps(value))
+            except zenoh.ZError as exc:
+                raise ValueError(f"MUPIF_LITE_ZENOH_CONFIG: Zenoh refuses {key!r} = {json.dumps(value)}: {exc}") from None
         return c
 
 
@@ -119,6 +122,11 @@ def zenoh_overrides() -> dict[str, Any]:
     >>> os.environ["MUPIF_LITE_ZENOH_CONFIG"] = '{"transport/unicast/lowlatency": true}'
     >>> zenoh_overrides()
     {'transport/unicast/lowlatency': True}
+    >>> os.environ["MUPIF_LITE_ZENOH_CONFIG"] = '{"transport/no_such_key": 1}'
+    >>> TransportConfig(mode="peer").to_zenoh()
+    Traceback (most recent call last):
+    ...
+    ValueError: MUPIF_LITE_ZENOH_CONFIG: Zenoh refuses 'transport/no_such_key' = 1: ...
     >>> del os.environ["MUPIF_LITE_ZENOH_CONFIG"]
     """
     text = os.environ.get("MUPIF_LITE_ZENOH_CONFIG", "").strip()
