@@ -122,7 +122,8 @@ class ThreadGovernor:
     so: a serial rebuild costs ~8 steps at 10k, and landing in one count's pieces it decided the probe; the same
     count runs again instead). Only when rebuilds fall in most pieces do they count (they then weigh on both
     counts alike). ``threads`` wins only if its step is ``margin`` times faster than one thread's: a tie goes
-    to one thread, which leaves a competing process its core.
+    to one thread, which leaves a competing process its core. A run on ``threads`` leaves them only when one
+    thread is faster (a band of hysteresis: within it the running count stays).
 
     After a decision the chosen count runs in pieces of ``watch_s``, doubling up to ``piece_s`` (of the
     probe's step: a step that slows is seen within that many steps), so the run's own steady step is judged
@@ -305,7 +306,11 @@ class ThreadGovernor:
 
     def _decide(self, par: float, one: float, ratio: float, par_pieces: list, one_pieces: list) -> None:
         before, kind = self.chosen, self._phase
-        self.chosen = self.threads if ratio * self.margin < 1.0 else 1
+        # hysteresis: to take ``threads`` (a probe, a retry) they must be ``margin`` times faster; to leave them
+        # (a slowdown check on ``threads``), one thread must be faster. Within the band the running count stays:
+        # a noisy host's one slow run piece against one 1-thread piece would otherwise flip a run that pays.
+        staying = kind == "check" and self._try == 1
+        self.chosen = self.threads if ratio < (1.0 if staying else 1.0 / self.margin) else 1
         self._one, self._ref, self._steady, self._ones, self._pars = one, (par if self.chosen > 1 else one), 0.0, [], []
         extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
         if extra:

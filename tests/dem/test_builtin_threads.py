@@ -144,7 +144,8 @@ class _Box:
     neighbour-list rebuild every ``every`` steps from step ``first`` costing ``rebuild`` s more on any count (it
     is serial), the first
     step after a switch of count ``switch`` s more, and the first ``cold`` steps on the parallel count ten times
-    its cost (a fresh thread team). ``call`` is one ``engine.step(steps)``; ``restore`` rewinds the step counter
+    its cost (a fresh thread team), from ``change`` (box second, cost; or a list of them) on its new cost.
+    ``call`` is one ``engine.step(steps)``; ``restore`` rewinds the step counter
     as the bench does between rounds (so the rebuilds fall on the same steps again)."""
 
     def __init__(self, cost: dict, every: int = 0, rebuild: float = 0.0, switch: float = 0.0, cold: int = 0,
@@ -152,7 +153,7 @@ class _Box:
                  flatter: float = 0.0):
         self.cost, self.every, self.rebuild, self.switch, self.cold = dict(cost), every, rebuild, switch, cold
         self.first, self.burst = first, burst          # burst: (step, seconds) another process takes then
-        self.change = change                           # (box second, cost from then on)
+        self.changes = [c for c in ([change] if isinstance(change, tuple) else change) if c[1] is not None]
         self.flatter, self.fresh = flatter, 3          # s/step of the first two pieces on T after a 1-thread one
         self.step, self.last, self.parallel_steps, self.now = 0, None, 0, 0.0
         self.pieces = []                               # (threads, steps, box second at its start) of every piece
@@ -168,8 +169,8 @@ class _Box:
         spent = 0.0
         while steps:
             t, k = g.next_piece(steps)
-            if self.now >= self.change[0] and self.change[1] is not None:
-                self.cost, self.change = dict(self.change[1]), (float("inf"), None)
+            while self.changes and self.now >= self.changes[0][0]:
+                self.cost = dict(self.changes.pop(0)[1])
             self.pieces.append((t, k, self.now))
             first, self.step = self.step, self.step + k
             rebuilds = 0                           # steps first, first + every, ... (0-based) rebuild
@@ -255,7 +256,7 @@ def test_idle_box_chooses_threads_quickly_despite_a_cold_team_and_rebuilds():
 def test_reprobes_when_the_parallel_step_slows_by_a_third():
     """The failing bench's governed 2-thread rounds ran 1.17-1.33x their probe figure and never re-probed (the
     trigger was 1.6x). At 1.33x the step is re-probed (here 2 threads still win and the next such probe waits);
-    a competing process that makes 2 threads slower than the probe's 1-thread step moves the run to 1 thread."""
+    a competing process that makes 2 threads slower than 1 thread moves the run to 1 thread."""
     g = ThreadGovernor(2, 10000)
     box = _Box({1: 1.2e-3, 2: 0.65e-3})
     box.call(g, 2000)
@@ -265,7 +266,7 @@ def test_reprobes_when_the_parallel_step_slows_by_a_third():
     g = ThreadGovernor(2, 10000)
     box = _Box({1: 1.2e-3, 2: 0.65e-3})
     box.call(g, 2000)
-    box.cost = {1: 1.4e-3, 2: 1.3e-3}                  # 2x its first piece, and not 1.1x faster than 1 thread
+    box.cost = {1: 1.4e-3, 2: 1.5e-3}                  # 2.3x its first piece, and slower than 1 thread
     box.call(g, 3000)
     assert g.decisions[-1]["reason"] == "slowdown" and g.chosen == 1
 
@@ -369,6 +370,21 @@ def test_a_one_off_burst_in_a_run_piece_does_not_send_the_run_to_one_thread():
     d = g.decisions[-1]
     assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 2), ("slowdown", 2)] and g.chosen == 2
     assert d["ms_per_step_parallel"] == pytest.approx(0.92)
+
+
+def test_a_run_on_threads_leaves_them_only_when_one_thread_is_faster():
+    """The 50k plain phase of a real bench (18:25): 2 threads 8.7 against 1 thread 13.8 ms/step, then the host
+    slows both counts (2 threads 10.5: no check yet, 1 thread 11.3), and 2 s later 2 threads to 11.1 (1.28x its
+    first run piece): a check times one thread against the last three run pieces (10.5). 2 threads are still
+    faster (0.93x), only not by the 1.1x a probe asks to take them: the run keeps
+    them (the rule before, one margin both ways, sent it to one thread for 10 s: 1.42x the forced 2-thread
+    rounds in that bench). A check where one thread is faster still leaves them (the late-competitor test)."""
+    box = _Box({1: 13.8e-3, 2: 8.7e-3}, change=[(1.0, {1: 11.3e-3, 2: 10.5e-3}), (3.0, {1: 11.3e-3, 2: 11.1e-3})])
+    g = ThreadGovernor(2, 50000, clock=box.clock)
+    box.call(g, 600)
+    assert [(x["reason"], x["kind"], x["chosen"]) for x in g.decisions] == [("start", "probe", 2),
+                                                                          ("slowdown", "check", 2)]
+    assert g.decisions[-1]["paired_ratio"] == pytest.approx(10.5 / 11.3) and g.chosen == 2
 
 
 def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece():
