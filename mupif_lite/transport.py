@@ -533,7 +533,20 @@ class AppProxy(ApplicationCalls):
 class PendingCall:
     """A request with objects sent to an app and not yet answered (:meth:`AppProxy.start`, and every such call of
     :meth:`AppProxy.call`): ``result()`` receives and decodes the reply, resending (at most twice) when the app
-    cannot open our shared-memory segments or has lost a mesh."""
+    cannot open our shared-memory segments or has lost a mesh.
+
+    >>> from mupif_lite.echo_app import EchoApp
+    >>> from mupif_lite.server import serve
+    >>> node = Node(TransportConfig(mode="router", listen=[f"tcp/127.0.0.1:{free_tcp_port()}"]))
+    >>> app = EchoApp(); app.initialize(rows=2)
+    >>> server = serve(app, "echo-doc", node)
+    >>> proxy = connect("echo-doc", node)
+    >>> pending = proxy.start("batch", [("getProperty", "kinetic_energy", 0.0), ("getField", "displacement", 0.0)])
+    >>> energy, field = pending.result()         # the caller's own work would run before this line
+    >>> energy.value, field.values.shape
+    (55.0, (2, 3))
+    >>> server.close(); node.close()
+    """
 
     def __init__(self, proxy: AppProxy, method: str, args: tuple, kwargs: dict[str, Any], timeout: float,
                  finish: Callable[[Any], Any] | None = None):
