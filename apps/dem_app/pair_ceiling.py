@@ -57,6 +57,7 @@ def _worker(n: int, base: Path) -> None:
     threading.Timer(LIMIT_S, lambda: os._exit(3)).start()
     from .engine import BuiltinBackend
     from .packing import deposition_scene
+    from .thread_bench import timed_from
     from .thread_policy import ThreadGovernor
     snap = load_snapshot(base)
     scene, _ = deposition_scene(n, seed=1)
@@ -69,12 +70,8 @@ def _worker(n: int, base: Path) -> None:
         words = line.split()
         if not words or words[0] != "go":
             break
-        steps = int(words[1])
-        backend.restore(snap)
-        backend.step(1)
-        t0 = time.perf_counter()
-        backend.step(steps - 1)
-        print(f"{(time.perf_counter() - t0) / (steps - 1)!r} {state_hash(backend.pos, backend.vel, backend.angvel)}", flush=True)
+        per_step = timed_from(backend, snap, int(words[1]))
+        print(f"{per_step!r} {state_hash(backend.pos, backend.vel, backend.angvel)}", flush=True)
     os._exit(0)
 
 

@@ -57,7 +57,8 @@ def _forced(backend, threads: int, adaptive: bool = False) -> None:
     backend.governor = ThreadGovernor(threads, len(backend.rad), adaptive=adaptive)
 
 
-def _timed(backend, snap: dict, steps: int) -> float:
+def timed_from(backend, snap: dict, steps: int) -> float:
+    """Seconds per step of ``steps`` from ``snap``: one untimed step, then ``steps - 1`` timed."""
     backend.restore(snap)
     backend.step(1)          # untimed: a governed run's first piece (compile / cache load, thread start)
     t0 = time.perf_counter()
@@ -192,7 +193,7 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                             _forced(backend, c, adaptive=governed)
                             if governed:
                                 governors[c] = backend.governor
-                        times[(c, governed)].append(_timed(backend, snap, k))
+                        times[(c, governed)].append(timed_from(backend, snap, k))
                         finals[(c, governed)] = (_state(backend), contacts_per_particle(backend, n),
                                                  backend.governor.decisions)
             finally:

@@ -284,7 +284,7 @@ class ThreadGovernor:
         ratio = tried / self._known if self._try > 1 else self._known / tried      # parallel / one thread
         if ratio >= 1.0 or ratio * CLEAR_RATIO <= 1.0 or tally.pieces >= CHECK_PIECES or tally.seconds >= self.probe_s:
             par, one = (tried, self._known) if self._try > 1 else (self._known, tried)
-            known = [round(1e3 * self._known, 4)]
+            known = [self._known]
             self._decide(par, one, ratio, tally.per if self._try > 1 else known, known if self._try > 1 else tally.per)
 
     def _net(self, seconds: float, rebuilds: int) -> float:
@@ -321,11 +321,9 @@ class ThreadGovernor:
         self._quiet_until = now + self._gap
         event = {"time": time.time(), "threads": self.threads, "ms_per_step_parallel": 1e3 * par,
                  "ms_per_step_one": 1e3 * one, "paired_ratio": ratio, "chosen": self.chosen, "reason": self._reason,
-                 "kind": kind, "ms_pieces_parallel": [round(1e3 * x, 4) for x in par_pieces] if kind == "probe"
-                 else list(par_pieces) if self._try == 1 else [round(1e3 * x, 4) for x in par_pieces],
+                 "kind": kind, "ms_pieces_parallel": [round(1e3 * x, 4) for x in par_pieces],
+                 "ms_pieces_one": [round(1e3 * x, 4) for x in one_pieces],
                  "rebuild_pieces_not_timed": len(self._aside), "ms_rebuild": 1e3 * self._rebuild}
-        event["ms_pieces_one"] = (list(one_pieces) if kind == "check" and self._try > 1
-                                  else [round(1e3 * x, 4) for x in one_pieces])
         self.decisions.append(event)
         self._phase, self._tally, self._aside, self._sequence, self._run_s = "run", {}, [], [], self.watch_s
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
