@@ -58,12 +58,14 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
 MAX_QUERIERS = 8  # per proxy: one per distinct call timeout
 # Zenoh's runtimes (RON, read once per process from $ZENOH_RUNTIME) for the processes of a local run (the workflow
-# as the router, the apps it launches): every runtime handed over to one worker thread instead of five pools
-# (app, acc, net, tx, 2 rx). Per call, measured with the echo app: -9k instructions on the app side (callgrind),
-# 4-5 fewer context switches per process, and 15-25 % less CPU per call (/proc, loaded box). A user's own
-# ZENOH_RUNTIME wins; ZENOH_RUNTIME='()' restores Zenoh's pools (a many-core host driving many apps at once).
-LOCAL_ZENOH_RUNTIME = ("(app: (worker_threads: 1), rx: (handover: app), acc: (handover: app), tx: (handover: app), "
-                       "net: (handover: app))")
+# as the router, the apps it launches): app, acc, net and tx handed over to one worker thread instead of their
+# pools; rx keeps its own. Per call, measured with the echo app: 15-25 % less CPU than Zenoh's pools (/proc, loaded
+# box; ping 219/213 us caller/app against 293/270). rx must not share that one thread with tx: with both on it, a
+# burst of 64-256 KB fields under load lost the app (from one call on, every call ended at once with no reply;
+# 4 of 4 runs of 120 calls, 29-118 lost), with rx apart none did (6 of 6; tests/distributed/test_transport.py's
+# burst test). Probably a link's reader waiting on a writer that needs the same thread. A user's own ZENOH_RUNTIME wins; ZENOH_RUNTIME='()' restores
+# Zenoh's pools (a many-core host driving many apps at once).
+LOCAL_ZENOH_RUNTIME = "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), net: (handover: app))"
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
 
 
