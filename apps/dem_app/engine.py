@@ -85,6 +85,8 @@ class BuiltinBackend(TieHost, Backend):
         self.jstart = np.zeros(0, np.int64)
         self.slot = np.zeros(0, np.int64)
         self.governor = ThreadGovernor(resolve_threads(self.threads), n, adaptive=self.adaptive_threads)
+        self.speeds = np.zeros(max(1, numba.config.NUMBA_NUM_THREADS))   # of the chunk share (run_steps)
+        self._speeds_for = 0
         self._setup_walls(scene)
         self._setup_facets(scene)
         periodic = scene.cell is not None
@@ -317,6 +319,11 @@ class BuiltinBackend(TieHost, Backend):
         self.wstart = np.searchsorted(self.wcand[:, 0], np.arange(n + 1)).astype(np.int64)
 
     def _run(self, nsteps: int, threads: int) -> None:
+        if threads != self._speeds_for:
+            # the share's thread speeds go on across calls on one count (run pieces of 0.1-0.25 s), not across a
+            # change of count: a figure from before a fall-back to one thread may be seconds old
+            self.speeds[:] = 0.0
+            self._speeds_for = threads
         numba.set_num_threads(threads)
         self.flags[K.F_THREADS] = threads
         (self.pij, self.pf, self.start, self.pbuf, self.idx, self.jstart, self.slot, self.wcand, self.wstart,
@@ -327,7 +334,7 @@ class BuiltinBackend(TieHost, Backend):
             self.start, self.pbuf, self.idx, self.jstart, self.slot, self.wcand, self.wstart, self.waxis, self.wpos,
             self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes, self.node_vel, self.nodes_ref,
             self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m, self.node_f, self.bij, self.bf,
-            self.bstart, self.status, self.counters, self.tie_k, self.tie_target, self.stamps)
+            self.bstart, self.status, self.counters, self.tie_k, self.tie_target, self.stamps, self.speeds)
 
     def _raise_instability(self) -> None:
         code, stp, body, value = int(self.status[0]), int(self.status[1]), int(self.status[2]), self.status[3]

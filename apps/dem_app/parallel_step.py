@@ -20,7 +20,10 @@ every thread count (``tests/dem/test_builtin_threads.py``). An engine configured
 single chunk of all spheres: the loop of before the chunking, as fast, and equal to the chunked run to
 round-off (other summation order). Two parallel regions per step is the minimum for
 this scheme: B reads what every chunk of A wrote. On one thread the same chunk loops run without a
-parallel region (``pair_chunks`` / ``body_chunks``).
+parallel region (``pair_chunks`` / ``body_chunks`` with ``direct``), the last chunk first, adding the cross pairs'
+j side straight into sphere j in the order B's gather would (``pair_layout``): bit-identical to T threads, and
+as cheap as the one-chunk loop (the buffer's writes and gather cost a chunked engine on one thread +10-15 % in
+region A and ~40 µs of region B at 10k).
 """
 from __future__ import annotations
 
@@ -85,6 +88,18 @@ def cycles(typingctx):
     return types.int64(), codegen
 
 
+@intrinsic
+def _rounded(typingctx, x):
+    """``x`` as computed, behind ``llvm.arithmetic.fence``: the fast-math flags of the code around it may not fuse
+    it into a later add (``contract`` would turn ``t + a * c`` into one fma, rounded once, where pbuf holds
+    ``a * c`` rounded and region B adds it) nor reassociate across it."""
+    def codegen(context, builder, signature, args):
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.DoubleType(), [ir.DoubleType()]),
+                                            "llvm.arithmetic.fence.f64")
+        return builder.call(fn, args)
+    return types.float64(types.float64), codegen
+
+
 @njit(cache=True)
 def share_chunks(nt, w, speed, tc, tb):
     """Chunks to threads by cost ``w`` and thread speed ``speed`` (longest first, each to the thread that would
@@ -142,9 +157,11 @@ def update_speeds(nt, w, tc, tb, tt, speed):
 @njit(cache=True)
 def pair_layout(pij, n, cs):
     """The pairs whose j lies in another chunk than i (cross pairs), by j: ``slot[k]`` is cross pair k's row of
-    ``pbuf``, rows jstart[p]..jstart[p + 1] are those with j == p in ascending k (a counting sort, so the order
-    is fixed), so region B reads pbuf in order; slot -1 for a pair inside a chunk. Returns (jstart, slot,
-    zeroed pbuf, compaction scratch)."""
+    ``pbuf``, rows jstart[p]..jstart[p + 1] are those with j == p, the last chunk of i first and in ascending k
+    within a chunk (a counting sort, so the order is fixed), so region B reads pbuf in order; slot -1 for a pair
+    inside a chunk. That order is the one in which a single thread running the chunks last first adds the same
+    forces straight into sphere p (``pair_chunks`` with ``direct``): both give p the same sum, bit for bit. Returns
+    (jstart, slot, zeroed pbuf, compaction scratch)."""
     m = pij.shape[0]
     jstart = np.zeros(n + 1, np.int64)
     for k in range(m):
@@ -154,11 +171,18 @@ def pair_layout(pij, n, cs):
         jstart[p + 1] += jstart[p]
     fill = jstart[:-1].copy()
     slot = np.full(m, -1, np.int64)
-    for k in range(m):
-        j = pij[k, 1]
-        if j // cs != pij[k, 0] // cs:
-            slot[k] = fill[j]
-            fill[j] += 1
+    k1 = m
+    while k1 > 0:                   # rows are sorted by i: a chunk's rows are contiguous; the last chunk first
+        c = pij[k1 - 1, 0] // cs
+        k0 = k1 - 1
+        while k0 > 0 and pij[k0 - 1, 0] // cs == c:
+            k0 -= 1
+        for k in range(k0, k1):
+            j = pij[k, 1]
+            if j // cs != c:
+                slot[k] = fill[j]
+                fill[j] += 1
+        k1 = k0
     return jstart, slot, np.zeros((jstart[n], PB_W)), np.empty(m, np.int64)
 
 
@@ -197,9 +221,13 @@ def _touching(k0, k1, idx, pos, rad, pij, pf, pbuf, slot, h, periodic):
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, slot, h, velgrad, dt, flags,
-               ech):
+               ech, own_end):
     """Contact law for the touching pairs idx[q0:q1] of spheres i0..i1 (the chunk): their force / torque from
-    these pairs, the j side of a pair whose j is in a later chunk into pbuf, the chunk's energies into ech[c]."""
+    these pairs, the j side of a pair into j's force / torque when j < ``own_end`` (i1: j in the chunk; n: one
+    thread, which has run j's chunk already), else into pbuf; the chunk's energies into ech[c]. The j side is
+    added as pbuf would hold it (each product rounded, ``_rounded``), so that a pair adds the same bits to j
+    either way (inside the chunk the add may fuse, as it always did). ``own_end`` is a bound, not a flag: a flag would let LLVM compile the loop twice (unswitching),
+    and two fast-math compilations of one loop need not round alike."""
     rot = flags[F_ROT] != 0
     periodic = flags[F_PERIODIC] != 0
     track = flags[F_ENERGY] != 0
@@ -305,12 +333,18 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
         fi0 += f0
         fi1 += f1
         fi2 += f2
-        # j in this chunk: its force is ours to add to; else the chunk that owns j gathers it from pbuf
-        own = j < i1
-        if own:
+        # j in this chunk (or, on one thread, in a chunk that ran): its force is ours to add to; else the chunk that
+        # owns j gathers it from pbuf
+        own = j < own_end
+        mine = j < i1
+        if mine:
             force[j, 0] -= f0
             force[j, 1] -= f1
             force[j, 2] -= f2
+        elif own:
+            force[j, 0] -= _rounded(f0)
+            force[j, 1] -= _rounded(f1)
+            force[j, 2] -= _rounded(f2)
         else:
             r = slot[k]
             pbuf[r, 0] = -f0
@@ -326,10 +360,14 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
             ti0 += ai * c0
             ti1 += ai * c1
             ti2 += ai * c2
-            if own:
+            if mine:
                 torque[j, 0] += aj * c0
                 torque[j, 1] += aj * c1
                 torque[j, 2] += aj * c2
+            elif own:
+                torque[j, 0] += _rounded(aj * c0)
+                torque[j, 1] += _rounded(aj * c1)
+                torque[j, 2] += _rounded(aj * c2)
             else:
                 pbuf[r, 3] = aj * c0
                 pbuf[r, 4] = aj * c1
@@ -341,18 +379,22 @@ def _pair_rows(c, i0, i1, q0, q1, idx, pos, vel, angvel, rad, force, torque, pij
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def pair_chunks(c0, c1, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags, ech,
-                sti):
-    """Region A for chunks c0..c1; chunk c's status (code, body, other) and its touching pairs go to sti[c]."""
+                sti, direct=False):
+    """Region A for chunks c0..c1, the last first; chunk c's status (code, body, other) and its touching pairs go to
+    sti[c]. ``direct`` (one thread runs them all): the j side of a cross pair goes straight into sphere j, whose
+    chunk ran before, in the order region B's pbuf gather adds it (``pair_layout``), so pbuf is not written
+    and region B gathers nothing (``body_chunks``' ``direct``): the same numbers as on T threads, without the
+    cost of the buffer."""
     n = pos.shape[0]
     periodic = flags[F_PERIODIC] != 0
     cs = flags[F_CHUNK]
-    for c in range(c0, c1):
+    for c in range(c1 - 1, c0 - 1, -1):
         i0 = c * cs
         i1 = min(n, i0 + cs)
         k0 = start[i0]
         q1 = _touching(k0, start[i1], idx, pos, rad, pij, pf, pbuf, slot, h, periodic)
         code, b1, b2 = _pair_rows(c, i0, i1, k0, q1, idx, pos, vel, angvel, rad, force, torque, pij, pf, pbuf, slot, h,
-                                  velgrad, dt, flags, ech)
+                                  velgrad, dt, flags, ech, n if direct else i1)
         sti[c, 0] = code
         sti[c, 1] = b1
         sti[c, 2] = b2
@@ -390,9 +432,34 @@ def _dof(v, acc, free, damping, dt, m, track):
 
 
 @njit(cache=True, error_model="numpy")
+def _gather(i0, i1, force, torque, pbuf, jstart):
+    """Spheres i0..i1 add their rows of pbuf (the cross pairs where they are j, in ``pair_layout``'s order) to
+    their force / torque."""
+    for i in range(i0, i1):
+        r0, r1 = jstart[i], jstart[i + 1]
+        if r1 == r0:
+            continue
+        g0, g1, g2 = force[i, 0], force[i, 1], force[i, 2]
+        h0, h1, h2 = torque[i, 0], torque[i, 1], torque[i, 2]
+        for r in range(r0, r1):
+            g0 += pbuf[r, 0]
+            g1 += pbuf[r, 1]
+            g2 += pbuf[r, 2]
+            h0 += pbuf[r, 3]
+            h1 += pbuf[r, 4]
+            h2 += pbuf[r, 5]
+        force[i, 0] = g0
+        force[i, 1] = g1
+        force[i, 2] = g2
+        torque[i, 0] = h0
+        torque[i, 1] = h1
+        torque[i, 2] = h2
+
+
+@njit(cache=True, error_model="numpy")
 def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-               flags, velgrad, pos_ref, pbuf, jstart):
-    """Spheres i0..i1: the pbuf gather completes force / torque, then leapfrog (eq. 10) with Cundall
+               flags, velgrad, pos_ref):
+    """Spheres i0..i1: leapfrog (eq. 10) with Cundall
     damping. Returns (status, body, value, kinetic energy,
     damping work, largest squared drift from pos_ref). Strict math: it holds the NaN checks (reassoc would
     fold x - x to 0). The loop is inside: a call per sphere, with the reference counting of its array
@@ -409,19 +476,6 @@ def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mas
     for i in range(i0, i1):
         g0, g1, g2 = force[i, 0], force[i, 1], force[i, 2]
         h0, h1, h2 = torque[i, 0], torque[i, 1], torque[i, 2]
-        for r in range(jstart[i], jstart[i + 1]):
-            g0 += pbuf[r, 0]
-            g1 += pbuf[r, 1]
-            g2 += pbuf[r, 2]
-            h0 += pbuf[r, 3]
-            h1 += pbuf[r, 4]
-            h2 += pbuf[r, 5]
-        force[i, 0] = g0
-        force[i, 1] = g1
-        force[i, 2] = g2
-        torque[i, 0] = h0
-        torque[i, 1] = h1
-        torque[i, 2] = h2
         bm = blocked[i]
         mi = mass[i]
         im = inv_mass[i]
@@ -475,20 +529,23 @@ def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mas
 @njit(cache=True, error_model="numpy")
 def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
                 flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
-                won, ech, sti, stv, dch):
-    """Region B for chunks c0..c1: wall contacts, then the pbuf gather and the update. Chunk c's status goes
-    to sti[c] / stv[c] (code, body; value), its largest squared drift to dch[c]."""
+                won, ech, sti, stv, dch, direct=False):
+    """Region B for chunks c0..c1: the pbuf gather (none when ``direct``: region A added the cross pairs itself,
+    ``pair_chunks``), the wall contacts (after the cross pairs either way: one order of the sums), the update.
+    Chunk c's status goes to sti[c] / stv[c] (code, body; value), its largest squared drift to dch[c]."""
     n = pos.shape[0]
     cs = flags[F_CHUNK]
     for c in range(c0, c1):
         i0 = c * cs
         i1 = min(n, i0 + cs)
+        if not direct:
+            _gather(i0, i1, force, torque, pbuf, jstart)
         if wcand.shape[0] > 0:
             wall_forces(wstart[i0], wstart[i1], pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn,
                         wks, wmu, wfs, won, params[P_DT], flags, ech[c])
         code, body, value, ke, ed, dmax = _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass,
                                                      inv_mass, inv_inertia, rad, blocked, params, flags, velgrad,
-                                                     pos_ref, pbuf, jstart)
+                                                     pos_ref)
         sti[c, 0] = code
         sti[c, 1] = body
         stv[c] = value

@@ -68,14 +68,16 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
               mat, young, pois, tanphi, params, flags, h, velgrad, energy, pos_ref, h_ref,
               pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
               nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, bij, bf, bstart, status,
-              counters, tie_k, tie_target, stamps):
+              counters, tie_k, tie_target, stamps, speeds):
     """Advance ``nsteps`` on flags[F_THREADS] threads (at most numba.get_num_threads(), set by the caller),
     in chunks of flags[F_CHUNK] spheres.
     ``status`` (4,) gets (code, step, body, value); ``counters`` (3,) counts steps, neighbour-list rebuilds
     and bonds broken since the last rebuild (each forces one); ``tie_k`` (n,) and ``tie_target`` (n, 3) are
     the penalty springs of :func:`tie_forces` (used when flags[F_TIES]). ``stamps`` (S, ST_THREAD + 4 T) int64,
     S > 0: cycle stamps of step s into row s % S (``ST_*`` columns, then each thread's start / end of regions A and
-    B; loop_account.py reads them); S = 0 records nothing. Returns the (possibly reallocated) pair, layout, candidate and bond arrays."""
+    B; loop_account.py reads them); S = 0 records nothing. ``speeds`` (>= T,) the threads' speeds of the chunk share
+    (``update_speeds``; 0: not measured), read and left updated, so consecutive calls on T threads go on from what
+    the last one measured instead of an equal share and one step's figure. Returns the (possibly reallocated) pair, layout, candidate and bond arrays."""
     dt = params[P_DT]
     skin = params[P_SKIN]
     walls = flags[F_WALLS] != 0
@@ -93,7 +95,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     dch = np.zeros(nch)
     cost = np.zeros(nch)
     tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
-    speed, tt = np.zeros(nt), np.zeros((nt, 4), np.int64)
+    speed, tt = speeds[:nt], np.zeros((nt, 4), np.int64)
     dmax = 0.0
     for i in range(n):
         d = (pos[i, 0] - pos_ref[i, 0]) ** 2 + (pos[i, 1] - pos_ref[i, 1]) ** 2 + (pos[i, 2] - pos_ref[i, 2]) ** 2
@@ -152,7 +154,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             if rec:
                 stamps[row, ST_A0] = tt[0, 0] = cycles()
             pair_chunks(0, nch, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
-                        ech, sti)
+                        ech, sti, True)
             if rec:
                 tt[0, 1] = cycles()
         if rec:
@@ -186,7 +188,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
                 tt[0, 2] = cycles()
             body_chunks(0, nch, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                         params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
-                        wks, wmu, wfs, won, ech, sti, stv, dch)
+                        wks, wmu, wfs, won, ech, sti, stv, dch, True)
             if rec:
                 stamps[row, ST_B1] = tt[0, 3] = cycles()
         if rec:

@@ -21,7 +21,10 @@ threads forced. The governed runs keep one governor over the rounds, as an app's
 (the probe runs once, at the start; then a check times the other count only on a slowdown or, on one
 thread, after 10 s):
 ``thread_loaded_ratio_T`` = governed T / 1 thread (median of the rounds), ``thread_loaded_ratio_T_probe`` the
-first round alone (fresh governor, its probe included), ``thread_loaded_ratio_T_forced`` the forced one. A
+first round alone (fresh governor, its probe included), ``thread_loaded_ratio_T_forced`` the forced one. Beside
+them, ``..._paired``: the median over rounds of each round's ratio (``ratio_rounds_to_1_thread`` in the row): in
+a round the governed run and the 1-thread run are neighbours (order 1, G, F / F, G, 1), so a swing of the host
+between rounds (±30 % on this one) cancels in the pair, not in a ratio of two medians. A
 governed engine that fell back to one thread still runs the multi-thread chunk layout (its results must not
 depend on the governor's timing), which costs the one-thread engine's step + the layout's overhead.
 
@@ -64,6 +67,16 @@ def timed_from(backend, snap: dict, steps: int) -> float:
     t0 = time.perf_counter()
     backend.step(steps - 1)
     return (time.perf_counter() - t0) / (steps - 1)
+
+
+def paired_ratios(times: list[float], one: list[float]) -> list[float]:
+    """Each round's time over the 1-thread time of the same round (the two ran next to each other, so a swing of
+    the host over seconds weighs on both).
+
+    >>> paired_ratios([2.0, 3.0, 2.2], [2.0, 2.5, 2.0])
+    [1.0, 1.2, 1.1]
+    """
+    return [round(a / b, 12) for a, b in zip(times, one)]
 
 
 def _state(backend) -> dict:
@@ -221,6 +234,8 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                        "ms_per_step": 1e3 * statistics.median(ts), "ms_all": [1e3 * t for t in ts],
                        "contacts_per_particle": cpp, "loadavg_after": _loadavg(), "warmup_s": warm_s,
                        "governor_decisions": decisions, **_compare(state, ref, backend.rad)}
+                if c > 1 and phase == "busy":
+                    row["ratio_rounds_to_1_thread"] = paired_ratios(ts, times[(1, False)])
                 rows.append(row)
             rows += pair_row
             one = statistics.median(times[(1, False)])
@@ -235,7 +250,9 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                     metrics[f"thread_speedup_{c}_{tag}"] = ratio
                     metrics[f"serial_fraction_{c}_{tag}"] = (c / ratio - 1.0) / (c - 1.0)   # Amdahl, from this run
                 else:
-                    metrics[f"thread_loaded_ratio_{c}{'' if governed else '_forced'}_{tag}"] = 1.0 / ratio
+                    name = f"thread_loaded_ratio_{c}{'' if governed else '_forced'}"
+                    metrics[f"{name}_{tag}"] = 1.0 / ratio
+                    metrics[f"{name}_paired_{tag}"] = statistics.median(paired_ratios(ts, times[(1, False)]))
                     if governed:
                         metrics[f"thread_loaded_ratio_{c}_probe_{tag}"] = ts[0] / times[(1, False)][0]
         for c in counts:
@@ -247,7 +264,7 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
     # the headline loaded ratio: the largest N's (the issue's metric name has no size)
     for c in counts:
         keys = [key for key in metrics if key.startswith(f"thread_loaded_ratio_{c}_") and "forced" not in key
-                and "probe" not in key]
+                and "probe" not in key and "paired" not in key]
         if keys:
             metrics[f"thread_loaded_ratio_{c}"] = metrics[keys[-1]]
     log(f"threading: {wait_policy()}")
@@ -263,6 +280,9 @@ def format_rows(rows: list[dict], metrics: dict, tag: str) -> str:
         lines.append(f"{r['phase']:>6} {r['policy']:>8} {r['N']:6d} {r['threads']:3d} {r['steps']:5d} "
                      f"{r['ms_per_step']:8.3f} {r['contacts_per_particle']:6.3f} {same:>16} "
                      f"{r['loadavg_after'][0]:5.2f}")
+        if "ratio_rounds_to_1_thread" in r:
+            lines.append(f"{'':>16}per round / 1 thread of the round: "
+                         + " ".join(f"{x:.3f}" for x in r["ratio_rounds_to_1_thread"]))
         for d in r["governor_decisions"]:
             lines.append(f"{'':>16}governor ({d['reason']} {d.get('kind', 'probe')}): {d['threads']} threads "
                          f"{d['ms_per_step_parallel']:.3f} ms/step, 1 thread {d['ms_per_step_one']:.3f} -> "
