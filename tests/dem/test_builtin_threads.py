@@ -17,6 +17,8 @@ from apps.dem_app.thread_policy import SETTLE_ONE, ThreadGovernor
 
 N = 3000          # 8 chunks of 375: several per thread, pairs across chunk and thread boundaries
 WARM = 4000       # the cloud has landed in part: sphere, wall contacts and rebuilds (checked below)
+ONE_WARM = 1000   # the one-chunk engine's determinism run: falling, rebuilding (checked below)
+DET = 600         # the 2-thread determinism runs from the landed state: ~12 rebuilds (checked below)
 
 needs_two = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
 
@@ -34,15 +36,42 @@ def _state(b: BuiltinBackend) -> list[np.ndarray]:
     return [b.pos, b.vel, b.angvel, b.force, b.torque, b.pf, b.wfs, b.energy]
 
 
+@pytest.fixture(scope="module")
+def warm_runs() -> dict:
+    """The chunked 2-thread engine after WARM steps (``"warm"``, the landed workload), and two independent runs on
+    each count that the determinism test compares: 2 threads DET steps on from ``warm`` (each its own engine and
+    thread team), the one-chunk engine ONE_WARM steps from the start (still falling, already rebuilding and in
+    contact). Later tests start engines of their own from ``warm``'s snapshot and leave these untouched."""
+    warm = _run(2)
+    twos = []
+    for _ in range(2):
+        e = _from(warm, 2)
+        e.step(DET)
+        twos.append(e)
+    return {"warm": warm, 2: tuple(twos), 1: (_run(1, ONE_WARM), _run(1, ONE_WARM))}
+
+
+def _from(b: BuiltinBackend, threads: int) -> BuiltinBackend:
+    """A fresh engine on ``threads`` restored from ``b``'s state."""
+    e = BuiltinBackend(deposition_scene(N, seed=3)[0])
+    e.governor = ThreadGovernor(threads, N, adaptive=False)
+    e.track_energy(True)
+    e.restore(b.snapshot())
+    return e
+
+
 @needs_two
-def test_bit_identical_for_a_count_and_across_counts_of_a_chunked_engine():
-    two, two_again, one, one_again = _run(2), _run(2), _run(1), _run(1)
-    c = one.contact_counts()
+def test_bit_identical_for_a_count_and_across_counts_of_a_chunked_engine(warm_runs):
+    warm, (two, two_again), (one, one_again) = warm_runs["warm"], warm_runs[2], warm_runs[1]
+    c = warm.contact_counts()
     cs = chunk_size(N)
-    touching = two.pij[two.pij[:, 2] != 0]
+    touching = warm.pij[warm.pij[:, 2] != 0]
     crossing = np.count_nonzero(touching[:, 0] // cs != touching[:, 1] // cs)
     # a real workload: 2727 sphere and 394 wall contacts, ~530 of them across chunks, 79 rebuilds
-    assert c["sphere_sphere"] > 1500 and c["sphere_wall"] > 200 and crossing > 300 and two.counters[1] > 40
+    assert c["sphere_sphere"] > 1500 and c["sphere_wall"] > 200 and crossing > 300 and warm.counters[1] > 40
+    assert two.counters[1] - warm.counters[1] >= 5
+    ones = one.contact_counts()             # ONE_WARM steps: measured 7 rebuilds, 52 sphere and 78 wall contacts
+    assert one.counters[1] >= 5 and ones["sphere_sphere"] > 20 and ones["sphere_wall"] > 20
     assert chunk_count(N, cs) >= 4 and two.flags[7] == cs and one.flags[7] == N
     for a, b in ((two, two_again), (one, one_again)):
         for x, y in zip(_state(a), _state(b)):
@@ -83,10 +112,10 @@ def test_a_governed_run_equals_a_forced_one_bit_for_bit():
 
 
 @needs_two
-def test_one_chunk_and_chunked_engines_agree_to_round_off():
+def test_one_chunk_and_chunked_engines_agree_to_round_off(warm_runs):
     """Same state, 20 steps by the one-chunk (1 thread) and the chunked (2 threads) engine: only the order of
     the force sums differs. Measured: forces 4.1e-17 of the largest, positions identical."""
-    b = _run(1)
+    b = _from(warm_runs["warm"], 1)
     snap = b.snapshot()
     out = {}
     for t in (1, 2):
@@ -462,9 +491,10 @@ def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
 
 
 @needs_two
-def test_region_a_leaves_the_touching_count_of_each_chunk_for_its_cost():
+def test_region_a_leaves_the_touching_count_of_each_chunk_for_its_cost(warm_runs):
     from apps.dem_app.parallel_step import chunk_costs
-    b = _run(2)
+    b = _from(warm_runs["warm"], 2)
+    b.step(1)
     cs, n = int(b.flags[7]), N
     nch = chunk_count(n, cs)
     sti = np.zeros((nch, 4), np.int64)

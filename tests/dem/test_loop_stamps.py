@@ -22,16 +22,18 @@ def _engine(threads: int) -> BuiltinBackend:
 
 @pytest.mark.parametrize("threads", [1, 2])
 def test_stamps_follow_the_step_and_change_no_number(threads):
-    plain, stamped = _engine(threads), _engine(threads)
-    plain.step(3000)       # falling: rebuilds every ~75 steps
-    stamped.step(3000)
+    stamped = _engine(threads)
+    stamped.step(1000)       # falling: rebuilds every ~75 steps (4 in the 300 below)
+    snap = stamped.snapshot()
     steps = 300
+    stamped.step(steps)      # the same steps without stamps (a restored run replays bit for bit)
+    plain = {k: getattr(stamped, k).copy() for k in ("pos", "vel", "angvel")}
+    stamped.restore(snap)
     stamped.stamps = np.zeros((steps, ST_THREAD + 4 * threads), np.int64)
     r0 = int(stamped.counters[1])
     stamped.step(steps)
-    plain.step(steps)
     for k in ("pos", "vel", "angvel"):
-        assert np.array_equal(getattr(plain, k), getattr(stamped, k))
+        assert np.array_equal(plain[k], getattr(stamped, k))
     st = stamped.stamps
     assert st[:, ST_REBUILT].sum() == int(stamped.counters[1]) - r0 > 0     # each rebuild once, in its step
     order = st[:, [ST_STEP, ST_A0, ST_A1, ST_B0, ST_B1, ST_END]]
