@@ -130,7 +130,8 @@ class ThreadGovernor:
     within ~``watch_s`` (a probe's short pieces can flatter a count: a competitor the scheduler has not yet
     moved in). The steady step of the running count is then known, and a check times only
     the other count against it (the median of its last three run pieces; the last alone after a jump of
-    1.5x), in probe pieces: at most
+    1.5x; a retry from one thread times its 1-thread figure afresh in a first piece, as the run's last pieces
+    may be from before a pause), in probe pieces: at most
     ``CHECK_PIECES``, and it ends after the first piece if
     that says 1 thread (at once: one thread is never slower for a competing process) or says ``threads`` by
     1.5x. A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's estimate of their
@@ -190,10 +191,10 @@ class ThreadGovernor:
     _one: float = field(default=0.0, init=False, repr=False)           # the last measured 1-thread s/step
     _ref: float = field(default=0.0, init=False, repr=False)           # s/step of the chosen count
     _steady: float = field(default=0.0, init=False, repr=False)        # the first run piece's s/step
-    _ones: list = field(default_factory=list, init=False, repr=False)  # s/step of the last 1-thread run pieces
     _pars: list = field(default_factory=list, init=False, repr=False)  # and of the last run pieces on ``threads``
     _try: int = field(default=0, init=False, repr=False)               # the count a check times
     _known: float = field(default=0.0, init=False, repr=False)         # the other count's steady s/step
+    _fresh: bool = field(default=False, init=False, repr=False)        # a retry's first piece: 1 thread, timed
     _run_s: float = field(default=0.0, init=False, repr=False)         # length of the next run piece
     _rebuild: float = field(default=0.0, init=False, repr=False)       # extra seconds of a rebuild step
     _next_probe: float = field(default=float("inf"), init=False, repr=False)
@@ -218,6 +219,8 @@ class ThreadGovernor:
             return self.threads, min(left, self._steps.get(self.threads, 2))
         if self._phase in ("probe", "check"):
             want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]] if self._phase == "probe" else self._try
+            if self._fresh:
+                want = 1
             self._settling = want != self._last
             return want, min(left, (SETTLE_ONE if want == 1 else 1) if self._settling else self._steps.get(want, 2))
         return self.chosen, min(left, max(PROBE_MIN_STEPS, int(self._run_s / max(self._ref, 1e-6))))
@@ -240,6 +243,10 @@ class ThreadGovernor:
                 return
             if self._phase == "probe":
                 self._probe_piece(threads, steps, seconds, rebuilds)
+            elif self._fresh:
+                self._fresh = False
+                self._known = self._net(seconds, rebuilds) / max(1, steps)
+                self._steps[1] = self._piece_steps(seconds / max(1, steps))
             else:
                 self._check_piece(steps, seconds, rebuilds)
         else:
@@ -250,6 +257,7 @@ class ThreadGovernor:
 
     def _start(self, phase: str, reason: str, tried: int = 0, known: float = 0.0) -> None:
         self._phase, self._reason, self._pos, self._try, self._known = phase, reason, 0, tried, known
+        self._fresh = reason == "retry"
         self._tally, self._aside, self._with_rebuilds, self._sequence = {}, [], False, []
 
     def _probe_piece(self, threads: int, steps: int, seconds: float, rebuilds: int) -> None:
@@ -311,7 +319,7 @@ class ThreadGovernor:
         # a noisy host's one slow run piece against one 1-thread piece would otherwise flip a run that pays.
         staying = kind == "check" and self._try == 1
         self.chosen = self.threads if ratio < (1.0 if staying else 1.0 / self.margin) else 1
-        self._one, self._ref, self._steady, self._ones, self._pars = one, (par if self.chosen > 1 else one), 0.0, [], []
+        self._one, self._ref, self._steady, self._pars = one, (par if self.chosen > 1 else one), 0.0, []
         extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
         if extra:
             self._rebuild = max(0.0, sum(extra) / len(extra))
@@ -342,16 +350,18 @@ class ThreadGovernor:
     def _watch(self, steps: int, seconds: float, rebuilds: int) -> None:
         now = self.clock()
         self._run_s = min(self.piece_s, 2 * self._run_s)
-        judged = seconds >= self.probe_piece_s and steps >= PROBE_MIN_STEPS   # not e.g. a call of one step
-        per = self._net(seconds, rebuilds) / max(1, steps)
         if self.chosen == 1:
-            if judged:
-                self._ones = (self._ones + [per])[-3:]
             if now >= self._next_probe:
-                self._start("check", "retry", self.threads, statistics.median(self._ones) if self._ones else self._one)
+                # the 1-thread figure is timed afresh, in the check's first piece: the run's last pieces may be
+                # from before a pause (the bench's other runs, a coupled app's other solver) in which the host's
+                # speed changed; a slow figure from then let a retry take 2 threads slower than 1 (10k, loaded:
+                # 2 threads 8.4 against 10.5 ms/step of the last round, the 1-thread rounds around it 4.1-5.6)
+                self._start("check", "retry", self.threads)
             return
+        judged = seconds >= self.probe_piece_s and steps >= PROBE_MIN_STEPS   # not e.g. a call of one step
         if not judged:
             return
+        per = self._net(seconds, rebuilds) / max(1, steps)
         if not self._steady:
             self._steady = per
         self._pars = (self._pars + [per])[-3:]

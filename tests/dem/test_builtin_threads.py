@@ -326,7 +326,8 @@ def test_a_retry_on_one_thread_times_only_the_parallel_pieces_and_falls_back_at_
     """Loaded (2 threads 2.4, 1 thread 1.6 ms/step): the retry after 10 s knows the steady 1-thread step from the
     run and times only 2-thread pieces; the first is slower, so it falls back at once. Known answer: the settle
     step and one 20 ms piece of 8 steps on 2 threads (the full probe it replaces ran >= 0.1 s, 42+ steps, on each
-    count), no 1-thread piece re-timed, and the next retry 20 s later."""
+    count), one 1-thread piece timed afresh (a real piece of the run, which is on one thread), and the next retry
+    20 s later."""
     box = _Box({1: 1.6e-3, 2: 2.4e-3})
     g = ThreadGovernor(2, 10000, clock=box.clock)
     box.call(g, 2000)
@@ -341,6 +342,26 @@ def test_a_retry_on_one_thread_times_only_the_parallel_pieces_and_falls_back_at_
     assert len(g.decisions) == 2
     box.call(g, int(8.0 / 1.6e-3))
     assert [x["reason"] for x in g.decisions] == ["start", "retry", "retry"]
+
+
+def test_a_retry_after_a_pause_times_one_thread_afresh():
+    """The loaded bench at 10k (16:34 today): the governed engine ran its 1-thread rounds at 10.5 ms/step in a slow
+    second of the host; 3 s of other runs later (the engine paused) one thread takes 4.5 and two 8.4. The retry
+    at 10 s compared its 2-thread piece with the 1-thread run's last pieces (10.5, from before the pause), took 2
+    threads, and ran the next rounds on them, 1.9x the 1-thread time. Its 1-thread figure is now timed in the
+    check's first piece (4.5): it stays on one thread."""
+    box = _Box({1: 10.5e-3, 2: 12.0e-3})
+    g = ThreadGovernor(2, 10000, clock=box.clock)
+    while box.now < 9.4:
+        box.call(g, 50)
+    assert [(d["reason"], d["chosen"]) for d in g.decisions] == [("start", 1)]
+    box.now += 3.0                                   # the other runs of a bench round: the engine pauses
+    box.cost = {1: 4.5e-3, 2: 8.4e-3}
+    rounds = _bench_rounds(g, box, rounds=2)
+    d = g.decisions[-1]
+    assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 1), ("retry", 1)]
+    assert d["ms_pieces_one"] == [pytest.approx(4.5)] and d["ms_pieces_parallel"] == [pytest.approx(8.4)]
+    assert max(rounds) / 4.5e-3 < 1.1
 
 
 def test_a_retry_takes_the_threads_back_once_the_load_has_gone():
