@@ -379,32 +379,49 @@ def _shear_update(fs0, fs1, fs2, no0, no1, no2, n0, n1, n2, tw, vt0, vt1, vt2, k
     return fs0, fs1, fs2
 
 
-@njit(cache=True, error_model="numpy", fastmath=FAST)
-def _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot):
-    """Force Fn n + Fs on sphere i (n from the wall/facet to the sphere); torque from contact point."""
+# The wall and facet passes share these. Scalars only, inlined in numba's IR (so compiled under the caller's
+# flags, fastmath=FAST in all of them): a helper taking arrays increfs and decrefs each array per call, atomic
+# operations that the threads of region B (the wall pass) share.
+@njit(cache=True, error_model="numpy", fastmath=FAST, inline="always")
+def _contact_load(n0, n1, n2, pen, fn, fs0, fs1, fs2, r):
+    """Force Fn n + Fs on a sphere of radius r (n from the wall/facet to the sphere) and its torque from the
+    contact point."""
     f0 = fn * n0 + fs0
     f1 = fn * n1 + fs1
     f2 = fn * n2 + fs2
+    a = -(r - 0.5 * pen)
+    return f0, f1, f2, a * (n1 * f2 - n2 * f1), a * (n2 * f0 - n0 * f2), a * (n0 * f1 - n1 * f0)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST, inline="always")
+def _point_vel(v0, v1, v2, w0, w1, w2, n0, n1, n2, arm, rot):
+    """Velocity of the point x - arm n of a sphere of velocity v and angular velocity w."""
+    if rot:
+        v0 -= arm * (w1 * n2 - w2 * n1)
+        v1 -= arm * (w2 * n0 - w0 * n2)
+        v2 -= arm * (w0 * n1 - w1 * n0)
+    return v0, v1, v2
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot):
+    """Force Fn n + Fs on sphere i (n from the wall/facet to the sphere); torque from contact point."""
+    f0, f1, f2, t0, t1, t2 = _contact_load(n0, n1, n2, pen, fn, fs0, fs1, fs2, rad[i])
     force[i, 0] += f0
     force[i, 1] += f1
     force[i, 2] += f2
     if rot:
-        a = -(rad[i] - 0.5 * pen)
-        torque[i, 0] += a * (n1 * f2 - n2 * f1)
-        torque[i, 1] += a * (n2 * f0 - n0 * f2)
-        torque[i, 2] += a * (n0 * f1 - n1 * f0)
+        torque[i, 0] += t0
+        torque[i, 1] += t1
+        torque[i, 2] += t2
     return f0, f1, f2
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def _sphere_point_vel(vel, angvel, i, n0, n1, n2, arm, rot):
     """Velocity of the point x_i - arm n of sphere i."""
-    v0, v1, v2 = vel[i, 0], vel[i, 1], vel[i, 2]
-    if rot:
-        v0 -= arm * (angvel[i, 1] * n2 - angvel[i, 2] * n1)
-        v1 -= arm * (angvel[i, 2] * n0 - angvel[i, 0] * n2)
-        v2 -= arm * (angvel[i, 0] * n1 - angvel[i, 1] * n0)
-    return v0, v1, v2
+    return _point_vel(vel[i, 0], vel[i, 1], vel[i, 2], angvel[i, 0], angvel[i, 1], angvel[i, 2], n0, n1, n2, arm,
+                      rot)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -441,7 +458,8 @@ def wall_forces(q0, q1, pos, vel, angvel, rad, force, torque, wcand, waxis, wpos
             n2 = float(sgn)
         kn = wkn[i, w]
         ks = wks[i, w]
-        v0, v1, v2 = _sphere_point_vel(vel, angvel, i, n0, n1, n2, rad[i] - 0.5 * pen, rot)
+        v0, v1, v2 = _point_vel(vel[i, 0], vel[i, 1], vel[i, 2], angvel[i, 0], angvel[i, 1], angvel[i, 2], n0, n1, n2,
+                                rad[i] - 0.5 * pen, rot)
         vn = v0 * n0 + v1 * n1 + v2 * n2
         vt0, vt1, vt2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
         if won[i, w] != 0:
@@ -471,4 +489,11 @@ def wall_forces(q0, q1, pos, vel, angvel, rad, force, torque, wcand, waxis, wpos
         if track:
             _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
         # relative velocity was sphere - wall, i.e. body 2 - body 1, as in ScGeom; shear sign follows
-        _apply_on_sphere(i, n0, n1, n2, pen, fn, fs0, fs1, fs2, rad, force, torque, rot)
+        f0, f1, f2, t0, t1, t2 = _contact_load(n0, n1, n2, pen, fn, fs0, fs1, fs2, rad[i])
+        force[i, 0] += f0
+        force[i, 1] += f1
+        force[i, 2] += f2
+        if rot:
+            torque[i, 0] += t0
+            torque[i, 1] += t1
+            torque[i, 2] += t2
