@@ -94,7 +94,8 @@ class Timers:
     _started: float | None = None
 
     def start(self) -> None:
-        self._started = time.perf_counter()
+        if self._started is None:      # still running: a call started for the next step was in flight
+            self._started = time.perf_counter()
 
     def stop(self) -> None:
         if self._started is not None:
@@ -148,6 +149,10 @@ class Workflow(Application):
         self.stop_at = 0
         self.failure = ""
         self.checkpoints: list[dict[str, float]] = []   # size and time of each checkpoint written
+        # a call a step started for the next one (its app computes meanwhile); the wall clock runs on until the
+        # next step takes it, and only run() lets a step start one (a caller of step() finds the apps at rest)
+        self.in_flight: Any = None
+        self.in_run = False
 
     # --- Application hooks ---------------------------------------------------------------------------
     def _initialize(self, steps: int = 1, **params: Any) -> None:
@@ -191,9 +196,23 @@ class Workflow(Application):
         self.timers.start()
         try:
             self.solveStep(self.time_step(self.n + 1))
+        except BaseException:
+            self.drop_in_flight()
+            raise
         finally:
-            self.timers.stop()
+            if self.in_flight is None:
+                self.timers.stop()
         return self.rows[-1] if len(self.rows) > before else {}
+
+    def drop_in_flight(self) -> None:
+        """Wait for the call started for the next step and drop its result (a failed step: nothing is left in
+        flight, the app's error, if any, stays with it)."""
+        started, self.in_flight = self.in_flight, None
+        if started is not None:
+            try:
+                started.result()
+            except Exception:
+                pass
 
     def run(self, steps: int | None = None, on_row: Callable[[dict], None] | None = None) -> dict[str, Any]:
         """Steps up to ``steps`` (default: initialize's), then the summary (written to the run folder).
@@ -204,6 +223,7 @@ class Workflow(Application):
         if opts.resume is not None and self.n == 0:
             checkpointing.resume(self, opts.resume)
         bar = self._progress_bar(last - self.n)
+        self.in_run = True
         try:
             while self.n < last:
                 before = self.n
@@ -220,6 +240,9 @@ class Workflow(Application):
             self.write_outputs()
             raise
         finally:
+            self.in_run = False
+            self.drop_in_flight()      # none after the last step; one only when on_row or a checkpoint raised
+            self.timers.stop()
             if bar is not None:
                 bar.close()
         return self.write_outputs()

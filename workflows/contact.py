@@ -236,17 +236,23 @@ class ContactCoupling(Workflow):
             k = min(k, self.probe_every - (n - 1) % self.probe_every)
         return max(1, k)
 
+    def dem_calls(self, n: int) -> list[tuple]:
+        """The detection of step n: the positions of state n-1 (and the previous ones when sent), solveStep, the forces."""
+        t_state = (n - 1) * self.dt
+        rows_meta = {} if self.motion is None else {"rows_version": self.motion["rows_version"]}
+        calls = [("setField", Field("surface_node_position", self.x, time=t_state,
+                                    meta=rows_meta and {**rows_meta, "motion": self.motion}), SURFACE_OBJECT)]
+        if self.x_previous is not None:       # the last detection was more than one step ago, or a rebuild is due
+            calls.append(("setField", Field("surface_node_previous_position", self.x_previous, time=t_state,
+                                            meta=rows_meta), SURFACE_OBJECT))
+        return calls + [("solveStep", self.time_step(n)), ("getField", "contact_node_force", t_state, SURFACE_OBJECT)]
+
     def coupling_step(self, n: int) -> list[dict[str, Any]]:
         t = self.time_step(n)
         t_state = (n - 1) * self.dt
-        rows_meta = {} if self.motion is None else {"rows_version": self.motion["rows_version"]}
-        dem_calls = [("setField", Field("surface_node_position", self.x, time=t_state,
-                                        meta=rows_meta and {**rows_meta, "motion": self.motion}), SURFACE_OBJECT)]
-        if self.x_previous is not None:       # the last detection was more than one step ago, or a rebuild is due
-            dem_calls.append(("setField", Field("surface_node_previous_position", self.x_previous, time=t_state,
-                                                meta=rows_meta), SURFACE_OBJECT))
-        dem_calls += [("solveStep", t), ("getField", "contact_node_force", t_state, SURFACE_OBJECT)]
-        dem_out = self.exchange("dem", dem_calls, timed=False)[-1]
+        started, self.in_flight = self.in_flight, None     # the detection the last step started, or none
+        dem_out = self.exchange_result("dem", started if started is not None
+                                       else self.exchange_start("dem", self.dem_calls(n)))[-1]
         state = dem_out.meta
         self.timers.record("dem", float(state["compute_time"]))
         loaded = np.asarray(dem_out.indices, np.int64)
@@ -301,6 +307,10 @@ class ContactCoupling(Workflow):
             if end in (self.steps, self.stop_at) or checkpointing.run_options(self).due(end):
                 self.exchange("fem", [("finishStep", self.pending_finish)], timed=False)
                 self.pending_finish = None
+        if self.in_run and end < min(self.steps, self.stop_at or self.steps) \
+                and not checkpointing.run_options(self).due(end):
+            # the next detection needs only the positions: it runs while this step's rows are made
+            self.in_flight = self.exchange_start("dem", self.dem_calls(end + 1))
         energy = rec.get("energy")
         quiet = {**first, "gap": float("nan")}    # the window's later steps: no contact could start (no detection)
         rows = []

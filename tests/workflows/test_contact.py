@@ -481,14 +481,14 @@ def run_counting_rows(node_rows: bool, steps: int, **options):
     with AppSet("inprocess") as apps:
         wf = ci.build(apps, steps=steps, progress=False, node_rows=node_rows, **options)
         sent = []
-        exchange = wf.exchange
+        exchange_start = wf.exchange_start      # every detection's batch is started (and taken a step later)
 
-        def counting(role, calls, timed=True):
+        def counting(role, calls):
             if role == "dem":
                 rows = {c[1].quantity: len(c[1].values) for c in calls if c[0] == "setField"}
                 sent.append((rows["surface_node_position"], sum(rows.values())))
-            return exchange(role, calls, timed)
-        wf.exchange = counting
+            return exchange_start(role, calls)
+        wf.exchange_start = counting
         summary = wf.run()
         rebuilds = int(wf.apps["dem"].getProperty("broad_phase_rebuilds", 0.0, SURFACE_OBJECT).value)
     return wf, summary, np.array(sent), rebuilds
