@@ -543,3 +543,36 @@ def test_a_window_stops_at_the_first_state_the_gap_may_have_closed_and_the_conta
     assert first == next(r["step"] for r in ref if r["contacts"])      # not missed, not late
     assert first in detected and first >= detected[1]
     assert [r["contact_force"] for r in rows] == [r["contact_force"] for r in ref]
+
+
+def test_the_next_detection_started_before_the_rows_gives_the_rows_of_steps_taken_one_by_one():
+    """run() starts the next step's detection as soon as the FEM's positions are back (its rows are made while the DEM
+    detects); a caller's step() finds the apps at rest. Both give the same rows bit for bit, and run() leaves no
+    detection in flight: as many detections started as taken, none past the run's last step."""
+    def bars(one_by_one: bool):
+        with AppSet("inprocess") as apps:
+            wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=4e9, progress=False)
+            wf.initialize(fem_problem=two_bars(length=0.5, cells=10, speed=1.0), steps=80)
+            starts, early = [], []
+            exchange_start = wf.exchange_start
+
+            def counting(role, calls):
+                if role == "dem":
+                    starts.append(wf.n)
+                return exchange_start(role, calls)
+            wf.exchange_start = counting
+            if one_by_one:
+                while wf.n < 60:
+                    wf.step()
+                    early.append(wf.in_flight is not None)
+            else:
+                wf.run(60, on_row=lambda row: early.append(wf.in_flight is not None))
+            assert wf.in_flight is None and wf.timers._started is None
+            assert len(starts) == wf.n - wf.dem_calls_saved       # every detection started was taken
+            return wf.rows, any(early)
+    ours, started_early = bars(False)
+    ref, none_early = bars(True)
+    assert started_early and not none_early
+    assert any(r["contacts"] for r in ours) and len(ours) == len(ref) == 60
+    for key in ("contact_force", "contacts", "max_penetration", "gap", "total_energy", "force_balance"):
+        assert np.array_equal([r.get(key, np.nan) for r in ours], [r.get(key, np.nan) for r in ref], equal_nan=True), key
