@@ -143,6 +143,9 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             if rec:
                 stamps[row, ST_REBUILT] = 1
         energy[E_CONTACT] = 0.0
+        # one thread adds the cross pairs' j side in region A (no pbuf) only when nothing adds to the forces
+        # between A and B: bonds, facets and ties come before T threads' gather, so they must before one thread's
+        direct = bij.shape[0] == 0 and not facets and flags[F_TIES] == 0
         if nt > 1:
             chunk_costs(n, cs, start, wstart, sti, cost)
             share_chunks(nt, cost, speed, tc, tb)
@@ -154,7 +157,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             if rec:
                 stamps[row, ST_A0] = tt[0, 0] = cycles()
             pair_chunks(0, nch, pos, vel, angvel, rad, force, torque, pij, pf, start, pbuf, slot, idx, h, velgrad, dt, flags,
-                        ech, sti, True)
+                        ech, sti, direct)
             if rec:
                 tt[0, 1] = cycles()
         if rec:
@@ -188,7 +191,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
                 tt[0, 2] = cycles()
             body_chunks(0, nch, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
                         params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
-                        wks, wmu, wfs, won, ech, sti, stv, dch, True)
+                        wks, wmu, wfs, won, ech, sti, stv, dch, direct)
             if rec:
                 stamps[row, ST_B1] = tt[0, 3] = cycles()
         if rec:
