@@ -94,6 +94,25 @@ def test_chunked_on_one_thread_equals_chunked_on_two_bit_for_bit():
         assert np.array_equal(x, y)
 
 
+def test_chunked_on_one_thread_equals_two_with_forces_added_between_the_regions(warm_runs):
+    """Ties (like bonds and facets) add to the forces between regions A and B, before T threads gather the cross
+    pairs: one thread then gathers them as well (no direct add in A), so switching counts still changes nothing.
+    Fails when one thread adds the cross pairs in A here (the soil-tire resume differed bit-wise that way)."""
+    def tied() -> BuiltinBackend:
+        b = _from(warm_runs["warm"], 2)               # landed: spheres in contact across chunks
+        ids = np.arange(0, N, 3)
+        b.set_ties(ids, np.full(len(ids), 1e3))
+        b.set_tie_targets(ids, b.positions()[ids] + 1e-3)     # tie forces of the order of the contact forces
+        return b
+    ref, b = tied(), tied()
+    ref.step(300)
+    for t, k in [(1, 50), (2, 50), (1, 100), (2, 50), (1, 50)]:
+        b._run(k, t)
+    assert b.iteration == ref.iteration
+    for x, y in zip(_state(ref), _state(b)):
+        assert np.array_equal(x, y)
+
+
 @needs_two
 def test_a_governed_run_equals_a_forced_one_bit_for_bit():
     """The governor on the real engine (short probe: it switches counts on this box's timings, whatever they are,
