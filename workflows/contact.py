@@ -223,11 +223,14 @@ class ContactCoupling(Workflow):
         """Fill the row of the window's j-th step from the FEM's step records (record_sets' mean displacements)."""
 
     # --- one step, or a window of steps while no contact can start ----------------------------------
+    def _last_step(self) -> int:
+        """The step this run stops at: the run's end, or the one run() stops at (``stop_at``)."""
+        return min(self.steps, self.stop_at or self.steps)
+
     def window_limit(self, n: int) -> int:
         """The most steps a window from step n may take: it ends at the run's end, at output and checkpoint
         steps (their state is written) and before a probe step (its probe reads the state before it)."""
-        last = min(self.steps, self.stop_at or self.steps)
-        k = min(self.max_window, last - n + 1)
+        k = min(self.max_window, self._last_step() - n + 1)
         ends = [self.output_every if self.out_dir is not None else 0, checkpointing.run_options(self).checkpoint_every or 0]
         for every in ends:
             if every:
@@ -302,13 +305,14 @@ class ContactCoupling(Workflow):
         self.x_previous = None if previous is None else np.asarray(previous, float)
         self.dem_calls_saved += k - 1
         end = n + k - 1
+        # the run's last step or a checkpoint's (windows end there): both apps are left at rest after it
+        at_rest = end >= self._last_step() or checkpointing.run_options(self).due(end)
         if self.out_dir is not None and self.output_every and (end % self.output_every == 0 or end == self.steps):
             self.pending_finish = self.time_step(end)
-            if end in (self.steps, self.stop_at) or checkpointing.run_options(self).due(end):
+            if at_rest:
                 self.exchange("fem", [("finishStep", self.pending_finish)], timed=False)
                 self.pending_finish = None
-        if self.in_run and end < min(self.steps, self.stop_at or self.steps) \
-                and not checkpointing.run_options(self).due(end):
+        if self.in_run and not at_rest:
             # the next detection needs only the positions: it runs while this step's rows are made
             self.in_flight = self.exchange_start("dem", self.dem_calls(end + 1))
         energy = rec.get("energy")
