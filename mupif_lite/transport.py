@@ -63,8 +63,8 @@ MAX_QUERIERS = 8  # per proxy: one per distinct call timeout
 # box; ping 219/213 us caller/app against 293/270). rx must not share that one thread with tx: with both on it, a
 # burst of 64-256 KB fields under load lost the app (from one call on, every call ended at once with no reply;
 # 4 of 4 runs of 120 calls, 29-118 lost), with rx apart none did (6 of 6; tests/distributed/test_transport.py's
-# burst test). Probably a link's reader waiting on a writer that needs the same thread. A user's own ZENOH_RUNTIME wins; ZENOH_RUNTIME='()' restores
-# Zenoh's pools (a many-core host driving many apps at once).
+# burst test). Probably a link's reader waiting on a writer that needs the same thread. A user's own ZENOH_RUNTIME
+# wins; ZENOH_RUNTIME='()' restores Zenoh's pools (a many-core host driving many apps at once).
 LOCAL_ZENOH_RUNTIME = "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), net: (handover: app))"
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
 
