@@ -100,13 +100,29 @@ def _rounded(typingctx, x):
     return types.float64(types.float64), codegen
 
 
+SHARE_KEEP = 0.02     # the last step's share stays while its slower thread is at most this much behind a fresh one's
+
+
+@njit(cache=True)
+def _finish(nt, w, rate, tc, tb):
+    """The predicted end of the slowest thread of the share tc / tb (cost over speed)."""
+    top = 0.0
+    for t in range(nt):
+        load = 0.0
+        for q in range(tb[t], tb[t + 1]):
+            load += w[tc[q]]
+        top = max(top, load / rate[t])
+    return top
+
+
 @njit(cache=True)
 def share_chunks(nt, w, speed, tc, tb):
     """Chunks to threads by cost ``w`` and thread speed ``speed`` (longest first, each to the thread that would
     finish it first): thread t runs chunks tc[tb[t]:tb[t + 1]], ascending. The chunks need not be contiguous:
     which thread runs a chunk changes no number, so the share may follow cost and speed step by step. A
     contiguous cut could only split the 10k scene's 8 chunks 4 + 4, 53 / 47 % of region A's time; this gives
-    50.3 / 49.7 %, and region B 50.4 / 49.6."""
+    50.3 / 49.7 %, and region B 50.4 / 49.6. The share in tc / tb on entry (the last step's; tb[nt] == 0: none)
+    stays unless the fresh one would end more than SHARE_KEEP sooner (STICKY_SHARE)."""
     nch = w.shape[0]
     load = np.zeros(nt)
     owner = np.empty(nch, np.int64)
@@ -115,6 +131,9 @@ def share_chunks(nt, w, speed, tc, tb):
         t = np.argmin((load + w[c]) / rate)
         owner[c] = t
         load[t] += w[c]
+    if tb[0] == 0 and tb[nt] == nch and nch > 0 and _finish(nt, w, rate, tc, tb) <= (1.0 + SHARE_KEEP) * (
+            load / rate).max():
+        return
     tb[:] = 0
     for c in range(nch):
         tb[owner[c] + 1] += 1
@@ -124,6 +143,12 @@ def share_chunks(nt, w, speed, tc, tb):
     for c in range(nch):
         tc[fill[owner[c]]] = c
         fill[owner[c]] += 1
+
+
+# STICKY_SHARE: a chunk that changes threads takes its spheres, pairs and pbuf rows to the other core's cache.
+# Rebuilt every step, the share moved a chunk in 35 % of the 10k steps (2 threads), all 8 of them whenever the
+# two threads' measured speeds swapped order (equal cores, noise): region B's busy time grew 1.25-1.29x over one
+# thread's, region A's 1.09-1.11x.
 
 
 SPEED_GAIN = 0.05        # weight of the last step in a thread's speed (exponential average over ~20 steps: one
@@ -156,34 +181,63 @@ def update_speeds(nt, w, tc, tb, tt, speed):
 
 @njit(cache=True)
 def pair_layout(pij, n, cs):
-    """The pairs whose j lies in another chunk than i (cross pairs), by j: ``slot[k]`` is cross pair k's row of
-    ``pbuf``, rows jstart[p]..jstart[p + 1] are those with j == p, the last chunk of i first and in ascending k
-    within a chunk (a counting sort, so the order is fixed), so region B reads pbuf in order; slot -1 for a pair
-    inside a chunk. That order is the one in which a single thread running the chunks last first adds the same
-    forces straight into sphere p (``pair_chunks`` with ``direct``): both give p the same sum, bit for bit. Returns
-    (jstart, slot, zeroed pbuf, compaction scratch)."""
+    """Where the cross pairs (j in another chunk than i) keep their j side between the regions, and the order in
+    which sphere j adds them. Rows of ``pbuf``: by chunk of i, then chunk of j, then ascending pair index
+    (``slot[k]``: cross pair k's row, -1 for a pair inside a chunk), so region A writes each chunk's rows in a
+    few sequential runs and region B's chunk reads its rows from one contiguous block per neighbouring chunk
+    (PBUF_ORDER). Sphere p adds rows jrow[jstart[p]:jstart[p + 1]]: its cross pairs with the last chunk of i
+    first and ascending k within a chunk, fixed by the lists alone. That order is the one in which a single
+    thread running the chunks last first adds the same forces straight into sphere p (``pair_chunks`` with
+    ``direct``): both give p the same sum, bit for bit. Returns (jstart, slot, jrow, zeroed pbuf, compaction
+    scratch)."""
     m = pij.shape[0]
+    nch = chunk_count(n, cs)
+    chunk = np.empty(n, np.int64)
+    for c in range(nch):
+        chunk[c * cs:min(n, (c + 1) * cs)] = c
     jstart = np.zeros(n + 1, np.int64)
+    slot = np.full(m, -1, np.int64)
+    # rows are sorted by i, so a chunk's pairs are contiguous: cbound[c]..cbound[c + 1]
+    cbound = np.zeros(nch + 1, np.int64)
     for k in range(m):
-        if pij[k, 1] // cs != pij[k, 0] // cs:
+        cbound[chunk[pij[k, 0]] + 1] += 1
+        if chunk[pij[k, 1]] != chunk[pij[k, 0]]:
             jstart[pij[k, 1] + 1] += 1
+    for c in range(nch):
+        cbound[c + 1] += cbound[c]
     for p in range(n):
         jstart[p + 1] += jstart[p]
+    per = np.zeros(nch + 1, np.int64)
+    row = 0
+    for c in range(nch):               # pbuf rows: chunk of i, chunk of j, ascending k (a counting sort by j's chunk)
+        per[:] = 0
+        for k in range(cbound[c], cbound[c + 1]):
+            d = chunk[pij[k, 1]]
+            if d != c:
+                per[d + 1] += 1
+        per[0] = row
+        for d in range(nch):
+            per[d + 1] += per[d]
+        for k in range(cbound[c], cbound[c + 1]):
+            d = chunk[pij[k, 1]]
+            if d != c:
+                slot[k] = per[d]
+                per[d] += 1
+        row = per[nch]
+    jrow = np.empty(jstart[n], np.int64)
     fill = jstart[:-1].copy()
-    slot = np.full(m, -1, np.int64)
-    k1 = m
-    while k1 > 0:                   # rows are sorted by i: a chunk's rows are contiguous; the last chunk first
-        c = pij[k1 - 1, 0] // cs
-        k0 = k1 - 1
-        while k0 > 0 and pij[k0 - 1, 0] // cs == c:
-            k0 -= 1
-        for k in range(k0, k1):
-            j = pij[k, 1]
-            if j // cs != c:
-                slot[k] = fill[j]
+    for c in range(nch - 1, -1, -1):   # the order of the sums: the last chunk of i first, ascending k
+        for k in range(cbound[c], cbound[c + 1]):
+            if slot[k] >= 0:
+                j = pij[k, 1]
+                jrow[fill[j]] = slot[k]
                 fill[j] += 1
-        k1 = k0
-    return jstart, slot, np.zeros((jstart[n], PB_W)), np.empty(m, np.int64)
+    return jstart, slot, jrow, np.zeros((jstart[n], PB_W)), np.empty(m, np.int64)
+
+
+# PBUF_ORDER: rows were sorted by j (the order of B's sums) before, so region A's j-side stores went to rows all over
+# pbuf (about one cache line per cross pair, read for ownership from the core that gathered it the step before);
+# by chunk of i they are written in runs, and the gather's indirection (jrow) reads within its own blocks.
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -432,16 +486,17 @@ def _dof(v, acc, free, damping, dt, m, track):
 
 
 @njit(cache=True, error_model="numpy")
-def _gather(i0, i1, force, torque, pbuf, jstart):
-    """Spheres i0..i1 add their rows of pbuf (the cross pairs where they are j, in ``pair_layout``'s order) to
-    their force / torque."""
+def _gather(i0, i1, force, torque, pbuf, jstart, jrow):
+    """Spheres i0..i1 add their rows of pbuf (the cross pairs where they are j, rows jrow[jstart[i]:jstart[i + 1]]
+    in ``pair_layout``'s order) to their force / torque."""
     for i in range(i0, i1):
         r0, r1 = jstart[i], jstart[i + 1]
         if r1 == r0:
             continue
         g0, g1, g2 = force[i, 0], force[i, 1], force[i, 2]
         h0, h1, h2 = torque[i, 0], torque[i, 1], torque[i, 2]
-        for r in range(r0, r1):
+        for q in range(r0, r1):
+            r = jrow[q]
             g0 += pbuf[r, 0]
             g1 += pbuf[r, 1]
             g2 += pbuf[r, 2]
@@ -528,7 +583,7 @@ def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mas
 
 @njit(cache=True, error_model="numpy")
 def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-                flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+                flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
                 won, ech, sti, stv, dch, direct=False):
     """Region B for chunks c0..c1: the pbuf gather (none when ``direct``: region A added the cross pairs itself,
     ``pair_chunks``), the wall contacts (after the cross pairs either way: one order of the sums), the update.
@@ -539,7 +594,7 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
         i0 = c * cs
         i1 = min(n, i0 + cs)
         if not direct:
-            _gather(i0, i1, force, torque, pbuf, jstart)
+            _gather(i0, i1, force, torque, pbuf, jstart, jrow)
         if wcand.shape[0] > 0:
             wall_forces(wstart[i0], wstart[i1], pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn,
                         wks, wmu, wfs, won, params[P_DT], flags, ech[c])
@@ -556,7 +611,7 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
-               params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+               params, flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
                won, ech, sti, stv, dch, tt):
     """Region B on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``); its start and end
     cycles to tt[t, 2:]."""
@@ -564,6 +619,6 @@ def body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv
         tt[t, 2] = cycles()
         for q in range(tb[t], tb[t + 1]):
             body_chunks(tc[q], tc[q] + 1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia,
-                        rad, blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos,
+                        rad, blocked, params, flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos,
                         wsense, wkn, wks, wmu, wfs, won, ech, sti, stv, dch)
         tt[t, 3] = cycles()

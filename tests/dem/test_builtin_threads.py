@@ -526,6 +526,27 @@ def test_share_chunks_runs_every_chunk_once_within_the_largest_chunk_of_balance(
                 assert loads.max() - loads.min() <= w.max() + 1e-12
 
 
+def test_the_share_stays_while_it_is_within_the_keep_margin_of_a_fresh_one():
+    """The 10k deposition's 8 chunk costs, two threads of equal speed: when the measured speeds swap order by noise
+    (1.001 / 0.999), a fresh share would give every chunk to the other thread (all their data to the other core);
+    the last share stays. Thread 1 at half the speed (its core shared): the kept share would end 1.5x later than a
+    fresh one, which it takes (thread 1 then gets about a third of the cost)."""
+    from apps.dem_app.parallel_step import SHARE_KEEP, share_chunks
+    cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
+    tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
+    share_chunks(2, cost, np.array([1.001, 0.999]), tc, tb)
+    first = [set(tc[tb[t]:tb[t + 1]]) for t in range(2)]
+    fresh_c, fresh_b = np.empty(8, np.int64), np.zeros(3, np.int64)
+    share_chunks(2, cost, np.array([0.999, 1.001]), fresh_c, fresh_b)
+    assert [set(fresh_c[fresh_b[t]:fresh_b[t + 1]]) for t in range(2)] == first[::-1]     # a fresh share swaps all
+    share_chunks(2, cost, np.array([0.999, 1.001]), tc, tb)
+    assert [set(tc[tb[t]:tb[t + 1]]) for t in range(2)] == first                          # the kept one does not
+    assert SHARE_KEEP < 0.05
+    share_chunks(2, cost, np.array([1.0, 0.5]), tc, tb)
+    slow = cost[tc[tb[1]:tb[2]]].sum() / cost.sum()
+    assert abs(slow - 1 / 3) < 0.06 and sorted(tc) == list(range(8))
+
+
 def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
     """Thread 1 at half the speed of thread 0 (its core shared, a host sibling busy): it gets about a third of 24
     equal chunks (8 of 24; within one chunk of the ideal 8), and the speeds measured from busy cycles move there,
@@ -550,6 +571,26 @@ def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
     before = speed.copy()
     update_speeds(2, w, tc, tb, tt, speed)
     assert speed[1] >= 0.25 * speed[0] and speed[1] == pytest.approx(before[1] * (1 - SPEED_GAIN * 0.5))
+
+
+def test_pair_layout_blocks_pbuf_by_chunks_and_keeps_the_order_of_the_sums(warm_runs):
+    """pbuf rows of the cross pairs by (chunk of i, chunk of j, pair index), each row once; sphere p's rows (jrow)
+    with the last chunk of i first and ascending pair index within a chunk (the order of its sums, the one a
+    single thread adds them in). Known answer from a lexsort of the pair list, independent of the kernel."""
+    from apps.dem_app.parallel_step import pair_layout
+    b = warm_runs["warm"]
+    cs, n = int(b.flags[7]), N
+    jstart, slot, jrow, pbuf, _ = pair_layout(b.pij, n, cs)
+    ci, cj, k = b.pij[:, 0] // cs, b.pij[:, 1] // cs, np.arange(len(b.pij))
+    cross = ci != cj
+    assert 0.05 < cross.mean() < 0.6 and len(set(ci)) == chunk_count(n, cs)
+    assert np.all(slot[~cross] == -1) and pbuf.shape == (cross.sum(), 6) and not pbuf.any()
+    by_rows = np.lexsort((k[cross], cj[cross], ci[cross]))          # rows in (chunk i, chunk j, k) order
+    assert np.array_equal(slot[cross][by_rows], np.arange(cross.sum()))
+    kc, jc = k[cross], b.pij[cross, 1]
+    gather = np.lexsort((kc, -ci[cross], jc))                         # by j, the last chunk of i first, then k
+    assert np.array_equal(np.diff(jstart), np.bincount(jc, minlength=n))
+    assert np.array_equal(jrow, slot[kc[gather]])
 
 
 @needs_two
