@@ -84,7 +84,6 @@ class BuiltinBackend(TieHost, Backend):
         self.idx = np.zeros(0, np.int64)
         self.jstart = np.zeros(0, np.int64)
         self.slot = np.zeros(0, np.int64)
-        self.jrow = np.zeros(0, np.int64)
         self.governor = ThreadGovernor(resolve_threads(self.threads), n, adaptive=self.adaptive_threads)
         self.speeds = np.zeros(max(1, numba.config.NUMBA_NUM_THREADS))   # of the chunk share (run_steps)
         self._speeds_for = 0
@@ -316,7 +315,7 @@ class BuiltinBackend(TieHost, Backend):
     def _layout(self) -> None:
         # derives from the pair / candidate lists; pbuf must be zero off contact (parallel_step.py)
         n = len(self.rad)
-        self.jstart, self.slot, self.jrow, self.pbuf, self.idx = pair_layout(self.pij, n, max(1, int(self.flags[K.F_CHUNK])))
+        self.jstart, self.slot, self.pbuf, self.idx = pair_layout(self.pij, n, max(1, int(self.flags[K.F_CHUNK])))
         self.wstart = np.searchsorted(self.wcand[:, 0], np.arange(n + 1)).astype(np.int64)
 
     def _run(self, nsteps: int, threads: int) -> None:
@@ -327,12 +326,12 @@ class BuiltinBackend(TieHost, Backend):
             self._speeds_for = threads
         numba.set_num_threads(threads)
         self.flags[K.F_THREADS] = threads
-        (self.pij, self.pf, self.start, self.pbuf, self.idx, self.jstart, self.slot, self.jrow, self.wcand, self.wstart,
+        (self.pij, self.pf, self.start, self.pbuf, self.idx, self.jstart, self.slot, self.wcand, self.wstart,
          self.fij, self.ff, self.bij, self.bf, self.bstart) = run_steps(
             nsteps, self.pos, self.vel, self.angvel, self.force, self.torque, self.ext_force, self.mass,
             self.inv_mass, self.inv_inertia, self.rad, self.blocked, self.mat, self.young, self.pois, self.tanphi,
             self.params, self.flags, self.h, self.velgrad, self.energy, self.pos_ref, self.h_ref, self.pij, self.pf,
-            self.start, self.pbuf, self.idx, self.jstart, self.slot, self.jrow, self.wcand, self.wstart, self.waxis, self.wpos,
+            self.start, self.pbuf, self.idx, self.jstart, self.slot, self.wcand, self.wstart, self.waxis, self.wpos,
             self.wsense, self.wkn, self.wks, self.wmu, self.wfs, self.won, self.nodes, self.node_vel, self.nodes_ref,
             self.tris, self.fmat, self.fij, self.ff, self.facet_f, self.facet_m, self.node_f, self.bij, self.bf,
             self.bstart, self.status, self.counters, self.tie_k, self.tie_target, self.stamps, self.speeds)

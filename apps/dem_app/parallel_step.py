@@ -146,9 +146,9 @@ def share_chunks(nt, w, speed, tc, tb):
 
 
 # STICKY_SHARE: a chunk that changes threads takes its spheres, pairs and pbuf rows to the other core's cache.
-# Rebuilt every step, the share moved a chunk in 35 % of the 10k steps (2 threads), all 8 of them whenever the
-# two threads' measured speeds swapped order (equal cores, noise): region B's busy time grew 1.25-1.29x over one
-# thread's, region A's 1.09-1.11x.
+# Made afresh every step, the share moved a chunk between the 2 threads in 35 % of the 10k deposition's steps, all 8
+# of them whenever the two threads' measured speeds swapped order by noise (equal cores); kept, in 1 %. The step's
+# critical path did not change measurably on the loaded box (old / new 1.00, interleaved in one process).
 
 
 SPEED_GAIN = 0.05        # weight of the last step in a thread's speed (exponential average over ~20 steps: one
@@ -181,63 +181,34 @@ def update_speeds(nt, w, tc, tb, tt, speed):
 
 @njit(cache=True)
 def pair_layout(pij, n, cs):
-    """Where the cross pairs (j in another chunk than i) keep their j side between the regions, and the order in
-    which sphere j adds them. Rows of ``pbuf``: by chunk of i, then chunk of j, then ascending pair index
-    (``slot[k]``: cross pair k's row, -1 for a pair inside a chunk), so region A writes each chunk's rows in a
-    few sequential runs and region B's chunk reads its rows from one contiguous block per neighbouring chunk
-    (PBUF_ORDER). Sphere p adds rows jrow[jstart[p]:jstart[p + 1]]: its cross pairs with the last chunk of i
-    first and ascending k within a chunk, fixed by the lists alone. That order is the one in which a single
-    thread running the chunks last first adds the same forces straight into sphere p (``pair_chunks`` with
-    ``direct``): both give p the same sum, bit for bit. Returns (jstart, slot, jrow, zeroed pbuf, compaction
-    scratch)."""
+    """The pairs whose j lies in another chunk than i (cross pairs), by j: ``slot[k]`` is cross pair k's row of
+    ``pbuf``, rows jstart[p]..jstart[p + 1] are those with j == p, the last chunk of i first and in ascending k
+    within a chunk (a counting sort, so the order is fixed), so region B reads pbuf in order; slot -1 for a pair
+    inside a chunk. That order is the one in which a single thread running the chunks last first adds the same
+    forces straight into sphere p (``pair_chunks`` with ``direct``): both give p the same sum, bit for bit. Returns
+    (jstart, slot, zeroed pbuf, compaction scratch)."""
     m = pij.shape[0]
-    nch = chunk_count(n, cs)
-    chunk = np.empty(n, np.int64)
-    for c in range(nch):
-        chunk[c * cs:min(n, (c + 1) * cs)] = c
     jstart = np.zeros(n + 1, np.int64)
-    slot = np.full(m, -1, np.int64)
-    # rows are sorted by i, so a chunk's pairs are contiguous: cbound[c]..cbound[c + 1]
-    cbound = np.zeros(nch + 1, np.int64)
     for k in range(m):
-        cbound[chunk[pij[k, 0]] + 1] += 1
-        if chunk[pij[k, 1]] != chunk[pij[k, 0]]:
+        if pij[k, 1] // cs != pij[k, 0] // cs:
             jstart[pij[k, 1] + 1] += 1
-    for c in range(nch):
-        cbound[c + 1] += cbound[c]
     for p in range(n):
         jstart[p + 1] += jstart[p]
-    per = np.zeros(nch + 1, np.int64)
-    row = 0
-    for c in range(nch):               # pbuf rows: chunk of i, chunk of j, ascending k (a counting sort by j's chunk)
-        per[:] = 0
-        for k in range(cbound[c], cbound[c + 1]):
-            d = chunk[pij[k, 1]]
-            if d != c:
-                per[d + 1] += 1
-        per[0] = row
-        for d in range(nch):
-            per[d + 1] += per[d]
-        for k in range(cbound[c], cbound[c + 1]):
-            d = chunk[pij[k, 1]]
-            if d != c:
-                slot[k] = per[d]
-                per[d] += 1
-        row = per[nch]
-    jrow = np.empty(jstart[n], np.int64)
     fill = jstart[:-1].copy()
-    for c in range(nch - 1, -1, -1):   # the order of the sums: the last chunk of i first, ascending k
-        for k in range(cbound[c], cbound[c + 1]):
-            if slot[k] >= 0:
-                j = pij[k, 1]
-                jrow[fill[j]] = slot[k]
+    slot = np.full(m, -1, np.int64)
+    k1 = m
+    while k1 > 0:                   # rows are sorted by i: a chunk's rows are contiguous; the last chunk first
+        c = pij[k1 - 1, 0] // cs
+        k0 = k1 - 1
+        while k0 > 0 and pij[k0 - 1, 0] // cs == c:
+            k0 -= 1
+        for k in range(k0, k1):
+            j = pij[k, 1]
+            if j // cs != c:
+                slot[k] = fill[j]
                 fill[j] += 1
-    return jstart, slot, jrow, np.zeros((jstart[n], PB_W)), np.empty(m, np.int64)
-
-
-# PBUF_ORDER: rows were sorted by j (the order of B's sums) before, so region A's j-side stores went to rows all over
-# pbuf (about one cache line per cross pair, read for ownership from the core that gathered it the step before);
-# by chunk of i they are written in runs, and the gather's indirection (jrow) reads within its own blocks.
+        k1 = k0
+    return jstart, slot, np.zeros((jstart[n], PB_W)), np.empty(m, np.int64)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -486,17 +457,16 @@ def _dof(v, acc, free, damping, dt, m, track):
 
 
 @njit(cache=True, error_model="numpy")
-def _gather(i0, i1, force, torque, pbuf, jstart, jrow):
-    """Spheres i0..i1 add their rows of pbuf (the cross pairs where they are j, rows jrow[jstart[i]:jstart[i + 1]]
-    in ``pair_layout``'s order) to their force / torque."""
+def _gather(i0, i1, force, torque, pbuf, jstart):
+    """Spheres i0..i1 add their rows of pbuf (the cross pairs where they are j, in ``pair_layout``'s order) to
+    their force / torque."""
     for i in range(i0, i1):
         r0, r1 = jstart[i], jstart[i + 1]
         if r1 == r0:
             continue
         g0, g1, g2 = force[i, 0], force[i, 1], force[i, 2]
         h0, h1, h2 = torque[i, 0], torque[i, 1], torque[i, 2]
-        for q in range(r0, r1):
-            r = jrow[q]
+        for r in range(r0, r1):
             g0 += pbuf[r, 0]
             g1 += pbuf[r, 1]
             g2 += pbuf[r, 2]
@@ -583,7 +553,7 @@ def _integrate(i0, i1, pos, vel, angvel, force, torque, ext_force, mass, inv_mas
 
 @njit(cache=True, error_model="numpy")
 def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked, params,
-                flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+                flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
                 won, ech, sti, stv, dch, direct=False):
     """Region B for chunks c0..c1: the pbuf gather (none when ``direct``: region A added the cross pairs itself,
     ``pair_chunks``), the wall contacts (after the cross pairs either way: one order of the sums), the update.
@@ -594,7 +564,7 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
         i0 = c * cs
         i1 = min(n, i0 + cs)
         if not direct:
-            _gather(i0, i1, force, torque, pbuf, jstart, jrow)
+            _gather(i0, i1, force, torque, pbuf, jstart)
         if wcand.shape[0] > 0:
             wall_forces(wstart[i0], wstart[i1], pos, vel, angvel, rad, force, torque, wcand, waxis, wpos, wsense, wkn,
                         wks, wmu, wfs, won, params[P_DT], flags, ech[c])
@@ -611,7 +581,7 @@ def body_chunks(c0, c1, pos, vel, angvel, force, torque, ext_force, mass, inv_ma
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
-               params, flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
+               params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs,
                won, ech, sti, stv, dch, tt):
     """Region B on ``nt`` threads, chunks tc[tb[t]:tb[t + 1]] on thread t (``share_chunks``); its start and end
     cycles to tt[t, 2:]."""
@@ -619,6 +589,6 @@ def body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv
         tt[t, 2] = cycles()
         for q in range(tb[t], tb[t + 1]):
             body_chunks(tc[q], tc[q] + 1, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia,
-                        rad, blocked, params, flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos,
+                        rad, blocked, params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos,
                         wsense, wkn, wks, wmu, wfs, won, ech, sti, stv, dch)
         tt[t, 3] = cycles()

@@ -95,9 +95,8 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
             tt = np.zeros((1, 4), np.int64)
 
             def run():
-                jrow = (e.jrow,) if hasattr(e, "jrow") else ()      # an older commit gathers pbuf rows by j
                 args = (e.pos, e.vel, e.angvel, e.force, e.torque, e.ext_force, e.mass, e.inv_mass, e.inv_inertia,
-                        e.rad, e.blocked, e.params, e.flags, e.velgrad, e.pos_ref, e.pbuf, e.jstart, *jrow, e.wcand,
+                        e.rad, e.blocked, e.params, e.flags, e.velgrad, e.pos_ref, e.pbuf, e.jstart, e.wcand,
                         e.wstart, e.waxis, e.wpos, e.wsense, e.wkn, e.wks, e.wmu, e.wfs, e.won, ech, sti, stv, dch)
                 if split:
                     ps.body_phase(1, tc, tb, *args, tt)

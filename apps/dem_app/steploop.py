@@ -66,7 +66,7 @@ def _first_failure(sti, stv):
 @njit(cache=True, error_model="numpy")
 def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
               mat, young, pois, tanphi, params, flags, h, velgrad, energy, pos_ref, h_ref,
-              pij, pf, start, pbuf, idx, jstart, slot, jrow, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
+              pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, waxis, wpos, wsense, wkn, wks, wmu, wfs, won,
               nodes, node_vel, nodes_ref, tris, fmat, fij, ff, facet_f, facet_m, node_f, bij, bf, bstart, status,
               counters, tie_k, tie_target, stamps, speeds):
     """Advance ``nsteps`` on flags[F_THREADS] threads (at most numba.get_num_threads(), set by the caller),
@@ -128,7 +128,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
                 wrap_into_cell(pos, h)
             pij, pf, start = build_sphere_pairs(pos, rad, young, pois, tanphi, mat, skin, h, periodic, pij, pf, start,
                                                 bij, bf, bstart)
-            jstart, slot, jrow, pbuf, idx = pair_layout(pij, n, cs)
+            jstart, slot, pbuf, idx = pair_layout(pij, n, cs)
             if counters[2] != 0:
                 bij, bf, bstart = compact_bonds(bij, bf, n)
                 counters[2] = 0
@@ -165,13 +165,13 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         code, b1, b2 = _first_failure(sti, no_value)
         if code != OK:
             _report(status, code, counters[0], b1, b2)
-            return pij, pf, start, pbuf, idx, jstart, slot, jrow, wcand, wstart, fij, ff, bij, bf, bstart
+            return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart
         if bij.shape[0] > 0:
             code, b1, b2, broke = bond_forces(pos, vel, angvel, rad, force, torque, bij, bf, dt, flags, energy)
             counters[2] += broke
             if code != OK:
                 _report(status, code, counters[0], b1, b2)
-                return pij, pf, start, pbuf, idx, jstart, slot, jrow, wcand, wstart, fij, ff, bij, bf, bstart
+                return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart
         if facets:
             facet_forces(pos, vel, angvel, rad, force, torque, nodes, node_vel, tris, fij, ff, facet_f, facet_m,
                          node_f, dt, flags, energy)
@@ -181,7 +181,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             stamps[row, ST_B0] = cycles()
         if nt > 1:
             body_phase(nt, tc, tb, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
-                       params, flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos, wsense, wkn,
+                       params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
                        wks, wmu, wfs, won, ech, sti, stv, dch, tt)
             if rec:
                 stamps[row, ST_B1] = cycles()
@@ -190,7 +190,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
             if rec:
                 tt[0, 2] = cycles()
             body_chunks(0, nch, pos, vel, angvel, force, torque, ext_force, mass, inv_mass, inv_inertia, rad, blocked,
-                        params, flags, velgrad, pos_ref, pbuf, jstart, jrow, wcand, wstart, waxis, wpos, wsense, wkn,
+                        params, flags, velgrad, pos_ref, pbuf, jstart, wcand, wstart, waxis, wpos, wsense, wkn,
                         wks, wmu, wfs, won, ech, sti, stv, dch, direct)
             if rec:
                 stamps[row, ST_B1] = tt[0, 3] = cycles()
@@ -201,7 +201,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         code, body, value = _first_failure(sti, stv)
         if code != OK:
             _report(status, code, counters[0], body, value)
-            return pij, pf, start, pbuf, idx, jstart, slot, jrow, wcand, wstart, fij, ff, bij, bf, bstart
+            return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart
         dmax = 0.0
         for c in range(nch):
             dmax = max(dmax, dch[c])
@@ -223,4 +223,4 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
         if rec:
             stamps[row, ST_END] = cycles()
     status[0] = OK
-    return pij, pf, start, pbuf, idx, jstart, slot, jrow, wcand, wstart, fij, ff, bij, bf, bstart
+    return pij, pf, start, pbuf, idx, jstart, slot, wcand, wstart, fij, ff, bij, bf, bstart

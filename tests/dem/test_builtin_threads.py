@@ -573,24 +573,21 @@ def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
     assert speed[1] >= 0.25 * speed[0] and speed[1] == pytest.approx(before[1] * (1 - SPEED_GAIN * 0.5))
 
 
-def test_pair_layout_blocks_pbuf_by_chunks_and_keeps_the_order_of_the_sums(warm_runs):
-    """pbuf rows of the cross pairs by (chunk of i, chunk of j, pair index), each row once; sphere p's rows (jrow)
-    with the last chunk of i first and ascending pair index within a chunk (the order of its sums, the one a
-    single thread adds them in). Known answer from a lexsort of the pair list, independent of the kernel."""
+def test_pair_layout_orders_each_spheres_cross_pairs_as_one_thread_adds_them(warm_runs):
+    """pbuf rows of the cross pairs (j in another chunk than i), each row once: by j, then the last chunk of i first,
+    then ascending pair index (the order of sphere j's sums, the one a single thread adds them in). Known answer
+    from a lexsort of the pair list, independent of the kernel."""
     from apps.dem_app.parallel_step import pair_layout
     b = warm_runs["warm"]
     cs, n = int(b.flags[7]), N
-    jstart, slot, jrow, pbuf, _ = pair_layout(b.pij, n, cs)
+    jstart, slot, pbuf, _ = pair_layout(b.pij, n, cs)
     ci, cj, k = b.pij[:, 0] // cs, b.pij[:, 1] // cs, np.arange(len(b.pij))
     cross = ci != cj
     assert 0.05 < cross.mean() < 0.6 and len(set(ci)) == chunk_count(n, cs)
     assert np.all(slot[~cross] == -1) and pbuf.shape == (cross.sum(), 6) and not pbuf.any()
-    by_rows = np.lexsort((k[cross], cj[cross], ci[cross]))          # rows in (chunk i, chunk j, k) order
-    assert np.array_equal(slot[cross][by_rows], np.arange(cross.sum()))
-    kc, jc = k[cross], b.pij[cross, 1]
-    gather = np.lexsort((kc, -ci[cross], jc))                         # by j, the last chunk of i first, then k
-    assert np.array_equal(np.diff(jstart), np.bincount(jc, minlength=n))
-    assert np.array_equal(jrow, slot[kc[gather]])
+    gather = np.lexsort((k[cross], -ci[cross], b.pij[cross, 1]))
+    assert np.array_equal(slot[cross][gather], np.arange(cross.sum()))
+    assert np.array_equal(np.diff(jstart), np.bincount(b.pij[cross, 1], minlength=n))
 
 
 @needs_two
