@@ -11,7 +11,10 @@ the regions; after B: speeds, drift, energies), per region the fork (master ente
 each thread's busy time, the wait for the slower thread and the join (its end -> master continues); the
 rebuild steps' extra cost is averaged over all steps. ``work`` is the threads' busy time summed against the
 one-thread busy time: above 1 the same chunks take longer when two threads run at once (shared caches, memory
-traffic, cache lines written by both). CPU time per step of the process is printed beside it.
+traffic, cache lines written by both). The critical path (serial parts plus the slower thread's busy time of
+each region, without fork, join and waits) against the one-thread step is the code's speedup on a host that
+forks and joins for free: on a loaded box it is what the stamps can still say (the forks wait for a core). CPU
+time per step of the process is printed beside it.
 """
 from __future__ import annotations
 
@@ -61,6 +64,12 @@ def account(st: np.ndarray, nt: int, cpu_us: float, q: float = 0.5) -> dict:
         out[f"{reg}_join"] = med(s[:, r1] - t1.max(1))
         share = busy.max(1) / np.maximum(busy.mean(1), 1e-9)
         out[f"{reg}_slower_share"] = float(np.median(share))
+    slower = [np.stack([s[:, ST_THREAD + 4 * t + col + 1] - s[:, ST_THREAD + 4 * t + col] for t in range(nt)], 1).max(1)
+              for col in (0, 2)]
+    # the step without fork, join and waits: its serial parts and the slower thread's busy time in each region,
+    # what the host's load does not stretch (unless it preempts a busy thread: a low q keeps those steps out)
+    out["critical"] = med((s[:, ST_A0] - s[:, ST_STEP]) + slower[0] + (s[:, ST_B0] - s[:, ST_A1]) + slower[1]
+                          + (s[:, ST_END] - s[:, ST_B1]))
     whole = st[:, ST_END] - st[:, ST_STEP]
     reb = st[~plain]
     out["rebuild"] = med(reb[:, ST_A0] - reb[:, ST_STEP]) if len(reb) else 0.0
@@ -116,6 +125,7 @@ ROWS = [("whole step (no rebuild)", "step"), ("  serial before A (drift, share)"
         ("    busy thread 0", "B_busy_t0"), ("    busy thread 1", "B_busy_t1"), ("    busy summed", "B_busy_sum"),
         ("    wait for the slower thread", "B_wait_slower"), ("    join", "B_join"),
         ("  serial after B (speeds, drift, energy)", "after_B"),
+        ("critical path (serial + slower thread's busy)", "critical"),
         ("slower thread's busy / mean busy, A (median)", "A_slower_share"), ("  the same, B", "B_slower_share"),
         ("rebuild (list, layout, walls; per rebuild)", "rebuild"), ("  the same per step", "rebuild_per_step"),
         ("mean step incl. rebuilds", "mean_step"), ("process CPU per step", "cpu_per_step")]
@@ -133,6 +143,8 @@ def format_account(res: dict, n: int, q: float) -> str:
     for ref, name in ((one, cols[0]), (chunked, cols[1])):
         lines.append(f"  work inflation against {name} (busy summed / its busy): A "
                      f"{par['A_busy_sum'] / ref['A_busy_t0']:.3f}, B {par['B_busy_sum'] / ref['B_busy_t0']:.3f}")
+    lines.append(f"  critical path against {cols[0]}'s: {one['critical'] / par['critical']:.3f} (the code's speedup "
+                 f"without fork / join and waits; {par['threads']} = perfect)")
     lines.append(f"  speedup over {cols[0]}: step {one['step'] / par['step']:.3f}, mean step incl. rebuilds "
                  f"{one['mean_step'] / par['mean_step']:.3f} ({par['rebuilds']} rebuilds per run)")
     return "\n".join(lines)

@@ -57,6 +57,7 @@ def test_account_reads_known_stamps():
     assert (acc["B_fork"], acc["B_busy_sum"], acc["B_wait_slower"], acc["B_join"]) == (2, 34, 5, 1)
     assert acc["A_slower_share"] == pytest.approx(50 / 45) and acc["rebuilds"] == 1
     assert acc["rebuild"] == 410 and acc["rebuild_per_step"] == pytest.approx(410 / 3)
+    assert acc["critical"] == 10 + 50 + 1 + 20 + 4           # serial parts and the slower thread of each region
 
 
 def test_snapshot_files_round_trip_and_refuse_what_is_not_an_array_or_scalar(tmp_path):
