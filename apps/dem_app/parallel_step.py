@@ -188,9 +188,12 @@ def pair_layout(pij, n, cs):
     forces straight into sphere p (``pair_chunks`` with ``direct``): both give p the same sum, bit for bit. Returns
     (jstart, slot, zeroed pbuf, compaction scratch)."""
     m = pij.shape[0]
+    chunk = np.empty(n, np.int64)   # each sphere's chunk, looked up: a division by cs per pair cost 2.7x the time
+    for c in range(chunk_count(n, cs)):
+        chunk[c * cs:min(n, (c + 1) * cs)] = c
     jstart = np.zeros(n + 1, np.int64)
     for k in range(m):
-        if pij[k, 1] // cs != pij[k, 0] // cs:
+        if chunk[pij[k, 1]] != chunk[pij[k, 0]]:
             jstart[pij[k, 1] + 1] += 1
     for p in range(n):
         jstart[p + 1] += jstart[p]
@@ -198,13 +201,13 @@ def pair_layout(pij, n, cs):
     slot = np.full(m, -1, np.int64)
     k1 = m
     while k1 > 0:                   # rows are sorted by i: a chunk's rows are contiguous; the last chunk first
-        c = pij[k1 - 1, 0] // cs
+        c = chunk[pij[k1 - 1, 0]]
         k0 = k1 - 1
-        while k0 > 0 and pij[k0 - 1, 0] // cs == c:
+        while k0 > 0 and chunk[pij[k0 - 1, 0]] == c:
             k0 -= 1
         for k in range(k0, k1):
             j = pij[k, 1]
-            if j // cs != c:
+            if chunk[j] != c:
                 slot[k] = fill[j]
                 fill[j] += 1
         k1 = k0
