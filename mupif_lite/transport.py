@@ -58,14 +58,16 @@ _BLOCK = zenoh.CongestionControl.BLOCK
 _NO_CONSOLIDATION = zenoh.ConsolidationMode.NONE
 MAX_QUERIERS = 8  # per proxy: one per distinct call timeout
 # Zenoh's runtimes (RON, read once per process from $ZENOH_RUNTIME) for the processes of a local run (the workflow
-# as the router, the apps it launches): app, acc, net and tx handed over to one worker thread instead of their
-# pools; rx keeps its own. Per call, measured with the echo app: 15-25 % less CPU than Zenoh's pools (/proc, loaded
-# box; ping 219/213 us caller/app against 293/270). rx must not share that one thread with tx: with both on it, a
-# burst of 64-256 KB fields under load lost the app (from one call on, every call ended at once with no reply;
-# 4 of 4 runs of 120 calls, 29-118 lost), with rx apart none did (6 of 6; tests/distributed/test_transport.py's
-# burst test). Probably a link's reader waiting on a writer that needs the same thread. A user's own ZENOH_RUNTIME
-# wins; ZENOH_RUNTIME='()' restores Zenoh's pools (a many-core host driving many apps at once).
-LOCAL_ZENOH_RUNTIME = "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), net: (handover: app))"
+# as the router, the apps it launches): app, acc, net and rx handed over to one worker thread instead of their
+# pools; tx keeps its own. Per call, measured with the echo app: 15-25 % less CPU than Zenoh's pools (/proc, loaded
+# box; ping 219/213 us caller/app against 293/270). rx and tx must not both be on that one thread: with both on it,
+# a burst of 64-256 KB fields under load lost the app (from one call on, every call ended at once with no reply;
+# bench/zenoh_runtime_burst.py: 10 of 14 runs, load 1.5-3.4), with tx apart or rx apart none did (0 of 22 each,
+# alternating with those runs; tests/distributed/test_transport.py's burst test). Probably a link's reader waiting
+# on a writer that needs the same thread. tx apart is the faster of the two: tiny-call p50 lower in 18 of 22 pairs
+# (about 220-260 against 250-300 us, loaded). A user's own ZENOH_RUNTIME wins; ZENOH_RUNTIME='()' restores Zenoh's
+# pools (a many-core host driving many apps at once).
+LOCAL_ZENOH_RUNTIME = "(app: (worker_threads: 1), acc: (handover: app), rx: (handover: app), net: (handover: app))"
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
 
 

@@ -113,7 +113,8 @@ def test_fields_from_the_shm_thresholds_up_go_through_shared_memory(run, echo, w
 def test_a_burst_of_fields_around_the_shm_thresholds_keeps_the_app_reachable(run, echo):
     """Fields just below and above both thresholds, back to back: every call answered, bit for bit. With all of
     Zenoh's runtimes on one worker (rx with tx; transport.LOCAL_ZENOH_RUNTIME before 2026-12-24 night) such a
-    burst on a loaded box lost the app: from one call on, every call ended at once with no reply."""
+    burst on a loaded box lost the app: from one call on, every call ended at once with no reply (now tx keeps its
+    own pool; bench/zenoh_runtime_burst.py compares the layouts)."""
     from mupif_lite.transport import SHM_PAYLOAD_MIN, SHM_REPLY_MIN
     sizes = [SHM_PAYLOAD_MIN - 4096, SHM_PAYLOAD_MIN + 4096, SHM_REPLY_MIN - 4096, SHM_REPLY_MIN + 4096]
     for i in range(15):
@@ -228,13 +229,13 @@ def _zenoh_threads(pid: int) -> set[str]:
     return {n for n in names if n.split("-")[0] in ("app", "acc", "net", "rx", "tx")}
 
 
-def test_launched_apps_run_one_zenoh_worker_and_rx_apart_unless_the_user_says_otherwise(run, monkeypatch):
+def test_launched_apps_run_one_zenoh_worker_and_tx_apart_unless_the_user_says_otherwise(run, monkeypatch):
     monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
     app = run.start("echo", name=f"echo-rt-{os.getpid()}")
     assert app.ping() > 0  # serving: its runtime is up
     threads = _zenoh_threads(run.process(app).proc.pid)  # app-1...: its blocking pool, when used
-    assert "app-0" in threads and not any(n.startswith(("acc-", "net-", "tx-")) for n in threads), threads
-    assert any(n.startswith("rx-") for n in threads), threads  # rx not on the one worker (LOCAL_ZENOH_RUNTIME)
+    assert "app-0" in threads and not any(n.startswith(("acc-", "net-", "rx-")) for n in threads), threads
+    assert any(n.startswith("tx-") for n in threads), threads  # tx not on the one worker (LOCAL_ZENOH_RUNTIME)
     own = run.start("echo", name=f"echo-rt-own-{os.getpid()}", env={"ZENOH_RUNTIME": "()"})  # Zenoh's own pools
     assert own.ping() > 0
     assert {"app-0", "rx-0", "tx-0"} <= _zenoh_threads(run.process(own).proc.pid)
