@@ -5,7 +5,7 @@
         dem = apps.get("dem", args=["--backend", "yade"])
 
 Only the way the app objects are obtained differs: an in-process app is wrapped in a
-:class:`LocalProxy` that sends every argument and result through the same codec as the wire, so the
+:class:`LocalProxy` that sends every argument and result through the same frames as the wire, so the
 workflow sees the same types, copies and errors either way. In-process apps are built by the kind's
 ``__main__`` module (``make_app(args)`` / ``add_arguments(parser)``), found through the registry by name.
 """
@@ -19,7 +19,9 @@ from concurrent.futures import Future
 from typing import Any
 
 from .api import Application, Metadata
+from .call_frames import call_frame, parse_call, parse_reply, reply_frame
 from .codec import decode, encode
+from .frames import encode_value
 from .errors import InvalidInput
 from .launch import Launcher
 from .proxy_api import ApplicationCalls
@@ -35,7 +37,10 @@ def default_mode() -> str:
 
 
 class LocalProxy(ApplicationCalls):
-    """An in-process app behind the proxy interface; arguments and results cross the codec.
+    """An in-process app behind the proxy interface; arguments and results cross the same frames as the wire's
+    (:mod:`mupif_lite.call_frames`: arrays arrive as read-only copies, as from a process), the codec for what a
+    frame does not carry (a mesh: the codec sends it in full), so that apps and workflow see the same values,
+    types and copies in both layouts.
 
     >>> import numpy as np
     >>> from mupif_lite import Field
@@ -55,11 +60,18 @@ class LocalProxy(ApplicationCalls):
         self.name = name
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
-        args, kwargs = decode(encode([list(args), kwargs]), copy=True)
+        frame = call_frame(method, "", list(args), kwargs, [])
+        if frame is not None:
+            _, _, args, kwargs, _ = parse_call(frame)
+        else:
+            args, kwargs = decode(encode([list(args), kwargs]), copy=True)
         result = getattr(self._app, method)(*args, **kwargs)
         if isinstance(result, Metadata):
             return result
-        return decode(encode(result), copy=True)
+        if encode_value(result) is not None:  # None, bool, int, float: as the server replies them
+            return result
+        out = reply_frame(result)
+        return parse_reply(out) if out is not None else decode(encode(result), copy=True)
 
     def with_timeout(self, seconds: float) -> "LocalProxy":
         return self
