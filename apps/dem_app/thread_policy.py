@@ -131,8 +131,7 @@ class ThreadGovernor:
     moved in). A check times only the other count against the running count's step, which its first piece
     (a probe piece on the running count, no switch) times afresh: the run's last pieces may be from before a
     pause in which the host's speed changed, and the run piece that started a slowdown check was picked for
-    being slow (a one-off burst: a slowdown check whose fresh piece is slow no more ends there, without a 1-thread
-    piece and without a decision). Then the other count, in probe pieces: at most
+    being slow (a one-off burst). Then the other count, in probe pieces: at most
     ``CHECK_PIECES``, and it ends after the first piece if
     that says 1 thread (at once: one thread is never slower for a competing process) or says ``threads`` by
     1.5x. A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's estimate of their
@@ -247,8 +246,6 @@ class ThreadGovernor:
                 self._fresh = False
                 self._known = self._net(seconds, rebuilds) / max(1, steps)
                 self._steps[threads] = self._piece_steps(seconds / max(1, steps))
-                if self._reason == "slowdown" and not self._slow(self._known):
-                    self._phase = "run"         # the slow run piece was a one-off (a burst): no 1-thread piece
             else:
                 self._check_piece(steps, seconds, rebuilds)
         else:
@@ -349,11 +346,6 @@ class ThreadGovernor:
             log.info("DEM step on %d threads: %.3g ms against %.3g ms on 1 thread (%.2fx; %s %s)", self.threads,
                      1e3 * par, 1e3 * one, one / par, self._reason, kind)
 
-    def _slow(self, per: float) -> bool:
-        """A step on ``threads`` slower than the last 1-thread step measured or ``slowdown`` times the first run
-        piece's."""
-        return per > self._one or per > self.slowdown * self._steady
-
     def _watch(self, steps: int, seconds: float, rebuilds: int) -> None:
         now = self.clock()
         self._run_s = min(self.piece_s, 2 * self._run_s)
@@ -371,7 +363,7 @@ class ThreadGovernor:
         per = self._net(seconds, rebuilds) / max(1, steps)
         if not self._steady:
             self._steady = per
-        if self._slow(per) and (per > self._one or now >= self._quiet_until):
+        if per > self._one or (per > self.slowdown * self._steady and now >= self._quiet_until):
             # the piece picked for being slow overstates the step (a one-off burst would send an idle box to one
             # thread for 10 s), and the run's earlier pieces may be from before a pause (the bench's other runs)
             # in which the host's speed changed: the check times the running count afresh in its first piece,

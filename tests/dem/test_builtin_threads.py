@@ -453,16 +453,14 @@ def test_a_slowdown_on_both_counts_is_checked_with_one_single_thread_piece():
 def test_a_one_off_burst_in_a_run_piece_does_not_send_the_run_to_one_thread():
     """2 threads 1.3x faster (0.92 against 1.2 ms/step); another process takes 70 ms inside one 0.25 s run piece,
     which then reads 1.18 ms/step, 1.28x its first: a check. Against that piece alone one thread (1.2) would
-    not be 1.1x slower and the run would go to one thread for 10 s. The check's fresh piece on 2 threads reads 0.92,
-    neither slower than one thread nor 1.25x the steady step: the burst is over, the run goes on on 2 threads with no
-    1-thread piece (the rule before timed 3 settle steps and a 1-thread piece to find that out) and no decision."""
+    not be 1.1x slower and the run would go to one thread for 10 s; against the median of the last three
+    pieces (0.92) 2 threads stay, the known answer."""
     box = _Box({1: 1.2e-3, 2: 0.92e-3}, burst=(1500, 70e-3))
     g = ThreadGovernor(2, 10000, clock=box.clock)
     box.call(g, 5000)
-    assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 2)] and g.chosen == 2
-    at = next(i for i, (t, k, _) in enumerate(box.pieces) if sum(p[1] for p in box.pieces[:i + 1]) > 1500)
-    assert [t for t, _, _ in box.pieces[at:]] == [2] * (len(box.pieces) - at)       # the burst piece and on
-    assert box.pieces[at + 1][1] == int(0.02 / 0.92e-3)                                 # the fresh 20 ms piece
+    d = g.decisions[-1]
+    assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 2), ("slowdown", 2)] and g.chosen == 2
+    assert d["ms_per_step_parallel"] == pytest.approx(0.92)
 
 
 def test_a_run_on_threads_leaves_them_only_when_one_thread_is_faster():
