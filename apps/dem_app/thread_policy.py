@@ -128,10 +128,10 @@ class ThreadGovernor:
     After a decision the chosen count runs in pieces of ``watch_s``, doubling up to ``piece_s`` (of the
     probe's step: a step that slows is seen within that many steps), so the run's own steady step is judged
     within ~``watch_s`` (a probe's short pieces can flatter a count: a competitor the scheduler has not yet
-    moved in). A check times only the other count against the running count's step, which its first piece
-    (a probe piece on the running count, no switch) times afresh: the run's last pieces may be from before a
-    pause in which the host's speed changed, and the run piece that started a slowdown check was picked for
-    being slow (a one-off burst). Then the other count, in probe pieces: at most
+    moved in). The steady step of the running count is then known, and a check times only
+    the other count against it (the median of its last three run pieces; the last alone after a jump of
+    1.5x; a retry from one thread times its 1-thread figure afresh in a first piece, as the run's last pieces
+    may be from before a pause), in probe pieces: at most
     ``CHECK_PIECES``, and it ends after the first piece if
     that says 1 thread (at once: one thread is never slower for a competing process) or says ``threads`` by
     1.5x. A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's estimate of their
@@ -191,9 +191,10 @@ class ThreadGovernor:
     _one: float = field(default=0.0, init=False, repr=False)           # the last measured 1-thread s/step
     _ref: float = field(default=0.0, init=False, repr=False)           # s/step of the chosen count
     _steady: float = field(default=0.0, init=False, repr=False)        # the first run piece's s/step
+    _pars: list = field(default_factory=list, init=False, repr=False)  # and of the last run pieces on ``threads``
     _try: int = field(default=0, init=False, repr=False)               # the count a check times
     _known: float = field(default=0.0, init=False, repr=False)         # the other count's steady s/step
-    _fresh: bool = field(default=False, init=False, repr=False)        # a check's first piece: the running count
+    _fresh: bool = field(default=False, init=False, repr=False)        # a retry's first piece: 1 thread, timed
     _run_s: float = field(default=0.0, init=False, repr=False)         # length of the next run piece
     _rebuild: float = field(default=0.0, init=False, repr=False)       # extra seconds of a rebuild step
     _next_probe: float = field(default=float("inf"), init=False, repr=False)
@@ -219,7 +220,7 @@ class ThreadGovernor:
         if self._phase in ("probe", "check"):
             want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]] if self._phase == "probe" else self._try
             if self._fresh:
-                want = self.chosen
+                want = 1
             self._settling = want != self._last
             return want, min(left, (SETTLE_ONE if want == 1 else 1) if self._settling else self._steps.get(want, 2))
         return self.chosen, min(left, max(PROBE_MIN_STEPS, int(self._run_s / max(self._ref, 1e-6))))
@@ -245,7 +246,7 @@ class ThreadGovernor:
             elif self._fresh:
                 self._fresh = False
                 self._known = self._net(seconds, rebuilds) / max(1, steps)
-                self._steps[threads] = self._piece_steps(seconds / max(1, steps))
+                self._steps[1] = self._piece_steps(seconds / max(1, steps))
             else:
                 self._check_piece(steps, seconds, rebuilds)
         else:
@@ -254,9 +255,9 @@ class ThreadGovernor:
     def _piece_steps(self, per: float) -> int:
         return max(PROBE_MIN_STEPS, min(4096, int(self.probe_piece_s / per))) if per > 0 else 2
 
-    def _start(self, phase: str, reason: str, tried: int = 0) -> None:
-        self._phase, self._reason, self._pos, self._try, self._known = phase, reason, 0, tried, 0.0
-        self._fresh = phase == "check"      # the running count's figure is timed afresh in the check's first piece
+    def _start(self, phase: str, reason: str, tried: int = 0, known: float = 0.0) -> None:
+        self._phase, self._reason, self._pos, self._try, self._known = phase, reason, 0, tried, known
+        self._fresh = reason == "retry"
         self._tally, self._aside, self._with_rebuilds, self._sequence = {}, [], False, []
 
     def _probe_piece(self, threads: int, steps: int, seconds: float, rebuilds: int) -> None:
@@ -318,7 +319,7 @@ class ThreadGovernor:
         # a noisy host's one slow run piece against one 1-thread piece would otherwise flip a run that pays.
         staying = kind == "check" and self._try == 1
         self.chosen = self.threads if ratio < (1.0 if staying else 1.0 / self.margin) else 1
-        self._one, self._ref, self._steady = one, (par if self.chosen > 1 else one), 0.0
+        self._one, self._ref, self._steady, self._pars = one, (par if self.chosen > 1 else one), 0.0, []
         extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
         if extra:
             self._rebuild = max(0.0, sum(extra) / len(extra))
@@ -363,11 +364,12 @@ class ThreadGovernor:
         per = self._net(seconds, rebuilds) / max(1, steps)
         if not self._steady:
             self._steady = per
+        self._pars = (self._pars + [per])[-3:]
         if per > self._one or (per > self.slowdown * self._steady and now >= self._quiet_until):
-            # the piece picked for being slow overstates the step (a one-off burst would send an idle box to one
-            # thread for 10 s), and the run's earlier pieces may be from before a pause (the bench's other runs)
-            # in which the host's speed changed: the check times the running count afresh in its first piece,
-            # then one thread against that (the mirror of a retry's fresh 1-thread piece)
-            self._start("check", "slowdown", 1)
+            # a piece picked for being slow overstates the step (a one-off burst would send an idle box to one
+            # thread for 10 s): a small excess is judged by the median of the last pieces, a jump of 1.5x (a
+            # competitor moved in) by the piece itself
+            before = statistics.median(self._pars[:-1]) if len(self._pars) > 1 else per
+            self._start("check", "slowdown", 1, per if per >= CLEAR_RATIO * before else statistics.median(self._pars))
         else:
             self._retry = self.retry_s          # the parallel step holds: a later fall-back retries soon again

@@ -383,28 +383,6 @@ def test_a_retry_after_a_pause_times_one_thread_afresh():
     assert max(rounds) / 4.5e-3 < 1.1
 
 
-def test_a_slowdown_check_after_a_pause_times_the_threads_afresh():
-    """The mirror of the retry after a pause: 2 threads ran at 0.6 against 1 thread at 1.0 ms/step; after 3 s of
-    other runs (the engine paused) a competitor makes 2 threads slower than 1 (0.85 against 0.80). The first run
-    piece, 1.42x the steady step, starts a check. The old rule judged it by the median of the last three run
-    pieces (0.6, 0.6, 0.85: two from before the pause), found 2 threads 1.33x faster than one and kept them for
-    another run piece and a second check. The check now times 2 threads afresh in its first piece (0.85) and
-    leaves them at once: one slowdown decision, and on 2 threads only the trigger piece and the fresh one."""
-    box = _Box({1: 1.0e-3, 2: 0.6e-3})
-    g = ThreadGovernor(2, 10000, clock=box.clock)
-    box.call(g, 3000)
-    assert [(d["reason"], d["chosen"]) for d in g.decisions] == [("start", 2)]
-    box.now += 3.0
-    box.cost = {1: 0.80e-3, 2: 0.85e-3}
-    since = len(box.pieces)
-    box.call(g, 3000)
-    assert [(d["reason"], d["chosen"]) for d in g.decisions] == [("start", 2), ("slowdown", 1)]
-    d = g.decisions[-1]
-    assert d["ms_pieces_parallel"] == [pytest.approx(0.85)] and d["ms_per_step_one"] == pytest.approx(0.80)
-    after = [k for t, k, _ in box.pieces[since:] if t == 2]
-    assert len(after) == 2 and after[1] == int(0.02 / 0.6e-3)      # the trigger piece, a 20 ms probe piece
-
-
 def test_a_retry_takes_the_threads_back_once_the_load_has_gone():
     """The competitor leaves at 5 s (1 thread 1.6 -> 1.2, 2 threads 2.4 -> 0.65 ms/step): the retry compares
     2-thread pieces with the 1-thread run's own steady step since then (1.2, not the probe's 1.6) and, 1.85x
@@ -466,8 +444,8 @@ def test_a_one_off_burst_in_a_run_piece_does_not_send_the_run_to_one_thread():
 def test_a_run_on_threads_leaves_them_only_when_one_thread_is_faster():
     """The 50k plain phase of a real bench (18:25): 2 threads 8.7 against 1 thread 13.8 ms/step, then the host
     slows both counts (2 threads 10.5: no check yet, 1 thread 11.3), and 2 s later 2 threads to 11.1 (1.28x its
-    first run piece): a check times 2 threads afresh (11.1), then one thread against that. 2 threads are still
-    faster (0.98x), only not by the 1.1x a probe asks to take them: the run keeps
+    first run piece): a check times one thread against the last three run pieces (10.5). 2 threads are still
+    faster (0.93x), only not by the 1.1x a probe asks to take them: the run keeps
     them (the rule before, one margin both ways, sent it to one thread for 10 s: 1.42x the forced 2-thread
     rounds in that bench). A check where one thread is faster still leaves them (the late-competitor test)."""
     box = _Box({1: 13.8e-3, 2: 8.7e-3}, change=[(1.0, {1: 11.3e-3, 2: 10.5e-3}), (3.0, {1: 11.3e-3, 2: 11.1e-3})])
@@ -475,14 +453,14 @@ def test_a_run_on_threads_leaves_them_only_when_one_thread_is_faster():
     box.call(g, 600)
     assert [(x["reason"], x["kind"], x["chosen"]) for x in g.decisions] == [("start", "probe", 2),
                                                                           ("slowdown", "check", 2)]
-    assert g.decisions[-1]["paired_ratio"] == pytest.approx(11.1 / 11.3) and g.chosen == 2
+    assert g.decisions[-1]["paired_ratio"] == pytest.approx(10.5 / 11.3) and g.chosen == 2
 
 
 def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece():
     """The 50k bench: the probe sees 2 threads at 5.7 against 1 thread at 10.6 ms/step, then (0.35 s in) the
     competitor gets its core and 2 threads take 12.4. Run pieces are 0.1 s, doubling to 0.25 s of the probe's
     step, so the slow step is seen after at most 0.25 / 5.7e-3 = 43 steps; a check of one 1-thread piece,
-    faster, falls back at once (after the check's fresh 2-thread piece of 20 ms, 3 steps). Over the bench's five 60-step rounds (one governor) the median round is then on
+    faster, falls back at once. Over the bench's five 60-step rounds (one governor) the median round is then on
     1 thread: 1.00x the forced 1-thread rounds. (The old governor ran 73 steps at 12.4 here, its 1 s pieces cut
     only by the bench's 60-step calls, up to 175 in a longer call; its second round 1.17x, this one's 1.00x.)"""
     box = _Box({1: 10.6e-3, 2: 5.7e-3}, change=(0.35, {1: 10.6e-3, 2: 12.4e-3}))
@@ -490,7 +468,7 @@ def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece(
     governed = _bench_rounds(g, box, steps=60)
     assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 2), ("slowdown", 1)]
     slow = [k for t, k, at in box.pieces if t == 2 and at >= 0.35]
-    assert max(slow) <= 43 and sum(slow) <= 1 + 43 + 3         # + a round's untimed first step, the fresh piece
+    assert max(slow) <= 43 and sum(slow) <= 1 + 43             # + a round's untimed first step
     assert sorted(governed)[2] / 10.6e-3 == pytest.approx(1.0)
 
 
