@@ -489,6 +489,8 @@ def wall_forces(q0, q1, pos, vel, angvel, rad, force, torque, wcand, waxis, wpos
         if track:
             _count_elastic_energy(energy, fn, kn, fs0, fs1, fs2, ks)
         # relative velocity was sphere - wall, i.e. body 2 - body 1, as in ScGeom; shear sign follows
+        # added here, not by _apply_on_sphere: that helper takes the arrays, and even inlined (inline="always")
+        # it put 17 NRT increfs and 18 decrefs back into this function's body (0 as written; same bits)
         f0, f1, f2, t0, t1, t2 = _contact_load(n0, n1, n2, pen, fn, fs0, fs1, fs2, rad[i])
         force[i, 0] += f0
         force[i, 1] += f1
