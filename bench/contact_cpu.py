@@ -30,11 +30,6 @@ import time
 from pathlib import Path
 
 
-def _proc_cpu_s(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _hook_s(hook_dir: str, pid: int, slot: int = 0) -> float:
     """The hook's CPU seconds of process ``pid``: slot 0 its apps' solveStep, 1 its garbage collector."""
     if pid == os.getpid():
@@ -66,6 +61,7 @@ def one_round(refine: int, steps: int, profile: str | None, pin: bool, mode: str
         hook = importlib.util.module_from_spec(spec)
         sys.modules[spec.name] = hook
         spec.loader.exec_module(hook)          # this process's solveStep calls add into hook_dir/<pid>
+    from mupif_lite.launch import process_cpu_seconds
     from mupif_lite.workflow import AppSet
     from workflows.scenes import cantilever_impact as ci
     from workflows.scenes.cantilever_bench import CONTACT_PHASE_SPEED
@@ -82,7 +78,7 @@ def one_round(refine: int, steps: int, profile: str | None, pin: bool, mode: str
             wf.run(wf.n + 25)
         start = wf.n
         wf.steps = start + steps
-        cpu0 = {k: (_proc_cpu_s(p), _hook_s(hook_dir, p), _hook_s(hook_dir, p, 1)) for k, p in pids.items()}
+        cpu0 = {k: (process_cpu_seconds(p), _hook_s(hook_dir, p), _hook_s(hook_dir, p, 1)) for k, p in pids.items()}
         solve0, gc0 = _hook_s(hook_dir, os.getpid()), _hook_s(hook_dir, os.getpid(), 1)
         w0, th0 = time.process_time(), time.thread_time()
         wall, fem, dem, saved = wf.timers.wall, wf.timers.compute("fem"), wf.timers.compute("dem"), wf.dem_calls_saved
@@ -102,7 +98,7 @@ def one_round(refine: int, steps: int, profile: str | None, pin: bool, mode: str
             out.update(apps_solve_cpu_ms=1e3 * solve / steps, outside_cpu_ms=1e3 * (wcpu - solve) / steps)
         out["workflow_gc_ms"] = 1e3 * (_hook_s(hook_dir, os.getpid(), 1) - gc0) / steps
         for k, p in pids.items():
-            proc, solve = _proc_cpu_s(p) - cpu0[k][0], _hook_s(hook_dir, p) - cpu0[k][1]
+            proc, solve = process_cpu_seconds(p) - cpu0[k][0], _hook_s(hook_dir, p) - cpu0[k][1]
             out[f"{k}_gc_ms"] = 1e3 * (_hook_s(hook_dir, p, 1) - cpu0[k][2]) / steps
             out[f"{k}_cpu_ms"] = 1e3 * proc / steps
             out[f"{k}_solve_cpu_ms"] = 1e3 * solve / steps

@@ -29,16 +29,11 @@ LAYOUTS = {
 }
 
 
-def _proc_cpu_s(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def one_run(rounds: int, pings: int) -> dict:
     import numpy as np
 
     from mupif_lite import AppDied, Field
-    from mupif_lite.launch import Launcher
+    from mupif_lite.launch import Launcher, process_cpu_seconds
     from mupif_lite.transport import SHM_PAYLOAD_MIN, SHM_REPLY_MIN
 
     sizes = [SHM_PAYLOAD_MIN - 4096, SHM_PAYLOAD_MIN + 4096, SHM_REPLY_MIN - 4096, SHM_REPLY_MIN + 4096]
@@ -60,13 +55,13 @@ def one_run(rounds: int, pings: int) -> dict:
                         lost += 1
                         first_lost = calls if first_lost is None else first_lost
         burst_s = time.perf_counter() - t0
-        lat, cpu_w, cpu_a = [], time.process_time(), _proc_cpu_s(pid)
+        lat, cpu_w, cpu_a = [], time.process_time(), process_cpu_seconds(pid)
         if not lost:
             for _ in range(pings):
                 t = time.perf_counter()
                 echo.ping()
                 lat.append(time.perf_counter() - t)
-        cpu_w, cpu_a = time.process_time() - cpu_w, _proc_cpu_s(pid) - cpu_a
+        cpu_w, cpu_a = time.process_time() - cpu_w, process_cpu_seconds(pid) - cpu_a
         lat.sort()
         return {"calls": calls, "lost": lost, "first_lost": first_lost, "burst_s": round(burst_s, 2),
                 "ping_p50_us": round(lat[len(lat) // 2] * 1e6, 1) if lat else None,

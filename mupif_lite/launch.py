@@ -31,6 +31,18 @@ _REPO_ROOT = Path(__file__).resolve().parent.parent
 STOP_GRACE_S = 3.0
 
 
+def process_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds process ``pid`` has run, all its threads (Linux ``/proc/<pid>/stat``; OSError
+    where that is missing).
+
+    >>> process_cpu_seconds(os.getpid()) >= 0.0
+    True
+    """
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()       # the name in parentheses may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG

@@ -44,6 +44,8 @@ from typing import Callable
 
 import numpy as np
 
+from mupif_lite.launch import process_cpu_seconds
+
 from .bench import WARMUP, _loadavg, _tag, contacts_per_particle
 from .packing import deposition_scene
 from .pair_ceiling import IndependentEngines, state_hash
@@ -128,9 +130,7 @@ class BusyProcess:
     def cpu_seconds(self) -> float:
         """User + system CPU seconds the process has run (Linux /proc; 0 where that is missing)."""
         try:
-            with open(f"/proc/{self.proc.pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            return process_cpu_seconds(self.proc.pid)
         except (OSError, IndexError, ValueError):
             return 0.0
 
