@@ -107,9 +107,22 @@ _ACCEPTED: dict[tuple[type, str], tuple[list, int, frozenset[str]]] = {}   # see
 COMPUTE_TIME = QuantitySpec("compute_time", "global", "cumulative wall time spent inside solveStep, s")
 STATE_ACTION = QuantitySpec("state_action", "global", "'snapshot' | 'restore' | 'drop' the state of objectID "
                             "(in memory; restore keeps the snapshot, so it can be restored again)")
+COMPUTE_CLOCK = QuantitySpec("compute_clock", "global", "the host's boot id, under which the app's busy intervals "
+                             "(perf_counter seconds) compare with a caller's; asking starts their record")
+BUSY_KEPT = 4096       # busy intervals kept between two takes (a caller that stopped taking them loses the oldest)
 STATE_ACTIONS = ("snapshot", "restore", "drop")
 STATE = QuantitySpec("state", "global", "objectID's whole state as a plain tree (dicts, lists, arrays, scalars): "
                      "getProperty to checkpoint it, setProperty to restore it (the in-memory snapshot is the same tree)")
+
+
+def host_boot_id() -> str:
+    """This boot of this host (Linux's random boot id): processes that share it share the perf_counter clock
+    (CLOCK_MONOTONIC); "" where there is none, which matches no other."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            return f.read().strip()
+    except OSError:
+        return ""
 
 
 class Application:
@@ -169,6 +182,8 @@ class Application:
         self.status = ExecutionStatus.CREATED
         self.last_error = ""
         self.compute_time = 0.0
+        self._busy: list[tuple[float, float]] | None = None     # (start, end) of each compute, once asked for
+        self.busy_dropped = 0
         self._snapshots: dict[Any, Any] = {}
         self._arrays: Any = None  # where output_array allocates (the server's node), None: ordinary arrays
 
@@ -215,7 +230,42 @@ class Application:
             self.status = previous
             raise
         finally:
-            self.compute_time += _time.perf_counter() - start
+            self.count_compute(start)
+
+    def count_compute(self, start: float) -> None:
+        """Count the compute from ``start`` (perf_counter) until now in compute_time and the busy intervals."""
+        end = _time.perf_counter()
+        self.compute_time += end - start
+        if self._busy is not None:
+            if len(self._busy) >= BUSY_KEPT:
+                del self._busy[0]
+                self.busy_dropped += 1
+            self._busy.append((start, end))
+
+    def take_busy(self) -> np.ndarray | None:
+        """The busy intervals since the last take, (k, 2) perf_counter seconds (None: nobody asked for the
+        ``compute_clock``); an app puts them beside compute_time in what it returns every step.
+
+        >>> app = Application(); app.getProperty("compute_clock", 0.0).value["boot_id"] == host_boot_id()
+        True
+        >>> app.count_compute(_time.perf_counter()); app.take_busy().shape, app.take_busy().shape
+        ((1, 2), (0, 2))
+        """
+        if self._busy is None:
+            return None
+        out, self._busy = np.array(self._busy, float).reshape(-1, 2), []
+        return out
+
+    def work_ahead(self) -> None:
+        """Work the next call will need, done at once: the server calls it after each reply, so it runs while the
+        reply travels and the caller works (:meth:`_work_ahead`, which returns True when it did something); it
+        counts as compute."""
+        start = _time.perf_counter()
+        if self._work_ahead():
+            self.count_compute(start)
+
+    def _work_ahead(self) -> bool:
+        return False
 
     def finishStep(self, tstep: TimeStep) -> None:
         self._run(self._finish_step, tstep)
@@ -234,6 +284,10 @@ class Application:
         self._check(propID, self.properties_out, "getProperty", "returns")
         if propID == COMPUTE_TIME.name:
             return Property(propID, float(self.compute_time), time=float(time))
+        if propID == COMPUTE_CLOCK.name:
+            if self._busy is None:
+                self._busy = []
+            return Property(propID, {"boot_id": host_boot_id()}, time=float(time))
         if propID == STATE.name:
             return Property(propID, self._snapshot_state(objectID), time=float(time))
         return self._get_property(propID, float(time), objectID)
@@ -261,7 +315,7 @@ class Application:
                 and cls._restore_state is not Application._restore_state)
 
     def _properties_out(self) -> list[QuantitySpec]:
-        return [*self.properties_out, COMPUTE_TIME, *([STATE] if self.supports_state else [])]
+        return [*self.properties_out, COMPUTE_TIME, COMPUTE_CLOCK, *([STATE] if self.supports_state else [])]
 
     def _properties_in(self) -> list[QuantitySpec]:
         return [*self.properties_in, STATE_ACTION, STATE] if self.supports_state else list(self.properties_in)

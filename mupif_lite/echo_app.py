@@ -56,12 +56,15 @@ class EchoApp(Application):
         self.steps_done = 0
         self.dt = 1.0
         self.advance = False
+        self.fail_ahead = False
+        self.ahead_due = False
 
     def _initialize(self, rows: int = 0, sleep_in_solve: bool = False, fail_at_step: int | None = None,
-                    advance: bool = False, **unknown: Any) -> None:
+                    advance: bool = False, fail_ahead: bool = False, **unknown: Any) -> None:
         if unknown:
             raise InvalidInput(f"echo.initialize: unknown parameters {sorted(unknown)}; "
-                               "accepted: rows, sleep_in_solve, fail_at_step, advance")
+                               "accepted: rows, sleep_in_solve, fail_at_step, advance, fail_ahead")
+        self.fail_ahead = bool(fail_ahead)
         self.sleep_in_solve = bool(sleep_in_solve)
         self.fail_at_step = fail_at_step
         self.advance = bool(advance)
@@ -81,6 +84,13 @@ class EchoApp(Application):
             np.add(u.values, tstep.dt, out=values)
             self.fields["displacement"] = Field("displacement", self.publish(values), u.location, u.unit, tstep.time)
         self.steps_done += 1
+        self.ahead_due = self.fail_ahead
+
+    def _work_ahead(self) -> bool:
+        if self.ahead_due:         # after a solveStep's reply (fail_ahead): a failure outside any call
+            self.ahead_due = False
+            raise RuntimeError("echo: requested failure in work ahead")
+        return False
 
     def _get_field(self, fieldID: str, time: float, objectID: int | str) -> Field:
         if fieldID not in self.fields:

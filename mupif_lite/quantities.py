@@ -130,6 +130,8 @@ for _name, _kind, _unit, _desc in [
     ("weighted_contact_force", "vector", "N", "sum of the weighted contact forces on each particle"),
     ("stiffness", "tangent", "Pa", "analytical (Voigt) stiffness of a packing"),
     ("compute_time", "scalar", "s", "cumulative wall time an app spent inside solveStep"),
+    ("compute_clock", "array", "1", "the host's boot id: an app's busy intervals (perf_counter s) compare with "
+     "a caller's when it is the same"),
     ("state_action", "array", "1", "'snapshot' | 'restore' | 'drop' an object's state (in memory)"),
     ("state", "array", "1", "an object's whole state as a tree of arrays and scalars (checkpoint / restore)"),
     # contact analysis: FEM surfaces as element-shaped DEM bodies, FEM energies a workflow sums

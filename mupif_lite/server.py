@@ -1,7 +1,9 @@
 """Serving an Application over Zenoh, and the process entry every app kind uses (:func:`app_main`).
 
 Queries wait in Zenoh's FIFO; one serving thread decodes, dispatches and replies one at a time, so an
-app never sees two calls at once.
+app never sees two calls at once. After each reply the thread calls the app's ``work_ahead``: work the
+next call will need (an explicit FEM step's product with K), done while the reply travels and the caller
+works; the next query waits in the FIFO meanwhile.
 A malformed request gets an error reply and the server keeps serving; only ``terminate`` (or SIGTERM /
 SIGINT) stops it.
 """
@@ -159,6 +161,11 @@ class Server:
             query.drop()
         if method == "terminate":
             self._stop.set()
+            return
+        try:                          # the reply is out: what the next call needs, while the caller works
+            self.app.work_ahead()
+        except Exception as exc:      # the next call does it itself (work ahead only moves work earlier)
+            log.warning("work ahead after %s failed: %s: %s", method, type(exc).__name__, exc)
 
     def _parse(self, data: bytes) -> tuple[str, list, dict, set[str], bool]:
         req = decode(data, mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)

@@ -5,7 +5,10 @@ the subcycling choice (:func:`subcycling`), a progress bar on runs longer than a
 and the run folder. Wall time is split into FEM compute, DEM compute and the rest (transfer, mapping,
 workflow Python) from the apps' OWN ``compute_time`` property (the cumulative time inside their
 solveStep, kept by :class:`mupif_lite.api.Application`), fetched inside the batches a coupling already
-sends (:meth:`Workflow.exchange`), so timing costs no extra round trip.
+sends (:meth:`Workflow.exchange`), so timing costs no extra round trip. A workflow whose apps overlap their
+work (``busy_intervals = True``: each app's step results carry its busy intervals, ``timers.record(role,
+compute_time, busy)``) has its overhead from the time in which no app computes (:mod:`.busy_time`), when
+all its apps run on this host; elsewhere, and for the others, from the sum of the compute times.
 
 Subclasses implement ``_setup(**params)`` (called by ``initialize``) and ``coupling_step(n) -> row`` (or a
 list of rows: a step that advanced several, ending before ``stop_at``, the step :meth:`Workflow.run` stops at), and
@@ -23,9 +26,11 @@ from typing import Any, Callable
 import numpy as np
 
 from mupif_lite import Application, InstabilityError, InvalidInput, MupifError, Property, QuantitySpec, TimeStep
+from mupif_lite.api import host_boot_id
 from mupif_lite.quantities import register_quantity
 
 from . import checkpointing
+from .busy_time import BusyTime
 
 PROGRESS_DELAY_S = 3.0  # the bar appears only when a run lasts longer than this
 
@@ -86,31 +91,53 @@ def subcycling(dt_dem: float, dt_dem_critical: float, k: int | None = None, dt_c
 
 @dataclass
 class Timers:
-    """Wall time of the coupling loop and each app's compute time inside it (from its compute_time)."""
+    """Wall time of the coupling loop and each app's compute time inside it (from its compute_time); with
+    :meth:`use_busy`, also the time in which at least one app computes (:mod:`.busy_time`)."""
 
     apps: dict[str, float] = field(default_factory=dict)   # name -> compute_time at the start of the loop
     latest: dict[str, float] = field(default_factory=dict)
     wall: float = 0.0
+    busy: BusyTime | None = None
     _started: float | None = None
+
+    def use_busy(self, roles: list[str], before_s: float = 0.0) -> None:
+        """Count the union of the ``roles``' busy intervals (their clock is ours), ``before_s`` seconds of it so far."""
+        self.busy = BusyTime(roles)
+        self.busy.folded = float(before_s)
+        if self._started is not None:
+            self.busy.window_start(self._started)
 
     def start(self) -> None:
         if self._started is None:      # still running: a call started for the next step was in flight
             self._started = time.perf_counter()
+            if self.busy is not None:
+                self.busy.window_start(self._started)
 
     def stop(self) -> None:
         if self._started is not None:
-            self.wall += time.perf_counter() - self._started
+            now = time.perf_counter()
+            self.wall += now - self._started
             self._started = None
+            if self.busy is not None:
+                self.busy.window_stop(now)
 
-    def record(self, app: str, compute_time: float) -> None:
+    def record(self, app: str, compute_time: float, busy: np.ndarray | None = None) -> None:
         self.apps.setdefault(app, compute_time)
         self.latest[app] = compute_time
+        if busy is not None and self.busy is not None:
+            self.busy.add(app, busy)
 
     def compute(self, app: str) -> float:
         return self.latest.get(app, 0.0) - self.apps.get(app, 0.0)
 
     def wall_now(self) -> float:
         return self.wall + (time.perf_counter() - self._started if self._started is not None else 0.0)
+
+    def busy_seconds(self) -> float | None:
+        """The wall time so far in which some app computed; None unless every role reported its intervals."""
+        if self.busy is None or not self.busy.roles <= self.busy.reported:
+            return None
+        return self.busy.seconds(time.perf_counter())
 
 
 class Workflow(Application):
@@ -132,6 +159,7 @@ class Workflow(Application):
     app_name = "workflow"
     description = "a coupled run of several apps"
     properties_out = [QuantitySpec("coupling_step", "global")]
+    busy_intervals = False   # True: the apps' step results carry their busy intervals (see the module docstring)
     # attributes a coupling step changes, saved in a checkpoint beside n, rows and the timers (each class
     # lists its own; the base collects them over the class hierarchy); everything else is rebuilt by _setup
     state_attrs: tuple[str, ...] = ()
@@ -164,6 +192,10 @@ class Workflow(Application):
         self._setup(**params)
         for name, app in self.apps.items():   # the compute-time baseline (once, before the loop)
             self.timers.record(name, float(app.getProperty("compute_time", 0.0).value))
+        if self.busy_intervals and self.apps:
+            clocks = [app.getProperty("compute_clock", 0.0).value["boot_id"] for app in self.apps.values()]
+            if all(c and c == host_boot_id() for c in clocks):     # elsewhere: their clocks are not ours
+                self.timers.use_busy(list(self.apps))
 
     def _setup(self, **params: Any) -> None:
         if params:
@@ -296,7 +328,11 @@ class Workflow(Application):
         for role in self.apps:
             out[f"{role}_s"] = self.timers.compute(role)
         apps_s = sum(self.timers.compute(r) for r in self.apps)
-        out["overhead_fraction"] = 1.0 - apps_s / wall if wall > 0 else 0.0
+        busy = self.timers.busy_seconds()
+        out["overhead_fraction"] = 1.0 - (apps_s if busy is None else busy) / wall if wall > 0 else 0.0
+        out["overhead_basis"] = "sum of compute" if busy is None else "union of busy intervals"
+        if busy is not None:
+            out["busy_s"] = busy
         if self.failure:
             out["failure"] = self.failure
         if self.checkpoints:

@@ -123,6 +123,7 @@ def workflow_state(wf: Any) -> dict[str, Any]:
     from .base import json_ready
     return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(json_ready(wf.rows)),
             "wall_s": wf.timers.wall_now(), "compute_s": {role: wf.timers.compute(role) for role in wf.apps},
+            **({} if wf.timers.busy_seconds() is None else {"busy_s": wf.timers.busy_seconds()}),
             "attrs": state_attrs(wf),
             "extra": wf.checkpoint_extra() if hasattr(wf, "checkpoint_extra") else {}}
 
@@ -133,6 +134,9 @@ def restore_workflow_state(wf: Any, state: dict[str, Any], source: str) -> None:
     wf.n = int(state["n"])
     wf.rows = ckpt.from_json_array(state["rows"])
     wf.timers.wall = float(state["wall_s"])
+    if wf.timers.busy is not None:         # the union goes on from the saved one (none saved: the apps' sum)
+        before = state.get("busy_s", sum(float(v) for v in state["compute_s"].values()))
+        wf.timers.use_busy(sorted(wf.timers.busy.roles), float(before))
     for role, spent in state["compute_s"].items():     # compute(role) goes on from the saved total
         now = wf.timers.latest.get(role, wf.timers.apps.get(role, 0.0))
         wf.timers.apps[role] = now - float(spent)

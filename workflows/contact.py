@@ -107,6 +107,7 @@ class ContactCoupling(Workflow):
     """
 
     app_name = "contact"
+    busy_intervals = True    # the FEM forms its next product while the DEM detects: overhead from the busy union
     # the surface positions of the last step (all, or the DEM's rows) and the one before it when sent, the
     # motion of all nodes, the DEM's rows and the positions its list was built at (forces live in the apps)
     state_attrs = ("x", "x_previous", "dem_calls_saved", "motion", "x_built", "dem_rows", "dem_rows_version")
@@ -114,8 +115,8 @@ class ContactCoupling(Workflow):
     def __init__(self, fem: Any, dem: Any, *, penalty: float, dt: float | None = None, safety: float = SAFETY,
                  contact_box: tuple | None = None, capture: float | None = None, friction: float = 0.0,
                  energy_every: int = 1, spacing: float | None = None, windows: bool = True,
-                 max_window: int = MAX_WINDOW, node_rows: bool = True, output_every: int = 0, out_dir: Any = None,
-                 progress: bool | None = None):
+                 max_window: int = MAX_WINDOW, node_rows: bool = True, ahead: bool = True, output_every: int = 0,
+                 out_dir: Any = None, progress: bool | None = None):
         super().__init__({"fem": fem, "dem": dem}, out_dir=out_dir, progress=progress)
         if not penalty > 0:
             raise InvalidInput(f"ContactCoupling: penalty (N/m^3) must be > 0, got {penalty}")
@@ -127,6 +128,7 @@ class ContactCoupling(Workflow):
         self.spacing = spacing
         self.windows, self.max_window = bool(windows), max(1, int(max_window))
         self.node_rows = bool(node_rows)       # send the DEM only its Verlet list's rows (False: all, every step)
+        self.ahead = bool(ahead)               # the FEM forms its next product after replying (step_window ahead)
         self.x_previous: np.ndarray | None = None
         self.motion: dict[str, Any] | None = None     # the FEM's motion of all surface nodes at x (None: x is all)
         self.dem_calls_saved = 0          # steps advanced without a detection (inside windows)
@@ -257,7 +259,7 @@ class ContactCoupling(Workflow):
         dem_out = self.exchange_result("dem", started if started is not None
                                        else self.exchange_start("dem", self.dem_calls(n)))[-1]
         state = dem_out.meta
-        self.timers.record("dem", float(state["compute_time"]))
+        self.timers.record("dem", float(state["compute_time"]), state.get("busy"))
         loaded = np.asarray(dem_out.indices, np.int64)
         f_loaded = np.asarray(dem_out.values, float).reshape(-1, 3)
         # the positions the forces were found at (x: all, or the DEM's rows before a rebuild changes them)
@@ -278,7 +280,10 @@ class ContactCoupling(Workflow):
                                             time=t_state)))
             self.force_sent_empty = not len(loaded)
         steps = self.window_limit(n) if self.windows and not len(loaded) and state["gap"] > self.gap_margin else 1
-        spec = {"steps": steps, "gap": state["gap"] - self.gap_margin if steps > 1 else None, "energy_last": self.steps}
+        planned = n + steps - 1      # a window may stop sooner; after a rest step nothing may be left computing
+        rests = planned >= self._last_step() or checkpointing.run_options(self).due(planned)
+        spec = {"steps": steps, "gap": state["gap"] - self.gap_margin if steps > 1 else None, "energy_last": self.steps,
+                "ahead": self.ahead, "rest_step": planned if rests else None}
         changed = {key: v for key, v in spec.items() if self.window_sent.get(key, "unset") != v}
         if changed or window_rows:
             calls.append(("setProperty", Property("step_window", {**changed, **window_rows})))
@@ -295,7 +300,7 @@ class ContactCoupling(Workflow):
         finally:          # no call left in flight, whatever happened meanwhile
             fem_out = self.exchange_result("fem", started)
         rec = fem_out[-1].value
-        self.timers.record("fem", float(rec["compute_time"]))
+        self.timers.record("fem", float(rec["compute_time"]), rec.get("busy"))
         k = int(rec["steps"])
         self.x = np.asarray(rec["position"], float)           # all surface nodes, or the DEM's rows
         self.motion = rec.get("motion")      # None: all rows (node_rows off)

@@ -343,7 +343,7 @@ class DemApp(ElementSurfaceHost, Application):
             try:
                 d = self._tangent(self.slot(objectID))
             finally:
-                self.compute_time += _time.perf_counter() - start
+                self.count_compute(start)
             return Field(fieldID, d.reshape(1, 6, 6), Location.GLOBAL, time=time)
         raise InvalidInput(f"dem.getField: {fieldID!r} not handled")  # unreachable: checked by the API
 

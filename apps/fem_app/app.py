@@ -563,7 +563,9 @@ class FemApp(Application):
         if propID == "load_potential_energy":
             return Property(propID, float(-m.load(self.time) @ self.u), time=self.time)
         if propID == "step_records":
-            return Property(propID, {**self.window_records, "compute_time": self.compute_time}, time=self.time)
+            busy = self.take_busy()
+            return Property(propID, {**self.window_records, "compute_time": self.compute_time,
+                                     **({} if busy is None else {"busy": busy})}, time=self.time)
         return Property(propID, self._residual_norm(), time=self.time)
 
     def _set_property(self, prop: Property, objectID: int | str) -> None:
@@ -573,6 +575,9 @@ class FemApp(Application):
                                f"(this one is {self.problem.analysis.kind})")
         self.window = (self.window or step_window.StepWindow()).update(prop.value, self.model.n_nodes,
                                                                         self.problem.node_sets)
+
+    def _work_ahead(self) -> bool:
+        return step_window.work_ahead(self)
 
     def _critical_time_step(self) -> float:
         m = self._require()

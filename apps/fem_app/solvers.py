@@ -195,7 +195,20 @@ def stable_time_step(k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray) -> t
 
 
 class CentralDifference:
-    """Explicit central differences with a lumped mass and mass damping on a fixed DOF set."""
+    """Explicit central differences with a lumped mass and mass damping on a fixed DOF set.
+
+    The increment's product with K needs only the state, not the next step's force: :meth:`prepare_increment`
+    forms it ahead (an app does it after it has replied, while its caller works) and the next :meth:`step`
+    uses it, re-forming only the rows whose force was set since (:meth:`set_force_rows`), in the same order
+    of sums, so a step taken with it has the same bits as one without.
+
+    >>> k = sp.csr_matrix(np.array([[2.0, -1.0], [-1.0, 2.0]]))
+    >>> a = CentralDifference(k, np.ones(2), np.zeros(0, np.int64), 0.1, 0.0, np.array([0.0, 0.01]), np.zeros(2))
+    >>> b = CentralDifference(k, np.ones(2), np.zeros(0, np.int64), 0.1, 0.0, np.array([0.0, 0.01]), np.zeros(2))
+    >>> a.prepare_increment(); a.set_force_rows(np.array([1]), np.array([0.3])); b.set_force_rows(np.array([1]), np.array([0.3]))
+    >>> a.step(); b.step(); bool(np.array_equal(a.u, b.u)), a.increments_ahead
+    (True, 1)
+    """
 
     def __init__(self, k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray, dt: float, damping: float,
                  u0: np.ndarray, v0: np.ndarray):
@@ -218,6 +231,9 @@ class CentralDifference:
         self._y = np.empty(self.n)
         self._force = np.zeros(self.n)
         self._g = np.zeros(self.n)
+        self._ahead = np.empty(self.n)      # g + A u formed ahead for the next step (valid while _ahead_rows is a list)
+        self._ahead_rows: list[np.ndarray] | None = None    # the DOFs whose force was set since it was formed
+        self.increments_ahead = 0           # steps that used an increment formed ahead
         self.set_dt(dt)
 
     def set_dt(self, dt: float) -> None:
@@ -231,15 +247,19 @@ class CentralDifference:
         self.w *= (dt / self.dt) if self.dt > 0 else dt
         self.dt = dt
         self._g = self.scale * self._force
+        self._ahead_rows = None
 
     def set_force(self, f: np.ndarray) -> None:
         self._force = np.array(f, float)
         np.multiply(self.scale, self._force, out=self._g)
+        self._ahead_rows = None
 
     def set_force_rows(self, dofs: np.ndarray, values: np.ndarray) -> None:
         """The force at ``dofs`` only (the others keep theirs): as set_force with the whole vector, bit for bit."""
         self._force[dofs] = values
         self._g[dofs] = self.scale[dofs] * self._force[dofs]
+        if self._ahead_rows is not None:
+            self._ahead_rows.append(np.asarray(dofs, np.int64))
 
     def _increment(self, out: np.ndarray) -> np.ndarray:
         """dt^2/((1+a) m) (f - K u) into ``out``: one in-place sparse product."""
@@ -251,8 +271,29 @@ class CentralDifference:
         _csr_matvec(self.n, self.n, a.indptr, a.indices, a.data, self.u, out)
         return out
 
+    def prepare_increment(self) -> None:
+        """Form the next step's increment now, with the force as it is (see the class docstring)."""
+        if self._ahead_rows is None:
+            self._increment(self._ahead)
+            self._ahead_rows = []
+
+    def _increment_ahead(self) -> np.ndarray:
+        """The increment formed ahead, its rows of a force set since formed again (g_i first, then the row's
+        products in order: the sums of a whole product), into the step's buffer; it is used up."""
+        y, self._ahead, self._y = self._ahead, self._y, self._ahead
+        rows, self._ahead_rows = self._ahead_rows, None
+        if rows:
+            dofs = np.unique(np.concatenate(rows))
+            sub = self.a_mat[dofs]
+            part = self._g[dofs]
+            _csr_matvec(len(dofs), self.n, sub.indptr, sub.indices, sub.data, self.u, part)
+            y[dofs] = part
+        self.increments_ahead += 1
+        return y
+
     def step(self, u_fixed_next: np.ndarray | None = None) -> None:
-        y = self._increment(self._y)
+        y = self._increment_ahead() if self._ahead_rows is not None and _csr_matvec is not None \
+            else self._increment(self._y)
         if self.c1 != 1.0:
             self.w *= self.c1
         self.w += y

@@ -21,7 +21,8 @@ explicit solveStep(tstep) runs up to ``steps`` central-difference steps of ``tst
   energy uses the step's own increment (central differences' v_n = (u_{n+1} - u_{n-1}) / 2 dt, with the
   load that step n applies), so it costs no product; the strain energy one product with K when due.
 
-The records: ``{"first", "steps", "stopped" ("gap" | "steps"), "mean_displacement": {set: (k, 3)},
+The records: ``{"first", "steps", "stopped" ("gap" | "steps"), "increments_ahead" (steps so far that used
+a product formed ahead), "mean_displacement": {set: (k, 3)},
 "energy": (k, 3), "position": (w, 3) the watched nodes after the last step, "previous_position": (w, 3) one
 step before (windows of more than one step), "compute_time"}`` (the app's compute_time, so a caller needs no call for it).
 
@@ -38,6 +39,14 @@ next rebuild; :meth:`apps.dem_app.surface_contact.ElementSurfaces.node_rows`):
   ``built`` becomes those positions (the ones the list is rebuilt at);
 - ``previous`` (bool, default True): ``previous_position`` when the window had more than one step (or the
   records are ``full``, with rows); False: never (a detection without friction needs none beside motion).
+
+Work ahead: ``ahead`` (bool, default False): after a solveStep the app forms the next step's product with
+K (and, when the next step's energy is due, its strain energy) as soon as it has replied (:func:`work_ahead`,
+which the server calls), while the caller detects contact on the positions it got; the next step re-forms
+only the rows of the force it was given (:class:`.solvers.CentralDifference`), so the bits are those of a
+run without it. ``rest_step`` (int or None): no work ahead after a solveStep that ends at this step (the
+caller will not call again soon: a checkpoint, the run's end), so nothing is left computing. In-process
+nothing calls work_ahead: the next step forms the product itself.
 """
 from __future__ import annotations
 
@@ -54,7 +63,7 @@ register_quantity("step_window", "array", "1", "several explicit steps per solve
 register_quantity("step_records", "array", "1", "what the last solveStep's steps recorded (see step_window)")
 
 SPEC_KEYS = ("steps", "gap", "watch", "watch_body", "record_sets", "energy_every", "energy_last", "rows", "rows_version",
-             "built", "rebuild_moved", "previous")
+             "built", "rebuild_moved", "previous", "ahead", "rest_step")
 
 
 def distances(a: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
@@ -94,10 +103,14 @@ class StepWindow:
     built: np.ndarray | None = None
     rebuild_moved: float = 0.0
     previous: bool = True
+    ahead: bool = False
+    rest_step: int | None = None
 
     def __post_init__(self) -> None:
         self._order, self._starts = np.zeros(0, np.int64), np.zeros(0, np.int64)
         self._points: np.ndarray | None = None
+        self.armed = False           # a solveStep ended: work_ahead has the next step's product to form
+        self._strain_ahead: tuple[Any, int, float] | None = None    # (integrator, state's step, strain energy)
 
     def update(self, spec: Any, n_nodes: int, sets: dict) -> "StepWindow":
         if not isinstance(spec, dict) or set(spec) - set(SPEC_KEYS):
@@ -151,6 +164,16 @@ class StepWindow:
             self.rebuild_moved = float(moved)
         if "previous" in spec:
             self.previous = bool(spec["previous"])
+        if "ahead" in spec:
+            if not isinstance(spec["ahead"], (bool, np.bool_)):
+                raise InvalidInput(f"fem.setProperty(step_window): ahead must be a bool, got {spec['ahead']!r}")
+            self.ahead = bool(spec["ahead"])
+            self.armed = self.armed and self.ahead
+        if "rest_step" in spec:
+            rest = spec["rest_step"]
+            if rest is not None and (not isinstance(rest, (int, np.integer)) or isinstance(rest, bool)):
+                raise InvalidInput(f"fem.setProperty(step_window): rest_step must be a step number or None, got {rest!r}")
+            self.rest_step = None if rest is None else int(rest)
         if "record_sets" in spec:
             names = list(spec["record_sets"])
             missing = [n for n in names if n not in sets]
@@ -163,6 +186,14 @@ class StepWindow:
         if "energy_last" in spec:
             self.energy_last = int(spec["energy_last"])
         return self
+
+    def strain_energy(self, app: Any, cd: Any) -> float:
+        """1/2 u.K u of the app's state (step ``app.step``), formed ahead when it was (the same expression)."""
+        ahead, self._strain_ahead = self._strain_ahead, None
+        if ahead is not None and ahead[0] is cd and ahead[1] == app.step:
+            return ahead[2]
+        u = cd.u
+        return 0.5 * u @ (app.model.stiffness @ u)
 
     def energy_due(self, n: int) -> bool:
         return bool(self.energy_every) and ((n - 1) % self.energy_every == 0 or n == self.energy_last)
@@ -221,7 +252,7 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
         due = energy is not None and win.energy_due(first + j)
         if due:
             state_time = ts.time - dt
-            energy[j, 1] = 0.5 * u @ (m.stiffness @ u)
+            energy[j, 1] = win.strain_energy(app, cd)
             energy[j, 2] = -m.load(state_time) @ u
             w_before = cd.w.copy()
         app._explicit_advance(cd, ts)
@@ -234,7 +265,7 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
             stopped = "gap"
             break
     records: dict[str, Any] = {
-        "first": first, "steps": k, "stopped": stopped,
+        "first": first, "steps": k, "stopped": stopped, "increments_ahead": app._explicit.increments_ahead,
         "mean_displacement": {name: v[:k] for name, v in means.items()}}
     if win.rows is not None:
         records.update(win.row_records(points + current, points + previous, k))
@@ -244,4 +275,19 @@ def advance(app: Any, tstep: TimeStep) -> dict[str, Any]:
             records["previous_position"] = points + previous
     if energy is not None and not np.isnan(energy[:k, 0]).all():     # not when no step of it was due
         records["energy"] = energy[:k]
+    win.armed = win.ahead and first + k - 1 != win.rest_step
     return records
+
+
+def work_ahead(app: Any) -> bool:
+    """After a windowed solveStep's reply: the next step's product with K, and its strain energy when due
+    (see the module docstring); False when there is nothing to do."""
+    win: StepWindow | None = app.window
+    if win is None or not win.armed or app._explicit is None:
+        return False
+    win.armed = False
+    cd = app._explicit
+    cd.prepare_increment()
+    if win.energy_every and win.energy_due(app.step + 1):
+        win._strain_ahead = (cd, app.step, win.strain_energy(app, cd))
+    return True

@@ -147,6 +147,18 @@ def test_exception_inside_the_app_arrives_typed(run):
     assert app.getMetadata().status == "failed"  # and it still answers
 
 
+def test_a_failure_in_the_work_after_a_reply_leaves_the_app_serving(run):
+    """The server calls the app's work_ahead after each reply; one that raises is logged and the app answers
+    the next calls (the work only moves earlier what the next call would do)."""
+    app = run.start("echo", name=f"echo-ahead-{os.getpid()}")
+    app.initialize(fail_ahead=True)
+    for n in (1, 2):
+        app.solveStep(TimeStep(n, float(n), 1.0))
+        assert app.getMetadata().extra["steps_done"] == n
+    log = (run.run_dir / f"echo-ahead-{os.getpid()}.log").read_text()
+    assert log.count("work ahead after solveStep failed: RuntimeError: echo: requested failure") == 2
+
+
 def test_call_slower_than_its_timeout_raises(run):
     app = run.start("echo", name=f"echo-slow-{os.getpid()}")
     app.initialize(sleep_in_solve=True)

@@ -576,3 +576,29 @@ def test_the_next_detection_started_before_the_rows_gives_the_rows_of_steps_take
     assert any(r["contacts"] for r in ours) and len(ours) == len(ref) == 60
     for key in ("contact_force", "contacts", "max_penetration", "gap", "total_energy", "force_balance"):
         assert np.array_equal([r.get(key, np.nan) for r in ours], [r.get(key, np.nan) for r in ref], equal_nan=True), key
+
+
+def test_the_fem_product_formed_ahead_by_processes_gives_the_rows_of_the_serial_run_bit_for_bit():
+    """Apps as processes: the FEM forms its next product with K after replying the positions (while the DEM
+    detects, step_window ``ahead``); the rows are those of the run without it, bit for bit, and the overhead
+    is the wall time in which neither app computed (the union of their busy intervals)."""
+    def bars(ahead: bool):
+        with AppSet("process") as apps:
+            wf = ContactCoupling(apps.get("fem"), apps.get("dem"), penalty=4e9, progress=False, ahead=ahead)
+            wf.initialize(fem_problem=two_bars(length=0.5, cells=20, speed=1.0), steps=300)
+            summary = wf.run()
+            used = wf.apps["fem"].getProperty("step_records", 0.0).value["increments_ahead"]
+        return wf, summary, used
+    wf, ours, used = bars(True)
+    _, ref, none = bars(False)
+    detections = wf.n - wf.dem_calls_saved
+    assert none == 0 and used == detections - 1        # every FEM call but the first (nothing was formed before it)
+    assert any(r["contacts"] for r in ours["rows"])
+    for key in ("contact_force", "contacts", "max_penetration", "gap", "total_energy", "kinetic", "strain"):
+        assert np.array_equal([r.get(key, np.nan) for r in ours["rows"]], [r.get(key, np.nan) for r in ref["rows"]],
+                              equal_nan=True), key
+    m = ours["metrics"]
+    assert m["overhead_basis"] == "union of busy intervals"
+    # the union lies between the busier app's time and the sum (up to the clock's resolution)
+    assert max(m["fem_s"], m["dem_s"]) - 1e-6 <= m["busy_s"] <= min(m["wall_s"], m["fem_s"] + m["dem_s"]) + 1e-6
+    assert m["overhead_fraction"] == pytest.approx(1.0 - m["busy_s"] / m["wall_s"])

@@ -18,8 +18,11 @@ windows of steps between detections) and from the first contact on (the impactor
 it hits within a few hundred steps at every size; then the bounces: a detection every step while the
 bodies touch or are close); the energy monitor off (its strain energy is one FEM product per
 step, inside the FEM's solveStep since the windows) with the apps as processes and in-process:
-overhead_fraction = 1 - (FEM solveStep + DEM solveStep time) / wall time, i.e. where the compute starts
-to dominate the round trips (their transfer time is never counted as compute). Beside the process rows,
+overhead_fraction = 1 - (time in which the FEM or the DEM computes) / wall time, i.e. where the compute starts
+to dominate the round trips (their transfer time is never counted as compute), with the FEM's next
+product formed ahead (after its reply, while the DEM detects: the time counted is then the union of the
+apps' busy intervals, so overhead = wall time in which no app computes / wall time) and, as the
+reference in the same run, without it ("no ahead"). Beside the process rows,
 the floor of a step's two exchanges measured in the same AppSet right after the run: two bare Zenoh
 get/replies (no codec, no API) and two tiny API calls (p50, interleaved).
 """
@@ -116,10 +119,14 @@ def timed_phase(wf: Any, phase: str, steps: int) -> dict[str, float]:
     start = wf.n
     wf.steps = start + steps
     wall, fem, dem, saved = wf.timers.wall, wf.timers.compute("fem"), wf.timers.compute("dem"), wf.dem_calls_saved
+    busy = wf.timers.busy_seconds()
     wf.run()
     wall, fem, dem = wf.timers.wall - wall, wf.timers.compute("fem") - fem, wf.timers.compute("dem") - dem
+    # the time in which some app computed (the FEM's product formed ahead overlaps the DEM's detection)
+    busy = fem + dem if busy is None else wf.timers.busy_seconds() - busy
     return {"wall_ms_per_step": 1e3 * wall / steps, "fem_ms_per_step": 1e3 * fem / steps,
-            "dem_ms_per_step": 1e3 * dem / steps, "overhead_fraction": 1.0 - (fem + dem) / wall,
+            "dem_ms_per_step": 1e3 * dem / steps, "busy_ms_per_step": 1e3 * busy / steps,
+            "overhead_fraction": 1.0 - busy / wall,
             "dem_calls_per_step": 1.0 - (wf.dem_calls_saved - saved) / steps,
             "contact_steps": sum(1 for r in wf.rows[start:] if r["contacts"])}
 
@@ -132,30 +139,36 @@ def overhead_table(sizes: list[int], penalty: float, steps: int) -> list[dict[st
         layout, refine = ("seed", 1) if r == 0 else ("fine", r)
         for phase in ("fall", "contact"):
             row: dict[str, Any] = {"mesh": "seed 32 el." if r == 0 else f"refine {r}", "refine": r, "phase": phase}
-            for mode in ("process", "inprocess"):
+            for key, mode, ahead in (("process", "process", True), ("serial", "process", False),
+                                     ("inprocess", "inprocess", True)):
                 with AppSet(mode) as apps:
                     # the contact phase: the impactor given 2 m/s hits at ~0.02 s, not after 0.13 s of fall
                     wf = ci.build(apps, steps=1, refine=refine, penalty=penalty, dt=None, progress=False,
-                                  stages=False, layout=layout, energy_every=10 ** 9,
+                                  stages=False, layout=layout, energy_every=10 ** 9, ahead=ahead,
                                   speed=CONTACT_PHASE_SPEED if phase == "contact" else 0.0)
                     timing = timed_phase(wf, phase, steps)
-                    if mode == "process":
+                    if key == "process":
                         row.update(round_trip_floor(apps, wf))
-                row.update({"surface_nodes": len(wf.ids), **{f"{mode}_{k}": v for k, v in timing.items()}})
+                row.update({"surface_nodes": len(wf.ids), **{f"{key}_{k}": v for k, v in timing.items()}})
             out.append(row)
             print(f"  done: overhead, {row['mesh']}, {phase}: {json.dumps(row, default=float)}", flush=True)
     print(f"\n{'mesh':>12} {'phase':>7} {'nodes':>6} | {'process: wall ms/step':>21} {'fem':>6} {'dem':>6} {'rest':>6} "
-          f"{'2 x bare':>8} {'2 x call':>8} {'overhead':>8} {'DEM calls/step':>14} | {'in-process: wall':>16} "
-          f"{'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps, ms per step)")
+          f"{'2 x bare':>8} {'2 x call':>8} {'overhead':>8} {'DEM calls/step':>14} | {'no ahead: wall':>14} {'rest':>6} "
+          f"{'overhead':>8} | {'in-process: wall':>16} {'fem':>6} {'dem':>6} {'overhead':>8}   ({steps} steps, ms per step)")
     for row in out:
-        rest = row["process_wall_ms_per_step"] - row["process_fem_ms_per_step"] - row["process_dem_ms_per_step"]
+        rest = row["process_wall_ms_per_step"] - row["process_busy_ms_per_step"]
+        serial_rest = row["serial_wall_ms_per_step"] - row["serial_busy_ms_per_step"]
         print(f"{row['mesh']:>12} {row['phase']:>7} {row['surface_nodes']:6d} | {row['process_wall_ms_per_step']:21.3f} "
               f"{row['process_fem_ms_per_step']:6.3f} {row['process_dem_ms_per_step']:6.3f} {rest:6.3f} "
               f"{2e-3 * row['bare_zenoh_us']:8.3f} {2e-3 * row['tiny_call_us']:8.3f} "
               f"{row['process_overhead_fraction']:8.3f} {row['process_dem_calls_per_step']:14.3f} | "
+              f"{row['serial_wall_ms_per_step']:14.3f} {serial_rest:6.3f} {row['serial_overhead_fraction']:8.3f} | "
               f"{row['inprocess_wall_ms_per_step']:16.3f} {row['inprocess_fem_ms_per_step']:6.3f} "
               f"{row['inprocess_dem_ms_per_step']:6.3f} {row['inprocess_overhead_fraction']:8.3f}")
-    print("rest = wall - FEM and DEM solveStep; 2 x bare: two bare Zenoh get/reply round trips (no codec, no API), "
+    print("rest = wall - the time in which the FEM or the DEM computed (their busy intervals' union: with the FEM's next "
+          "product formed ahead, fem + dem exceeds wall - rest); overhead = rest / wall; no ahead: the same processes with "
+          "the FEM forming its product inside the next solveStep (the reference: each app computes only while called); "
+          "2 x bare: two bare Zenoh get/reply round trips (no codec, no API), "
           "2 x call: two tiny API calls (getProperty), both p50 in the same AppSet right after the run: the floor "
           "of a step's two exchanges; DEM calls/step < 1: steps inside windows (no contact could start)")
     return out

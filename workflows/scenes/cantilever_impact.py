@@ -163,12 +163,12 @@ class CantileverImpact(ContactCoupling):
 def build(apps: AppSet, quick: bool = False, steps: int | None = None, penalty: float = PENALTY, speed: float = 0.0,
           refine: int = 1, dt: float | None = DT, damping: float = 0.0, friction: float = 0.0, out_dir: Any = None,
           progress: bool | None = None, energy_every: int = 1, stages: bool = True,
-          layout: str = "fine", node_rows: bool = True) -> CantileverImpact:
+          layout: str = "fine", node_rows: bool = True, ahead: bool = True) -> CantileverImpact:
     steps = steps or (QUICK_STEPS if quick else STEPS)
     wf = CantileverImpact(apps.get("fem", name="cantilever-fem"), apps.get("dem", name="cantilever-dem"),
                           penalty=penalty, dt=dt, contact_box=CONTACT_BOX, friction=friction, energy_every=energy_every,
                           output_every=OUTPUT_EVERY if out_dir is not None else 0, out_dir=out_dir, progress=progress,
-                          node_rows=node_rows)
+                          node_rows=node_rows, ahead=ahead)
     wf.stages = []
     wf.stage_every = max(1, steps // 200) if stages else 0
     wf.initialize(fem_problem=fem_problem(refine, speed, damping, layout), steps=steps)
