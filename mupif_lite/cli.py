@@ -266,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("dask-worker", help="a Dask worker that starts apps (see `mupif-lite dask-worker --help`)",
                    add_help=False)
     for kind in TOOL_MODULES:
-        sub.add_parser(kind, help=f"{kind} app tools (forwarded to python -m {TOOL_MODULES[kind]})", add_help=False)
+        sub.add_parser(kind, help=f"the {kind} tools; `bench {kind}` is its benchmark (forwarded to python -m "
+                                  f"{TOOL_MODULES[kind]})", add_help=False)
 
     if argv[:1] == ["dask-worker"]:
         from .dask_worker import main as dask_worker

@@ -7,7 +7,9 @@ Metrics (ratios of timings taken in the same run, so machine noise mostly cancel
 - hex8_assembly_speedup: skfem's generic ``asm(linear_elasticity)`` (intorder 3, 2x2x2) / our batched
   assembly, same hex8 mesh; target >= 4.
 - resolve_ratio: a re-solve with the kept factor / the first solve (factorise + solve); target <= 0.05.
-- explicit_step_ratio: our central-difference step / a bare scipy CSR ``K @ u``, same mesh; target <= 1.2.
+- explicit_step_ratio: our central-difference step / a bare scipy CSR ``K @ u``, same mesh; target <= 1.2;
+  beside it the same step by scipy's CSR product into a reused buffer (the step before the 3 x 3 blocks) and
+  whether both end at the same u.
 - amg_over_superlu_95k: AMG-CG (setup + solve) / SuperLU (factorise + solve) on the 95k-DOF hex8
   cantilever (solver rows, :mod:`.bench_solvers`); target <= 0.05, with the AMG-CG tip deflection within
   1e-6 (relative) of the direct one.
@@ -107,16 +109,23 @@ def explicit_ratio(n: int, steps: int, repeats: int) -> dict:
     dt_crit, lam, method = stable_time_step(k, mass, fixed)
     cd = CentralDifference(k, mass, fixed, 0.9 * dt_crit, 0.0, np.zeros(model.n_dofs), np.zeros(model.n_dofs))
     cd.set_force(model.load(0.0))
+    csr = CentralDifference(k, mass, fixed, 0.9 * dt_crit, 0.0, np.zeros(model.n_dofs), np.zeros(model.n_dofs),
+                            blocks=False)      # the same step by scipy's csr_matvec into a reused buffer
+    csr.set_force(model.load(0.0))
     app = FemApp()  # the same step through the Application API (solveStep bookkeeping included)
     app.initialize(problem=dict(cantilever("hexahedron", n, density=1.0), analysis={"type": "explicit", "dt": 1.0}))
     app.solveStep(TimeStep(1, 0.9 * dt_crit, 0.9 * dt_crit))
     u = np.random.default_rng(0).standard_normal(model.n_dofs)
-    ours, bare, via_app = [], [], []
+    ours, by_csr, bare, via_app = [], [], [], []
     for _ in range(repeats):  # interleaved, best of: the machine is shared
         t0 = time.perf_counter()
         for _ in range(steps):
             cd.step()
         ours.append((time.perf_counter() - t0) / steps)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            csr.step()
+        by_csr.append((time.perf_counter() - t0) / steps)
         t0 = time.perf_counter()
         for _ in range(steps):
             y = k @ u
@@ -128,6 +137,8 @@ def explicit_ratio(n: int, steps: int, repeats: int) -> dict:
     del y
     return {"dofs": model.n_dofs, "nnz": int(k.nnz), "dt_crit": dt_crit, "dt_method": method,
             "step_ms": 1e3 * min(ours), "bare_kx_ms": 1e3 * min(bare), "ratio": min(ours) / min(bare),
+            "csr_step_ms": 1e3 * min(by_csr), "blocks_over_csr": min(ours) / min(by_csr),
+            "same_bits_as_csr": bool(np.array_equal(cd.u, csr.u)),
             "app_step_ms": 1e3 * min(via_app), "app_ratio": min(via_app) / min(bare)}
 
 
@@ -155,6 +166,8 @@ def run(quick: bool = False, progress: bool = False, solvers: list[str] | None =
         "resolve_ratio_dofs": largest_hex["dofs"],
         "explicit_step_ratio": expl["ratio"],
         "explicit_step_ms": expl["step_ms"], "bare_kx_ms": expl["bare_kx_ms"], "explicit_dofs": expl["dofs"],
+        "explicit_csr_step_ms": expl["csr_step_ms"], "explicit_blocks_over_csr": expl["blocks_over_csr"],
+        "explicit_same_bits_as_csr": expl["same_bits_as_csr"],
         "explicit_app_step_ratio": expl["app_ratio"], "explicit_app_step_ms": expl["app_step_ms"],
         "reference_w": REFERENCE_W, "solver": largest_hex["solver"],
     }
@@ -189,6 +202,8 @@ def print_table(result: dict, rows: bool = True) -> None:
     print(f"explicit_step_ratio    {m['explicit_step_ratio']:.3f}  (step {m['explicit_step_ms']:.4f} ms / bare K@u "
           f"{m['bare_kx_ms']:.4f} ms, {m['explicit_dofs']} DOFs; target <= 1.2)")
     print(f"  through FemApp.solveStep: {m['explicit_app_step_ms']:.4f} ms per step, ratio {m['explicit_app_step_ratio']:.3f}")
+    print(f"  by 3 x 3 blocks / by scipy's CSR product into a reused buffer: {m['explicit_blocks_over_csr']:.3f} "
+          f"({m['explicit_step_ms']:.4f} / {m['explicit_csr_step_ms']:.4f} ms; same u: {m['explicit_same_bits_as_csr']})")
     if rows and result.get("solver_rows"):
         print(SOLVER_HEADER)
         for r in result["solver_rows"]:

@@ -26,6 +26,8 @@ import scipy.sparse.linalg as spla
 
 from mupif_lite.errors import InstabilityError, InvalidInput
 
+from .block_product import BlockMatrix3
+
 try:
     from sksparse.cholmod import cholesky as _cholmod_cholesky, CholmodNotPositiveDefiniteError
     HAVE_CHOLMOD = True
@@ -211,7 +213,8 @@ class CentralDifference:
     """
 
     def __init__(self, k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray, dt: float, damping: float,
-                 u0: np.ndarray, v0: np.ndarray):
+                 u0: np.ndarray, v0: np.ndarray, blocks: bool = True):
+        self.use_blocks = bool(blocks)     # the product by 3 x 3 blocks (.block_product), else scipy's CSR one
         self.k = sp.csr_matrix(k)
         self.n = k.shape[0]
         self.fixed = np.asarray(fixed, np.int64)
@@ -244,6 +247,10 @@ class CentralDifference:
         rows = sp.diags(-self.scale) @ self.k
         self.a_mat = sp.csr_matrix(rows)
         self.a_mat.eliminate_zeros()
+        self.a_mat.sort_indices()
+        self.blocks = BlockMatrix3.from_csr(self.a_mat) if self.use_blocks and _csr_matvec is not None else None
+        if self.blocks is not None:
+            self.a_mat = None            # one copy of the operator (the blocks are 0.7 of its bytes)
         self.w *= (dt / self.dt) if self.dt > 0 else dt
         self.dt = dt
         self._g = self.scale * self._force
@@ -267,6 +274,9 @@ class CentralDifference:
             np.add(self._g, self.a_mat @ self.u, out=out)
             return out
         out[:] = self._g
+        if self.blocks is not None:
+            self.blocks.add_product(self.u, out)
+            return out
         a = self.a_mat
         _csr_matvec(self.n, self.n, a.indptr, a.indices, a.data, self.u, out)
         return out
@@ -282,7 +292,12 @@ class CentralDifference:
         products in order: the sums of a whole product), into the step's buffer; it is used up."""
         y, self._ahead, self._y = self._ahead, self._y, self._ahead
         rows, self._ahead_rows = self._ahead_rows, None
-        if rows:
+        if rows and self.blocks is not None:
+            nodes = np.unique(np.concatenate(rows) // 3)
+            dofs = (3 * nodes[:, None] + np.arange(3)).ravel()
+            y[dofs] = self._g[dofs]
+            self.blocks.add_rows_product(self.u, y, nodes)
+        elif rows:
             dofs = np.unique(np.concatenate(rows))
             sub = self.a_mat[dofs]
             part = self._g[dofs]

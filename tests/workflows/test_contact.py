@@ -325,9 +325,10 @@ def test_cantilever_tip_history_matches_an_in_process_node_to_surface_reference(
     ref = reference_tip_history(STEPS_REFERENCE)
     err = np.abs(ours - ref).max() / np.abs(ref).max()
     print(f"tip deflection history: max difference {err:.2e} of the largest deflection")
-    # the issue's 2 %; measured 1.3e-14 over the 2000 steps (1.3e-14 over all 12000 too, README), so a
-    # disagreement of detection, closest point or inside test anywhere would show
-    assert err < 0.02
+    # the issue asks 2 %; the same model on another algorithm path agrees to round-off: measured 1.3e-14 over
+    # the 2000 steps (README: 1.2e-10 over the whole 12000-step run, one run), so 1e-12 (~80 x the measured)
+    # shows a disagreement of detection, closest point or inside test anywhere
+    assert err < 1e-12
 
 
 def test_ten_times_the_impact_speed_is_stable_and_the_halved_step_conserves_energy():
