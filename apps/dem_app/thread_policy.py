@@ -100,7 +100,7 @@ class _Tally:
 PROBE_ORDER = (0, 1, 1, 0)      # pieces on (T threads, 1 thread): each count's pieces run in pairs
 CLEAR_RATIO = 1.5              # a probe ends early once one count's step is this much faster (after 3 pieces each)
 PROBE_MIN_STEPS = 3            # a probe piece covers at least this many steps (50k: a step is 6-12 ms)
-CHECK_PIECES = 3               # a check times at most this many pieces of the count it tries
+CHECK_PIECES = 4               # a check alternates at most this many pieces: running count, other, running, other
 SETTLE_ONE = 3                 # untimed steps on 1 thread after a switch from T (its caches warm over ~3 steps)
 
 
@@ -128,18 +128,22 @@ class ThreadGovernor:
     After a decision the chosen count runs in pieces of ``watch_s``, doubling up to ``piece_s`` (of the
     probe's step: a step that slows is seen within that many steps), so the run's own steady step is judged
     within ~``watch_s`` (a probe's short pieces can flatter a count: a competitor the scheduler has not yet
-    moved in). The steady step of the running count is then known, and a check times only
-    the other count against it (the median of its last three run pieces; the last alone after a jump of
-    1.5x; a retry from one thread times its 1-thread figure afresh in a first piece, as the run's last pieces
-    may be from before a pause), in probe pieces: at most
-    ``CHECK_PIECES``, and it ends after the first piece if
-    that says 1 thread (at once: one thread is never slower for a competing process) or says ``threads`` by
-    1.5x. A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's estimate of their
-    cost) is slower than the last 1-thread step measured, or ``slowdown`` times the first run piece after the
-    decision (then a check that keeps the count makes the next such check wait 1 s, doubling to a minute); on
-    1 thread after ``retry_s``, doubling up to ``retry_max_s`` while the answer stays 1 thread (a 2-thread choice
-    that its first run piece sends back to 1 thread does not reset it). Every decision is logged with both
-    figures and its reason; choosing one thread as a warning.
+    moved in). Later decisions are checks: probe pieces that alternate the running count R and the other
+    count O (R, O, R, O; no run piece is used, so neither a piece picked for being slow nor one from before a
+    pause decides), judged by the fastest piece of each count: a transient of the host (a peer vCPU taken for
+    tens of ms) slows a piece, so one slowed piece cannot decide either way. (Nor does a switch flatter the
+    pieces after it: 10k with a busy competitor, the first 2-thread steps after 30 on one thread took 2.7-4.4
+    ms median, later ones 3.1-3.4.) A check ends as soon as its next piece
+    could only confirm the answer: after (R, O) if R stays (another R piece can only make R look faster),
+    after (R, O, R) if R is left, else after ``CHECK_PIECES``. Its cost: 2 to 4 pieces of ``probe_piece_s``
+    (at least ``PROBE_MIN_STEPS`` steps each), plus ``SETTLE_ONE`` untimed steps at each switch to 1 thread
+    and one at each switch to ``threads`` (a slowdown check at most 2 x 20 ms on each count and 7 untimed
+    steps; 10k: ~90 ms). A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's
+    estimate of their cost) is slower than the last 1-thread step measured, or ``slowdown`` times the first
+    run piece after the decision (then a check that keeps the count makes the next such check wait 1 s,
+    doubling to a minute); on 1 thread after ``retry_s``, doubling up to ``retry_max_s`` while the answer stays
+    1 thread (a 2-thread choice that its first run piece sends back to 1 thread does not reset it). Every
+    decision is logged with both figures and its reason; choosing one thread as a warning.
 
     >>> def run(g, cost, left):             # cost: seconds per step on each thread count, no rebuilds
     ...     plan = []
@@ -191,10 +195,7 @@ class ThreadGovernor:
     _one: float = field(default=0.0, init=False, repr=False)           # the last measured 1-thread s/step
     _ref: float = field(default=0.0, init=False, repr=False)           # s/step of the chosen count
     _steady: float = field(default=0.0, init=False, repr=False)        # the first run piece's s/step
-    _pars: list = field(default_factory=list, init=False, repr=False)  # and of the last run pieces on ``threads``
-    _try: int = field(default=0, init=False, repr=False)               # the count a check times
-    _known: float = field(default=0.0, init=False, repr=False)         # the other count's steady s/step
-    _fresh: bool = field(default=False, init=False, repr=False)        # a retry's first piece: 1 thread, timed
+    _try: int = field(default=0, init=False, repr=False)               # the count a check tries (O)
     _run_s: float = field(default=0.0, init=False, repr=False)         # length of the next run piece
     _rebuild: float = field(default=0.0, init=False, repr=False)       # extra seconds of a rebuild step
     _next_probe: float = field(default=float("inf"), init=False, repr=False)
@@ -218,9 +219,10 @@ class ThreadGovernor:
         if self._phase == "warm":
             return self.threads, min(left, self._steps.get(self.threads, 2))
         if self._phase in ("probe", "check"):
-            want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]] if self._phase == "probe" else self._try
-            if self._fresh:
-                want = 1
+            if self._phase == "probe":
+                want = (self.threads, 1)[PROBE_ORDER[self._pos % 4]]
+            else:                                                   # R, O, R, O
+                want = self._try if self._pos % 2 else self.chosen
             self._settling = want != self._last
             return want, min(left, (SETTLE_ONE if want == 1 else 1) if self._settling else self._steps.get(want, 2))
         return self.chosen, min(left, max(PROBE_MIN_STEPS, int(self._run_s / max(self._ref, 1e-6))))
@@ -243,21 +245,16 @@ class ThreadGovernor:
                 return
             if self._phase == "probe":
                 self._probe_piece(threads, steps, seconds, rebuilds)
-            elif self._fresh:
-                self._fresh = False
-                self._known = self._net(seconds, rebuilds) / max(1, steps)
-                self._steps[1] = self._piece_steps(seconds / max(1, steps))
             else:
-                self._check_piece(steps, seconds, rebuilds)
+                self._check_piece(threads, steps, seconds, rebuilds)
         else:
             self._watch(steps, seconds, rebuilds)
 
     def _piece_steps(self, per: float) -> int:
         return max(PROBE_MIN_STEPS, min(4096, int(self.probe_piece_s / per))) if per > 0 else 2
 
-    def _start(self, phase: str, reason: str, tried: int = 0, known: float = 0.0) -> None:
-        self._phase, self._reason, self._pos, self._try, self._known = phase, reason, 0, tried, known
-        self._fresh = reason == "retry"
+    def _start(self, phase: str, reason: str, tried: int = 0) -> None:
+        self._phase, self._reason, self._pos, self._try = phase, reason, 0, tried
         self._tally, self._aside, self._with_rebuilds, self._sequence = {}, [], False, []
 
     def _probe_piece(self, threads: int, steps: int, seconds: float, rebuilds: int) -> None:
@@ -282,18 +279,29 @@ class ThreadGovernor:
         if min(par.seconds, one.seconds) >= self.probe_s or max(ratio, 1 / ratio) >= CLEAR_RATIO:
             self._decide(par.per_step(), one.per_step(), ratio, par.per, one.per)
 
-    def _check_piece(self, steps: int, seconds: float, rebuilds: int) -> None:
-        """A piece on the count a check tries, against the running count's steady step (both with their rebuilds
-        taken off at the same estimate, so a rebuild weighs alike on either)."""
-        tally = self._tally.setdefault(self._try, _Tally())
-        tally.add(steps, self._net(seconds, rebuilds))
-        self._steps[self._try] = self._piece_steps(seconds / max(1, steps))
-        tried = max(tally.per_step(), 1e-12)
-        ratio = tried / self._known if self._try > 1 else self._known / tried      # parallel / one thread
-        if ratio >= 1.0 or ratio * CLEAR_RATIO <= 1.0 or tally.pieces >= CHECK_PIECES or tally.seconds >= self.probe_s:
-            par, one = (tried, self._known) if self._try > 1 else (self._known, tried)
-            known = [self._known]
-            self._decide(par, one, ratio, tally.per if self._try > 1 else known, known if self._try > 1 else tally.per)
+    def _check_piece(self, threads: int, steps: int, seconds: float, rebuilds: int) -> None:
+        """A piece of a check (its rebuilds taken off at the probe's estimate, alike on either count); decides on
+        the fastest piece of each count once the next piece could only confirm the answer."""
+        self._tally.setdefault(threads, _Tally()).add(steps, self._net(seconds, rebuilds))
+        self._steps[threads] = self._piece_steps(seconds / max(1, steps))
+        self._pos += 1
+        par, one = self._tally.get(self.threads), self._tally.get(1)
+        if not (par and one):
+            return
+        fast_par, fast_one = max(min(par.per), 1e-12), max(min(one.per), 1e-12)
+        ratio = fast_par / fast_one
+        stays = self._choice(ratio) == self.chosen
+        next_is_running = self._pos % 2 == 0
+        if next_is_running == stays or self._pos >= CHECK_PIECES:
+            self._decide(fast_par, fast_one, ratio, par.per, one.per)
+
+    def _choice(self, ratio: float) -> int:
+        """The count a parallel / one-thread ratio picks. Hysteresis: to take ``threads`` (a probe, a retry) they
+        must be ``margin`` times faster; to leave them (a slowdown check on ``threads``), one thread must be
+        faster. Within the band the running count stays: a noisy host's one slow piece would otherwise flip a
+        run that pays."""
+        staying = self._phase == "check" and self._try == 1
+        return self.threads if ratio < (1.0 if staying else 1.0 / self.margin) else 1
 
     def _net(self, seconds: float, rebuilds: int) -> float:
         """A piece's seconds without its rebuilds at the probe's estimate (which may take at most half of it)."""
@@ -314,12 +322,8 @@ class ThreadGovernor:
 
     def _decide(self, par: float, one: float, ratio: float, par_pieces: list, one_pieces: list) -> None:
         before, kind = self.chosen, self._phase
-        # hysteresis: to take ``threads`` (a probe, a retry) they must be ``margin`` times faster; to leave them
-        # (a slowdown check on ``threads``), one thread must be faster. Within the band the running count stays:
-        # a noisy host's one slow run piece against one 1-thread piece would otherwise flip a run that pays.
-        staying = kind == "check" and self._try == 1
-        self.chosen = self.threads if ratio < (1.0 if staying else 1.0 / self.margin) else 1
-        self._one, self._ref, self._steady, self._pars = one, (par if self.chosen > 1 else one), 0.0, []
+        self.chosen = self._choice(ratio)
+        self._one, self._ref, self._steady = one, (par if self.chosen > 1 else one), 0.0
         extra = [(s - k * (par if t > 1 else one)) / r for t, k, s, r in self._aside]
         if extra:
             self._rebuild = max(0.0, sum(extra) / len(extra))
@@ -352,10 +356,10 @@ class ThreadGovernor:
         self._run_s = min(self.piece_s, 2 * self._run_s)
         if self.chosen == 1:
             if now >= self._next_probe:
-                # the 1-thread figure is timed afresh, in the check's first piece: the run's last pieces may be
-                # from before a pause (the bench's other runs, a coupled app's other solver) in which the host's
-                # speed changed; a slow figure from then let a retry take 2 threads slower than 1 (10k, loaded:
-                # 2 threads 8.4 against 10.5 ms/step of the last round, the 1-thread rounds around it 4.1-5.6)
+                # the check times 1 thread too: the run's last pieces may be from before a pause (the bench's
+                # other runs, a coupled app's other solver) in which the host's speed changed; a slow figure from
+                # then let a retry take 2 threads slower than 1 (10k, loaded: 2 threads 8.4 against 10.5 ms/step
+                # of the last round, the 1-thread rounds around it 4.1-5.6)
                 self._start("check", "retry", self.threads)
             return
         judged = seconds >= self.probe_piece_s and steps >= PROBE_MIN_STEPS   # not e.g. a call of one step
@@ -364,12 +368,9 @@ class ThreadGovernor:
         per = self._net(seconds, rebuilds) / max(1, steps)
         if not self._steady:
             self._steady = per
-        self._pars = (self._pars + [per])[-3:]
         if per > self._one or (per > self.slowdown * self._steady and now >= self._quiet_until):
-            # a piece picked for being slow overstates the step (a one-off burst would send an idle box to one
-            # thread for 10 s): a small excess is judged by the median of the last pieces, a jump of 1.5x (a
-            # competitor moved in) by the piece itself
-            before = statistics.median(self._pars[:-1]) if len(self._pars) > 1 else per
-            self._start("check", "slowdown", 1, per if per >= CLEAR_RATIO * before else statistics.median(self._pars))
+            # the piece is only the trigger: picked for being slow, it overstates the step (a one-off burst would
+            # send an idle box to one thread for 10 s); the check times both counts afresh
+            self._start("check", "slowdown", 1)
         else:
             self._retry = self.retry_s          # the parallel step holds: a later fall-back retries soon again

@@ -192,17 +192,18 @@ class _Box:
     neighbour-list rebuild every ``every`` steps from step ``first`` costing ``rebuild`` s more on any count (it
     is serial), the first
     step after a switch of count ``switch`` s more, and the first ``cold`` steps on the parallel count ten times
-    its cost (a fresh thread team), from ``change`` (box second, cost; or a list of them) on its new cost.
-    ``call`` is one ``engine.step(steps)``; ``restore`` rewinds the step counter
+    its cost (a fresh thread team), from ``change`` (box second, cost; or a list of them) on its new cost, and
+    a transient of the host in each of ``spells`` (box second, threads, pieces, s/step): from that second the
+    next ``pieces`` pieces on ``threads`` run at that s/step instead. ``call`` is one ``engine.step(steps)``; ``restore`` rewinds the step counter
     as the bench does between rounds (so the rebuilds fall on the same steps again)."""
 
     def __init__(self, cost: dict, every: int = 0, rebuild: float = 0.0, switch: float = 0.0, cold: int = 0,
                  first: int = 0, burst: tuple = (-1, 0.0), change: tuple = (float("inf"), None),
-                 flatter: float = 0.0):
+                 spells: tuple = ()):
         self.cost, self.every, self.rebuild, self.switch, self.cold = dict(cost), every, rebuild, switch, cold
         self.first, self.burst = first, burst          # burst: (step, seconds) another process takes then
         self.changes = [c for c in ([change] if isinstance(change, tuple) else change) if c[1] is not None]
-        self.flatter, self.fresh = flatter, 3          # s/step of the first two pieces on T after a 1-thread one
+        self.spells = [list(sp) for sp in spells]
         self.step, self.last, self.parallel_steps, self.now = 0, None, 0, 0.0
         self.pieces = []                               # (threads, steps, box second at its start) of every piece
 
@@ -224,8 +225,10 @@ class _Box:
             rebuilds = 0                           # steps first, first + every, ... (0-based) rebuild
             if self.every:
                 rebuilds = (self.step - 1 - self.first) // self.every - (first - 1 - self.first) // self.every
-            self.fresh = 0 if t == 1 else self.fresh + 1
-            per = self.flatter if t > 1 and self.flatter and self.fresh <= 2 else self.cost[t]
+            per = self.cost[t]
+            spell = next((sp for sp in self.spells if sp[0] <= self.now and sp[1] == t and sp[2] > 0), None)
+            if spell:
+                per, spell[2] = spell[3], spell[2] - 1
             seconds = k * per + rebuilds * self.rebuild + (self.switch if self.last not in (None, t) else 0.0)
             seconds += self.burst[1] if first <= self.burst[0] < self.step else 0.0
             if t > 1:
@@ -384,29 +387,30 @@ def test_a_retry_after_a_pause_times_one_thread_afresh():
 
 
 def test_a_retry_takes_the_threads_back_once_the_load_has_gone():
-    """The competitor leaves at 5 s (1 thread 1.6 -> 1.2, 2 threads 2.4 -> 0.65 ms/step): the retry compares
-    2-thread pieces with the 1-thread run's own steady step since then (1.2, not the probe's 1.6) and, 1.85x
-    faster after one piece, takes 2 threads, which then hold."""
+    """The competitor leaves at 5 s (1 thread 1.6 -> 1.2, 2 threads 2.4 -> 0.65 ms/step): the retry times 1
+    thread afresh (1.2, not the probe's 1.6), then 2 threads, 1.85x faster, then 1 thread again (one fast
+    2-thread piece alone does not take them), and takes 2 threads, which then hold."""
     box = _Box({1: 1.6e-3, 2: 2.4e-3}, change=(5.0, {1: 1.2e-3, 2: 0.65e-3}))
     g = ThreadGovernor(2, 10000, clock=box.clock)
     box.call(g, int(12.0 / 1.2e-3))
     d = g.decisions[-1]
     assert [x["reason"] for x in g.decisions] == ["start", "retry"] and g.chosen == 2
-    assert d["ms_pieces_one"] == [pytest.approx(1.2)] and d["ms_pieces_parallel"] == [pytest.approx(0.65)]
+    assert d["ms_pieces_one"] == [pytest.approx(1.2)] * 2 and d["ms_pieces_parallel"] == [pytest.approx(0.65)]
     box.call(g, int(20.0 / 0.65e-3))
     assert len(g.decisions) == 2 and g.chosen == 2
 
 
 def test_a_retried_choice_its_first_run_piece_sends_back_keeps_the_retry_interval_doubling():
-    """Loaded (2 threads 2.4, 1 thread 1.6 ms/step), but the first two pieces on 2 threads after a 1-thread one run
-    at 0.65 (a competitor not yet moved in): the retry at 10 s takes 2 threads, its first run piece (0.1 s) runs
-    at 2.4, slower than 1 thread, so a check falls back after one piece. That 2-thread choice never held, so the
-    next retry waits 20 s (at 30 s; the same again, then 40 s), not 10 again."""
-    box = _Box({1: 1.6e-3, 2: 2.4e-3}, flatter=0.65e-3)
+    """Loaded (2 threads 2.4, 1 thread 1.6 ms/step), but at 10 s and at 30 s the next two pieces on 2 threads run
+    at 0.65 (the competitor descheduled for a moment): the retry at 10 s times them (after its 1-step settle piece)
+    and takes 2 threads, its first run piece (0.1 s) runs at 2.4, slower than 1 thread, so a check (2.4, 1.6, 2.4)
+    falls back. That 2-thread choice never held, so the next retry waits 20 s (at 30 s; the same again, then
+    40 s), not 10 again."""
+    box = _Box({1: 1.6e-3, 2: 2.4e-3}, spells=((10.0, 2, 2, 0.65e-3), (30.0, 2, 2, 0.65e-3)))
     g = ThreadGovernor(2, 10000, clock=box.clock, warm_s=0.0)
     box.call(g, int(12.0 / 1.6e-3))
     assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 1), ("retry", 2), ("slowdown", 1)]
-    assert g.decisions[2]["ms_pieces_parallel"] == [pytest.approx(2.4)]
+    assert g.decisions[2]["ms_pieces_parallel"] == [pytest.approx(2.4)] * 2
     box.call(g, int(16.0 / 1.6e-3))                            # 28 s
     assert len(g.decisions) == 3
     box.call(g, int(4.0 / 1.6e-3))                             # 32 s
@@ -441,11 +445,53 @@ def test_a_one_off_burst_in_a_run_piece_does_not_send_the_run_to_one_thread():
     assert d["ms_per_step_parallel"] == pytest.approx(0.92)
 
 
+def test_a_slowdown_check_after_a_pause_times_both_counts_afresh():
+    """2 threads ran at 0.6 against 1 thread at 1.0 ms/step; after 3 s of other runs (the engine paused) a
+    competitor makes 2 threads slower than 1 (0.85 against 0.80). The first run piece, 1.42x the steady step,
+    starts a check. The rule before judged it by the median of the last three run pieces (0.6, 0.6, 0.85: two
+    from before the pause), found 2 threads 1.33x faster than one and kept them for another run piece and a
+    second check. The check times both counts in its own pieces (2, 1, 2) and leaves 2 threads at the first
+    check; on 2 threads only the trigger piece, two 20 ms check pieces and the settle step between them."""
+    box = _Box({1: 1.0e-3, 2: 0.6e-3})
+    g = ThreadGovernor(2, 10000, clock=box.clock)
+    box.call(g, 3000)
+    assert [(d["reason"], d["chosen"]) for d in g.decisions] == [("start", 2)]
+    box.now += 3.0
+    box.cost = {1: 0.80e-3, 2: 0.85e-3}
+    since = len(box.pieces)
+    box.call(g, 3000)
+    assert [(d["reason"], d["chosen"]) for d in g.decisions] == [("start", 2), ("slowdown", 1)]
+    d = g.decisions[-1]
+    assert d["ms_pieces_parallel"] == [pytest.approx(0.85)] * 2 and d["ms_pieces_one"] == [pytest.approx(0.80)]
+    after = [k for t, k, _ in box.pieces[since:] if t == 2]
+    assert after[1:] == [int(0.02 / 0.6e-3), 1, int(0.02 / 0.85e-3)]     # check piece, settle step, check piece
+
+
+def test_a_transient_that_slows_the_threads_in_the_first_check_piece_does_not_decide():
+    """The quiet box's failing pattern of the fresh-piece rule (2026-12-25: 2 threads 1.41 / 1.66 ms/step in the
+    check against 0.79 / 1.16 forced; it left 2 threads for 10 s): idle 10k, 2 threads 0.7 against 1 thread
+    1.2 ms/step, and at 2 s a transient of the host slows the next two 2-thread pieces to 1.5 (the run piece,
+    which triggers the check, and the check's first piece). A rule that times the running count afresh once
+    reads 1.5 against 1.2 and leaves 2 threads; the fastest piece per count (2, 1, 2, 1: 0.7 against 1.2) keeps
+    them, at a cost of two 20 ms pieces on one thread and their settle steps."""
+    box = _Box({1: 1.2e-3, 2: 0.7e-3}, spells=((2.0, 2, 2, 1.5e-3),))
+    g = ThreadGovernor(2, 10000, clock=box.clock)
+    while box.now < 1.9:
+        box.call(g, 100)
+    since = len(box.pieces)
+    box.call(g, int(10.0 / 0.7e-3))
+    assert [(x["reason"], x["chosen"]) for x in g.decisions] == [("start", 2), ("slowdown", 2)] and g.chosen == 2
+    d = g.decisions[-1]
+    assert d["ms_pieces_parallel"] == [pytest.approx(1.5), pytest.approx(0.7)]
+    assert d["ms_pieces_one"] == [pytest.approx(1.2)] * 2
+    assert _steps_on(box, 1, since) == 2 * (SETTLE_ONE + int(0.02 / 1.2e-3))
+
+
 def test_a_run_on_threads_leaves_them_only_when_one_thread_is_faster():
     """The 50k plain phase of a real bench (18:25): 2 threads 8.7 against 1 thread 13.8 ms/step, then the host
     slows both counts (2 threads 10.5: no check yet, 1 thread 11.3), and 2 s later 2 threads to 11.1 (1.28x its
-    first run piece): a check times one thread against the last three run pieces (10.5). 2 threads are still
-    faster (0.93x), only not by the 1.1x a probe asks to take them: the run keeps
+    first run piece): a check times 2 threads (11.1), then one thread (11.3). 2 threads are still
+    faster (0.98x), only not by the 1.1x a probe asks to take them: the run keeps
     them (the rule before, one margin both ways, sent it to one thread for 10 s: 1.42x the forced 2-thread
     rounds in that bench). A check where one thread is faster still leaves them (the late-competitor test)."""
     box = _Box({1: 13.8e-3, 2: 8.7e-3}, change=[(1.0, {1: 11.3e-3, 2: 10.5e-3}), (3.0, {1: 11.3e-3, 2: 11.1e-3})])
@@ -453,7 +499,7 @@ def test_a_run_on_threads_leaves_them_only_when_one_thread_is_faster():
     box.call(g, 600)
     assert [(x["reason"], x["kind"], x["chosen"]) for x in g.decisions] == [("start", "probe", 2),
                                                                           ("slowdown", "check", 2)]
-    assert g.decisions[-1]["paired_ratio"] == pytest.approx(10.5 / 11.3) and g.chosen == 2
+    assert g.decisions[-1]["paired_ratio"] == pytest.approx(11.1 / 11.3) and g.chosen == 2
 
 
 def test_a_probe_flattered_by_a_late_competitor_is_corrected_within_a_run_piece():
