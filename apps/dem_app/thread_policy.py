@@ -191,6 +191,8 @@ class ThreadGovernor:
     _pos: int = field(default=0, init=False, repr=False)
     _last: int = field(default=0, init=False, repr=False)              # thread count of the last piece
     _settling: bool = field(default=False, init=False, repr=False)
+    _cut: bool = field(default=False, init=False, repr=False)          # a check piece cut short by a call's end
+    _left: int = field(default=0, init=False, repr=False)              # steps of the call after the last piece
     _warm: float = field(default=0.0, init=False, repr=False)
     _one: float = field(default=0.0, init=False, repr=False)           # the last measured 1-thread s/step
     _ref: float = field(default=0.0, init=False, repr=False)           # s/step of the chosen count
@@ -212,6 +214,11 @@ class ThreadGovernor:
 
     def next_piece(self, left: int) -> tuple[int, int]:
         """(threads, steps) of the next piece of a call that has ``left`` steps to go."""
+        threads, steps = self._piece(left)
+        self._left = left - steps
+        return threads, steps
+
+    def _piece(self, left: int) -> tuple[int, int]:
         if self._phase == "fixed":
             return self.chosen, left
         if self._phase == "compile":
@@ -224,7 +231,12 @@ class ThreadGovernor:
             else:                                                   # R, O, R, O
                 want = self._try if self._pos % 2 else self.chosen
             self._settling = want != self._last
-            return want, min(left, (SETTLE_ONE if want == 1 else 1) if self._settling else self._steps.get(want, 2))
+            planned = (SETTLE_ONE if want == 1 else 1) if self._settling else self._steps.get(want, 2)
+            # a check piece that the end of a call cuts short (the call began before it) is not timed: the
+            # fastest piece decides, and a piece of a few steps is the likeliest to miss the host's interruptions;
+            # a call shorter than a piece is timed whole (else calls of a few steps would never finish a check)
+            self._cut = self._phase == "check" and left < planned and self._left > 0
+            return want, min(left, planned)
         return self.chosen, min(left, max(PROBE_MIN_STEPS, int(self._run_s / max(self._ref, 1e-6))))
 
     def record(self, threads: int, steps: int, seconds: float, rebuilds: int = 0) -> None:
@@ -240,8 +252,8 @@ class ThreadGovernor:
             if self._warm >= self.warm_s:
                 self._start("probe", "start")
         elif self._phase in ("probe", "check"):
-            if self._settling:
-                self._settling = False
+            if self._settling or self._cut:
+                self._settling = self._cut = False
                 return
             if self._phase == "probe":
                 self._probe_piece(threads, steps, seconds, rebuilds)

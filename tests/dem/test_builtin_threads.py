@@ -487,6 +487,38 @@ def test_a_transient_that_slows_the_threads_in_the_first_check_piece_does_not_de
     assert _steps_on(box, 1, since) == 2 * (SETTLE_ONE + int(0.02 / 1.2e-3))
 
 
+def _calls(size: int, steps: int, change: int, lucky: float = 0.0) -> ThreadGovernor:
+    """A governor driven by calls of ``size`` steps: 2 threads 0.7 against 1 thread 1.2 ms/step, from step
+    ``change`` on 1.3 against 1.0; a piece of at most 2 steps on 2 threads runs at ``lucky`` s/step if set (it fell
+    between a competitor's time slices)."""
+    now = [0.0]
+    g = ThreadGovernor(2, 10000, clock=lambda: now[0])
+    done = 0
+    while done < steps:
+        left = size
+        while left:
+            t, k = g.next_piece(left)
+            per = (1.0e-3, 1.3e-3)[t - 1] if done >= change else (1.2e-3, 0.7e-3)[t - 1]
+            now[0] += k * (lucky if lucky and t == 2 and k <= 2 else per)
+            g.record(t, k, k * (lucky if lucky and t == 2 and k <= 2 else per))
+            left -= k
+            done += k
+    return g
+
+
+def test_a_check_piece_cut_short_by_the_end_of_a_call_does_not_decide():
+    """The fastest piece decides a check, and a piece of one or two steps is the likeliest to miss the host's
+    interruptions: here it runs 0.3 ms/step on 2 threads (steady 1.3, 1 thread 1.0). Without the rule, calls of
+    21, 22, 49 or 50 steps cut a check's 2-thread piece to that at the call's end, and the check kept 2 threads
+    (a second check left them). Cut pieces are not timed: for every call size from 20 to 80 the first check
+    leaves. Calls shorter than a piece are timed whole, so with calls of 2 steps the retry after 10 s ends."""
+    for size in range(20, 81):
+        g = _calls(size, 8000, 4000, lucky=0.3e-3)
+        assert [(d["reason"], d["chosen"]) for d in g.decisions][:2] == [("start", 2), ("slowdown", 1)], size
+    g = _calls(2, 12000, 0)
+    assert [(d["reason"], d["chosen"]) for d in g.decisions] == [("start", 1), ("retry", 1)]
+
+
 def test_a_run_on_threads_leaves_them_only_when_one_thread_is_faster():
     """The 50k plain phase of a real bench (18:25): 2 threads 8.7 against 1 thread 13.8 ms/step, then the host
     slows both counts (2 threads 10.5: no check yet, 1 thread 11.3), and 2 s later 2 threads to 11.1 (1.28x its
