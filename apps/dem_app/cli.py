@@ -1,7 +1,7 @@
 """`mupif-lite dem ...` / `mupif-lite bench dem ...`: python -m apps.dem_app.cli <command>.
 
     bench [--json FILE] [--n 1000 10000] [--with-50k] [--threads 1] [--no-yade] [--quick] [--backend builtin]
-    bench --threads 1,2 [--load] [--n 10000 50000] [--rounds 3] [--steps K] [--json FILE]   (thread scaling)
+    bench --threads 1,2 [--load] [--n 10000 50000] [--rounds 10] [--steps K] [--json FILE]   (thread scaling)
 """
 from __future__ import annotations
 
@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="threads of every engine (numba / YADE OpenMP; default 1); a list (1,2) runs the thread "
                         "scaling bench of the builtin engine")
     b.add_argument("--load", action="store_true", help="thread scaling: also under one competing busy process")
-    b.add_argument("--rounds", type=int, default=3, help="thread scaling: interleaved rounds (default 3)")
+    b.add_argument("--rounds", type=int, default=None,
+                   help="thread scaling: interleaved rounds (default 10, thread_bench.ROUNDS)")
     b.add_argument("--steps", type=int, default=None, help="timed steps per run (default: per N)")
     b.add_argument("--warmup", type=int, default=6000, help="warm-up steps from the cloud (default 6000)")
     b.add_argument("--no-yade", action="store_true", help="skip both YADE rows (raw script and YadeBackend)")

@@ -52,7 +52,8 @@ from .pair_ceiling import IndependentEngines, state_hash
 
 STEPS = {1000: 2000, 10000: 300, 50000: 60}
 PAIR = (1, "procs")        # the run key of the ceiling reference (T processes of one thread each)
-ROUNDS = 3
+ROUNDS = 10         # the host's speed swings 1.5x within minutes: in two 10-round runs (10k loaded ratio 0.80,
+                    # 1.10), 3 consecutive rounds gave 0.68-1.16 and 0.86-1.14, 5 gave 0.57-0.75 and 0.91-1.14
 BUSY_LIMIT_S = 1800.0      # the competing process ends itself after this, whatever happens to the bench
 BUSY_SETTLE_S, BUSY_SETTLE_WAIT_S = 0.3, 5.0    # CPU it has run before the rounds start; the longest wait for it
 
@@ -153,9 +154,11 @@ class BusyProcess:
         self.stop()
 
 
-def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds: int = ROUNDS,
+def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds: int | None = None,
                  steps: int | None = None, warmup: int = WARMUP, log: Callable[[str], None] = print) -> dict:
-    """Interleaved thread counts per N (see the module docstring). Returns {"rows", "metrics"}."""
+    """Interleaved thread counts per N (see the module docstring), ``rounds`` of them (None: ``ROUNDS``). Returns
+    {"rows", "metrics"}."""
+    rounds = rounds or ROUNDS
     import numba
     from .engine import BuiltinBackend
     from .thread_policy import wait_policy
