@@ -125,25 +125,26 @@ class ThreadGovernor:
     to one thread, which leaves a competing process its core. A run on ``threads`` leaves them only when one
     thread is faster (a band of hysteresis: within it the running count stays).
 
-    After a decision the chosen count runs in pieces of ``watch_s``, doubling up to ``piece_s`` (of the
-    probe's step: a step that slows is seen within that many steps), so the run's own steady step is judged
-    within ~``watch_s`` (a probe's short pieces can flatter a count: a competitor the scheduler has not yet
-    moved in). Later decisions are checks: probe pieces that alternate the running count R and the other
-    count O (R, O, R, O; no run piece is used, so neither a piece picked for being slow nor one from before a
-    pause decides), judged by the fastest piece of each count: a transient of the host (a peer vCPU taken for
-    tens of ms) slows a piece, so one slowed piece cannot decide either way. (Nor does a switch flatter the
-    pieces after it: 10k with a busy competitor, the first 2-thread steps after 30 on one thread took 2.7-4.4
-    ms median, later ones 3.1-3.4.) A check ends as soon as its next piece
-    could only confirm the answer: after (R, O) if R stays (another R piece can only make R look faster),
-    after (R, O, R) if R is left, else after ``CHECK_PIECES``. Its cost: 2 to 4 pieces of ``probe_piece_s``
-    (at least ``PROBE_MIN_STEPS`` steps each), plus ``SETTLE_ONE`` untimed steps at each switch to 1 thread
-    and one at each switch to ``threads`` (a slowdown check at most 2 x 20 ms on each count and 7 untimed
+    After a decision the chosen count runs in pieces of ``watch_s``, doubling up to ``piece_s`` (of the probe's
+    step: a step that slows is seen within that many steps), so the run's own steady step is judged within
+    ~``watch_s`` (a probe's short pieces can flatter a count: a competitor the scheduler has not yet moved in).
+    Later decisions are checks: probe pieces that alternate the running count R and the other count O (R, O, R, O;
+    no run piece is used, so neither a piece picked for being slow nor one from before a pause decides), judged by
+    the fastest piece of each count: a transient of the host (a peer vCPU taken for tens of ms) slows a piece, so
+    one slowed piece cannot decide either way. (Nor did a switch flatter the steps after it: 10k with a busy
+    competitor, the first three 2-thread steps after 30 on one thread took 4.4 / 3.1 / 4.0 ms (medians over 40
+    switches), later ones 3.3-3.4; in calls of one step 2.9 / 3.0 / 3.2 against 3.1-3.2.) A check ends as soon as
+    its next piece could only confirm the answer: after (R, O) if R stays (another R piece can only make R look
+    faster), after (R, O, R) if R is left, else after ``CHECK_PIECES``; a piece that the end of a call cuts short is
+    not timed (a piece of a few steps is the likeliest to miss the host's interruptions). Its cost: 2 to 4 pieces of
+    ``probe_piece_s`` (at least ``PROBE_MIN_STEPS`` steps each), plus ``SETTLE_ONE`` untimed steps at each switch to
+    1 thread and one at each switch to ``threads`` (a slowdown check at most 2 x 20 ms on each count and 7 untimed
     steps; 10k: ~90 ms). A check runs on ``threads`` when a run piece (its rebuilds taken off at the probe's
-    estimate of their cost) is slower than the last 1-thread step measured, or ``slowdown`` times the first
-    run piece after the decision (then a check that keeps the count makes the next such check wait 1 s,
-    doubling to a minute); on 1 thread after ``retry_s``, doubling up to ``retry_max_s`` while the answer stays
-    1 thread (a 2-thread choice that its first run piece sends back to 1 thread does not reset it). Every
-    decision is logged with both figures and its reason; choosing one thread as a warning.
+    estimate of their cost) is slower than the last 1-thread step measured, or ``slowdown`` times the first run
+    piece after the decision (then a check that keeps the count makes the next such check wait 1 s, doubling to a
+    minute); on 1 thread after ``retry_s``, doubling up to ``retry_max_s`` while the answer stays 1 thread (a
+    2-thread choice that its first run piece sends back to 1 thread does not reset it). Every decision is logged
+    with both figures and its reason; choosing one thread as a warning.
 
     >>> def run(g, cost, left):             # cost: seconds per step on each thread count, no rebuilds
     ...     plan = []
