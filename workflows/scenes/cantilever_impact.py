@@ -214,14 +214,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"cantilever-impact: tip deflection min {1e3 * m['tip_deflection_min']:.3f} mm; contact force peak "
           f"{m['contact_force_peak']:.4g} N; max penetration {m['max_penetration']:.3g} m; energy drift "
           f"{m['energy_drift_rel']:.2e} of {m['energy_scale_J']:.4g} J; force/moment balance "
-          f"{m['force_balance_max']:.1e}/{m['moment_balance_max']:.1e}; wall {m['wall_s']:.2f} s = fem {m['fem_s']:.2f} "
-          f"+ dem {m['dem_s']:.2f} + rest (overhead_fraction {m['overhead_fraction']:.3f}); {m['detections']} detections, "
+          f"{m['force_balance_max']:.1e}/{m['moment_balance_max']:.1e}; wall {m['wall_s']:.2f} s, fem {m['fem_s']:.2f}, "
+          f"dem {m['dem_s']:.2f}, some app computing {m.get('busy_s', m['fem_s'] + m['dem_s']):.2f} (overhead_fraction "
+          f"{m['overhead_fraction']:.3f}, {m['overhead_basis']}); {m['detections']} detections, "
           f"{m['detections_saved']} steps inside windows (no contact could start); run folder {out}")
     if a.json:
         from workflows.base import _plain
         keys = ("energy_drift_rel", "max_penetration", "contact_force_peak", "wall_s", "overhead_fraction",
                 "tip_deflection_min", "fem_s", "dem_s", "dt", "dt_stable", "force_balance_max", "moment_balance_max",
-                "detections", "detections_saved")
+                "detections", "detections_saved", "busy_s", "overhead_basis")
         Path(a.json).write_text(json.dumps(_plain({k: m[k] for k in keys if k in m}), indent=1))
     return 0
 
