@@ -95,7 +95,7 @@ def test_cut_link_detected_reported_and_the_run_goes_on(cluster, one_host, tmp_p
     assert len(losses) == 1, losses
     loss = losses[0]
     detected = loss["detected_at"] - cut_at
-    assert 0 < detected <= DETECT_LIMIT_S, (detected, loss)      # measured: see the README's fault table
+    assert 0 < detected <= DETECT_LIMIT_S, (detected, loss)      # measured 2.00 s (README, "Across hosts with Dask")
     report = loss["report"]
     assert cluster.hosts.addr("w2") in report and loss["worker"] in report, report   # which app, where
     assert "liveliness" in report and "log tail" in report and "serving" in report, report   # its log tail
