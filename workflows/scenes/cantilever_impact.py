@@ -2,7 +2,7 @@
 
     mupif-lite run cantilever-impact [--quick] [--inprocess] [--out DIR] [--json FILE] [--steps N]
                                      [--penalty K] [--speed V] [--refine R] [--dt DT] [--damping C] [--friction MU]
-                                     [--layout fine|seed]
+                                     [--layout fine|seed] [--no-ahead]
 
 Geometry, from code 4 (testcontact.oofem.in) as far as it can be read: 90 nodes, 32 lspace (hex8)
 elements whose node numbering (1 + i + 3 j + 9 k) gives 3 x 3-node (2 x 2-element) cross-sections
@@ -205,11 +205,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--friction", type=float, default=0.0, help="Coulomb friction coefficient of the contact")
     p.add_argument("--layout", choices=sorted(LAYOUTS), default="fine",
                    help="fine: 0.1 m cubes, impactor shifted half an element (default); seed: code 4's 32 elements")
+    p.add_argument("--no-ahead", action="store_true",
+                   help="the FEM forms its product inside each solveStep, not after its reply (the same results; the "
+                        "reference for what the overlap gains)")
     a = p.parse_args(argv)
     out = a.out or str(Path("runs") / ("cantilever-impact-quick" if a.quick else "cantilever-impact"))
     summary = run(a.quick, "inprocess" if a.inprocess else "process", out, refine=a.refine, steps=a.steps,
                   penalty=a.penalty, speed=a.speed, dt=a.dt or None, damping=a.damping, friction=a.friction,
-                  layout=a.layout)
+                  layout=a.layout, ahead=not a.no_ahead)
     m = summary["metrics"]
     print(f"cantilever-impact: tip deflection min {1e3 * m['tip_deflection_min']:.3f} mm; contact force peak "
           f"{m['contact_force_peak']:.4g} N; max penetration {m['max_penetration']:.3g} m; energy drift "
