@@ -183,7 +183,6 @@ class Application:
         self.last_error = ""
         self.compute_time = 0.0
         self._busy: list[tuple[float, float]] | None = None     # (start, end) of each compute, once asked for
-        self.busy_dropped = 0
         self._snapshots: dict[Any, Any] = {}
         self._arrays: Any = None  # where output_array allocates (the server's node), None: ordinary arrays
 
@@ -239,7 +238,6 @@ class Application:
         if self._busy is not None:
             if len(self._busy) >= BUSY_KEPT:
                 del self._busy[0]
-                self.busy_dropped += 1
             self._busy.append((start, end))
 
     def take_busy(self) -> np.ndarray | None:

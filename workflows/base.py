@@ -193,8 +193,9 @@ class Workflow(Application):
         for name, app in self.apps.items():   # the compute-time baseline (once, before the loop)
             self.timers.record(name, float(app.getProperty("compute_time", 0.0).value))
         if self.busy_intervals and self.apps:
+            ours = host_boot_id()
             clocks = [app.getProperty("compute_clock", 0.0).value["boot_id"] for app in self.apps.values()]
-            if all(c and c == host_boot_id() for c in clocks):     # elsewhere: their clocks are not ours
+            if ours and all(c == ours for c in clocks):     # elsewhere: their clocks are not ours
                 self.timers.use_busy(list(self.apps))
 
     def _setup(self, **params: Any) -> None:

@@ -121,9 +121,10 @@ def _restored(current: Any, saved: Any) -> Any:
 
 def workflow_state(wf: Any) -> dict[str, Any]:
     from .base import json_ready
+    busy = wf.timers.busy_seconds()
     return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(json_ready(wf.rows)),
             "wall_s": wf.timers.wall_now(), "compute_s": {role: wf.timers.compute(role) for role in wf.apps},
-            **({} if wf.timers.busy_seconds() is None else {"busy_s": wf.timers.busy_seconds()}),
+            **({} if busy is None else {"busy_s": busy}),
             "attrs": state_attrs(wf),
             "extra": wf.checkpoint_extra() if hasattr(wf, "checkpoint_extra") else {}}
 

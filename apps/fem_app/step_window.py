@@ -288,6 +288,6 @@ def work_ahead(app: Any) -> bool:
     win.armed = False
     cd = app._explicit
     cd.prepare_increment()
-    if win.energy_every and win.energy_due(app.step + 1):
+    if win.energy_due(app.step + 1):
         win._strain_ahead = (cd, app.step, win.strain_energy(app, cd))
     return True
