@@ -213,6 +213,9 @@ def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, ord
     cz = k % nc[2]
     cy = (k // nc[2]) % nc[1]
     cx = k // (nc[1] * nc[2])
+    xi, yi, zi = pos[i, 0], pos[i, 1], pos[i, 2]
+    fxi, fyi, fzi = frac[i, 0], frac[i, 1], frac[i, 2]
+    ri = rad[i]
     for ox in range(st[0, 0], st[0, 1] + 1):
         x = _wrap(cx + ox, nc[0], periodic)
         if x < 0:
@@ -221,26 +224,34 @@ def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, ord
             y = _wrap(cy + oy, nc[1], periodic)
             if y < 0:
                 continue
-            for oz in range(st[2, 0], st[2, 1] + 1):
-                z = _wrap(cz + oz, nc[2], periodic)
-                if z < 0:
-                    continue
-                kk = (x * nc[1] + y) * nc[2] + z
-                t1 = count[kk + 1]
-                if t1 == count[kk] or order[t1 - 1] <= i:
+            # the stencil's cells along z: one run of consecutive cells (so of ``order``) unless the cell is
+            # periodic, where a wrapped neighbour breaks the run and each cell is its own segment
+            base = (x * nc[1] + y) * nc[2]
+            zlo, zhi = max(cz + st[2, 0], 0), min(cz + st[2, 1], nc[2] - 1)
+            for seg in range(st[2, 1] - st[2, 0] + 1 if periodic else 1):
+                if periodic:
+                    zlo = zhi = _wrap(cz + st[2, 0] + seg, nc[2], periodic)
+                t0, t1 = count[base + zlo], count[base + zhi + 1]
+                if t1 == t0 or (zlo == zhi and order[t1 - 1] <= i):
                     continue                # a cell holds its spheres in ascending order: none has j > i
-                for t in range(count[kk], t1):
+                if zlo == zhi:
+                    while order[t0] <= i:   # skip those j <= i (ends: the last one is > i)
+                        t0 += 1
+                for t in range(t0, t1):
                     j = order[t]
-                    s0 = s1 = s2 = 0.0
                     if periodic:
-                        s0 = -np.floor(frac[j, 0] - frac[i, 0] + 0.5)
-                        s1 = -np.floor(frac[j, 1] - frac[i, 1] + 0.5)
-                        s2 = -np.floor(frac[j, 2] - frac[i, 2] + 0.5)
-                    d0 = pos[j, 0] + h[0, 0] * s0 + h[0, 1] * s1 + h[0, 2] * s2 - pos[i, 0]
-                    d1 = pos[j, 1] + h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2 - pos[i, 1]
-                    d2 = pos[j, 2] + h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2 - pos[i, 2]
-                    lim = rad[i] + rad[j] + skin
-                    near = j > i and d0 * d0 + d1 * d1 + d2 * d2 < lim * lim
+                        s0 = -np.floor(frac[j, 0] - fxi + 0.5)
+                        s1 = -np.floor(frac[j, 1] - fyi + 0.5)
+                        s2 = -np.floor(frac[j, 2] - fzi + 0.5)
+                        d0 = pos[j, 0] + h[0, 0] * s0 + h[0, 1] * s1 + h[0, 2] * s2 - xi
+                        d1 = pos[j, 1] + h[1, 0] * s0 + h[1, 1] * s1 + h[1, 2] * s2 - yi
+                        d2 = pos[j, 2] + h[2, 0] * s0 + h[2, 1] * s1 + h[2, 2] * s2 - zi
+                    else:                   # the shifts are zero: the same differences, bit for bit
+                        d0 = pos[j, 0] - xi
+                        d1 = pos[j, 1] - yi
+                        d2 = pos[j, 2] - zi
+                    lim = ri + rad[j] + skin
+                    near = (j > i) & (d0 * d0 + d1 * d1 + d2 * d2 < lim * lim)   # a run holds some j < i
                     if bonds and near:
                         qb = find_bond(bij, bstart, i, j)
                         near = qb < 0 or bij[qb, 2] != BOND_ON
@@ -250,7 +261,7 @@ def _pair_row(i, m, fill, pos, rad, frac, h, periodic, skin, cell_of, count, ord
                                        old_start, bij, bf, bstart, pij, pf)
                             m += 1
                     else:
-                        # branch-free (about one in eight is near, in no predictable order): the slot past the
+                        # branch-free (about one in four is near, in no predictable order): the slot past the
                         # last near one takes every rejected j, and a row fuller than CAND_CAP searches again
                         cand[i, min(m - m0, CAND_CAP)] = j
                         m += near
