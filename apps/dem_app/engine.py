@@ -85,7 +85,7 @@ class BuiltinBackend(TieHost, Backend):
         self.jstart = np.zeros(0, np.int64)
         self.slot = np.zeros(0, np.int64)
         self.governor = ThreadGovernor(resolve_threads(self.threads), n, adaptive=self.adaptive_threads)
-        self.speeds = np.zeros(max(1, numba.config.NUMBA_NUM_THREADS))   # of the chunk share (run_steps)
+        self.speeds = np.zeros((max(1, numba.config.NUMBA_NUM_THREADS), 2))   # of the chunk share, per region (run_steps)
         self._speeds_for = 0
         self._setup_walls(scene)
         self._setup_facets(scene)

@@ -71,9 +71,11 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
             ps.pair_chunks(0, nch, e.pos, e.vel, e.angvel, e.rad, e.force, e.torque, e.pij, e.pf, e.start, e.pbuf,
                            e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti)     # touching counts for the share
             if split:
-                w, tc, tb = np.zeros(nch), np.empty(nch, np.int64), np.zeros(3, np.int64)
+                per_region = getattr(ps, "REGION_COSTS", False)     # costs and speeds of regions A and B apart
+                w = np.zeros((nch, 2)) if per_region else np.zeros(nch)
+                tc, tb = np.empty(nch, np.int64), np.zeros(3, np.int64)
                 ps.chunk_costs(n, cs, e.start, e.wstart, sti, w)
-                ps.share_chunks(2, w, np.ones(2), tc, tb)
+                ps.share_chunks(2, w, np.ones((2, 2)) if per_region else np.ones(2), tc, tb)
                 shares = [[int(c) for c in tc[tb[t]:tb[t + 1]]] for t in range(2)]
             else:
                 tb = ps.thread_bounds(2, n, e.start, cs)

@@ -75,7 +75,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     and bonds broken since the last rebuild (each forces one); ``tie_k`` (n,) and ``tie_target`` (n, 3) are
     the penalty springs of :func:`tie_forces` (used when flags[F_TIES]). ``stamps`` (S, ST_THREAD + 4 T) int64,
     S > 0: cycle stamps of step s into row s % S (``ST_*`` columns, then each thread's start / end of regions A and
-    B; loop_account.py reads them); S = 0 records nothing. ``speeds`` (>= T,) the threads' speeds of the chunk share
+    B; loop_account.py reads them); S = 0 records nothing. ``speeds`` (>= T, 2) the threads' speeds in regions A and B of the chunk share
     (``update_speeds``; 0: not measured), read and left updated, so consecutive calls on T threads go on from what
     the last one measured instead of an equal share and one step's figure. Returns the (possibly reallocated) pair, layout, candidate and bond arrays."""
     dt = params[P_DT]
@@ -93,7 +93,7 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     stv = np.zeros(nch)
     no_value = np.zeros(0)
     dch = np.zeros(nch)
-    cost = np.zeros(nch)
+    cost = np.zeros((nch, 2))
     tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
     speed, tt = speeds[:nt], np.zeros((nt, 4), np.int64)
     dmax = 0.0

@@ -554,6 +554,60 @@ def test_small_scenes_stay_on_one_thread():
     assert ThreadGovernor(8, 700).threads == 1 and ThreadGovernor(8, 1100).threads == 2
 
 
+def both_regions(speed: np.ndarray) -> np.ndarray:
+    """Thread speeds (nt, 2) of ``share_chunks``: the same in regions A and B."""
+    return np.stack([speed, speed], 1)
+
+
+def region_a_only(cost: np.ndarray) -> np.ndarray:
+    """Chunk costs (nch, 2) of ``share_chunks`` with nothing in region B."""
+    return np.stack([cost, np.zeros_like(cost)], 1)
+
+
+def _span_brute_force(w: np.ndarray, rate: np.ndarray) -> float:
+    """The shortest predicted step over every share of the chunks between two threads: each region ends with its
+    slower thread (cost over speed), enumerated as bit masks (independent of the kernel's Gray order)."""
+    nch = len(w)
+    masks = (np.arange(1 << nch)[:, None] >> np.arange(nch)) & 1
+    span = 0.0
+    for region in (0, 1):
+        loads = np.stack([(masks == t) @ w[:, region] / rate[t] for t in (0, 1)], 1)
+        span = span + loads.max(1)
+    return float(span.min())
+
+
+def _share_span(nt: int, w: np.ndarray, rate: np.ndarray, tc: np.ndarray, tb: np.ndarray) -> float:
+    return sum(max(w[tc[tb[t]:tb[t + 1]], region].sum() / rate[t] for t in range(nt)) for region in (0, 1))
+
+
+def test_the_share_balances_each_region_not_only_their_sum():
+    """Chunks whose region-B cost (walls) does not follow their region-A cost: a share that balances the sum leaves
+    each region waiting for its slower thread. On two threads and up to 10 chunks the share is the best of all
+    (against a brute force over every share); on 11-14 chunks (moves and swaps from the longest-first share)
+    within 1.5 % of it (measured: 1.07 % at most, median 0.24 %, over 40 random cases), never worse than the
+    longest-first share by the sum."""
+    from apps.dem_app.parallel_step import share_chunks
+    rng = np.random.default_rng(2)
+    for case in range(60):
+        nch = int(rng.integers(2, 11)) if case < 40 else int(rng.integers(11, 15))
+        w = np.stack([rng.uniform(80, 150, nch), rng.uniform(20, 60, nch)], 1)
+        rate = np.ones(2) if case % 2 else np.array([1.0, rng.uniform(0.7, 1.0)])
+        tc, tb = np.empty(nch, np.int64), np.zeros(3, np.int64)
+        share_chunks(2, w, both_regions(rate), tc, tb)
+        assert sorted(tc) == list(range(nch))
+        got, best = _share_span(2, w, rate, tc, tb), _span_brute_force(w, rate)
+        assert got <= best * (1.0 + (1e-9 if nch <= 10 else 0.015)), (case, got / best)
+    # the 10k deposition's shape: equal sums, region B's cost opposite to region A's on half of the chunks
+    a = np.array([130.0, 120, 125, 118, 122, 127, 119, 124])
+    b = np.array([30.0, 45, 31, 44, 29, 46, 32, 43])
+    w = np.stack([a, b], 1)
+    tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
+    share_chunks(2, w, both_regions(np.ones(2)), tc, tb)
+    for region, cost in enumerate((a, b)):
+        loads = [cost[tc[tb[t]:tb[t + 1]]].sum() for t in range(2)]
+        assert max(loads) / cost.sum() < 0.51, (region, loads)
+
+
 def test_share_chunks_balances_the_measured_cost():
     """Region A's cost of the 10k deposition's 8 chunks (µs, each chunk timed alone on this machine): a
     contiguous cut can only split them 4 + 4, 503 / 444 µs (53.1 % on one thread); the cost-ordered share
@@ -561,7 +615,7 @@ def test_share_chunks_balances_the_measured_cost():
     from apps.dem_app.parallel_step import share_chunks
     cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
     tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
-    share_chunks(2, cost, np.ones(2), tc, tb)
+    share_chunks(2, region_a_only(cost), both_regions(np.ones(2)), tc, tb)
     loads = [cost[tc[tb[t]:tb[t + 1]]].sum() for t in range(2)]
     assert max(loads) / cost.sum() < 0.504 and cost[:4].sum() / cost.sum() > 0.53
 
@@ -573,7 +627,7 @@ def test_share_chunks_runs_every_chunk_once_within_the_largest_chunk_of_balance(
         w = rng.uniform(0.5, 2.0, nch)
         for nt in (2, 3, 8, 16):
             tc, tb = np.empty(nch, np.int64), np.zeros(nt + 1, np.int64)
-            share_chunks(nt, w, np.ones(nt), tc, tb)
+            share_chunks(nt, region_a_only(w), both_regions(np.ones(nt)), tc, tb)
             assert tb[0] == 0 and tb[-1] == nch and np.all(np.diff(tb) >= 0)
             assert sorted(tc) == list(range(nch))
             loads = np.array([w[tc[tb[t]:tb[t + 1]]].sum() for t in range(nt)])
@@ -589,30 +643,32 @@ def test_the_share_stays_while_it_is_within_the_keep_margin_of_a_fresh_one():
     fresh one, which it takes (thread 1 then gets about a third of the cost)."""
     from apps.dem_app.parallel_step import SHARE_KEEP, share_chunks
     cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
+    w = region_a_only(cost)
     tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
-    share_chunks(2, cost, np.array([1.001, 0.999]), tc, tb)
+    share_chunks(2, w, both_regions(np.array([1.001, 0.999])), tc, tb)
     first = [set(tc[tb[t]:tb[t + 1]]) for t in range(2)]
     fresh_c, fresh_b = np.empty(8, np.int64), np.zeros(3, np.int64)
-    share_chunks(2, cost, np.array([0.999, 1.001]), fresh_c, fresh_b)
+    share_chunks(2, w, both_regions(np.array([0.999, 1.001])), fresh_c, fresh_b)
     assert [set(fresh_c[fresh_b[t]:fresh_b[t + 1]]) for t in range(2)] == first[::-1]     # a fresh share swaps all
-    share_chunks(2, cost, np.array([0.999, 1.001]), tc, tb)
+    share_chunks(2, w, both_regions(np.array([0.999, 1.001])), tc, tb)
     assert [set(tc[tb[t]:tb[t + 1]]) for t in range(2)] == first                          # the kept one does not
     assert SHARE_KEEP < 0.05
-    share_chunks(2, cost, np.array([1.0, 0.5]), tc, tb)
+    share_chunks(2, w, both_regions(np.array([1.0, 0.5])), tc, tb)
     slow = cost[tc[tb[1]:tb[2]]].sum() / cost.sum()
     assert abs(slow - 1 / 3) < 0.06 and sorted(tc) == list(range(8))
 
 
 def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
     """Thread 1 at half the speed of thread 0 (its core shared, a host sibling busy): it gets about a third of 24
-    equal chunks (8 of 24; within one chunk of the ideal 8), and the speeds measured from busy cycles move there,
-    a descheduled step moves them by at most 2x of the step's weight, never below a quarter of the fastest."""
+    equal chunks (8 of 24; within one chunk of the ideal 8), and the speeds measured from busy cycles move there
+    in each region, a descheduled step moves them by at most 2x of the step's weight, never below a quarter of the
+    fastest; a region without cost keeps its speeds."""
     from apps.dem_app.parallel_step import SPEED_GAIN, share_chunks, update_speeds
-    w = np.ones(24)
+    w = np.stack([0.6 * np.ones(24), 0.4 * np.ones(24)], 1)
     tc, tb = np.empty(24, np.int64), np.zeros(3, np.int64)
-    share_chunks(2, w, np.array([1.0, 0.5]), tc, tb)
+    share_chunks(2, w, both_regions(np.array([1.0, 0.5])), tc, tb)
     assert abs((tb[2] - tb[1]) - 8) <= 1 and sorted(tc) == list(range(24))
-    speed = np.zeros(2)                       # not measured yet: an even share
+    speed = np.zeros((2, 2))                  # not measured yet: an even share
     share_chunks(2, w, speed, tc, tb)
     assert tb[1] == 12
     tt = np.zeros((2, 4), np.int64)
@@ -622,11 +678,15 @@ def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
             tt[t] = (0, 60 * per * k // 100, 0, 40 * per * k // 100)
         update_speeds(2, w, tc, tb, tt, speed)
         share_chunks(2, w, speed, tc, tb)
-    assert speed[1] / speed[0] == pytest.approx(0.5, rel=1e-3) and abs((tb[2] - tb[1]) - 8) <= 1
-    tt[1] = (0, 10 ** 9, 0, 0)                # thread 1 descheduled in one step: its speed halves, not more
+    assert speed[1] / speed[0] == pytest.approx([0.5, 0.5], rel=1e-3) and abs((tb[2] - tb[1]) - 8) <= 1
+    tt[1] = (0, 10 ** 9, 0, 0)                # thread 1 descheduled in region A of one step: its A speed halves
     before = speed.copy()
     update_speeds(2, w, tc, tb, tt, speed)
-    assert speed[1] >= 0.25 * speed[0] and speed[1] == pytest.approx(before[1] * (1 - SPEED_GAIN * 0.5))
+    assert speed[1, 0] >= 0.25 * speed[0, 0] and speed[1, 0] == pytest.approx(before[1, 0] * (1 - SPEED_GAIN * 0.5))
+    assert speed[1, 1] == before[1, 1]        # its region B took no time: no figure there
+    idle_b = np.zeros((2, 2))
+    update_speeds(2, region_a_only(np.ones(24)), tc, tb, np.array([[0, 100, 0, 50], [0, 200, 0, 50]]), idle_b)
+    assert idle_b[1, 0] / idle_b[0, 0] == pytest.approx(0.5 * (tb[2] - tb[1]) / (tb[1] - tb[0])) and not idle_b[:, 1].any()
 
 
 def test_pair_layout_orders_each_spheres_cross_pairs_as_one_thread_adds_them(warm_runs):
@@ -660,12 +720,12 @@ def test_region_a_leaves_the_touching_count_of_each_chunk_for_its_cost(warm_runs
                 b.h, b.velgrad, b.dt, b.flags, ech, sti)
     touching = [int(b.pij[b.start[c * cs]:b.start[min(n, (c + 1) * cs)], 2].sum()) for c in range(nch)]
     assert list(sti[:, 3]) == touching and sum(touching) > 1000
-    w = np.zeros(nch)
+    w = np.zeros((nch, 2))
     chunk_costs(n, cs, b.start, b.wstart, sti, w)
     ends = np.minimum(n, np.arange(nch + 1) * cs)
-    expected = 9.4 * np.diff(b.start[ends]) + 42.0 * np.array(touching) + 40.0 * np.diff(ends) + 33.0 * np.diff(
-        b.wstart[ends])
-    assert np.allclose(w, expected) and np.diff(b.wstart[ends]).sum() > 100
+    region_a = 9.4 * np.diff(b.start[ends]) + 42.0 * np.array(touching) + 0.9 * np.diff(ends)
+    region_b = 39.0 * np.diff(ends) + 33.0 * np.diff(b.wstart[ends])
+    assert np.allclose(w[:, 0], region_a) and np.allclose(w[:, 1], region_b) and np.diff(b.wstart[ends]).sum() > 100
 
 
 @pytest.mark.parametrize("user_env, expected", [
