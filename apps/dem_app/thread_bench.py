@@ -12,6 +12,10 @@ The plain phase also times the ceiling reference (pair_ceiling.py): T one-thread
 interleaved with the other runs. ``thread_pair_ceiling_T`` = T x one-thread time / that per-process time: the
 speedup T cores give this scene when nothing is shared (T for a perfect host); ``thread_pair_fraction_T`` =
 ``thread_speedup_T`` / the ceiling: how much of what the host gives the T threads of one engine take.
+``thread_speedup_T_paired``: the median over rounds of each round's 1-thread / T-thread time (the two ran next to
+each other, so a swing of the host between rounds cancels; the per-round ratios of one 10k run spread 1.25-2.18);
+``thread_speedup_T_best``: the fastest round of one thread over the fastest of T (each count's least disturbed
+round: this host's one-thread rounds take either ~1.4 or ~2.1 ms at 10k, by the host's state, not by the code).
 
 ``--load``: the same again while one busy process (``python -c "while True: pass"``, bounded by a time
 limit of its own and killed by the bench; the rounds start once it has run 0.3 s of CPU) competes for
@@ -251,6 +255,9 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                         times[(c, False)])
                 elif phase == "plain":
                     metrics[f"thread_speedup_{c}_{tag}"] = ratio
+                    metrics[f"thread_speedup_{c}_paired_{tag}"] = statistics.median(
+                        1.0 / x for x in paired_ratios(ts, times[(1, False)]))
+                    metrics[f"thread_speedup_{c}_best_{tag}"] = min(times[(1, False)]) / min(ts)
                     metrics[f"serial_fraction_{c}_{tag}"] = (c / ratio - 1.0) / (c - 1.0)   # Amdahl, from this run
                 else:
                     name = f"thread_loaded_ratio_{c}{'' if governed else '_forced'}"
