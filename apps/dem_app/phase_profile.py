@@ -39,6 +39,10 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
     eng = importlib.import_module(f"{pkg}.engine")
     K = importlib.import_module(f"{pkg}.kernels")
     ps = importlib.import_module(f"{pkg}.parallel_step")
+    try:                               # the share's own module (older commits kept it in parallel_step)
+        share = importlib.import_module(f"{pkg}.chunk_share")
+    except ModuleNotFoundError:
+        share = ps
     policy = importlib.import_module(f"{pkg}.thread_policy")
     scene, _ = importlib.import_module(f"{pkg}.packing").deposition_scene(n, seed=1)
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
@@ -66,16 +70,16 @@ def _setup(pkg: str, n: int, warmup: int, steps: int) -> tuple[dict, dict]:
         ech, sti, stv, dch = np.zeros((nch, 4)), np.zeros((nch, 4), np.int64), np.zeros(nch), np.zeros(nch)
         keep = [a.copy() for a in (e.pos, e.vel, e.angvel, e.force, e.torque, e.wfs, e.won)]
         shares = {}
-        split = hasattr(ps, "share_chunks")      # False: an older commit's contiguous thread_bounds
+        split = hasattr(share, "share_chunks")      # False: an older commit's contiguous thread_bounds
         if layout == "chunked":
             ps.pair_chunks(0, nch, e.pos, e.vel, e.angvel, e.rad, e.force, e.torque, e.pij, e.pf, e.start, e.pbuf,
                            e.slot, e.idx, e.h, e.velgrad, dt, e.flags, ech, sti)     # touching counts for the share
             if split:
-                per_region = getattr(ps, "REGION_COSTS", False)     # costs and speeds of regions A and B apart
+                per_region = getattr(share, "REGION_COSTS", False)     # costs and speeds of regions A and B apart
                 w = np.zeros((nch, 2)) if per_region else np.zeros(nch)
                 tc, tb = np.empty(nch, np.int64), np.zeros(3, np.int64)
-                ps.chunk_costs(n, cs, e.start, e.wstart, sti, w)
-                ps.share_chunks(2, w, np.ones((2, 2)) if per_region else np.ones(2), tc, tb)
+                share.chunk_costs(n, cs, e.start, e.wstart, sti, w)
+                share.share_chunks(2, w, np.ones((2, 2)) if per_region else np.ones(2), tc, tb)
                 shares = [[int(c) for c in tc[tb[t]:tb[t + 1]]] for t in range(2)]
             else:
                 tb = ps.thread_bounds(2, n, e.start, cs)

@@ -15,8 +15,8 @@ from numba import njit
 
 from .kernels import (E_CONTACT, E_DAMPING, E_FRICTION, E_KIN, F_CHUNK, F_ENERGY, F_FACETS, F_PERIODIC, F_THREADS,
                       F_TIES, F_WALLS, OK, P_DT, P_SKIN, build_sphere_pairs, wall_candidates)
-from .parallel_step import (body_chunks, body_phase, chunk_count, cycles, pair_chunks, pair_layout, pair_phase,
-                            chunk_costs, share_chunks, update_speeds)
+from .parallel_step import body_chunks, body_phase, chunk_count, cycles, pair_chunks, pair_layout, pair_phase
+from .chunk_share import chunk_costs, share_chunks, update_speeds
 from .facet_kernels import build_facet_pairs, facet_forces
 from .bond_kernels import bond_forces, compact_bonds
 
@@ -75,9 +75,10 @@ def run_steps(nsteps, pos, vel, angvel, force, torque, ext_force, mass, inv_mass
     and bonds broken since the last rebuild (each forces one); ``tie_k`` (n,) and ``tie_target`` (n, 3) are
     the penalty springs of :func:`tie_forces` (used when flags[F_TIES]). ``stamps`` (S, ST_THREAD + 4 T) int64,
     S > 0: cycle stamps of step s into row s % S (``ST_*`` columns, then each thread's start / end of regions A and
-    B; loop_account.py reads them); S = 0 records nothing. ``speeds`` (>= T, 2) the threads' speeds in regions A and B of the chunk share
-    (``update_speeds``; 0: not measured), read and left updated, so consecutive calls on T threads go on from what
-    the last one measured instead of an equal share and one step's figure. Returns the (possibly reallocated) pair, layout, candidate and bond arrays."""
+    B; loop_account.py reads them); S = 0 records nothing. ``speeds`` (>= T, 2) the threads' speeds in regions A
+    and B of the chunk share (``update_speeds``; 0: not measured), read and left updated, so consecutive calls on T
+    threads go on from what the last one measured instead of an equal share and one step's figure. Returns the
+    (possibly reallocated) pair, layout, candidate and bond arrays."""
     dt = params[P_DT]
     skin = params[P_SKIN]
     walls = flags[F_WALLS] != 0

@@ -586,7 +586,7 @@ def test_the_share_balances_each_region_not_only_their_sum():
     (against a brute force over every share); on 11-14 chunks (moves and swaps from the longest-first share)
     within 1.5 % of it (measured: 1.07 % at most, median 0.24 %, over 40 random cases), never worse than the
     longest-first share by the sum."""
-    from apps.dem_app.parallel_step import share_chunks
+    from apps.dem_app.chunk_share import share_chunks
     rng = np.random.default_rng(2)
     for case in range(60):
         nch = int(rng.integers(2, 11)) if case < 40 else int(rng.integers(11, 15))
@@ -612,7 +612,7 @@ def test_share_chunks_balances_the_measured_cost():
     """Region A's cost of the 10k deposition's 8 chunks (µs, each chunk timed alone on this machine): a
     contiguous cut can only split them 4 + 4, 503 / 444 µs (53.1 % on one thread); the cost-ordered share
     gives 476 / 471 (50.3 %)."""
-    from apps.dem_app.parallel_step import share_chunks
+    from apps.dem_app.chunk_share import share_chunks
     cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
     tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
     share_chunks(2, region_a_only(cost), both_regions(np.ones(2)), tc, tb)
@@ -621,7 +621,7 @@ def test_share_chunks_balances_the_measured_cost():
 
 
 def test_share_chunks_runs_every_chunk_once_within_the_largest_chunk_of_balance():
-    from apps.dem_app.parallel_step import share_chunks
+    from apps.dem_app.chunk_share import share_chunks
     rng = np.random.default_rng(5)
     for nch in (1, 3, 8, 25, 100):
         w = rng.uniform(0.5, 2.0, nch)
@@ -641,7 +641,7 @@ def test_the_share_stays_while_it_is_within_the_keep_margin_of_a_fresh_one():
     (1.001 / 0.999), a fresh share would give every chunk to the other thread (all their data to the other core);
     the last share stays. Thread 1 at half the speed (its core shared): the kept share would end 1.5x later than a
     fresh one, which it takes (thread 1 then gets about a third of the cost)."""
-    from apps.dem_app.parallel_step import SHARE_KEEP, share_chunks
+    from apps.dem_app.chunk_share import SHARE_KEEP, share_chunks
     cost = np.array([143.6, 124.4, 110.4, 124.3, 111.2, 123.1, 112.3, 97.2])
     w = region_a_only(cost)
     tc, tb = np.empty(8, np.int64), np.zeros(3, np.int64)
@@ -663,7 +663,7 @@ def test_a_slower_thread_gets_less_work_and_speeds_follow_the_measured_cycles():
     equal chunks (8 of 24; within one chunk of the ideal 8), and the speeds measured from busy cycles move there
     in each region, a descheduled step moves them by at most 2x of the step's weight, never below a quarter of the
     fastest; a region without cost keeps its speeds."""
-    from apps.dem_app.parallel_step import SPEED_GAIN, share_chunks, update_speeds
+    from apps.dem_app.chunk_share import SPEED_GAIN, share_chunks, update_speeds
     w = np.stack([0.6 * np.ones(24), 0.4 * np.ones(24)], 1)
     tc, tb = np.empty(24, np.int64), np.zeros(3, np.int64)
     share_chunks(2, w, both_regions(np.array([1.0, 0.5])), tc, tb)
@@ -708,7 +708,7 @@ def test_pair_layout_orders_each_spheres_cross_pairs_as_one_thread_adds_them(war
 
 @needs_two
 def test_region_a_leaves_the_touching_count_of_each_chunk_for_its_cost(warm_runs):
-    from apps.dem_app.parallel_step import chunk_costs
+    from apps.dem_app.chunk_share import chunk_costs
     b = _from(warm_runs["warm"], 2)
     b.step(1)
     cs, n = int(b.flags[7]), N
