@@ -175,6 +175,11 @@ class Node:
         self._closed = False
         self._arena: ShmArena | None = None
         self._arena_lock = threading.Lock()
+        # Zenoh 1.10.2 gives a key expression one id per session: a querier declared while another thread's
+        # declaration of the same key is under way can send its first query with that id before the session's
+        # router knows it ("Route query with unknown scope", the query ends with no reply: AppDied), so queriers
+        # are declared one at a time (AppProxy._send; bench/reply_loss.py)
+        self.querier_lock = threading.Lock()
         self.shm_maps = ShmMaps()
         self.shm_enabled = bool(config.shm_pool_bytes) and bool(SHM_TOKEN)
         self.shm_fallbacks = 0  # large payloads sent inline because the arena was full
@@ -411,7 +416,6 @@ class AppProxy(ApplicationCalls):
         self._frames: dict[str, bytes] = {}        # request frames of argument-free calls, by method
         self._token = SHM_TOKEN if self.node.shm_enabled else ""
         self._queriers: dict[float, zenoh.Querier] = {}  # by timeout
-        self._querier_lock = threading.Lock()
 
     def _invoke(self, method: str, args: tuple, kwargs: dict[str, Any]) -> Any:
         if args or kwargs:
@@ -493,7 +497,7 @@ class AppProxy(ApplicationCalls):
         """Send a request; returns the handler its reply arrives on (:meth:`_receive`)."""
         querier = self._queriers.get(timeout)
         if querier is None and len(self._queriers) < MAX_QUERIERS:
-            with self._querier_lock:  # call_async threads: one querier per timeout, none dropped mid-query
+            with self.node.querier_lock:  # one per timeout, none dropped mid-query; one declaration at a time
                 querier = self._queriers.get(timeout) or self.node.session.declare_querier(
                     self.key, timeout=timeout, congestion_control=_BLOCK, consolidation=_NO_CONSOLIDATION)
                 self._queriers[timeout] = querier
