@@ -77,7 +77,7 @@ def _balance_regions(nt, w, rate, owner, load):
     """Improves the share ``owner`` by moving one chunk to another thread or swapping two chunks of two threads
     while that shortens the predicted step (``_span``): the longest-first share balances the sum of the regions'
     costs, and a chunk with more walls and fewer pairs than the others loads region B where it unloads A (10k
-    deposition, 2 threads: thread 0 25-39 us longer in A in most steps and 11-16 us shorter in B; each region waits
+    deposition, 2 threads: thread 0 25-80 us longer in A in most steps and 11-30 us shorter in B; each region waits
     for its slower thread). Returns the span."""
     nch = w.shape[0]
     best = _span(nt, w, rate, owner, load)
@@ -152,7 +152,6 @@ def share_chunks(nt, w, speed, tc, tb):
     A's time. The share in tc / tb on entry (the last step's; tb[nt] == 0: none) stays unless the fresh one's
     predicted step is more than SHARE_KEEP shorter (STICKY_SHARE)."""
     nch = w.shape[0]
-    lpt = np.zeros(nt)
     owner = np.empty(nch, np.int64)
     load = np.zeros((nt, 2))
     rate = np.ones((nt, 2))                 # a region's speeds not all measured yet: all equal there
@@ -162,13 +161,13 @@ def share_chunks(nt, w, speed, tc, tb):
     if nt == 2 and nch <= EXACT_CHUNKS_MAX:
         fresh = _best_of_all_pairs(w, rate, owner, load)
     else:
-        total = w[:, 0] + w[:, 1]
+        total, lpt = w[:, 0] + w[:, 1], np.zeros(nt)
         for c in np.argsort(-total, kind="mergesort"):
             t = np.argmin(lpt + w[c, 0] / rate[:, 0] + w[c, 1] / rate[:, 1])     # predicted ends, both regions
             owner[c] = t
             lpt[t] += w[c, 0] / rate[t, 0] + w[c, 1] / rate[t, 1]
         fresh = _balance_regions(nt, w, rate, owner, load)
-    if tb[0] == 0 and tb[nt] == nch and nch > 0:
+    if tb[nt] == nch and nch > 0:                 # tb[0] is 0 by construction
         last = np.empty(nch, np.int64)
         for t in range(nt):
             for q in range(tb[t], tb[t + 1]):
