@@ -7,9 +7,17 @@ Metrics (ratios of timings taken in the same run, so machine noise mostly cancel
 - hex8_assembly_speedup: skfem's generic ``asm(linear_elasticity)`` (intorder 3, 2x2x2) / our batched
   assembly, same hex8 mesh; target >= 4.
 - resolve_ratio: a re-solve with the kept factor / the first solve (factorise + solve); target <= 0.05.
-- explicit_step_ratio: our central-difference step / a bare scipy CSR ``K @ u``, same mesh; target <= 1.2;
-  beside it the same step by scipy's CSR product into a reused buffer (the step before the 3 x 3 blocks) and
-  whether both end at the same u.
+- explicit_step_ratio: our central-difference step / a bare scipy CSR ``K @ u``, same mesh; target <= 1.2
+  (issue 3). The bare product is the best plain one a user writes: scipy's own CSR kernel (``csr_matvec``,
+  what ``K @ u`` runs inside) into a reused buffer zeroed first, i.e. ``K @ u`` without its output
+  allocation and checks. A numba CSR loop (one running sum a row) and scipy's BSR product were slower
+  here (0.81 and 0.44 ms against 0.42 ms at 9k DOFs; medians of 9 interleaved rounds, load 0.6).
+  ``csr_matvec`` is private (``scipy.sparse._sparsetools``): without it the reference falls back to
+  ``K.dot(u)``, which allocates, and the table and the JSON (``explicit_reference``) say so.
+  Beside it: the same step written plainly with scipy and numpy (:class:`PlainCentralDifference`, our
+  step's arithmetic with the CSR product), our step over it, and whether both end at the same u.
+  Every side is warmed up once, then timed interleaved; the ratios are of each side's fastest round
+  (``explicit_step_ratio_median``: of the medians).
 - amg_over_superlu_95k: AMG-CG (setup + solve) / SuperLU (factorise + solve) on the 95k-DOF hex8
   cantilever (solver rows, :mod:`.bench_solvers`); target <= 0.05, with the AMG-CG tip deflection within
   1e-6 (relative) of the direct one.
@@ -21,6 +29,7 @@ import json
 import time
 
 import numpy as np
+import scipy.sparse as sp
 
 from mupif_lite.timestep import TimeStep
 
@@ -29,7 +38,7 @@ from .meshes import box_mesh
 from .model import FemModel
 from .problem import problem_from_dict
 from .bench_solvers import SOLVER_HEADER, format_solver_row, solver_metrics, solver_rows
-from .solvers import CentralDifference, ConstrainedSystem, stable_time_step
+from .solvers import CentralDifference, ConstrainedSystem, _csr_matvec, stable_time_step
 
 REFERENCE_W = 0.040040
 E, NU, LENGTH = 1e5, 0.3, 10.0
@@ -102,43 +111,108 @@ def cantilever_row(element: str, n: int, with_skfem: bool) -> tuple[dict, dict]:
     return row, {"model": model, "system": system}
 
 
+REFERENCE_PRODUCT = ("scipy's csr_matvec into a reused buffer, zeroed first" if _csr_matvec is not None
+                     else "K.dot(u), allocating (scipy.sparse._sparsetools.csr_matvec not importable)")
+
+
+def reference_product(k: sp.csr_matrix, u: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``K @ u`` into ``out`` as a careful scipy user writes it: zero the buffer, then scipy's CSR kernel
+    (it adds K u to what ``out`` holds) -- ``K @ u`` minus its allocation.
+
+    >>> k = sp.csr_matrix(np.array([[2.0, -1.0], [-1.0, 2.0]]))
+    >>> reference_product(k, np.array([1.0, 3.0]), np.full(2, 7.0))
+    array([-1.,  5.])
+    """
+    if _csr_matvec is None:  # pragma: no cover - private scipy API moved
+        out[:] = k.dot(u)
+        return out
+    out.fill(0.0)
+    _csr_matvec(k.shape[0], k.shape[1], k.indptr, k.indices, k.data, u, out)
+    return out
+
+
+class PlainCentralDifference:
+    """The undamped central-difference step as a careful scipy/numpy user writes it, the reference for ours.
+
+    The arithmetic of :class:`.solvers.CentralDifference` (undamped): with w = u_{n+1} - u_n (= dt v),
+    A = -dt^2 M^-1 K and g = dt^2 M^-1 f (both zero on fixed rows), a step is y = g + A u (one CSR product
+    into a reused buffer that holds g), w += y, u += w: the textbook v += dt M^-1 (f - K u), u += dt v
+    with dt and M^-1 folded into the matrix once, so no vector pass more than ours.
+
+    >>> k = sp.csr_matrix(np.array([[2.0, -1.0], [-1.0, 2.0]]))
+    >>> plain = PlainCentralDifference(k, np.ones(2), np.zeros(0, np.int64), 0.1, np.zeros(2), np.array([0.0, 0.01]))
+    >>> ours = CentralDifference(k, np.ones(2), np.zeros(0, np.int64), 0.1, 0.0, np.array([0.0, 0.01]), np.zeros(2))
+    >>> for _ in range(3): plain.step(); ours.step()
+    >>> bool(np.array_equal(plain.u, ours.u))
+    True
+    """
+
+    def __init__(self, k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray, dt: float, f: np.ndarray,
+                 u0: np.ndarray):
+        free = np.ones(k.shape[0], bool)
+        free[fixed] = False
+        inv_mass = np.where(free, 1.0 / np.where(free, mass, 1.0), 0.0)
+        scale = dt * dt * inv_mass
+        self.a = sp.csr_matrix(sp.diags(-scale) @ k)
+        self.a.eliminate_zeros()
+        self.a.sort_indices()
+        self.g = scale * f
+        self.u = np.array(u0, float)
+        self.w = np.zeros_like(self.u)     # v0 = 0
+        self._y = np.empty_like(self.u)
+
+    def step(self) -> None:
+        y, a = self._y, self.a
+        if _csr_matvec is None:  # pragma: no cover - private scipy API moved
+            np.add(self.g, a.dot(self.u), out=y)
+        else:
+            y[:] = self.g
+            _csr_matvec(a.shape[0], a.shape[1], a.indptr, a.indices, a.data, self.u, y)
+        self.w += y
+        self.u += self.w
+
+
 def explicit_ratio(n: int, steps: int, repeats: int) -> dict:
     problem = problem_from_dict(cantilever("hexahedron", n, density=1.0))
     model = FemModel(problem)
     k, mass, fixed = model.stiffness, model.lumped_mass, model.fixed_dofs
     dt_crit, lam, method = stable_time_step(k, mass, fixed)
-    cd = CentralDifference(k, mass, fixed, 0.9 * dt_crit, 0.0, np.zeros(model.n_dofs), np.zeros(model.n_dofs))
-    cd.set_force(model.load(0.0))
-    csr = CentralDifference(k, mass, fixed, 0.9 * dt_crit, 0.0, np.zeros(model.n_dofs), np.zeros(model.n_dofs),
-                            blocks=False)      # the same step by scipy's csr_matvec into a reused buffer
-    csr.set_force(model.load(0.0))
+    dt, f, zeros = 0.9 * dt_crit, model.load(0.0), np.zeros(model.n_dofs)
+    cd = CentralDifference(k, mass, fixed, dt, 0.0, zeros, zeros)
+    cd.set_force(f)
+    plain = PlainCentralDifference(k, mass, fixed, dt, f, zeros)
     app = FemApp()  # the same step through the Application API (solveStep bookkeeping included)
     app.initialize(problem=dict(cantilever("hexahedron", n, density=1.0), analysis={"type": "explicit", "dt": 1.0}))
-    app.solveStep(TimeStep(1, 0.9 * dt_crit, 0.9 * dt_crit))
+    app.solveStep(TimeStep(1, dt, dt))
     u = np.random.default_rng(0).standard_normal(model.n_dofs)
-    ours, by_csr, bare, via_app = [], [], [], []
-    for _ in range(repeats):  # interleaved, best of: the machine is shared
+    y = np.empty(model.n_dofs)
+    cd.step()                      # warm: every side is timed the same way
+    plain.step()
+    reference_product(k, u, y)
+    ours, by_plain, bare, via_app = [], [], [], []
+    for _ in range(repeats):  # interleaved: the machine is shared
         t0 = time.perf_counter()
         for _ in range(steps):
             cd.step()
         ours.append((time.perf_counter() - t0) / steps)
         t0 = time.perf_counter()
         for _ in range(steps):
-            csr.step()
-        by_csr.append((time.perf_counter() - t0) / steps)
+            plain.step()
+        by_plain.append((time.perf_counter() - t0) / steps)
         t0 = time.perf_counter()
         for _ in range(steps):
-            y = k @ u
+            reference_product(k, u, y)
         bare.append((time.perf_counter() - t0) / steps)
         t0 = time.perf_counter()
         for i in range(steps):
-            app.solveStep(TimeStep(i + 2, (i + 2) * 0.9 * dt_crit, 0.9 * dt_crit))
+            app.solveStep(TimeStep(i + 2, (i + 2) * dt, dt))
         via_app.append((time.perf_counter() - t0) / steps)
-    del y
     return {"dofs": model.n_dofs, "nnz": int(k.nnz), "dt_crit": dt_crit, "dt_method": method,
+            "reference": REFERENCE_PRODUCT,
             "step_ms": 1e3 * min(ours), "bare_kx_ms": 1e3 * min(bare), "ratio": min(ours) / min(bare),
-            "csr_step_ms": 1e3 * min(by_csr), "blocks_over_csr": min(ours) / min(by_csr),
-            "same_bits_as_csr": bool(np.array_equal(cd.u, csr.u)),
+            "ratio_median": float(np.median(ours) / np.median(bare)),
+            "plain_step_ms": 1e3 * min(by_plain), "over_plain": min(ours) / min(by_plain),
+            "same_u_as_plain": bool(np.array_equal(cd.u, plain.u)),
             "app_step_ms": 1e3 * min(via_app), "app_ratio": min(via_app) / min(bare)}
 
 
@@ -166,8 +240,9 @@ def run(quick: bool = False, progress: bool = False, solvers: list[str] | None =
         "resolve_ratio_dofs": largest_hex["dofs"],
         "explicit_step_ratio": expl["ratio"],
         "explicit_step_ms": expl["step_ms"], "bare_kx_ms": expl["bare_kx_ms"], "explicit_dofs": expl["dofs"],
-        "explicit_csr_step_ms": expl["csr_step_ms"], "explicit_blocks_over_csr": expl["blocks_over_csr"],
-        "explicit_same_bits_as_csr": expl["same_bits_as_csr"],
+        "explicit_step_ratio_median": expl["ratio_median"], "explicit_reference": expl["reference"],
+        "explicit_plain_step_ms": expl["plain_step_ms"], "explicit_step_over_plain_step": expl["over_plain"],
+        "explicit_same_u_as_plain_step": expl["same_u_as_plain"],
         "explicit_app_step_ratio": expl["app_ratio"], "explicit_app_step_ms": expl["app_step_ms"],
         "reference_w": REFERENCE_W, "solver": largest_hex["solver"],
     }
@@ -200,10 +275,13 @@ def print_table(result: dict, rows: bool = True) -> None:
     print(f"resolve_ratio          {m['resolve_ratio']:.4f}  (re-solve with kept {m['solver']} factor / first solve, "
           f"{m['resolve_ratio_dofs']} DOFs; target <= 0.05)")
     print(f"explicit_step_ratio    {m['explicit_step_ratio']:.3f}  (step {m['explicit_step_ms']:.4f} ms / bare K@u "
-          f"{m['bare_kx_ms']:.4f} ms, {m['explicit_dofs']} DOFs; target <= 1.2)")
+          f"{m['bare_kx_ms']:.4f} ms, {m['explicit_dofs']} DOFs; target <= 1.2; fastest rounds, medians "
+          f"{m['explicit_step_ratio_median']:.3f})")
+    print(f"  bare K@u = {m['explicit_reference']}")
     print(f"  through FemApp.solveStep: {m['explicit_app_step_ms']:.4f} ms per step, ratio {m['explicit_app_step_ratio']:.3f}")
-    print(f"  by 3 x 3 blocks / by scipy's CSR product into a reused buffer: {m['explicit_blocks_over_csr']:.3f} "
-          f"({m['explicit_step_ms']:.4f} / {m['explicit_csr_step_ms']:.4f} ms; same u: {m['explicit_same_bits_as_csr']})")
+    print(f"  our step / the plain scipy+numpy step (same arithmetic, CSR product into a reused buffer): "
+          f"{m['explicit_step_over_plain_step']:.3f} ({m['explicit_step_ms']:.4f} / {m['explicit_plain_step_ms']:.4f} ms; "
+          f"same u: {m['explicit_same_u_as_plain_step']})")
     if rows and result.get("solver_rows"):
         print(SOLVER_HEADER)
         for r in result["solver_rows"]:
