@@ -279,9 +279,10 @@ def print_table(result: dict, rows: bool = True) -> None:
           f"{m['explicit_step_ratio_median']:.3f})")
     print(f"  bare K@u = {m['explicit_reference']}")
     print(f"  through FemApp.solveStep: {m['explicit_app_step_ms']:.4f} ms per step, ratio {m['explicit_app_step_ratio']:.3f}")
-    print(f"  our step / the plain scipy+numpy step (same arithmetic, CSR product into a reused buffer): "
-          f"{m['explicit_step_over_plain_step']:.3f} ({m['explicit_step_ms']:.4f} / {m['explicit_plain_step_ms']:.4f} ms; "
-          f"same u: {m['explicit_same_u_as_plain_step']})")
+    print(f"  by 3 x 3 blocks / by scipy's CSR product: {m['explicit_step_over_plain_step']:.3f} "
+          f"({m['explicit_step_ms']:.4f} / {m['explicit_plain_step_ms']:.4f} ms; same u: "
+          f"{m['explicit_same_u_as_plain_step']}; the CSR step is written plainly with scipy + numpy: "
+          f"the same arithmetic, the product into a reused buffer)")
     if rows and result.get("solver_rows"):
         print(SOLVER_HEADER)
         for r in result["solver_rows"]:
