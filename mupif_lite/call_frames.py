@@ -51,7 +51,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .codec import _ALLOWED_DTYPES, _learn_quantity, MeshMissing, is_plain, json_bytes, json_value
+from .codec import (_ALLOWED_DTYPES, _learn_quantity, MeshMissing, is_plain, json_bytes, json_value, reserved_key,
+                    reserved_key_error)
 from .errors import CodecError
 from .field import Field, Location
 from .frames import CALL_METHODS
@@ -228,7 +229,9 @@ class _Packer:
             if type(k) is not str:
                 raise _Unframed  # the codec names the bad key
             packed = strings.get(k)
-            if packed is None:
+            if packed is None:  # '$' strings are never cached: a '$' key is always looked at here
+                if k[:1] == "$":
+                    raise _Unframed  # the codec refuses it, naming the key
                 packed = _packed_string(k)
             put(packed)
             if type(x) is float:  # the common case, without a call
@@ -309,7 +312,7 @@ def _packed_string(s: str) -> bytes:
     except UnicodeEncodeError:  # lone surrogates: the codec's JSON escapes them
         raise _Unframed from None
     packed = b"s" + _U32.pack(len(b)) + b
-    if len(s) <= _STRING_CACHED_LEN and len(_STRINGS) < _STRINGS_MAX:
+    if len(s) <= _STRING_CACHED_LEN and len(_STRINGS) < _STRINGS_MAX and s[:1] != "$":
         _STRINGS[s] = packed
     return packed
 
@@ -413,10 +416,16 @@ class _Unpacker:
             raw = self.length_prefixed()
             try:
                 text = raw.decode("utf-8")
-                return text if tag == 115 else json_value(text)
+                if tag == 115:
+                    return text
+                value = json_value(text)
             except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError
                 raise CodecError(f"frame header: the {'string' if tag == 115 else 'JSON value'} at byte {pos} "
                                  f"is not valid: {exc}") from None
+            key = reserved_key(value) if b"$" in raw else None
+            if key is not None:
+                raise CodecError(f"frame header: the JSON value at byte {pos}: {reserved_key_error(key)}")
+            return value
         self.pos = pos + 1
         if tag == 110:  # b"n"
             return None
@@ -477,6 +486,8 @@ class _Unpacker:
                 key = data[pos + 5:stop].decode("utf-8")
             except UnicodeDecodeError as exc:
                 raise CodecError(f"frame header: a dict key is not valid UTF-8: {exc}") from None
+            if stop > pos + 5 and data[pos + 5] == 36:  # b"$"
+                raise CodecError(f"frame header: the dict at byte {pos}: {reserved_key_error(key)}")
             tag = data[stop] if stop < end else 0
             if (tag == 100 or tag == 105) and stop + 9 <= end:  # b"d", b"i"
                 self.pos = stop + 9

@@ -118,7 +118,7 @@ class _Writer:
             if type(k) is not str:
                 raise CodecError(f"dict keys must be str, got {type(k).__name__} ({k!r})")
             if k[:1] == "$":
-                raise CodecError(f"dict keys must not start with '$' ({k!r})")
+                raise reserved_key_error(k)
             out[k] = self.tree(v)
         return out
 
@@ -165,6 +165,39 @@ class _Writer:
         self.sent_meshes.add(h)
         return {"$mesh": {"hash": h, "points": self.array(mesh.points),
                           "cells": [[name, self.array(conn)] for name, conn in mesh.cells]}}
+
+
+def reserved_key_error(key: str) -> CodecError:
+    """The error for a user dict key that starts with '$': such keys are the codec's tags (``{"$nd": 0}`` is an
+    array), so neither the codec nor the frames carry them, and a receiver refuses a message that has one."""
+    return CodecError(f"dict keys must not start with '$' ({key!r}): '$' keys are reserved for the codec's tags")
+
+
+def reserved_key(tree: Any) -> str | None:
+    """The first dict key in a decoded JSON tree (dicts, lists, scalars) that starts with '$', or None.
+
+    >>> reserved_key([1, {"a": {"$nd": 0}}]), reserved_key({"a": "$x"})
+    ('$nd', None)
+    """
+    stack = [tree]
+    while stack:
+        node = stack.pop()
+        t = type(node)
+        if t is dict:
+            for k, v in node.items():
+                if k[:1] == "$":
+                    return k
+                if type(v) is dict or type(v) is list:
+                    stack.append(v)
+        elif t is list:
+            stack.extend(x for x in node if type(x) is dict or type(x) is list)
+    return None
+
+
+def check_encodable(obj: Any) -> None:
+    """Raise the :class:`CodecError` that :func:`encode` would raise for ``obj`` (nothing is copied or packed):
+    how a sender finds which of several values it cannot send."""
+    _Writer(None).tree(obj)
 
 
 def is_plain(obj: Any) -> bool:
@@ -310,6 +343,9 @@ class _Reader:
                 (tag, val), = node.items()
                 if tag[:1] == "$":
                     return self.tagged(tag, val)
+            for k in node:
+                if k[:1] == "$":  # an encoder never writes one beside other keys: a hostile or broken sender
+                    raise reserved_key_error(k)
             return {k: self.tree(v) for k, v in node.items()}
         if t is list:
             return [self.tree(x) for x in node]

@@ -9,7 +9,8 @@ Request without arguments (``getCriticalTimeStep()``, ``getMetadata()``, ``termi
 It carries no mesh hashes: a reply to it sends any mesh in full (no argument-free method returns one).
 
 Request whose arguments are plain JSON (str, int, bool, None, finite floats, lists and str-keyed dicts of
-them: ``getField("displacement", 0.1, 0)``, ``getProperty(...)``, ``initialize(rows=3)``)::
+them, no key starting with ``$``: those are the codec's tags, refused on both sides;
+``getField("displacement", 0.1, 0)``, ``getProperty(...)``, ``initialize(rows=3)``)::
 
     b"MPLa" | uint8 method index | uint8 token length (0 or 16) | shm token | UTF-8 JSON [args, kwargs, meshes]
 
@@ -38,7 +39,7 @@ from __future__ import annotations
 
 import struct
 
-from .codec import is_plain, json_bytes, json_value
+from .codec import is_plain, json_bytes, json_value, reserved_key, reserved_key_error
 from .errors import CodecError
 from .proxy_api import API_METHODS, CONTROL_METHODS
 
@@ -101,13 +102,17 @@ def parse_args_request(data: bytes) -> tuple[str, str, list, dict, list[str]]:
     token = data[6:6 + token_len]
     if token and not token.isalnum():
         raise CodecError("arguments frame: shm token must be ASCII letters and digits")
+    raw = data[6 + token_len:]
     try:
-        body = json_value(data[6 + token_len:].decode("utf-8"))
+        body = json_value(raw.decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, ints over 4300 digits
         raise CodecError(f"arguments frame: not valid UTF-8 JSON: {exc}") from None
     if type(body) is not list or len(body) != 3 or type(body[0]) is not list or type(body[1]) is not dict \
             or type(body[2]) is not list or not all(type(h) is str for h in body[2]):
         raise CodecError("arguments frame: expected [args (list), kwargs (dict), meshes (list of str)]")
+    key = reserved_key(body) if b"$" in raw else None
+    if key is not None:  # a sender of ours never frames one (is_plain): the codec refuses it with this message
+        raise CodecError(f"arguments frame: {reserved_key_error(key)}")
     return CALL_METHODS[index], token.decode("ascii"), body[0], body[1], body[2]
 
 

@@ -136,15 +136,7 @@ class Server:
                 else:
                     method, args, kwargs, caller_meshes, reply_shm = self._parse(data)
                 result = self._dispatch(method, args, kwargs)
-                out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
-                if out is None:  # arrays inline (below the shared-memory size when the caller can read ours)
-                    out = reply_frame(result, caller_meshes, self.node.shm_reply_min if reply_shm else None)
-                if out is None:  # a large payload is copied into shared memory after the reply is sent,
-                    # while it travels and the caller decodes its header (the caller waits for the copy)
-                    out, fill = encode_deferred({"ok": result}, known_meshes=caller_meshes,
-                                                shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True, min_bytes=self.node.shm_reply_min)
-                                                if reply_shm else None,
-                                                lend=self._lend if reply_shm else None)
+                out, fill = self._encode_result(method, result, caller_meshes, reply_shm)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:
@@ -166,6 +158,24 @@ class Server:
             self.app.work_ahead()
         except Exception as exc:      # the next call does it itself (work ahead only moves work earlier)
             log.warning("work ahead after %s failed: %s: %s", method, type(exc).__name__, exc)
+
+    def _encode_result(self, method: str, result: Any, caller_meshes: set[str] | frozenset[str],
+                       reply_shm: bool) -> tuple[bytes, Callable[[], None] | None]:
+        """The reply ``{"ok": result}`` and the fill of its shared-memory chunk (None: nothing to copy); a
+        CodecError names the method whose result cannot be sent."""
+        out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
+        if out is None:  # arrays inline (below the shared-memory size when the caller can read ours)
+            out = reply_frame(result, caller_meshes, self.node.shm_reply_min if reply_shm else None)
+        if out is not None:
+            return out, None
+        try:  # a large payload is copied into shared memory after the reply is sent,
+            # while it travels and the caller decodes its header (the caller waits for the copy)
+            return encode_deferred({"ok": result}, known_meshes=caller_meshes,
+                                   shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True, min_bytes=self.node.shm_reply_min)
+                                   if reply_shm else None,
+                                   lend=self._lend if reply_shm else None)
+        except CodecError as exc:
+            raise CodecError(f"{self.name}: the result of {method} cannot be sent: {exc}") from None
 
     def _parse(self, data: bytes) -> tuple[str, list, dict, set[str], bool]:
         req = decode(data, mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)

@@ -20,6 +20,7 @@ messages. A get with zero replies means the app is gone: :class:`AppDied`.
 from __future__ import annotations
 
 import builtins
+import inspect
 import json
 import math
 import os
@@ -35,7 +36,7 @@ import numpy as np
 import zenoh
 
 from . import errors as _errors
-from .codec import CodecError, decode, encode
+from .codec import CodecError, check_encodable, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .call_frames import OK_MAGIC, call_frame, parse_reply
 from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value, request_frame
@@ -538,6 +539,38 @@ class AppProxy(ApplicationCalls):
         return f"AppProxy({self.name!r} at {self.key})"
 
 
+def unsendable_argument(method: str, args: list, kwargs: dict[str, Any]) -> str:
+    """Which argument of ``method(*args, **kwargs)`` the codec refuses, for the caller's error ("" if none alone).
+
+    >>> unsendable_argument("initialize", [], {"rows": 3, "opts": {"$nd": 0}})
+    "keyword argument 'opts'"
+    >>> unsendable_argument("batch", [[["getField", ["displacement", 0.0], {}], ["setField", [object()], {}]]], {})
+    'batch call 1 (setField), argument 0 (field)'
+    """
+    if method == "batch" and len(args) == 1 and type(args[0]) is list:
+        for i, entry in enumerate(args[0]):
+            if type(entry) is list and len(entry) == 3 and type(entry[1]) is list and type(entry[2]) is dict:
+                where = unsendable_argument(str(entry[0]), entry[1], entry[2])
+                if where:
+                    return f"batch call {i} ({entry[0]}), {where}"
+    fn = getattr(ApplicationCalls, method, None)
+    names = [n for n, q in inspect.signature(fn).parameters.items() if n != "self" and q.kind in
+             (q.POSITIONAL_ONLY, q.POSITIONAL_OR_KEYWORD)] if callable(fn) else []
+    for i, a in enumerate(args):
+        try:
+            check_encodable(a)
+        except CodecError:
+            return f"argument {i} ({names[i]})" if i < len(names) else f"argument {i}"
+    for k, v in kwargs.items():
+        if type(k) is not str or k[:1] == "$":
+            return f"keyword {k!r}"
+        try:
+            check_encodable(v)
+        except CodecError:
+            return f"keyword argument {k!r}"
+    return ""
+
+
 class PendingCall:
     """A request with objects sent to an app and not yet answered (:meth:`AppProxy.start`, and every such call of
     :meth:`AppProxy.call`): ``result()`` receives and decodes the reply, resending (at most twice) when the app
@@ -572,7 +605,12 @@ class PendingCall:
         shm = p.node.shm_alloc(refs=self.refs) if p._shm_ok else None  # arrays travel only in arguments
         payload = call_frame(self.method, p._token, request["args"], request["kwargs"], self.meshes, p._app_has, shm)
         if payload is None:
-            payload = encode(request, known_meshes=p._app_has, shm=shm, sent_meshes=self.sent)
+            try:
+                payload = encode(request, known_meshes=p._app_has, shm=shm, sent_meshes=self.sent)
+            except CodecError as exc:  # nothing was sent
+                p.node.shm_abandon(self.refs)
+                where = unsendable_argument(self.method, request["args"], request["kwargs"])
+                raise CodecError(f"{p.name}.{self.method}: {where + ': ' if where else ''}cannot be sent: {exc}") from None
         self.replies = p._send(payload, self.timeout)
 
     def result(self) -> Any:

@@ -248,3 +248,47 @@ def test_any_bytes_after_the_prefix_parse_or_raise_codec_error(tail):
     except CodecError:
         return
     same(parse_reply(reply_frame(value)), value)
+
+
+# --- '$' keys: the codec's tags, refused by every path ---------------------------------------------------
+DOLLAR_CALLS = [  # (args, kwargs) with a user dict key starting with '$' where each packing path would meet it
+    ([], {"opts": {"$nd": 0}}),                                            # a dict of JSON scalars
+    ([], {"opts": {"$nd": [np.zeros(2)]}}),                                # a dict packed key by key
+    ([Field("displacement", np.zeros((2, 3)), meta={"$mode": "add"})], {}),  # a Field's meta
+    ([], {"$rows": 3}),                                                    # a keyword name
+    ([[{"a": 1.5, "$b": 2.5}] * 20], {}),                                  # inside a long list
+]
+
+
+@pytest.mark.parametrize("args, kwargs", DOLLAR_CALLS, ids=range(len(DOLLAR_CALLS)))
+def test_a_dollar_key_is_left_to_the_codec_which_refuses_it_naming_the_key(args, kwargs):
+    """Every packing of the same call gives the same answer: no frame carries it (before this, call frames packed
+    '$' keys the codec refuses), and the codec's request raises naming the key."""
+    assert call_frame("initialize", "", args, kwargs, []) is None
+    assert call_frame("batch", "", [[["initialize", args, kwargs]]], {}, []) is None
+    assert reply_frame([args, kwargs]) is None
+    with pytest.raises(CodecError, match=r"dict keys must not start with '\$' \('\$\w+'\)"):
+        encode({"method": "initialize", "args": args, "kwargs": kwargs, "meshes": []})
+
+
+def test_a_dollar_string_as_a_value_still_travels_and_never_lets_a_key_through():
+    """'$' strings are fine as values; packing one first (so a cache could know it) does not let it pass as a key."""
+    frame = call_frame("getField", "", ["$x", 0.0], {}, [])
+    assert parse_call(frame)[2] == ["$x", 0.0]
+    assert call_frame("initialize", "", [], {"opts": {"$x": [np.zeros(1)]}}, []) is None
+
+
+def _hostile(frame: bytes, old: bytes, new: bytes) -> bytes:
+    assert len(old) == len(new) and frame.count(old) == 1
+    return frame.replace(old, new)
+
+
+def test_a_frame_with_a_dollar_key_from_a_hostile_sender_is_refused_naming_the_key():
+    packed = call_frame("initialize", "", [], {"opts": {"Xnd": [np.zeros(2)]}}, [])   # key by key
+    as_json = call_frame("initialize", "", [], {"opts": {"Xnd": 0}}, [])                # one JSON value
+    reply = reply_frame({"Xnd": [1, np.zeros(2)]})
+    for frame, parse in ((_hostile(packed, b"s\x03\0\0\0Xnd", b"s\x03\0\0\0$nd"), parse_call),
+                         (_hostile(as_json, b'"Xnd"', b'"$nd"'), parse_call),
+                         (_hostile(reply, b"s\x03\0\0\0Xnd", b"s\x03\0\0\0$nd"), parse_reply)):
+        with pytest.raises(CodecError, match=r"dict keys must not start with '\$' \('\$nd'\)"):
+            parse(frame)

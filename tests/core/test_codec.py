@@ -297,6 +297,16 @@ def test_crafted_headers_raise_codec_error(header):
         decode(msg)
 
 
+def test_a_dollar_key_beside_other_keys_from_a_hostile_sender_is_refused_naming_the_key():
+    """The encoder never writes a '$' key in user data; a single one is a tag (unknown ones are refused already),
+    and one beside other keys is refused too instead of reaching the app as a user dict."""
+    for body in ({"$nd": 0, "b": 1}, [{"a": {"b": 2, "$x": 1}}], {"k": {"$x": 1, "y": {"$nd": 0}}}):
+        h = json.dumps({"v": 1, "body": body, "buffers": []}).encode()
+        with pytest.raises(CodecError, match=r"dict keys must not start with '\$' \('\$\w+'\)"):
+            decode(b"MPL1" + struct.pack("<I", len(h)) + h)
+    assert decode(encode({"k": "$x", "n": [np.zeros(1)]}))["k"] == "$x"  # '$' in a string is fine
+
+
 def test_oversized_numbers_and_deep_nesting_raise_codec_error():
     for body in (b"1" * 5000, b"[" * 100000 + b"]" * 100000):
         h = b'{"v":1,"body":' + body + b',"buffers":[]}'

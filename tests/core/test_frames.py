@@ -126,3 +126,13 @@ def test_any_bytes_after_the_arguments_magic_parse_or_raise_codec_error(tail):
     except CodecError:
         return
     assert method in CALL_METHODS and type(args) is list and type(kwargs) is dict and all(type(h) is str for h in meshes)
+
+
+def test_an_arguments_frame_with_a_dollar_key_from_a_hostile_sender_is_refused_naming_the_key():
+    """Our senders never frame a '$' key (the codec refuses it); a frame that has one is refused, wherever the key
+    is, while '$' in strings is fine."""
+    head = ARGS_MAGIC + bytes((CALL_METHODS.index("initialize"), 0))
+    for body in (b'[[],{"opts":{"$nd":0}},[]]', b'[[{"a":[{"$t":[1]}]}],{},[]]', b'[[],{"$rows":3},[]]'):
+        with pytest.raises(CodecError, match=r"arguments frame: dict keys must not start with '\$' \('\$\w+'\)"):
+            parse_args_request(head + body)
+    assert parse_args_request(head + b'[["$x"],{"k":"$y"},[]]')[2:4] == (["$x"], {"k": "$y"})
