@@ -71,7 +71,6 @@ class Server:
         self._known_frames = {request_frame(m, token): (m, bool(token) and node.shm_enabled)
                               for m in CALL_METHODS for token in {"", SHM_TOKEN}}
         self._known_frame_max = max(map(len, self._known_frames))   # longer requests carry arguments
-        self._lend = node.shm_lend(REPLY_PICKUP_S)  # published output arrays go by reference, no copy
         if node.shm_enabled and hasattr(app, "use_output_arrays"):
             app.use_output_arrays(node)
         self._queryable = node.session.declare_queryable(self.key)
@@ -87,7 +86,10 @@ class Server:
                 query = recv()
             except Exception:  # the queryable was undeclared or the session closed
                 break
-            handle(query)
+            try:
+                handle(query)
+            except Exception:  # handle answers every failure of a call itself: this is a bug, not a reason to stop
+                log.exception("serving a query failed")
 
     def serve_forever(self) -> None:
         """Block until ``terminate`` or :meth:`stop` (the serving thread does the work)."""
@@ -112,6 +114,8 @@ class Server:
         self.calls += 1
         method = "?"
         fill = None
+        sent, unsent = False, None  # the reply went out; the exception that kept it in
+        refs: list = []  # the reply's shared-memory chunk and lent tickets
         try:
             try:
                 payload = query.payload
@@ -136,20 +140,30 @@ class Server:
                 else:
                     method, args, kwargs, caller_meshes, reply_shm = self._parse(data)
                 result = self._dispatch(method, args, kwargs)
-                out, fill = self._encode_result(method, result, caller_meshes, reply_shm)
+                out, fill = self._encode_result(method, result, caller_meshes, reply_shm, refs)
             except MeshMissing as exc:
                 out = encode({"error": {"type": "MeshMissing", "message": str(exc), "traceback": ""}})
             except Exception as exc:
                 level = logging.INFO if isinstance(exc, (InvalidInput, CodecError)) else logging.WARNING
                 log.log(level, "%s failed: %s: %s", method, type(exc).__name__, exc)
                 out = encode({"error": error_payload(exc)})
-            if fill is None:  # replies inherit the query's congestion control
-                query.reply(query.key_expr, out)
-            else:  # its payload is still to be copied: out at once (express: batching held it until the copy was done)
-                query.reply(query.key_expr, out, express=True)
+            try:
+                self._send_reply(query, out, fill is not None)
+                sent = True
+            except Exception as exc:  # Zenoh refused it
+                unsent = exc
         finally:
             if fill is not None:
-                fill()
+                try:
+                    fill()  # marks the chunk failed when the copy fails: a receiver waiting on it gets a CodecError
+                except Exception as exc:
+                    log.warning("%s: copying the reply's payload into shared memory failed: %s: %s", method,
+                                type(exc).__name__, exc)
+                    sent = False
+            if not sent:  # chunks and tickets no receiver will pick up: back now, not at their deadline
+                self.node.shm_abandon(refs)
+            if unsent is not None:  # after the abandon: the caller who reads this finds the arena whole
+                self._reply_unsent(query, out, method, unsent)
             query.drop()
         if method == "terminate":
             self._stop.set()
@@ -160,22 +174,46 @@ class Server:
             log.warning("work ahead after %s failed: %s: %s", method, type(exc).__name__, exc)
 
     def _encode_result(self, method: str, result: Any, caller_meshes: set[str] | frozenset[str],
-                       reply_shm: bool) -> tuple[bytes, Callable[[], None] | None]:
-        """The reply ``{"ok": result}`` and the fill of its shared-memory chunk (None: nothing to copy); a
-        CodecError names the method whose result cannot be sent."""
+                       reply_shm: bool, refs: list) -> tuple[bytes, Callable[[], None] | None]:
+        """The reply ``{"ok": result}`` and the fill of its shared-memory chunk (None: nothing to copy); ``refs``
+        collects the chunk and the tickets of lent output arrays. A CodecError names the method whose result
+        cannot be sent; the chunk and tickets are back in the arena by then."""
         out = encode_value(result)  # None, bool, int, float: a reply frame, no codec on the way out
         if out is None:  # arrays inline (below the shared-memory size when the caller can read ours)
             out = reply_frame(result, caller_meshes, self.node.shm_reply_min if reply_shm else None)
         if out is not None:
             return out, None
+        node = self.node
         try:  # a large payload is copied into shared memory after the reply is sent,
-            # while it travels and the caller decodes its header (the caller waits for the copy)
+            # while it travels and the caller decodes its header (the caller waits for the copy);
+            # published output arrays go by reference, no copy
             return encode_deferred({"ok": result}, known_meshes=caller_meshes,
-                                   shm=self.node.shm_alloc(REPLY_PICKUP_S, deferred=True, min_bytes=self.node.shm_reply_min)
+                                   shm=node.shm_alloc(REPLY_PICKUP_S, refs, deferred=True, min_bytes=node.shm_reply_min)
                                    if reply_shm else None,
-                                   lend=self._lend if reply_shm else None)
-        except CodecError as exc:
-            raise CodecError(f"{self.name}: the result of {method} cannot be sent: {exc}") from None
+                                   lend=node.shm_lend(REPLY_PICKUP_S, refs) if reply_shm else None)
+        except Exception as exc:
+            node.shm_abandon(refs)
+            refs.clear()
+            detail = str(exc) if isinstance(exc, CodecError) else f"{type(exc).__name__}: {exc}"
+            raise CodecError(f"{self.name}: the result of {method} cannot be sent: {detail}") from None
+
+    @staticmethod
+    def _send_reply(query: zenoh.Query, out: bytes, deferred: bool) -> None:
+        if not deferred:  # replies inherit the query's congestion control
+            query.reply(query.key_expr, out)
+        else:  # its payload is still to be copied: out at once (express: batching held it until the copy was done)
+            query.reply(query.key_expr, out, express=True)
+
+    def _reply_unsent(self, query: zenoh.Query, out: bytes, method: str, exc: Exception) -> None:
+        """The error reply for a reply Zenoh refused: without it the caller would see no reply at all, as from a
+        dead app."""
+        log.warning("%s: the reply could not be sent: %s: %s", method, type(exc).__name__, exc)
+        error = CodecError(f"{self.name}: the reply to {method} ({len(out)} bytes) could not be sent: "
+                           f"{type(exc).__name__}: {exc}")
+        try:
+            query.reply(query.key_expr, encode({"error": error_payload(error)}))
+        except Exception:  # the session is closing: nothing reaches the caller any more
+            pass
 
     def _parse(self, data: bytes) -> tuple[str, list, dict, set[str], bool]:
         req = decode(data, mesh_cache=self.mesh_cache, shm=self.node.shm_maps.resolve)

@@ -230,15 +230,21 @@ class Node:
                 self._arena = ShmArena(self.config.shm_pool_bytes)
             return self._arena
 
-    def shm_lend(self, expires_s: float | None = None) -> Callable[[Any], dict | None] | None:
+    def shm_lend(self, expires_s: float | None = None, refs: list | None = None) -> Callable[[Any], dict | None] | None:
         """The ``lend`` argument of :func:`codec.encode_deferred`: published output arrays of at least
-        ``shm_reply_min`` bytes go by reference (smaller ones travel inline in the reply frame anyway)."""
+        ``shm_reply_min`` bytes go by reference (smaller ones travel inline in the reply frame anyway); ``refs``
+        collects the tickets handed out, as in :meth:`shm_alloc` (:meth:`shm_abandon` takes them back)."""
         if not self.shm_enabled:
             return None
 
         def lend(a: Any) -> dict | None:
             arena = self._arena
-            return arena.lend(a, expires_s) if arena is not None and a.nbytes >= self.shm_reply_min else None
+            if arena is None or a.nbytes < self.shm_reply_min:
+                return None
+            ref = arena.lend(a, expires_s)
+            if ref is not None and refs is not None:
+                refs.append(ref)
+            return ref
         return lend
 
     def output_array(self, shape: Any, dtype: Any) -> Any:
@@ -257,6 +263,8 @@ class Node:
         return self._arena.publish(a)
 
     def shm_abandon(self, refs: list) -> None:
+        """Take back the chunks and tickets ``refs`` names that no receiver picked up (their message was not sent,
+        or its receiver is gone); those picked up stay with their holders."""
         if self._arena is not None:
             for ref in refs:
                 self._arena.abandon(ref)
