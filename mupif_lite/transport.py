@@ -619,7 +619,11 @@ class PendingCall:
                 p.node.shm_abandon(self.refs)
                 where = unsendable_argument(self.method, request["args"], request["kwargs"])
                 raise CodecError(f"{p.name}.{self.method}: {where + ': ' if where else ''}cannot be sent: {exc}") from None
-        self.replies = p._send(payload, self.timeout)
+        try:
+            self.replies = p._send(payload, self.timeout)
+        except BaseException:  # not sent: its chunk (which has no pick-up deadline) would be held for good
+            p.node.shm_abandon(self.refs)
+            raise
 
     def result(self) -> Any:
         p, method = self.proxy, self.method

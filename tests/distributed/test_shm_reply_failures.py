@@ -105,3 +105,21 @@ def test_a_value_the_codec_refuses_beside_a_lent_array_takes_no_ticket(served):
         proxy.batch([("getField", "displacement", 0.0), ("getField", "stress", 0.0)])
     assert _outstanding(node) == before
     assert proxy.getCriticalTimeStep() == 0.5
+
+
+def test_a_request_zenoh_refuses_gives_its_chunk_back(served, monkeypatch):
+    """The caller's side: a large setField's chunk (no pick-up deadline) comes back when the query cannot be sent."""
+    node, app, proxy = served
+    big = Field("external_force", np.full((ROWS, 3), 2.0))  # 480 KB: over the 64 KB request threshold
+    before = node.shm_in_use()
+
+    def refuse(payload, timeout):
+        raise zenoh.ZError("refused")
+    monkeypatch.setattr(proxy, "_send", refuse)
+    with pytest.raises(zenoh.ZError, match="refused"):
+        proxy.setField(big)
+    assert node.shm_in_use() == before
+    monkeypatch.undo()
+    sent = node.shm_sent
+    proxy.setField(big)
+    assert node.shm_sent == sent + 1 and app.fields["external_force"].values[0, 0] == 2.0
