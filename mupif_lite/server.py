@@ -76,6 +76,7 @@ class Server:
         self._queryable = node.session.declare_queryable(self.key)
         self._token = node.session.liveliness().declare_token(alive_key(node.namespace, name))
         self._thread = threading.Thread(target=self._serve_queries, name=f"serve-{name}", daemon=True)
+        node.serving_threads.append(self._thread)  # the node waits for it when it closes
         self._thread.start()
         log.info("serving %s on %s", type(app).__name__, self.key)
 
@@ -103,6 +104,9 @@ class Server:
         self._stop.set()
 
     def close(self) -> None:
+        """Stop serving: the queryable and the liveliness token are undeclared. The serving thread ends once its
+        wait for a query does, which undeclaring the queryable does not always end: closing the node does, and
+        :meth:`Node.close <mupif_lite.transport.Node.close>` waits for the thread."""
         self._stop.set()
         for entity in (self._token, self._queryable):
             try:

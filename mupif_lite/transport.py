@@ -19,6 +19,7 @@ messages. A get with zero replies means the app is gone: :class:`AppDied`.
 """
 from __future__ import annotations
 
+import atexit
 import builtins
 import inspect
 import json
@@ -28,6 +29,7 @@ import socket
 import threading
 import time
 import traceback
+import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -70,6 +72,7 @@ MAX_QUERIERS = 8  # per proxy: one per distinct call timeout
 # pools (a many-core host driving many apps at once).
 LOCAL_ZENOH_RUNTIME = "(app: (worker_threads: 1), acc: (handover: app), rx: (handover: app), net: (handover: app))"
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
+CLOSE_JOIN_S = 2.0     # how long Node.close waits for each serving thread (a call still running is not waited for)
 
 
 def rpc_key(ns: str, name: str) -> str:
@@ -174,6 +177,8 @@ class Node:
                     if config.connect and config.mode == "client" else "")
             raise AppNotFound(f"cannot open a Zenoh {config.mode} session on {where}: {exc}{hint}") from None
         self._closed = False
+        self.serving_threads: list[threading.Thread] = []  # of the servers on this node (server.Server)
+        _open_nodes.add(self)
         self._arena: ShmArena | None = None
         self._arena_lock = threading.Lock()
         # Zenoh 1.10.2 gives a key expression one id per session: a querier declared while another thread's
@@ -310,14 +315,35 @@ class Node:
             sub.undeclare()
 
     def close(self) -> None:
+        """Close the session, then wait for the serving threads of this node's servers (closing the session ends
+        their wait for a query). A process must not exit with a serving thread inside Zenoh: at interpreter exit a
+        daemon thread coming back from Zenoh is ended by a forced unwind through Zenoh's frames, which aborts the
+        process with glibc's "FATAL: exception not rethrown" (SIGABRT); nodes still open at exit are closed first."""
         if not self._closed:
             self._closed = True
             try:
                 self.session.close()
+                me = threading.current_thread()
+                for thread in self.serving_threads:
+                    if thread is not me:
+                        thread.join(CLOSE_JOIN_S)
             finally:
                 if self._arena is not None:
                     self._arena.close()
                 remove_own_segments()
+
+
+_open_nodes: "weakref.WeakSet[Node]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_nodes() -> None:
+    """At exit (daemon threads still run then), close the nodes nobody closed: their serving threads end first."""
+    for node in list(_open_nodes):
+        try:
+            node.close()
+        except Exception:  # exiting anyway
+            pass
 
 
 _pool: ThreadPoolExecutor | None = None
