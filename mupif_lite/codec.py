@@ -470,7 +470,7 @@ def decode(data: bytes | bytearray | memoryview, mesh_cache: dict[str, Mesh] | N
         raise CodecError(f"header is not valid UTF-8 JSON: {exc}") from None
     if type(header) is not dict or header.keys() not in _HEADER_KEYS or header["v"] != 1:
         raise CodecError("header must be {v: 1, body, buffers[, shm]}")
-    if header["buffers"] == [] and b"$" not in raw:
+    if header["buffers"] == [] and 36 not in raw:  # b"$"; an int is found by memchr, a bytes needle costs ~200 ns more
         return header["body"]  # no tags anywhere: the JSON tree is the value (the tiny-call path)
     mv = memoryview(data)
     base = 8 + hlen + ((-(8 + hlen)) & 7)

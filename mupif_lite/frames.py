@@ -102,17 +102,18 @@ def parse_args_request(data: bytes) -> tuple[str, str, list, dict, list[str]]:
     token = data[6:6 + token_len]
     if token and not token.isalnum():
         raise CodecError("arguments frame: shm token must be ASCII letters and digits")
-    raw = data[6 + token_len:]
     try:
-        body = json_value(raw.decode("utf-8"))
+        text = data[6 + token_len:].decode("utf-8")
+        body = json_value(text)
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError, JSONDecodeError, ints over 4300 digits
         raise CodecError(f"arguments frame: not valid UTF-8 JSON: {exc}") from None
     if type(body) is not list or len(body) != 3 or type(body[0]) is not list or type(body[1]) is not dict \
             or type(body[2]) is not list or not all(type(h) is str for h in body[2]):
         raise CodecError("arguments frame: expected [args (list), kwargs (dict), meshes (list of str)]")
-    key = reserved_key(body) if b"$" in raw else None
-    if key is not None:  # a sender of ours never frames one (is_plain): the codec refuses it with this message
-        raise CodecError(f"arguments frame: {reserved_key_error(key)}")
+    if "$" in text:  # a sender of ours never frames a '$' key (is_plain); the codec refuses it with this message
+        key = reserved_key(body)
+        if key is not None:
+            raise CodecError(f"arguments frame: {reserved_key_error(key)}")
     return CALL_METHODS[index], token.decode("ascii"), body[0], body[1], body[2]
 
 
