@@ -4,10 +4,12 @@ so both have exactly the same signatures. Subclasses implement :meth:`_invoke`, 
 :meth:`call_async`."""
 from __future__ import annotations
 
+import inspect
 from concurrent.futures import Future
 from typing import Any, Callable
 
 from .api import Metadata
+from .codec import CodecError, check_encodable
 from .errors import InvalidInput
 from .field import Field
 from .property import Property
@@ -48,6 +50,38 @@ def batch_results(entries: list[list], results: list[Any]) -> list[Any]:
     """A batch's results as the calls return them (getMetadata's dict as :class:`Metadata`)."""
     return [Metadata.from_dict(r) if m == "getMetadata" and isinstance(r, dict) else r
             for (m, _, _), r in zip(entries, results)]
+
+
+def unsendable_argument(method: str, args: list, kwargs: dict[str, Any]) -> str:
+    """Which argument of ``method(*args, **kwargs)`` the codec refuses, for the caller's error ("" if none alone).
+
+    >>> unsendable_argument("initialize", [], {"rows": 3, "opts": {"$nd": 0}})
+    "keyword argument 'opts'"
+    >>> unsendable_argument("batch", [[["getField", ["displacement", 0.0], {}], ["setField", [object()], {}]]], {})
+    'batch call 1 (setField), argument 0 (field)'
+    """
+    if method == "batch" and len(args) == 1 and type(args[0]) is list:
+        for i, entry in enumerate(args[0]):
+            if type(entry) is list and len(entry) == 3 and type(entry[1]) is list and type(entry[2]) is dict:
+                where = unsendable_argument(str(entry[0]), entry[1], entry[2])
+                if where:
+                    return f"batch call {i} ({entry[0]}), {where}"
+    fn = getattr(ApplicationCalls, method, None)
+    names = [n for n, q in inspect.signature(fn).parameters.items() if n != "self" and q.kind in
+             (q.POSITIONAL_ONLY, q.POSITIONAL_OR_KEYWORD)] if callable(fn) else []
+    for i, a in enumerate(args):
+        try:
+            check_encodable(a)
+        except CodecError:
+            return f"argument {i} ({names[i]})" if i < len(names) else f"argument {i}"
+    for k, v in kwargs.items():
+        if type(k) is not str or k[:1] == "$":
+            return f"keyword {k!r}"
+        try:
+            check_encodable(v)
+        except CodecError:
+            return f"keyword argument {k!r}"
+    return ""
 
 
 class Finished:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import atexit
 import builtins
-import inspect
 import json
 import math
 import os
@@ -38,12 +37,12 @@ import numpy as np
 import zenoh
 
 from . import errors as _errors
-from .codec import CodecError, check_encodable, decode, encode
+from .codec import CodecError, decode, encode
 from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .call_frames import OK_MAGIC, call_frame, parse_reply
 from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value, request_frame
 from .mesh import Mesh
-from .proxy_api import ApplicationCalls, batch_entries, batch_results
+from .proxy_api import ApplicationCalls, batch_entries, batch_results, unsendable_argument
 from .security import Credentials
 from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmSenderDied, ShmUnavailable, remove_own_segments
 
@@ -575,38 +574,6 @@ class AppProxy(ApplicationCalls):
         return f"AppProxy({self.name!r} at {self.key})"
 
 
-def unsendable_argument(method: str, args: list, kwargs: dict[str, Any]) -> str:
-    """Which argument of ``method(*args, **kwargs)`` the codec refuses, for the caller's error ("" if none alone).
-
-    >>> unsendable_argument("initialize", [], {"rows": 3, "opts": {"$nd": 0}})
-    "keyword argument 'opts'"
-    >>> unsendable_argument("batch", [[["getField", ["displacement", 0.0], {}], ["setField", [object()], {}]]], {})
-    'batch call 1 (setField), argument 0 (field)'
-    """
-    if method == "batch" and len(args) == 1 and type(args[0]) is list:
-        for i, entry in enumerate(args[0]):
-            if type(entry) is list and len(entry) == 3 and type(entry[1]) is list and type(entry[2]) is dict:
-                where = unsendable_argument(str(entry[0]), entry[1], entry[2])
-                if where:
-                    return f"batch call {i} ({entry[0]}), {where}"
-    fn = getattr(ApplicationCalls, method, None)
-    names = [n for n, q in inspect.signature(fn).parameters.items() if n != "self" and q.kind in
-             (q.POSITIONAL_ONLY, q.POSITIONAL_OR_KEYWORD)] if callable(fn) else []
-    for i, a in enumerate(args):
-        try:
-            check_encodable(a)
-        except CodecError:
-            return f"argument {i} ({names[i]})" if i < len(names) else f"argument {i}"
-    for k, v in kwargs.items():
-        if type(k) is not str or k[:1] == "$":
-            return f"keyword {k!r}"
-        try:
-            check_encodable(v)
-        except CodecError:
-            return f"keyword argument {k!r}"
-    return ""
-
-
 class PendingCall:
     """A request with objects sent to an app and not yet answered (:meth:`AppProxy.start`, and every such call of
     :meth:`AppProxy.call`): ``result()`` receives and decodes the reply, resending (at most twice) when the app
@@ -646,7 +613,8 @@ class PendingCall:
             except CodecError as exc:  # nothing was sent
                 p.node.shm_abandon(self.refs)
                 where = unsendable_argument(self.method, request["args"], request["kwargs"])
-                raise CodecError(f"{p.name}.{self.method}: {where + ': ' if where else ''}cannot be sent: {exc}") from None
+                where = f"{where}: " if where else ""
+                raise CodecError(f"{p.name}.{self.method}: {where}cannot be sent: {exc}") from None
         try:
             self.replies = p._send(payload, self.timeout)
         except BaseException:  # not sent: its chunk (which has no pick-up deadline) would be held for good
