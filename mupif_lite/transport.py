@@ -19,6 +19,7 @@ messages. A get with zero replies means the app is gone: :class:`AppDied`.
 """
 from __future__ import annotations
 
+import atexit
 import builtins
 import json
 import math
@@ -27,6 +28,7 @@ import socket
 import threading
 import time
 import traceback
+import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -40,7 +42,7 @@ from .errors import AppDied, AppNotFound, CallTimeout, RemoteError
 from .call_frames import OK_MAGIC, call_frame, parse_reply
 from .frames import CALL_METHODS, VALUE_MAGIC, args_request_frame, decode_value, request_frame
 from .mesh import Mesh
-from .proxy_api import ApplicationCalls, batch_entries, batch_results
+from .proxy_api import ApplicationCalls, batch_entries, batch_results, unsendable_argument
 from .security import Credentials
 from .shm import SHM_TOKEN, ShmArena, ShmMaps, ShmSenderDied, ShmUnavailable, remove_own_segments
 
@@ -69,6 +71,7 @@ MAX_QUERIERS = 8  # per proxy: one per distinct call timeout
 # pools (a many-core host driving many apps at once).
 LOCAL_ZENOH_RUNTIME = "(app: (worker_threads: 1), acc: (handover: app), rx: (handover: app), net: (handover: app))"
 REPLY_PICKUP_S = 60.0  # a reply chunk not picked up by then is taken back: its caller stopped waiting
+CLOSE_JOIN_S = 2.0     # how long Node.close waits for each serving thread (a call still running is not waited for)
 
 
 def rpc_key(ns: str, name: str) -> str:
@@ -173,6 +176,8 @@ class Node:
                     if config.connect and config.mode == "client" else "")
             raise AppNotFound(f"cannot open a Zenoh {config.mode} session on {where}: {exc}{hint}") from None
         self._closed = False
+        self.serving_threads: list[threading.Thread] = []  # of the servers on this node (server.Server)
+        _open_nodes.add(self)
         self._arena: ShmArena | None = None
         self._arena_lock = threading.Lock()
         # Zenoh 1.10.2 gives a key expression one id per session: a querier declared while another thread's
@@ -229,15 +234,21 @@ class Node:
                 self._arena = ShmArena(self.config.shm_pool_bytes)
             return self._arena
 
-    def shm_lend(self, expires_s: float | None = None) -> Callable[[Any], dict | None] | None:
+    def shm_lend(self, expires_s: float | None = None, refs: list | None = None) -> Callable[[Any], dict | None] | None:
         """The ``lend`` argument of :func:`codec.encode_deferred`: published output arrays of at least
-        ``shm_reply_min`` bytes go by reference (smaller ones travel inline in the reply frame anyway)."""
+        ``shm_reply_min`` bytes go by reference (smaller ones travel inline in the reply frame anyway); ``refs``
+        collects the tickets handed out, as in :meth:`shm_alloc` (:meth:`shm_abandon` takes them back)."""
         if not self.shm_enabled:
             return None
 
         def lend(a: Any) -> dict | None:
             arena = self._arena
-            return arena.lend(a, expires_s) if arena is not None and a.nbytes >= self.shm_reply_min else None
+            if arena is None or a.nbytes < self.shm_reply_min:
+                return None
+            ref = arena.lend(a, expires_s)
+            if ref is not None and refs is not None:
+                refs.append(ref)
+            return ref
         return lend
 
     def output_array(self, shape: Any, dtype: Any) -> Any:
@@ -256,6 +267,8 @@ class Node:
         return self._arena.publish(a)
 
     def shm_abandon(self, refs: list) -> None:
+        """Take back the chunks and tickets ``refs`` names that no receiver picked up (their message was not sent,
+        or its receiver is gone); those picked up stay with their holders."""
         if self._arena is not None:
             for ref in refs:
                 self._arena.abandon(ref)
@@ -301,14 +314,35 @@ class Node:
             sub.undeclare()
 
     def close(self) -> None:
+        """Close the session, then wait for the serving threads of this node's servers (closing the session ends
+        their wait for a query). A process must not exit with a serving thread inside Zenoh: at interpreter exit a
+        daemon thread coming back from Zenoh is ended by a forced unwind through Zenoh's frames, which aborts the
+        process with glibc's "FATAL: exception not rethrown" (SIGABRT); nodes still open at exit are closed first."""
         if not self._closed:
             self._closed = True
             try:
                 self.session.close()
+                me = threading.current_thread()
+                for thread in self.serving_threads:
+                    if thread is not me:
+                        thread.join(CLOSE_JOIN_S)
             finally:
                 if self._arena is not None:
                     self._arena.close()
                 remove_own_segments()
+
+
+_open_nodes: "weakref.WeakSet[Node]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_nodes() -> None:
+    """At exit (daemon threads still run then), close the nodes nobody closed: their serving threads end first."""
+    for node in list(_open_nodes):
+        try:
+            node.close()
+        except Exception:  # exiting anyway
+            pass
 
 
 _pool: ThreadPoolExecutor | None = None
@@ -503,7 +537,9 @@ class AppProxy(ApplicationCalls):
                 self._queriers[timeout] = querier
         if querier is not None:  # key and options resolved once (~3k fewer instructions per get, callgrind)
             return querier.get(payload=payload)
-        # a caller passing ever new timeouts
+        # a caller passing ever new timeouts. No lock: a get of a string key sends the whole key (wire scope 0), never
+        # a declared id, so the race above cannot lose its reply (bench.reply_loss --first-calls 200 with every call
+        # here: 0 of 24 000 lost at load 2-3.7; queriers without the lock in the same minutes: 9 of 24 000)
         return self.node.session.get(self.key, payload=payload, timeout=timeout, congestion_control=_BLOCK,
                                      consolidation=_NO_CONSOLIDATION)
 
@@ -572,8 +608,18 @@ class PendingCall:
         shm = p.node.shm_alloc(refs=self.refs) if p._shm_ok else None  # arrays travel only in arguments
         payload = call_frame(self.method, p._token, request["args"], request["kwargs"], self.meshes, p._app_has, shm)
         if payload is None:
-            payload = encode(request, known_meshes=p._app_has, shm=shm, sent_meshes=self.sent)
-        self.replies = p._send(payload, self.timeout)
+            try:
+                payload = encode(request, known_meshes=p._app_has, shm=shm, sent_meshes=self.sent)
+            except CodecError as exc:  # nothing was sent
+                p.node.shm_abandon(self.refs)
+                where = unsendable_argument(self.method, request["args"], request["kwargs"])
+                where = f"{where}: " if where else ""
+                raise CodecError(f"{p.name}.{self.method}: {where}cannot be sent: {exc}") from None
+        try:
+            self.replies = p._send(payload, self.timeout)
+        except BaseException:  # not sent: its chunk (which has no pick-up deadline) would be held for good
+            p.node.shm_abandon(self.refs)
+            raise
 
     def result(self) -> Any:
         p, method = self.proxy, self.method
