@@ -109,7 +109,7 @@ STATE_ACTION = QuantitySpec("state_action", "global", "'snapshot' | 'restore' | 
                             "(in memory; restore keeps the snapshot, so it can be restored again)")
 COMPUTE_CLOCK = QuantitySpec("compute_clock", "global", "the host's boot id, under which the app's busy intervals "
                              "(perf_counter seconds) compare with a caller's; asking starts their record")
-BUSY_KEPT = 4096       # busy intervals kept between two takes (a caller that stopped taking them loses the oldest)
+BUSY_KEPT = 4096       # busy intervals kept between two takes; beyond, the oldest go and the report says how many
 STATE_ACTIONS = ("snapshot", "restore", "drop")
 STATE = QuantitySpec("state", "global", "objectID's whole state as a plain tree (dicts, lists, arrays, scalars): "
                      "getProperty to checkpoint it, setProperty to restore it (the in-memory snapshot is the same tree)")
@@ -183,6 +183,7 @@ class Application:
         self.last_error = ""
         self.compute_time = 0.0
         self._busy: list[tuple[float, float]] | None = None     # (start, end) of each compute, once asked for
+        self._busy_dropped = 0                                  # the oldest of them dropped since the last take
         self._snapshots: dict[Any, Any] = {}
         self._arrays: Any = None  # where output_array allocates (the server's node), None: ordinary arrays
 
@@ -238,21 +239,30 @@ class Application:
         if self._busy is not None:
             if len(self._busy) >= BUSY_KEPT:
                 del self._busy[0]
+                self._busy_dropped += 1
             self._busy.append((start, end))
 
-    def take_busy(self) -> np.ndarray | None:
-        """The busy intervals since the last take, (k, 2) perf_counter seconds (None: nobody asked for the
-        ``compute_clock``); an app puts them beside compute_time in what it returns every step.
+    def busy_report(self) -> dict[str, Any]:
+        """The busy intervals since the last report, ``{"busy": (k, 2) perf_counter seconds}``, with
+        ``"busy_dropped"``: how many older ones did not fit in ``BUSY_KEPT`` (only when some did not); ``{}`` when
+        nobody asked for the ``compute_clock``. An app puts it beside compute_time in what it returns every step.
 
         >>> app = Application(); app.getProperty("compute_clock", 0.0).value["boot_id"] == host_boot_id()
         True
-        >>> app.count_compute(_time.perf_counter()); app.take_busy().shape, app.take_busy().shape
+        >>> app.count_compute(_time.perf_counter()); app.busy_report()["busy"].shape, app.busy_report()["busy"].shape
         ((1, 2), (0, 2))
+        >>> for _ in range(BUSY_KEPT + 3):
+        ...     app.count_compute(_time.perf_counter())
+        >>> report = app.busy_report(); report["busy"].shape, report["busy_dropped"]
+        ((4096, 2), 3)
         """
         if self._busy is None:
-            return None
-        out, self._busy = np.array(self._busy, float).reshape(-1, 2), []
-        return out
+            return {}
+        report: dict[str, Any] = {"busy": np.array(self._busy, float).reshape(-1, 2)}
+        if self._busy_dropped:
+            report["busy_dropped"] = self._busy_dropped
+        self._busy, self._busy_dropped = [], 0
+        return report
 
     def work_ahead(self) -> None:
         """Work the next call will need, done at once: the server calls it after each reply, so it runs while the

@@ -121,11 +121,11 @@ class Timers:
             if self.busy is not None:
                 self.busy.window_stop(now)
 
-    def record(self, app: str, compute_time: float, busy: np.ndarray | None = None) -> None:
+    def record(self, app: str, compute_time: float, busy: np.ndarray | None = None, busy_dropped: int = 0) -> None:
         self.apps.setdefault(app, compute_time)
         self.latest[app] = compute_time
         if busy is not None and self.busy is not None:
-            self.busy.add(app, busy)
+            self.busy.add(app, busy, busy_dropped)
 
     def compute(self, app: str) -> float:
         return self.latest.get(app, 0.0) - self.apps.get(app, 0.0)
@@ -134,8 +134,8 @@ class Timers:
         return self.wall + (time.perf_counter() - self._started if self._started is not None else 0.0)
 
     def busy_seconds(self) -> float | None:
-        """The wall time so far in which some app computed; None unless every role reported its intervals."""
-        if self.busy is None or not self.busy.roles <= self.busy.reported:
+        """The wall time so far in which some app computed; None unless every role reported all its intervals."""
+        if self.busy is None or not self.busy.complete:
             return None
         return self.busy.seconds(time.perf_counter())
 
@@ -332,6 +332,8 @@ class Workflow(Application):
         busy = self.timers.busy_seconds()
         out["overhead_fraction"] = 1.0 - (apps_s if busy is None else busy) / wall if wall > 0 else 0.0
         out["overhead_basis"] = "sum of compute" if busy is None else "union of busy intervals"
+        if self.timers.busy is not None and self.timers.busy.dropped:
+            out["overhead_basis"] += f" (busy intervals dropped: {self.timers.busy.dropped})"
         if busy is not None:
             out["busy_s"] = busy
         if self.failure:

@@ -55,6 +55,7 @@ class BusyTime:
         self._last_end: dict[str, float] = {}
         self._windows: list[list[float]] = []  # [start, end]; the open one ends at +inf
         self.reported: set[str] = set()
+        self.dropped: dict[str, int] = {}      # intervals an app could not keep between two reports (BUSY_KEPT)
 
     def window_start(self, t: float) -> None:
         self._windows.append([t, np.inf])
@@ -63,15 +64,24 @@ class BusyTime:
         if self._windows and self._windows[-1][1] == np.inf:
             self._windows[-1][1] = t
 
-    def add(self, role: str, intervals: np.ndarray) -> None:
+    def add(self, role: str, intervals: np.ndarray, dropped: int = 0) -> None:
+        """``role``'s intervals since its last report; ``dropped``: how many before them it could not keep (the
+        union is then short by up to their length, so :attr:`complete` turns False for the rest of the run)."""
         iv = np.asarray(intervals, float).reshape(-1, 2)
         self.reported.add(role)
+        if dropped:
+            self.dropped[role] = self.dropped.get(role, 0) + int(dropped)
         if not len(iv):
             return
         self._pending.append(iv)
         self._last_end[role] = max(self._last_end.get(role, -np.inf), float(iv[:, 1].max()))
         if len(self._pending) > FOLD_EVERY and self.roles <= self.reported:
             self._fold(min(self._last_end.values()))
+
+    @property
+    def complete(self) -> bool:
+        """Every role reported, and none dropped an interval."""
+        return self.roles <= self.reported and not self.dropped
 
     def seconds(self, now: float) -> float:
         """Everything so far, the open window up to ``now``."""

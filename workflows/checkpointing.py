@@ -125,6 +125,7 @@ def workflow_state(wf: Any) -> dict[str, Any]:
     return {"n": wf.n, "steps": wf.steps, "rows": ckpt.json_array(json_ready(wf.rows)),
             "wall_s": wf.timers.wall_now(), "compute_s": {role: wf.timers.compute(role) for role in wf.apps},
             **({} if busy is None else {"busy_s": busy}),
+            **({"busy_dropped": wf.timers.busy.dropped} if wf.timers.busy is not None and wf.timers.busy.dropped else {}),
             "attrs": state_attrs(wf),
             "extra": wf.checkpoint_extra() if hasattr(wf, "checkpoint_extra") else {}}
 
@@ -138,6 +139,7 @@ def restore_workflow_state(wf: Any, state: dict[str, Any], source: str) -> None:
     if wf.timers.busy is not None:         # the union goes on from the saved one (none saved: the apps' sum)
         before = state.get("busy_s", sum(float(v) for v in state["compute_s"].values()))
         wf.timers.use_busy(sorted(wf.timers.busy.roles), float(before))
+        wf.timers.busy.dropped = {str(k): int(v) for k, v in state.get("busy_dropped", {}).items()}
     for role, spent in state["compute_s"].items():     # compute(role) goes on from the saved total
         now = wf.timers.latest.get(role, wf.timers.apps.get(role, 0.0))
         wf.timers.apps[role] = now - float(spent)

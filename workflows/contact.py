@@ -259,7 +259,7 @@ class ContactCoupling(Workflow):
         dem_out = self.exchange_result("dem", started if started is not None
                                        else self.exchange_start("dem", self.dem_calls(n)))[-1]
         state = dem_out.meta
-        self.timers.record("dem", float(state["compute_time"]), state.get("busy"))
+        self.timers.record("dem", float(state["compute_time"]), state.get("busy"), state.get("busy_dropped", 0))
         loaded = np.asarray(dem_out.indices, np.int64)
         f_loaded = np.asarray(dem_out.values, float).reshape(-1, 3)
         # the positions the forces were found at (x: all, or the DEM's rows before a rebuild changes them)
@@ -300,7 +300,7 @@ class ContactCoupling(Workflow):
         finally:          # no call left in flight, whatever happened meanwhile
             fem_out = self.exchange_result("fem", started)
         rec = fem_out[-1].value
-        self.timers.record("fem", float(rec["compute_time"]), rec.get("busy"))
+        self.timers.record("fem", float(rec["compute_time"]), rec.get("busy"), rec.get("busy_dropped", 0))
         k = int(rec["steps"])
         self.x = np.asarray(rec["position"], float)           # all surface nodes, or the DEM's rows
         self.motion = rec.get("motion")      # None: all rows (node_rows off)

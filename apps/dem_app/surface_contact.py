@@ -436,9 +436,7 @@ class ElementSurfaceHost:
                  "compute_time": self.compute_time}     # the step's state with its forces: no call per number
         if s.rebuilt:                                   # the node rows of the new Verlet list
             state["rows"] = s.rows
-        busy = self.take_busy()
-        if busy is not None:
-            state["busy"] = busy
+        state.update(self.busy_report())
         return Field(fieldID, s.force.take(rows, axis=0), Location.NODE, time=time, indices=s.ids[rows], meta=state)
 
     def _surfaces_property(self, propID: str, objectID: Any) -> float:

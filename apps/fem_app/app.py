@@ -563,9 +563,8 @@ class FemApp(Application):
         if propID == "load_potential_energy":
             return Property(propID, float(-m.load(self.time) @ self.u), time=self.time)
         if propID == "step_records":
-            busy = self.take_busy()
-            return Property(propID, {**self.window_records, "compute_time": self.compute_time,
-                                     **({} if busy is None else {"busy": busy})}, time=self.time)
+            return Property(propID, {**self.window_records, "compute_time": self.compute_time, **self.busy_report()},
+                            time=self.time)
         return Property(propID, self._residual_norm(), time=self.time)
 
     def _set_property(self, prop: Property, objectID: int | str) -> None:
