@@ -1,6 +1,8 @@
 """BuiltinBackend: the numba DEM engine behind the backend-neutral interface."""
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import time
 
 import numba
@@ -17,6 +19,33 @@ from .parallel_step import PB_W, chunk_size, pair_layout
 from .steploop import ST_THREAD, run_steps
 from .ties import TieHost
 from .thread_policy import ThreadGovernor, resolve_threads
+
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3      # glibc's mallopt parameters (malloc.h)
+HEAP_MMAP_THRESHOLD = 32 << 20                     # the largest glibc accepts on 64-bit
+HEAP_TRIM_THRESHOLD = 128 << 20
+_heap_kept: bool | None = None
+
+
+def keep_freed_heap() -> bool:
+    """Ask glibc's malloc, once per process, to serve blocks up to 32 MB from its heap and to keep up to 128 MB
+    freed at its top instead of handing it back to the kernel.
+
+    Every neighbour-list rebuild allocates its pair arrays anew (about 7 MB at 10k spheres, 35 MB at 50k) and
+    frees the old ones. With glibc's default (blocks over a moving threshold are mmap'ed, the heap's top is
+    trimmed) a 10k rebuild touched ~435 fresh pages (``ru_minflt``), and a page fault costs ~5 µs in this VM:
+    about 2 ms of a 6-8 ms rebuild. Kept, the same pages serve the next rebuild. Returns whether both settings
+    took (False without glibc, e.g. musl or macOS)."""
+    global _heap_kept
+    if _heap_kept is None:
+        _heap_kept = False
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _heap_kept = bool(libc.mallopt(M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD)
+                              and libc.mallopt(M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD))
+        except (OSError, AttributeError):
+            pass
+    return _heap_kept
 
 
 def blocked_mask(letters: str) -> int:
@@ -51,6 +80,7 @@ class BuiltinBackend(TieHost, Backend):
 
     def __init__(self, scene: Scene):
         super().__init__(scene)
+        keep_freed_heap()
         sp = scene.spheres
         n = len(sp)
         mats = scene.materials
