@@ -12,15 +12,8 @@ import pytest
 
 from mupif_lite import AppDied, InvalidInput, TimeStep
 from mupif_lite.api import Metadata
-from mupif_lite.launch import Launcher
 from mupif_lite.workflow import AppSet
 from workflows.base import CouplingFailed, Workflow
-
-
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    with Launcher(tmp_path_factory.mktemp("run")) as launcher:
-        yield launcher
 
 
 def test_start_returns_while_the_app_computes_and_gives_the_batch_results(run):

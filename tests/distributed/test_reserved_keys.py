@@ -14,24 +14,10 @@ from mupif_lite.call_frames import call_frame
 from mupif_lite.codec import decode, encode
 from mupif_lite.echo_app import EchoApp
 from mupif_lite.frames import ARGS_MAGIC, CALL_METHODS
-from mupif_lite.launch import Launcher
 from mupif_lite.server import serve
 from mupif_lite.transport import connect, rpc_key
 
 KEY_ERROR = r"dict keys must not start with '\$' \('\$nd'\)"
-
-
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    with Launcher(tmp_path_factory.mktemp("run")) as launcher:
-        yield launcher
-
-
-@pytest.fixture(scope="module")
-def echo(run):
-    app = run.start("echo", name=f"echo-keys-{os.getpid()}")
-    app.initialize(rows=4)
-    return app
 
 
 def test_a_dollar_key_is_refused_on_the_callers_side_naming_the_method_argument_and_key(echo, monkeypatch):

@@ -17,21 +17,8 @@ from mupif_lite import (AppDied, CallTimeout, Field, InstabilityError, InvalidIn
 from mupif_lite.call_frames import CALL_MAGIC, OK_MAGIC, call_frame, parse_reply, reply_frame
 from mupif_lite.codec import decode, encode
 from mupif_lite.frames import ARGS_MAGIC, REQUEST_MAGIC, decode_value, encode_value, request_frame
-from mupif_lite.launch import Launcher, launch
+from mupif_lite.launch import launch
 from mupif_lite.transport import rpc_key
-
-
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    with Launcher(tmp_path_factory.mktemp("run")) as launcher:
-        yield launcher
-
-
-@pytest.fixture(scope="module")
-def echo(run):
-    app = run.start("echo", name=f"echo-{os.getpid()}")
-    app.initialize(rows=4)
-    return app
 
 
 def test_every_api_method_through_the_proxy(echo):
