@@ -33,9 +33,10 @@ def keep_freed_heap() -> bool:
 
     Every neighbour-list rebuild allocates its pair arrays anew (about 7 MB at 10k spheres, 35 MB at 50k) and
     frees the old ones. With glibc's default (blocks over a moving threshold are mmap'ed, the heap's top is
-    trimmed) a 10k rebuild touched ~435 fresh pages (``ru_minflt``), and a page fault costs ~5 µs in this VM:
-    about 2 ms of a 6-8 ms rebuild. Kept, the same pages serve the next rebuild. Returns whether both settings
-    took (False without glibc, e.g. musl or macOS)."""
+    trimmed) the 10k bench scene touched 1718-2880 fresh pages per 300 steps (4 rebuilds; ``ru_minflt``), each
+    fault ~4 µs in this VM (~8 ms of system time a run); kept, none: the same pages serve the next rebuild
+    (README, "Memory of a rebuild"). Returns whether both settings took (False without glibc, e.g. musl or
+    macOS, where nothing is changed)."""
     global _heap_kept
     if _heap_kept is None:
         _heap_kept = False
