@@ -213,8 +213,7 @@ class CentralDifference:
     """
 
     def __init__(self, k: sp.csr_matrix, mass: np.ndarray, fixed: np.ndarray, dt: float, damping: float,
-                 u0: np.ndarray, v0: np.ndarray, blocks: bool = True):
-        self.use_blocks = bool(blocks)     # the product by 3 x 3 blocks (.block_product), else scipy's CSR one
+                 u0: np.ndarray, v0: np.ndarray):
         self.k = sp.csr_matrix(k)
         self.n = k.shape[0]
         self.fixed = np.asarray(fixed, np.int64)
@@ -248,7 +247,8 @@ class CentralDifference:
         self.a_mat = sp.csr_matrix(rows)
         self.a_mat.eliminate_zeros()
         self.a_mat.sort_indices()
-        self.blocks = BlockMatrix3.from_csr(self.a_mat) if self.use_blocks and _csr_matvec is not None else None
+        # the product by 3 x 3 blocks (.block_product); scipy's CSR one for a size not of 3-DOF nodes
+        self.blocks = BlockMatrix3.from_csr(self.a_mat) if _csr_matvec is not None else None
         if self.blocks is not None:
             self.a_mat = None            # one copy of the operator (the blocks are 0.7 of its bytes)
         self.w *= (dt / self.dt) if self.dt > 0 else dt
