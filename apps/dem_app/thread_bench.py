@@ -256,7 +256,7 @@ def thread_bench(sizes: list[int], counts: list[int], load: bool = False, rounds
                 elif phase == "plain":
                     metrics[f"thread_speedup_{c}_{tag}"] = ratio
                     metrics[f"thread_speedup_{c}_paired_{tag}"] = statistics.median(
-                        1.0 / x for x in paired_ratios(ts, times[(1, False)]))
+                        paired_ratios(times[(1, False)], ts))
                     metrics[f"thread_speedup_{c}_best_{tag}"] = min(times[(1, False)]) / min(ts)
                     metrics[f"serial_fraction_{c}_{tag}"] = (c / ratio - 1.0) / (c - 1.0)   # Amdahl, from this run
                 else:

@@ -16,8 +16,8 @@ REBUILDS = """
 import resource, sys
 import numpy as np
 from numba import njit
+from apps.dem_app.engine import keep_freed_heap   # both modes import the same, only "keep" calls it
 if sys.argv[1] == "keep":
-    from apps.dem_app.engine import keep_freed_heap
     assert keep_freed_heap()
 
 @njit
