@@ -119,12 +119,8 @@ def _best_of_all_pairs(w, rate, owner, load):
     """The share of the chunks between two threads with the shortest predicted step, every one tried (Gray order:
     one chunk changes thread from one share to the next); left in ``owner``. Returns its span."""
     nch = w.shape[0]
-    owner[:] = 0
-    load[:] = 0.0
-    for c in range(nch):
-        load[0, 0] += w[c, 0]
-        load[0, 1] += w[c, 1]
-    best, best_mask, mask = _span_of(2, rate, load), 0, 0
+    owner[:] = 0                                 # every chunk on thread 0 first
+    best, best_mask, mask = _span(2, w, rate, owner, load), 0, 0
     for k in range(1, 1 << nch):
         c = 0
         while not (k >> c) & 1:
